@@ -1,0 +1,1 @@
+"""The `helrr` command line: one entry point that gathers the commands of `controller` and `backend`."""

@@ -1,0 +1,3 @@
+from helrr.cli import main
+
+raise SystemExit(main())
