@@ -1,0 +1,275 @@
+"""The telemetry codec, checksums, chunk validation, completeness and range selection."""
+
+from __future__ import annotations
+
+import hashlib
+import zlib
+
+import numpy as np
+import pytest
+
+from backend import telemetry_store as ts
+from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS
+from tests.backend.telemetry_data import make_chunk, sample_arrays
+
+
+def test_codec_round_trip_preserves_every_column_bit_for_bit() -> None:
+    arrays = sample_arrays(1000, 50)
+    arrays["mcf_raw_n"][3] = np.nan
+    arrays["error_mm"][4] = np.inf
+    chunk = ts.RawChunk(seq=0, first_tick=1000, n_samples=50, columns=ts.arrays_to_columns(arrays))
+    raw = ts.validate_chunk(chunk)
+    data = ts.encode_raw(raw)
+    decoded = ts.decode_stored(
+        session_id=1,
+        seq=0,
+        codec=ts.CODEC_V1,
+        data=data,
+        n_samples=50,
+        checksum=ts.chunk_checksum(raw),
+    )
+    assert list(decoded) == list(COLUMN_NAMES)
+    for column in TELEMETRY_COLUMNS:
+        assert decoded[column.name].dtype == np.dtype(column.dtype)
+        assert (
+            decoded[column.name].tobytes()
+            == np.asarray(arrays[column.name], dtype=column.dtype).tobytes()
+        )
+
+
+def test_raw_layout_is_columns_concatenated_in_layout_order() -> None:
+    chunk = make_chunk(0, 0, 7)
+    raw = ts.validate_chunk(chunk)
+    assert raw == b"".join(chunk.columns[name] for name in COLUMN_NAMES)
+    assert len(raw) == 7 * ts.SAMPLE_SIZE_BYTES
+    assert zlib.decompress(ts.encode_raw(raw)) == raw
+
+
+def test_chunk_checksum_is_sha256_of_uncompressed_bytes() -> None:
+    raw = ts.validate_chunk(make_chunk(0, 0))
+    assert ts.chunk_checksum(raw) == hashlib.sha256(raw).hexdigest()
+
+
+def test_session_checksum_is_sha256_over_hex_checksums_in_order() -> None:
+    a, b = "a" * 64, "b" * 64
+    assert ts.session_checksum([a, b]) == hashlib.sha256((a + b).encode()).hexdigest()
+    assert ts.session_checksum([a, b]) != ts.session_checksum([b, a])
+
+
+def _with_column(chunk: ts.RawChunk, name: str, data: bytes | None) -> ts.RawChunk:
+    columns = dict(chunk.columns)
+    if data is None:
+        del columns[name]
+    else:
+        columns[name] = data
+    return ts.RawChunk(chunk.seq, chunk.first_tick, chunk.n_samples, columns)
+
+
+def test_missing_column_is_named() -> None:
+    with pytest.raises(ts.ChunkInvalidError, match=r"columns\.len2_mm: missing column") as info:
+        ts.validate_chunk(_with_column(make_chunk(0, 0), "len2_mm", None))
+    assert info.value.field == "columns.len2_mm"
+
+
+def test_unknown_column_is_named() -> None:
+    with pytest.raises(ts.ChunkInvalidError, match=r"columns\.torque_nm: unknown column"):
+        ts.validate_chunk(_with_column(make_chunk(0, 0), "torque_nm", b"\0" * 400))
+
+
+def test_short_column_is_named_with_sizes() -> None:
+    chunk = make_chunk(0, 0, 10)
+    short = chunk.columns["cycles"][:-1]
+    with pytest.raises(ts.ChunkInvalidError, match=r"columns\.cycles: expected 40 bytes .* got 39"):
+        ts.validate_chunk(_with_column(chunk, "cycles", short))
+
+
+@pytest.mark.parametrize(("n_samples", "field"), [(0, "n_samples"), (5001, "n_samples")])
+def test_sample_count_is_bounded(n_samples: int, field: str) -> None:
+    chunk = ts.RawChunk(seq=0, first_tick=0, n_samples=n_samples, columns={})
+    with pytest.raises(ts.ChunkInvalidError) as info:
+        ts.validate_chunk(chunk)
+    assert info.value.field == field
+
+
+def test_largest_chunk_is_accepted() -> None:
+    assert len(ts.validate_chunk(make_chunk(0, 0, ts.MAX_CHUNK_SAMPLES))) == (
+        ts.MAX_CHUNK_SAMPLES * ts.SAMPLE_SIZE_BYTES
+    )
+
+
+@pytest.mark.parametrize(
+    ("seq", "first_tick", "field"), [(-1, 0, "seq"), (2**31, 0, "seq"), (0, -5, "first_tick")]
+)
+def test_seq_and_first_tick_ranges(seq: int, first_tick: int, field: str) -> None:
+    chunk = ts.RawChunk(seq=seq, first_tick=first_tick, n_samples=1, columns={})
+    with pytest.raises(ts.ChunkInvalidError) as info:
+        ts.validate_chunk(chunk)
+    assert info.value.field == field
+
+
+def test_ticks_must_be_contiguous_from_first_tick() -> None:
+    arrays = sample_arrays(100, 10)
+    arrays["tick"][6] = 200
+    chunk = ts.RawChunk(0, 100, 10, ts.arrays_to_columns(arrays))
+    message = r"columns\.tick: .*sample 6 is 200, expected 106"
+    with pytest.raises(ts.ChunkInvalidError, match=message):
+        ts.validate_chunk(chunk)
+    shifted = ts.RawChunk(0, 101, 10, make_chunk(0, 100, 10).columns)
+    with pytest.raises(ts.ChunkInvalidError, match=r"columns\.tick"):
+        ts.validate_chunk(shifted)
+
+
+def test_nan_samples_are_data_not_errors() -> None:
+    arrays = sample_arrays(0, 5)
+    arrays["pedal_x_mm"][:] = np.nan
+    ts.validate_chunk(ts.RawChunk(0, 0, 5, ts.arrays_to_columns(arrays)))
+
+
+def _stored(chunk: ts.RawChunk) -> tuple[bytes, str]:
+    raw = ts.validate_chunk(chunk)
+    return ts.encode_raw(raw), ts.chunk_checksum(raw)
+
+
+def test_flipped_byte_in_stored_data_is_detected() -> None:
+    data, checksum = _stored(make_chunk(3, 150))
+    raw = bytearray(zlib.decompress(data))
+    raw[123] ^= 0x01
+    tampered = zlib.compress(bytes(raw))
+    message = r"session 9, chunk seq 3.*checksum mismatch"
+    with pytest.raises(ts.TelemetryCorruptError, match=message):
+        ts.decode_stored(
+            session_id=9, seq=3, codec=ts.CODEC_V1, data=tampered, n_samples=50, checksum=checksum
+        )
+
+
+def test_flipped_byte_in_compressed_stream_is_detected() -> None:
+    data, checksum = _stored(make_chunk(3, 150))
+    flipped = bytearray(data)
+    flipped[len(flipped) // 2] ^= 0x40
+    with pytest.raises(ts.TelemetryCorruptError, match=r"chunk seq 3"):
+        ts.decode_stored(
+            session_id=9,
+            seq=3,
+            codec=ts.CODEC_V1,
+            data=bytes(flipped),
+            n_samples=50,
+            checksum=checksum,
+        )
+
+
+def test_unknown_codec_and_wrong_sample_count_are_corrupt() -> None:
+    data, checksum = _stored(make_chunk(0, 0))
+    with pytest.raises(ts.TelemetryCorruptError, match="unknown codec"):
+        ts.decode_stored(
+            session_id=1, seq=0, codec="lz4", data=data, n_samples=50, checksum=checksum
+        )
+    with pytest.raises(ts.TelemetryCorruptError, match="samples need"):
+        ts.decode_stored(
+            session_id=1, seq=0, codec=ts.CODEC_V1, data=data, n_samples=49, checksum=checksum
+        )
+
+
+def _meta(seq: int, first_tick: int, n_samples: int = 50) -> ts.ChunkMeta:
+    return ts.ChunkMeta(seq=seq, first_tick=first_tick, n_samples=n_samples, checksum=f"{seq:064x}")
+
+
+def test_contiguous_chunks_are_complete_in_any_arrival_order() -> None:
+    chunks = [_meta(2, 100), _meta(0, 0), _meta(1, 50)]
+    result = ts.check_completeness(chunks)
+    assert result.complete
+    assert (result.first_tick, result.last_tick, result.n_samples) == (0, 149, 150)
+    assert result.checksum == ts.session_checksum(f"{i:064x}" for i in range(3))
+
+
+def test_gap_is_reported_with_its_ticks() -> None:
+    result = ts.check_completeness([_meta(0, 0), _meta(1, 50), _meta(3, 150)])
+    assert not result.complete
+    assert result.gaps == ((100, 149),)
+    assert (result.n_gaps, result.missing_ticks) == (1, 50)
+    assert "1 gap(s), 50 tick(s) missing" in result.problems
+
+
+def test_overlap_and_out_of_tick_order_seq_are_reported() -> None:
+    overlap = ts.check_completeness([_meta(0, 0), _meta(1, 40)])
+    assert not overlap.complete
+    assert overlap.overlaps == ((40, 49),)
+    swapped = ts.check_completeness([_meta(0, 50), _meta(1, 0)])
+    assert not swapped.complete
+    assert swapped.n_overlaps == 1
+
+
+def test_missing_tail_is_caught_only_through_the_controllers_report() -> None:
+    chunks = [_meta(0, 0), _meta(1, 50)]
+    assert ts.check_completeness(chunks).complete
+    short = ts.check_completeness(chunks, ts.Expected(first_tick=0, last_tick=149, n_samples=150))
+    assert not short.complete
+    assert any("last tick is 99" in problem for problem in short.problems)
+    assert any("100 samples stored" in problem for problem in short.problems)
+
+
+def test_no_chunks_is_incomplete() -> None:
+    result = ts.check_completeness([])
+    assert not result.complete
+    assert result.checksum is None
+
+
+def test_many_gaps_are_counted_but_listed_boundedly() -> None:
+    chunks = [_meta(i, 100 * i) for i in range(50)]
+    result = ts.check_completeness(chunks)
+    assert result.n_gaps == 49
+    assert len(result.gaps) == ts.MAX_REPORTED_PROBLEMS
+
+
+def test_select_samples_range_and_decimation_use_the_tick_grid() -> None:
+    columns = ts.split_raw(ts.validate_chunk(make_chunk(0, 100, 50)), 50)
+    picked = ts.select_samples(
+        columns, tick_from=105, tick_to=131, every=10, grid_origin=0, names=["tick", "t_s"]
+    )
+    assert list(picked) == ["tick", "t_s"]
+    assert picked["tick"].tolist() == [110, 120, 130]
+    assert picked["t_s"].tolist() == pytest.approx([0.22, 0.24, 0.26])
+    everything = ts.select_samples(columns, tick_from=None, tick_to=None, every=1, grid_origin=0)
+    assert everything["tick"].tolist() == list(range(100, 150))
+
+
+@pytest.mark.parametrize(
+    ("tick_from", "tick_to", "every", "origin"),
+    [
+        (None, None, 1, 0),
+        (105, 131, 10, 0),
+        (0, 10_000, 7, 3),
+        (149, 149, 1, 0),
+        (160, None, 1, 0),
+        (None, 120, 3, 101),
+    ],
+)
+def test_count_in_range_matches_select_samples(
+    tick_from: int | None, tick_to: int | None, every: int, origin: int
+) -> None:
+    chunks = [make_chunk(i, 100 + 25 * i, 25) for i in range(3)]
+    metas = [_meta(c.seq, c.first_tick, c.n_samples) for c in chunks]
+    kept = sum(
+        len(
+            ts.select_samples(
+                ts.split_raw(ts.validate_chunk(c), c.n_samples),
+                tick_from=tick_from,
+                tick_to=tick_to,
+                every=every,
+                grid_origin=origin,
+            )["tick"]
+        )
+        for c in chunks
+    )
+    assert (
+        ts.count_in_range(
+            metas, tick_from=tick_from, tick_to=tick_to, every=every, grid_origin=origin
+        )
+        == kept
+    )
+
+
+def test_arrays_to_columns_names_a_missing_column() -> None:
+    arrays = sample_arrays(0, 3)
+    del arrays["flags"]
+    with pytest.raises(ValueError, match=r"columns\.flags: missing"):
+        ts.arrays_to_columns(arrays)
