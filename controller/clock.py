@@ -1,0 +1,264 @@
+"""Clocks for the control loop: virtual time for simulations, monotonic time for real runs.
+
+The loop is deadline-scheduled on integer ticks (deadline = t0 + k·T) and only ever asks its
+clock two things: the time now, and to wake at an absolute deadline. Swapping the clock is
+what lets the same loop run a 10-minute session in seconds (``SimClock``) or drive hardware
+at 500 Hz (``RealClock``).
+
+Timer choice for ``RealClock`` (DESIGN.md §2, measured on the development machine): asyncio's
+own sleep wakes ≈ 0.6 ms late at the median because epoll waits in whole milliseconds, giving
+a p99 period error ≈ 0.9 ms at T = 2 ms; a Linux timerfd armed with an absolute
+CLOCK_MONOTONIC deadline and read through ``loop.add_reader`` gives p99 ≈ 0.1–0.26 ms at a
+few percent of a core; sleeping short and spinning the rest gives ≈ 0.03 ms but burns up to
+half a core. ``RealClock`` uses the timerfd where the kernel offers it and falls back to
+sleep-then-spin otherwise. ``os.timerfd_create`` only exists from Python 3.13, hence ctypes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import errno
+import logging
+import os
+import sys
+import time
+from typing import Final, Protocol, runtime_checkable
+
+logger = logging.getLogger(__name__)
+
+CLOCK_MONOTONIC: Final = 1
+TFD_TIMER_ABSTIME: Final = 1
+TFD_NONBLOCK: Final = os.O_NONBLOCK
+TFD_CLOEXEC: Final = getattr(os, "O_CLOEXEC", 0o2000000)
+
+DEFAULT_SPIN_S: Final = 0.001
+"""Sleep-fallback default: wake this long before the deadline and spin the rest (seconds)."""
+
+
+@runtime_checkable
+class Clock(Protocol):
+    """What the control loop needs from time."""
+
+    def now(self) -> float:
+        """Current time in seconds (monotonic; the origin is arbitrary)."""
+        ...
+
+    async def sleep_until(self, deadline_s: float) -> None:
+        """Return at (or as soon as possible after) the absolute time ``deadline_s`` (s)."""
+        ...
+
+
+class SimClock:
+    """Virtual time that jumps to each deadline, so a loop runs as fast as the CPU allows.
+
+    ``sleep_until`` moves the time to the deadline (never backwards) and yields to the event
+    loop exactly once, so other tasks (commands, consumers) still run between ticks.
+    """
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._now_s = float(start_s)
+
+    def now(self) -> float:
+        """The virtual time in seconds."""
+        return self._now_s
+
+    def advance(self, dt_s: float) -> None:
+        """Move virtual time forward by ``dt_s`` seconds (≥ 0) without yielding."""
+        if not dt_s >= 0.0:
+            raise ValueError(f"dt_s must be a finite non-negative number of seconds, got {dt_s!r}")
+        self._now_s += dt_s
+
+    async def sleep_until(self, deadline_s: float) -> None:
+        """Jump the virtual time to ``deadline_s`` (s) if it lies ahead, then yield once."""
+        self._now_s = max(self._now_s, deadline_s)
+        await asyncio.sleep(0)
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = (("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long))
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = (("it_interval", _Timespec), ("it_value", _Timespec))
+
+
+class TimerFd:
+    """A one-shot Linux timerfd on CLOCK_MONOTONIC, armed with absolute deadlines.
+
+    ``time.monotonic()`` reads CLOCK_MONOTONIC on Linux, so its values are valid deadlines.
+    Raises ``OSError`` when the platform has no timerfd.
+    """
+
+    def __init__(self) -> None:
+        if not sys.platform.startswith("linux"):
+            raise OSError(errno.ENOSYS, "timerfd is Linux only")
+        libc = ctypes.CDLL(None, use_errno=True)
+        try:
+            create = libc.timerfd_create
+            settime = libc.timerfd_settime
+        except AttributeError as exc:
+            raise OSError(errno.ENOSYS, "libc has no timerfd_create") from exc
+        create.argtypes = (ctypes.c_int, ctypes.c_int)
+        create.restype = ctypes.c_int
+        settime.argtypes = (
+            ctypes.c_int,
+            ctypes.c_int,
+            ctypes.POINTER(_Itimerspec),
+            ctypes.POINTER(_Itimerspec),
+        )
+        settime.restype = ctypes.c_int
+        fd = create(CLOCK_MONOTONIC, TFD_NONBLOCK | TFD_CLOEXEC)
+        if fd < 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"timerfd_create failed: {os.strerror(err)}")
+        self.fd: int = fd
+        self._settime = settime
+        self._spec = _Itimerspec()
+
+    def arm(self, deadline_s: float) -> None:
+        """Fire once at the absolute CLOCK_MONOTONIC time ``deadline_s`` (s, > 0)."""
+        sec = int(deadline_s)
+        nsec = int((deadline_s - sec) * 1e9)
+        if sec <= 0 and nsec <= 0:
+            # An all-zero it_value would disarm the timer instead of firing it.
+            nsec = 1
+        self._spec.it_value.tv_sec = sec
+        self._spec.it_value.tv_nsec = min(nsec, 999_999_999)
+        if self._settime(self.fd, TFD_TIMER_ABSTIME, ctypes.byref(self._spec), None) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"timerfd_settime failed: {os.strerror(err)}")
+
+    def disarm(self) -> None:
+        """Cancel a pending expiry (a zero it_value disarms)."""
+        self._spec.it_value.tv_sec = 0
+        self._spec.it_value.tv_nsec = 0
+        self._settime(self.fd, 0, ctypes.byref(self._spec), None)
+
+    def consume(self) -> int:
+        """Read the expiry count; 0 when nothing expired since the last arm (non-blocking)."""
+        try:
+            data = os.read(self.fd, 8)
+        except BlockingIOError:
+            return 0
+        return int.from_bytes(data, sys.byteorder)
+
+    def close(self) -> None:
+        """Release the file descriptor (idempotent)."""
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+class RealClock:
+    """Monotonic time; wakes at deadlines through a timerfd, or sleep-then-spin as a fallback.
+
+    ``use_timerfd=False`` forces the fallback (for comparisons); if the timerfd cannot be
+    created the fallback is used with one warning. ``spin_s`` is how long before a deadline the
+    fallback stops sleeping and busy-waits (s); 0 gives plain ``asyncio.sleep``. ``mode`` says
+    which mechanism is in use: ``"timerfd"``, ``"sleep+spin"`` or ``"sleep"``.
+    """
+
+    def __init__(self, *, use_timerfd: bool = True, spin_s: float = DEFAULT_SPIN_S) -> None:
+        if not spin_s >= 0.0:
+            raise ValueError(f"spin_s must be a non-negative number of seconds, got {spin_s!r}")
+        self.spin_s = spin_s
+        self._timer: TimerFd | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._waiter: asyncio.Future[None] | None = None
+        if use_timerfd:
+            try:
+                self._timer = TimerFd()
+            except OSError as exc:
+                logger.warning("timerfd unavailable (%s); falling back to sleep-then-spin", exc)
+
+    @property
+    def mode(self) -> str:
+        """The wake-up mechanism in use."""
+        if self._timer is not None:
+            return "timerfd"
+        return "sleep+spin" if self.spin_s > 0.0 else "sleep"
+
+    def now(self) -> float:
+        """``time.monotonic()`` in seconds."""
+        return time.monotonic()
+
+    async def sleep_until(self, deadline_s: float) -> None:
+        """Wait until the monotonic time ``deadline_s`` (s); yields once if it has passed."""
+        if deadline_s <= time.monotonic():
+            await asyncio.sleep(0)
+            return
+        if self._timer is not None:
+            await self._wait_timerfd(self._timer, deadline_s)
+        else:
+            await self._wait_sleep(deadline_s)
+
+    async def _wait_timerfd(self, timer: TimerFd, deadline_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        if loop is not self._loop:
+            self._detach()
+            loop.add_reader(timer.fd, self._on_expiry)
+            self._loop = loop
+        waiter: asyncio.Future[None] = loop.create_future()
+        self._waiter = waiter
+        timer.arm(deadline_s)
+        try:
+            await waiter
+        finally:
+            self._waiter = None
+            if not waiter.done() or waiter.cancelled():
+                timer.disarm()
+
+    def _on_expiry(self) -> None:
+        if self._timer is None or self._timer.consume() == 0:
+            # Re-arming resets the kernel's expiry count, so a readiness report from before the
+            # re-arm reads nothing: a stale wake-up, not the current deadline.
+            return
+        waiter = self._waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
+
+    async def _wait_sleep(self, deadline_s: float) -> None:
+        coarse_s = deadline_s - self.spin_s - time.monotonic()
+        if coarse_s > 0.0:
+            await asyncio.sleep(coarse_s)
+        # The spin deliberately holds the thread: asyncio's epoll timeout is whole milliseconds.
+        while time.monotonic() < deadline_s:
+            pass
+
+    def _detach(self) -> None:
+        if self._loop is not None and self._timer is not None and not self._loop.is_closed():
+            self._loop.remove_reader(self._timer.fd)
+        self._loop = None
+
+    def close(self) -> None:
+        """Unregister from the event loop and close the timerfd (idempotent)."""
+        self._detach()
+        if self._timer is not None:
+            self._timer.close()
+            self._timer = None
+
+
+_realtime_warned = False
+
+
+def request_realtime_priority(priority: int = 50) -> bool:
+    """Ask the OS to run this process under SCHED_FIFO at ``priority`` (1–99).
+
+    Returns True when granted. Without the privilege (the usual case outside a tuned robot PC)
+    it logs one warning per process and returns False; the loop still runs, with more jitter.
+    """
+    global _realtime_warned  # noqa: PLW0603 - the warn-once latch is process-wide by nature
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        if not _realtime_warned:
+            logger.warning(
+                "SCHED_FIFO priority %d not granted (%s); running with normal scheduling",
+                priority,
+                exc,
+            )
+            _realtime_warned = True
+        return False
+    logger.info("running under SCHED_FIFO priority %d", priority)
+    return True

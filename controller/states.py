@@ -1,0 +1,290 @@
+"""The controller's state machine and the session program's phases.
+
+The transition table is declared once, in ``TRANSITIONS`` and ``FROM_ANY`` below; the machine
+(``StateMachine``) logs every entry and exit and counts ticks per state, so the control loop
+only supplies behaviour. This mirrors CANOpenRobotController's ``StateMachine`` with its
+``addTransitionFromAny`` for the fault path.
+
+::
+
+    idle ──arm──► ready ──start──► running ◄──resume── paused
+                                     │  └────pause────►  │
+                                     └──stop─► stopped ◄─stop┘   stopped ──start──► running
+    any ──fault──► fault        any ──estop──► estop        (latched)
+    fault / estop / stopped ──reset──► idle   (reset never moves the robot)
+
+``fault`` is not entered from ``estop``: an emergency stop dominates a fault. A fault or an
+emergency stop stays latched until an explicit ``reset``; the loop re-arms (idle → ready) only
+once the robot reports healthy again.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from enum import IntEnum, StrEnum
+from types import MappingProxyType
+from typing import Final
+
+logger = logging.getLogger(__name__)
+
+
+class State(StrEnum):
+    IDLE = "idle"
+    READY = "ready"
+    RUNNING = "running"
+    PAUSED = "paused"
+    STOPPED = "stopped"
+    FAULT = "fault"
+    ESTOP = "estop"
+
+
+class Trigger(StrEnum):
+    ARM = "arm"
+    START = "start"
+    PAUSE = "pause"
+    RESUME = "resume"
+    STOP = "stop"
+    FAULT = "fault"
+    ESTOP = "estop"
+    RESET = "reset"
+
+
+STATE_CODES: Final[Mapping[str, int]] = MappingProxyType(
+    {
+        State.IDLE.value: 0,
+        State.READY.value: 1,
+        State.RUNNING.value: 2,
+        State.PAUSED.value: 3,
+        State.STOPPED.value: 4,
+        State.FAULT.value: 5,
+        State.ESTOP.value: 6,
+    }
+)
+"""State name → u8 code of the telemetry ``state`` column."""
+
+LATCHED_STATES: Final = frozenset({State.FAULT, State.ESTOP})
+SESSION_STATES: Final = frozenset({State.RUNNING, State.PAUSED})
+
+TRANSITIONS: Final[Mapping[tuple[State, Trigger], State]] = MappingProxyType(
+    {
+        (State.IDLE, Trigger.ARM): State.READY,
+        (State.READY, Trigger.START): State.RUNNING,
+        (State.STOPPED, Trigger.START): State.RUNNING,
+        (State.RUNNING, Trigger.PAUSE): State.PAUSED,
+        (State.PAUSED, Trigger.RESUME): State.RUNNING,
+        (State.RUNNING, Trigger.STOP): State.STOPPED,
+        (State.PAUSED, Trigger.STOP): State.STOPPED,
+        (State.FAULT, Trigger.RESET): State.IDLE,
+        (State.ESTOP, Trigger.RESET): State.IDLE,
+        (State.STOPPED, Trigger.RESET): State.IDLE,
+    }
+)
+"""The ordinary transitions: (from state, trigger) → to state."""
+
+
+@dataclass(frozen=True, slots=True)
+class FromAny:
+    """A transition registered once for every state (CORC's ``addTransitionFromAny``)."""
+
+    target: State
+    excluded: frozenset[State] = frozenset()
+
+
+FROM_ANY: Final[Mapping[Trigger, FromAny]] = MappingProxyType(
+    {
+        Trigger.FAULT: FromAny(State.FAULT, excluded=frozenset({State.ESTOP})),
+        Trigger.ESTOP: FromAny(State.ESTOP),
+    }
+)
+
+
+class TransitionError(ValueError):
+    """A trigger that the current state does not accept."""
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    """One state change: ``tick`` is the loop tick at which it took effect."""
+
+    from_state: State
+    to_state: State
+    trigger: Trigger
+    tick: int
+    reason: str
+
+
+Listener = Callable[[Transition], None]
+
+
+class StateMachine:
+    """Applies triggers through the declared table, logs entry/exit and counts ticks.
+
+    ``fire`` raises ``TransitionError`` for a trigger the current state does not accept.
+    A from-any trigger fired while already in its target state (or in an excluded state) is
+    not an error: the latched state simply stays and ``fire`` returns None.
+    """
+
+    def __init__(
+        self,
+        initial: State = State.IDLE,
+        transitions: Mapping[tuple[State, Trigger], State] = TRANSITIONS,
+        from_any: Mapping[Trigger, FromAny] = FROM_ANY,
+    ) -> None:
+        self._state = initial
+        self._transitions = transitions
+        self._from_any = from_any
+        self._listeners: list[Listener] = []
+        self.ticks_in_state = 0
+        self.ticks_by_state: dict[State, int] = dict.fromkeys(State, 0)
+        logger.info("state machine starts in %s", initial.value)
+
+    @property
+    def state(self) -> State:
+        return self._state
+
+    @property
+    def latched(self) -> bool:
+        """True in ``fault`` or ``estop``: only ``reset`` leaves."""
+        return self._state in LATCHED_STATES
+
+    def add_listener(self, listener: Listener) -> None:
+        """Call ``listener(transition)`` after every state change."""
+        self._listeners.append(listener)
+
+    def target(self, trigger: Trigger) -> State | None:
+        """The state ``trigger`` would lead to now, or None if it would be ignored.
+
+        Raises ``TransitionError`` when the trigger is not accepted in the current state.
+        """
+        rule = self._from_any.get(trigger)
+        if rule is not None:
+            if self._state == rule.target or self._state in rule.excluded:
+                return None
+            return rule.target
+        target = self._transitions.get((self._state, trigger))
+        if target is None:
+            allowed = sorted(t.value for (s, t) in self._transitions if s == self._state)
+            allowed += sorted(t.value for t in self._from_any)
+            raise TransitionError(
+                f"cannot {trigger.value} in state {self._state.value}"
+                f" (allowed: {', '.join(allowed)})"
+            )
+        return target
+
+    def can_fire(self, trigger: Trigger) -> bool:
+        """True when ``trigger`` would change the state now."""
+        try:
+            return self.target(trigger) is not None
+        except TransitionError:
+            return False
+
+    def fire(self, trigger: Trigger, *, tick: int, reason: str = "") -> Transition | None:
+        """Apply ``trigger`` at loop tick ``tick``; returns the transition made, if any."""
+        target = self.target(trigger)
+        if target is None:
+            return None
+        transition = Transition(self._state, target, trigger, tick, reason)
+        logger.info(
+            "tick %d: exit %s after %d ticks (%s%s)",
+            tick,
+            self._state.value,
+            self.ticks_in_state,
+            trigger.value,
+            f": {reason}" if reason else "",
+        )
+        self._state = target
+        self.ticks_in_state = 0
+        logger.info("tick %d: enter %s", tick, target.value)
+        for listener in self._listeners:
+            listener(transition)
+        return transition
+
+    def tick(self) -> None:
+        """Count one control tick spent in the current state."""
+        self.ticks_in_state += 1
+        self.ticks_by_state[self._state] += 1
+
+
+class Phase(IntEnum):
+    """Program phase of a running session; the value is the telemetry ``phase`` code."""
+
+    WARMUP = 0
+    ACTIVE = 1
+    COOLDOWN = 2
+
+
+PHASE_CODES: Final[Mapping[str, int]] = MappingProxyType(
+    {"warmup": Phase.WARMUP.value, "active": Phase.ACTIVE.value, "cooldown": Phase.COOLDOWN.value}
+)
+"""Phase name → u8 code of the telemetry ``phase`` column."""
+
+PASSIVE_PHASES: Final = frozenset({Phase.WARMUP, Phase.COOLDOWN})
+
+
+class ProgramPhases:
+    """Sequences warm-up (passive) → active (FPVC) → cool-down (passive) → done.
+
+    Durations are counted in ticks spent *running*: a pause does not eat into the program.
+    The active phase ends when ``active_ticks`` have run or ``cycle_target`` cycles were
+    completed during it, whichever comes first (at least one must be given, each ≥ 1).
+    A passive phase of zero ticks is skipped.
+    """
+
+    def __init__(
+        self,
+        *,
+        warmup_ticks: int,
+        active_ticks: int | None,
+        cycle_target: int | None,
+        cooldown_ticks: int,
+    ) -> None:
+        if active_ticks is None and cycle_target is None:
+            raise ValueError("the active phase needs a duration or a cycle target")
+        if warmup_ticks < 0 or cooldown_ticks < 0:
+            raise ValueError(
+                f"warmup_ticks and cooldown_ticks must be >= 0, got {warmup_ticks}, "
+                f"{cooldown_ticks}"
+            )
+        if (active_ticks is not None and active_ticks < 1) or (
+            cycle_target is not None and cycle_target < 1
+        ):
+            raise ValueError(
+                f"active_ticks and cycle_target must be >= 1, got {active_ticks}, {cycle_target}"
+            )
+        self.warmup_ticks = warmup_ticks
+        self.active_ticks = active_ticks
+        self.cycle_target = cycle_target
+        self.cooldown_ticks = cooldown_ticks
+        self.phase = Phase.WARMUP if warmup_ticks > 0 else Phase.ACTIVE
+        self.done = False
+        self.ticks_in_phase = 0
+
+    def step(self, active_cycles: int) -> Phase | None:
+        """Account one running tick; returns the new phase when it changes, else None.
+
+        ``active_cycles`` is the number of cycles completed so far in the active phase.
+        After the last phase ``done`` becomes True (the phase attribute keeps its last value).
+        """
+        if self.done:
+            return None
+        self.ticks_in_phase += 1
+        if self.phase is Phase.WARMUP:
+            if self.ticks_in_phase >= self.warmup_ticks:
+                return self._enter(Phase.ACTIVE)
+        elif self.phase is Phase.ACTIVE:
+            if (self.active_ticks is not None and self.ticks_in_phase >= self.active_ticks) or (
+                self.cycle_target is not None and active_cycles >= self.cycle_target
+            ):
+                if self.cooldown_ticks > 0:
+                    return self._enter(Phase.COOLDOWN)
+                self.done = True
+        elif self.ticks_in_phase >= self.cooldown_ticks:
+            self.done = True
+        return None
+
+    def _enter(self, phase: Phase) -> Phase:
+        self.phase = phase
+        self.ticks_in_phase = 0
+        return phase

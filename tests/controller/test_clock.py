@@ -1,0 +1,162 @@
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import sys
+import time
+
+import pytest
+
+from controller import clock as clock_module
+from controller.clock import Clock, RealClock, SimClock, TimerFd, request_realtime_priority
+
+
+async def test_sim_clock_jumps_to_deadline_and_never_goes_back() -> None:
+    clock = SimClock(start_s=5.0)
+    assert clock.now() == 5.0
+    await clock.sleep_until(5.25)
+    assert clock.now() == 5.25
+    await clock.sleep_until(1.0)
+    assert clock.now() == 5.25
+    clock.advance(0.75)
+    assert clock.now() == 6.0
+
+
+def test_sim_clock_rejects_negative_or_nan_advance() -> None:
+    clock = SimClock()
+    with pytest.raises(ValueError, match="dt_s"):
+        clock.advance(-1.0)
+    with pytest.raises(ValueError, match="dt_s"):
+        clock.advance(float("nan"))
+
+
+async def test_sim_clock_yields_once_per_sleep_so_other_tasks_run() -> None:
+    clock = SimClock()
+    seen: list[float] = []
+
+    async def other() -> None:
+        seen.append(clock.now())
+
+    task = asyncio.create_task(other())
+    await clock.sleep_until(0.002)
+    assert seen == [0.002]
+    await task
+
+
+def test_clocks_satisfy_the_protocol() -> None:
+    real = RealClock()
+    try:
+        assert isinstance(SimClock(), Clock)
+        assert isinstance(real, Clock)
+    finally:
+        real.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timerfd is Linux only")
+async def test_timerfd_clock_never_wakes_before_the_deadline() -> None:
+    clock = RealClock()
+    try:
+        assert clock.mode == "timerfd"
+        for _ in range(20):
+            deadline = clock.now() + 0.002
+            await clock.sleep_until(deadline)
+            assert clock.now() >= deadline
+    finally:
+        clock.close()
+
+
+@pytest.mark.parametrize("spin_s", [0.0, 0.001])
+async def test_sleep_fallback_never_wakes_before_the_deadline(spin_s: float) -> None:
+    clock = RealClock(use_timerfd=False, spin_s=spin_s)
+    assert clock.mode == ("sleep+spin" if spin_s else "sleep")
+    for _ in range(10):
+        deadline = clock.now() + 0.002
+        await clock.sleep_until(deadline)
+        assert clock.now() >= deadline
+
+
+async def test_real_clock_past_deadline_returns_at_once() -> None:
+    clock = RealClock()
+    try:
+        before = time.monotonic()
+        await clock.sleep_until(before - 1.0)
+        assert time.monotonic() - before < 0.5
+    finally:
+        clock.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timerfd is Linux only")
+async def test_cancelled_sleep_disarms_the_timer() -> None:
+    clock = RealClock()
+    try:
+        task = asyncio.create_task(clock.sleep_until(clock.now() + 10.0))
+        await asyncio.sleep(0.01)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        # The clock is reusable after a cancellation and the old deadline never fires.
+        deadline = clock.now() + 0.003
+        await clock.sleep_until(deadline)
+        assert clock.now() >= deadline
+    finally:
+        clock.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timerfd is Linux only")
+def test_timerfd_rearm_resets_the_expiry_count() -> None:
+    timer = TimerFd()
+    try:
+        timer.arm(time.monotonic() - 1.0)
+        time.sleep(0.001)
+        timer.arm(time.monotonic() + 10.0)
+        assert timer.consume() == 0
+        timer.arm(time.monotonic())
+        time.sleep(0.001)
+        assert timer.consume() == 1
+    finally:
+        timer.close()
+        timer.close()
+
+
+def test_missing_timerfd_falls_back_with_a_warning(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    def unavailable() -> TimerFd:
+        raise OSError(38, "no timerfd here")
+
+    monkeypatch.setattr(clock_module, "TimerFd", unavailable)
+    with caplog.at_level(logging.WARNING, logger="controller.clock"):
+        clock = RealClock()
+    assert clock.mode == "sleep+spin"
+    assert "timerfd unavailable" in caplog.text
+
+
+def test_real_clock_rejects_negative_spin() -> None:
+    with pytest.raises(ValueError, match="spin_s"):
+        RealClock(spin_s=-0.001)
+
+
+def test_realtime_priority_refused_warns_once(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    def refuse(pid: int, policy: int, param: os.sched_param) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(clock_module, "_realtime_warned", False)
+    with caplog.at_level(logging.WARNING, logger="controller.clock"):
+        assert request_realtime_priority() is False
+        assert request_realtime_priority() is False
+    assert caplog.text.count("SCHED_FIFO") == 1
+
+
+def test_realtime_priority_granted(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[tuple[int, int, int]] = []
+
+    def grant(pid: int, policy: int, param: os.sched_param) -> None:
+        calls.append((pid, policy, param.sched_priority))
+
+    monkeypatch.setattr(os, "sched_setscheduler", grant)
+    assert request_realtime_priority(42) is True
+    assert calls == [(0, os.SCHED_FIFO, 42)]
