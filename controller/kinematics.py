@@ -1,0 +1,596 @@
+"""Kinematics of the HE-LRR leg mechanism (Tian et al. 2024, §2.2, with the errata of DESIGN.md §5).
+
+Frames and conventions (all lengths in millimetres, angles in radians):
+
+- {O-XYZ} sits at the universal joint: X along OA₂, Y along OA₁, Z = X × Y, +Z up.
+- The rod OD (length l1) is rotated by R = R_y(β)·R_x(α): +α tilts OD from +Z toward −Y,
+  +β toward +X. The link DF (length l2) turns by γ relative to OD about the revolute axis X_D;
+  the working branch is γ ∈ (0, π) (the knee bends one way only).
+- Actuator 1 runs from A₁ = (0, a1, 0) to B₁ = R·(0, b1, l_OB), actuator 2 from A₂ = (a2, 0, 0) to
+  B₂ = R·(b2, 0, l_OB), actuator 3 from C₃ on OD (m1 from D, offset a3) to C₂ on DF (m2 from D,
+  offset b3), both offsets on the inside of the elbow.
+
+The chain used here:
+
+- ``joint_angles`` (Eq. 2 in a robust atan2 form) and ``pedal_position`` (Eq. 1),
+- ``actuator_lengths`` (Eq. 5 corrected, Eq. 8) and ``angles_from_lengths`` (the forward chain
+  of DESIGN.md §5 with Eq. 7 keeping δ),
+- ``forward`` = pedal_position ∘ angles_from_lengths,
+  ``inverse`` = actuator_lengths ∘ joint_angles,
+- ``inverse_jacobian`` J_i = J2·J1 (Eq. 11 in the right order, J33 with the right sign), the
+  exact derivative of ``inverse``; ``actuator_velocities`` is the same product in plain floats.
+
+Hot-path functions (``forward``, ``actuator_velocities``) use ``math`` on plain floats: a numpy
+3×3 operation costs more than the whole control tick in floats.
+
+Every failure is a ``KinematicsError`` naming the quantity and its value; no function returns a
+NaN. The singular sets are sin γ = 0 (leg straight or folded), ρ = 0 (the pedal on the Y axis,
+β undefined) and each actuator's line passing through its own joint axis (J11, J22 or J33 = 0).
+Near them the Jacobian functions refuse configurations whose condition number exceeds
+``Geometry.max_condition``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from functools import cached_property
+from typing import Final, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+Vec3 = tuple[float, float, float]
+
+REACH_MARGIN_MM: Final = 1.0
+"""A pedal point must lie this far inside the annulus |l1 − l2| < |OF| < l1 + l2 (mm)."""
+
+MIN_RHO_MM: Final = 1.0
+"""A pedal point must lie this far from the Y axis, where β is undefined (mm)."""
+
+MIN_SIN: Final = 1e-6
+"""Smallest |sin| accepted for a joint angle next to an exact singularity (numerical guard)."""
+
+
+class KinematicsError(ValueError):
+    """A point, angle set or length set that the mechanism cannot take, or one too near a singular
+    configuration; the message names the quantity and its value."""
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Link lengths of the HE-LRR leg mechanism and its actuator stroke window, in millimetres.
+
+    Fields (Table 1 of the paper): ``l1_mm`` |OD|, ``l2_mm`` |DF|, ``l_ob_mm`` |OB|,
+    ``a1_mm`` |OA₁|, ``b1_mm`` |BB₁|, ``a2_mm`` |OA₂|, ``b2_mm`` |BB₂|, ``m1_mm`` |CD|,
+    ``a3_mm`` |CC₃|, ``m2_mm`` |C₁D|, ``b3_mm`` |C₁C₂|; ``stroke_min_mm``/``stroke_max_mm`` the
+    pin-to-pin length window of every actuator; ``max_condition`` the largest 2-norm condition
+    number of the inverse Jacobian accepted by ``inverse_jacobian`` and ``actuator_velocities``
+    (dimensionless; J_i maps mm/s to mm/s).
+
+    Raises:
+        KinematicsError: a field is not finite, a link length is not positive (the offsets
+            b2, a3, b3 may be zero), the stroke window is empty, or max_condition < 1.
+    """
+
+    l1_mm: float
+    l2_mm: float
+    l_ob_mm: float
+    a1_mm: float
+    b1_mm: float
+    a2_mm: float
+    b2_mm: float
+    m1_mm: float
+    a3_mm: float
+    m2_mm: float
+    b3_mm: float
+    stroke_min_mm: float
+    stroke_max_mm: float
+    max_condition: float = 10.0
+
+    def __post_init__(self) -> None:
+        for field in fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise KinematicsError(f"geometry {field.name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise KinematicsError(f"geometry {field.name} must be finite, got {value}")
+        offsets = ("b2_mm", "a3_mm", "b3_mm")
+        for field in fields(self):
+            value = getattr(self, field.name)
+            if field.name in offsets:
+                if value < 0.0:
+                    raise KinematicsError(f"geometry {field.name} must be ≥ 0 mm, got {value}")
+            elif field.name != "max_condition" and value <= 0.0:
+                raise KinematicsError(f"geometry {field.name} must be > 0 mm, got {value}")
+        if self.stroke_min_mm >= self.stroke_max_mm:
+            raise KinematicsError(
+                f"geometry stroke_min_mm ({self.stroke_min_mm}) must be below "
+                f"stroke_max_mm ({self.stroke_max_mm})"
+            )
+        if self.max_condition < 1.0:
+            raise KinematicsError(
+                f"geometry max_condition must be ≥ 1 (a condition number), got {self.max_condition}"
+            )
+        if abs(self.l1_mm - self.l2_mm) + 2.0 * REACH_MARGIN_MM >= self.l1_mm + self.l2_mm:
+            raise KinematicsError(
+                f"geometry l1_mm ({self.l1_mm}) and l2_mm ({self.l2_mm}) leave no reachable "
+                f"annulus wider than twice the {REACH_MARGIN_MM} mm margin"
+            )
+
+    @cached_property
+    def _derived(self) -> _Derived:
+        # cached_property writes the instance __dict__ directly, so it works on a frozen
+        # dataclass and stays out of fields(), equality and hashing.
+        big_a = math.hypot(self.m1_mm, self.a3_mm)
+        big_b = math.hypot(self.m2_mm, self.b3_mm)
+        r_min = abs(self.l1_mm - self.l2_mm) + REACH_MARGIN_MM
+        r_max = self.l1_mm + self.l2_mm - REACH_MARGIN_MM
+        return _Derived(
+            r1=math.hypot(self.b1_mm, self.l_ob_mm),
+            theta1=math.atan2(self.l_ob_mm, self.b1_mm),
+            big_a=big_a,
+            big_b=big_b,
+            delta=math.atan2(self.b3_mm, self.m2_mm) + math.atan2(self.a3_mm, self.m1_mm),
+            r_min_sq=r_min * r_min,
+            r_max_sq=r_max * r_max,
+        )
+
+
+class _Derived(NamedTuple):
+    r1: float  # |B B₁ O| lever of actuator 1: √(b1² + l_OB²), mm
+    theta1: float  # atan2(l_OB, b1), rad
+    big_a: float  # A = √(m1² + a3²), mm
+    big_b: float  # B = √(m2² + b3²), mm
+    delta: float  # δ = atan(b3/m2) + atan(a3/m1), rad
+    r_min_sq: float  # smallest accepted |OF|², mm²
+    r_max_sq: float  # largest accepted |OF|², mm²
+
+
+DEFAULT_GEOMETRY: Final = Geometry(
+    l1_mm=650.0,
+    l2_mm=450.0,
+    l_ob_mm=300.0,
+    a1_mm=380.0,
+    b1_mm=280.0,
+    a2_mm=350.0,
+    b2_mm=40.0,
+    m1_mm=490.0,
+    a3_mm=40.0,
+    m2_mm=200.0,
+    b3_mm=50.0,
+    stroke_min_mm=365.0,
+    stroke_max_mm=575.0,
+    max_condition=10.0,
+)
+"""The proposed geometry of DESIGN.md §5 (the paper publishes no link lengths), LEC606 actuators."""
+
+
+class JointAngles(NamedTuple):
+    """Joint angles in radians: α, β of the universal joint at O, γ of the knee joint D."""
+
+    alpha_rad: float
+    beta_rad: float
+    gamma_rad: float
+
+
+def _fmt(point: Vec3) -> str:
+    return f"({point[0]:.1f}, {point[1]:.1f}, {point[2]:.1f}) mm"
+
+
+def _check_finite(values: Vec3, what: str) -> None:
+    for value in values:
+        if not math.isfinite(value):
+            raise KinematicsError(f"{what} must be finite, got {values}")
+
+
+def joint_angles(point: Vec3, geometry: Geometry) -> JointAngles:
+    """Joint angles of a pedal point (inverse position kinematics, Eq. 2 in an atan2 form).
+
+    Args:
+        point: pedal centre F in {O-XYZ}, mm.
+        geometry: the mechanism.
+
+    Returns:
+        α, β, γ in radians, on the branch γ ∈ (0, π) with ρ > 0.
+
+    Raises:
+        KinematicsError: a non-finite coordinate, |OF| outside the annulus
+            |l1 − l2| + margin .. l1 + l2 − margin, or F within MIN_RHO_MM of the Y axis.
+    """
+    fx, fy, fz = point
+    rho_sq = fx * fx + fz * fz
+    r_sq = rho_sq + fy * fy
+    derived = geometry._derived
+    if not r_sq >= derived.r_min_sq or not r_sq <= derived.r_max_sq:
+        _check_finite(point, "pedal point")
+        raise KinematicsError(
+            f"pedal point {_fmt(point)} is unreachable: |OF| = {math.sqrt(r_sq):.1f} mm is outside "
+            f"{math.sqrt(derived.r_min_sq):.1f}–{math.sqrt(derived.r_max_sq):.1f} mm"
+        )
+    if rho_sq < MIN_RHO_MM * MIN_RHO_MM:
+        raise KinematicsError(
+            f"pedal point {_fmt(point)} is {math.sqrt(rho_sq):.3f} mm from the Y axis "
+            f"(singular: β undefined; at least {MIN_RHO_MM} mm needed)"
+        )
+    l1 = geometry.l1_mm
+    l2 = geometry.l2_mm
+    r = math.sqrt(r_sq)
+    cos_gamma = (r_sq - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    # The annulus check keeps both cosines inside (−1, 1); the clamp only removes rounding.
+    cos_gamma = min(1.0, max(-1.0, cos_gamma))
+    cos_phi = (l1 * l1 + r_sq - l2 * l2) / (2.0 * l1 * r)
+    cos_phi = min(1.0, max(-1.0, cos_phi))
+    alpha = math.atan2(-fy, math.sqrt(rho_sq)) - math.acos(cos_phi)
+    beta = math.atan2(fx, fz)
+    return JointAngles(alpha, beta, math.acos(cos_gamma))
+
+
+def pedal_position(angles: JointAngles, geometry: Geometry) -> Vec3:
+    """Pedal centre F of a joint-angle set (Eq. 1).
+
+    Args:
+        angles: α, β, γ in radians.
+        geometry: the mechanism.
+
+    Returns:
+        F in {O-XYZ}, mm.
+
+    Raises:
+        KinematicsError: a non-finite angle.
+    """
+    alpha, beta, gamma = angles
+    if not (math.isfinite(alpha) and math.isfinite(beta) and math.isfinite(gamma)):
+        raise KinematicsError(f"joint angles must be finite, got {tuple(angles)}")
+    rho = geometry.l1_mm * math.cos(alpha) + geometry.l2_mm * math.cos(alpha + gamma)
+    fy = -(geometry.l1_mm * math.sin(alpha) + geometry.l2_mm * math.sin(alpha + gamma))
+    return (rho * math.sin(beta), fy, rho * math.cos(beta))
+
+
+def check_stroke(lengths: Vec3, geometry: Geometry) -> None:
+    """Raise unless every actuator length lies inside the stroke window.
+
+    Args:
+        lengths: actuator lengths l01, l02, l03 pin to pin, mm.
+        geometry: the mechanism (its stroke window).
+
+    Raises:
+        KinematicsError: naming the first actuator (1-based) outside the window, or a NaN.
+    """
+    low = geometry.stroke_min_mm
+    high = geometry.stroke_max_mm
+    for index, length in enumerate(lengths):
+        if not low <= length <= high:
+            raise KinematicsError(
+                f"actuator {index + 1} length {length:.1f} mm is outside the stroke window "
+                f"{low:g}–{high:g} mm"
+            )
+
+
+def _lengths_unchecked(angles: JointAngles, geometry: Geometry) -> Vec3:
+    alpha, beta, gamma = angles
+    derived = geometry._derived
+    a1 = geometry.a1_mm
+    b1 = geometry.b1_mm
+    a2 = geometry.a2_mm
+    b2 = geometry.b2_mm
+    l_ob = geometry.l_ob_mm
+    cos_alpha = math.cos(alpha)
+    sq1 = (
+        a1 * a1
+        + b1 * b1
+        + l_ob * l_ob
+        - 2.0 * a1 * b1 * cos_alpha
+        + 2.0 * a1 * l_ob * math.sin(alpha)
+    )
+    sq2 = (
+        a2 * a2
+        + b2 * b2
+        + l_ob * l_ob
+        - 2.0 * a2 * b2 * math.cos(beta)
+        - 2.0 * a2 * l_ob * cos_alpha * math.sin(beta)
+    )
+    big_a = derived.big_a
+    big_b = derived.big_b
+    sq3 = big_a * big_a + big_b * big_b + 2.0 * big_a * big_b * math.cos(gamma + derived.delta)
+    # Squared distances are ≥ 0 up to rounding; the clamp keeps sqrt defined at a coincidence.
+    return (math.sqrt(max(sq1, 0.0)), math.sqrt(max(sq2, 0.0)), math.sqrt(max(sq3, 0.0)))
+
+
+def actuator_lengths(angles: JointAngles, geometry: Geometry) -> Vec3:
+    """Actuator lengths of a joint-angle set (Eq. 5 corrected, Eq. 8).
+
+    l01² = a1² + b1² + l_OB² − 2·a1·b1·cos α + 2·a1·l_OB·sin α
+    l02² = a2² + b2² + l_OB² − 2·a2·b2·cos β − 2·a2·l_OB·cos α·sin β
+    l03² = A² + B² + 2·A·B·cos(γ + δ)
+
+    Args:
+        angles: α, β, γ in radians.
+        geometry: the mechanism.
+
+    Returns:
+        l01, l02, l03 pin to pin, mm.
+
+    Raises:
+        KinematicsError: a non-finite angle, or a length outside the stroke window.
+    """
+    if not all(math.isfinite(angle) for angle in angles):
+        raise KinematicsError(f"joint angles must be finite, got {tuple(angles)}")
+    lengths = _lengths_unchecked(angles, geometry)
+    check_stroke(lengths, geometry)
+    return lengths
+
+
+def _acos_checked(cos_value: float, what: str) -> float:
+    if not -1.0 <= cos_value <= 1.0:
+        raise KinematicsError(f"{what}: no triangle closes (cosine {cos_value:.6f})")
+    return math.acos(cos_value)
+
+
+def angles_from_lengths(lengths: Vec3, geometry: Geometry) -> JointAngles:
+    """Joint angles of an actuator-length set (the forward chain of DESIGN.md §5).
+
+    α = acos((a1² + R1² − l01²)/(2·a1·R1)) − θ1,  R1 = √(b1² + l_OB²), θ1 = atan2(l_OB, b1);
+    β = φ2 − acos(K/M),  K = (a2² + b2² + l_OB² − l02²)/(2·a2), M = √(b2² + (l_OB·cos α)²),
+    φ2 = atan2(l_OB·cos α, b2);  γ = π − acos((A² + B² − l03²)/(2·A·B)) − δ (Eq. 7 keeping δ).
+
+    Args:
+        lengths: l01, l02, l03 pin to pin, mm.
+        geometry: the mechanism.
+
+    Returns:
+        α, β, γ in radians, on the branches the mechanism is assembled in.
+
+    Raises:
+        KinematicsError: a length outside the stroke window, a length no triangle closes with,
+            or a γ outside (0, π).
+    """
+    check_stroke(lengths, geometry)
+    l01, l02, l03 = lengths
+    derived = geometry._derived
+    a1 = geometry.a1_mm
+    r1 = derived.r1
+    alpha = (
+        _acos_checked((a1 * a1 + r1 * r1 - l01 * l01) / (2.0 * a1 * r1), "actuator 1")
+        - derived.theta1
+    )
+    a2 = geometry.a2_mm
+    b2 = geometry.b2_mm
+    l_ob = geometry.l_ob_mm
+    k = (a2 * a2 + b2 * b2 + l_ob * l_ob - l02 * l02) / (2.0 * a2)
+    lever = l_ob * math.cos(alpha)
+    m = math.hypot(b2, lever)
+    if m < MIN_SIN * l_ob:
+        raise KinematicsError(
+            f"actuator 2 has no lever arm at α = {alpha:.4f} rad (singular configuration)"
+        )
+    beta = math.atan2(lever, b2) - _acos_checked(k / m, "actuator 2")
+    big_a = derived.big_a
+    big_b = derived.big_b
+    gamma = (
+        math.pi
+        - _acos_checked(
+            (big_a * big_a + big_b * big_b - l03 * l03) / (2.0 * big_a * big_b), "actuator 3"
+        )
+        - derived.delta
+    )
+    if not MIN_SIN < gamma < math.pi - MIN_SIN:
+        raise KinematicsError(
+            f"actuator 3 length {l03:.1f} mm gives γ = {gamma:.4f} rad, outside the knee's (0, π)"
+        )
+    return JointAngles(alpha, beta, gamma)
+
+
+def forward(lengths: Vec3, geometry: Geometry) -> Vec3:
+    """Pedal position from actuator lengths (forward kinematics; hot path, plain floats).
+
+    Args:
+        lengths: l01, l02, l03 pin to pin, mm.
+        geometry: the mechanism.
+
+    Returns:
+        pedal centre F in {O-XYZ}, mm.
+
+    Raises:
+        KinematicsError: as ``angles_from_lengths``.
+    """
+    return pedal_position(angles_from_lengths(lengths, geometry), geometry)
+
+
+def inverse(point: Vec3, geometry: Geometry) -> Vec3:
+    """Actuator lengths that put the pedal at a point (inverse kinematics).
+
+    Args:
+        point: pedal centre F in {O-XYZ}, mm.
+        geometry: the mechanism.
+
+    Returns:
+        l01, l02, l03 pin to pin, mm.
+
+    Raises:
+        KinematicsError: as ``joint_angles``, or a length outside the stroke window.
+    """
+    return actuator_lengths(joint_angles(point, geometry), geometry)
+
+
+Rows = tuple[Vec3, Vec3, Vec3]
+
+
+def _jacobian_rows(point: Vec3, geometry: Geometry) -> Rows:
+    """J_i = J2·J1 as three row tuples; the exact derivative of actuator_lengths ∘ joint_angles."""
+    alpha, beta, gamma = joint_angles(point, geometry)
+    fx, fy, fz = point
+    l1 = geometry.l1_mm
+    l2 = geometry.l2_mm
+    sin_gamma = math.sin(gamma)
+    if sin_gamma < MIN_SIN:
+        raise KinematicsError(f"knee angle γ = {gamma:.6f} rad is singular (sin γ ≈ 0)")
+    rho_sq = fx * fx + fz * fz
+    rho = math.sqrt(rho_sq)
+    r_sq = rho_sq + fy * fy
+
+    # J1 = ∂(α, β, γ)/∂F, from Eq. 2.
+    # γ = acos((r² − l1² − l2²)/(2 l1 l2))  ⇒  ∂γ/∂F = −F/(l1 l2 sin γ).
+    g = -1.0 / (l1 * l2 * sin_gamma)
+    dgamma = (g * fx, g * fy, g * fz)
+    # β = atan2(Fx, Fz).
+    dbeta = (fz / rho_sq, 0.0, -fx / rho_sq)
+    # α = atan2(−Fy, ρ) − acos(e),  e = (l1² + r² − l2²)/(2 l1 r); √(1 − e²) = l2 sin γ / r
+    # (law of sines in triangle ODF), so ∂acos(e)/∂r = −(r² − l1² + l2²)/(2 l1 r l2 sin γ).
+    t = fy / (rho * r_sq)
+    de = (r_sq - l1 * l1 + l2 * l2) / (2.0 * l1 * r_sq * l2 * sin_gamma)
+    dalpha = (t * fx + de * fx, -rho / r_sq + de * fy, t * fz + de * fz)
+
+    # J2 = ∂(l01, l02, l03)/∂(α, β, γ), Eq. 9 with J33's sign corrected.
+    l01, l02, l03 = _lengths_unchecked(JointAngles(alpha, beta, gamma), geometry)
+    if min(l01, l02, l03) <= 0.0:
+        raise KinematicsError(f"an actuator has zero length at {_fmt(point)}")
+    derived = geometry._derived
+    a1 = geometry.a1_mm
+    a2 = geometry.a2_mm
+    l_ob = geometry.l_ob_mm
+    sin_alpha = math.sin(alpha)
+    cos_alpha = math.cos(alpha)
+    sin_beta = math.sin(beta)
+    cos_beta = math.cos(beta)
+    j11 = (a1 * l_ob * cos_alpha + a1 * geometry.b1_mm * sin_alpha) / l01
+    j21 = a2 * l_ob * sin_alpha * sin_beta / l02
+    j22 = (a2 * geometry.b2_mm * sin_beta - a2 * l_ob * cos_alpha * cos_beta) / l02
+    j33 = -derived.big_a * derived.big_b * math.sin(gamma + derived.delta) / l03
+
+    # Eq. 11 in the right order: l̇ = J2·(J1·Ḟ).
+    return (
+        (j11 * dalpha[0], j11 * dalpha[1], j11 * dalpha[2]),
+        (
+            j21 * dalpha[0] + j22 * dbeta[0],
+            j21 * dalpha[1],
+            j21 * dalpha[2] + j22 * dbeta[2],
+        ),
+        (j33 * dgamma[0], j33 * dgamma[1], j33 * dgamma[2]),
+    )
+
+
+def _condition(rows: Rows) -> float:
+    """2-norm condition number σmax/σmin of a 3×3 matrix, in floats, from the eigenvalues of JᵀJ.
+
+    The largest eigenvalue comes from the trigonometric solution of the characteristic cubic (well
+    conditioned for the largest root); the smallest from the invariants λ2·λ3 = det²/λ1 and
+    λ2 + λ3 = tr − λ1 in the cancellation-free form of the quadratic formula.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = rows
+    # S = JᵀJ (symmetric).
+    s11 = a * a + d * d + g * g
+    s22 = b * b + e * e + h * h
+    s33 = c * c + f * f + i * i
+    s12 = a * b + d * e + g * h
+    s13 = a * c + d * f + g * i
+    s23 = b * c + e * f + h * i
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    det_sq = det * det
+    trace = s11 + s22 + s33
+    if det_sq == 0.0 or trace == 0.0:
+        return math.inf
+    q = trace / 3.0
+    off = s12 * s12 + s13 * s13 + s23 * s23
+    p2 = (s11 - q) ** 2 + (s22 - q) ** 2 + (s33 - q) ** 2 + 2.0 * off
+    if p2 <= 0.0:
+        return 1.0
+    p = math.sqrt(p2 / 6.0)
+    b11 = (s11 - q) / p
+    b22 = (s22 - q) / p
+    b33 = (s33 - q) / p
+    b12 = s12 / p
+    b13 = s13 / p
+    b23 = s23 / p
+    half_det = 0.5 * (
+        b11 * (b22 * b33 - b23 * b23)
+        - b12 * (b12 * b33 - b23 * b13)
+        + b13 * (b12 * b23 - b22 * b13)
+    )
+    phi = math.acos(min(1.0, max(-1.0, half_det))) / 3.0
+    lam1 = q + 2.0 * p * math.cos(phi)
+    rest = trace - lam1
+    product = det_sq / lam1
+    disc = max(rest * rest - 4.0 * product, 0.0)
+    lam3 = 2.0 * product / (rest + math.sqrt(disc))
+    if lam3 <= 0.0:
+        return math.inf
+    return math.sqrt(lam1 / lam3)
+
+
+def _checked_rows(point: Vec3, geometry: Geometry) -> Rows:
+    rows = _jacobian_rows(point, geometry)
+    cond = _condition(rows)
+    if not cond <= geometry.max_condition:
+        raise KinematicsError(
+            f"pedal point {_fmt(point)} is too near a singular configuration: cond(J_i) = "
+            f"{cond:.3g} exceeds {geometry.max_condition:g}"
+        )
+    return rows
+
+
+def inverse_jacobian(point: Vec3, geometry: Geometry) -> npt.NDArray[np.float64]:
+    """Inverse Jacobian J_i = J2·J1 at a pedal point: actuator velocities = J_i @ pedal velocity.
+
+    Args:
+        point: pedal centre F in {O-XYZ}, mm.
+        geometry: the mechanism.
+
+    Returns:
+        3×3 array, row k = ∂l0k/∂(Fx, Fy, Fz), dimensionless (mm/s per mm/s).
+
+    Raises:
+        KinematicsError: as ``joint_angles``, or cond(J_i) > geometry.max_condition.
+    """
+    return np.array(_checked_rows(point, geometry), dtype=np.float64)
+
+
+def actuator_velocities(point: Vec3, velocity_mm_s: Vec3, geometry: Geometry) -> Vec3:
+    """Actuator velocities that move the pedal at a velocity (J_i·v in plain floats; hot path).
+
+    Args:
+        point: pedal centre F in {O-XYZ}, mm.
+        velocity_mm_s: desired pedal velocity in {O-XYZ}, mm/s.
+        geometry: the mechanism.
+
+    Returns:
+        l̇01, l̇02, l̇03, mm/s (positive = extending).
+
+    Raises:
+        KinematicsError: as ``inverse_jacobian``, or a non-finite velocity.
+    """
+    vx, vy, vz = velocity_mm_s
+    if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
+        raise KinematicsError(f"pedal velocity must be finite, got {velocity_mm_s} mm/s")
+    r1, r2, r3 = _checked_rows(point, geometry)
+    return (
+        r1[0] * vx + r1[1] * vy + r1[2] * vz,
+        r2[0] * vx + r2[1] * vy + r2[2] * vz,
+        r3[0] * vx + r3[1] * vy + r3[2] * vz,
+    )
+
+
+def condition_number(point: Vec3, geometry: Geometry) -> float:
+    """2-norm condition number of the inverse Jacobian J_i at a pedal point.
+
+    Unlike ``inverse_jacobian`` this reports values above geometry.max_condition instead of
+    raising, so that workspace maps can show how near a singularity a point is.
+
+    Args:
+        point: pedal centre F in {O-XYZ}, mm.
+        geometry: the mechanism.
+
+    Returns:
+        σmax/σmin of J_i, ≥ 1, dimensionless.
+
+    Raises:
+        KinematicsError: as ``joint_angles``, or J_i exactly singular (an actuator's line through
+            its joint axis).
+    """
+    cond = _condition(_jacobian_rows(point, geometry))
+    if math.isinf(cond):
+        raise KinematicsError(
+            f"inverse Jacobian is singular at {_fmt(point)} (an actuator's line passes through "
+            "its joint axis)"
+        )
+    return cond
