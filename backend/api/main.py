@@ -1,0 +1,22 @@
+"""The ``/api/v1`` router: one router per resource, assembled here and nowhere else."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+
+from backend.api.routes import auth, health
+from backend.errors import ErrorBody, InternalErrorBody
+
+#: Error responses every authenticated route may give, documented once for the OpenAPI schema.
+COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "no valid credentials"},
+    403: {"model": ErrorBody, "description": "not allowed (role, CSRF, token kind)"},
+    413: {"model": ErrorBody, "description": "request body too large"},
+    500: {"model": InternalErrorBody, "description": "internal error (logged under error_id)"},
+}
+
+api_router = APIRouter()
+api_router.include_router(health.router)
+api_router.include_router(auth.router, responses=COMMON_ERRORS)

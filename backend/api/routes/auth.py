@@ -1,0 +1,320 @@
+"""Sign-in and sign-out (browser session cookies), the current user, personal API tokens.
+
+``POST /auth/login`` sets two cookies: ``helrr_session`` (HttpOnly, SameSite=Strict: the
+credential) and ``helrr_csrf`` (readable by the page's JavaScript, which echoes it in the
+``X-CSRF-Token`` header of every state-changing request). Both live as long as the session's
+absolute timeout. Failed sign-ins are throttled per account and per client address.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import math
+
+from fastapi import APIRouter, Request, Response, status
+from sqlalchemy import select
+
+from backend.api.deps import (
+    ClockDep,
+    CurrentPrincipal,
+    CurrentUser,
+    IdPath,
+    LoginThrottleDep,
+    PasswordHasherDep,
+    SessionDep,
+    SettingsDep,
+)
+from backend.audit import record_audit
+from backend.errors import Forbidden, InvalidInput, NotFound, TooManyRequests, Unauthorized
+from backend.models import ApiToken, User, WebSession
+from backend.schemas.auth import (
+    LoginRequest,
+    PasswordChange,
+    TokenCreate,
+    TokenCreated,
+    TokenPublic,
+    TokensPublic,
+)
+from backend.schemas.users import UserPublic
+from backend.security import (
+    CSRF_COOKIE,
+    SESSION_COOKIE,
+    create_web_session,
+    end_web_session,
+    hash_password,
+    hash_token,
+    new_token,
+    password_problem,
+    token_display_prefix,
+    verify_password,
+)
+from backend.settings import Settings
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/auth", tags=["auth"])
+
+
+def _wait_text(seconds: float) -> str:
+    minutes = math.ceil(seconds / 60)
+    if minutes <= 1:
+        return "in a minute"
+    return f"in {minutes} minutes"
+
+
+def _set_session_cookies(
+    response: Response, *, settings: Settings, cookie_value: str, csrf_token: str
+) -> None:
+    max_age = int(settings.session_absolute_timeout_s)
+    secure = settings.secure_cookies
+    response.set_cookie(
+        SESSION_COOKIE,
+        cookie_value,
+        max_age=max_age,
+        httponly=True,
+        samesite="strict",
+        secure=secure,
+        path="/",
+    )
+    response.set_cookie(
+        CSRF_COOKIE,
+        csrf_token,
+        max_age=max_age,
+        httponly=False,
+        samesite="strict",
+        secure=secure,
+        path="/",
+    )
+
+
+def _clear_session_cookies(response: Response, settings: Settings) -> None:
+    for name, httponly in ((SESSION_COOKIE, True), (CSRF_COOKIE, False)):
+        response.delete_cookie(
+            name, path="/", secure=settings.secure_cookies, httponly=httponly, samesite="strict"
+        )
+
+
+@router.post(
+    "/login",
+    response_model=UserPublic,
+    responses={
+        401: {"description": "wrong username or password"},
+        403: {"description": "the account is deactivated"},
+        429: {"description": "too many failed sign-ins; see Retry-After"},
+    },
+)
+def login(
+    *,
+    body: LoginRequest,
+    request: Request,
+    response: Response,
+    db: SessionDep,
+    settings: SettingsDep,
+    clock: ClockDep,
+    hasher: PasswordHasherDep,
+    throttle: LoginThrottleDep,
+) -> User:
+    """Check a username and password; on success start a browser session (cookies) and
+    return the user. Failures count toward a lockout of the account and of the address."""
+    now = clock()
+    now_s = now.timestamp()
+    username = body.username.lower()
+    address = request.client.host if request.client else "unknown"
+    address_key = f"ip:{address}"
+    name_key = f"user:{username}"
+
+    wait_s = throttle.locked_for_s(address_key, now_s)
+    if wait_s > 0:
+        raise TooManyRequests(
+            f"too many failed sign-ins from your address: try again {_wait_text(wait_s)}",
+            retry_after_s=wait_s,
+        )
+    user = db.scalar(select(User).where(User.username == username))
+    if user is not None and user.locked_until is not None and user.locked_until > now:
+        wait_s = (user.locked_until - now).total_seconds()
+    elif user is None:
+        wait_s = throttle.locked_for_s(name_key, now_s)
+    if wait_s > 0:
+        raise TooManyRequests(
+            f"too many failed sign-ins for this account: try again {_wait_text(wait_s)}",
+            retry_after_s=wait_s,
+        )
+
+    # An unknown user costs one hash too, so timing does not reveal which usernames exist.
+    stored_hash = user.password_hash if user is not None else request.app.state.dummy_password_hash
+    if user is None or not verify_password(hasher, stored_hash, body.password):
+        address_wait_s = throttle.fail(
+            address_key, now_s, max_failures=settings.login_ip_max_failures
+        )
+        account_wait_s = 0.0
+        if user is None:
+            account_wait_s = throttle.fail(
+                name_key, now_s, max_failures=settings.login_max_failures
+            )
+        else:
+            user.failed_logins += 1
+            if user.failed_logins >= settings.login_max_failures:
+                user.failed_logins = 0
+                user.locked_until = now + dt.timedelta(seconds=settings.login_lockout_s)
+                account_wait_s = settings.login_lockout_s
+                logger.warning("account %s locked after repeated failed sign-ins", user.id)
+        record_audit(
+            db,
+            actor=user if user is not None else "anonymous",
+            action="auth.login",
+            object_type="user",
+            object_id=user.id if user is not None else None,
+            outcome="denied",
+            detail={"reason": "unknown user" if user is None else "wrong password"},
+        )
+        db.commit()
+        if account_wait_s > 0:
+            raise TooManyRequests(
+                "too many failed sign-ins for this account: "
+                f"try again {_wait_text(account_wait_s)}",
+                retry_after_s=account_wait_s,
+            )
+        if address_wait_s > 0:
+            raise TooManyRequests(
+                "too many failed sign-ins from your address: "
+                f"try again {_wait_text(address_wait_s)}",
+                retry_after_s=address_wait_s,
+            )
+        raise Unauthorized("wrong username or password")
+
+    if not user.active:
+        record_audit(
+            db,
+            actor=user,
+            action="auth.login",
+            object_type="user",
+            object_id=user.id,
+            outcome="denied",
+            detail={"reason": "deactivated"},
+        )
+        db.commit()
+        raise Forbidden("this account is deactivated: ask an administrator")
+
+    throttle.succeed(name_key)
+    user.failed_logins = 0
+    user.locked_until = None
+    if hasher.check_needs_rehash(user.password_hash):
+        user.password_hash = hash_password(hasher, body.password)
+    new_session = create_web_session(db, user_id=user.id, settings=settings, now=clock)
+    record_audit(db, actor=user, action="auth.login", object_type="user", object_id=user.id)
+    db.commit()
+    _set_session_cookies(
+        response,
+        settings=settings,
+        cookie_value=new_session.cookie_value,
+        csrf_token=new_session.csrf_token,
+    )
+    return user
+
+
+@router.post("/logout", status_code=status.HTTP_204_NO_CONTENT)
+def logout(
+    request: Request, principal: CurrentPrincipal, db: SessionDep, settings: SettingsDep
+) -> Response:
+    """End the browser session of the cookie (a bearer token stays valid: revoke it)."""
+    cookie = request.cookies.get(SESSION_COOKIE)
+    if principal.via == "cookie" and cookie:
+        end_web_session(db, cookie_value=cookie)
+    record_audit(
+        db,
+        actor=principal.user,
+        action="auth.logout",
+        object_type="user",
+        object_id=principal.user.id,
+    )
+    db.commit()
+    response = Response(status_code=status.HTTP_204_NO_CONTENT)
+    _clear_session_cookies(response, settings)
+    return response
+
+
+@router.get("/me", response_model=UserPublic)
+def me(user: CurrentUser) -> User:
+    """The signed-in user."""
+    return user
+
+
+@router.put("/me/password", status_code=status.HTTP_204_NO_CONTENT)
+def change_password(
+    body: PasswordChange, principal: CurrentPrincipal, db: SessionDep, hasher: PasswordHasherDep
+) -> None:
+    """Change one's own password (the current one is required); other browser sessions end."""
+    user = principal.user
+    if not verify_password(hasher, user.password_hash, body.current_password):
+        raise InvalidInput("current_password", "is wrong")
+    problem = password_problem(body.new_password, username=user.username)
+    if problem:
+        raise InvalidInput("new_password", problem)
+    user.password_hash = hash_password(hasher, body.new_password)
+    keep = principal.web_session.id if principal.web_session is not None else None
+    for row in db.scalars(select(WebSession).where(WebSession.user_id == user.id)).all():
+        if row.id != keep:
+            db.delete(row)
+    record_audit(
+        db, actor=user, action="auth.password_change", object_type="user", object_id=user.id
+    )
+    db.commit()
+
+
+@router.post("/tokens", response_model=TokenCreated, status_code=status.HTTP_201_CREATED)
+def create_token(
+    body: TokenCreate, principal: CurrentPrincipal, db: SessionDep, clock: ClockDep
+) -> TokenCreated:
+    """Create a personal API token for scripts; its value is in this response only.
+
+    Only a signed-in browser session may create tokens, so a leaked token cannot mint more.
+    """
+    if principal.via != "cookie":
+        raise Forbidden("API tokens are created from a signed-in browser session")
+    now = clock()
+    token = new_token("personal")
+    row = ApiToken(
+        user_id=principal.user.id,
+        name=body.name,
+        token_hash=hash_token(token),
+        prefix=token_display_prefix(token),
+        created_at=now,
+        expires_at=(
+            None if body.expires_in_days is None else now + dt.timedelta(days=body.expires_in_days)
+        ),
+    )
+    db.add(row)
+    db.flush()
+    record_audit(
+        db,
+        actor=principal.user,
+        action="auth.token_create",
+        object_type="api_token",
+        object_id=row.id,
+    )
+    db.commit()
+    return TokenCreated(**TokenPublic.model_validate(row).model_dump(), token=token)
+
+
+@router.get("/tokens", response_model=TokensPublic)
+def list_tokens(user: CurrentUser, db: SessionDep) -> TokensPublic:
+    """The caller's own tokens (values are never shown again), newest first."""
+    rows = db.scalars(
+        select(ApiToken).where(ApiToken.user_id == user.id).order_by(ApiToken.id.desc())
+    ).all()
+    return TokensPublic(items=[TokenPublic.model_validate(row) for row in rows], count=len(rows))
+
+
+@router.delete("/tokens/{token_id}", status_code=status.HTTP_204_NO_CONTENT)
+def revoke_token(token_id: IdPath, user: CurrentUser, db: SessionDep, clock: ClockDep) -> None:
+    """Revoke one of the caller's tokens (it stops working at once)."""
+    row = db.get(ApiToken, token_id)
+    if row is None or row.user_id != user.id:
+        raise NotFound(f"no token {token_id} of yours")
+    if row.revoked_at is None:
+        row.revoked_at = clock()
+        record_audit(
+            db, actor=user, action="auth.token_revoke", object_type="api_token", object_id=row.id
+        )
+        db.commit()

@@ -1,0 +1,1 @@
+"""Alembic migration scripts, shipped in the package (the repo root's migrations/ links here)."""

@@ -1,0 +1,120 @@
+"""Session events: what the controller reports (state changes, applied parameter changes, safety
+triggers) and the stored safety events.
+
+A robot posts events in batches (``POST /robot/sessions/{id}/events``). Each event carries the
+control tick and session time at which it happened. Resending a batch is harmless: a state
+change to the current state, and a parameter change or safety event already stored for the same
+tick (and kind), are counted as duplicates and stored once.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from typing import Annotated, Final, Literal
+
+from pydantic import ConfigDict, Field, StringConstraints, model_validator
+
+from backend.schemas.common import RequestModel, ResponseModel
+from backend.schemas.sessions import TargetStatus
+from backend.telemetry_store import MAX_TICK
+from controller.fpvc import FPVCParams
+
+MAX_EVENTS_PER_BATCH: Final = 500
+MAX_MESSAGE_CHARS: Final = 1000
+
+TickNumber = Annotated[int, Field(ge=0, le=MAX_TICK, description="control tick")]
+SessionTime = Annotated[
+    float, Field(ge=0.0, allow_inf_nan=False, description="time since session start, s")
+]
+SafetyKind = Annotated[
+    str,
+    StringConstraints(pattern=r"^[a-z][a-z0-9_.-]*$", min_length=1, max_length=64),
+]
+
+
+class StateEventIn(RequestModel):
+    """The controller's session state changed (e.g. it started running, paused or faulted)."""
+
+    type: Literal["state"]
+    tick: TickNumber
+    time_s: SessionTime
+    status: TargetStatus
+    reason: str | None = Field(default=None, max_length=MAX_MESSAGE_CHARS)
+
+
+class ParametersAppliedIn(RequestModel):
+    """The controller applied new FPVC parameters at ``tick``."""
+
+    type: Literal["parameters"]
+    tick: TickNumber
+    time_s: SessionTime
+    before: FPVCParams
+    after: FPVCParams
+
+
+class SafetyEventIn(RequestModel):
+    """A safety supervisor trigger: its kind (e.g. ``mcf_limit``, ``spasm``, ``stale_force``),
+    the value that triggered and the threshold in force, in the kind's unit.
+
+    A non-finite value (the trigger of a ``non_finite`` event, say) is stored as null and
+    written into the message, since neither JSON nor SQLite keep NaN.
+    """
+
+    model_config = ConfigDict(extra="forbid", str_strip_whitespace=True, allow_inf_nan=True)
+
+    type: Literal["safety"]
+    tick: TickNumber
+    time_s: SessionTime
+    kind: SafetyKind
+    value: float | None = None
+    threshold: float | None = None
+    message: str = Field(default="", max_length=MAX_MESSAGE_CHARS)
+
+    @model_validator(mode="after")
+    def _finite(self) -> SafetyEventIn:
+        notes = []
+        for name in ("value", "threshold"):
+            number = getattr(self, name)
+            if number is not None and not math.isfinite(number):
+                notes.append(f"{name} {number}")
+                object.__setattr__(self, name, None)
+        if notes:
+            suffix = f"({', '.join(notes)})"
+            object.__setattr__(
+                self, "message", f"{self.message} {suffix}".strip()[:MAX_MESSAGE_CHARS]
+            )
+        return self
+
+
+RobotEvent = Annotated[
+    StateEventIn | ParametersAppliedIn | SafetyEventIn, Field(discriminator="type")
+]
+
+
+class RobotEventsIn(RequestModel):
+    events: list[RobotEvent] = Field(min_length=1, max_length=MAX_EVENTS_PER_BATCH)
+
+
+class RobotEventsResult(ResponseModel):
+    session_id: int
+    stored: int
+    duplicates: int
+    status: str = Field(description="the session's status after the batch")
+
+
+class SafetyEventPublic(ResponseModel):
+    id: int
+    session_id: int
+    tick: int
+    time_s: float
+    kind: str
+    value: float | None
+    threshold: float | None
+    message: str
+    created_at: dt.datetime
+
+
+class SafetyEventsPublic(ResponseModel):
+    items: list[SafetyEventPublic]
+    count: int

@@ -1,0 +1,241 @@
+"""Training sessions: the plan (``SessionCreate``), status changes, live parameter changes and
+the public views.
+
+``SessionCreate`` *is* the controller's ``controller.session.SessionSpec`` (mode, trajectory,
+direction, FPVC parameters, program, duration/cycle target, safety thresholds, control period)
+plus who and where: the subject, the robot, and the synthetic flag. Validation is the
+controller's own, so the backend can never accept a session the controller would refuse; the
+values are checked against the robot's reported hard limits in the route as well.
+
+Storage: ``trajectory`` holds the trajectory fields of its kind; ``program`` holds the program's
+phases plus ``safety`` (the supervisor thresholds) and ``period_s``; ``params_at_start`` and
+``params_current`` hold ``FPVCParams``. :func:`session_spec` rebuilds the controller's spec.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Final, Literal
+
+from pydantic import Field, field_validator
+from pydantic.json_schema import SkipJsonSchema
+
+from backend.models import (
+    ParameterSource,
+    SessionDirection,
+    SessionMode,
+    SessionStatus,
+    TrainingSession,
+)
+from backend.schemas.common import RequestModel, ResponseModel
+from controller.fpvc import PRESETS
+from controller.session import (
+    CIRCLE_FIELDS,
+    LINE_FIELDS,
+    ProgramSpec,
+    SafetyConfig,
+    SessionSpec,
+    TrajectorySpec,
+)
+
+MAX_DB_ID: Final = 2**31 - 1
+DbId = Annotated[int, Field(ge=1, le=MAX_DB_ID)]
+
+#: Status changes a session may make; "any state → fault" holds for the live ones only, and
+#: the three ends are final.
+SESSION_TRANSITIONS: Final[dict[SessionStatus, frozenset[SessionStatus]]] = {
+    "planned": frozenset({"running", "aborted"}),
+    "running": frozenset({"paused", "completed", "aborted", "fault"}),
+    "paused": frozenset({"running", "completed", "aborted", "fault"}),
+    "completed": frozenset(),
+    "aborted": frozenset(),
+    "fault": frozenset(),
+}
+ENDED_STATUSES: Final[frozenset[SessionStatus]] = frozenset({"completed", "aborted", "fault"})
+LIVE_STATUSES: Final[frozenset[SessionStatus]] = frozenset({"planned", "running", "paused"})
+
+TargetStatus = Literal["running", "paused", "completed", "aborted", "fault"]
+
+
+class SessionCreate(SessionSpec):
+    """A session to plan: the controller's session spec plus subject, robot and flags.
+
+    ``session_id`` of the spec is assigned by the backend (the new row's id) and cannot be sent.
+    """
+
+    session_id: SkipJsonSchema[None] = Field(default=None, exclude=True)  # type: ignore[assignment]
+    subject_id: DbId
+    robot_id: DbId | None = Field(
+        default=None, description="the robot to run it on; None to assign later"
+    )
+    synthetic: bool = Field(
+        default=False, description="a simulated session with a virtual patient, not a person"
+    )
+
+
+def trajectory_json(trajectory: TrajectorySpec) -> dict[str, Any]:
+    """The trajectory's own fields (those of the other kind are left out, as the spec wants)."""
+    foreign = LINE_FIELDS if trajectory.kind == "circle" else CIRCLE_FIELDS
+    return trajectory.model_dump(mode="json", exclude=set(foreign))
+
+
+def program_json(program: ProgramSpec, safety: SafetyConfig, period_s: float) -> dict[str, Any]:
+    """What the ``program`` column holds: the phases, ``safety`` and ``period_s``."""
+    return {
+        **program.model_dump(mode="json"),
+        "safety": safety.model_dump(mode="json"),
+        "period_s": period_s,
+    }
+
+
+def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) -> SessionSpec:
+    """The controller's spec of a stored session (current parameters unless ``params``).
+
+    Raises ``pydantic.ValidationError`` if the stored values no longer validate.
+    """
+    program = dict(row.program)
+    safety = program.pop("safety", {})
+    period_s = program.pop("period_s", 0.002)
+    data: dict[str, Any] = {
+        "session_id": str(row.id),
+        "mode": row.mode,
+        "trajectory": row.trajectory,
+        "params": row.params_current if params is None else params,
+        "program": program,
+        "duration_s": row.duration_target_s,
+        "cycle_target": row.cycle_target,
+        "safety": safety,
+        "period_s": period_s,
+    }
+    if row.direction is not None:
+        data["direction"] = row.direction
+    return SessionSpec.model_validate(data)
+
+
+class SessionStatusUpdate(RequestModel):
+    """A status change: planned → running/aborted; running → paused/completed/aborted/fault;
+    paused → running/completed/aborted/fault."""
+
+    status: TargetStatus
+    reason: str | None = Field(default=None, max_length=500)
+
+
+class ParameterChangeIn(RequestModel):
+    """A live FPVC parameter change: ``preset`` (a named parameter set) and/or ``params`` (the
+    fields to change, e.g. ``{"f_i_n": 12}``), applied over the session's current values."""
+
+    preset: str | None = Field(default=None, description=f"one of {', '.join(PRESETS)}")
+    params: dict[str, Any] = Field(
+        default_factory=dict, max_length=32, description="FPVCParams fields to change"
+    )
+
+    @field_validator("preset")
+    @classmethod
+    def _known_preset(cls, preset: str | None) -> str | None:
+        if preset is not None and preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+        return preset
+
+
+class SessionPublic(ResponseModel):
+    id: int
+    subject_id: int
+    subject_code: str
+    robot_id: int | None
+    robot_name: str | None
+    therapist_id: int
+    mode: SessionMode
+    trajectory: dict[str, Any]
+    direction: SessionDirection | None
+    program: dict[str, Any]
+    params_at_start: dict[str, Any]
+    params_current: dict[str, Any]
+    duration_target_s: float | None
+    cycle_target: int | None
+    status: SessionStatus
+    synthetic: bool
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    ended_at: dt.datetime | None
+    n_samples: int
+    first_tick: int | None
+    last_tick: int | None
+    checksum: str | None
+    telemetry_complete: bool | None
+    has_summary: bool
+    has_questionnaire: bool
+
+    @classmethod
+    def build(
+        cls,
+        row: TrainingSession,
+        *,
+        subject_code: str,
+        robot_name: str | None,
+        has_questionnaire: bool,
+    ) -> SessionPublic:
+        """The public view of a session row and the names it refers to."""
+        return cls(
+            id=row.id,
+            subject_id=row.subject_id,
+            subject_code=subject_code,
+            robot_id=row.robot_id,
+            robot_name=robot_name,
+            therapist_id=row.therapist_id,
+            mode=row.mode,
+            trajectory=row.trajectory,
+            direction=row.direction,
+            program=row.program,
+            params_at_start=row.params_at_start,
+            params_current=row.params_current,
+            duration_target_s=row.duration_target_s,
+            cycle_target=row.cycle_target,
+            status=row.status,
+            synthetic=row.synthetic,
+            created_at=row.created_at,
+            started_at=row.started_at,
+            ended_at=row.ended_at,
+            n_samples=row.n_samples,
+            first_tick=row.first_tick,
+            last_tick=row.last_tick,
+            checksum=row.checksum,
+            telemetry_complete=row.telemetry_complete,
+            has_summary=row.summary is not None,
+            has_questionnaire=has_questionnaire,
+        )
+
+
+class SessionsPublic(ResponseModel):
+    items: list[SessionPublic]
+    count: int
+
+
+class SessionSummaryPublic(ResponseModel):
+    """The end-of-session summary (features of the filtered MCF, distance, cycles …) as the
+    controller reported it, with the stored telemetry's completeness and checksum."""
+
+    session_id: int
+    status: SessionStatus
+    summary: dict[str, Any] | None
+    n_samples: int
+    first_tick: int | None
+    last_tick: int | None
+    checksum: str | None
+    telemetry_complete: bool | None
+
+
+class ParameterChangePublic(ResponseModel):
+    id: int
+    session_id: int
+    tick: int
+    time_s: float
+    before: dict[str, Any]
+    after: dict[str, Any]
+    source: ParameterSource
+    changed_by_id: int | None
+    created_at: dt.datetime
+
+
+class ParameterChangesPublic(ResponseModel):
+    items: list[ParameterChangePublic]
+    count: int

@@ -1,0 +1,77 @@
+"""Users: the clinic's staff accounts (admin, therapist, researcher)."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated
+
+from pydantic import Field, StringConstraints
+
+from backend.models import Role
+from backend.schemas.common import RequestModel, ResponseModel
+from backend.security import MAX_PASSWORD_CHARS
+
+Username = Annotated[
+    str,
+    StringConstraints(
+        strip_whitespace=True,
+        to_lower=True,
+        min_length=3,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
+    ),
+]
+DisplayName = Annotated[str, StringConstraints(strip_whitespace=True, max_length=128)]
+# Length is checked by backend.security.password_problem to name the rule in the message;
+# the bound here keeps an absurd input from reaching the hasher at all.
+Password = Annotated[
+    str, StringConstraints(strip_whitespace=False, min_length=1, max_length=MAX_PASSWORD_CHARS)
+]
+
+
+class UserCreate(RequestModel):
+    username: Username = Field(description="lower-case letters, digits, '.', '_', '-'")
+    display_name: DisplayName = ""
+    role: Role
+    password: Password | None = Field(
+        default=None, description="omit to have a strong password generated and returned once"
+    )
+
+
+class UserUpdate(RequestModel):
+    display_name: DisplayName | None = None
+    role: Role | None = None
+    active: bool | None = Field(default=None, description="false deactivates the account")
+
+
+class PasswordReset(RequestModel):
+    password: Password | None = Field(
+        default=None, description="omit to have a strong password generated and returned once"
+    )
+
+
+class UserPublic(ResponseModel):
+    id: int
+    username: str
+    display_name: str
+    role: Role
+    active: bool
+    locked_until: dt.datetime | None
+    created_at: dt.datetime
+
+
+class UserCreated(UserPublic):
+    """The new user, with the generated password when none was given (shown this once)."""
+
+    password: str | None = None
+
+
+class PasswordResetDone(ResponseModel):
+    """The generated password when none was given (shown this once)."""
+
+    password: str | None = None
+
+
+class UsersPublic(ResponseModel):
+    items: list[UserPublic]
+    count: int
