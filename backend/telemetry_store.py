@@ -21,8 +21,9 @@ Checksums
 
 Completeness
     A session's telemetry is complete when its chunks, taken in ``seq`` order, cover every tick
-    from the first to the last exactly once (no gap, no overlap), and — when the controller's
-    summary stated them — the first tick, last tick and sample count agree.
+    from the first to the last exactly once (no gap, no overlap), their seqs run from 0 without
+    a missing number (the controller numbers them so), and — when the controller's summary
+    stated them — the first tick, last tick and sample count agree.
 
 Ingest is idempotent on ``(session_id, seq)``: the same chunk again is a "duplicate" and stores
 nothing; a different payload under a stored ``seq`` is a conflict. A chunk whose ticks overlap a
@@ -39,22 +40,29 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Final
+from dataclasses import dataclass, field, replace
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
+import sqlalchemy as sa
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
+from backend.errors import ApiError, Conflict, InvalidInput
+from backend.models import SessionStatus, TelemetryChunk, TrainingSession
 from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS
 
 logger = logging.getLogger(__name__)
 
 CODEC_V1: Final = "zlib-columnar-v1"
 ZLIB_LEVEL: Final = 6
-MAX_CHUNK_SAMPLES: Final = 5000
-"""Upper bound on one chunk's sample count (10 s at 500 Hz); the controller sends ~50."""
+MAX_CHUNK_SAMPLES: Final = 4096
+"""Upper bound on one chunk's sample count (8 s at 500 Hz; the controller sends ~50): the largest
+chunk, base64-encoded in JSON, still fits the default 1 MiB request body limit."""
 MAX_SEQ: Final = 2**31 - 1
 MAX_TICK: Final = 2**62
 MAX_REPORTED_PROBLEMS: Final = 20
@@ -72,33 +80,30 @@ Columns = dict[str, npt.NDArray[np.generic]]
 
 
 class TelemetryError(Exception):
-    """Base of the telemetry store's errors.
+    """Base of the telemetry store's errors; each is also the API error it becomes.
 
     ::
 
         TelemetryError
-         ├── ChunkInvalidError (also ValueError)  a malformed chunk: names the field → 422
-         ├── ChunkConflictError                   another payload already holds the seq/ticks → 409
-         └── TelemetryCorruptError                stored data fails its checksum → 500
+         ├── ChunkInvalidError (InvalidInput)  a malformed chunk, naming the field → 422
+         ├── ChunkConflictError (Conflict)     the seq or ticks are taken by other data → 409
+         └── TelemetryCorruptError (ApiError)  stored data fails its checksum → 500
     """
 
 
-class ChunkInvalidError(TelemetryError, ValueError):
+class ChunkInvalidError(TelemetryError, InvalidInput):
     """An incoming chunk is malformed; ``field`` names the offending field (``columns.<name>``)."""
 
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.message = message
 
-
-class ChunkConflictError(TelemetryError):
+class ChunkConflictError(TelemetryError, Conflict):
     """A chunk contradicts stored telemetry (same seq with other bytes, overlapping ticks,
-    telemetry already sealed complete)."""
+    telemetry already sealed complete, a session not started)."""
 
 
-class TelemetryCorruptError(TelemetryError):
-    """Stored telemetry no longer matches its checksum or cannot be decoded."""
+class TelemetryCorruptError(TelemetryError, ApiError):
+    """Stored telemetry no longer matches its checksum or cannot be decoded (HTTP 500)."""
+
+    status_code = 500
 
     def __init__(self, session_id: int, seq: int, reason: str) -> None:
         super().__init__(
@@ -269,8 +274,11 @@ class Completeness:
     """Result of checking a session's chunks: coverage, gaps, overlaps and the session checksum.
 
     ``gaps`` and ``overlaps`` list up to ``MAX_REPORTED_PROBLEMS`` tick ranges ``(first, last)``,
-    inclusive; ``n_gaps``/``n_overlaps`` count all of them and ``missing_ticks`` the ticks missing
-    between the first and the last. ``problems`` says in words why the session is incomplete.
+    inclusive; ``n_gaps``/``n_overlaps`` count all of them, ``missing_ticks`` the ticks missing
+    between the first and the last and ``missing_seqs`` the absent chunk numbers below the
+    highest. ``problems`` says in words why the session is incomplete.
+    ``deep`` says whether every chunk's payload was re-read and checked; ``corrupt_chunks``
+    lists the seqs that failed.
     """
 
     n_chunks: int
@@ -282,9 +290,12 @@ class Completeness:
     n_gaps: int = 0
     n_overlaps: int = 0
     missing_ticks: int = 0
+    missing_seqs: int = 0
     gaps: tuple[tuple[int, int], ...] = ()
     overlaps: tuple[tuple[int, int], ...] = ()
     problems: tuple[str, ...] = field(default_factory=tuple)
+    deep: bool = False
+    corrupt_chunks: tuple[int, ...] = ()
 
 
 def check_completeness(
@@ -328,6 +339,15 @@ def check_completeness(
     first_tick = min(chunk.first_tick for chunk in ordered)
     last_tick = max(chunk.last_tick for chunk in ordered)
     n_samples = sum(chunk.n_samples for chunk in ordered)
+    # The controller numbers a session's chunks from 0 without gaps, so a missing number is a
+    # lost chunk even where the ticks happen to join up (e.g. the first chunk).
+    missing_seqs = ordered[-1].seq + 1 - len(ordered)
+    if missing_seqs:
+        present = {chunk.seq for chunk in ordered}
+        absent = [seq for seq in range(ordered[-1].seq + 1) if seq not in present]
+        listed = ", ".join(str(seq) for seq in absent[:MAX_REPORTED_PROBLEMS])
+        more = ", …" if len(absent) > MAX_REPORTED_PROBLEMS else ""
+        problems.append(f"{missing_seqs} chunk seq(s) missing: {listed}{more}")
     if n_gaps:
         problems.append(f"{n_gaps} gap(s), {missing} tick(s) missing")
     if n_overlaps:
@@ -350,6 +370,7 @@ def check_completeness(
         n_gaps=n_gaps,
         n_overlaps=n_overlaps,
         missing_ticks=missing,
+        missing_seqs=missing_seqs,
         gaps=tuple(gaps),
         overlaps=tuple(overlaps),
         problems=tuple(problems),
@@ -416,3 +437,449 @@ def iter_rows(columns: Columns, names: Sequence[str]) -> Iterator[tuple[int | fl
     """Rows (one tuple per sample) of Python ints/floats in the order of ``names``."""
     lists = [columns[name].tolist() for name in names]
     return zip(*lists, strict=True)
+
+
+# --- Storage -------------------------------------------------------------------------------
+
+INGESTABLE_STATUSES: Final[frozenset[SessionStatus]] = frozenset(
+    {"running", "paused", "completed", "aborted", "fault"}
+)
+"""A planned session takes no telemetry; an ended one still does (journal resends)."""
+_YIELD_PER_CHUNKS: Final = 16
+"""Chunks fetched per round trip when streaming: bounds memory to a few hundred KiB."""
+
+IngestStatus = Literal["stored", "duplicate"]
+
+
+@dataclass(frozen=True, slots=True)
+class IngestResult:
+    """Outcome of :func:`ingest_chunk`: whether the chunk was new, its checksum, and the
+    session's stored sample count afterwards."""
+
+    status: IngestStatus
+    seq: int
+    checksum: str
+    session_n_samples: int
+
+
+def _stored_meta(db: Session, session_id: int, seq: int) -> ChunkMeta | None:
+    row = db.execute(
+        sa.select(
+            TelemetryChunk.first_tick, TelemetryChunk.n_samples, TelemetryChunk.checksum
+        ).where(TelemetryChunk.session_id == session_id, TelemetryChunk.seq == seq)
+    ).one_or_none()
+    if row is None:
+        return None
+    return ChunkMeta(
+        seq=seq, first_tick=row.first_tick, n_samples=row.n_samples, checksum=row.checksum
+    )
+
+
+def _resend_outcome(
+    session: TrainingSession, chunk: RawChunk, checksum: str, stored: ChunkMeta
+) -> IngestResult:
+    if (stored.checksum, stored.first_tick, stored.n_samples) != (
+        checksum,
+        chunk.first_tick,
+        chunk.n_samples,
+    ):
+        raise ChunkConflictError(
+            f"seq: chunk {chunk.seq} of session {session.id} is already stored with other data "
+            f"(ticks {stored.first_tick}..{stored.last_tick}, checksum {stored.checksum}); "
+            "a resend must be byte-identical"
+        )
+    return IngestResult(
+        status="duplicate", seq=chunk.seq, checksum=checksum, session_n_samples=session.n_samples
+    )
+
+
+def _check_overlap(db: Session, session_id: int, chunk: RawChunk) -> None:
+    # Stored chunks never overlap, so the only candidate is the one starting last at or
+    # before this chunk's last tick.
+    last_tick = chunk.first_tick + chunk.n_samples - 1
+    row = db.execute(
+        sa.select(TelemetryChunk.seq, TelemetryChunk.first_tick, TelemetryChunk.n_samples)
+        .where(TelemetryChunk.session_id == session_id, TelemetryChunk.first_tick <= last_tick)
+        .order_by(TelemetryChunk.first_tick.desc())
+        .limit(1)
+    ).one_or_none()
+    if row is not None and row.first_tick + row.n_samples - 1 >= chunk.first_tick:
+        raise ChunkConflictError(
+            f"first_tick: chunk {chunk.seq} (ticks {chunk.first_tick}..{last_tick}) overlaps "
+            f"stored chunk {row.seq} (ticks {row.first_tick}.."
+            f"{row.first_tick + row.n_samples - 1}) of session {session_id}"
+        )
+
+
+def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> IngestResult:
+    """Store one telemetry chunk of ``session``, idempotently on ``(session_id, seq)``; commits.
+
+    Input: the session row and the chunk as received. Output: :class:`IngestResult` —
+    ``"stored"`` for a new chunk, ``"duplicate"`` for a byte-identical resend (nothing stored).
+    A late chunk of a session whose summary arrived re-runs the completeness check.
+
+    Raises:
+        ChunkInvalidError: a malformed chunk (names the field).
+        ChunkConflictError: other data under the same seq, ticks overlapping a stored chunk,
+            a session still planned, or telemetry already sealed complete.
+    """
+    raw = validate_chunk(chunk)
+    checksum = chunk_checksum(raw)
+    stored = _stored_meta(db, session.id, chunk.seq)
+    if stored is not None:
+        return _resend_outcome(session, chunk, checksum, stored)
+    if session.status not in INGESTABLE_STATUSES:
+        raise ChunkConflictError(
+            f"session {session.id} is {session.status}: it takes telemetry once it has started"
+        )
+    if session.telemetry_complete:
+        raise ChunkConflictError(
+            f"seq: the telemetry of session {session.id} is complete and sealed (checksum "
+            f"{session.checksum}); chunk {chunk.seq} is not part of it"
+        )
+    _check_overlap(db, session.id, chunk)
+    db.add(
+        TelemetryChunk(
+            session_id=session.id,
+            seq=chunk.seq,
+            first_tick=chunk.first_tick,
+            n_samples=chunk.n_samples,
+            codec=CODEC_V1,
+            data=encode_raw(raw),
+            checksum=checksum,
+        )
+    )
+    try:
+        db.flush()
+    except IntegrityError:
+        # A concurrent request stored the same seq first: answer as if it had come before.
+        db.rollback()
+        stored = _stored_meta(db, session.id, chunk.seq)
+        if stored is None:
+            raise
+        return _resend_outcome(session, chunk, checksum, stored)
+    last_tick = chunk.first_tick + chunk.n_samples - 1
+    # One UPDATE with column arithmetic, so concurrent ingests cannot lose a count.
+    db.execute(
+        sa.update(TrainingSession)
+        .where(TrainingSession.id == session.id)
+        .values(
+            n_samples=TrainingSession.n_samples + chunk.n_samples,
+            first_tick=sa.case(
+                (TrainingSession.first_tick.is_(None), chunk.first_tick),
+                (TrainingSession.first_tick > chunk.first_tick, chunk.first_tick),
+                else_=TrainingSession.first_tick,
+            ),
+            last_tick=sa.case(
+                (TrainingSession.last_tick.is_(None), last_tick),
+                (TrainingSession.last_tick < last_tick, last_tick),
+                else_=TrainingSession.last_tick,
+            ),
+        )
+        .execution_options(synchronize_session=False)
+    )
+    db.refresh(session, ["n_samples", "first_tick", "last_tick", "summary"])
+    if session.summary is not None:
+        seal_session(db=db, session=session, expected=expected_from_summary(session.summary))
+    db.commit()
+    logger.debug("session %s: stored chunk %s (%s samples)", session.id, chunk.seq, chunk.n_samples)
+    return IngestResult(
+        status="stored", seq=chunk.seq, checksum=checksum, session_n_samples=session.n_samples
+    )
+
+
+def chunk_metas(*, db: Session, session_id: int) -> list[ChunkMeta]:
+    """Metadata of every stored chunk of a session, in seq order (no payload is read)."""
+    rows = db.execute(
+        sa.select(
+            TelemetryChunk.seq,
+            TelemetryChunk.first_tick,
+            TelemetryChunk.n_samples,
+            TelemetryChunk.checksum,
+        )
+        .where(TelemetryChunk.session_id == session_id)
+        .order_by(TelemetryChunk.seq)
+    )
+    return [
+        ChunkMeta(
+            seq=row.seq, first_tick=row.first_tick, n_samples=row.n_samples, checksum=row.checksum
+        )
+        for row in rows
+    ]
+
+
+SENT_KEY: Final = "telemetry_sent"
+"""Key of the session summary holding what the controller says it sent (first/last tick, count)."""
+
+
+def expected_from_summary(summary: Mapping[str, Any]) -> Expected:
+    """What the controller's stored summary says it sent (see ``SENT_KEY``)."""
+    sent = summary.get(SENT_KEY) or {}
+    return Expected(
+        first_tick=sent.get("first_tick"),
+        last_tick=sent.get("last_tick"),
+        n_samples=sent.get("n_samples"),
+    )
+
+
+def verify_session(
+    *, db: Session, session_id: int, expected: Expected | None = None, deep: bool = False
+) -> Completeness:
+    """Check a session's telemetry for completeness and compute its checksum.
+
+    Input: the session id; ``expected`` what the controller reported (None: nothing); ``deep``
+    re-reads every chunk and re-verifies its checksum (streamed, memory bounded by a few
+    chunks). Output: :class:`Completeness`; with ``deep``, corrupt chunks are listed in
+    ``corrupt_chunks`` and make the session incomplete.
+    """
+    result = check_completeness(chunk_metas(db=db, session_id=session_id), expected)
+    if not deep:
+        return result
+    corrupt: list[int] = []
+    rows = db.execute(
+        sa.select(
+            TelemetryChunk.seq,
+            TelemetryChunk.codec,
+            TelemetryChunk.data,
+            TelemetryChunk.n_samples,
+            TelemetryChunk.checksum,
+        )
+        .where(TelemetryChunk.session_id == session_id)
+        .order_by(TelemetryChunk.seq)
+        .execution_options(yield_per=_YIELD_PER_CHUNKS)
+    )
+    for row in rows:
+        try:
+            decode_stored(
+                session_id=session_id,
+                seq=row.seq,
+                codec=row.codec,
+                data=row.data,
+                n_samples=row.n_samples,
+                checksum=row.checksum,
+            )
+        except TelemetryCorruptError as exc:
+            logger.error("%s", exc)
+            corrupt.append(row.seq)
+    if not corrupt:
+        return replace(result, deep=True)
+    return replace(
+        result,
+        deep=True,
+        complete=False,
+        corrupt_chunks=tuple(corrupt),
+        problems=(*result.problems, f"{len(corrupt)} corrupt chunk(s): seq {corrupt[:10]}"),
+    )
+
+
+def seal_session(*, db: Session, session: TrainingSession, expected: Expected) -> Completeness:
+    """Record the session's completeness and checksum on its row (flushed, not committed).
+
+    The checksum is stored even when the telemetry is incomplete (it then covers what is
+    stored); ``telemetry_complete`` says which. A complete session takes no new chunks.
+    """
+    result = verify_session(db=db, session_id=session.id, expected=expected)
+    session.telemetry_complete = result.complete
+    session.checksum = result.checksum
+    db.flush()
+    if not result.complete:
+        logger.warning(
+            "session %s telemetry incomplete: %s", session.id, "; ".join(result.problems)
+        )
+    return result
+
+
+def _grid_origin(db: Session, session_id: int, tick_from: int | None) -> int | None:
+    if tick_from is not None:
+        return tick_from
+    first: int | None = db.scalar(
+        sa.select(sa.func.min(TelemetryChunk.first_tick)).where(
+            TelemetryChunk.session_id == session_id
+        )
+    )
+    return first
+
+
+def iter_chunks(
+    *, db: Session, session_id: int, tick_from: int | None = None, tick_to: int | None = None
+) -> Iterator[tuple[ChunkMeta, Columns]]:
+    """Stream the chunks that hold ticks in ``tick_from..tick_to`` (inclusive), in tick order.
+
+    Each chunk is fetched, inflated and checksum-verified as it is reached, a few at a time, so
+    memory is bounded by the chunk size whatever the session length.
+
+    Raises:
+        TelemetryCorruptError: on the first chunk that fails its checksum.
+    """
+    query = sa.select(
+        TelemetryChunk.seq,
+        TelemetryChunk.first_tick,
+        TelemetryChunk.n_samples,
+        TelemetryChunk.codec,
+        TelemetryChunk.data,
+        TelemetryChunk.checksum,
+    ).where(TelemetryChunk.session_id == session_id)
+    if tick_from is not None:
+        # The first condition is the exact one; the second lets the (session, first_tick)
+        # index bound the scan, since no chunk is longer than MAX_CHUNK_SAMPLES.
+        query = query.where(
+            TelemetryChunk.first_tick + TelemetryChunk.n_samples > tick_from,
+            TelemetryChunk.first_tick > tick_from - MAX_CHUNK_SAMPLES,
+        )
+    if tick_to is not None:
+        query = query.where(TelemetryChunk.first_tick <= tick_to)
+    rows = db.execute(
+        query.order_by(TelemetryChunk.first_tick).execution_options(yield_per=_YIELD_PER_CHUNKS)
+    )
+    for row in rows:
+        meta = ChunkMeta(
+            seq=row.seq, first_tick=row.first_tick, n_samples=row.n_samples, checksum=row.checksum
+        )
+        columns = decode_stored(
+            session_id=session_id,
+            seq=row.seq,
+            codec=row.codec,
+            data=row.data,
+            n_samples=row.n_samples,
+            checksum=row.checksum,
+        )
+        yield meta, columns
+
+
+def iter_samples(
+    *,
+    db: Session,
+    session_id: int,
+    tick_from: int | None = None,
+    tick_to: int | None = None,
+    every: int = 1,
+    columns: Sequence[str] | None = None,
+) -> Iterator[Columns]:
+    """Stream a session's samples chunk by chunk: ticks ``tick_from..tick_to`` (inclusive,
+    None = open), every ``every``-th tick on the grid anchored at ``tick_from`` (or the
+    session's first tick), the named ``columns`` (default all, layout order).
+
+    Yields one non-empty block of column arrays per stored chunk touched.
+
+    Raises:
+        ValueError: ``every`` < 1 or an unknown column name.
+        TelemetryCorruptError: a stored chunk fails its checksum.
+    """
+    if every < 1:
+        raise ValueError(f"every: must be at least 1, got {every}")
+    names = check_column_names(columns)
+    origin = _grid_origin(db, session_id, tick_from)
+    if origin is None:
+        return
+    for _meta, chunk in iter_chunks(
+        db=db, session_id=session_id, tick_from=tick_from, tick_to=tick_to
+    ):
+        block = select_samples(
+            chunk,
+            tick_from=tick_from,
+            tick_to=tick_to,
+            every=every,
+            grid_origin=origin,
+            names=names,
+        )
+        if len(block[names[0]]):
+            yield block
+
+
+def check_column_names(columns: Sequence[str] | None) -> tuple[str, ...]:
+    """Validated column selection (default: all in layout order); raises ``ValueError``
+    naming an unknown column or a repeated one."""
+    if columns is None:
+        return COLUMN_NAMES
+    seen: set[str] = set()
+    for name in columns:
+        if name not in COLUMN_DTYPES:
+            raise ValueError(f"columns: unknown column {name!r}")
+        if name in seen:
+            raise ValueError(f"columns: {name!r} is listed twice")
+        seen.add(name)
+    if not seen:
+        raise ValueError("columns: name at least one column")
+    return tuple(columns)
+
+
+@dataclass(frozen=True, slots=True)
+class SampleWindow:
+    """A bounded, decimated read of telemetry, as JSON-ready lists (non-finite floats → None)."""
+
+    tick_from: int | None
+    tick_to: int | None
+    every: int
+    n_samples: int
+    columns: dict[str, list[float | int | None]]
+
+
+def read_window(
+    *,
+    db: Session,
+    session_id: int,
+    tick_from: int | None,
+    tick_to: int | None,
+    every: int | None,
+    columns: Sequence[str] | None,
+    max_samples: int,
+) -> SampleWindow:
+    """Read at most ``max_samples`` samples of a session into lists.
+
+    ``every=None`` picks the smallest decimation that fits ``max_samples``; an explicit
+    ``every`` that would return more raises. The count is computed from chunk metadata before
+    any payload is read.
+
+    Raises:
+        InvalidInput: naming ``every``, ``from_tick``/``to_tick`` or ``columns``.
+        TelemetryCorruptError: a stored chunk fails its checksum.
+    """
+    if tick_from is not None and tick_to is not None and tick_to < tick_from:
+        raise InvalidInput("to_tick", f"must not be before from_tick ({tick_from})")
+    try:
+        names = check_column_names(columns)
+    except ValueError as exc:
+        raise InvalidInput("columns", str(exc).removeprefix("columns: ")) from exc
+    metas = chunk_metas(db=db, session_id=session_id)
+    origin = (
+        tick_from if tick_from is not None else min((meta.first_tick for meta in metas), default=0)
+    )
+    available = count_in_range(
+        metas, tick_from=tick_from, tick_to=tick_to, every=1, grid_origin=origin
+    )
+    if every is None:
+        every = max(1, -(-available // max_samples))
+    if every < 1:
+        raise InvalidInput("every", "must be at least 1")
+    n_samples = count_in_range(
+        metas, tick_from=tick_from, tick_to=tick_to, every=every, grid_origin=origin
+    )
+    if n_samples > max_samples:
+        needed = -(-available // max_samples)
+        raise InvalidInput(
+            "every",
+            f"{n_samples} samples requested, at most {max_samples} per request: use every >= "
+            f"{needed} or a narrower from_tick/to_tick range",
+        )
+    lists: dict[str, list[float | int | None]] = {name: [] for name in names}
+    for block in iter_samples(
+        db=db,
+        session_id=session_id,
+        tick_from=tick_from,
+        tick_to=tick_to,
+        every=every,
+        columns=names,
+    ):
+        for name in names:
+            lists[name].extend(_json_values(name, block[name]))
+    return SampleWindow(
+        tick_from=tick_from, tick_to=tick_to, every=every, n_samples=n_samples, columns=lists
+    )
+
+
+def _json_values(name: str, values: npt.NDArray[np.generic]) -> list[float | int | None]:
+    items: list[float | int | None] = values.tolist()
+    if name in FLOAT_COLUMNS and not bool(np.isfinite(values).all()):
+        # JSON has no NaN or infinity; a non-finite sample is sent as null.
+        return [None if value is None or not math.isfinite(value) else value for value in items]
+    return items

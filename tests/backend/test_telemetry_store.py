@@ -83,7 +83,7 @@ def test_short_column_is_named_with_sizes() -> None:
         ts.validate_chunk(_with_column(chunk, "cycles", short))
 
 
-@pytest.mark.parametrize(("n_samples", "field"), [(0, "n_samples"), (5001, "n_samples")])
+@pytest.mark.parametrize(("n_samples", "field"), [(0, "n_samples"), (4097, "n_samples")])
 def test_sample_count_is_bounded(n_samples: int, field: str) -> None:
     chunk = ts.RawChunk(seq=0, first_tick=0, n_samples=n_samples, columns={})
     with pytest.raises(ts.ChunkInvalidError) as info:
@@ -185,8 +185,16 @@ def test_gap_is_reported_with_its_ticks() -> None:
     result = ts.check_completeness([_meta(0, 0), _meta(1, 50), _meta(3, 150)])
     assert not result.complete
     assert result.gaps == ((100, 149),)
-    assert (result.n_gaps, result.missing_ticks) == (1, 50)
+    assert (result.n_gaps, result.missing_ticks, result.missing_seqs) == (1, 50, 1)
     assert "1 gap(s), 50 tick(s) missing" in result.problems
+    assert "1 chunk seq(s) missing: 2" in result.problems
+
+
+def test_missing_first_chunk_is_caught_by_its_seq() -> None:
+    result = ts.check_completeness([_meta(1, 50), _meta(2, 100)])
+    assert not result.complete
+    assert result.n_gaps == 0
+    assert result.problems == ("1 chunk seq(s) missing: 0",)
 
 
 def test_overlap_and_out_of_tick_order_seq_are_reported() -> None:
@@ -218,6 +226,9 @@ def test_many_gaps_are_counted_but_listed_boundedly() -> None:
     result = ts.check_completeness(chunks)
     assert result.n_gaps == 49
     assert len(result.gaps) == ts.MAX_REPORTED_PROBLEMS
+    sparse = ts.check_completeness([_meta(i, 50 * i) for i in range(0, 100, 2)])
+    assert sparse.missing_seqs == 49
+    assert any(problem.endswith(", …") for problem in sparse.problems)
 
 
 def test_select_samples_range_and_decimation_use_the_tick_grid() -> None:
