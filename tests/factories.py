@@ -54,7 +54,11 @@ def make_user(
 
 
 def make_subject(
-    db: Session, *, code: str | None = None, identity: dict[str, Any] | None = None, **overrides: Any
+    db: Session,
+    *,
+    code: str | None = None,
+    identity: dict[str, Any] | None = None,
+    **overrides: Any,
 ) -> Subject:
     """A pseudonymous subject; ``identity`` (full_name, date_of_birth, contact) adds that row."""
     n = _next()

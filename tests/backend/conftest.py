@@ -160,7 +160,9 @@ def clock() -> FakeClock:
     return FakeClock()
 
 
-def make_test_settings(data_dir: os.PathLike[str] | str, database_url: str, **overrides: object) -> Settings:
+def make_test_settings(
+    data_dir: os.PathLike[str] | str, database_url: str, **overrides: object
+) -> Settings:
     """Settings for tests: a throwaway data dir and secret, cheap password hashing."""
     values: dict[str, object] = {
         "data_dir": data_dir,
