@@ -48,6 +48,10 @@ REACH_MARGIN_MM: Final = 1.0
 MIN_RHO_MM: Final = 1.0
 """A pedal point must lie this far from the Y axis, where β is undefined (mm)."""
 
+STROKE_TOLERANCE_MM: Final = 1e-6
+"""Rounding allowance at the stroke ends, so that a length exactly at an end survives a
+forward/inverse round trip (mm; far below any encoder's resolution)."""
+
 MIN_SIN: Final = 1e-6
 """Smallest |sin| accepted for a joint angle next to an exact singularity (numerical guard)."""
 
@@ -255,12 +259,13 @@ def check_stroke(lengths: Vec3, geometry: Geometry) -> None:
         geometry: the mechanism (its stroke window).
 
     Raises:
-        KinematicsError: naming the first actuator (1-based) outside the window, or a NaN.
+        KinematicsError: naming the first actuator (1-based) outside the window by more than
+            STROKE_TOLERANCE_MM, or a NaN.
     """
     low = geometry.stroke_min_mm
     high = geometry.stroke_max_mm
     for index, length in enumerate(lengths):
-        if not low <= length <= high:
+        if not low - STROKE_TOLERANCE_MM <= length <= high + STROKE_TOLERANCE_MM:
             raise KinematicsError(
                 f"actuator {index + 1} length {length:.1f} mm is outside the stroke window "
                 f"{low:g}–{high:g} mm"
