@@ -6,13 +6,15 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from backend.api.routes import auth, health
+from backend.api.routes import auth, health, robots, subjects, users
 from backend.errors import ErrorBody, InternalErrorBody
 
 #: Error responses every authenticated route may give, documented once for the OpenAPI schema.
 COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorBody, "description": "no valid credentials"},
     403: {"model": ErrorBody, "description": "not allowed (role, CSRF, token kind)"},
+    404: {"model": ErrorBody, "description": "no such object"},
+    409: {"model": ErrorBody, "description": "clashes with the stored state"},
     413: {"model": ErrorBody, "description": "request body too large"},
     500: {"model": InternalErrorBody, "description": "internal error (logged under error_id)"},
 }
@@ -20,3 +22,7 @@ COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
 api_router = APIRouter()
 api_router.include_router(health.router)
 api_router.include_router(auth.router, responses=COMMON_ERRORS)
+api_router.include_router(users.router, responses=COMMON_ERRORS)
+api_router.include_router(subjects.router, responses=COMMON_ERRORS)
+api_router.include_router(robots.router, responses=COMMON_ERRORS)
+api_router.include_router(robots.robot_router, responses=COMMON_ERRORS)

@@ -112,12 +112,15 @@ def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) 
     return SessionSpec.model_validate(data)
 
 
-class SessionStatusUpdate(RequestModel):
-    """A status change: planned → running/aborted; running → paused/completed/aborted/fault;
-    paused → running/completed/aborted/fault."""
+class SessionUpdate(RequestModel):
+    """A change of a session: its ``status`` (planned → running/aborted; running →
+    paused/completed/aborted/fault; paused → running/completed/aborted/fault) with an optional
+    ``reason``, and/or, while it is planned, the robot it will run on (``robot_id``; null
+    unassigns)."""
 
-    status: TargetStatus
+    status: TargetStatus | None = None
     reason: str | None = Field(default=None, max_length=500)
+    robot_id: DbId | None = None
 
 
 class ParameterChangeIn(RequestModel):

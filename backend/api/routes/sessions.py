@@ -1,0 +1,379 @@
+"""Training sessions: plan, list (filtered, paginated), read, summary, status and robot changes.
+
+Who may do what: every signed-in role reads sessions (they are pseudonymous: a subject code,
+never an identity); admins and therapists plan and change them. Each read and change is
+audited. Status changes follow :data:`backend.schemas.sessions.SESSION_TRANSITIONS`; the robot
+reports its own through ``POST /robot/sessions/{id}/events`` (``backend.api.routes.events``),
+through the same :func:`apply_status`.
+
+A planned session is validated by the controller's own ``SessionSpec`` and, when its robot has
+reported its device (geometry and hard limits, from the link's ``hello``), against those caps
+and the robot's reach.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+from typing import Annotated, Any
+
+import sqlalchemy as sa
+from fastapi import APIRouter, Query, status
+from sqlalchemy.orm import Session
+
+from backend.api.deps import ClinicalUser, ClockDep, CurrentUser, IdPath, Pagination, SessionDep
+from backend.audit import Actor, record_audit
+from backend.errors import Conflict, Forbidden, InvalidInput, NotFound
+from backend.models import (
+    Questionnaire,
+    Robot,
+    SessionMode,
+    SessionStatus,
+    Subject,
+    TrainingSession,
+)
+from backend.schemas.sessions import (
+    ENDED_STATUSES,
+    SESSION_TRANSITIONS,
+    SessionCreate,
+    SessionPublic,
+    SessionsPublic,
+    SessionSummaryPublic,
+    SessionUpdate,
+    TargetStatus,
+    program_json,
+    session_spec,
+    trajectory_json,
+)
+from controller.device import DeviceConfig, DeviceError, parse_device
+from controller.session import SessionLimitError, SessionSpec
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+
+# --- Shared by the session, event, telemetry, questionnaire and export routes ----------------
+
+
+def get_session_or_404(db: Session, session_id: int) -> TrainingSession:
+    """The session row, or :class:`NotFound` naming the id."""
+    row = db.get(TrainingSession, session_id)
+    if row is None:
+        raise NotFound(f"no session with id {session_id}")
+    return row
+
+
+def get_robot_session(db: Session, robot: Robot, session_id: int) -> TrainingSession:
+    """The session, if it is assigned to ``robot``; otherwise :class:`Forbidden`.
+
+    A session that does not exist gets the same answer, so a robot token learns nothing about
+    other robots' sessions.
+    """
+    row = db.get(TrainingSession, session_id)
+    if row is None or row.robot_id != robot.id:
+        raise Forbidden(f"session {session_id} is not assigned to robot {robot.name!r}")
+    return row
+
+
+def robot_device(robot: Robot) -> DeviceConfig | None:
+    """The device the robot reported in its ``hello`` (None before it has).
+
+    Raises:
+        Conflict: the stored report does not parse (the robot must reconnect).
+    """
+    if robot.device is None:
+        return None
+    try:
+        return parse_device(robot.device, source=f"robot {robot.name!r} device report")
+    except DeviceError as exc:
+        raise Conflict(f"robot {robot.name!r} reported an unusable device: {exc}") from exc
+
+
+def check_against_robot(spec: SessionSpec, robot: Robot | None) -> None:
+    """Validate a session spec against the robot's hard caps and reach, when it reported them.
+
+    Raises:
+        InvalidInput: naming the session field beyond a cap or the unreachable trajectory.
+    """
+    if robot is None:
+        return
+    device = robot_device(robot)
+    if device is None:
+        return
+    try:
+        spec.validate_for(device)
+    except SessionLimitError as exc:
+        raise InvalidInput(
+            exc.field, f"{str(exc).removeprefix(exc.field + ': ')} (robot {robot.name!r})"
+        ) from exc
+
+
+def apply_status(
+    db: Session,
+    row: TrainingSession,
+    new_status: TargetStatus,
+    *,
+    now: dt.datetime,
+    actor: Actor,
+    reason: str | None = None,
+) -> bool:
+    """Move a session to ``new_status`` (flushed, audited, not committed).
+
+    Sets ``started_at`` on the first start and ``ended_at`` on an end. Returns False (nothing
+    changed, nothing audited) when the session already has that status.
+
+    Raises:
+        Conflict: a transition the table does not allow, naming both states.
+    """
+    old: SessionStatus = row.status
+    if old == new_status:
+        return False
+    if new_status not in SESSION_TRANSITIONS[old]:
+        allowed = ", ".join(sorted(SESSION_TRANSITIONS[old])) or "none (it has ended)"
+        raise Conflict(
+            f"status: session {row.id} cannot go from {old} to {new_status}; allowed: {allowed}"
+        )
+    row.status = new_status
+    if new_status == "running" and row.started_at is None:
+        row.started_at = now
+    if new_status in ENDED_STATUSES:
+        row.ended_at = now
+    record_audit(
+        db,
+        actor=actor,
+        action="session.status",
+        object_type="session",
+        object_id=row.id,
+        detail={"from": old, "to": new_status, "reason": reason},
+    )
+    logger.info("session %s: %s -> %s (%s)", row.id, old, new_status, reason or "no reason")
+    return True
+
+
+def session_public(db: Session, row: TrainingSession) -> SessionPublic:
+    """The public view of one session (looks up the subject code and robot name)."""
+    code = db.scalar(sa.select(Subject.code).where(Subject.id == row.subject_id))
+    robot_name = (
+        None
+        if row.robot_id is None
+        else db.scalar(sa.select(Robot.name).where(Robot.id == row.robot_id))
+    )
+    answered = db.scalar(sa.select(sa.func.count()).where(Questionnaire.session_id == row.id))
+    return SessionPublic.build(
+        row, subject_code=code or "", robot_name=robot_name, has_questionnaire=bool(answered)
+    )
+
+
+# --- Routes ------------------------------------------------------------------------------------
+
+
+def _assignable_robot(db: Session, robot_id: int | None) -> Robot | None:
+    if robot_id is None:
+        return None
+    robot = db.get(Robot, robot_id)
+    if robot is None:
+        raise InvalidInput("robot_id", f"no robot with id {robot_id}")
+    return robot
+
+
+@router.post("", response_model=SessionPublic, status_code=status.HTTP_201_CREATED)
+def create_session(body: SessionCreate, user: ClinicalUser, db: SessionDep) -> SessionPublic:
+    """Plan a session for a subject (admin, therapist). 422 names the field at fault,
+    including values beyond the robot's reported hard caps."""
+    subject = db.get(Subject, body.subject_id)
+    if subject is None:
+        raise InvalidInput("subject_id", f"no subject with id {body.subject_id}")
+    if subject.erased_at is not None:
+        raise Conflict(f"subject_id: subject {subject.code} has been erased")
+    robot = _assignable_robot(db, body.robot_id)
+    check_against_robot(body, robot)
+    params = body.params.model_dump(mode="json")
+    row = TrainingSession(
+        subject_id=subject.id,
+        robot_id=None if robot is None else robot.id,
+        therapist_id=user.id,
+        mode=body.mode,
+        trajectory=trajectory_json(body.trajectory),
+        direction=body.direction if body.mode == "motomed" else None,
+        program=program_json(body.program, body.safety, body.period_s),
+        params_at_start=params,
+        params_current=dict(params),
+        duration_target_s=body.duration_s,
+        cycle_target=body.cycle_target,
+        status="planned",
+        synthetic=body.synthetic,
+    )
+    db.add(row)
+    db.flush()
+    record_audit(
+        db,
+        actor=user,
+        action="session.create",
+        object_type="session",
+        object_id=row.id,
+        detail={"subject_id": subject.id, "robot_id": row.robot_id, "mode": row.mode},
+    )
+    db.commit()
+    return session_public(db, row)
+
+
+def _start_of(value: dt.date | dt.datetime, *, end: bool) -> dt.datetime:
+    """A query bound as an aware datetime: a naive time is UTC; a date is its whole day."""
+    if isinstance(value, dt.datetime):
+        return value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
+    day = dt.datetime.combine(value, dt.time(), tzinfo=dt.UTC)
+    return day + dt.timedelta(days=1) if end else day
+
+
+@router.get("", response_model=SessionsPublic)
+def list_sessions(
+    *,
+    user: CurrentUser,
+    db: SessionDep,
+    page: Pagination,
+    subject_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    robot_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+    mode: SessionMode | None = None,
+    status_: Annotated[SessionStatus | None, Query(alias="status")] = None,
+    synthetic: bool | None = None,
+    date_from: Annotated[
+        dt.date | dt.datetime | None,
+        Query(
+            alias="from",
+            description="sessions started (or planned) at or after; a date "
+            "means its start, a time without zone is UTC",
+        ),
+    ] = None,
+    date_to: Annotated[
+        dt.date | dt.datetime | None,
+        Query(
+            alias="to",
+            description="sessions started (or planned) before; a date includes that whole day",
+        ),
+    ] = None,
+) -> SessionsPublic:
+    """Sessions, newest first, filtered by subject, robot, mode, status, synthetic flag and date
+    (``started_at``, or ``created_at`` while planned); ``count`` is the total before paging."""
+    when = sa.func.coalesce(TrainingSession.started_at, TrainingSession.created_at)
+    conditions: list[sa.ColumnElement[bool]] = []
+    if subject_id is not None:
+        conditions.append(TrainingSession.subject_id == subject_id)
+    if robot_id is not None:
+        conditions.append(TrainingSession.robot_id == robot_id)
+    if mode is not None:
+        conditions.append(TrainingSession.mode == mode)
+    if status_ is not None:
+        conditions.append(TrainingSession.status == status_)
+    if synthetic is not None:
+        conditions.append(TrainingSession.synthetic == synthetic)
+    start = None if date_from is None else _start_of(date_from, end=False)
+    stop = None if date_to is None else _start_of(date_to, end=True)
+    if start is not None and stop is not None and stop <= start:
+        raise InvalidInput("to", "must be after from")
+    if start is not None:
+        conditions.append(when >= start)
+    if stop is not None:
+        conditions.append(when < stop)
+    count = db.scalar(sa.select(sa.func.count()).select_from(TrainingSession).where(*conditions))
+    answered = (
+        sa.select(Questionnaire.id).where(Questionnaire.session_id == TrainingSession.id).exists()
+    )
+    rows = db.execute(
+        sa.select(TrainingSession, Subject.code, Robot.name, answered)
+        .join(Subject, Subject.id == TrainingSession.subject_id)
+        .outerjoin(Robot, Robot.id == TrainingSession.robot_id)
+        .where(*conditions)
+        .order_by(when.desc(), TrainingSession.id.desc())
+        .limit(page.limit)
+        .offset(page.offset)
+    ).all()
+    items = [
+        SessionPublic.build(row, subject_code=code, robot_name=name, has_questionnaire=has_q)
+        for row, code, name, has_q in rows
+    ]
+    record_audit(
+        db,
+        actor=user,
+        action="session.list",
+        object_type="session",
+        object_id=None,
+        detail={
+            "filters": {
+                "subject_id": subject_id, "robot_id": robot_id, "mode": mode, "status": status_,
+                "synthetic": synthetic,
+                "from": None if start is None else start.isoformat(),
+                "to": None if stop is None else stop.isoformat(),
+            },
+            "returned": len(items),
+        },
+    )  # fmt: skip
+    db.commit()
+    return SessionsPublic(items=items, count=count or 0)
+
+
+@router.get("/{session_id}", response_model=SessionPublic)
+def read_session(session_id: IdPath, user: CurrentUser, db: SessionDep) -> SessionPublic:
+    """One session's plan, status and telemetry bookkeeping."""
+    row = get_session_or_404(db, session_id)
+    record_audit(db, actor=user, action="session.read", object_type="session", object_id=row.id)
+    db.commit()
+    return session_public(db, row)
+
+
+@router.get("/{session_id}/summary", response_model=SessionSummaryPublic)
+def read_summary(session_id: IdPath, user: CurrentUser, db: SessionDep) -> SessionSummaryPublic:
+    """The controller's end-of-session summary (None until it arrived) and the telemetry's
+    completeness and checksum."""
+    row = get_session_or_404(db, session_id)
+    record_audit(
+        db, actor=user, action="session.summary.read", object_type="session", object_id=row.id
+    )
+    db.commit()
+    return SessionSummaryPublic(
+        session_id=row.id,
+        status=row.status,
+        summary=row.summary,
+        n_samples=row.n_samples,
+        first_tick=row.first_tick,
+        last_tick=row.last_tick,
+        checksum=row.checksum,
+        telemetry_complete=row.telemetry_complete,
+    )
+
+
+def _reassign_robot(db: Session, row: TrainingSession, robot_id: int | None) -> dict[str, Any]:
+    if row.status != "planned":
+        raise Conflict(
+            f"robot_id: session {row.id} is {row.status}; only a planned session can change robot"
+        )
+    robot = _assignable_robot(db, robot_id)
+    if robot is not None:
+        check_against_robot(session_spec(row), robot)
+    before = row.robot_id
+    row.robot_id = None if robot is None else robot.id
+    return {"robot_id": {"from": before, "to": row.robot_id}}
+
+
+@router.patch("/{session_id}", response_model=SessionPublic)
+def update_session(
+    session_id: IdPath, body: SessionUpdate, user: ClinicalUser, db: SessionDep, clock: ClockDep
+) -> SessionPublic:
+    """Change a session's status (planned → running/aborted; running → paused/completed/
+    aborted/fault; paused → running/completed/aborted/fault) or its robot while planned.
+    409 names a transition that is not allowed."""
+    row = get_session_or_404(db, session_id)
+    if "robot_id" in body.model_fields_set:
+        detail = _reassign_robot(db, row, body.robot_id)
+        record_audit(
+            db,
+            actor=user,
+            action="session.update",
+            object_type="session",
+            object_id=row.id,
+            detail=detail,
+        )
+    if body.status is not None:
+        apply_status(db, row, body.status, now=clock(), actor=user, reason=body.reason)
+    db.commit()
+    return session_public(db, row)

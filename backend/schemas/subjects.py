@@ -1,0 +1,114 @@
+"""Subjects: pseudonymous patients (a code), and their identifying details kept apart."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated
+
+from pydantic import Field, StringConstraints, field_validator
+
+from backend.models import AffectedSide, Sex
+from backend.schemas.common import RequestModel, ResponseModel
+
+SubjectCode = Annotated[
+    str,
+    StringConstraints(
+        strip_whitespace=True, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
+    ),
+]
+ShortText = Annotated[str, StringConstraints(strip_whitespace=True, max_length=500)]
+LongText = Annotated[str, StringConstraints(strip_whitespace=True, max_length=5000)]
+BirthYear = Annotated[int, Field(ge=1900, le=2100)]
+HeightMm = Annotated[float, Field(ge=500, le=2500, description="body height, mm")]
+WeightKg = Annotated[float, Field(ge=10, le=400, description="body mass, kg")]
+SegmentMm = Annotated[float, Field(ge=150, le=800, description="segment length, mm")]
+
+
+def _not_future(value: int | None) -> int | None:
+    if value is not None and value > dt.datetime.now(dt.UTC).year:
+        raise ValueError("must not be in the future")
+    return value
+
+
+class SubjectIdentityIn(RequestModel):
+    """Identifying details; only admins and therapists ever see them."""
+
+    full_name: Annotated[
+        str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)
+    ]
+    date_of_birth: dt.date | None = None
+    contact: ShortText | None = None
+
+    @field_validator("date_of_birth")
+    @classmethod
+    def _dob_not_future(cls, value: dt.date | None) -> dt.date | None:
+        if value is not None and (value > dt.datetime.now(dt.UTC).date() or value.year < 1900):
+            raise ValueError("must be between 1900 and today")
+        return value
+
+
+class SubjectIdentityPublic(ResponseModel):
+    subject_id: int
+    full_name: str
+    date_of_birth: dt.date | None
+    contact: str | None
+
+
+class SubjectCreate(RequestModel):
+    code: SubjectCode = Field(description="the pseudonym: letters, digits, '.', '_', '-'; no names")
+    sex: Sex | None = None
+    birth_year: BirthYear | None = None
+    height_mm: HeightMm | None = None
+    weight_kg: WeightKg | None = None
+    thigh_length_mm: SegmentMm | None = None
+    calf_length_mm: SegmentMm | None = None
+    affected_side: AffectedSide = "none"
+    diagnosis: ShortText | None = None
+    notes: LongText | None = None
+    identity: SubjectIdentityIn | None = Field(
+        default=None, description="identifying details, stored apart from the pseudonymous record"
+    )
+
+    _birth_year_not_future = field_validator("birth_year")(_not_future)
+
+
+class SubjectUpdate(RequestModel):
+    """Fields to change; absent fields stay, ``null`` clears an optional one."""
+
+    code: SubjectCode | None = None
+    sex: Sex | None = None
+    birth_year: BirthYear | None = None
+    height_mm: HeightMm | None = None
+    weight_kg: WeightKg | None = None
+    thigh_length_mm: SegmentMm | None = None
+    calf_length_mm: SegmentMm | None = None
+    affected_side: AffectedSide | None = None
+    diagnosis: ShortText | None = None
+    notes: LongText | None = None
+
+    _birth_year_not_future = field_validator("birth_year")(_not_future)
+
+
+class SubjectPublic(ResponseModel):
+    """The pseudonymous record. ``notes`` (free text, which may identify) is null for
+    researchers; identifying details are never part of it (see ``/subjects/{id}/identity``)."""
+
+    id: int
+    code: str
+    sex: Sex | None
+    birth_year: int | None
+    height_mm: float | None
+    weight_kg: float | None
+    thigh_length_mm: float | None
+    calf_length_mm: float | None
+    affected_side: AffectedSide
+    diagnosis: str | None
+    notes: str | None
+    created_at: dt.datetime
+    updated_at: dt.datetime
+    erased_at: dt.datetime | None
+
+
+class SubjectsPublic(ResponseModel):
+    items: list[SubjectPublic]
+    count: int = Field(description="matching subjects in all pages")
