@@ -1,0 +1,342 @@
+"""A training session as the controller receives it: mode, path, FPVC parameters, program, safety.
+
+Sessions arrive from the backend's ``start`` message (or the command line) and are validated
+twice: by the backend, and here against the robot's own hard caps (``validate_against``), so a
+session can never ask a robot for more than its device file allows. Every model is frozen and
+forbids unknown fields; a bad value is a ``ValueError`` (pydantic's ``ValidationError`` or
+``SessionLimitError``) naming the field.
+
+Program: warm-up (passive, ``program.warmup_s``) → active FPVC training → cool-down (passive,
+``program.cooldown_s``) → stopped. The active phase lasts ``duration_s`` of running time or
+until ``cycle_target`` cycles are completed in it, whichever comes first; time spent paused
+counts toward no phase.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Final, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from controller.device import DeviceConfig, HardLimits
+from controller.fpvc import DEFAULT_PARAMS, Direction, FPVCParams
+from controller.kinematics import KinematicsError, inverse
+from controller.trajectory import Circle, Line, Trajectory
+
+Mode = Literal["motomed", "cpm"]
+
+ALLOWED_PERIODS_S: Final = (0.002, 0.005, 0.01)
+"""Control periods a session may ask for (s): 500, 200 and 100 Hz."""
+
+REACH_SAMPLES: Final = 72
+"""Path points checked for reach by ``SessionSpec.validate_for``."""
+
+_FROZEN: Final = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+CIRCLE_FIELDS: Final = frozenset({"center_mm", "radius_mm"})
+LINE_FIELDS: Final = frozenset({"start_mm", "inclination_deg", "length_mm"})
+
+
+class SessionLimitError(ValueError):
+    """A session value beyond a device hard cap or outside the robot's reach.
+
+    ``field`` is the dotted path of the offending session field (e.g. ``params.v_max_mm_s``).
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+class TrajectorySpec(BaseModel):
+    """The reference path in the sagittal plane, {O-XYZ} mm (DESIGN.md §5).
+
+    ``kind="circle"`` (MOTomed) uses ``center_mm`` and ``radius_mm``, normal +X, positive
+    direction counter-clockwise seen from +X. ``kind="line"`` (CPM) uses ``start_mm`` (P₀),
+    ``inclination_deg`` (of d above +Y, toward +Z) and ``length_mm`` (the segment along d).
+    Giving a field of the other kind a value other than its default is an error (a dump holds
+    every field, so the defaults must pass); the defaults are the paper's paths.
+    """
+
+    model_config = _FROZEN
+
+    kind: Literal["circle", "line"]
+    center_mm: tuple[float, float, float] = Field(
+        default=(0.0, -670.0, 470.0), description="Circle centre C, mm in {O-XYZ}."
+    )
+    radius_mm: float = Field(default=100.0, gt=0.0, le=400.0, description="Circle radius, mm.")
+    start_mm: tuple[float, float, float] = Field(
+        default=(0.0, -810.0, 290.0), description="Line start P₀, mm in {O-XYZ}."
+    )
+    inclination_deg: float = Field(
+        default=10.0, ge=-80.0, le=80.0, description="Line inclination above +Y toward +Z, deg."
+    )
+    length_mm: float = Field(
+        default=250.0, gt=0.0, le=1000.0, description="Line segment length along d, mm."
+    )
+
+    @model_validator(mode="after")
+    def _fields_match_kind(self) -> Self:
+        foreign = LINE_FIELDS if self.kind == "circle" else CIRCLE_FIELDS
+        fields = type(self).model_fields
+        stray = sorted(
+            name
+            for name in foreign & self.model_fields_set
+            if getattr(self, name) != fields[name].default
+        )
+        if stray:
+            raise ValueError(f"{stray[0]} does not apply to a {self.kind} trajectory")
+        return self
+
+    def build(self) -> Trajectory:
+        """The trajectory object the planner uses."""
+        if self.kind == "circle":
+            return Circle(self.center_mm, self.radius_mm)
+        return Line.from_inclination(self.start_mm, self.inclination_deg, self.length_mm)
+
+
+class ProgramSpec(BaseModel):
+    """The passive phases around the active training.
+
+    ``warmup_s`` and ``cooldown_s``: running time of each passive phase, s (0 skips it; the
+    paper's protocol has none, a clinical program typically uses 60–300 s).
+    ``passive_speed_mm_s``: pedal speed along the path in the passive phases, mm/s (50 mm/s is
+    4.8 cycles/min on the 100 mm circle).
+    """
+
+    model_config = _FROZEN
+
+    warmup_s: float = Field(default=0.0, ge=0.0, le=3600.0, description="Warm-up time, s.")
+    cooldown_s: float = Field(default=0.0, ge=0.0, le=3600.0, description="Cool-down time, s.")
+    passive_speed_mm_s: float = Field(
+        default=50.0, gt=0.0, le=300.0, description="Passive pedal speed, mm/s."
+    )
+
+
+class SafetyConfig(BaseModel):
+    """Thresholds of the safety supervisor (``controller.safety``), each with its unit.
+
+    Which trigger leads where is documented in ``controller.safety``. ``None`` for a limit means
+    the device's hard cap.
+    """
+
+    model_config = _FROZEN
+
+    mcf_limit_n: float | None = Field(
+        default=None,
+        gt=0.0,
+        description="|MCF| above which the session faults, N (None: the device's max_mcf_n).",
+    )
+    spasm_threshold_n: float = Field(
+        default=120.0,
+        gt=0.0,
+        description="|filtered MCF| above which, held for spasm_min_s, a spasm is declared, N "
+        "(the paper's subjects peaked at 74 N).",
+    )
+    spasm_min_s: float = Field(
+        default=0.1, ge=0.02, le=2.0, description="How long above the threshold makes a spasm, s."
+    )
+    spasm_pause_s: float = Field(
+        default=3.0, ge=0.5, le=60.0, description="Hold at rest after a spasm before resuming, s."
+    )
+    resume_speed_factor: float = Field(
+        default=0.5,
+        gt=0.0,
+        le=1.0,
+        description="Tangential speed factor after a spasm resume (reduced speed), 1.",
+    )
+    reduced_speed_s: float = Field(
+        default=30.0,
+        ge=0.0,
+        le=3600.0,
+        description="Running time the reduced speed lasts after a spasm resume, s.",
+    )
+    max_spasms: int = Field(
+        default=3,
+        ge=1,
+        le=20,
+        description="More spasms than this within spasm_window_s end the session (safe stop).",
+    )
+    spasm_window_s: float = Field(
+        default=60.0, ge=1.0, le=3600.0, description="Window of the spasm count, s."
+    )
+    max_position_error_mm: float | None = Field(
+        default=None,
+        gt=0.0,
+        description="|signed trajectory error| above which the session faults, mm "
+        "(None: the device's max_position_error_mm).",
+    )
+    stale_periods: float = Field(
+        default=2.0,
+        ge=1.0,
+        le=50.0,
+        description="A position or force sample older than this many periods is stale (2 = 2T).",
+    )
+    frozen_force_s: float = Field(
+        default=0.1,
+        ge=0.01,
+        le=5.0,
+        description="A force reading bit-identical for this long is frozen, s (a live sensor's "
+        "noise always moves its last bits).",
+    )
+    max_missed_deadlines: int = Field(
+        default=3,
+        ge=1,
+        le=1000,
+        description="Consecutive ticks started a whole period late that fault the loop.",
+    )
+    motion_tolerance_mm_s: float = Field(
+        default=20.0,
+        gt=0.0,
+        le=200.0,
+        description="Measured-vs-commanded actuator speed difference tolerated, mm/s (covers "
+        "the actuators' lag at full acceleration).",
+    )
+    actuator_lag_s: float = Field(
+        default=0.05,
+        ge=0.001,
+        le=0.5,
+        description="Time constant of the actuators' velocity loop in the supervisor's "
+        "runaway/stall model, s.",
+    )
+    runaway_s: float = Field(
+        default=0.1,
+        ge=0.01,
+        le=5.0,
+        description="How long an actuator may move faster than commanded (or against it), s.",
+    )
+    stall_s: float = Field(
+        default=0.3,
+        ge=0.01,
+        le=5.0,
+        description="How long an actuator may lag a non-zero command (not moving), s.",
+    )
+
+    @model_validator(mode="after")
+    def _spasm_below_limit(self) -> Self:
+        if self.mcf_limit_n is not None and self.spasm_threshold_n >= self.mcf_limit_n:
+            raise ValueError(
+                f"spasm_threshold_n ({self.spasm_threshold_n} N) must be below mcf_limit_n "
+                f"({self.mcf_limit_n} N)"
+            )
+        return self
+
+    def effective_mcf_limit_n(self, limits: HardLimits) -> float:
+        """The |MCF| fault threshold in force: the session's limit within the hard cap, N."""
+        if self.mcf_limit_n is None:
+            return limits.max_mcf_n
+        return min(self.mcf_limit_n, limits.max_mcf_n)
+
+    def effective_position_error_mm(self, limits: HardLimits) -> float:
+        """The |signed error| fault threshold in force, mm."""
+        if self.max_position_error_mm is None:
+            return limits.max_position_error_mm
+        return min(self.max_position_error_mm, limits.max_position_error_mm)
+
+
+DEFAULT_SAFETY: Final = SafetyConfig()
+
+
+def _default_trajectory(mode: object) -> dict[str, str]:
+    return {"kind": "line" if mode == "cpm" else "circle"}
+
+
+class SessionSpec(BaseModel):
+    """One training session.
+
+    ``mode``: "motomed" (circle, direction from ``direction``) or "cpm" (line, direction from
+    the MCF sign; ``direction`` is ignored). ``trajectory`` defaults to the paper's path of the
+    mode. ``duration_s`` (active running time, s) and/or ``cycle_target`` (cycles completed in
+    the active phase) end the active phase; at least one is required. ``period_s``: control
+    period (0.002, 0.005 or 0.01 s).
+    """
+
+    model_config = _FROZEN
+
+    session_id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")
+    mode: Mode
+    trajectory: TrajectorySpec
+    direction: Direction = "ccw"
+    params: FPVCParams = DEFAULT_PARAMS
+    program: ProgramSpec = ProgramSpec()
+    duration_s: float | None = Field(default=None, gt=0.0, le=4 * 3600.0)
+    cycle_target: int | None = Field(default=None, ge=1, le=100_000)
+    safety: SafetyConfig = DEFAULT_SAFETY
+    period_s: float = 0.002
+
+    @model_validator(mode="before")
+    @classmethod
+    def _trajectory_for_mode(cls, data: object) -> object:
+        if isinstance(data, dict) and data.get("trajectory") is None:
+            return {**data, "trajectory": _default_trajectory(data.get("mode"))}
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        wanted = "line" if self.mode == "cpm" else "circle"
+        if self.trajectory.kind != wanted:
+            raise ValueError(
+                f"trajectory.kind must be {wanted!r} for mode {self.mode!r}, "
+                f"got {self.trajectory.kind!r}"
+            )
+        if self.duration_s is None and self.cycle_target is None:
+            raise ValueError("give duration_s or cycle_target (or both) to end the session")
+        if not any(math.isclose(self.period_s, p, rel_tol=1e-9) for p in ALLOWED_PERIODS_S):
+            allowed = ", ".join(f"{p:g}" for p in ALLOWED_PERIODS_S)
+            raise ValueError(f"period_s must be one of {allowed} s, got {self.period_s}")
+        return self
+
+    def ticks(self, seconds: float) -> int:
+        """A duration in s as a whole number of control periods (rounded)."""
+        return round(seconds / self.period_s)
+
+    def validate_against(self, limits: HardLimits) -> None:
+        """Refuse session values beyond the device's hard caps.
+
+        Raises ``SessionLimitError`` (a ValueError) naming the session field and the cap.
+        """
+        caps: list[tuple[str, float | None, str, float]] = [
+            ("params.v_max_mm_s", self.params.v_max_mm_s, "max_pedal_speed_mm_s",
+             limits.max_pedal_speed_mm_s),
+            ("program.passive_speed_mm_s", self.program.passive_speed_mm_s,
+             "max_pedal_speed_mm_s", limits.max_pedal_speed_mm_s),
+            ("safety.mcf_limit_n", self.safety.mcf_limit_n, "max_mcf_n", limits.max_mcf_n),
+            ("safety.max_position_error_mm", self.safety.max_position_error_mm,
+             "max_position_error_mm", limits.max_position_error_mm),
+        ]  # fmt: skip
+        for field, value, cap_name, cap in caps:
+            if value is not None and value > cap:
+                raise SessionLimitError(
+                    field, f"{value:g} exceeds the device's hard cap {cap_name} = {cap:g}"
+                )
+        mcf_limit = self.safety.effective_mcf_limit_n(limits)
+        if self.safety.spasm_threshold_n >= mcf_limit:
+            raise SessionLimitError(
+                "safety.spasm_threshold_n",
+                f"{self.safety.spasm_threshold_n:g} N must be below the MCF limit {mcf_limit:g} N",
+            )
+
+    def validate_for(self, device: DeviceConfig) -> None:
+        """``validate_against(device.limits)``, and check the path lies inside the robot's reach.
+
+        Every sampled path point must be reachable with each actuator at least the stroke
+        margin inside its stroke window. Raises ``SessionLimitError`` naming the field.
+        """
+        self.validate_against(device.limits)
+        geometry = device.geometry
+        margin = device.limits.stroke_margin_mm
+        low, high = geometry.stroke_min_mm + margin, geometry.stroke_max_mm - margin
+        for point in self.trajectory.build().sample(REACH_SAMPLES):
+            try:
+                lengths = inverse(point, geometry)
+            except KinematicsError as exc:
+                raise SessionLimitError("trajectory", f"unreachable: {exc}") from exc
+            for i, length in enumerate(lengths):
+                if not low <= length <= high:
+                    raise SessionLimitError(
+                        "trajectory",
+                        f"at ({point[0]:.1f}, {point[1]:.1f}, {point[2]:.1f}) mm actuator "
+                        f"{i + 1} needs {length:.1f} mm, outside {low:g}–{high:g} mm "
+                        f"(stroke less the {margin:g} mm margin)",
+                    )
