@@ -318,6 +318,8 @@ def _compose(
     px, py, pz = point
     cx, cy, cz = located.closest_mm
     tx, ty, tz = located.tangent
+    if v_t_mm_s == 0.0:
+        v_t_mm_s = 0.0  # −1·0.0 is −0.0, which would reach telemetry and CSV exports as "-0.0"
     k_n = params.k_n_per_s
     nx, ny, nz = k_n * (cx - px), k_n * (cy - py), k_n * (cz - pz)
     sx, sy, sz = v_t_mm_s * tx, v_t_mm_s * ty, v_t_mm_s * tz

@@ -571,3 +571,9 @@ def test_passing_the_located_point_changes_nothing(trajectory: Trajectory) -> No
 def test_point_on_the_circle_axis_is_a_trajectory_error() -> None:
     with pytest.raises(TrajectoryError, match="axis"):
         desired_velocity(CENTER, 30.0, CIRCLE, DEFAULT_PARAMS, "ccw")
+
+
+def test_no_negative_zero_speed() -> None:
+    for trajectory in (CIRCLE, LINE):
+        dv = desired_velocity(TOP, -5.0, trajectory, DEFAULT_PARAMS, "cw")
+        assert math.copysign(1.0, dv.v_t_mm_s) == 1.0
