@@ -91,14 +91,11 @@ def test_eq21_form_miscounts_the_same_signal() -> None:
 
 def test_compute_features_bundle() -> None:
     features = compute_features(SMALL, zc_threshold_n=2.5)
-    assert features == MCFFeatures(
-        mav_n=pytest.approx(2.8),
-        rms_n=pytest.approx(math.sqrt(10.8)),
-        var_n2=pytest.approx(13.5),
-        var_mean_removed_n2=pytest.approx(13.3),
-        zc=2,
-        n_samples=5,
-    )
+    assert features.mav_n == pytest.approx(2.8)
+    assert features.rms_n == pytest.approx(math.sqrt(10.8))
+    assert features.var_n2 == pytest.approx(13.5)
+    assert features.var_mean_removed_n2 == pytest.approx(13.3)
+    assert (features.zc, features.n_samples) == (2, 5)
 
 
 def test_too_few_samples_is_a_clear_error() -> None:
