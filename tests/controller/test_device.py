@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -49,8 +50,16 @@ def test_modbus_device_differs_only_in_driver_and_identity() -> None:
     assert modbus.geometry == sim.geometry
     assert modbus.limits == sim.limits
     assert modbus.version == sim.version
-    assert set(modbus.driver_options) == {"host", "port", "unit_id", "timeout_s"}
+    assert set(modbus.driver_options) == {"host", "port", "unit_id", "timeout_s", "watchdog_ms"}
     assert isinstance(modbus.driver_options["port"], int)
+
+
+def test_modbus_driver_accepts_the_shipped_options() -> None:
+    from controller.robot.modbus import ModbusRobot
+
+    robot = ModbusRobot.from_device(load_device(MODBUS_PATH), now=time.monotonic)
+    assert robot.endpoint == "192.168.10.20:502 unit 1"
+    assert robot.timeout_s == 0.003
 
 
 def test_every_value_line_of_the_device_files_carries_a_unit_comment() -> None:
