@@ -25,10 +25,10 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
-from typing import Final
+from typing import Final, Literal
 
 from controller.kinematics import Vec3
-from controller.robot.base import RobotError
+from controller.robot.base import RobotError, RobotFlags
 
 MAP_VERSION: Final = 0x0100
 """Register map version 1.0: high byte major (incompatible changes), low byte minor."""
@@ -109,12 +109,36 @@ class InjectRegister(IntEnum):
     A physical drive answers these addresses with Modbus exception 02 (illegal data address).
     """
 
-    FAULTS = 0x0200  # uint16, InjectedFault bits; writing replaces the injected set
-    EXTERNAL_FORCE = 0x0201  # int32 (2 words), extra force on the pedal axis, 0.01 N, + = push
-    PLACE = 0x0203  # 3 x int32 (6 words), pedal position x, y, z in {O-XYZ}, 0.001 mm
+    FAULT_KIND = 0x0200  # uint16, FaultKind; the 9-word fault block is written in one request
+    FAULT_ACTUATOR = 0x0201  # uint16, 1..3, or 0 = all / the common power stage
+    FAULT_VALUE = 0x0202  # int32 (2 words): force_spike 0.01 N; runaway, overrun 0.001 mm/s
+    FAULT_OVERSHOOT = 0x0204  # int32 (2 words): stroke_overrun overshoot, 0.001 mm
+    FAULT_END = 0x0206  # uint16: stroke_overrun end, 0 = min, 1 = max
+    FAULT_DURATION_MS = 0x0207  # uint32 (2 words): 0 = until cleared
+    CLEAR = 0x0209  # uint16: write 1 to end every injected fault; self-clearing
+    EXTERNAL_FORCE = 0x020A  # int32 (2 words), extra force on the pedal axis, 0.01 N, + = push
+    PLACE = 0x020C  # 3 x int32 (6 words), put the pedal at x, y, z in {O-XYZ}, 0.001 mm
 
 
+FAULT_COUNT: Final = 9
 PLACE_COUNT: Final = 6
+
+
+class FaultKind(IntEnum):
+    """Codes of :attr:`InjectRegister.FAULT_KIND`: the simulator's faults
+    (``controller.robot.sim.FAULT_TYPES``) plus the device's hardware e-stop button."""
+
+    FORCE_DROPOUT = 1
+    FORCE_FROZEN = 2
+    FORCE_SPIKE = 3
+    FORCE_NAN = 4
+    POSITION_NAN = 5
+    ACTUATOR_STALL = 6
+    ACTUATOR_RUNAWAY = 7
+    STROKE_OVERRUN = 8
+    COMM_TIMEOUT = 9  # the device stops answering (needs a duration)
+    DRIVE_FAULT = 10
+    ESTOP_BUTTON = 11  # the e-stop circuit opens, as if the button were pressed
 
 
 class DeviceStatus(IntFlag):
@@ -135,10 +159,19 @@ class DeviceStatus(IntFlag):
     WATCHDOG_TRIPPED = 1 << 8  # heartbeat lost: outputs zeroed, drives disabled; latched
     BRAKE_ENGAGED = 1 << 9  # the holding brakes are closed
     SIMULATED = 1 << 10  # set by the device simulator only, never by robot firmware
+    FORCE_INVALID = 1 << 11  # the force register holds no valid reading (it reads 0)
+    POSITION1_INVALID = 1 << 12  # the actuator's length register holds no valid reading (0)
+    POSITION2_INVALID = 1 << 13
+    POSITION3_INVALID = 1 << 14
 
 
 DRIVE_FAULTS: Final = (
     DeviceStatus.DRIVE1_FAULT | DeviceStatus.DRIVE2_FAULT | DeviceStatus.DRIVE3_FAULT
+)
+POSITION_INVALID: Final = (
+    DeviceStatus.POSITION1_INVALID,
+    DeviceStatus.POSITION2_INVALID,
+    DeviceStatus.POSITION3_INVALID,
 )
 STATUS_DEFINED: Final = int(
     DeviceStatus.ENABLED
@@ -150,7 +183,38 @@ STATUS_DEFINED: Final = int(
     | DeviceStatus.WATCHDOG_TRIPPED
     | DeviceStatus.BRAKE_ENGAGED
     | DeviceStatus.SIMULATED
+    | DeviceStatus.FORCE_INVALID
+    | POSITION_INVALID[0]
+    | POSITION_INVALID[1]
+    | POSITION_INVALID[2]
 )
+
+
+def status_to_flags(status: DeviceStatus) -> RobotFlags:
+    """The Robot-protocol flags of a device status word.
+
+    Both e-stop bits (circuit open now, or latched) become ``ESTOP_INPUT``; any drive's fault
+    becomes ``DRIVE_FAULT``; a tripped heartbeat watchdog is a communication fault seen by the
+    device, so it becomes ``COMM_FAULT``.
+    """
+    flags = RobotFlags.NONE
+    if status & DeviceStatus.ENABLED:
+        flags |= RobotFlags.ENABLED
+    if status & (DeviceStatus.ESTOP_INPUT | DeviceStatus.ESTOP_LATCHED):
+        flags |= RobotFlags.ESTOP_INPUT
+    if status & DRIVE_FAULTS:
+        flags |= RobotFlags.DRIVE_FAULT
+    if status & DeviceStatus.FORCE_SATURATED:
+        flags |= RobotFlags.FORCE_SATURATED
+    if status & DeviceStatus.STROKE_LIMIT:
+        flags |= RobotFlags.STROKE_LIMIT
+    if status & DeviceStatus.WATCHDOG_TRIPPED:
+        flags |= RobotFlags.COMM_FAULT
+    if status & DeviceStatus.BRAKE_ENGAGED:
+        flags |= RobotFlags.BRAKE_ENGAGED
+    if status & DeviceStatus.SIMULATED:
+        flags |= RobotFlags.SIMULATED
+    return flags
 
 
 class ControlBits(IntFlag):
@@ -171,39 +235,13 @@ CONTROL_DEFINED: Final = int(
 )
 
 
-class InjectedFault(IntFlag):
-    """Bits of :attr:`InjectRegister.FAULTS` (device simulator only)."""
-
-    ESTOP_INPUT = 1 << 0  # open the e-stop circuit (as if the button were pressed)
-    FREEZE_FORCE = 1 << 1  # the force sensor keeps repeating its last sample
-    FREEZE_POSITION = 1 << 2  # the encoders keep repeating their last reading
-    DRIVE1_FAULT = 1 << 3
-    DRIVE2_FAULT = 1 << 4
-    DRIVE3_FAULT = 1 << 5
-    FORCE_FAULT = 1 << 6
-    STALL = 1 << 7  # the actuators stop moving whatever they are commanded
-    RUNAWAY = 1 << 8  # actuator 1 keeps moving at its last speed whatever it is commanded
-
-
-INJECTED_DEFINED: Final = int(
-    InjectedFault.ESTOP_INPUT
-    | InjectedFault.FREEZE_FORCE
-    | InjectedFault.FREEZE_POSITION
-    | InjectedFault.DRIVE1_FAULT
-    | InjectedFault.DRIVE2_FAULT
-    | InjectedFault.DRIVE3_FAULT
-    | InjectedFault.FORCE_FAULT
-    | InjectedFault.STALL
-    | InjectedFault.RUNAWAY
-)
-
-
 @dataclass(frozen=True, slots=True)
 class DeviceState:
     """The input-register block in engineering units.
 
     Times are the device's own µs counter (``uint32``, wrapping); the driver maps them onto the
-    controller's clock. Lengths and velocities are per actuator 1, 2, 3.
+    controller's clock. Lengths and velocities are per actuator 1, 2, 3; a reading the device
+    flags invalid (``FORCE_INVALID``, ``POSITIONn_INVALID``) is NaN.
     """
 
     map_version: int
@@ -362,7 +400,8 @@ def encode_watchdog_ms(timeout_ms: int) -> int:
 def encode_state(state: DeviceState) -> list[int]:
     """Build the input-register block of ``state`` (the device side of :func:`decode_state`).
 
-    Output: :data:`STATE_COUNT` words. Raises :class:`DriverError` for a value that does not fit.
+    Output: :data:`STATE_COUNT` words; a force or length flagged invalid in ``status`` is
+    written as 0 whatever its value. Raises :class:`DriverError` for a value that does not fit.
     """
     for name, word in (
         ("map_version", state.map_version),
@@ -376,7 +415,13 @@ def encode_state(state: DeviceState) -> list[int]:
     status = int(state.status)
     if status & ~STATUS_DEFINED:
         raise DriverError(f"status: {status:#06x} sets undefined bits")
-    force_count = to_counts(state.force_n, FORCE_COUNTS_PER_N, "force_n")
+    # An invalid reading is flagged in STATUS and its register holds 0.
+    invalid_force = bool(status & DeviceStatus.FORCE_INVALID)
+    force_count = 0 if invalid_force else to_counts(state.force_n, FORCE_COUNTS_PER_N, "force_n")
+    lengths = tuple(
+        0.0 if status & flag else length
+        for flag, length in zip(POSITION_INVALID, state.lengths_mm, strict=True)
+    )
     return [
         state.map_version,
         state.firmware_version,
@@ -387,7 +432,7 @@ def encode_state(state: DeviceState) -> list[int]:
         state.watchdog_ms,
         *uint32_to_words(state.force_time_us, "force_time_us"),
         *int32_to_words(force_count, "force_n"),
-        *_vec3_words(state.lengths_mm, POSITION_COUNTS_PER_MM, "lengths_mm"),
+        *_vec3_words((lengths[0], lengths[1], lengths[2]), POSITION_COUNTS_PER_MM, "lengths_mm"),
         *_vec3_words(state.velocities_mm_s, VELOCITY_COUNTS_PER_MM_S, "velocities_mm_s"),
         *_vec3_words(state.applied_mm_s, VELOCITY_COUNTS_PER_MM_S, "applied_mm_s"),
     ]
@@ -397,8 +442,10 @@ def decode_state(words: Sequence[int]) -> DeviceState:
     """Parse the input-register block read at :data:`STATE_ADDRESS`.
 
     Input: :data:`STATE_COUNT` register words. Output: the :class:`DeviceState` in mm, mm/s, N
-    and device µs. Raises :class:`DriverError` for a block of the wrong size, a register map of
-    another major version, or undefined status bits.
+    and device µs; a force or length flagged invalid in STATUS decodes as NaN, as SimRobot
+    reports such a reading, so the supervisor's non-finite check sees it in the same tick.
+    Raises :class:`DriverError` for a block of the wrong size, a register map of another major
+    version, or undefined status bits.
     """
     check_words(words, STATE_COUNT, "state")
     map_version = words[InputRegister.MAP_VERSION]
@@ -411,6 +458,19 @@ def decode_state(words: Sequence[int]) -> DeviceState:
     if status & ~STATUS_DEFINED:
         raise DriverError(f"status: {status:#06x} sets undefined bits")
     force = InputRegister.FORCE
+    force_n = words_to_int32(words[force], words[force + 1]) / FORCE_COUNTS_PER_N
+    if status & DeviceStatus.FORCE_INVALID:
+        force_n = math.nan
+    lengths = _words_vec3(
+        words[InputRegister.POSITION_1 : InputRegister.POSITION_3 + 2], POSITION_COUNTS_PER_MM
+    )
+    if status & (POSITION_INVALID[0] | POSITION_INVALID[1] | POSITION_INVALID[2]):
+        nan = math.nan
+        lengths = (
+            nan if status & POSITION_INVALID[0] else lengths[0],
+            nan if status & POSITION_INVALID[1] else lengths[1],
+            nan if status & POSITION_INVALID[2] else lengths[2],
+        )
     return DeviceState(
         map_version=map_version,
         firmware_version=words[InputRegister.FIRMWARE_VERSION],
@@ -424,10 +484,8 @@ def decode_state(words: Sequence[int]) -> DeviceState:
         force_time_us=words_to_uint32(
             words[InputRegister.FORCE_TIME_US], words[InputRegister.FORCE_TIME_US + 1]
         ),
-        force_n=words_to_int32(words[force], words[force + 1]) / FORCE_COUNTS_PER_N,
-        lengths_mm=_words_vec3(
-            words[InputRegister.POSITION_1 : InputRegister.POSITION_3 + 2], POSITION_COUNTS_PER_MM
-        ),
+        force_n=force_n,
+        lengths_mm=lengths,
         velocities_mm_s=_words_vec3(
             words[InputRegister.VELOCITY_1 : InputRegister.VELOCITY_3 + 2],
             VELOCITY_COUNTS_PER_MM_S,
@@ -439,19 +497,76 @@ def decode_state(words: Sequence[int]) -> DeviceState:
     )
 
 
-def encode_injection(faults: InjectedFault) -> int:
-    """The fault-injection word (device simulator only); DriverError for undefined bits."""
-    value = int(faults)
-    if value & ~INJECTED_DEFINED:
-        raise DriverError(f"faults: {value:#06x} sets undefined bits")
-    return value
+@dataclass(frozen=True, slots=True)
+class Injection:
+    """A decoded fault block (device simulator only).
+
+    Attributes: ``kind``; ``actuator`` 1..3 or None (all / the common power stage); ``value``
+    (N for force_spike, mm/s for actuator_runaway and stroke_overrun, else 0); ``overshoot_mm``
+    (stroke_overrun); ``end`` ("min"/"max", stroke_overrun); ``duration_s`` (None = until
+    cleared).
+    """
+
+    kind: FaultKind
+    actuator: int | None = None
+    value: float = 0.0
+    overshoot_mm: float = 0.0
+    end: Literal["min", "max"] = "max"
+    duration_s: float | None = None
 
 
-def decode_injection(word: int) -> InjectedFault:
-    """Parse a fault-injection word; DriverError for undefined bits."""
-    if not 0 <= word <= WORD_MAX or word & ~INJECTED_DEFINED:
-        raise DriverError(f"faults: {word:#06x} sets undefined bits")
-    return InjectedFault(word)
+def _value_scale(kind: FaultKind) -> int:
+    return FORCE_COUNTS_PER_N if kind == FaultKind.FORCE_SPIKE else VELOCITY_COUNTS_PER_MM_S
+
+
+def encode_injection(injection: Injection) -> list[int]:
+    """The :data:`FAULT_COUNT` words of a fault block, written at ``InjectRegister.FAULT_KIND``.
+
+    Raises :class:`DriverError` for an actuator outside 0..3, values that do not fit, or a
+    duration that is not a positive whole number of ms below 2**32 ms.
+    """
+    actuator = 0 if injection.actuator is None else injection.actuator
+    if not 0 <= actuator <= 3:
+        raise DriverError(f"fault actuator: {injection.actuator} is not 1, 2, 3 or None")
+    if injection.duration_s is None:
+        duration_ms = 0
+    else:
+        duration_ms = to_counts(injection.duration_s, 1000, "fault duration_s")
+        if duration_ms <= 0:
+            raise DriverError(f"fault duration_s: {injection.duration_s} must be ≥ 0.001 s")
+    value = to_counts(injection.value, _value_scale(injection.kind), "fault value")
+    overshoot = to_counts(injection.overshoot_mm, POSITION_COUNTS_PER_MM, "fault overshoot_mm")
+    return [
+        int(injection.kind),
+        actuator,
+        *int32_to_words(value, "fault value"),
+        *int32_to_words(overshoot, "fault overshoot_mm"),
+        1 if injection.end == "max" else 0,
+        *uint32_to_words(duration_ms, "fault duration_s"),
+    ]
+
+
+def decode_injection(words: Sequence[int]) -> Injection:
+    """Parse a fault block (the device side of :func:`encode_injection`); DriverError for an
+    unknown kind, actuator or end."""
+    check_words(words, FAULT_COUNT, "fault")
+    try:
+        kind = FaultKind(words[0])
+    except ValueError as exc:
+        raise DriverError(f"fault kind: {words[0]} is not a known fault") from exc
+    if words[1] > 3:
+        raise DriverError(f"fault actuator: {words[1]} is not 0..3")
+    if words[6] > 1:
+        raise DriverError(f"fault end: {words[6]} is not 0 (min) or 1 (max)")
+    duration_ms = words_to_uint32(words[7], words[8])
+    return Injection(
+        kind=kind,
+        actuator=words[1] or None,
+        value=words_to_int32(words[2], words[3]) / _value_scale(kind),
+        overshoot_mm=words_to_int32(words[4], words[5]) / POSITION_COUNTS_PER_MM,
+        end="max" if words[6] else "min",
+        duration_s=duration_ms / 1000 if duration_ms else None,
+    )
 
 
 def encode_force(force_n: float, field: str = "external_force_n") -> list[int]:

@@ -9,13 +9,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from controller.robot import registers as r
-from controller.robot.base import RobotError
+from controller.robot.base import RobotError, RobotFlags
 from controller.robot.registers import (
     ControlBits,
     DeviceState,
     DeviceStatus,
     DriverError,
-    InjectedFault,
+    FaultKind,
+    Injection,
 )
 
 # A hand-written input-register block and the state it stands for.
@@ -64,7 +65,8 @@ def test_map_layout_is_contiguous_and_in_range() -> None:
     assert len(STATE_WORDS) == r.STATE_COUNT
     assert r.InputRegister.APPLIED_3 + 2 == r.STATE_ADDRESS + r.STATE_COUNT
     assert r.HoldingRegister.VELOCITY_COMMAND_3 + 2 == r.COMMAND_ADDRESS + r.COMMAND_COUNT
-    assert r.InjectRegister.PLACE + r.PLACE_COUNT - 1 == 0x0208
+    assert r.InjectRegister.FAULT_DURATION_MS + 2 == r.InjectRegister.FAULT_KIND + r.FAULT_COUNT
+    assert r.InjectRegister.PLACE + r.PLACE_COUNT - 1 == 0x0211
 
 
 # --- velocity command ---------------------------------------------------------------------
@@ -230,11 +232,45 @@ def test_watchdog_range() -> None:
 
 
 def test_injection_words() -> None:
-    assert r.encode_injection(InjectedFault.ESTOP_INPUT | InjectedFault.FREEZE_FORCE) == 0x0003
-    assert r.encode_injection(InjectedFault(0)) == 0
-    assert r.decode_injection(0x0008) == InjectedFault.DRIVE1_FAULT
-    with pytest.raises(DriverError, match="faults"):
-        r.decode_injection(0x8000)
+    overrun = Injection(
+        FaultKind.STROKE_OVERRUN, actuator=2, value=50.0, overshoot_mm=5.0, end="max",
+        duration_s=1.5,
+    )  # fmt: skip
+    words = [0x0008, 0x0002, 0x0000, 0xC350, 0x0000, 0x1388, 0x0001, 0x0000, 0x05DC]
+    assert r.encode_injection(overrun) == words
+    assert r.decode_injection(words) == overrun
+    spike = Injection(FaultKind.FORCE_SPIKE, value=280.0)
+    assert r.encode_injection(spike) == [0x0003, 0, 0x0000, 0x6D60, 0, 0, 0x0001, 0, 0]
+    assert r.decode_injection([0x0003, 0, 0x0000, 0x6D60, 0, 0, 0x0001, 0, 0]) == spike
+    runaway = Injection(FaultKind.ACTUATOR_RUNAWAY, actuator=1, value=-50.0, end="min")
+    assert r.encode_injection(runaway) == [0x0007, 1, 0xFFFF, 0x3CB0, 0, 0, 0, 0, 0]
+
+
+def test_injection_rejects_bad_fields() -> None:
+    with pytest.raises(DriverError, match="fault actuator"):
+        r.encode_injection(Injection(FaultKind.ACTUATOR_STALL, actuator=4))
+    with pytest.raises(DriverError, match="fault duration_s"):
+        r.encode_injection(Injection(FaultKind.COMM_TIMEOUT, duration_s=0.0001))
+    with pytest.raises(DriverError, match="fault kind: 12"):
+        r.decode_injection([12, 0, 0, 0, 0, 0, 0, 0, 0])
+    with pytest.raises(DriverError, match="fault actuator: 4"):
+        r.decode_injection([6, 4, 0, 0, 0, 0, 0, 0, 0])
+    with pytest.raises(DriverError, match="fault end: 2"):
+        r.decode_injection([8, 1, 0, 0, 0, 0, 2, 0, 0])
+
+
+def test_invalid_readings_decode_as_nan_and_encode_as_zero() -> None:
+    words = list(STATE_WORDS)
+    words[4] = 0x0001 | 0x0800 | 0x2000  # ENABLED | FORCE_INVALID | POSITION2_INVALID
+    state = r.decode_state(words)
+    assert math.isnan(state.force_n)
+    assert state.lengths_mm[0] == 431.4 and math.isnan(state.lengths_mm[1])
+    assert state.lengths_mm[2] == 575.001
+    encoded = r.encode_state(state)
+    assert encoded[10:12] == [0, 0]  # force register
+    assert encoded[14:16] == [0, 0]  # length 2 register
+    assert encoded[12:14] == [0x0006, 0x9528]
+    assert r.status_to_flags(state.status) == RobotFlags.ENABLED
 
 
 def test_force_and_point_words() -> None:
@@ -265,3 +301,17 @@ def test_int32_words_reject_overflow() -> None:
         r.int32_to_words(1 << 31, "x")
     with pytest.raises(DriverError, match="does not fit in uint32"):
         r.uint32_to_words(-1, "t")
+
+
+def test_status_to_flags() -> None:
+    S, F = DeviceStatus, RobotFlags
+    assert r.status_to_flags(S(0)) == F.NONE
+    assert r.status_to_flags(S.ENABLED | S.SIMULATED) == F.ENABLED | F.SIMULATED
+    assert r.status_to_flags(S.ESTOP_INPUT) == F.ESTOP_INPUT
+    assert r.status_to_flags(S.ESTOP_LATCHED | S.BRAKE_ENGAGED) == F.ESTOP_INPUT | F.BRAKE_ENGAGED
+    for drive in (S.DRIVE1_FAULT, S.DRIVE2_FAULT, S.DRIVE3_FAULT):
+        assert r.status_to_flags(drive) == F.DRIVE_FAULT
+    assert r.status_to_flags(S.FORCE_SATURATED | S.STROKE_LIMIT) == (
+        F.FORCE_SATURATED | F.STROKE_LIMIT
+    )
+    assert r.status_to_flags(S.WATCHDOG_TRIPPED) == F.COMM_FAULT
