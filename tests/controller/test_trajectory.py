@@ -7,7 +7,7 @@ import math
 import random
 
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from controller.kinematics import Vec3
@@ -75,6 +75,7 @@ def test_defaults_are_the_paper_paths() -> None:
 @given(sagittal_points)
 def test_circle_projection_properties(p: Vec3) -> None:
     c = DEFAULT_CIRCLE
+    assume(norm(sub(p, c.center)) > 1e-3)  # the axis is covered by its own test
     closest = c.closest_point(p)
     assert norm(sub(closest, c.center)) == pytest.approx(c.radius_mm, abs=1e-9)
     tangent = c.tangent(p)
