@@ -17,6 +17,7 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
+from alembic.util import CommandError
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -118,9 +119,7 @@ def check_migrations_current(engine: Engine) -> None:
         raise DatabaseError(f"cannot open the database: {exc.orig}") from exc
     if current == expected:
         return
-    script = ScriptDirectory(str(MIGRATIONS_DIR))
-    known = current is None or script.get_revision(current) is not None
-    if not known:
+    if current is not None and not _is_known_revision(current):
         raise MigrationsNotCurrent(
             f"database is at revision {current}, which this code does not know "
             f"(it expects {expected}): the database was migrated by a newer version"
@@ -129,6 +128,13 @@ def check_migrations_current(engine: Engine) -> None:
         f"database is at revision {current or 'none (empty)'}, code expects {expected}: "
         "run `helrr db upgrade`"
     )
+
+
+def _is_known_revision(revision: str) -> bool:
+    try:
+        return ScriptDirectory(str(MIGRATIONS_DIR)).get_revision(revision) is not None
+    except CommandError:
+        return False
 
 
 def upgrade_database(url: str, revision: str = "head") -> None:
