@@ -26,8 +26,13 @@ Hot-path functions (``forward``, ``actuator_velocities``) use ``math`` on plain 
 Every failure is a ``KinematicsError`` naming the quantity and its value; no function returns a
 NaN. The singular sets are sin γ = 0 (leg straight or folded), ρ = 0 (the pedal on the Y axis,
 β undefined) and each actuator's line passing through its own joint axis (J11, J22 or J33 = 0).
-Near them the Jacobian functions refuse configurations whose condition number exceeds
-``Geometry.max_condition``.
+The position maps (``joint_angles``, ``inverse``, ``forward``) refuse points outside the reach
+annulus (REACH_MARGIN_MM), within MIN_RHO_MM of the Y axis, and lengths outside the stroke window
+(``check_stroke``); the Jacobian functions (``inverse_jacobian``, ``actuator_velocities``)
+also refuse configurations whose condition number exceeds ``Geometry.max_condition``, which is
+what keeps the commanded velocities away from the singular sets. With the default geometry the
+actuator singularities lie outside the stroke window, but ρ → 0 does not (cond(J_i) reaches ≈ 34
+inside it).
 """
 
 from __future__ import annotations
