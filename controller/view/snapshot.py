@@ -150,6 +150,8 @@ class ViewSetup:
         hip_mm: the patient's hip centre in {O-XYZ}, mm, when known (the simulator's virtual
             patient); the MCF arrow is drawn along the leg axis hip → pedal. None: along the
             link DF, the robot's stand-in for the leg axis.
+        patient_strength_n: the virtual patient's strength at start, N, when simulated (the
+            GUI's strength slider starts there); None when unknown.
     """
 
     robot_name: str
@@ -157,17 +159,25 @@ class ViewSetup:
     limits: HardLimits
     simulated: bool
     hip_mm: Vec3 | None = None
+    patient_strength_n: float | None = None
 
     @classmethod
-    def from_device(cls, device: DeviceConfig, hip_mm: Vec3 | None = None) -> ViewSetup:
+    def from_device(
+        cls,
+        device: DeviceConfig,
+        hip_mm: Vec3 | None = None,
+        patient_strength_n: float | None = None,
+    ) -> ViewSetup:
         """The setup of a device file: its name, geometry, limits, sim iff driver "sim"; the
-        hip centre (mm) if the caller knows it (the virtual patient's profile)."""
+        hip centre (mm) and the patient's strength (N) if the caller knows them (the virtual
+        patient's profile)."""
         return cls(
             robot_name=device.name,
             geometry=device.geometry,
             limits=device.limits,
             simulated=device.driver == "sim",
             hip_mm=hip_mm,
+            patient_strength_n=patient_strength_n,
         )
 
 
@@ -294,6 +304,7 @@ def encode_setup(setup: ViewSetup) -> bytes:
         "limits": asdict(setup.limits),
         "simulated": setup.simulated,
         "hip_mm": None if setup.hip_mm is None else list(setup.hip_mm),
+        "patient_strength_n": setup.patient_strength_n,
     }
     return _SETUP_PREFIX + json.dumps(body, separators=(",", ":")).encode()
 
@@ -339,7 +350,23 @@ def decode_setup(data: bytes) -> ViewSetup:
         limits=_dataclass_from(HardLimits, body["limits"], "limits"),
         simulated=body["simulated"],
         hip_mm=_optional_point(body.get("hip_mm"), "hip_mm"),
+        patient_strength_n=_optional_strength(body.get("patient_strength_n")),
     )
+
+
+def _optional_strength(value: object) -> float | None:
+    if value is None:
+        return None
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not 0.0 <= value <= MAX_PATIENT_STRENGTH_N
+    ):
+        raise ViewProtocolError(
+            f"bad view setup: patient_strength_n must be within 0–{MAX_PATIENT_STRENGTH_N:g} N "
+            "or null"
+        )
+    return float(value)
 
 
 def _optional_point(value: object, where: str) -> Vec3 | None:

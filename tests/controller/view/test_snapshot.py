@@ -245,12 +245,12 @@ def test_requests_are_immutable() -> None:
 
 def test_setup_round_trip() -> None:
     device = load_default_device()
-    setup = ViewSetup.from_device(device, hip_mm=(0.0, -1350.0, 500.0))
+    setup = ViewSetup.from_device(device, hip_mm=(0.0, -1350.0, 500.0), patient_strength_n=120.0)
     assert setup.simulated
     data = encode_setup(setup)
     assert message_kind(data) == "setup"
     assert decode_setup(data) == setup
-    no_hip = dataclasses.replace(setup, hip_mm=None)
+    no_hip = dataclasses.replace(setup, hip_mm=None, patient_strength_n=None)
     assert decode_setup(encode_setup(no_hip)) == no_hip
 
 
@@ -283,6 +283,8 @@ def test_setup_refusals_name_the_field() -> None:
         decode_setup(with_body({k: v for k, v in body.items() if k != "simulated"}))
     with pytest.raises(ViewProtocolError, match="hip_mm"):
         decode_setup(with_body({**body, "hip_mm": [0, 1]}))
+    with pytest.raises(ViewProtocolError, match="patient_strength_n"):
+        decode_setup(with_body({**body, "patient_strength_n": 1000}))
     with pytest.raises(ViewProtocolError, match="robot_name"):
         decode_setup(with_body({**body, "robot_name": 3}))
     with pytest.raises(ViewProtocolError, match="prefix"):
