@@ -1,0 +1,192 @@
+from __future__ import annotations
+
+import datetime as dt
+
+import pytest
+from argon2 import PasswordHasher
+from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
+
+from backend.errors import Forbidden
+from backend.models import WebSession
+from backend.security import (
+    CSRF_COOKIE,
+    CSRF_HEADER,
+    LoginThrottle,
+    check_csrf,
+    check_origin,
+    create_web_session,
+    generate_password,
+    hash_password,
+    hash_token,
+    lookup_web_session,
+    new_token,
+    password_problem,
+    token_display_prefix,
+    token_kind,
+    verify_password,
+)
+from backend.settings import Settings
+from tests.backend.conftest import FakeClock
+from tests.factories import make_user
+
+FAST = PasswordHasher(time_cost=1, memory_cost=8, parallelism=1)
+
+
+def _connection(
+    headers: dict[str, str], *, scheme: str = "ws", path: str = "/api/v1/live"
+) -> HTTPConnection:
+    raw = [(k.lower().encode(), v.encode()) for k, v in headers.items()]
+    scope = {
+        "type": "websocket" if scheme.startswith("ws") else "http",
+        "scheme": scheme,
+        "path": path,
+        "headers": raw,
+        "query_string": b"",
+        "server": ("backend.example", 443),
+    }
+    return HTTPConnection(scope)
+
+
+def test_password_hashes_are_argon2id_and_verify() -> None:
+    password = "a long passphrase 1"
+    hashed = hash_password(FAST, password)
+    assert hashed.startswith("$argon2id$")
+    assert password not in hashed
+    assert verify_password(FAST, hashed, password)
+    assert not verify_password(FAST, hashed, password + "x")
+    # A hash made with other costs still verifies: the cost is stored in the hash.
+    assert verify_password(PasswordHasher(), hashed, password)
+
+
+def test_a_malformed_hash_is_a_mismatch_not_an_error() -> None:
+    assert not verify_password(FAST, "not-a-hash", "whatever")
+
+
+def test_generated_passwords_are_strong_and_distinct() -> None:
+    passwords = {generate_password() for _ in range(50)}
+    assert len(passwords) == 50
+    assert all(password_problem(p) is None and len(p) >= 24 for p in passwords)
+
+
+@pytest.mark.parametrize(
+    ("password", "problem"),
+    [("short", "at least 12"), ("x" * 257, "at most 256"), ("Therapist.One", "differ")],
+)
+def test_password_policy_names_the_rule(password: str, problem: str) -> None:
+    found = password_problem(password, username="therapist.one")
+    assert found is not None and problem in found
+
+
+def test_tokens_carry_their_kind_and_only_their_hash_is_kept() -> None:
+    personal, robot = new_token("personal"), new_token("robot")
+    assert token_kind(personal) == "personal" and token_kind(robot) == "robot"
+    assert token_kind("Bearer nonsense") is None
+    assert len(personal) >= 40 and personal != new_token("personal")
+    digest = hash_token(personal)
+    assert len(digest) == 64 and personal not in digest
+    assert token_display_prefix(personal) == personal[:8]
+
+
+def test_session_idle_timeout(db: Session, settings: Settings, clock: FakeClock) -> None:
+    user = make_user(db)
+    new = create_web_session(db, user_id=user.id, settings=settings, now=clock)
+    db.commit()
+    clock.advance(settings.session_idle_timeout_s - 5)
+    assert lookup_web_session(db, cookie_value=new.cookie_value, settings=settings, now=clock)
+    # That use moved last_seen forward: another almost-idle period is fine again.
+    clock.advance(settings.session_idle_timeout_s - 5)
+    assert lookup_web_session(db, cookie_value=new.cookie_value, settings=settings, now=clock)
+    clock.advance(settings.session_idle_timeout_s + 1)
+    assert (
+        lookup_web_session(db, cookie_value=new.cookie_value, settings=settings, now=clock) is None
+    )
+    # The expired row is gone for good.
+    assert db.get(WebSession, hash_token(new.cookie_value)) is None
+
+
+def test_session_absolute_timeout_despite_activity(
+    db: Session, settings: Settings, clock: FakeClock
+) -> None:
+    user = make_user(db)
+    new = create_web_session(db, user_id=user.id, settings=settings, now=clock)
+    db.commit()
+    step = settings.session_idle_timeout_s / 2
+    elapsed = 0.0
+    while elapsed + step < settings.session_absolute_timeout_s:
+        clock.advance(step)
+        elapsed += step
+        assert lookup_web_session(db, cookie_value=new.cookie_value, settings=settings, now=clock)
+    clock.advance(step)
+    assert (
+        lookup_web_session(db, cookie_value=new.cookie_value, settings=settings, now=clock) is None
+    )
+
+
+def test_unknown_cookie_finds_nothing(db: Session, settings: Settings, clock: FakeClock) -> None:
+    assert lookup_web_session(db, cookie_value="forged", settings=settings, now=clock) is None
+
+
+def _session_row(csrf: str) -> WebSession:
+    now = dt.datetime.now(dt.UTC)
+    return WebSession(id="x", user_id=1, csrf_token=csrf, last_seen_at=now, expires_at=now)
+
+
+def test_csrf_needs_header_equal_to_cookie_and_session() -> None:
+    row = _session_row("tok")
+    good = _connection({CSRF_HEADER: "tok", "cookie": f"{CSRF_COOKIE}=tok"}, scheme="https")
+    check_csrf(good, row)
+    for headers in (
+        {"cookie": f"{CSRF_COOKIE}=tok"},
+        {CSRF_HEADER: "tok"},
+        {CSRF_HEADER: "other", "cookie": f"{CSRF_COOKIE}=other"},
+        {CSRF_HEADER: "tok", "cookie": f"{CSRF_COOKIE}=other"},
+    ):
+        with pytest.raises(Forbidden, match="CSRF"):
+            check_csrf(_connection(headers, scheme="https"), row)
+
+
+def test_login_throttle_locks_after_the_limit_and_unlocks_later() -> None:
+    throttle = LoginThrottle(window_s=60, lockout_s=300)
+    for i in range(4):
+        assert throttle.fail("user:a", float(i), max_failures=5) == 0
+    assert throttle.locked_for_s("user:a", 4.0) == 0
+    assert throttle.fail("user:a", 4.0, max_failures=5) == pytest.approx(300)
+    assert throttle.locked_for_s("user:a", 100.0) == pytest.approx(204)
+    assert throttle.locked_for_s("user:b", 100.0) == 0
+    assert throttle.locked_for_s("user:a", 305.0) == 0
+
+
+def test_login_throttle_forgets_failures_outside_the_window_and_on_success() -> None:
+    throttle = LoginThrottle(window_s=60, lockout_s=300)
+    for t in (0.0, 20.0, 40.0, 61.0, 81.0):
+        assert throttle.fail("k", t, max_failures=5) == 0  # the first ones fell out of the window
+    throttle.succeed("k")
+    for t in range(4):
+        assert throttle.fail("k", 100.0 + t, max_failures=5) == 0
+
+
+@pytest.mark.parametrize(
+    ("origin", "allowed"),
+    [
+        (None, True),  # not a browser: no ambient cookies to abuse
+        ("https://backend.example", True),  # same origin as the Host header
+        ("http://backend.example", True),  # same host behind a TLS-terminating proxy
+        ("https://clinic.example", True),  # configured
+        ("https://clinic.example/", True),
+        ("https://evil.example", False),
+        ("https://backend.example.evil.example", False),
+        ("null", False),
+        ("", False),
+    ],
+)
+def test_check_origin(tmp_path: object, origin: str | None, allowed: bool) -> None:
+    settings = Settings(
+        data_dir=f"{tmp_path}/data",
+        allowed_origins=["https://clinic.example"],
+        secret_key="s" * 40,  # type: ignore[arg-type]
+    )
+    headers = {"host": "backend.example"}
+    if origin is not None:
+        headers["origin"] = origin
+    assert check_origin(_connection(headers, scheme="wss"), settings) is allowed
