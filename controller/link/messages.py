@@ -83,6 +83,13 @@ class Hello(_Message):
     state: str = Field(max_length=32, description="Controller state name (controller.states).")
     session_id: SessionId | None = None
     unfinished_sessions: list[SessionId] = Field(default_factory=list, max_length=1000)
+    view_port: int | None = Field(
+        default=None,
+        ge=1,
+        le=65535,
+        description="TCP port of the robot's viser view on 127.0.0.1 (None: no view); the "
+        "backend proxies it to signed-in users under /robots/{id}/view/.",
+    )
 
 
 class Status(_Message):
