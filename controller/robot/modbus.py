@@ -389,9 +389,19 @@ class ModbusRobot:
         await self._write_control(ControlBits.DISABLE, "disable")
 
     async def estop(self) -> None:
-        """Emergency stop: the device latches ESTOP and brakes at once. If this write fails the
-        heartbeat watchdog still stops the drives within ``watchdog_ms``."""
-        await self._write_control(ControlBits.ESTOP, "estop")
+        """Emergency stop: the device latches ESTOP and brakes at once.
+
+        Tried even while reconnects are being spaced out; raises ``CommTimeout`` if it could
+        not be confirmed, and then the device's heartbeat watchdog still stops the drives
+        within ``watchdog_ms`` (the hardwired stop circuit does not depend on this link).
+        """
+        word = encode_control(ControlBits.ESTOP)
+        client = await self._ensure_connected(urgent=True)
+        await self._transact(
+            client,
+            "estop",
+            lambda c: c.write_register(HoldingRegister.CONTROL, word, device_id=self.unit_id),
+        )
         logger.warning("%s e-stop sent", self.endpoint)
 
     async def _send_command(self, words: list[int]) -> None:
@@ -445,12 +455,12 @@ class ModbusRobot:
             )
         return response
 
-    async def _ensure_connected(self) -> AsyncModbusTcpClient:
+    async def _ensure_connected(self, *, urgent: bool = False) -> AsyncModbusTcpClient:
         if self._client is not None and self._client.connected:
             return self._client
         self._drop()
         now_s = time.monotonic()
-        if now_s < self._next_connect_s:
+        if now_s < self._next_connect_s and not urgent:
             raise CommTimeout(
                 f"not connected to {self.endpoint}; next attempt in "
                 f"{(self._next_connect_s - now_s) * 1e3:.0f} ms"
