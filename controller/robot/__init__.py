@@ -1,1 +1,2 @@
-"""Robots behind one small protocol: the simulator and the fieldbus driver are equal implementations."""
+"""Robots behind one small protocol: the simulator and the fieldbus driver are equal
+implementations."""

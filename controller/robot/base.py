@@ -142,11 +142,19 @@ class Robot(Protocol):
         ...
 
     async def disable(self) -> None:
-        """Stop and power down the drives; the brakes close once the actuators are at rest."""
+        """Stop and power down the drives; the brakes close once the actuators are at rest.
+
+        Raises:
+            CommTimeout: the robot did not answer (use ``estop()``, which does not need it).
+        """
         ...
 
     async def estop(self) -> None:
-        """Emergency stop: latch ESTOP_INPUT and brake now."""
+        """Emergency stop: latch ESTOP_INPUT and brake now.
+
+        On hardware the stop circuit is hardwired; an implementation attempts it even while the
+        link is down and raises ``CommTimeout`` only if it could not confirm it.
+        """
         ...
 
 

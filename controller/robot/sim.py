@@ -1,0 +1,833 @@
+"""The simulated HE-LRR: three velocity-controlled actuators, a force sensor and a patient.
+
+``SimRobot`` is an equal implementation of ``controller.robot.base.Robot``. Time comes from an
+injected clock (``now`` in seconds: a virtual clock in fast simulations, monotonic time in real
+ones); each ``read()`` integrates the physics from the last integration time up to ``now()`` on
+a fixed grid of substeps t = k·``substep_s`` (integer k), so a run is deterministic for a seed
+and a sequence of clock readings.
+
+Physics per actuator and substep dt:
+
+- the drive's velocity loop is a first-order lag from set-point u to velocity v with time
+  constant τ, discretised exactly for a set-point held over the substep
+  (v ← v + (u − v)(1 − e^(−dt/τ))), then limited to the acceleration and speed limits;
+- the length integrates v (trapezoidal rule) and stops hard at the stroke ends
+  (``Geometry.stroke_min_mm``/``stroke_max_mm``), which zeroes the velocity into the stop and
+  raises STROKE_LIMIT;
+- disabled drives track u = 0 (a controlled stop) and brake at rest; an e-stop brakes at the
+  acceleration limit at once and latches until ``enable()``.
+
+The pedal is kinematically rigid: the velocity-controlled actuators are far stiffer than a leg,
+so the patient's force does not move the pedal, it only shows on the force sensor. The pedal
+position follows from ``controller.kinematics.forward``; every ``patient_period_s`` the
+patient feels the pedal's position and velocity and answers with its force. The sensor reads
+that force plus ``external_force_n`` (a manual push/pull, e.g. from the 3-D view), with an
+offset, Gaussian noise and saturation at ±``force_saturation_n``.
+
+Faults (``SimFault``) are injected for a time window with ``inject`` and act as their
+docstrings say; each is what one of the safety supervisor's checks is meant to catch.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Final, Literal
+
+from controller.device import DeviceConfig
+from controller.kinematics import KinematicsError, Vec3, forward, inverse
+from controller.robot.base import (
+    CommandRejected,
+    CommTimeout,
+    DriveFault,
+    RobotFlags,
+    RobotState,
+)
+from controller.robot.patient import VirtualPatient
+
+__all__ = [
+    "FAULT_TYPES",
+    "ActuatorRunaway",
+    "ActuatorStall",
+    "CommLoss",
+    "DriveTrip",
+    "ForceDropout",
+    "ForceFrozen",
+    "ForceNaN",
+    "ForceSpike",
+    "InjectedFault",
+    "PositionNaN",
+    "SimConfig",
+    "SimFault",
+    "SimRobot",
+    "StrokeOverrun",
+]
+
+logger = logging.getLogger(__name__)
+
+_REST_SPEED_MM_S: Final = 1e-3
+"""Below this speed with a zero set-point the brake closes and the velocity is exactly 0."""
+
+_TIME_EPS_S: Final = 1e-9
+"""Times closer than this (s) count as equal when fault windows meet the substep grid."""
+
+_IDLE_SETTLE_S: Final = 0.5
+"""When a long stretch of time passes at rest, only its last this-many seconds are simulated
+(the patient's delay line and muscle settle well within it)."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Parameters of the simulated robot (not of the device: those come from the device file).
+
+    Attributes:
+        velocity_time_constant_s: τ of each drive's velocity loop, s.
+        max_speed_mm_s: drive speed limit, mm/s; None = the device's max_actuator_speed_mm_s.
+        max_accel_mm_s2: drive acceleration limit, mm/s²; None = the device's
+            max_actuator_accel_mm_s2.
+        encoder_resolution_mm: length quantum of the position reading, mm.
+        velocity_resolution_mm_s: quantum of the velocity reading, mm/s.
+        force_noise_n: standard deviation of the force sensor's Gaussian noise, N.
+        force_offset_n: the sensor's zero offset, N.
+        force_saturation_n: the sensor's range, ±N.
+        substep_s: physics integration step, s.
+        patient_period_s: how often the patient feels the pedal and updates its force, s
+            (a multiple of ``substep_s``).
+        home_mm: where the pedal stands when the robot is created ({O-XYZ}, mm; the default
+            is the centre of the reference circle of DESIGN.md §5).
+    """
+
+    velocity_time_constant_s: float = 0.05
+    max_speed_mm_s: float | None = None
+    max_accel_mm_s2: float | None = None
+    encoder_resolution_mm: float = 0.01
+    velocity_resolution_mm_s: float = 0.1
+    force_noise_n: float = 0.5
+    force_offset_n: float = 0.0
+    force_saturation_n: float = 300.0
+    substep_s: float = 0.0005
+    patient_period_s: float = 0.002
+    home_mm: Vec3 = (0.0, -670.0, 470.0)
+
+    def __post_init__(self) -> None:
+        for item in fields(self):
+            value = getattr(self, item.name)
+            for element in value if isinstance(value, tuple) else (value,):
+                if element is None:
+                    continue
+                if isinstance(element, bool) or not isinstance(element, int | float):
+                    raise ValueError(f"sim config {item.name} must be a number, got {value!r}")
+                if not math.isfinite(element):
+                    raise ValueError(f"sim config {item.name} must be finite, got {value!r}")
+        for name in (
+            "velocity_time_constant_s",
+            "max_speed_mm_s",
+            "max_accel_mm_s2",
+            "encoder_resolution_mm",
+            "velocity_resolution_mm_s",
+            "force_saturation_n",
+            "substep_s",
+            "patient_period_s",
+        ):
+            value = getattr(self, name)
+            if value is not None and value <= 0.0:
+                raise ValueError(f"sim config {name} must be > 0, got {value}")
+        if self.force_noise_n < 0.0:
+            raise ValueError(f"sim config force_noise_n must be ≥ 0, got {self.force_noise_n}")
+        ratio = self.patient_period_s / self.substep_s
+        if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError(
+                f"sim config patient_period_s ({self.patient_period_s}) must be a whole "
+                f"multiple of substep_s ({self.substep_s})"
+            )
+        if len(self.home_mm) != 3:
+            raise ValueError(f"sim config home_mm must have 3 coordinates, got {self.home_mm}")
+
+
+_SIMULATED: Final = int(RobotFlags.SIMULATED)
+_ENABLED: Final = int(RobotFlags.ENABLED)
+_ESTOP_INPUT: Final = int(RobotFlags.ESTOP_INPUT)
+_DRIVE_FAULT: Final = int(RobotFlags.DRIVE_FAULT)
+_FORCE_SATURATED: Final = int(RobotFlags.FORCE_SATURATED)
+_STROKE_LIMIT: Final = int(RobotFlags.STROKE_LIMIT)
+_COMM_FAULT: Final = int(RobotFlags.COMM_FAULT)
+_BRAKE_ENGAGED: Final = int(RobotFlags.BRAKE_ENGAGED)
+_FLAG_CACHE: Final[dict[int, RobotFlags]] = {}
+
+
+def _flags(bits: int) -> RobotFlags:
+    # Combining IntFlag members costs ~0.5 µs each; combine ints and build the member once.
+    flags = _FLAG_CACHE.get(bits)
+    if flags is None:
+        flags = _FLAG_CACHE[bits] = RobotFlags(bits)
+    return flags
+
+
+# -- faults ------------------------------------------------------------------------------------
+
+
+def _check_actuator(actuator: int) -> None:
+    if isinstance(actuator, bool) or actuator not in (1, 2, 3):
+        raise ValueError(f"fault actuator must be 1, 2 or 3, got {actuator!r}")
+
+
+def _check_number(name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"fault {name} must be a finite number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ForceDropout:
+    """The force sensor stops delivering: its timestamp and value freeze, positions go on."""
+
+    kind: Literal["force_dropout"] = "force_dropout"
+
+
+@dataclass(frozen=True)
+class ForceFrozen:
+    """The force value is stuck at its last reading while its timestamp keeps advancing."""
+
+    kind: Literal["force_frozen"] = "force_frozen"
+
+
+@dataclass(frozen=True)
+class ForceSpike:
+    """The force sensor reads ``value_n`` (N, then clipped to the sensor range)."""
+
+    value_n: float = 280.0
+    kind: Literal["force_spike"] = "force_spike"
+
+    def __post_init__(self) -> None:
+        _check_number("value_n", self.value_n)
+
+
+@dataclass(frozen=True)
+class ForceNaN:
+    """The force reading is not a number."""
+
+    kind: Literal["force_nan"] = "force_nan"
+
+
+@dataclass(frozen=True)
+class PositionNaN:
+    """The length reading of ``actuator`` (1–3; None = all three) is not a number."""
+
+    actuator: int | None = None
+    kind: Literal["position_nan"] = "position_nan"
+
+    def __post_init__(self) -> None:
+        if self.actuator is not None:
+            _check_actuator(self.actuator)
+
+
+@dataclass(frozen=True)
+class ActuatorStall:
+    """Actuator ``actuator`` (1–3) jams: it stands still whatever it is commanded."""
+
+    actuator: int = 1
+    kind: Literal["actuator_stall"] = "actuator_stall"
+
+    def __post_init__(self) -> None:
+        _check_actuator(self.actuator)
+
+
+@dataclass(frozen=True)
+class ActuatorRunaway:
+    """Actuator ``actuator`` drives at ``speed_mm_s`` (signed, mm/s) whatever it is commanded,
+    enabled or not, until it reaches an end stop; only an e-stop halts it."""
+
+    actuator: int = 1
+    speed_mm_s: float = 50.0
+    kind: Literal["actuator_runaway"] = "actuator_runaway"
+
+    def __post_init__(self) -> None:
+        _check_actuator(self.actuator)
+        _check_number("speed_mm_s", self.speed_mm_s)
+
+
+@dataclass(frozen=True)
+class StrokeOverrun:
+    """Actuator ``actuator`` is driven toward its ``end`` of stroke at ``speed_mm_s`` (> 0) and
+    through it by up to ``overshoot_mm`` (a slipped end stop), so its length leaves the
+    stroke window."""
+
+    actuator: int = 1
+    end: Literal["min", "max"] = "max"
+    speed_mm_s: float = 50.0
+    overshoot_mm: float = 5.0
+    kind: Literal["stroke_overrun"] = "stroke_overrun"
+
+    def __post_init__(self) -> None:
+        _check_actuator(self.actuator)
+        if self.end not in ("min", "max"):
+            raise ValueError(f"fault end must be 'min' or 'max', got {self.end!r}")
+        _check_number("speed_mm_s", self.speed_mm_s)
+        _check_number("overshoot_mm", self.overshoot_mm)
+        if self.speed_mm_s <= 0.0:
+            raise ValueError(f"fault speed_mm_s must be > 0, got {self.speed_mm_s}")
+        if self.overshoot_mm < 0.0:
+            raise ValueError(f"fault overshoot_mm must be ≥ 0, got {self.overshoot_mm}")
+
+
+@dataclass(frozen=True)
+class CommLoss:
+    """The robot stops answering: ``read``, ``command`` and ``enable`` raise ``CommTimeout``;
+    the drives keep their last set-point (the e-stop circuit still works)."""
+
+    kind: Literal["comm_timeout"] = "comm_timeout"
+
+
+@dataclass(frozen=True)
+class DriveTrip:
+    """A drive faults (``actuator`` 1–3, None = the common power stage): DRIVE_FAULT is set, the
+    drives switch off and ``enable()`` raises ``DriveFault`` until the fault ends."""
+
+    actuator: int | None = None
+    kind: Literal["drive_fault"] = "drive_fault"
+
+    def __post_init__(self) -> None:
+        if self.actuator is not None:
+            _check_actuator(self.actuator)
+
+
+SimFault = (
+    ForceDropout
+    | ForceFrozen
+    | ForceSpike
+    | ForceNaN
+    | PositionNaN
+    | ActuatorStall
+    | ActuatorRunaway
+    | StrokeOverrun
+    | CommLoss
+    | DriveTrip
+)
+"""A fault the simulator can inject, tagged by its ``kind``."""
+
+FAULT_TYPES: Final[dict[str, type[SimFault]]] = {
+    cls.kind: cls
+    for cls in (
+        ForceDropout,
+        ForceFrozen,
+        ForceSpike,
+        ForceNaN,
+        PositionNaN,
+        ActuatorStall,
+        ActuatorRunaway,
+        StrokeOverrun,
+        CommLoss,
+        DriveTrip,
+    )
+}
+"""Fault classes by kind, for building faults from a request (``FAULT_TYPES[kind](**params)``)."""
+
+
+@dataclass(frozen=True)
+class InjectedFault:
+    """A fault with its window on the robot's clock: active for start_s ≤ t < end_s."""
+
+    fault: SimFault
+    start_s: float
+    end_s: float
+
+    def active(self, t_s: float) -> bool:
+        """Whether the fault acts at physics time ``t_s`` (s)."""
+        # The tolerance absorbs the rounding of k·substep_s against times given in seconds.
+        return self.start_s - _TIME_EPS_S <= t_s < self.end_s - _TIME_EPS_S
+
+
+# -- the robot ---------------------------------------------------------------------------------
+
+
+class SimRobot:
+    """A simulated HE-LRR behind the ``Robot`` protocol.
+
+    Args:
+        device: the device configuration (geometry, stroke, hard limits).
+        now: the clock, s (monotonic; a virtual clock in fast simulations).
+        patient: the person on the pedal; None = nobody (only ``external_force_n`` and the
+            sensor's noise and offset show on the force reading).
+        config: simulator parameters.
+        seed: seeds the force sensor's noise.
+
+    Attributes:
+        external_force_n: an extra force along the sensor axis (N, + = push), e.g. a manual
+            push from the 3-D view; it goes through the sensor model like the patient's.
+        patient: the virtual patient, if any.
+    """
+
+    def __init__(
+        self,
+        device: DeviceConfig,
+        now: Callable[[], float],
+        patient: VirtualPatient | None = None,
+        config: SimConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.device = device
+        self.config = config if config is not None else SimConfig()
+        self.patient = patient
+        self.external_force_n = 0.0
+        self._now = now
+        self._rng = random.Random(seed)
+        geometry = device.geometry
+        self._geometry = geometry
+        cfg = self.config
+        self._dt_s = cfg.substep_s
+        self._max_speed = (
+            cfg.max_speed_mm_s
+            if cfg.max_speed_mm_s is not None
+            else device.limits.max_actuator_speed_mm_s
+        )
+        self._max_step_dv = (
+            cfg.max_accel_mm_s2
+            if cfg.max_accel_mm_s2 is not None
+            else device.limits.max_actuator_accel_mm_s2
+        ) * self._dt_s
+        self._lag_blend = 1.0 - math.exp(-self._dt_s / cfg.velocity_time_constant_s)
+        self._patient_every = round(cfg.patient_period_s / cfg.substep_s)
+        self._stroke_lo = geometry.stroke_min_mm
+        self._stroke_hi = geometry.stroke_max_mm
+
+        self._k = math.floor(now() / self._dt_s + 1e-9)
+        self._x = [0.0, 0.0, 0.0]
+        self._v = [0.0, 0.0, 0.0]
+        self._cmd = [0.0, 0.0, 0.0]
+        self._enabled = False
+        self._estop = False
+        self._drive_fault = False
+        self._comm_failed = False
+        self._at_stop = False
+
+        # Fault effects, recomputed only when the set of active faults changes.
+        self._faults: list[InjectedFault] = []
+        self._next_fault_change_s = math.inf
+        self._stalled = [False, False, False]
+        self._forced_speed: list[float | None] = [None, None, None]
+        self._lo = [self._stroke_lo] * 3
+        self._hi = [self._stroke_hi] * 3
+
+        self._pedal_mm: Vec3 = cfg.home_mm
+        self._pedal_lengths: tuple[float, float, float] | None = None
+        self._pedal_t_s = self._k * self._dt_s
+        self._fk_failed = False
+        self._patient_force_n = 0.0
+        self._last_force_n = 0.0
+        self._last_force_t_s = self._k * self._dt_s
+        self.place(cfg.home_mm)
+
+    # -- ground truth, for tests, experiments and the view ------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        """The physics time, s: the last substep integrated."""
+        return self._k * self._dt_s
+
+    @property
+    def true_lengths_mm(self) -> Vec3:
+        """Actuator lengths without quantisation or faults, mm."""
+        return (self._x[0], self._x[1], self._x[2])
+
+    @property
+    def true_velocities_mm_s(self) -> Vec3:
+        """Actuator velocities without quantisation, mm/s."""
+        return (self._v[0], self._v[1], self._v[2])
+
+    @property
+    def pedal_mm(self) -> Vec3:
+        """The pedal position the patient last felt ({O-XYZ}, mm)."""
+        return self._pedal_mm
+
+    @property
+    def patient_force_n(self) -> float:
+        """The patient's force before the sensor, N."""
+        return self._patient_force_n
+
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    @property
+    def faults(self) -> tuple[InjectedFault, ...]:
+        """Faults injected and not yet over."""
+        return tuple(self._faults)
+
+    # -- set-up ---------------------------------------------------------------------------------
+
+    def place(self, point: Vec3) -> None:
+        """Put the pedal at ``point`` ({O-XYZ}, mm) at rest, with a zero set-point.
+
+        Raises:
+            KinematicsError: the point is unreachable or needs a length outside the stroke.
+        """
+        lengths = inverse(point, self._geometry)
+        self._advance(self._now())
+        self._x = list(lengths)
+        self._v = [0.0, 0.0, 0.0]
+        self._cmd = [0.0, 0.0, 0.0]
+        self._pedal_mm = forward(lengths, self._geometry)
+        self._pedal_lengths = lengths
+        self._pedal_t_s = self.time_s
+        self._at_stop = False
+
+    def inject(
+        self, fault: SimFault, at_s: float | None = None, duration_s: float | None = None
+    ) -> InjectedFault:
+        """Inject a fault.
+
+        Args:
+            fault: what goes wrong.
+            at_s: when it starts, s on the robot's clock; None = now.
+            duration_s: how long it lasts, s; None = until ``clear_faults``.
+
+        Returns:
+            the fault with its window.
+
+        Raises:
+            ValueError: a non-finite time or a duration that is not positive.
+        """
+        self._advance(self._now())
+        start_s = self.time_s if at_s is None else at_s
+        _check_number("at_s", start_s)
+        if duration_s is not None:
+            _check_number("duration_s", duration_s)
+            if duration_s <= 0.0:
+                raise ValueError(f"fault duration_s must be > 0, got {duration_s}")
+        end_s = math.inf if duration_s is None else start_s + duration_s
+        injected = InjectedFault(fault=fault, start_s=start_s, end_s=end_s)
+        self._faults.append(injected)
+        logger.info("sim fault %s injected for [%.3f, %.3f) s", fault.kind, start_s, end_s)
+        self._update_faults(self.time_s)
+        return injected
+
+    def clear_faults(self) -> None:
+        """End every injected fault now (a tripped drive stays off until ``enable()``)."""
+        self._advance(self._now())
+        self._faults.clear()
+        self._update_faults(self.time_s)
+
+    def _update_faults(self, t_s: float) -> None:
+        self._faults = [fault for fault in self._faults if fault.end_s - _TIME_EPS_S > t_s]
+        active = [fault.fault for fault in self._faults if fault.active(t_s)]
+        self._next_fault_change_s = min(
+            (
+                edge
+                for fault in self._faults
+                for edge in (fault.start_s, fault.end_s)
+                if edge - _TIME_EPS_S > t_s
+            ),
+            default=math.inf,
+        )
+        self._stalled = [False, False, False]
+        self._forced_speed = [None, None, None]
+        self._lo = [self._stroke_lo] * 3
+        self._hi = [self._stroke_hi] * 3
+        drive_fault = False
+        for fault in active:
+            if isinstance(fault, ActuatorStall):
+                self._stalled[fault.actuator - 1] = True
+            elif isinstance(fault, ActuatorRunaway):
+                self._forced_speed[fault.actuator - 1] = fault.speed_mm_s
+            elif isinstance(fault, StrokeOverrun):
+                index = fault.actuator - 1
+                if fault.end == "max":
+                    self._forced_speed[index] = fault.speed_mm_s
+                    self._hi[index] = self._stroke_hi + fault.overshoot_mm
+                else:
+                    self._forced_speed[index] = -fault.speed_mm_s
+                    self._lo[index] = self._stroke_lo - fault.overshoot_mm
+            elif isinstance(fault, DriveTrip):
+                drive_fault = True
+        if drive_fault and not self._drive_fault:
+            logger.warning("sim drive fault: drives switched off")
+            self._enabled = False
+            self._cmd = [0.0, 0.0, 0.0]
+        self._drive_fault = drive_fault
+
+    def _active(self, kind: str, t_s: float) -> SimFault | None:
+        for fault in self._faults:
+            if fault.fault.kind == kind and fault.active(t_s):
+                return fault.fault
+        return None
+
+    # -- physics --------------------------------------------------------------------------------
+
+    def _advance(self, now_s: float) -> None:
+        dt = self._dt_s
+        target_k = math.floor(now_s / dt + 1e-9)
+        if target_k <= self._k:
+            return
+        settle = round(_IDLE_SETTLE_S / dt)
+        if target_k - self._k > settle and not self._faults and self._at_rest():
+            # Nothing moves and nothing will start moving: skip to shortly before now.
+            self._k = target_k - settle
+            self._pedal_t_s = self._k * dt
+        while self._k < target_k:
+            # Fault effects are constant between fault edges: integrate segment by segment.
+            end_k = target_k
+            if self._next_fault_change_s != math.inf:
+                edge_k = math.ceil(self._next_fault_change_s / dt - 1e-9)
+                end_k = min(end_k, max(edge_k, self._k + 1))
+            self._integrate(end_k)
+            if self._k * dt >= self._next_fault_change_s - _TIME_EPS_S:
+                self._update_faults(self._k * dt)
+
+    def _at_rest(self) -> bool:
+        v = self._v
+        if v[0] != 0.0 or v[1] != 0.0 or v[2] != 0.0:
+            return False
+        if not self._enabled or self._estop:
+            return True
+        cmd = self._cmd
+        return cmd[0] == 0.0 and cmd[1] == 0.0 and cmd[2] == 0.0
+
+    def _integrate(self, end_k: int) -> None:
+        """Step the actuators (and the patient) from substep k to ``end_k`` with fixed inputs."""
+        dt = self._dt_s
+        half_dt = 0.5 * dt
+        x = self._x
+        v = self._v
+        driven = self._enabled and not self._estop
+        brake = self._estop
+        targets = [0.0, 0.0, 0.0]
+        moving = [True, True, True]
+        for i in range(3):
+            forced = self._forced_speed[i]
+            if self._stalled[i]:
+                moving[i] = False
+                v[i] = 0.0
+            elif forced is not None:
+                targets[i] = forced
+            elif driven:
+                targets[i] = self._cmd[i]
+        lo = self._lo
+        hi = self._hi
+        stroke_lo = self._stroke_lo
+        stroke_hi = self._stroke_hi
+        max_dv = self._max_step_dv
+        max_speed = self._max_speed
+        blend = self._lag_blend
+        patient = self.patient
+        every = self._patient_every
+        k = self._k
+        while k < end_k:
+            k += 1
+            for i in 0, 1, 2:
+                if not moving[i]:
+                    continue
+                v0 = v[i]
+                target = targets[i]
+                if brake:
+                    # The e-stop cuts the power stages (a runaway drive included) and brakes:
+                    # straight to rest at the acceleration limit.
+                    v1 = v0 - max_dv if v0 > max_dv else (v0 + max_dv if v0 < -max_dv else 0.0)
+                elif v0 == target:
+                    v1 = v0
+                else:
+                    dv = (target - v0) * blend
+                    if dv > max_dv:
+                        dv = max_dv
+                    elif dv < -max_dv:
+                        dv = -max_dv
+                    v1 = v0 + dv
+                    if v1 > max_speed:
+                        v1 = max_speed
+                    elif v1 < -max_speed:
+                        v1 = -max_speed
+                    if target == 0.0 and -_REST_SPEED_MM_S < v1 < _REST_SPEED_MM_S:
+                        v1 = 0.0
+                xi = x[i] + (v0 + v1) * half_dt
+                if xi <= lo[i]:
+                    xi = lo[i]
+                    v1 = max(v1, 0.0)
+                elif xi >= hi[i]:
+                    xi = hi[i]
+                    v1 = min(v1, 0.0)
+                x[i] = xi
+                v[i] = v1
+            if patient is not None and k % every == 0:
+                self._k = k
+                self._feel(patient, k * dt)
+        self._k = k
+        self._at_stop = not (
+            stroke_lo < x[0] < stroke_hi
+            and stroke_lo < x[1] < stroke_hi
+            and stroke_lo < x[2] < stroke_hi
+        )
+
+    def _feel(self, patient: VirtualPatient, t_s: float) -> None:
+        x = self._x
+        lengths = (x[0], x[1], x[2])
+        previous_mm = self._pedal_mm
+        if lengths != self._pedal_lengths:
+            try:
+                self._pedal_mm = forward(lengths, self._geometry)
+            except KinematicsError as exc:
+                # Lengths outside the mechanism's range (a stroke overrun): the pedal is where
+                # it was last seen and the patient feels it stopped.
+                if not self._fk_failed:
+                    logger.warning("sim pedal position undefined: %s", exc)
+                self._fk_failed = True
+            else:
+                self._fk_failed = False
+            self._pedal_lengths = lengths
+        elapsed_s = t_s - self._pedal_t_s
+        self._pedal_t_s = t_s
+        pedal = self._pedal_mm
+        if elapsed_s > 0.0:
+            velocity: Vec3 = (
+                (pedal[0] - previous_mm[0]) / elapsed_s,
+                (pedal[1] - previous_mm[1]) / elapsed_s,
+                (pedal[2] - previous_mm[2]) / elapsed_s,
+            )
+        else:
+            velocity = (0.0, 0.0, 0.0)
+        self._patient_force_n = patient.force_n(t_s, pedal, velocity)
+
+    # -- the sensors ----------------------------------------------------------------------------
+
+    def _sample(self) -> RobotState:
+        t_s = self._k * self._dt_s
+        cfg = self.config
+        res = cfg.encoder_resolution_mm
+        vres = cfg.velocity_resolution_mm_s
+        x = self._x
+        v = self._v
+        lengths: Vec3 = (round(x[0] / res) * res, round(x[1] / res) * res, round(x[2] / res) * res)
+        velocities: Vec3 = (
+            round(v[0] / vres) * vres,
+            round(v[1] / vres) * vres,
+            round(v[2] / vres) * vres,
+        )
+        flags = _SIMULATED
+        force_t_s = t_s
+        noise = self._rng.gauss(0.0, cfg.force_noise_n) if cfg.force_noise_n else 0.0
+        force_n = self._patient_force_n + self.external_force_n + cfg.force_offset_n + noise
+        if self._faults:
+            for injected in self._faults:
+                fault = injected.fault
+                if not injected.active(t_s):
+                    continue
+                if isinstance(fault, PositionNaN):
+                    if fault.actuator is None:
+                        lengths = (math.nan, math.nan, math.nan)
+                    else:
+                        values = list(lengths)
+                        values[fault.actuator - 1] = math.nan
+                        lengths = (values[0], values[1], values[2])
+                elif isinstance(fault, ForceSpike):
+                    force_n = fault.value_n
+            # Sensor failures override a spike: a dead sensor reads nothing new.
+            if self._active("force_nan", t_s) is not None:
+                force_n = math.nan
+            if self._active("force_frozen", t_s) is not None:
+                force_n = self._last_force_n
+            if self._active("force_dropout", t_s) is not None:
+                force_n = self._last_force_n
+                force_t_s = self._last_force_t_s
+        saturation = cfg.force_saturation_n
+        if force_n >= saturation:
+            force_n = saturation
+            flags |= _FORCE_SATURATED
+        elif force_n <= -saturation:
+            force_n = -saturation
+            flags |= _FORCE_SATURATED
+        self._last_force_n = force_n
+        self._last_force_t_s = force_t_s
+        if self._enabled:
+            flags |= _ENABLED
+        if self._estop:
+            flags |= _ESTOP_INPUT
+        if self._drive_fault:
+            flags |= _DRIVE_FAULT
+        if self._at_stop:
+            flags |= _STROKE_LIMIT
+        if self._comm_failed:
+            flags |= _COMM_FAULT
+            self._comm_failed = False
+        if (not self._enabled or self._estop) and v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0:
+            flags |= _BRAKE_ENGAGED
+        return RobotState(
+            lengths_mm=lengths,
+            velocities_mm_s=velocities,
+            mcf_n=force_n,
+            timestamp_s=t_s,
+            force_timestamp_s=force_t_s,
+            flags=_flags(flags),
+        )
+
+    def _check_comm(self) -> None:
+        if self._faults and self._active("comm_timeout", self.time_s) is not None:
+            self._comm_failed = True
+            raise CommTimeout("simulated robot does not answer (injected comm_timeout)")
+
+    # -- the Robot protocol ---------------------------------------------------------------------
+
+    async def read(self) -> RobotState:
+        """Integrate up to ``now()`` and return the sensor readings (see ``Robot.read``).
+
+        Raises:
+            CommTimeout: while a ``CommLoss`` fault is active.
+        """
+        self._advance(self._now())
+        self._check_comm()
+        return self._sample()
+
+    async def command(self, velocities_mm_s: Vec3) -> None:
+        """Set the velocity set-points, mm/s, clipped to the drive's speed limit; ignored while
+        disabled or e-stopped (see ``Robot.command``).
+
+        Raises:
+            CommandRejected: a non-finite velocity (the set-points become zero).
+            CommTimeout: while a ``CommLoss`` fault is active (the old set-points stay).
+        """
+        self._advance(self._now())
+        self._check_comm()
+        v1, v2, v3 = velocities_mm_s
+        if not (math.isfinite(v1) and math.isfinite(v2) and math.isfinite(v3)):
+            self._cmd = [0.0, 0.0, 0.0]
+            raise CommandRejected(f"non-finite actuator velocity command {velocities_mm_s}")
+        if not self._enabled or self._estop:
+            return
+        limit = self._max_speed
+        self._cmd = [
+            min(max(v1, -limit), limit),
+            min(max(v2, -limit), limit),
+            min(max(v3, -limit), limit),
+        ]
+
+    async def enable(self) -> None:
+        """Power the drives at a zero set-point and clear a latched e-stop.
+
+        Raises:
+            DriveFault: while a ``DriveTrip`` fault is active.
+            CommTimeout: while a ``CommLoss`` fault is active.
+        """
+        self._advance(self._now())
+        self._check_comm()
+        if self._drive_fault:
+            raise DriveFault("simulated drive is in fault (injected drive_fault)")
+        self._cmd = [0.0, 0.0, 0.0]
+        self._estop = False
+        self._enabled = True
+
+    async def disable(self) -> None:
+        """Switch the drives off: a controlled stop, then the brakes close.
+
+        Raises:
+            CommTimeout: while a ``CommLoss`` fault is active (the drives stay as they are).
+        """
+        self._advance(self._now())
+        self._check_comm()
+        self._cmd = [0.0, 0.0, 0.0]
+        self._enabled = False
+
+    async def estop(self) -> None:
+        """Latch the e-stop and brake at once (works even while communication is lost)."""
+        self._advance(self._now())
+        self._cmd = [0.0, 0.0, 0.0]
+        self._estop = True
+        self._enabled = False
