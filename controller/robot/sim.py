@@ -831,3 +831,14 @@ class SimRobot:
         self._cmd = [0.0, 0.0, 0.0]
         self._estop = True
         self._enabled = False
+
+    def emergency_halt(self) -> None:
+        """Latch the e-stop from any thread without the event loop (the loop watchdog's stop).
+
+        Synchronous and thread-safe: it only sets flags, which the physics obeys from the last
+        integrated instant on (a stalled loop integrates nothing, so the whole stall brakes);
+        ``enable()`` clears it like any e-stop.
+        """
+        self._cmd = [0.0, 0.0, 0.0]
+        self._estop = True
+        self._enabled = False
