@@ -54,6 +54,8 @@ from controller.robot.patient import VirtualPatient
 from controller.robot.registers import (
     COMMAND_ADDRESS,
     COMMAND_COUNT,
+    DRIVE_FAULT_BITS,
+    DRIVE_FAULTS,
     FAULT_COUNT,
     MAP_VERSION,
     PLACE_COUNT,
@@ -116,13 +118,6 @@ _WRITE_BLOCKS: Final[dict[int, int]] = {
     InjectRegister.PLACE: PLACE_COUNT,
 }
 """Where a write may start and how many registers it must cover (whole blocks only)."""
-
-_DRIVE_BITS: Final = (
-    DeviceStatus.DRIVE1_FAULT,
-    DeviceStatus.DRIVE2_FAULT,
-    DeviceStatus.DRIVE3_FAULT,
-)
-_ALL_DRIVES: Final = _DRIVE_BITS[0] | _DRIVE_BITS[1] | _DRIVE_BITS[2]
 
 
 def injection_for(fault: SimFault, duration_s: float | None = None) -> Injection:
@@ -340,9 +335,11 @@ class DeviceSimulator:
         for injected in self.robot.faults:
             fault = injected.fault
             if isinstance(fault, DriveTrip) and injected.active(t_s):
-                bits |= _ALL_DRIVES if fault.actuator is None else _DRIVE_BITS[fault.actuator - 1]
+                bits |= (
+                    DRIVE_FAULTS if fault.actuator is None else DRIVE_FAULT_BITS[fault.actuator - 1]
+                )
         # The robot reports a fault whose window has just closed until its next update.
-        return bits or _ALL_DRIVES
+        return bits or DRIVE_FAULTS
 
     def state_words(self, state: RobotState) -> list[int]:
         """The input-register block for ``state`` (:data:`STATE_COUNT` words)."""
@@ -535,21 +532,23 @@ def build_simulator(
     watchdog_ms: int = WATCHDOG_DEFAULT_MS,
 ) -> DeviceSimulator:
     """A device simulator for ``device`` on the wall clock, with a virtual patient that pedals
-    ``task`` ("none", "motomed" on the default circle, "cpm" on the default line)."""
+    ``task`` ("none", "motomed" on the default circle, "cpm" on the default line; the pedal
+    starts on the path). Raises ValueError for an unknown task or a bad device option."""
     origin_s = time.monotonic()
 
     def now() -> float:
         return time.monotonic() - origin_s
 
     patient = VirtualPatient(seed=seed)
-    if task == "motomed":
-        patient.start_task(DEFAULT_CIRCLE, "motomed", direction)
-    elif task == "cpm":
-        patient.start_task(DEFAULT_LINE, "cpm", direction)
-    elif task != "none":
-        raise ValueError(f"task must be none, motomed or cpm, got {task!r}")
     config = sim_config_from_options(device) if device.driver == "sim" else SimConfig()
     robot = SimRobot(device, now, patient=patient, config=config, seed=seed)
+    if task != "none":
+        if task not in ("motomed", "cpm"):
+            raise ValueError(f"task must be none, motomed or cpm, got {task!r}")
+        trajectory = DEFAULT_CIRCLE if task == "motomed" else DEFAULT_LINE
+        # The patient needs the pedal on its path (the circle's centre has no tangent).
+        robot.place(trajectory.point_at(0.0))
+        patient.start_task(trajectory, "motomed" if task == "motomed" else "cpm", direction)
     return DeviceSimulator(robot, now, time_origin_us=time_origin_us, watchdog_ms=watchdog_ms)
 
 

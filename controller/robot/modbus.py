@@ -62,7 +62,7 @@ from controller.kinematics import Vec3
 from controller.robot.base import CommandRejected, CommTimeout, DriveFault, RobotFlags, RobotState
 from controller.robot.registers import (
     COMMAND_ADDRESS,
-    DRIVE_FAULTS,
+    DRIVE_FAULT_BITS,
     STATE_ADDRESS,
     STATE_COUNT,
     UINT32_MODULUS,
@@ -294,6 +294,10 @@ class ModbusRobot:
     async def read(self) -> RobotState:
         """Read the state block (one request). Output: the state in mm, mm/s, N and seconds on
         ``now``. Raises ``CommTimeout`` or ``DriverError``."""
+        state, _ = await self._read()
+        return state
+
+    async def _read(self) -> tuple[RobotState, DeviceState]:
         response = await self._request(
             "read state",
             lambda client: client.read_input_registers(
@@ -302,42 +306,42 @@ class ModbusRobot:
         )
         received_s = self._now()
         try:
-            state = decode_state(response.registers)
+            device_state = decode_state(response.registers)
         except DriverError:
             self._failed_since_read = True
             raise
-        timestamp_s = self._clock.observe(state.device_time_us, received_s)
-        force_timestamp_s = self._clock.to_local(state.force_time_us)
-        if state.force_counter == self._last_force_counter:
+        timestamp_s = self._clock.observe(device_state.device_time_us, received_s)
+        force_timestamp_s = self._clock.to_local(device_state.force_time_us)
+        if device_state.force_counter == self._last_force_counter:
             # The same sample as before, whatever its time register says.
             force_timestamp_s = min(force_timestamp_s, self._last_force_timestamp_s)
-        self._last_force_counter = state.force_counter
+        self._last_force_counter = device_state.force_counter
         self._last_force_timestamp_s = force_timestamp_s
 
-        flags = status_to_flags(state.status)
+        flags = status_to_flags(device_state.status)
         if self._failed_since_read:
             flags |= RobotFlags.COMM_FAULT
             self._failed_since_read = False
-        if self._expected_echo is not None and state.heartbeat_echo != self._expected_echo:
+        echo = device_state.heartbeat_echo
+        if self._expected_echo is not None and echo != self._expected_echo:
+            # Another master writes to the device, or it lost our last command.
             logger.warning(
-                "%s echoes heartbeat %d, %d was sent",
-                self.endpoint,
-                state.heartbeat_echo,
-                self._expected_echo,
+                "%s echoes heartbeat %d, %d was sent", self.endpoint, echo, self._expected_echo
             )
             flags |= RobotFlags.COMM_FAULT
         if self._clock.restarts != self._clock_restarts:
             self._clock_restarts = self._clock.restarts
             flags |= RobotFlags.COMM_FAULT
-        self.last_device_state = state
-        return RobotState(
-            lengths_mm=state.lengths_mm,
-            velocities_mm_s=state.velocities_mm_s,
-            mcf_n=state.force_n,
+        self.last_device_state = device_state
+        state = RobotState(
+            lengths_mm=device_state.lengths_mm,
+            velocities_mm_s=device_state.velocities_mm_s,
+            mcf_n=device_state.force_n,
             timestamp_s=timestamp_s,
             force_timestamp_s=force_timestamp_s,
             flags=flags,
         )
+        return state, device_state
 
     async def command(self, velocities_mm_s: Vec3) -> None:
         """Send actuator velocity set-points (mm/s) with the next heartbeat (one request).
@@ -366,12 +370,16 @@ class ModbusRobot:
         await self._write_control(ControlBits.FAULT_RESET | ControlBits.ENABLE, "enable")
         deadline_s = time.monotonic() + self._enable_timeout_s
         while True:
-            await self.read()
-            state = self.last_device_state
-            assert state is not None  # set by read()
-            faults = state.status & DRIVE_FAULTS
-            if faults:
-                raise DriveFault(f"enable refused by {self.endpoint}: {faults!r} active")
+            _, state = await self._read()
+            faulted = [
+                str(number)
+                for number, bit in enumerate(DRIVE_FAULT_BITS, start=1)
+                if state.status & bit
+            ]
+            if faulted:
+                raise DriveFault(
+                    f"enable refused by {self.endpoint}: fault on drive {', '.join(faulted)}"
+                )
             if state.status & DeviceStatus.ESTOP_INPUT:
                 raise DriveFault(f"enable refused by {self.endpoint}: the e-stop circuit is open")
             if state.status & DeviceStatus.ENABLED:
@@ -435,6 +443,10 @@ class ModbusRobot:
         try:
             async with asyncio.timeout(self.timeout_s):
                 response = await call(client)
+        except asyncio.CancelledError:
+            # The answer may still arrive and would be taken for the next request's.
+            self._fail()
+            raise
         except TimeoutError as exc:
             self._fail()
             raise CommTimeout(

@@ -165,9 +165,13 @@ class DeviceStatus(IntFlag):
     POSITION3_INVALID = 1 << 14
 
 
-DRIVE_FAULTS: Final = (
-    DeviceStatus.DRIVE1_FAULT | DeviceStatus.DRIVE2_FAULT | DeviceStatus.DRIVE3_FAULT
+DRIVE_FAULT_BITS: Final = (
+    DeviceStatus.DRIVE1_FAULT,
+    DeviceStatus.DRIVE2_FAULT,
+    DeviceStatus.DRIVE3_FAULT,
 )
+"""The drive fault bit of actuator 1, 2, 3."""
+DRIVE_FAULTS: Final = DRIVE_FAULT_BITS[0] | DRIVE_FAULT_BITS[1] | DRIVE_FAULT_BITS[2]
 POSITION_INVALID: Final = (
     DeviceStatus.POSITION1_INVALID,
     DeviceStatus.POSITION2_INVALID,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
 from dataclasses import dataclass
 
@@ -11,7 +12,12 @@ from pymodbus.constants import ExcCodes
 from controller.device import load_default_device
 from controller.kinematics import Vec3
 from controller.robot import registers as r
-from controller.robot.device_sim import DeviceSimulator, fault_for, injection_for
+from controller.robot.device_sim import (
+    DeviceSimulator,
+    build_simulator,
+    fault_for,
+    injection_for,
+)
 from controller.robot.registers import ControlBits, DeviceState, DeviceStatus, FaultKind, Injection
 from controller.robot.sim import (
     FAULT_TYPES,
@@ -23,6 +29,7 @@ from controller.robot.sim import (
     SimRobot,
     StrokeOverrun,
 )
+from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Trajectory
 
 BLOCK_SIZE = r.InjectRegister.PLACE + r.PLACE_COUNT
 
@@ -305,3 +312,20 @@ def test_every_sim_fault_survives_the_fault_block(fault: SimFault) -> None:
         assert fault_for(decoded) is None
     else:
         assert fault_for(decoded) == fault
+
+
+@pytest.mark.parametrize(("task", "path"), [("motomed", DEFAULT_CIRCLE), ("cpm", DEFAULT_LINE)])
+async def test_built_simulator_puts_the_pedal_on_the_patients_path(
+    task: str, path: Trajectory
+) -> None:
+    sim = build_simulator(load_default_device(), task=task, seed=3)
+    assert sim.robot.patient is not None and sim.robot.patient.in_task
+    assert path.distance_mm(sim.robot.pedal_mm) < 0.1
+    await asyncio.sleep(0.01)
+    state = await sim.step()  # the patient feels the pedal: no undefined tangent
+    assert math.isfinite(state.mcf_n)
+
+
+def test_build_simulator_rejects_an_unknown_task() -> None:
+    with pytest.raises(ValueError, match="task must be none, motomed or cpm"):
+        build_simulator(load_default_device(), task="cycling")

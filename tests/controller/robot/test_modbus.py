@@ -411,7 +411,7 @@ async def test_enable_refused_while_the_estop_button_is_pressed(
 
 async def test_enable_refused_during_a_drive_fault(robot: ModbusRobot, control: SimControl) -> None:
     await control.inject(Injection(FaultKind.DRIVE_FAULT, actuator=3))
-    with pytest.raises(DriveFault, match="DRIVE3_FAULT"):
+    with pytest.raises(DriveFault, match="fault on drive 3"):
         await robot.enable()
     assert (await robot.read()).flags & RobotFlags.DRIVE_FAULT
 
