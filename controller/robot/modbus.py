@@ -311,10 +311,11 @@ class ModbusRobot:
             self._failed_since_read = True
             raise
         timestamp_s = self._clock.observe(device_state.device_time_us, received_s)
-        force_timestamp_s = self._clock.to_local(device_state.force_time_us)
         if device_state.force_counter == self._last_force_counter:
-            # The same sample as before, whatever its time register says.
-            force_timestamp_s = min(force_timestamp_s, self._last_force_timestamp_s)
+            # The same sample as before, whatever its time register says: the same timestamp.
+            force_timestamp_s = self._last_force_timestamp_s
+        else:
+            force_timestamp_s = self._clock.to_local(device_state.force_time_us)
         self._last_force_counter = device_state.force_counter
         self._last_force_timestamp_s = force_timestamp_s
 

@@ -321,6 +321,49 @@ async def test_a_device_speaking_another_map_version_is_refused() -> None:
         await server.shutdown()  # type: ignore[no-untyped-call]
 
 
+async def test_an_unchanged_force_counter_keeps_the_force_timestamp() -> None:
+    """A device whose force time register runs on but whose counter stands still repeats an
+    old sample: the driver keeps that sample's timestamp."""
+    ticks = [0]
+
+    async def advance_times(  # noqa: PLR0917 -- the signature pymodbus calls
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        values: list[int] | list[bool] | None,
+    ) -> None:
+        if values is None and function_code == 4:
+            ticks[0] += 1
+            now_us = 1_000_000 + 10_000 * ticks[0]
+            registers[2:4] = [now_us >> 16, now_us & 0xFFFF]
+            registers[8:10] = [now_us >> 16, now_us & 0xFFFF]  # "fresh", says the register
+
+    words = [r.MAP_VERSION] + [0] * 6 + [r.WATCHDOG_DEFAULT_MS] + [0] * 22
+    words[r.InputRegister.FORCE_COUNTER] = 41
+    server, port = await _serve(
+        SimDevice(
+            id=0,
+            simdata=[
+                SimData(0, values=words, datatype=DataType.REGISTERS),
+                SimData(0x100, count=9, datatype=DataType.REGISTERS),
+            ],
+            action=advance_times,
+        )
+    )
+    try:
+        robot = make_driver(port)
+        first = await robot.read()
+        await asyncio.sleep(0.02)
+        later = await robot.read()
+        assert later.timestamp_s > first.timestamp_s
+        assert later.force_timestamp_s == first.force_timestamp_s
+        await robot.close()
+    finally:
+        await server.shutdown()  # type: ignore[no-untyped-call]
+
+
 # --- against the device simulator --------------------------------------------------------------
 
 
