@@ -50,7 +50,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field, fields
-from typing import Final, Literal, get_args
+from typing import Final, Literal, Protocol, get_args
 
 from controller.kinematics import Vec3
 from controller.trajectory import Trajectory
@@ -67,6 +67,7 @@ __all__ = [
     "Spasm",
     "TaskMode",
     "TaskOutcome",
+    "TaskRecord",
     "VirtualPatient",
     "sample_profile",
 ]
@@ -232,12 +233,27 @@ def _require_finite(obj: object, what: str) -> None:
                 raise PatientError(f"{what} {item.name} must be finite, got {value!r}")
 
 
+class TaskRecord(Protocol):
+    """What the patient is told about a finished task: anything with these two attributes
+    (``TaskOutcome``, or the control loop's ``SessionSummary``)."""
+
+    @property
+    def duration_s(self) -> float:
+        """Time of the task, s."""
+        ...
+
+    @property
+    def cycles(self) -> int:
+        """Cycles completed (the session's count)."""
+        ...
+
+
 @dataclass(frozen=True)
 class TaskOutcome:
-    """What the session recorded about a finished task, as the patient is told it.
+    """A plain ``TaskRecord``.
 
     Attributes:
-        duration_s: active time of the task, s.
+        duration_s: time of the task, s.
         cycles: cycles completed (the session's count).
     """
 
@@ -663,11 +679,13 @@ class VirtualPatient:
 
     # -- the questionnaire --------------------------------------------------------------------
 
-    def answer_questionnaire(self, outcome: TaskOutcome | None = None) -> QuestionnaireAnswer:
+    def answer_questionnaire(
+        self, session_summary: TaskRecord | None = None
+    ) -> QuestionnaireAnswer:
         """Rate the task just done (see the hidden model in the module docstring).
 
         Args:
-            outcome: the session's record of the task; when given, its cycle count and
+            session_summary: the session's record of the task; when given, its cycles and
                 duration set the achieved cadence, otherwise the patient's own count does.
 
         Returns:
@@ -680,12 +698,15 @@ class VirtualPatient:
             raise PatientError("the patient has no task to rate: run one after start_task")
         profile = self.profile
         effort_n = self._effort_ns / self._task_s
-        if outcome is not None:
-            if not (math.isfinite(outcome.duration_s) and outcome.duration_s > 0.0):
-                raise PatientError(f"outcome duration_s must be > 0, got {outcome.duration_s}")
-            if outcome.cycles < 0:
-                raise PatientError(f"outcome cycles must be ≥ 0, got {outcome.cycles}")
-            achieved = 60.0 * outcome.cycles / outcome.duration_s
+        summary = session_summary
+        if summary is not None:
+            if not (math.isfinite(summary.duration_s) and summary.duration_s > 0.0):
+                raise PatientError(
+                    f"session summary duration_s must be > 0, got {summary.duration_s}"
+                )
+            if summary.cycles < 0:
+                raise PatientError(f"session summary cycles must be ≥ 0, got {summary.cycles}")
+            achieved = 60.0 * summary.cycles / summary.duration_s
         else:
             achieved = 60.0 * (self._cycles + self._progress) / self._task_s
         shortfall = max(0.0, 1.0 - achieved / self._cadence_cpm)
