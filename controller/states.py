@@ -258,33 +258,40 @@ class ProgramPhases:
         self.cycle_target = cycle_target
         self.cooldown_ticks = cooldown_ticks
         self.phase = Phase.WARMUP if warmup_ticks > 0 else Phase.ACTIVE
+        self.phase_code = int(self.phase)
         self.done = False
         self.ticks_in_phase = 0
 
     def step(self, active_cycles: int) -> Phase | None:
-        """Account one running tick; returns the new phase when it changes, else None.
+        """Decide the phase of the running tick about to be executed, and count it.
 
-        ``active_cycles`` is the number of cycles completed so far in the active phase.
-        After the last phase ``done`` becomes True (the phase attribute keeps its last value).
+        ``active_cycles`` is the number of cycles completed so far in the active phase. Returns
+        the new phase when this tick starts one, else None. When the program is over, ``done``
+        becomes True instead (the phase attribute keeps its last value) and the tick is not
+        counted. ``phase_code`` is ``int(phase)``, kept for the telemetry hot path.
         """
         if self.done:
             return None
-        self.ticks_in_phase += 1
-        if self.phase is Phase.WARMUP:
-            if self.ticks_in_phase >= self.warmup_ticks:
-                return self._enter(Phase.ACTIVE)
-        elif self.phase is Phase.ACTIVE:
-            if (self.active_ticks is not None and self.ticks_in_phase >= self.active_ticks) or (
-                self.cycle_target is not None and active_cycles >= self.cycle_target
-            ):
-                if self.cooldown_ticks > 0:
-                    return self._enter(Phase.COOLDOWN)
+        changed: Phase | None = None
+        if self.phase is Phase.WARMUP and self.ticks_in_phase >= self.warmup_ticks:
+            changed = self._enter(Phase.ACTIVE)
+        if self.phase is Phase.ACTIVE and (
+            (self.active_ticks is not None and self.ticks_in_phase >= self.active_ticks)
+            or (self.cycle_target is not None and active_cycles >= self.cycle_target)
+        ):
+            if self.cooldown_ticks > 0:
+                changed = self._enter(Phase.COOLDOWN)
+            else:
                 self.done = True
-        elif self.ticks_in_phase >= self.cooldown_ticks:
+                return None
+        if self.phase is Phase.COOLDOWN and self.ticks_in_phase >= self.cooldown_ticks:
             self.done = True
-        return None
+            return None
+        self.ticks_in_phase += 1
+        return changed
 
     def _enter(self, phase: Phase) -> Phase:
         self.phase = phase
+        self.phase_code = int(phase)
         self.ticks_in_phase = 0
         return phase

@@ -288,6 +288,11 @@ class TelemetryBuffer:
         return self._session_id
 
     @property
+    def session_chunks(self) -> int:
+        """Chunks published for the current (or, after ``end``, the last) session."""
+        return self._seq
+
+    @property
     def pending_samples(self) -> int:
         """Samples written into the current, not yet published chunk."""
         return self._n

@@ -123,14 +123,15 @@ def test_entry_and_exit_logged_and_listeners_called(caplog: pytest.LogCaptureFix
 
 
 def run_program(program: ProgramPhases, cycles_at: dict[int, int], max_ticks: int) -> list[Phase]:
+    """The phase of every running tick until the program is done."""
     phases = []
     cycles = 0
     for tick in range(max_ticks):
+        cycles = cycles_at.get(tick, cycles)
+        program.step(cycles)
         if program.done:
             break
         phases.append(program.phase)
-        cycles = cycles_at.get(tick, cycles)
-        program.step(cycles)
     return phases
 
 
@@ -150,15 +151,19 @@ def test_program_skips_empty_passive_phases() -> None:
 
 def test_cycle_target_ends_active_phase_first() -> None:
     program = ProgramPhases(warmup_ticks=0, active_ticks=1000, cycle_target=2, cooldown_ticks=1)
-    phases = run_program(program, {4: 1, 9: 2}, 100)
+    # The second cycle completes during tick 9: tick 10 is the first of the cool-down.
+    phases = run_program(program, {5: 1, 10: 2}, 100)
     assert phases == [Phase.ACTIVE] * 10 + [Phase.COOLDOWN]
 
 
 def test_step_reports_phase_changes() -> None:
     program = ProgramPhases(warmup_ticks=1, active_ticks=None, cycle_target=1, cooldown_ticks=1)
+    assert program.phase is Phase.WARMUP
+    assert program.step(0) is None
     assert program.step(0) is Phase.ACTIVE
     assert program.step(0) is None
     assert program.step(1) is Phase.COOLDOWN
+    assert program.phase_code == 2
     assert program.step(1) is None
     assert program.done
 
