@@ -15,7 +15,9 @@ device file says ``driver = "modbus"``; its ``[driver_options]`` are read by
     watchdog_ms = 50         # heartbeat watchdog the device enforces, ms (5..1000)
 
 Per tick the control loop calls ``read()`` (one read of the 30-word input block, code 04) and
-``command(v)`` (one write of the 7-word command block with a fresh heartbeat, code 16).
+``command(v)`` (one write of the 7-word command block with a fresh heartbeat, code 16). The
+loop's watchdog thread may call ``emergency_halt()``, which latches an e-stop over a blocking
+socket of its own, without the event loop.
 
 Errors::
 
@@ -49,6 +51,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import socket
+import threading
 import time
 from collections.abc import Awaitable, Callable
 from typing import Final
@@ -63,6 +67,7 @@ from controller.robot.base import CommandRejected, CommTimeout, DriveFault, Robo
 from controller.robot.registers import (
     COMMAND_ADDRESS,
     DRIVE_FAULT_BITS,
+    MBAP_HEADER_BYTES,
     STATE_ADDRESS,
     STATE_COUNT,
     UINT32_MODULUS,
@@ -72,10 +77,12 @@ from controller.robot.registers import (
     DeviceStatus,
     DriverError,
     HoldingRegister,
+    check_write_register_reply,
     decode_state,
     encode_control,
     encode_velocity_command,
     encode_watchdog_ms,
+    encode_write_register_adu,
     next_heartbeat,
     status_to_flags,
 )
@@ -100,6 +107,16 @@ _MODBUS_EXCEPTIONS: Final = {
     4: "device failure",
     6: "device busy",
 }
+
+
+def _receive(sock: socket.socket, count: int) -> bytes:
+    data = b""
+    while len(data) < count:
+        chunk = sock.recv(count - len(data))
+        if not chunk:
+            raise ConnectionResetError("connection closed by the device")
+        data += chunk
+    return data
 
 
 class DeviceClock:
@@ -221,6 +238,8 @@ class ModbusRobot:
         self._last_force_timestamp_s = -math.inf
         self.last_device_state: DeviceState | None = None
         """The last state block read, in device units (for diagnostics and tests)."""
+        self._halt_lock = threading.Lock()
+        self._halt_transaction = 0
 
     @classmethod
     def from_device(cls, device: DeviceConfig, now: Callable[[], float]) -> ModbusRobot:
@@ -412,6 +431,38 @@ class ModbusRobot:
             lambda c: c.write_register(HoldingRegister.CONTROL, word, device_id=self.unit_id),
         )
         logger.warning("%s e-stop sent", self.endpoint)
+
+    def emergency_halt(self) -> None:
+        """Latch an e-stop from any thread, without the event loop (the loop watchdog's stop).
+
+        Synchronous and thread-safe: it writes ``ESTOP`` to the control word over a TCP
+        connection of its own (one function-06 frame built by ``encode_write_register_adu``),
+        waiting at most ``timeout_s`` each for the connection and the answer; ``enable()``
+        clears it like any e-stop. Raises ``CommTimeout`` if the device could not be reached
+        and ``DriverError`` for a wrong answer; the device's heartbeat watchdog stops the drives
+        in any case, since a stalled loop sends no heartbeat.
+        """
+        with self._halt_lock:
+            self._halt_transaction = self._halt_transaction % 0xFFFF + 1
+            frame = encode_write_register_adu(
+                self._halt_transaction,
+                self.unit_id,
+                HoldingRegister.CONTROL,
+                encode_control(ControlBits.ESTOP),
+            )
+        try:
+            with socket.create_connection((self.host, self.port), timeout=self.timeout_s) as sock:
+                sock.settimeout(self.timeout_s)
+                sock.sendall(frame)
+                header = _receive(sock, MBAP_HEADER_BYTES)
+                body_bytes = int.from_bytes(header[4:6], "big") - 1
+                if not 0 < body_bytes <= 253:
+                    raise DriverError(f"emergency halt: malformed answer {header.hex()}")
+                reply = header + _receive(sock, body_bytes)
+        except OSError as exc:
+            raise CommTimeout(f"emergency halt: {self.endpoint} not reached: {exc!r}") from exc
+        check_write_register_reply(frame, reply)
+        logger.warning("%s emergency halt: e-stop latched", self.endpoint)
 
     async def _send_command(self, words: list[int]) -> None:
         await self._request(

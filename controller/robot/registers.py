@@ -90,7 +90,7 @@ STATE_COUNT: Final = 30
 class HoldingRegister(IntEnum):
     """Holding register addresses (function codes 03/06/16): the controller's commands."""
 
-    CONTROL = 0x0100  # uint16, ControlBits; self-clearing (reads back 0 once acted on)
+    CONTROL = 0x0100  # uint16, ControlBits; acted on at each write, reads back the last word
     HEARTBEAT = 0x0101  # uint16, written with every velocity command, 1..65535
     VELOCITY_COMMAND_1 = 0x0102  # int32 (2 words) each, 0.001 mm/s
     VELOCITY_COMMAND_2 = 0x0104
@@ -115,7 +115,7 @@ class InjectRegister(IntEnum):
     FAULT_OVERSHOOT = 0x0204  # int32 (2 words): stroke_overrun overshoot, 0.001 mm
     FAULT_END = 0x0206  # uint16: stroke_overrun end, 0 = min, 1 = max
     FAULT_DURATION_MS = 0x0207  # uint32 (2 words): 0 = until cleared
-    CLEAR = 0x0209  # uint16: write 1 to end every injected fault; self-clearing
+    CLEAR = 0x0209  # uint16: write 1 to end every injected fault
     EXTERNAL_FORCE = 0x020A  # int32 (2 words), extra force on the pedal axis, 0.01 N, + = push
     PLACE = 0x020C  # 3 x int32 (6 words), put the pedal at x, y, z in {O-XYZ}, 0.001 mm
 
@@ -593,3 +593,45 @@ def decode_point(words: Sequence[int]) -> Vec3:
     """A pedal position in mm from its six words (the device side of :func:`encode_point`)."""
     check_words(words, PLACE_COUNT, "place")
     return _words_vec3(words, POSITION_COUNTS_PER_MM)
+
+
+MBAP_HEADER_BYTES: Final = 7
+"""Modbus TCP header: transaction id, protocol id (0), length, unit id."""
+
+
+def encode_write_register_adu(transaction_id: int, unit_id: int, address: int, value: int) -> bytes:
+    """A complete Modbus TCP frame writing one holding register (function 06).
+
+    For the synchronous emergency path, which sends it over a socket of its own. Inputs: the
+    transaction id (0..65535), unit id (0..255), register address and value (0..65535).
+    Output: the 12 bytes (MBAP header, then the PDU). Raises DriverError for a field out of range.
+    """
+    for name, field, high in (
+        ("transaction_id", transaction_id, WORD_MAX),
+        ("unit_id", unit_id, 0xFF),
+        ("address", address, WORD_MAX),
+        ("value", value, WORD_MAX),
+    ):
+        if not 0 <= field <= high:
+            raise DriverError(f"{name}: {field} is outside 0..{high}")
+    return bytes(
+        (
+            transaction_id >> 8, transaction_id & 0xFF,
+            0, 0,  # protocol id: Modbus
+            0, 6,  # length: unit id + 5 PDU bytes
+            unit_id,
+            0x06,
+            address >> 8, address & 0xFF,
+            value >> 8, value & 0xFF,
+        )
+    )  # fmt: skip
+
+
+def check_write_register_reply(request: bytes, reply: bytes) -> None:
+    """Check the answer to :func:`encode_write_register_adu`'s frame: a normal answer echoes the
+    request. Raises DriverError for a Modbus exception answer or any other answer."""
+    if reply == request:
+        return
+    if len(reply) == 9 and reply[:4] == request[:4] and reply[7] == 0x86:
+        raise DriverError(f"write register: the device answered Modbus exception {reply[8]}")
+    raise DriverError(f"write register: unexpected answer {reply.hex()}")

@@ -516,6 +516,32 @@ async def test_a_silent_device_times_out_and_the_driver_reconnects(
     assert not (await robot.read()).flags & RobotFlags.ENABLED
 
 
+async def test_emergency_halt_from_another_thread_latches_an_estop(robot: ModbusRobot) -> None:
+    await robot.enable()
+    await drive(robot, (0.0, 0.0, 25.0), 0.1)
+    await asyncio.to_thread(robot.emergency_halt)  # no event loop on that thread
+    state = await drive(robot, (0.0, 0.0, 25.0), 0.15)
+    assert state.flags & RobotFlags.ESTOP_INPUT
+    assert not state.flags & RobotFlags.ENABLED
+    assert state.velocities_mm_s == (0.0, 0.0, 0.0)
+    await robot.enable()
+    assert (await robot.read()).flags & RobotFlags.ENABLED
+
+
+def test_emergency_halt_without_a_device_is_a_comm_timeout() -> None:
+    with pytest.raises(CommTimeout, match="emergency halt"):
+        make_driver(free_port()).emergency_halt()
+
+
+async def test_the_simulator_refuses_writes_outside_the_map(control: SimControl) -> None:
+    for address, words in ((0, [1]), (0x0300, [1]), (r.COMMAND_ADDRESS, [1, 0, 0])):
+        response = await control.client.write_registers(address, words, device_id=1)
+        assert response.isError()
+        assert response.exception_code == 2  # illegal data address
+    response = await control.client.write_registers(r.HoldingRegister.WATCHDOG_MS, [2000])
+    assert response.isError() and response.exception_code == 3  # illegal data value
+
+
 async def test_the_factory_builds_the_driver_from_the_device_file(device_sim: SimProcess) -> None:
     device = modbus_device(host="127.0.0.1", port=device_sim.port, unit_id=7, timeout_s=TIMEOUT_S)
     robot = make_robot(device, time.monotonic)

@@ -315,3 +315,24 @@ def test_status_to_flags() -> None:
         F.FORCE_SATURATED | F.STROKE_LIMIT
     )
     assert r.status_to_flags(S.WATCHDOG_TRIPPED) == F.COMM_FAULT
+
+
+def test_write_register_frame_bytes() -> None:
+    frame = r.encode_write_register_adu(0x0102, 1, 0x0100, 0x0004)
+    assert frame == bytes.fromhex("0102 0000 0006 01 06 0100 0004")
+    assert r.encode_write_register_adu(0xFFFF, 0xFF, 0xFFFF, 0) == bytes.fromhex(
+        "FFFF 0000 0006 FF 06 FFFF 0000"
+    )
+    with pytest.raises(DriverError, match="unit_id: 256"):
+        r.encode_write_register_adu(1, 256, 0x0100, 4)
+    with pytest.raises(DriverError, match="value: 65536"):
+        r.encode_write_register_adu(1, 1, 0x0100, 0x10000)
+
+
+def test_write_register_reply_check() -> None:
+    frame = bytes.fromhex("0102 0000 0006 01 06 0100 0004")
+    r.check_write_register_reply(frame, frame)
+    with pytest.raises(DriverError, match="Modbus exception 2"):
+        r.check_write_register_reply(frame, bytes.fromhex("0102 0000 0003 01 86 02"))
+    with pytest.raises(DriverError, match="unexpected answer"):
+        r.check_write_register_reply(frame, bytes.fromhex("0103 0000 0006 01 06 0100 0004"))
