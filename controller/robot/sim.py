@@ -95,7 +95,8 @@ class SimConfig:
         force_saturation_n: the sensor's range, ±N.
         substep_s: physics integration step, s.
         patient_period_s: how often the patient feels the pedal and updates its force, s
-            (a multiple of ``substep_s``).
+            (a multiple of ``substep_s``; 2 ms: a person's motor control is orders of magnitude
+            slower, and forward kinematics at every substep would double the cost of a read).
         home_mm: where the pedal stands when the robot is created ({O-XYZ}, mm; the default
             is the centre of the reference circle of DESIGN.md §5).
     """
