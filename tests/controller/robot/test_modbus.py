@@ -612,3 +612,32 @@ async def test_timestamps_stay_monotonic_across_the_device_counter_wrap(tmp_path
         sim.stop()
     assert any(later < earlier for earlier, later in itertools.pairwise(raw))  # wrapped
     assert all(later > earlier for earlier, later in itertools.pairwise(stamps))
+
+
+@pytest.mark.slow
+async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
+    """The control loop, unchanged, runs a MOTomed session on the simulated robot behind the
+    register map: only the device file differs from a simulated run."""
+    from controller.clock import RealClock
+    from controller.loop import ControlLoop, run_session
+    from controller.session import SessionSpec
+
+    sim = SimProcess(tmp_path, "--task", "motomed", "--seed", "5")
+    try:
+        device = modbus_device(host="127.0.0.1", port=sim.port, timeout_s=0.05)
+        clock = RealClock()
+        robot = make_robot(device, clock.now)
+        # 100 Hz: the machine running the tests is shared, 500 Hz is for bench/ to measure.
+        loop = ControlLoop(robot, device, clock, period_s=0.01, watchdog_timeout_s=0.5)
+        spec = SessionSpec.model_validate(
+            {"session_id": "modbus-1", "mode": "motomed", "duration_s": 2.0, "period_s": 0.01}
+        )
+        summary = await run_session(loop, spec, max_s=10.0)
+        assert isinstance(robot, ModbusRobot)
+        await robot.close()
+    finally:
+        sim.stop()
+    assert summary.reason == "program complete", sim.log()[-2000:]
+    assert summary.safety_events == 0
+    assert summary.mean_speed_mm_s > 20.0  # the patient in the simulator's process pedals
+    assert summary.rms_error_mm < 10.0
