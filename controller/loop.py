@@ -822,15 +822,17 @@ class ControlLoop:
                 planned = _ZERO
                 v_n = v_t = 0.0
                 flags_extra |= _F_TRIGGERED
+                tick, time_s = self._labels(k)
                 self._on_verdict(
                     self.supervisor.trigger(
-                        Kind.KINEMATICS, value=1.0, threshold=0.0, tick=s.tick,
-                        time_s=s.time_s, message=f"planning: {exc}",
+                        Kind.KINEMATICS, value=1.0, threshold=0.0, tick=tick, time_s=time_s,
+                        message=f"planning: {exc}",
                     ),
                     k,
                 )  # fmt: skip
             else:
-                bad = self.supervisor.check_command(planned, s.tick, s.time_s)
+                tick, time_s = self._labels(k)
+                bad = self.supervisor.check_command(planned, tick, time_s)
                 if bad is not OK:
                     planned = _ZERO
                     flags_extra |= _F_TRIGGERED
@@ -857,9 +859,10 @@ class ControlLoop:
             await robot.command(command)
         except CommandRejected as exc:
             command = _ZERO
+            tick, time_s = self._labels(k)
             self._on_verdict(
                 self.supervisor.trigger(
-                    Kind.NON_FINITE, value=1.0, threshold=0.0, tick=s.tick, time_s=s.time_s,
+                    Kind.NON_FINITE, value=1.0, threshold=0.0, tick=tick, time_s=time_s,
                     message=f"robot rejected the command: {exc}",
                 ),
                 k,
@@ -1011,8 +1014,10 @@ class ControlLoop:
         reason = "; ".join(e.message for e in verdict.events)
         state = self.machine.state
         if action is Action.ESTOP:
-            self._estop_robot = True
-            self._fire(Trigger.ESTOP, k, reason)
+            # The robot's own e-stop input is already latched; a request must reach it.
+            requested = any(e.kind == Kind.ESTOP_REQUEST for e in verdict.events)
+            if self._fire(Trigger.ESTOP, k, reason) or requested:
+                self._estop_robot = True
             self._end_session(k, f"estop: {kinds}")
         elif action is Action.FAULT:
             if self._fire(Trigger.FAULT, k, reason):
