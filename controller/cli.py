@@ -224,6 +224,7 @@ def _case_fields(run: CaseRun) -> dict[str, Any]:
         "start_mm": list(case.start_mm),
         "feedforward": run.config.params.feedforward,
         "final_state": run.final_state,
+        "finished": run.finished,
         "end_reason": run.end_reason,
         "safety_events": list(run.safety_events),
     }
@@ -234,7 +235,23 @@ def _fmt(value: float | None, spec: str = ".2f") -> str:
 
 
 def _percent(fraction: float | None) -> str:
-    return "—" if fraction is None or not math.isfinite(fraction) else f"{100 * fraction:+.0f}%"
+    if fraction is None or not math.isfinite(fraction):
+        return "—"
+    return f"{round(100 * fraction) + 0:+d}%"  # + 0 turns a rounded −0 into 0
+
+
+def _print_notes(records: list[dict[str, Any]]) -> None:
+    """One line per run that did not simply run its course: safety events, unfinished."""
+    for r in records:
+        events: list[str] = r["safety_events"]
+        if not events and r["finished"] and r["final_state"] == "stopped":
+            continue
+        counts = ", ".join(f"{kind} ×{events.count(kind)}" for kind in dict.fromkeys(events))
+        print(
+            f"note: {r['name']} (feed-forward {'on' if r['feedforward'] else 'off'}): "
+            f"{len(events)} safety event(s){' (' + counts + ')' if counts else ''}; "
+            f"{r['end_reason']}"
+        )
 
 
 _CHATTY_LOGGERS: Final = ("controller.states", "controller.loop", "controller.robot")
@@ -339,6 +356,7 @@ def _print_trajectory_table(records: list[dict[str, Any]]) -> None:
         "times in s since the session start; 'paper' is the paper's time under the case's "
         "criterion (circle: 5 mm, line: 10 % of e0); errors in mm"
     )
+    _print_notes(records)
 
 
 def _print_trajectory_comparison(records: list[dict[str, Any]]) -> None:
@@ -360,6 +378,7 @@ def _print_trajectory_comparison(records: list[dict[str, Any]]) -> None:
             f"{_fmt(a['max_abs_error_after_4s_mm']):>12} {_fmt(b['max_abs_error_after_4s_mm']):>10}"
         )
     print("times in s under the case's criterion; errors in mm from 4 s to the end of the run")
+    _print_notes(records)
 
 
 # -- helrr experiment force-velocity ------------------------------------------------------------
@@ -443,3 +462,4 @@ def _print_force_velocity_table(records: list[dict[str, Any]]) -> None:
         "forces: filtered MCF; speeds mm/s along the intended direction; 'map' compares the "
         "actual speed with Eq. 20 of the force after the fitted lag"
     )
+    _print_notes(records)

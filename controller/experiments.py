@@ -47,7 +47,7 @@ from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
 from controller.safety import SafetyEvent
 from controller.session import ALLOWED_PERIODS_S, Mode, SessionSpec, TrajectorySpec
-from controller.states import STATE_CODES, State
+from controller.states import STATE_CODES, State, TransitionError
 from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS, TelemetryChunk
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Trajectory
 
@@ -115,6 +115,16 @@ _ARM_TICKS: Final = 100
 
 _FINISH_MARGIN_S: Final = 5.0
 """Loop time allowed after a session's duration for its controlled stop and summary, s."""
+
+
+def _max_session_s(spec: SessionSpec) -> float:
+    """Loop time a session can take, s: its duration, the spasm pauses that do not count toward
+    it (at most ``max_spasms`` + 1 before the streak ends the session, per window begun), and
+    the controlled stop."""
+    safety = spec.safety
+    windows = 1 + math.floor((spec.duration_s or 0.0) / safety.spasm_window_s)
+    pauses_s = windows * (safety.max_spasms + 1) * (safety.spasm_pause_s + safety.spasm_min_s)
+    return (spec.duration_s or 0.0) + pauses_s + _FINISH_MARGIN_S
 
 
 class ExperimentError(ValueError):
@@ -333,6 +343,8 @@ class CaseRun:
         final_state: the controller state the session ended in ("stopped" when it ran its
             course; "fault"/"estop" when the supervisor stopped it).
         end_reason: why it ended (the session summary's reason).
+        finished: False when the session had not ended in the time it could take (see
+            ``run_case_async``) and the experiment stopped it.
     """
 
     case: ExperimentCase
@@ -342,6 +354,7 @@ class CaseRun:
     safety_events: tuple[str, ...] = ()
     final_state: str = ""
     end_reason: str = ""
+    finished: bool = True
 
     @property
     def t_s(self) -> Array:
@@ -735,13 +748,24 @@ async def run_case_async(case: ExperimentCase, config: RunConfig) -> CaseRun:
     if loop.state is not State.READY:
         raise ExperimentError(f"case {case.name}: the simulated robot did not become ready")
     patient.start_task(trajectory, case.mode, case.direction)
-    summary: SessionSummary = await run_session(
-        loop, spec, max_s=config.duration_s + _FINISH_MARGIN_S
-    )
+    max_s = _max_session_s(spec)
+    unfinished = ""
+    try:
+        summary: SessionSummary = await run_session(loop, spec, max_s=max_s)
+    except TimeoutError:
+        # E.g. held in a spasm pause by a patient who never relaxes: stop it and keep the record.
+        unfinished = f"not finished after {max_s:g} s (state {loop.state.value}), stopped: "
+        try:
+            loop.stop()
+            summary = await run_session(loop, spec, max_s=_FINISH_MARGIN_S)
+        except (TimeoutError, TransitionError) as exc:
+            raise ExperimentError(
+                f"case {case.name}: the session could not be ended: {exc}"
+            ) from exc
     chunks = loop.telemetry.record.drain()
     events = loop.events.drain()
     safety = tuple(e.kind for e in events if isinstance(e, SafetyEvent))
-    logger.info(
+    logger.debug(
         "case %s (feed-forward %s): %s after %.2f s, %d safety event(s)",
         case.name,
         "on" if config.params.feedforward else "off",
@@ -756,5 +780,6 @@ async def run_case_async(case: ExperimentCase, config: RunConfig) -> CaseRun:
         columns=arrays_from_chunks(chunks),
         safety_events=safety,
         final_state=summary.final_state.value,
-        end_reason=summary.reason,
+        end_reason=unfinished + summary.reason,
+        finished=not unfinished,
     )

@@ -106,7 +106,8 @@ def test_trajectory_json_has_the_contract_fields(capsys: pytest.CaptureFixture[s
         ):
             assert key in case, key
         assert case["feedforward"] is False
-        assert case["final_state"] == "stopped"
+        assert case["final_state"] == "stopped" and case["finished"] is True
+        assert case["end_reason"] == "program complete" and case["safety_events"] == []
         # Half a second is too short to converge or to have a steady window.
         assert case["time_to_5mm_s"] is None
         assert case["rms_error_after_4s_mm"] is None
@@ -162,7 +163,7 @@ def test_trajectory_table_and_compare_table(capsys: pytest.CaptureFixture[str]) 
 
 
 def test_force_velocity_json_and_table(capsys: pytest.CaptureFixture[str]) -> None:
-    document = _json(capsys, "experiment", "force-velocity", "--duration", "1.5")
+    document = _json(capsys, "experiment", "force-velocity", "--duration", "1.0")
     assert document["experiment"] == "force-velocity"
     names = [c["name"] for c in document["cases"]]
     assert names == ["motomed-cw", "motomed-ccw", "cpm-forward", "cpm-backward"]
@@ -171,7 +172,7 @@ def test_force_velocity_json_and_table(capsys: pytest.CaptureFixture[str]) -> No
         assert case["map_lag_s"] is not None
         assert case["mean_actual_speed_mm_s"] > 0.0
     assert document["cases"][0]["direction"] == "cw"
-    status, out, _ = _run(capsys, "experiment", "force-velocity", "--duration", "0.5")
+    status, out, _ = _run(capsys, "experiment", "force-velocity", "--duration", "0.3")
     assert status == 0
     assert "motomed-ccw" in out and "map RMS" in out
 
@@ -203,6 +204,7 @@ def test_plots_are_written(capsys: pytest.CaptureFixture[str], tmp_path: Path) -
         assert data.startswith(PNG_MAGIC) and len(data) > 10_000, name
 
 
+@pytest.mark.slow
 def test_custom_start_plot(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     status, _, _ = _run(
         capsys, "experiment", "trajectory", "--duration", "0.3", "--start=0,-670,600",

@@ -27,7 +27,7 @@ from controller.experiments import (
     trajectory_metrics,
     validate_start,
 )
-from controller.fpvc import DEFAULT_PARAMS, tangential_speed
+from controller.fpvc import DEFAULT_PARAMS, PRESETS, tangential_speed
 from controller.states import STATE_CODES
 from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS, TelemetryChunk
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE
@@ -351,3 +351,19 @@ def test_force_velocity_cases_start_on_the_path() -> None:
 def test_a_custom_case_has_no_paper_reference() -> None:
     case: ExperimentCase = custom_case((0.0, -670.0, 600.0), "motomed", "cw")
     assert case.paper_time_s is None and case.criterion is None and case.direction == "cw"
+
+
+@pytest.mark.slow
+def test_the_paper_literal_values_are_too_slow_for_the_cadence() -> None:
+    """With k_l = 0.75 mm/(N·s) and V_lm = 7 mm/s as printed, 8 cycles/min (≈ 84 mm/s) needs
+    ≈ 1350 N: the patient strains past the spasm threshold, the supervisor pauses the session
+    and, since the patient keeps straining, the pause never ends; the experiment stops it."""
+    config = RunConfig(duration_s=6.0, params=PRESETS["paper-literal"])
+    run = run_case(CASES["motomed-cw"], config)
+    assert not run.finished
+    assert "spasm" in run.safety_events
+    assert run.end_reason.startswith("not finished")
+    assert run.final_state == "stopped"
+    metrics = force_velocity_metrics(run)
+    assert metrics.peak_push_n > 120.0
+    assert metrics.max_desired_speed_mm_s < 30.0
