@@ -4,7 +4,9 @@ Starts the device simulator (``python -m controller.robot.device_sim``) in its o
 free loopback port, unless ``--port`` names a device that is already running, then times N
 cycles of the driver (``ModbusRobot``): the state read (function code 04, 30 words) and the
 velocity command with its heartbeat (function code 16, 7 words), back to back as fast as they
-go, and again paced at the control period. Prints percentiles in µs.
+go, and again paced at the control period. Prints percentiles in µs, and the CPU time both
+processes spend per cycle (a figure that, unlike the latencies, does not depend much on what
+else the machine is doing).
 
     .venv/bin/python bench/bench_modbus.py [--cycles N] [--period-ms T] [--host H --port P]
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import statistics
 import subprocess
 import sys
@@ -42,6 +45,14 @@ def start_simulator(directory: Path) -> tuple[subprocess.Popen[bytes], int]:
     return process, int(port_file.read_text(encoding="utf-8"))
 
 
+def process_cpu_s(pid: int | None) -> float:
+    """User + system CPU time of process ``pid`` (None: this process), s (Linux /proc)."""
+    if pid is None:
+        return time.process_time()
+    fields = Path(f"/proc/{pid}/stat").read_text(encoding="utf-8").rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def percentiles(samples_s: list[float]) -> str:
     ordered = sorted(samples_s)
 
@@ -54,7 +65,9 @@ def percentiles(samples_s: list[float]) -> str:
     )
 
 
-async def measure(host: str, port: int, cycles: int, period_s: float) -> None:
+async def measure(
+    host: str, port: int, cycles: int, period_s: float, device_pid: int | None = None
+) -> None:
     robot = ModbusRobot(load_default_device(), host, port, timeout_s=0.5)
     await robot.connect()
     await robot.enable()
@@ -66,6 +79,9 @@ async def measure(host: str, port: int, cycles: int, period_s: float) -> None:
     reads: list[float] = []
     writes: list[float] = []
     pairs: list[float] = []
+    cpu_client_s = process_cpu_s(None)
+    cpu_device_s = process_cpu_s(device_pid) if device_pid is not None else 0.0
+    wall_s = time.perf_counter()
     for _ in range(cycles):
         t0 = time.perf_counter()
         await robot.read()
@@ -76,10 +92,18 @@ async def measure(host: str, port: int, cycles: int, period_s: float) -> None:
         writes.append(t2 - t1)
         pairs.append(t2 - t0)
         command = (-command[0], 0.0, -command[2])
+    wall_s = time.perf_counter() - wall_s
+    cpu_client_s = process_cpu_s(None) - cpu_client_s
     print(f"back to back, {cycles} cycles")
     print(f"  read()            {percentiles(reads)}")
     print(f"  command()         {percentiles(writes)}")
     print(f"  read + command    {percentiles(pairs)}")
+    print(f"  CPU per cycle: driver {cpu_client_s / cycles * 1e6:.0f} µs", end="")
+    if device_pid is not None:
+        cpu_device_s = process_cpu_s(device_pid) - cpu_device_s
+        # The simulator also runs its 2 ms physics tick meanwhile; that share is included.
+        print(f", device simulator {cpu_device_s / cycles * 1e6:.0f} µs", end="")
+    print(f" (over {wall_s:.2f} s of wall time)")
 
     paced: list[float] = []
     overruns = 0
@@ -115,7 +139,7 @@ def main() -> None:
         process, port = start_simulator(Path(directory))
         try:
             print(f"device simulator on 127.0.0.1:{port} (separate process)")
-            asyncio.run(measure("127.0.0.1", port, args.cycles, args.period_ms / 1e3))
+            asyncio.run(measure("127.0.0.1", port, args.cycles, args.period_ms / 1e3, process.pid))
         finally:
             process.terminate()
             process.wait(timeout=10.0)

@@ -17,6 +17,7 @@ from controller.robot.device_sim import (
     build_simulator,
     fault_for,
     injection_for,
+    main,
 )
 from controller.robot.registers import ControlBits, DeviceState, DeviceStatus, FaultKind, Injection
 from controller.robot.sim import (
@@ -329,3 +330,24 @@ async def test_built_simulator_puts_the_pedal_on_the_patients_path(
 def test_build_simulator_rejects_an_unknown_task() -> None:
     with pytest.raises(ValueError, match="task must be none, motomed or cpm"):
         build_simulator(load_default_device(), task="cycling")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--port", "70000"], "--port must be in 0..65535"),
+        (["--port", "0", "--tick-ms", "0"], "--tick-ms must be in 0.1..100"),
+        (["--port", "0", "--watchdog-ms", "2"], "watchdog_ms: 2 is outside 5..1000"),
+        (["--port", "0", "--time-origin-us", "-1"], "time_origin_us must be in"),
+        (["--port", "0", "--device", "/nonexistent/robot.toml"], "robot.toml"),
+    ],
+)
+def test_command_line_errors_are_one_line_and_status_2(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert message in error
+    assert "Traceback" not in capsys.readouterr().err
