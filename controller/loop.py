@@ -82,7 +82,7 @@ from controller.states import (
     Trigger,
 )
 from controller.telemetry import BoundedQueue, TelemetryBuffer
-from controller.trajectory import CycleCounter, Trajectory, TrajectoryError
+from controller.trajectory import CycleCounter, PathPoint, Trajectory, TrajectoryError
 from controller.watchdog import EmergencyHalt, Watchdog
 
 logger = logging.getLogger(__name__)
@@ -817,7 +817,7 @@ class ControlLoop:
         planned = _ZERO
         if state is _RUNNING and session is not None and located:
             try:
-                planned, v_n, v_t = self._plan(session, pedal, filtered, along_mm)
+                planned, v_n, v_t = self._plan(session, pedal, filtered, where)
             except (KinematicsError, PlannerError, TrajectoryError) as exc:
                 planned = _ZERO
                 v_n = v_t = 0.0
@@ -943,18 +943,22 @@ class ControlLoop:
     # --- planning and limiting -----------------------------------------------------------------
 
     def _plan(
-        self, session: _Session, pedal: Vec3, filtered_n: float, along_mm: float
+        self, session: _Session, pedal: Vec3, filtered_n: float, where: PathPoint
     ) -> tuple[Vec3, float, float]:
+        # ``where`` is this tick's ``locate(pedal)``: handed on so the planner does not project
+        # the pedal a second time.
         spec = session.spec
         params = session.params
         trajectory = session.trajectory
         if session.program.phase is Phase.ACTIVE:
-            desired = desired_velocity(pedal, filtered_n, trajectory, params, spec.direction)
+            desired = desired_velocity(
+                pedal, filtered_n, trajectory, params, spec.direction, located=where
+            )
         else:
-            heading = session.shuttle.update(along_mm) if session.shuttle is not None else 1
+            heading = session.shuttle.update(where.along_mm) if session.shuttle is not None else 1
             desired = passive_velocity(
                 pedal, trajectory, spec.program.passive_speed_mm_s, spec.direction, params,
-                cpm_heading=heading,
+                cpm_heading=heading, located=where,
             )  # fmt: skip
         vx, vy, vz = desired.total_mm_s
         v_t = desired.v_t_mm_s
