@@ -27,7 +27,6 @@ shown as missing.
 from __future__ import annotations
 
 import collections
-import ipaddress
 import logging
 import math
 import time
@@ -40,6 +39,7 @@ import viser
 
 from controller.kinematics import JointAngles, KinematicsError, Vec3, angles_from_lengths
 from controller.view.linkage import LinkagePoints, actuator_mounts, linkage_points
+from controller.view.process import check_loopback
 from controller.view.snapshot import ViewSetup, ViewSnapshot
 
 __all__ = [
@@ -81,31 +81,6 @@ class _NoShareViserServer(viser.ViserServer):
     def request_share_url(self, verbose: bool = True) -> str | None:
         logger.warning("refused a share-URL request: the view is served on localhost only")
         return None
-
-
-def check_loopback(host: str) -> str:
-    """Accept only a loopback bind address.
-
-    Args:
-        host: "localhost" or an IPv4/IPv6 literal.
-
-    Returns:
-        The host unchanged.
-
-    Raises:
-        ValueError: a host that is not loopback (viser has no authentication).
-    """
-    if host == "localhost":
-        return host
-    try:
-        address = ipaddress.ip_address(host)
-    except ValueError as exc:
-        raise ValueError(f"host must be a loopback address, got {host!r}") from exc
-    if not address.is_loopback:
-        raise ValueError(
-            f"host must be a loopback address (viser has no authentication), got {host!r}"
-        )
-    return host
 
 
 def make_server(
@@ -185,6 +160,15 @@ def _quat_thigh(alpha_rad: float, beta_rad: float) -> Wxyz:
     return (cb * ca, cb * sa, sb * ca, -sb * sa)
 
 
+def _unrotate(alpha_rad: float, beta_rad: float, v: Vec3) -> Vec3:
+    """Rᵀ·v = R_x(−α)·R_y(−β)·v: a world vector in the thigh frame (same unit)."""
+    ca, sa = math.cos(alpha_rad), math.sin(alpha_rad)
+    cb, sb = math.cos(beta_rad), math.sin(beta_rad)
+    x, y, z = v
+    x1, z1 = cb * x - sb * z, sb * x + cb * z
+    return (x1, ca * y + sa * z1, -sa * y + ca * z1)
+
+
 def _m(point_mm: Vec3) -> tuple[float, float, float]:
     return (point_mm[0] * M_PER_MM, point_mm[1] * M_PER_MM, point_mm[2] * M_PER_MM)
 
@@ -199,9 +183,11 @@ def _fmt(value: float, spec: str, unit: str) -> str:
 
 @dataclass(slots=True)
 class _Actuator:
+    frame: viser.FrameHandle
     body: viser.CylinderHandle
     rod: viser.CylinderHandle
     body_length_mm: float
+    in_thigh: bool
     near_end: bool = False
 
 
@@ -217,6 +203,8 @@ class RobotScene:
             heaviest message; the robot itself is updated on every draw).
         error_scale_mm: the |error| drawn fully red, mm.
         mcf_mm_per_n: arrow length per newton of filtered MCF, mm/N.
+        readout_period_s: the numbers in the label and the readout change at most this often,
+            s (a change of state, mode or pose problem shows at once).
     """
 
     def __init__(
@@ -229,6 +217,7 @@ class RobotScene:
         trail_period_s: float = 1.0 / 15.0,
         error_scale_mm: float = 20.0,
         mcf_mm_per_n: float = 2.0,
+        readout_period_s: float = 0.1,
     ) -> None:
         if trail_length < 2:
             raise ValueError(f"trail_length must be ≥ 2, got {trail_length}")
@@ -245,6 +234,9 @@ class RobotScene:
         )
         self._trail_dirty = False
         self._trail_sent_s = -math.inf
+        self._readout_period_s = readout_period_s
+        self._readout_sent_s = -math.inf
+        self._readout_key: tuple[object, ...] | None = None
         self._last_tick: int | None = None
         self._trajectory: object = None
         self._arrow_visible = False
@@ -332,8 +324,12 @@ class RobotScene:
             anchor="bottom-left",
         )
 
-        self.actuators: tuple[_Actuator, ...] = tuple(
-            self._make_actuator(k, geometry.stroke_min_mm) for k in (1, 2, 3)
+        # Each actuator is a frame at its base pin with +Z toward its rod pin: actuators 1
+        # and 2 stand on the base, actuator 3 on OD (so it rides in the thigh frame).
+        self.actuators: tuple[_Actuator, ...] = (
+            self._make_actuator("/robot/actuators/1", (0.0, geometry.a1_mm, 0.0), False),
+            self._make_actuator("/robot/actuators/2", (geometry.a2_mm, 0.0, 0.0), False),
+            self._make_actuator("/robot/thigh/actuator_3", (0.0, -geometry.a3_mm, c_z), True),
         )
         self.mcf_arrow = scene.add_arrows(
             "/mcf",
@@ -380,24 +376,25 @@ class RobotScene:
             radial_segments=16,
         )
 
-    def _make_actuator(self, k: int, stroke_min_mm: float) -> _Actuator:
+    def _make_actuator(self, name: str, base_pin_mm: Vec3, in_thigh: bool) -> _Actuator:
         # The body is shorter than the shortest pin-to-pin length, so the rod always shows.
-        body_length_mm = 0.8 * stroke_min_mm
-        body = self.server.scene.add_cylinder(
-            f"/robot/actuators/{k}/body",
+        body_length_mm = 0.8 * self.setup.geometry.stroke_min_mm
+        scene = self.server.scene
+        frame = scene.add_frame(name, show_axes=False, position=_m(base_pin_mm))
+        body = scene.add_cylinder(
+            f"{name}/body",
             radius=0.024,
             height=body_length_mm * M_PER_MM,
             color=_BODY,
             radial_segments=16,
+            position=(0.0, 0.0, 0.5 * body_length_mm * M_PER_MM),
         )
-        rod = self.server.scene.add_cylinder(
-            f"/robot/actuators/{k}/rod",
-            radius=0.011,
-            height=0.1,
-            color=_ROD,
-            radial_segments=12,
+        rod = scene.add_cylinder(
+            f"{name}/rod", radius=0.011, height=0.1, color=_ROD, radial_segments=12
         )
-        return _Actuator(body=body, rod=rod, body_length_mm=body_length_mm)
+        return _Actuator(
+            frame=frame, body=body, rod=rod, body_length_mm=body_length_mm, in_thigh=in_thigh
+        )
 
     # -- drawing -------------------------------------------------------------------------------
 
@@ -417,7 +414,7 @@ class RobotScene:
             self._draw_reference(snapshot)
             self._draw_mcf(snapshot, points if points is not None else self.points)
             self._draw_trail(snapshot, now)
-            self._draw_readout(snapshot)
+            self._draw_readout(snapshot, now)
         if points is not None:
             self.points = points
         self._last_tick = snapshot.tick
@@ -445,28 +442,14 @@ class RobotScene:
         for actuator, (base_end, rod_end), length in zip(
             self.actuators, actuator_mounts(points), snapshot.lengths_mm, strict=True
         ):
-            _, wxyz, span_mm = _segment_pose(base_end, rod_end)
-            ux, uy, uz = (
-                (rod_end[0] - base_end[0]) / span_mm,
-                (rod_end[1] - base_end[1]) / span_mm,
-                (rod_end[2] - base_end[2]) / span_mm,
-            )
-            half_body = 0.5 * actuator.body_length_mm
-            actuator.body.position = _m(
-                (
-                    base_end[0] + ux * half_body,
-                    base_end[1] + uy * half_body,
-                    base_end[2] + uz * half_body,
-                )
-            )
-            actuator.body.wxyz = wxyz
+            span = (rod_end[0] - base_end[0], rod_end[1] - base_end[1], rod_end[2] - base_end[2])
+            if actuator.in_thigh:
+                span = _unrotate(alpha, beta, span)
+            span_mm = math.sqrt(span[0] ** 2 + span[1] ** 2 + span[2] ** 2)
+            actuator.frame.wxyz = quat_from_z(span)
             # The rod reaches from its pin a little way into the body.
-            rod_mm = span_mm - actuator.body_length_mm + 0.05 * actuator.body_length_mm
-            half_rod = 0.5 * rod_mm
-            actuator.rod.position = _m(
-                (rod_end[0] - ux * half_rod, rod_end[1] - uy * half_rod, rod_end[2] - uz * half_rod)
-            )
-            actuator.rod.wxyz = wxyz
+            rod_mm = span_mm - 0.95 * actuator.body_length_mm
+            actuator.rod.position = (0.0, 0.0, (span_mm - 0.5 * rod_mm) * M_PER_MM)
             actuator.rod.height = rod_mm * M_PER_MM
             margin = min(length - geometry.stroke_min_mm, geometry.stroke_max_mm - length)
             near_end = margin < limits.stroke_margin_mm + _STROKE_WARNING_MM
@@ -538,7 +521,12 @@ class RobotScene:
         self.trail.colors = _trail_colors(data[:, 3], self.error_scale_mm)
         self.trail.visible = True
 
-    def _draw_readout(self, snapshot: ViewSnapshot) -> None:
+    def _draw_readout(self, snapshot: ViewSnapshot, now: float) -> None:
+        key = (snapshot.state, snapshot.phase, snapshot.mode, snapshot.direction, self.pose_problem)
+        if key == self._readout_key and now - self._readout_sent_s < self._readout_period_s:
+            return
+        self._readout_key = key
+        self._readout_sent_s = now
         error = _fmt(snapshot.error_mm, "+.1f", "mm")
         speed = _fmt(snapshot.speed_mm_s, ".0f", "mm/s")
         self.label.text = f"e {error} · v {speed}"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -42,7 +43,12 @@ def server() -> Iterator[viser.ViserServer]:
 
 @pytest.fixture
 def scene(server: viser.ViserServer) -> Iterator[RobotScene]:
-    robot = RobotScene(server, ViewSetup.from_device(DEVICE, hip_mm=HIP), trail_period_s=0.0)
+    robot = RobotScene(
+        server,
+        ViewSetup.from_device(DEVICE, hip_mm=HIP),
+        trail_period_s=0.0,
+        readout_period_s=0.0,
+    )
     yield robot
     robot.remove()
 
@@ -93,11 +99,24 @@ def world_of_thigh_point(
     return np.asarray(thigh.apply(local_m))
 
 
-def cylinder_ends(handle: viser.CylinderHandle) -> tuple[npt.NDArray[np.float64], ...]:
-    axis = vtf.SO3(np.asarray(handle.wxyz)).apply(np.array([0.0, 0.0, 1.0]))
-    centre = np.asarray(handle.position)
-    half = 0.5 * handle.height * axis
-    return centre - half, centre + half
+def _pose(handle: viser.SceneNodeHandle) -> vtf.SE3:
+    return vtf.SE3.from_rotation_and_translation(
+        vtf.SO3(np.asarray(handle.wxyz)), np.asarray(handle.position)
+    )
+
+
+def cylinder_ends(
+    scene: RobotScene, actuator: Any, handle: viser.CylinderHandle
+) -> tuple[npt.NDArray[np.float64], ...]:
+    """World ends of an actuator's body or rod (through the actuator's and the thigh's frame)."""
+    world = _pose(actuator.frame) @ _pose(handle)
+    if actuator.in_thigh:
+        world = _pose(scene.thigh) @ world
+    half = 0.5 * handle.height
+    return (
+        np.asarray(world.apply(np.array([0.0, 0.0, -half]))),
+        np.asarray(world.apply(np.array([0.0, 0.0, half]))),
+    )
 
 
 START = (0.0, -670.0, 620.0)
@@ -135,8 +154,8 @@ def test_actuators_span_their_mount_points(scene: RobotScene) -> None:
         scene.draw(snapshot_at(point))
         mounts = actuator_mounts(linkage_points(joint_angles(point, GEOMETRY), GEOMETRY))
         for actuator, (base_end, rod_end) in zip(scene.actuators, mounts, strict=True):
-            body_start, _ = cylinder_ends(actuator.body)
-            _, rod_tip = cylinder_ends(actuator.rod)
+            body_start, _ = cylinder_ends(scene, actuator, actuator.body)
+            _, rod_tip = cylinder_ends(scene, actuator, actuator.rod)
             assert body_start == pytest.approx(np.array(base_end) * M_PER_MM, abs=1e-6)
             assert rod_tip == pytest.approx(np.array(rod_end) * M_PER_MM, abs=1e-6)
 
@@ -272,6 +291,21 @@ def test_readout_shows_the_numbers(scene: RobotScene) -> None:
     assert scene.label.text == "e -2.3 mm · v 82 mm/s"
     scene.draw(snapshot_at(TOP, error_mm=math.nan))
     assert "error **—**" in scene.readout.content
+
+
+def test_readout_numbers_are_rate_limited(server: viser.ViserServer) -> None:
+    robot = RobotScene(server, ViewSetup.from_device(DEVICE), readout_period_s=0.5)
+    try:
+        robot.draw(snapshot_at(TOP, error_mm=1.0), now_s=10.0)
+        robot.draw(snapshot_at(TOP, error_mm=7.0), now_s=10.1)
+        assert "+1.0 mm" in robot.readout.content  # numbers wait for the period
+        robot.draw(snapshot_at(TOP, error_mm=7.0, state="paused"), now_s=10.2)
+        assert "paused" in robot.readout.content  # a state change shows at once
+        assert "+7.0 mm" in robot.readout.content
+        robot.draw(snapshot_at(TOP, error_mm=3.0, state="paused"), now_s=10.8)
+        assert "+3.0 mm" in robot.readout.content
+    finally:
+        robot.remove()
 
 
 def test_unreachable_lengths_keep_the_last_pose(scene: RobotScene) -> None:
