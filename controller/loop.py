@@ -492,6 +492,10 @@ class ControlLoop:
         """The loop tick about to run (ticks since the loop was created)."""
         return self._k
 
+    def deadline_s(self, tick: int) -> float:
+        """The clock time (s) at which loop tick ``tick`` is scheduled on the current grid."""
+        return self._base_s + (tick - self._base_k) * self.period_s
+
     @property
     def session_id(self) -> str | None:
         return None if self._session is None else self._session.session_id
