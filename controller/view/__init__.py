@@ -8,6 +8,9 @@
 - ``process``: the view process (``python -m controller.view``) and ``ViewProcess``, the
   controller's non-blocking handle on it.
 
-Only ``linkage`` and ``snapshot`` are imported by the controller's own code paths; viser is
-imported by ``scene``, ``gui`` and the view process alone.
+The controller imports ``linkage``, ``snapshot`` and ``process`` (for ``ViewProcess``), none of
+which imports viser; ``scene`` and ``gui`` import it, and only the view process loads them.
+
+Errors: ``snapshot.ViewProtocolError`` (a ValueError) for bytes that are not a valid message,
+``process.ViewProcessError`` (a RuntimeError) when the view process cannot be started.
 """

@@ -8,8 +8,9 @@ pairs, created by the controller and inherited by the child, connect them:
   ``MSG_DONTWAIT``, so ``publish`` never blocks. The kernel queue is bounded by the send
   buffer (``queue_bytes``). When it is full the view has fallen behind; ``publish`` then reads
   the *oldest* queued snapshot off the view's end (the controller keeps that end open for
-  exactly this) and queues the new one: drop-oldest, O(1). The view drains the queue and draws
-  only the newest snapshot, at most ``rate_hz`` times a second.
+  exactly this) and queues the new one: drop-oldest, O(1). Once per frame (``rate_hz``) the
+  view drains the queue and draws only the newest snapshot; it never sleeps on this socket,
+  so a send never has to wake it.
 - **control** (``SOCK_SEQPACKET``, both ways, reliable and ordered): ``ViewSetup`` down (at
   start and on change); up, the GUI's ``ViewRequest``s, a ready notice with the bound port,
   and a status report (snapshots drawn, last tick) twice a second. The controller reads it
@@ -230,7 +231,17 @@ class ViewProcess:
     ``start`` blocks until the view listens (call it before the control loop runs); the other
     methods are O(1), non-blocking and never raise into the caller. In the loop: build a
     snapshot only when ``due()`` (most ticks are inside the rate limit), ``publish`` it, and
-    drain ``poll_requests()`` every tick or from ``loop.add_reader(view.fileno(), …)``.
+    drain ``poll_requests()`` every tick or from ``loop.add_reader(view.fileno(), …)``::
+
+        view = ViewProcess(ViewSetup.from_device(device, hip_mm=profile.hip_mm))
+        view.start()
+        ...                                    # every tick:
+        if view.due():
+            view.publish(ViewSnapshot(...))
+        for request in view.poll_requests():
+            ...                                # act on SetParams, EStop, …
+        ...
+        view.stop()
     """
 
     def __init__(

@@ -7,10 +7,11 @@ divided by 1000), {O-XYZ} of DESIGN.md §5 with +Z up:
 - ``/robot/thigh``: a frame at O turned by R = R_y(β)·R_x(α), holding the rod OD, the brackets
   BB₁, BB₂ and CC₃ and their pins; ``/robot/thigh/shank``: a frame at D turned by R_x(γ) about
   the knee axis, holding the link DF, the bracket C₁C₂ and the pedal at F.
-- ``/robot/actuators/k``: the three actuators between their mount points (``linkage``), each a
-  fixed-length body at its base end and a rod from its other end that lengthens and shortens
-  with the measured length; a rod turns orange when within 10 mm of the command limiter's
-  stroke margin.
+- the three actuators between their mount points (``linkage``): each a frame at its base pin
+  turned so that +Z points at its rod pin, holding a fixed-length body and a rod that
+  lengthens and shortens with the measured length (``/robot/actuators/1`` and ``2`` stand on
+  the base, ``/robot/thigh/actuator_3`` on OD); a rod turns orange within 10 mm of the
+  command limiter's stroke margin.
 - ``/mcf``: an arrow at the pedal along the leg axis (hip → pedal when the setup knows the
   hip, else D → F), pointing away from the hip for a push, length proportional to the filtered
   MCF.

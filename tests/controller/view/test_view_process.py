@@ -321,3 +321,37 @@ def test_the_command_line_refuses_bad_input(capsys: pytest.CaptureFixture[str]) 
     assert "together" in capsys.readouterr().err
     assert main(["--rate-hz", "0"]) == 2
     assert "--rate-hz" in capsys.readouterr().err
+
+
+def test_standalone_view_serves_a_preview_and_stops_on_sigterm() -> None:
+    import re
+    import subprocess
+
+    child = subprocess.Popen(
+        [sys.executable, "-m", "controller.view", "--host", "127.0.0.1", "--port", "0"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert child.stderr is not None
+        port = None
+        deadline = time.monotonic() + 30.0
+        while port is None and time.monotonic() < deadline:
+            line = child.stderr.readline()
+            if not line:
+                break
+            found = re.search(r"view of .* on http://127\.0\.0\.1:(\d+)", line)
+            if found:
+                port = int(found.group(1))
+        assert port is not None, "the standalone view never reported its port"
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as response:
+            assert response.status == 200
+        child.send_signal(signal.SIGTERM)
+        assert child.wait(timeout=15) == 0
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        if child.stderr is not None:
+            child.stderr.close()
