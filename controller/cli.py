@@ -57,7 +57,7 @@ def _add_experiment(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
         "trajectory",
         help="Figs. 5-6: convergence to the circle and the line from off-path starts",
         description="The four starts of Figs. 5-6 (circle outside/inside in MOTomed, line "
-        "above/below in CPM): time to 5 mm and to 10 %% of the initial error, and the error "
+        "above/below in CPM): time to 5 mm and to 10 % of the initial error, and the error "
         "from 4 s on. --start X,Y,Z runs one custom start instead.",
     )
     _add_run_options(trajectory)
@@ -107,11 +107,12 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
         metavar="X,Y,Z",
         help="one custom start point, mm in {O-XYZ} (write --start=X,Y,Z if X is negative)",
     )
+    # Choices are checked by the handler, so that a wrong one is a one-line error like the rest.
     parser.add_argument(
-        "--mode", choices=("motomed", "cpm"), default="motomed", help="mode of a --start case"
+        "--mode", default="motomed", metavar="{motomed,cpm}", help="mode of a --start case"
     )
     parser.add_argument(
-        "--direction", choices=("ccw", "cw"), default="ccw", help="MOTomed direction of --start"
+        "--direction", default="ccw", metavar="{ccw,cw}", help="MOTomed direction of --start"
     )
 
 
@@ -180,6 +181,10 @@ def _cases_from(
 
     if args.start is None:
         return defaults
+    if args.mode not in ("motomed", "cpm"):
+        raise ValueError(f"--mode must be 'motomed' or 'cpm', got {args.mode!r}")
+    if args.direction not in ("ccw", "cw"):
+        raise ValueError(f"--direction must be 'ccw' or 'cw', got {args.direction!r}")
     start = _parse_start(args.start)
     assert config.device is not None
     validate_start(start, args.mode, config.device)

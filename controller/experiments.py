@@ -366,9 +366,8 @@ class CaseRun:
         """Signed trajectory error of each sample's pedal position, mm.
 
         Recomputed from the recorded pedal positions (the paper's definition: the distance of
-        the forward-kinematics position from the reference), so that every sample has it, the
-        session's first included: the loop locates the pedal before the tick's transitions,
-        so in the tick that starts the session the ``error_mm`` column is still 0.
+        the forward-kinematics position from the reference), so the metrics do not rest on the
+        loop's own ``error_mm`` column (the tests check that the two agree).
         """
         trajectory = self.trajectory
         return np.array(

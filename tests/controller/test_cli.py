@@ -35,6 +35,8 @@ def _json(capsys: pytest.CaptureFixture[str], *argv: str) -> dict[str, Any]:
         (["--start", "0,-670"], "--start must be three numbers"),
         (["--start", "a,b,c"], "--start must be three numbers"),
         (["--start=0,-855,410", "--mode", "cpm"], "position-error bound"),
+        (["--start=0,-670,600", "--mode", "walk"], "--mode must be 'motomed' or 'cpm'"),
+        (["--start=0,-670,600", "--direction", "up"], "--direction must be 'ccw' or 'cw'"),
         (["--k-l", "-1"], "--k-l: Input should be greater than 0"),
         (["--f-i", "-3"], "--f-i: Input should be greater than or equal to 0"),
         (["--k-n", "50"], "--k-n: Input should be less than or equal to 10"),

@@ -255,6 +255,9 @@ def test_every_simulated_session_runs_its_course(
             metrics.initial_error_mm, abs=0.03
         )
         assert run.t_s[-1] >= SIM_DURATION_S - 0.01
+        # The loop's own error column agrees with the error of the recorded pedal positions.
+        running = run.columns["state"] == STATE_CODES["running"]
+        assert np.allclose(run.columns["error_mm"][running], run.error_mm[running], atol=1e-9)
 
 
 @pytest.mark.slow
