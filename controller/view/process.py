@@ -679,6 +679,7 @@ def run_view(
     drawn = 0
     drawn_tick: int | None = None
     bad = 0
+    failed_draws = 0
     # The loop sleeps on the control socket and the waker only, and reads the snapshot socket
     # once per frame: nothing ever waits on the snapshot socket, so the controller's send never
     # has to wake this process (a wake-up per publish cost the sender ≈ 10 µs more at the median
@@ -728,11 +729,18 @@ def run_view(
                     if bad == 1 or bad % 1000 == 0:
                         logger.warning("bad snapshot (%d so far): %s", bad, exc)
             if pending is not None:
-                session.scene.draw(pending, now)
-                session.panel.sync(pending)
-                drawn += 1
-                drawn_tick = pending.tick
-                last_drawn = pending
+                try:
+                    session.scene.draw(pending, now)
+                    session.panel.sync(pending)
+                except Exception:
+                    # A drawing bug must not take the view (and its e-stop button) away.
+                    failed_draws += 1
+                    if failed_draws == 1 or failed_draws % 1000 == 0:
+                        logger.exception("drawing snapshot %d failed", pending.tick)
+                else:
+                    drawn += 1
+                    drawn_tick = pending.tick
+                    last_drawn = pending
                 pending = None
             if now >= next_status_s:
                 next_status_s = now + _STATUS_PERIOD_S
