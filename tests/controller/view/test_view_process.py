@@ -285,6 +285,7 @@ def test_not_started_is_harmless() -> None:
     process.stop()
 
 
+@pytest.mark.slow  # a process of its own (≈ 1.5–3 s)
 def test_stop_ends_the_child_cleanly() -> None:
     process = ViewProcess(SETUP, port=0)
     process.start()
@@ -323,6 +324,7 @@ def test_the_command_line_refuses_bad_input(capsys: pytest.CaptureFixture[str]) 
     assert "--rate-hz" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a process of its own (≈ 1.5–3 s)
 def test_standalone_view_serves_a_preview_and_stops_on_sigterm() -> None:
     import re
     import subprocess
