@@ -19,9 +19,11 @@ from fastapi.openapi.utils import get_openapi
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from backend import viser_proxy
 from backend.api.main import api_router
 from backend.db import check_migrations_current, engine_from_settings, make_session_factory
 from backend.errors import install_error_handlers
+from backend.link.hub import LinkHub
 from backend.security import (
     CSRF_HEADER,
     Clock,
@@ -200,7 +202,8 @@ def create_app(
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         if check_migrations:
             await run_in_threadpool(check_migrations_current, engine)
-        yield
+        async with app.state.link_hub.running():
+            yield
         engine.dispose()
 
     app = FastAPI(
@@ -228,8 +231,13 @@ def create_app(
         lockout_s=settings.login_lockout_s,
     )
 
+    app.state.link_hub = LinkHub(
+        settings=settings, session_factory=app.state.session_factory, clock=app.state.clock
+    )
+
     install_error_handlers(app)
     app.include_router(api_router, prefix=API_PREFIX)
+    app.include_router(viser_proxy.router)
 
     if settings.allowed_origins:
         app.add_middleware(

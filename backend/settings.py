@@ -88,6 +88,18 @@ class Settings(BaseSettings):
     login_failure_window_s: float = Field(default=15 * 60, gt=0)
     login_ip_max_failures: int = Field(default=20, gt=0)
 
+    link_command_timeout_s: float = Field(
+        default=5.0, gt=0, le=60, description="how long a session command waits for the robot"
+    )
+    link_grace_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="how long a running session's robot may stay offline before it is aborted",
+    )
+    redis_prefix: str = Field(
+        default="helrr", min_length=1, max_length=64, description="namespace of the Redis channels"
+    )
+
     argon2_time_cost: int = Field(default=3, ge=1)
     argon2_memory_kib: int = Field(default=64 * 1024, ge=8)
     argon2_parallelism: int = Field(default=4, ge=1)

@@ -6,8 +6,9 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from backend.api.routes import auth, health, robots, subjects, users
+from backend.api.routes import auth, health, live, robots, session_control, subjects, users
 from backend.errors import ErrorBody, InternalErrorBody
+from backend.link import endpoint as robot_link
 
 #: Error responses every authenticated route may give, documented once for the OpenAPI schema.
 COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
@@ -26,3 +27,6 @@ api_router.include_router(users.router, responses=COMMON_ERRORS)
 api_router.include_router(subjects.router, responses=COMMON_ERRORS)
 api_router.include_router(robots.router, responses=COMMON_ERRORS)
 api_router.include_router(robots.robot_router, responses=COMMON_ERRORS)
+api_router.include_router(session_control.router, responses=COMMON_ERRORS)
+api_router.include_router(live.router)
+api_router.include_router(robot_link.router)

@@ -1,0 +1,680 @@
+"""The robot-link WebSocket ``/api/v1/robot/link`` (DESIGN.md §3): one socket per controller.
+
+Handshake: ``Authorization: Bearer hlr_…`` (the robot's token). A missing, unknown or
+non-robot credential is accepted and closed at once with 1008 and the reason.
+
+Then, on every frame (JSON, ``controller.link.messages``):
+
+- ``hello`` first: a protocol version other than ``PROTOCOL_VERSION`` closes with 1002, a device
+  report that does not parse as a device file closes with 1007; otherwise the robot row gets the
+  device report, software version and ``last_seen_at``, and the link is registered with the hub
+  (a previous link of the robot is closed: one live link per robot).
+- ``telemetry``: stored idempotently (``backend.telemetry_store.ingest_chunk``) and answered with
+  ``ack`` — cumulative: the highest seq up to which every chunk of the session is stored, so a
+  resend is acked again and nothing is ever acked that is not stored. New chunks are decimated
+  to ≤ 60 Hz for the session's live stream. A chunk for a session still planned marks it running
+  (the controller runs it).
+- ``event``: a state change moves the session's status (running → running, paused → paused,
+  stopped → completed, fault → fault, estop → aborted; idle/ready change no session); an applied
+  parameter change is stored with its source, before/after and who made it; a safety event is
+  stored with kind, value, threshold and message. Each is stored once (a resend is recognised
+  by tick and kind) and acked by its seq; it also confirms waiting commands and goes to the
+  live stream.
+- ``summary``: stored with the telemetry the controller says it sent, completeness and checksum
+  checked and recorded (``seal_session``), the session marked by its final state (stopped →
+  completed, fault → fault, anything else → aborted) unless it has already ended; acked with
+  stream ``summary``, seq 0.
+- ``status``: presence and the UI's robot status (``last_seen_at`` written at most every 30 s).
+- ``error``: the controller refused a command; the waiting request gets the reason.
+
+A malformed or refused message is answered with ``error`` naming the reason, and the connection
+stays open. An unforeseen failure (say the database is down) closes the socket with 1011, so
+that the controller reconnects and resends what is not acknowledged. When the socket closes,
+the hub starts the grace period of the robot's running sessions.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import time
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+import sqlalchemy as sa
+from fastapi import APIRouter, WebSocket
+from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
+from starlette.websockets import WebSocketDisconnect
+
+from backend.api.routes.sessions import apply_status
+from backend.audit import record_audit
+from backend.errors import ApiError
+from backend.link.hub import LinkHub, RobotLink, get_hub
+from backend.link.live import live_every, telemetry_message
+from backend.models import (
+    ParameterChange,
+    Robot,
+    SafetyEvent,
+    SessionStatus,
+    TelemetryChunk,
+    TrainingSession,
+    User,
+)
+from backend.schemas.sessions import ENDED_STATUSES, SESSION_TRANSITIONS, TargetStatus
+from backend.security import Clock, hash_token, token_kind
+from backend.telemetry_store import SENT_KEY, Expected, RawChunk, ingest_chunk, seal_session
+from controller.device import DEVICE_SCHEMA, DeviceError, parse_device
+from controller.link.messages import (
+    PROTOCOL_VERSION,
+    Ack,
+    ControllerMessage,
+    Error,
+    Event,
+    Hello,
+    LinkProtocolError,
+    Status,
+    Summary,
+    Telemetry,
+    encode,
+    parse_controller_message,
+)
+from controller.telemetry import TELEMETRY_COLUMNS
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(tags=["robot link"])
+
+LINK_PATH: Final = "/robot/link"
+LAST_SEEN_WRITE_S: Final = 30.0
+"""``robots.last_seen_at`` is written at most this often from status messages."""
+DEFAULT_PERIOD_S: Final = 0.002
+
+CLOSE_POLICY: Final = 1008
+CLOSE_PROTOCOL: Final = 1002
+CLOSE_BAD_DATA: Final = 1007
+CLOSE_INTERNAL: Final = 1011
+
+#: Controller state → session status; states not listed (idle, ready) change no session.
+STATE_TO_STATUS: Final[dict[str, TargetStatus]] = {
+    "running": "running",
+    "paused": "paused",
+    "stopped": "completed",
+    "fault": "fault",
+    "estop": "aborted",
+}
+#: A summary's final controller state → the session's end status (others: aborted).
+FINAL_STATE_TO_STATUS: Final[dict[str, TargetStatus]] = {
+    "stopped": "completed",
+    "fault": "fault",
+    "estop": "aborted",
+}
+
+
+class LinkRefused(Exception):  # noqa: N818 - reads as the condition
+    """The handshake or hello is refused; the socket closes with ``code`` and the reason."""
+
+    def __init__(self, code: int, reason: str) -> None:
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+class LinkMessageError(Exception):
+    """A message that is refused (answered with ``error``; the connection stays)."""
+
+
+@dataclass(slots=True)
+class _Outcome:
+    """What handling one message produced, for the loop side to send and publish."""
+
+    ack: Ack | None = None
+    live: list[dict[str, Any]] = field(default_factory=list)
+    status: tuple[int, SessionStatus, str] | None = None
+    parameter_change: tuple[str, int] | None = None
+
+
+def _bearer(websocket: WebSocket) -> str | None:
+    header = websocket.headers.get("authorization")
+    if header is None:
+        return None
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() != "bearer" or not value.strip():
+        return None
+    return value.strip()
+
+
+def _authenticate(factory: sessionmaker[Session], token: str | None) -> tuple[int, str]:
+    if token is None:
+        raise LinkRefused(
+            CLOSE_POLICY, "robot token required: send 'Authorization: Bearer hlr_...'"
+        )
+    if token_kind(token) != "robot":
+        raise LinkRefused(CLOSE_POLICY, "the robot link takes robot tokens only")
+    with factory() as db:
+        row = db.execute(
+            sa.select(Robot.id, Robot.name).where(Robot.token_hash == hash_token(token))
+        ).one_or_none()
+    if row is None:
+        raise LinkRefused(CLOSE_POLICY, "unknown robot token")
+    return int(row.id), str(row.name)
+
+
+def _device_document(hello: Hello) -> dict[str, Any]:
+    """The robot's device report as a device-file document (what ``parse_device`` reads)."""
+    return {"schema": DEVICE_SCHEMA, **hello.device.model_dump(mode="json")}
+
+
+class LinkConnection:
+    """One controller's socket: reads frames in order, handles each, answers."""
+
+    def __init__(self, websocket: WebSocket, hub: LinkHub) -> None:
+        self.websocket = websocket
+        self.hub = hub
+        self.factory: sessionmaker[Session] = websocket.app.state.session_factory
+        self.clock: Clock = websocket.app.state.clock
+        self.robot_id = 0
+        self.robot_name = ""
+        self.actor = ""
+        self.link: RobotLink | None = None
+        self._telemetry_acked: dict[int, int] = {}
+        self._telemetry_seen: dict[int, int] = {}
+        self._event_next: dict[int, int] = {}
+        self._periods: dict[int, float] = {}
+        self._last_seen_written = 0.0
+
+    # --- socket -------------------------------------------------------------------------------
+
+    async def send_text(self, text: str) -> None:
+        await self.websocket.send_text(text)
+
+    async def close(self, code: int, reason: str) -> None:
+        await self.websocket.close(code=code, reason=reason[:120])
+
+    async def send_error(self, reason: str, request_id: str | None = None) -> None:
+        message = Error(reason=reason[:1000], request_id=request_id)
+        if self.link is not None:
+            await self.link.send(message)
+        else:
+            await self.send_text(encode(message))
+
+    async def run(self) -> None:
+        await self.websocket.accept()
+        try:
+            self.robot_id, self.robot_name = await run_in_threadpool(
+                _authenticate, self.factory, _bearer(self.websocket)
+            )
+        except LinkRefused as exc:
+            logger.info("robot link refused: %s", exc.reason)
+            await self.close(exc.code, exc.reason)
+            return
+        self.actor = f"robot:{self.robot_name}"
+        try:
+            await self._read_frames()
+        except LinkRefused as exc:
+            logger.warning("robot %r link closed: %s", self.robot_name, exc.reason)
+            await self.send_error(exc.reason)
+            await self.close(exc.code, exc.reason)
+        except WebSocketDisconnect:
+            pass
+        except Exception:
+            error_id = secrets.token_hex(6)
+            logger.exception("robot %r link failed (error %s)", self.robot_name, error_id)
+            try:
+                await self.close(CLOSE_INTERNAL, f"internal error {error_id}: reconnect")
+            except Exception as exc:  # the socket may be gone already
+                logger.debug("closing a failed link: %s", exc)
+        finally:
+            if self.link is not None:
+                self.hub.detach(self.link)
+                await run_in_threadpool(self._record_disconnect)
+
+    async def _read_frames(self) -> None:
+        while True:
+            frame = await self.websocket.receive()
+            if frame["type"] == "websocket.disconnect":
+                return
+            data = frame.get("text")
+            if data is None:
+                data = frame.get("bytes") or b""
+            try:
+                message = parse_controller_message(data)
+            except LinkProtocolError as exc:
+                await self.send_error(f"malformed message: {exc}")
+                continue
+            try:
+                await self._handle(message)
+            except (LinkMessageError, ApiError, LinkProtocolError) as exc:
+                reason = exc.detail if isinstance(exc, ApiError) else str(exc)
+                logger.info("robot %r: %s refused: %s", self.robot_name, message.type, reason)
+                await self.send_error(f"{message.type}: {reason}")
+
+    async def _handle(self, message: ControllerMessage) -> None:
+        if isinstance(message, Hello):
+            await self._hello(message)
+            return
+        if self.link is None:
+            raise LinkMessageError("send hello first")
+        link = self.link
+        if isinstance(message, Status):
+            self.hub.update_status(link, message)
+            if time.monotonic() - self._last_seen_written >= LAST_SEEN_WRITE_S:
+                self._last_seen_written = time.monotonic()
+                await run_in_threadpool(self._touch_last_seen)
+            return
+        if isinstance(message, Error):
+            if message.request_id is None or not link.observe_error(
+                message.request_id, message.reason
+            ):
+                logger.warning("robot %r reports an error: %s", self.robot_name, message.reason)
+            return
+        if isinstance(message, Telemetry):
+            outcome = await run_in_threadpool(self._telemetry, message)
+        elif isinstance(message, Event):
+            outcome = await run_in_threadpool(self._event, message)
+            self._observe_event(link, message, outcome)
+        else:
+            outcome = await run_in_threadpool(self._summary, message)
+        await self._finish(link, outcome)
+
+    async def _finish(self, link: RobotLink, outcome: _Outcome) -> None:
+        if outcome.ack is not None:
+            await link.send(outcome.ack)
+        for live in outcome.live:
+            self.hub.publish_session(int(live["session_id"]), live)
+        if outcome.status is not None:
+            session_id, status, reason = outcome.status
+            self.hub.publish_session_status(session_id, status, reason=reason)
+
+    def _observe_event(self, link: RobotLink, event: Event, outcome: _Outcome) -> None:
+        if event.kind == "state" and event.state is not None:
+            link.observe_state(event.state, event.session_id)
+            self.hub.update_presence(link)
+        if outcome.parameter_change is not None:
+            request_id, change_id = outcome.parameter_change
+            link.observe_parameter_change(request_id, change_id)
+
+    # --- hello --------------------------------------------------------------------------------
+
+    async def _hello(self, hello: Hello) -> None:
+        if self.link is not None:
+            raise LinkMessageError("hello was already received on this connection")
+        if hello.protocol_version != PROTOCOL_VERSION:
+            raise LinkRefused(
+                CLOSE_PROTOCOL,
+                f"protocol version {hello.protocol_version} is not supported: this backend "
+                f"speaks version {PROTOCOL_VERSION}; update the controller or the backend",
+            )
+        document = _device_document(hello)
+        try:
+            parse_device(document, source="hello.device")
+        except DeviceError as exc:
+            raise LinkRefused(CLOSE_BAD_DATA, str(exc)) from exc
+        await run_in_threadpool(self._record_hello, hello, document)
+        self._last_seen_written = time.monotonic()
+        self.link = RobotLink(
+            robot_id=self.robot_id,
+            robot_name=self.robot_name,
+            send_text=self.send_text,
+            close=self.close,
+            software_version=hello.software_version,
+            view_port=hello.view_port,
+            state=hello.state,
+            session_id=hello.session_id,
+            connected_at=self.clock(),
+        )
+        await self.hub.attach(self.link)
+
+    def _record_hello(self, hello: Hello, document: dict[str, Any]) -> None:
+        with self.factory() as db:
+            robot = db.get(Robot, self.robot_id)
+            if robot is None:
+                raise LinkRefused(CLOSE_POLICY, "this robot was deleted")
+            robot.device = document
+            robot.software_version = hello.software_version[:64]
+            robot.last_seen_at = self.clock()
+            record_audit(
+                db,
+                actor=robot,
+                action="robot.link.connect",
+                object_type="robot",
+                object_id=robot.id,
+                detail={
+                    "software_version": hello.software_version[:64],
+                    "state": hello.state,
+                    "session_id": hello.session_id,
+                    "unfinished_sessions": hello.unfinished_sessions[:20],
+                },
+            )
+            db.commit()
+
+    def _touch_last_seen(self) -> None:
+        with self.factory() as db:
+            db.execute(
+                sa.update(Robot).where(Robot.id == self.robot_id).values(last_seen_at=self.clock())
+            )
+            db.commit()
+
+    def _record_disconnect(self) -> None:
+        try:
+            with self.factory() as db:
+                robot = db.get(Robot, self.robot_id)
+                if robot is None:
+                    return
+                robot.last_seen_at = self.clock()
+                record_audit(
+                    db,
+                    actor=robot,
+                    action="robot.link.disconnect",
+                    object_type="robot",
+                    object_id=robot.id,
+                )
+                db.commit()
+        except Exception:
+            logger.exception("recording the disconnect of robot %r failed", self.robot_name)
+
+    # --- sessions -----------------------------------------------------------------------------
+
+    def _session(self, db: Session, session_id: str) -> TrainingSession:
+        """The session of ``session_id`` if it is assigned to this robot (otherwise the same
+        refusal whether it exists or not)."""
+        row = db.get(TrainingSession, int(session_id)) if session_id.isdigit() else None
+        if row is None or row.robot_id != self.robot_id:
+            raise LinkMessageError(
+                f"session {session_id} is not assigned to robot {self.robot_name!r}"
+            )
+        return row
+
+    def _move(
+        self, db: Session, row: TrainingSession, status: TargetStatus, reason: str
+    ) -> TargetStatus | None:
+        """Move the session toward ``status`` (via running when it never started); returns the
+        new status, or None when nothing changed or the table forbids it (logged)."""
+        if row.status == status:
+            return None
+        if row.status in ENDED_STATUSES:
+            logger.info("session %s is %s: ignoring the controller's %s (%s)",
+                        row.id, row.status, status, reason)  # fmt: skip
+            return None
+        if row.status == "planned" and status not in SESSION_TRANSITIONS["planned"]:
+            apply_status(db, row, "running", now=self.clock(), actor=self.actor, reason=reason)
+        if status not in SESSION_TRANSITIONS[row.status]:
+            logger.warning("session %s: the controller reports %s while it is %s; kept",
+                           row.id, status, row.status)  # fmt: skip
+            return None
+        apply_status(db, row, status, now=self.clock(), actor=self.actor, reason=reason)
+        return status
+
+    # --- telemetry ----------------------------------------------------------------------------
+
+    def _telemetry(self, message: Telemetry) -> _Outcome:
+        chunk = message.to_chunk()
+        outcome = _Outcome()
+        with self.factory() as db:
+            row = self._session(db, message.session_id)
+            if row.status == "planned":
+                # Telemetry proves the controller runs the session, even if its state event
+                # has not arrived (yet).
+                apply_status(db, row, "running", now=self.clock(), actor=self.actor,
+                             reason=f"telemetry from tick {chunk.first_tick}")  # fmt: skip
+                db.commit()
+                outcome.status = (row.id, "running", "telemetry arrived")
+            result = ingest_chunk(
+                db=db,
+                session=row,
+                chunk=RawChunk(
+                    seq=chunk.seq,
+                    first_tick=chunk.first_tick,
+                    n_samples=chunk.n_samples,
+                    columns=chunk.columns,
+                ),
+            )
+            acked = self._acked_upto(db, row.id, chunk.seq)
+            period_s = self._period_s(row)
+        if acked >= 0:
+            outcome.ack = Ack(session_id=message.session_id, stream="telemetry", seq=acked)
+        else:
+            logger.warning("session %s: chunk %s stored, but chunk 0 is still missing",
+                           row.id, chunk.seq)  # fmt: skip
+        if result.status == "stored":
+            live = self._live_telemetry(row.id, chunk.seq, chunk.columns, chunk.last_tick, period_s)
+            if live is not None:
+                outcome.live.append(live)
+        return outcome
+
+    def _acked_upto(self, db: Session, session_id: int, seq: int) -> int:
+        """The highest seq s such that every chunk 0..s of the session is stored."""
+        acked = self._telemetry_acked.get(session_id, -1)
+        seen = max(self._telemetry_seen.get(session_id, -1), seq)
+        self._telemetry_seen[session_id] = seen
+        if seq <= acked:
+            return acked
+        if seq == acked + 1 and seen == seq:
+            self._telemetry_acked[session_id] = seq
+            return seq
+        count = db.scalar(
+            sa.select(sa.func.count())
+            .select_from(TelemetryChunk)
+            .where(TelemetryChunk.session_id == session_id, TelemetryChunk.seq <= seen)
+        )
+        if count == seen + 1:
+            acked = seen
+        else:
+            stored = db.scalars(
+                sa.select(TelemetryChunk.seq)
+                .where(TelemetryChunk.session_id == session_id)
+                .order_by(TelemetryChunk.seq)
+            )
+            acked = -1
+            for stored_seq in stored:
+                if stored_seq != acked + 1:
+                    break
+                acked = stored_seq
+        self._telemetry_acked[session_id] = acked
+        return acked
+
+    def _period_s(self, row: TrainingSession) -> float:
+        period = self._periods.get(row.id)
+        if period is None:
+            value = (row.program or {}).get("period_s", DEFAULT_PERIOD_S)
+            period = float(value) if isinstance(value, int | float) and value > 0 else (
+                DEFAULT_PERIOD_S
+            )
+            self._periods[row.id] = period
+        return period
+
+    def _live_telemetry(
+        self,
+        session_id: int,
+        seq: int,
+        columns: Any,
+        last_tick: int,
+        period_s: float,
+    ) -> dict[str, Any] | None:
+        # Chunks resent after a reconnect were live long ago: stream only what is new.
+        if not self.hub.advance_live(session_id, last_tick):
+            return None
+        arrays = {
+            column.name: np.frombuffer(columns[column.name], dtype=column.dtype)
+            for column in TELEMETRY_COLUMNS
+        }
+        return telemetry_message(
+            session_id=session_id,
+            seq=seq,
+            columns=arrays,
+            period_s=period_s,
+            every=live_every(period_s),
+        )
+
+    # --- events -------------------------------------------------------------------------------
+
+    def _event(self, event: Event) -> _Outcome:
+        outcome = _Outcome()
+        if event.session_id is None:
+            if event.kind != "state":
+                logger.info("robot %r: a %s event outside any session, not stored",
+                            self.robot_name, event.kind)  # fmt: skip
+            return outcome
+        with self.factory() as db:
+            row = self._session(db, event.session_id)
+            self._check_event_seq(row.id, event.seq)
+            if event.kind == "state":
+                target = STATE_TO_STATUS.get(event.state or "")
+                if target is not None:
+                    reason = f"controller: {event.previous_state} -> {event.state} at tick " \
+                             f"{event.tick}"  # fmt: skip
+                    moved = self._move(db, row, target, reason)
+                    if moved is not None:
+                        outcome.status = (row.id, moved, reason)
+            elif event.kind == "parameter_change":
+                outcome.parameter_change = self._store_parameter_change(db, row, event)
+            else:
+                self._store_safety(db, row, event)
+            db.commit()
+            session_id = row.id
+        outcome.ack = Ack(session_id=event.session_id, stream="event", seq=event.seq)
+        outcome.live.append(
+            {"type": "event", "session_id": session_id,
+             "event": event.model_dump(mode="json", exclude={"type"})}
+        )  # fmt: skip
+        return outcome
+
+    def _check_event_seq(self, session_id: int, seq: int) -> None:
+        expected = self._event_next.get(session_id)
+        if expected is not None and seq > expected:
+            logger.warning("session %s: event seq %s follows %s: %s event(s) never arrived",
+                           session_id, seq, expected - 1, seq - expected)  # fmt: skip
+        self._event_next[session_id] = max(expected or 0, seq + 1)
+
+    def _store_parameter_change(
+        self, db: Session, row: TrainingSession, event: Event
+    ) -> tuple[str, int] | None:
+        change = event.parameter_change
+        if change is None:
+            raise LinkMessageError("a parameter_change event needs parameter_change")
+        after = change.after.model_dump(mode="json")
+        existing = db.scalar(
+            sa.select(ParameterChange.id).where(
+                ParameterChange.session_id == row.id,
+                ParameterChange.tick == event.tick,
+                ParameterChange.source == change.source,
+            )
+        )
+        if existing is None:
+            changed_by_id = None
+            if change.changed_by:
+                changed_by_id = db.scalar(
+                    sa.select(User.id).where(User.username == change.changed_by)
+                )
+            stored = ParameterChange(
+                session_id=row.id,
+                tick=event.tick,
+                time_s=event.time_s,
+                before=change.before.model_dump(mode="json"),
+                after=after,
+                source=change.source,
+                changed_by_id=changed_by_id,
+            )
+            db.add(stored)
+            db.flush()
+            existing = stored.id
+            row.params_current = after
+            record_audit(
+                db,
+                actor=self.actor,
+                action="session.parameters.applied",
+                object_type="session",
+                object_id=row.id,
+                detail={"change_id": stored.id, "source": change.source, "tick": event.tick,
+                        "changed_by": change.changed_by, "request_id": change.request_id},
+            )  # fmt: skip
+        if change.request_id is None:
+            return None
+        return change.request_id, existing
+
+    def _store_safety(self, db: Session, row: TrainingSession, event: Event) -> None:
+        report = event.safety
+        if report is None:
+            raise LinkMessageError("a safety event needs safety")
+        existing = db.scalar(
+            sa.select(SafetyEvent.id).where(
+                SafetyEvent.session_id == row.id,
+                SafetyEvent.tick == event.tick,
+                SafetyEvent.kind == report.kind,
+            )
+        )
+        if existing is not None:
+            return
+        db.add(
+            SafetyEvent(
+                session_id=row.id,
+                tick=event.tick,
+                time_s=event.time_s,
+                kind=report.kind,
+                value=report.value,
+                threshold=report.threshold,
+                message=report.message,
+            )
+        )
+        logger.warning("session %s safety event %s at tick %s: %s",
+                       row.id, report.kind, event.tick, report.message)  # fmt: skip
+
+    # --- summary ------------------------------------------------------------------------------
+
+    def _summary(self, message: Summary) -> _Outcome:
+        report = message.summary
+        outcome = _Outcome()
+        with self.factory() as db:
+            row = self._session(db, message.session_id)
+            if row.status == "planned":
+                raise LinkMessageError(
+                    f"session {row.id} has not started: it has nothing to summarise"
+                )
+            sent = Expected(
+                first_tick=report.first_tick,
+                last_tick=report.last_tick,
+                n_samples=report.n_samples,
+            )
+            features: dict[str, Any] = report.model_dump(
+                mode="json", exclude={"first_tick", "last_tick", "n_samples"}
+            )
+            features[SENT_KEY] = {
+                "first_tick": report.first_tick,
+                "last_tick": report.last_tick,
+                "n_samples": report.n_samples,
+            }
+            row.summary = features
+            row.telemetry_complete = None
+            result = seal_session(db=db, session=row, expected=sent)
+            target = FINAL_STATE_TO_STATUS.get(report.final_state, "aborted")
+            reason = f"summary: {report.final_state} ({report.reason})"
+            moved = self._move(db, row, target, reason)
+            record_audit(
+                db,
+                actor=self.actor,
+                action="session.summary",
+                object_type="session",
+                object_id=row.id,
+                detail={"complete": result.complete, "n_samples": result.n_samples,
+                        "problems": list(result.problems), "final_state": report.final_state},
+            )  # fmt: skip
+            db.commit()
+            status = row.status
+            session_id = row.id
+        outcome.ack = Ack(session_id=message.session_id, stream="summary", seq=0)
+        outcome.live.append(
+            {"type": "session", "session_id": session_id, "status": status, "reason": reason,
+             "summary": True, "telemetry_complete": result.complete,
+             "n_samples": result.n_samples, "checksum": result.checksum,
+             "problems": list(result.problems)}
+        )  # fmt: skip
+        if moved is not None:
+            logger.info("session %s ended %s by its summary", session_id, moved)
+        return outcome
+
+
+@router.websocket(LINK_PATH)
+async def robot_link(websocket: WebSocket) -> None:
+    """The robot link: a controller's one WebSocket to the backend (see the module text)."""
+    await LinkConnection(websocket, get_hub(websocket)).run()
