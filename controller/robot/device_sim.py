@@ -223,7 +223,6 @@ class DeviceSimulator:
         self._applied: Vec3 = _ZERO
         self._force_counter = 0
         self._force_t_s: float | None = None
-        self._state: RobotState | None = None
 
     @property
     def watchdog_tripped(self) -> bool:
@@ -283,7 +282,6 @@ class DeviceSimulator:
         if state.force_timestamp_s != self._force_t_s:
             self._force_t_s = state.force_timestamp_s
             self._force_counter = (self._force_counter + 1) & 0xFFFF
-        self._state = state
         return state
 
     async def run(self, tick_s: float = DEFAULT_TICK_S) -> None:

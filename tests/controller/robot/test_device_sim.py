@@ -148,7 +148,7 @@ async def test_watchdog_trips_when_the_heartbeat_stops() -> None:
     assert not (await h.state()).status & DeviceStatus.WATCHDOG_TRIPPED
     await h.advance(0.002)  # 51 ms without a heartbeat
     state = await h.state()
-    assert state.status & DeviceStatus.WATCHDOG_TRIPPED
+    assert state.status & DeviceStatus.WATCHDOG_TRIPPED and h.sim.watchdog_tripped
     assert not state.status & DeviceStatus.ENABLED
     assert state.applied_mm_s == (0.0, 0.0, 0.0)
     await h.command((20.0, 0.0, 0.0))  # too late: ignored until reset and enable
@@ -198,6 +198,7 @@ async def test_estop_latches_until_fault_reset() -> None:
     await h.command((30.0, 0.0, 0.0))
     await h.advance(0.02)
     await h.control(ControlBits.ESTOP | ControlBits.ENABLE)  # ESTOP wins
+    assert h.sim.estop_latched
     state = await h.state()
     assert state.status & DeviceStatus.ESTOP_LATCHED
     assert not state.status & DeviceStatus.ENABLED

@@ -32,6 +32,8 @@ from controller.robot.registers import ControlBits, DriverError, FaultKind, Inje
 
 TIMEOUT_S = 0.25
 """Per-request timeout in these tests: generous, the machine running them is shared."""
+WATCHDOG_MS = 100
+"""The device watchdog in these tests: twice the default, for the same reason."""
 HOME_MM: Vec3 = (0.0, -670.0, 470.0)
 STARTUP_TIMEOUT_S = 20.0
 
@@ -139,6 +141,7 @@ def make_driver(port: int, **kwargs: object) -> ModbusRobot:
         port,
         timeout_s=TIMEOUT_S,
         reconnect_interval_s=0.2,
+        watchdog_ms=WATCHDOG_MS,
         **kwargs,  # type: ignore[arg-type]
     )
 
@@ -321,6 +324,24 @@ async def test_a_device_speaking_another_map_version_is_refused() -> None:
         await server.shutdown()  # type: ignore[no-untyped-call]
 
 
+async def test_a_device_that_ignores_the_watchdog_setting_is_refused() -> None:
+    words = [r.MAP_VERSION] + [0] * 6 + [r.WATCHDOG_DEFAULT_MS] + [0] * 22
+    server, port = await _serve(
+        SimDevice(
+            id=0,
+            simdata=[
+                SimData(0, values=words, datatype=DataType.REGISTERS),
+                SimData(0x100, count=9, datatype=DataType.REGISTERS),
+            ],
+        )
+    )
+    try:
+        with pytest.raises(DriverError, match="runs a 50 ms watchdog, 100 ms was set"):
+            await make_driver(port).connect()
+    finally:
+        await server.shutdown()  # type: ignore[no-untyped-call]
+
+
 async def test_an_unchanged_force_counter_keeps_the_force_timestamp() -> None:
     """A device whose force time register runs on but whose counter stands still repeats an
     old sample: the driver keeps that sample's timestamp."""
@@ -340,7 +361,7 @@ async def test_an_unchanged_force_counter_keeps_the_force_timestamp() -> None:
             registers[2:4] = [now_us >> 16, now_us & 0xFFFF]
             registers[8:10] = [now_us >> 16, now_us & 0xFFFF]  # "fresh", says the register
 
-    words = [r.MAP_VERSION] + [0] * 6 + [r.WATCHDOG_DEFAULT_MS] + [0] * 22
+    words = [r.MAP_VERSION] + [0] * 6 + [WATCHDOG_MS] + [0] * 22
     words[r.InputRegister.FORCE_COUNTER] = 41
     server, port = await _serve(
         SimDevice(
@@ -404,7 +425,7 @@ async def test_enable_and_command_move_the_actuators_as_commanded(robot: ModbusR
 async def test_heartbeat_loss_zeroes_the_outputs(robot: ModbusRobot) -> None:
     await robot.enable()
     await drive(robot, (0.0, 0.0, 20.0), 0.1)
-    await asyncio.sleep(0.15)  # no heartbeat for three times the 50 ms watchdog
+    await asyncio.sleep(3 * WATCHDOG_MS * 1e-3)  # no heartbeat for three watchdog periods
     state = await robot.read()
     assert state.flags & RobotFlags.COMM_FAULT
     assert not state.flags & RobotFlags.ENABLED
@@ -624,13 +645,22 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
 
     sim = SimProcess(tmp_path, "--task", "motomed", "--seed", "5")
     try:
-        device = modbus_device(host="127.0.0.1", port=sim.port, timeout_s=0.05)
+        device = modbus_device(
+            host="127.0.0.1", port=sim.port, timeout_s=0.05, watchdog_ms=WATCHDOG_MS
+        )
         clock = RealClock()
         robot = make_robot(device, clock.now)
         # 100 Hz: the machine running the tests is shared, 500 Hz is for bench/ to measure.
         loop = ControlLoop(robot, device, clock, period_s=0.01, watchdog_timeout_s=0.5)
         spec = SessionSpec.model_validate(
-            {"session_id": "modbus-1", "mode": "motomed", "duration_s": 2.0, "period_s": 0.01}
+            {
+                "session_id": "modbus-1",
+                "mode": "motomed",
+                "duration_s": 2.0,
+                "period_s": 0.01,
+                # Deadlines belong to bench/: a shared test machine may miss a few in a row.
+                "safety": {"max_missed_deadlines": 100, "stale_periods": 10.0},
+            }
         )
         summary = await run_session(loop, spec, max_s=10.0)
         assert isinstance(robot, ModbusRobot)
