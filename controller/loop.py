@@ -125,7 +125,8 @@ class CommandLimits:
     ``speed_mm_s``: actuator speed cap; ``step_mm_s``: largest change of a command per tick
     (acceleration cap × period); ``soft_lo_mm``/``soft_hi_mm``: the stroke window less the
     stroke margin; ``brake_2a_mm_s2``: 2·a of the braking profile toward a stroke end, with a
-    = half the acceleration cap (the other half is headroom for the actuators' lag).
+    = half the acceleration cap (the other half is headroom for the actuators' lag);
+    ``guard_from_mm``: the room beyond which even the speed cap passes that profile untouched.
     """
 
     speed_mm_s: float
@@ -133,6 +134,7 @@ class CommandLimits:
     soft_lo_mm: float
     soft_hi_mm: float
     brake_2a_mm_s2: float
+    guard_from_mm: float
 
     @classmethod
     def for_device(cls, device: DeviceConfig, period_s: float) -> CommandLimits:
@@ -144,6 +146,7 @@ class CommandLimits:
             soft_lo_mm=geometry.stroke_min_mm + limits.stroke_margin_mm,
             soft_hi_mm=geometry.stroke_max_mm - limits.stroke_margin_mm,
             brake_2a_mm_s2=limits.max_actuator_accel_mm_s2,
+            guard_from_mm=limits.max_actuator_speed_mm_s**2 / limits.max_actuator_accel_mm_s2,
         )
 
 
@@ -192,8 +195,16 @@ def limit_command(
         p2 = c2 + d2 * scale
         p3 = c3 + d3 * scale
         flags |= _F_LIMITED
-    if p1 or p2 or p3:
-        l1, l2, l3 = lengths_mm
+    # Far from both ends no command can need braking within one tick's worth of room.
+    l1, l2, l3 = lengths_mm
+    near = bounds.guard_from_mm
+    lo = bounds.soft_lo_mm
+    hi = bounds.soft_hi_mm
+    if (
+        l1 - lo < near or hi - l1 < near
+        or l2 - lo < near or hi - l2 < near
+        or l3 - lo < near or hi - l3 < near
+    ):  # fmt: skip
         g1 = _stroke_guard(p1, l1, bounds)
         g2 = _stroke_guard(p2, l2, bounds)
         g3 = _stroke_guard(p3, l3, bounds)
@@ -835,12 +846,13 @@ class ControlLoop:
                     k,
                 )  # fmt: skip
             else:
-                tick, time_s = self._labels(k)
-                bad = self.supervisor.check_command(planned, tick, time_s)
-                if bad is not OK:
+                total = planned[0] + planned[1] + planned[2]
+                if total - total != 0.0:  # a NaN or infinity in the plan (never sent)
+                    tick, time_s = self._labels(k)
+                    verdict = self.supervisor.check_command(planned, tick, time_s)
                     planned = _ZERO
                     flags_extra |= _F_TRIGGERED
-                    self._on_verdict(bad, k)
+                    self._on_verdict(verdict, k)
             if session.reduced_ticks_left:
                 flags_extra |= _F_REDUCED
             state = machine.state

@@ -561,21 +561,19 @@ class SafetySupervisor:
 
     @staticmethod
     def _count_non_finite(s: SafetyInputs) -> int:
-        isfinite = math.isfinite
+        # One sum instead of fourteen isfinite() calls: a NaN or an infinity anywhere makes the
+        # sum non-finite (an overflow of huge finite values only costs the exact count below).
         a1, a2, a3 = s.lengths_mm
         b1, b2, b3 = s.velocities_mm_s
         c1, c2, c3 = s.commanded_mm_s
-        if (
-            isfinite(a1) and isfinite(a2) and isfinite(a3)
-            and isfinite(b1) and isfinite(b2) and isfinite(b3)
-            and isfinite(c1) and isfinite(c2) and isfinite(c3)
-            and isfinite(s.mcf_n) and isfinite(s.mcf_filtered_n)
-            and isfinite(s.timestamp_s) and isfinite(s.force_timestamp_s)
-            and (s.kinematics_error is not None or (
-                isfinite(s.pedal_mm[0]) and isfinite(s.pedal_mm[1]) and isfinite(s.pedal_mm[2])
-                and isfinite(s.error_mm)
-            ))
-        ):  # fmt: skip
+        total = (
+            a1 + a2 + a3 + b1 + b2 + b3 + c1 + c2 + c3
+            + s.mcf_n + s.mcf_filtered_n + s.timestamp_s + s.force_timestamp_s
+        )  # fmt: skip
+        if s.kinematics_error is None:
+            p1, p2, p3 = s.pedal_mm
+            total += p1 + p2 + p3 + s.error_mm
+        if total - total == 0.0:
             return 0
         return len(SafetySupervisor._non_finite_fields(s))
 

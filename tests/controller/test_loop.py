@@ -470,3 +470,19 @@ def test_bad_construction_is_refused() -> None:
 
     with pytest.raises(ValueError, match="emergency_halt"):
         ControlLoop(NoHalt(), DEVICE, clock, watchdog_timeout_s=0.05)  # type: ignore[arg-type]
+
+
+async def test_a_non_finite_plan_is_never_sent(monkeypatch: pytest.MonkeyPatch) -> None:
+    import controller.loop
+
+    rig = Rig()
+    await rig.ready()
+    rig.begin(spec())
+    await rig.loop.run_for(100)
+    monkeypatch.setattr(controller.loop, "actuator_velocities", lambda *_: (math.nan, 1.0, 1.0))
+    sent = len(rig.robot.commands)
+    await rig.loop.run_for(2)
+    (event,) = rig.of(SafetyEvent)
+    assert event.kind == "non_finite" and "planned actuator command" in event.message
+    assert rig.loop.state is State.FAULT
+    assert all(c == (0.0, 0.0, 0.0) for _, c in rig.robot.commands[sent:])
