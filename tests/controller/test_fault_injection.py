@@ -33,6 +33,7 @@ from controller.robot.sim import (
 from controller.safety import Action, SafetyEvent, SupervisorFlags
 from controller.states import State
 from controller.trajectory import DEFAULT_CIRCLE
+from controller.watchdog import Watchdog
 from tests.controller.test_loop import DEVICE, LIMITS, LINE_START, RecordingRobot, Rig, spec
 
 T = 0.002
@@ -360,3 +361,51 @@ async def test_watchdog_halts_the_robot_when_the_loop_stalls() -> None:
     after = [c for t, c in robot.commands if t >= unblocked_s]
     assert after and all(c == ZERO for c in after)
     assert int((await sim.read()).flags) & RobotFlags.ESTOP_INPUT
+
+
+def test_watchdog_thread_halts_once_per_stall_and_rearms() -> None:
+    halts: list[float] = []
+    # Generous times: the beats must never look like a stall on a busy machine.
+    watchdog = Watchdog(lambda: halts.append(time.monotonic()), timeout_s=0.2, poll_s=0.02)
+    watchdog.start()
+    watchdog.start()  # a second start is a no-op
+    try:
+        for _ in range(10):
+            watchdog.beat()
+            time.sleep(0.01)
+        assert halts == []
+        time.sleep(0.5)
+        assert len(halts) == 1
+        (stall,) = watchdog.take_stalls()
+        assert stall.halted and stall.timeout_s == 0.2 and stall.silent_s >= 0.2
+        for _ in range(5):
+            watchdog.beat()
+            time.sleep(0.01)
+        time.sleep(0.5)
+        assert len(halts) == 2 and watchdog.stall_count == 2
+    finally:
+        watchdog.stop()
+        watchdog.stop()
+    assert not watchdog.running
+
+
+def test_a_failing_halt_is_still_reported(caplog: pytest.LogCaptureFixture) -> None:
+    def broken() -> None:
+        raise RuntimeError("bus gone")
+
+    watchdog = Watchdog(broken, timeout_s=0.02, poll_s=0.005)
+    watchdog.start()
+    try:
+        time.sleep(0.1)
+    finally:
+        watchdog.stop()
+    (stall,) = watchdog.take_stalls()
+    assert not stall.halted
+    assert "emergency_halt() failed" in caplog.text
+
+
+def test_watchdog_rejects_bad_timings() -> None:
+    with pytest.raises(ValueError, match="timeout_s"):
+        Watchdog(lambda: None, timeout_s=0.0)
+    with pytest.raises(ValueError, match="poll_s"):
+        Watchdog(lambda: None, timeout_s=0.1, poll_s=0.2)

@@ -486,3 +486,17 @@ async def test_a_non_finite_plan_is_never_sent(monkeypatch: pytest.MonkeyPatch) 
     assert event.kind == "non_finite" and "planned actuator command" in event.message
     assert rig.loop.state is State.FAULT
     assert all(c == (0.0, 0.0, 0.0) for _, c in rig.robot.commands[sent:])
+
+
+async def test_cycle_target_ends_the_active_phase() -> None:
+    rig = Rig()
+    await rig.ready()
+    session = spec(duration_s=None, cycle_target=1, program={"cooldown_s": 0.5})
+    rig.begin(session)
+    summary = await run_session(rig.loop, session, max_s=30.0)
+    assert summary.reason == "program complete"
+    assert summary.active_cycles == 1
+    # One turn at the patient's 8 cycles/min takes about 7.5 s.
+    assert 5.0 < summary.active_s < 11.0
+    phases = [e.phase for e in rig.of(PhaseChanged)]
+    assert phases == [Phase.ACTIVE, Phase.COOLDOWN]
