@@ -883,3 +883,18 @@ def _json_values(name: str, values: npt.NDArray[np.generic]) -> list[float | int
         # JSON has no NaN or infinity; a non-finite sample is sent as null.
         return [None if value is None or not math.isfinite(value) else value for value in items]
     return items
+
+
+def check_intact(*, db: Session, session_id: int) -> int:
+    """Re-verify every stored chunk of a session (streamed); returns the number of chunks.
+
+    Exports call this before sending their first byte, so corrupt data fails the request
+    with a clear error instead of a truncated download.
+
+    Raises:
+        TelemetryCorruptError: on the first chunk that fails, naming it and why.
+    """
+    n_chunks = 0
+    for _meta, _columns in iter_chunks(db=db, session_id=session_id):
+        n_chunks += 1
+    return n_chunks

@@ -99,17 +99,17 @@ def make_robot(
     return robot
 
 
+# Stored as backend.schemas.sessions stores a planned SessionSpec (session_spec() reads it back).
 DEFAULT_TRAJECTORY: dict[str, Any] = {
     "kind": "circle",
     "center_mm": [0.0, -670.0, 470.0],
     "radius_mm": 100.0,
-    "normal": [1.0, 0.0, 0.0],
 }
 DEFAULT_PROGRAM: dict[str, Any] = {
     "warmup_s": 60.0,
-    "active_s": 480.0,
     "cooldown_s": 60.0,
     "passive_speed_mm_s": 60.0,
+    "period_s": 0.002,
 }
 DEFAULT_PARAMS: dict[str, Any] = {
     "f_i_n": 10.0,

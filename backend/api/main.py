@@ -6,7 +6,20 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from backend.api.routes import auth, health, live, robots, session_control, subjects, users
+from backend.api.routes import (
+    auth,
+    events,
+    exports,
+    health,
+    live,
+    questionnaires,
+    robots,
+    session_control,
+    sessions,
+    subjects,
+    telemetry,
+    users,
+)
 from backend.errors import ErrorBody, InternalErrorBody
 from backend.link import endpoint as robot_link
 
@@ -27,6 +40,11 @@ api_router.include_router(users.router, responses=COMMON_ERRORS)
 api_router.include_router(subjects.router, responses=COMMON_ERRORS)
 api_router.include_router(robots.router, responses=COMMON_ERRORS)
 api_router.include_router(robots.robot_router, responses=COMMON_ERRORS)
+api_router.include_router(sessions.router, responses=COMMON_ERRORS)
+api_router.include_router(questionnaires.router, responses=COMMON_ERRORS)
+api_router.include_router(events.router, responses=COMMON_ERRORS)
+api_router.include_router(telemetry.router, responses=COMMON_ERRORS)
+api_router.include_router(exports.router, responses=COMMON_ERRORS)
 api_router.include_router(session_control.router, responses=COMMON_ERRORS)
 api_router.include_router(live.router)
 api_router.include_router(robot_link.router)

@@ -15,6 +15,7 @@ from typing import Annotated, Final, Literal
 
 from pydantic import ConfigDict, Field, StringConstraints, model_validator
 
+from backend.models import SessionStatus
 from backend.schemas.common import RequestModel, ResponseModel
 from backend.schemas.sessions import TargetStatus
 from backend.telemetry_store import MAX_TICK
@@ -100,7 +101,8 @@ class RobotEventsResult(ResponseModel):
     session_id: int
     stored: int
     duplicates: int
-    status: str = Field(description="the session's status after the batch")
+    ignored: int = Field(description="state changes of a session that had already ended")
+    status: SessionStatus = Field(description="the session's status after the batch")
 
 
 class SafetyEventPublic(ResponseModel):

@@ -17,7 +17,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Final, Literal
 
-from pydantic import Field, field_validator
+from pydantic import ConfigDict, Field, field_validator, model_validator
 from pydantic.json_schema import SkipJsonSchema
 
 from backend.models import (
@@ -242,3 +242,41 @@ class ParameterChangePublic(ResponseModel):
 class ParameterChangesPublic(ResponseModel):
     items: list[ParameterChangePublic]
     count: int
+
+
+class SessionSummaryIn(RequestModel):
+    """The controller's end-of-session summary (``POST /robot/sessions/{id}/summary``).
+
+    Features are of the active phase's Kalman-filtered MCF (Eq. 21); a feature the controller
+    could not compute (e.g. no active samples) is null. ``first_tick``, ``last_tick`` and
+    ``n_samples`` state the telemetry it sent, so that a missing tail is detected.
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    duration_s: float | None = Field(default=None, ge=0.0, description="running time, s")
+    cycles: int | None = Field(default=None, ge=0, description="completed cycles")
+    distance_mm: float | None = Field(default=None, ge=0.0, description="pedal path length, mm")
+    mean_speed_mm_s: float | None = Field(default=None, ge=0.0, description="mean pedal speed")
+    rms_error_mm: float | None = Field(default=None, ge=0.0, description="RMS trajectory error")
+    mav_n: float | None = Field(default=None, ge=0.0, description="MAV of the filtered MCF, N")
+    rms_n: float | None = Field(default=None, ge=0.0, description="RMS of the filtered MCF, N")
+    var_n2: float | None = Field(default=None, ge=0.0, description="VAR as printed, N²")
+    var_mean_removed_n2: float | None = Field(
+        default=None, ge=0.0, description="mean-removed variance, N²"
+    )
+    zc: int | None = Field(default=None, ge=0, description="zero crossings above threshold")
+    dropped_samples: int = Field(default=0, ge=0, description="samples the controller lost")
+    first_tick: int | None = Field(default=None, ge=0, le=2**62, description="first tick sent")
+    last_tick: int | None = Field(default=None, ge=0, le=2**62, description="last tick sent")
+    n_samples: int | None = Field(default=None, ge=0, description="samples sent")
+
+    @model_validator(mode="after")
+    def _tick_order(self) -> SessionSummaryIn:
+        if (
+            self.first_tick is not None
+            and self.last_tick is not None
+            and self.last_tick < self.first_tick
+        ):
+            raise ValueError("last_tick must not be before first_tick")
+        return self

@@ -32,7 +32,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from backend.app import create_app
-from backend.db import make_engine, upgrade_database
+from backend.db import make_engine, make_session_factory, upgrade_database
 from backend.models import Base, Robot, Role, User
 from backend.security import CSRF_COOKIE, CSRF_HEADER, new_token
 from backend.settings import Settings
@@ -190,10 +190,18 @@ def app(settings: Settings, clock: FakeClock) -> Iterator[FastAPI]:
 
 
 @pytest.fixture
-def db(app: FastAPI) -> Iterator[Session]:
-    """A session on the app's database, for factories and for checking what requests stored."""
-    with app.state.session_factory() as session:
-        yield session
+def db(app: FastAPI, db_url: str) -> Iterator[Session]:
+    """A session on the app's database, for factories and for checking what requests stored.
+
+    It has an engine of its own (no pool): a client leaving its ``with`` block disposes the
+    app's engine, and a connection this session still held would then leak, unclosed.
+    """
+    engine = make_engine(db_url, poolclass=sa.pool.NullPool)
+    try:
+        with make_session_factory(engine)() as session:
+            yield session
+    finally:
+        engine.dispose()
 
 
 @pytest.fixture

@@ -1,0 +1,156 @@
+"""Exports (formats in ``backend.exports``): a session's telemetry CSV and record JSON, and a
+subject's zip bundle, for every signed-in role (exports are pseudonymous by construction).
+
+Before the first byte, every stored chunk involved is re-verified against its checksum; corrupt
+telemetry answers **500** with a ``detail`` naming the session and chunk (and is audited as an
+error), never a silently damaged file. CSV and zip stream from the database one chunk at a
+time; if storage changes under a running download and a chunk fails then, the stream is cut
+off (the client sees an incomplete transfer) rather than finished short.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from typing import Any, Final
+
+import sqlalchemy as sa
+from fastapi import APIRouter
+from fastapi.responses import Response, StreamingResponse
+from sqlalchemy.orm import Session
+
+from backend.api.deps import ClockDep, CurrentUser, IdPath, SessionDep
+from backend.api.routes.sessions import get_session_or_404
+from backend.api.routes.subjects import get_subject
+from backend.audit import record_audit
+from backend.errors import ErrorBody
+from backend.exports import (
+    csv_filename,
+    dumps,
+    iter_csv,
+    iter_subject_zip,
+    json_filename,
+    safe_name,
+    session_record,
+)
+from backend.models import TrainingSession, User
+from backend.telemetry_store import TelemetryCorruptError, check_intact
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(tags=["exports"])
+
+_CORRUPT: Final[dict[int | str, dict[str, Any]]] = {
+    500: {"model": ErrorBody, "description": "stored telemetry failed its checksum"}
+}
+
+
+def _attachment(filename: str) -> dict[str, str]:
+    return {"Content-Disposition": f'attachment; filename="{filename}"'}
+
+
+def _verified(
+    db: Session, *, user: User, action: str, object_type: str, object_id: int,
+    session_ids: list[int],
+) -> int:  # fmt: skip
+    """Re-verify the sessions' chunks; on corruption audit the failed export and re-raise."""
+    n_chunks = 0
+    try:
+        for session_id in session_ids:
+            n_chunks += check_intact(db=db, session_id=session_id)
+    except TelemetryCorruptError as exc:
+        db.rollback()
+        record_audit(db, actor=user, action=action, object_type=object_type,
+                     object_id=object_id, outcome="error",
+                     detail={"session_id": exc.session_id, "seq": exc.seq})  # fmt: skip
+        db.commit()
+        raise
+    return n_chunks
+
+
+def _streamed(chunks: Iterator[str], session_id: int) -> Iterator[bytes]:
+    try:
+        for text in chunks:
+            yield text.encode("utf-8")
+    except TelemetryCorruptError:
+        logger.exception("CSV export of session %s cut off: corrupt chunk", session_id)
+        raise
+
+
+@router.get(
+    "/sessions/{session_id}/export.csv",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/csv": {}}, "description": "the telemetry"}, **_CORRUPT},
+)
+def export_csv(session_id: IdPath, user: CurrentUser, db: SessionDep) -> StreamingResponse:
+    """The session's telemetry, one row per sample (format: ``backend.exports``)."""
+    row = get_session_or_404(db, session_id)
+    n_chunks = _verified(
+        db, user=user, action="export.csv", object_type="session", object_id=row.id,
+        session_ids=[row.id],
+    )  # fmt: skip
+    record_audit(db, actor=user, action="export.csv", object_type="session", object_id=row.id,
+                 detail={"n_chunks": n_chunks, "n_samples": row.n_samples})  # fmt: skip
+    db.commit()
+    return StreamingResponse(
+        _streamed(iter_csv(db=db, session_id=row.id), row.id),
+        media_type="text/csv; charset=utf-8",
+        headers=_attachment(csv_filename(row.id)),
+    )
+
+
+@router.get(
+    "/sessions/{session_id}/export.json",
+    response_class=Response,
+    responses={200: {"content": {"application/json": {}}, "description": "the record"},
+               **_CORRUPT},
+)  # fmt: skip
+def export_json(session_id: IdPath, user: CurrentUser, db: SessionDep, clock: ClockDep) -> Response:
+    """The session's record: plan, subject (pseudonymous), parameter changes, safety events,
+    questionnaire, summary features, telemetry completeness and checksum."""
+    row = get_session_or_404(db, session_id)
+    _verified(
+        db, user=user, action="export.json", object_type="session", object_id=row.id,
+        session_ids=[row.id],
+    )  # fmt: skip
+    body = dumps(session_record(db=db, row=row, role=user.role, now=clock()))
+    record_audit(db, actor=user, action="export.json", object_type="session", object_id=row.id)
+    db.commit()
+    return Response(body, media_type="application/json", headers=_attachment(json_filename(row.id)))
+
+
+@router.get(
+    "/subjects/{subject_id}/export.zip",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"application/zip": {}}, "description": "the bundle"},
+               **_CORRUPT},
+)  # fmt: skip
+def export_subject_zip(
+    subject_id: IdPath, user: CurrentUser, db: SessionDep, clock: ClockDep
+) -> StreamingResponse:
+    """All of a subject's sessions, each as CSV and JSON, with the subject's pseudonymous
+    record, in one zip streamed as it is written."""
+    subject = get_subject(db=db, subject_id=subject_id)
+    sessions = list(
+        db.scalars(
+            sa.select(TrainingSession)
+            .where(TrainingSession.subject_id == subject.id)
+            .order_by(TrainingSession.id)
+        )
+    )
+    session_ids = [row.id for row in sessions]
+    n_chunks = _verified(
+        db, user=user, action="export.zip", object_type="subject", object_id=subject.id,
+        session_ids=session_ids,
+    )  # fmt: skip
+    record_audit(db, actor=user, action="export.zip", object_type="subject",
+                 object_id=subject.id,
+                 detail={"session_ids": session_ids, "n_chunks": n_chunks})  # fmt: skip
+    db.commit()
+    stream = iter_subject_zip(db=db, subject=subject, sessions=sessions, role=user.role,
+                              now=clock())  # fmt: skip
+    return StreamingResponse(
+        stream,
+        media_type="application/zip",
+        headers=_attachment(f"subject-{safe_name(subject.code)}.zip"),
+    )
