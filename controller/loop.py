@@ -1087,7 +1087,11 @@ class ControlLoop:
         if kind == "start":
             assert request.spec is not None
             machine.target(Trigger.START)
-            self._begin_session(request.spec, k, request.request_id)
+            try:
+                self._begin_session(request.spec, k, request.request_id)
+            except ValueError as exc:
+                # A session the planner cannot run is refused, never a crash of the loop.
+                raise TransitionError(f"session {request.spec.session_id}: {exc}") from exc
         elif kind == "pause":
             if machine.state is State.PAUSED and session is not None:
                 session.pause_cause = PauseCause.USER
@@ -1193,7 +1197,7 @@ class ControlLoop:
             try:
                 spec.validate_for(self.device)
                 self._begin_session(spec, k, None)
-            except (SessionLimitError, TransitionError) as exc:
+            except ValueError as exc:  # SessionLimitError, TransitionError, a planner refusal
                 self._reject(_Request("start", spec=spec), k, str(exc))
                 return
             state = machine.state

@@ -65,7 +65,9 @@ class TrajectorySpec(BaseModel):
     center_mm: tuple[float, float, float] = Field(
         default=(0.0, -670.0, 470.0), description="Circle centre C, mm in {O-XYZ}."
     )
-    radius_mm: float = Field(default=100.0, gt=0.0, le=400.0, description="Circle radius, mm.")
+    radius_mm: float = Field(
+        default=100.0, ge=20.0, le=400.0, description="Circle radius, mm (20–400)."
+    )
     start_mm: tuple[float, float, float] = Field(
         default=(0.0, -810.0, 290.0), description="Line start P₀, mm in {O-XYZ}."
     )
@@ -73,7 +75,7 @@ class TrajectorySpec(BaseModel):
         default=10.0, ge=-80.0, le=80.0, description="Line inclination above +Y toward +Z, deg."
     )
     length_mm: float = Field(
-        default=250.0, gt=0.0, le=1000.0, description="Line segment length along d, mm."
+        default=250.0, ge=50.0, le=1000.0, description="Line segment length along d, mm (50–1000)."
     )
 
     @model_validator(mode="after")

@@ -97,6 +97,8 @@ def test_allowed_periods(period: float) -> None:
         ({"safety": {"spasm_pause_s": 0.0}}, "safety.spasm_pause_s"),
         ({"safety": {"spasm_threshold_n": 150, "mcf_limit_n": 150}}, "spasm_threshold_n"),
         ({"params": {"k_n_per_s": 0}}, "params.k_n_per_s"),
+        ({"trajectory": {"kind": "circle", "radius_mm": 10}}, "trajectory.radius_mm"),
+        ({"mode": "cpm", "trajectory": {"kind": "line", "length_mm": 20}}, "trajectory.length_mm"),
     ],
 )
 def test_bad_values_name_the_field(overrides: dict[str, object], field: str) -> None:
