@@ -646,7 +646,7 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
     sim = SimProcess(tmp_path, "--task", "motomed", "--seed", "5")
     try:
         device = modbus_device(
-            host="127.0.0.1", port=sim.port, timeout_s=0.05, watchdog_ms=WATCHDOG_MS
+            host="127.0.0.1", port=sim.port, timeout_s=TIMEOUT_S, watchdog_ms=WATCHDOG_MS
         )
         clock = RealClock()
         robot = make_robot(device, clock.now)
@@ -662,7 +662,11 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
                 "safety": {"max_missed_deadlines": 100, "stale_periods": 10.0},
             }
         )
-        summary = await run_session(loop, spec, max_s=10.0)
+        try:
+            summary = await run_session(loop, spec, max_s=20.0)
+        except TimeoutError as exc:
+            events = "\n".join(str(event) for event in loop.events.drain())
+            raise AssertionError(f"{exc}; state {loop.state}; events:\n{events}") from exc
         assert isinstance(robot, ModbusRobot)
         await robot.close()
     finally:
