@@ -42,7 +42,8 @@ import hashlib
 import logging
 import math
 import zlib
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Generator, Iterable, Iterator, Mapping, Sequence
+from contextlib import closing
 from dataclasses import dataclass, field, replace
 from typing import Any, Final, Literal
 
@@ -648,19 +649,23 @@ def verify_session(
         .order_by(TelemetryChunk.seq)
         .execution_options(yield_per=_YIELD_PER_CHUNKS)
     )
-    for row in rows:
-        try:
-            decode_stored(
-                session_id=session_id,
-                seq=row.seq,
-                codec=row.codec,
-                data=row.data,
-                n_samples=row.n_samples,
-                checksum=row.checksum,
-            )
-        except TelemetryCorruptError as exc:
-            logger.error("%s", exc)
-            corrupt.append(row.seq)
+    try:
+        for row in rows:
+            try:
+                decode_stored(
+                    session_id=session_id,
+                    seq=row.seq,
+                    codec=row.codec,
+                    data=row.data,
+                    n_samples=row.n_samples,
+                    checksum=row.checksum,
+                )
+            except TelemetryCorruptError as exc:
+                logger.error("%s", exc)
+                corrupt.append(row.seq)
+    finally:
+        # An abandoned server-side cursor (PostgreSQL) must be closed, not left to the GC.
+        rows.close()
     if not corrupt:
         return replace(result, deep=True)
     return replace(
@@ -702,7 +707,7 @@ def _grid_origin(db: Session, session_id: int, tick_from: int | None) -> int | N
 
 def iter_chunks(
     *, db: Session, session_id: int, tick_from: int | None = None, tick_to: int | None = None
-) -> Iterator[tuple[ChunkMeta, Columns]]:
+) -> Generator[tuple[ChunkMeta, Columns], None, None]:
     """Stream the chunks that hold ticks in ``tick_from..tick_to`` (inclusive), in tick order.
 
     Each chunk is fetched, inflated and checksum-verified as it is reached, a few at a time, so
@@ -731,19 +736,26 @@ def iter_chunks(
     rows = db.execute(
         query.order_by(TelemetryChunk.first_tick).execution_options(yield_per=_YIELD_PER_CHUNKS)
     )
-    for row in rows:
-        meta = ChunkMeta(
-            seq=row.seq, first_tick=row.first_tick, n_samples=row.n_samples, checksum=row.checksum
-        )
-        columns = decode_stored(
-            session_id=session_id,
-            seq=row.seq,
-            codec=row.codec,
-            data=row.data,
-            n_samples=row.n_samples,
-            checksum=row.checksum,
-        )
-        yield meta, columns
+    try:
+        for row in rows:
+            meta = ChunkMeta(
+                seq=row.seq,
+                first_tick=row.first_tick,
+                n_samples=row.n_samples,
+                checksum=row.checksum,
+            )
+            columns = decode_stored(
+                session_id=session_id,
+                seq=row.seq,
+                codec=row.codec,
+                data=row.data,
+                n_samples=row.n_samples,
+                checksum=row.checksum,
+            )
+            yield meta, columns
+    finally:
+        # Also when the consumer stops early (an aborted download) or a chunk is corrupt.
+        rows.close()
 
 
 def iter_samples(
@@ -771,19 +783,20 @@ def iter_samples(
     origin = _grid_origin(db, session_id, tick_from)
     if origin is None:
         return
-    for _meta, chunk in iter_chunks(
-        db=db, session_id=session_id, tick_from=tick_from, tick_to=tick_to
-    ):
-        block = select_samples(
-            chunk,
-            tick_from=tick_from,
-            tick_to=tick_to,
-            every=every,
-            grid_origin=origin,
-            names=names,
-        )
-        if len(block[names[0]]):
-            yield block
+    with closing(
+        iter_chunks(db=db, session_id=session_id, tick_from=tick_from, tick_to=tick_to)
+    ) as chunks:
+        for _meta, chunk in chunks:
+            block = select_samples(
+                chunk,
+                tick_from=tick_from,
+                tick_to=tick_to,
+                every=every,
+                grid_origin=origin,
+                names=names,
+            )
+            if len(block[names[0]]):
+                yield block
 
 
 def check_column_names(columns: Sequence[str] | None) -> tuple[str, ...]:

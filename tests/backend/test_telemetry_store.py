@@ -7,10 +7,15 @@ import zlib
 
 import numpy as np
 import pytest
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
 
 from backend import telemetry_store as ts
+from backend.errors import InvalidInput
+from backend.models import TelemetryChunk
 from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS
 from tests.backend.telemetry_data import make_chunk, sample_arrays
+from tests.factories import make_session
 
 
 def test_codec_round_trip_preserves_every_column_bit_for_bit() -> None:
@@ -284,3 +289,162 @@ def test_arrays_to_columns_names_a_missing_column() -> None:
     del arrays["flags"]
     with pytest.raises(ValueError, match=r"columns\.flags: missing"):
         ts.arrays_to_columns(arrays)
+
+
+# --- On the database (SQLite and PostgreSQL) -----------------------------------------------
+
+
+def _chunk_rows(db: Session, session_id: int) -> list[TelemetryChunk]:
+    db.expire_all()
+    return list(
+        db.scalars(
+            sa.select(TelemetryChunk)
+            .where(TelemetryChunk.session_id == session_id)
+            .order_by(TelemetryChunk.seq)
+        )
+    )
+
+
+def test_ingest_stores_compressed_chunk_and_counts(db: Session) -> None:
+    row = make_session(db, status="running")
+    chunk = make_chunk(0, 1000)
+    result = ts.ingest_chunk(db=db, session=row, chunk=chunk)
+    assert (result.status, result.seq, result.session_n_samples) == ("stored", 0, 50)
+    (stored,) = _chunk_rows(db, row.id)
+    raw = ts.validate_chunk(chunk)
+    assert stored.codec == ts.CODEC_V1
+    assert zlib.decompress(stored.data) == raw
+    assert stored.checksum == result.checksum == hashlib.sha256(raw).hexdigest()
+    assert len(stored.data) < len(raw)
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(1, 1050, 30))
+    db.refresh(row)
+    assert (row.n_samples, row.first_tick, row.last_tick) == (80, 1000, 1079)
+
+
+def test_same_chunk_twice_stores_once(db: Session) -> None:
+    row = make_session(db, status="running")
+    first = ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 0))
+    again = ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 0))
+    assert (first.status, again.status) == ("stored", "duplicate")
+    assert again.checksum == first.checksum
+    assert len(_chunk_rows(db, row.id)) == 1
+    db.refresh(row)
+    assert row.n_samples == 50
+
+
+def test_different_payload_under_a_stored_seq_conflicts(db: Session) -> None:
+    row = make_session(db, status="running")
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 0))
+    with pytest.raises(ts.ChunkConflictError, match="already stored with other data"):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 0, seed=7))
+    with pytest.raises(ts.ChunkConflictError, match="already stored"):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 0, 49))
+    assert [c.checksum for c in _chunk_rows(db, row.id)] == [
+        ts.chunk_checksum(ts.validate_chunk(make_chunk(0, 0)))
+    ]
+
+
+def test_overlapping_ticks_under_a_new_seq_conflict(db: Session) -> None:
+    row = make_session(db, status="running")
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 100))
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(2, 200))
+    for seq, first_tick in [(1, 149), (1, 60), (3, 240), (3, 120)]:
+        with pytest.raises(ts.ChunkConflictError, match="overlaps stored chunk"):
+            ts.ingest_chunk(db=db, session=row, chunk=make_chunk(seq, first_tick))
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(1, 150))
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(3, 50))
+    assert ts.verify_session(db=db, session_id=row.id).n_overlaps == 1  # seq 3 before seq 0
+
+
+def test_planned_session_takes_no_telemetry(db: Session) -> None:
+    row = make_session(db)
+    with pytest.raises(ts.ChunkConflictError, match="planned"):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 0))
+
+
+def test_gap_is_found_and_a_late_chunk_completes_the_sealed_record(db: Session) -> None:
+    row = make_session(db, status="running")
+    for seq in (0, 1, 3):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(seq, 50 * seq))
+    sent = ts.Expected(first_tick=0, last_tick=199, n_samples=200)
+    row.summary = {ts.SENT_KEY: {"first_tick": 0, "last_tick": 199, "n_samples": 200}}
+    result = ts.seal_session(db=db, session=row, expected=sent)
+    db.commit()
+    assert not result.complete
+    assert result.gaps == ((100, 149),)
+    assert row.telemetry_complete is False
+    partial_checksum = row.checksum
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(2, 100))
+    db.refresh(row)
+    assert row.telemetry_complete is True
+    assert row.checksum != partial_checksum
+    checksums = [c.checksum for c in _chunk_rows(db, row.id)]
+    assert row.checksum == ts.session_checksum(checksums)
+    with pytest.raises(ts.ChunkConflictError, match="sealed"):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(4, 200))
+    assert ts.ingest_chunk(db=db, session=row, chunk=make_chunk(2, 100)).status == "duplicate"
+
+
+def _flip_a_byte(db: Session, session_id: int, seq: int) -> None:
+    stored = db.scalar(
+        sa.select(TelemetryChunk).where(
+            TelemetryChunk.session_id == session_id, TelemetryChunk.seq == seq
+        )
+    )
+    assert stored is not None
+    raw = bytearray(zlib.decompress(stored.data))
+    raw[len(raw) // 3] ^= 0x10
+    stored.data = zlib.compress(bytes(raw))
+    db.commit()
+
+
+def test_deep_verification_and_reads_detect_a_flipped_byte(db: Session) -> None:
+    row = make_session(db, status="running")
+    for seq in range(3):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(seq, 50 * seq))
+    assert ts.verify_session(db=db, session_id=row.id, deep=True).complete
+    assert ts.check_intact(db=db, session_id=row.id) == 3
+    _flip_a_byte(db, row.id, 1)
+    shallow = ts.verify_session(db=db, session_id=row.id)
+    assert shallow.complete  # metadata alone cannot see it
+    deep = ts.verify_session(db=db, session_id=row.id, deep=True)
+    assert not deep.complete
+    assert deep.corrupt_chunks == (1,)
+    with pytest.raises(ts.TelemetryCorruptError, match=rf"session {row.id}, chunk seq 1"):
+        ts.check_intact(db=db, session_id=row.id)
+    blocks = ts.iter_samples(db=db, session_id=row.id)
+    assert next(blocks)["tick"][0] == 0
+    with pytest.raises(ts.TelemetryCorruptError):
+        next(blocks)
+
+
+def test_iter_samples_streams_a_range_in_tick_order(db: Session) -> None:
+    row = make_session(db, status="running")
+    # Out of order, and more chunks than one fetch batch.
+    for seq in reversed(range(40)):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(seq, 10 * seq, 10))
+    ticks = [int(t) for block in ts.iter_samples(db=db, session_id=row.id) for t in block["tick"]]
+    assert ticks == list(range(400))
+    window = [
+        block["tick"].tolist()
+        for block in ts.iter_samples(
+            db=db, session_id=row.id, tick_from=95, tick_to=131, every=10, columns=["tick"]
+        )
+    ]
+    assert window == [[95], [105], [115], [125]]
+    assert list(ts.iter_samples(db=db, session_id=row.id, tick_from=400)) == []
+    with pytest.raises(ValueError, match="unknown column"):
+        list(ts.iter_samples(db=db, session_id=row.id, columns=["speed"]))
+
+
+def test_read_window_bounds_and_decimates(db: Session) -> None:
+    row = make_session(db, status="running")
+    for seq in range(10):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(seq, 50 * seq))
+    window = ts.read_window(db=db, session_id=row.id, tick_from=None, tick_to=None, every=None,
+                            columns=["tick"], max_samples=120)  # fmt: skip
+    assert window.every == 5
+    assert window.columns["tick"] == list(range(0, 500, 5))
+    with pytest.raises(InvalidInput, match="every >= 5"):
+        ts.read_window(db=db, session_id=row.id, tick_from=None, tick_to=None, every=2,
+                       columns=None, max_samples=120)  # fmt: skip
