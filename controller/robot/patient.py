@@ -53,7 +53,7 @@ from dataclasses import dataclass, field, fields
 from typing import Final, Literal, Protocol, get_args
 
 from controller.kinematics import Vec3
-from controller.trajectory import Trajectory
+from controller.trajectory import Trajectory, TrajectoryError
 
 __all__ = [
     "DEFAULT_CADENCE_CPM",
@@ -537,7 +537,12 @@ class VirtualPatient:
         delay = self._delay
         delay.push(t_s, pedal_mm, velocity_mm_s)
         seen_mm, seen_velocity = delay.delayed(t_s)
-        tx, ty, tz = trajectory.tangent(seen_mm)
+        try:
+            tx, ty, tz = trajectory.tangent(seen_mm)
+        except TrajectoryError:
+            # On the circle's axis the path direction is undefined: a person there has no
+            # motion to follow, so it rests until the robot brings the pedal off the axis.
+            return 0.0
         along_speed = seen_velocity[0] * tx + seen_velocity[1] * ty + seen_velocity[2] * tz
         target_mm_s = self._pace * self._target_mm_s
         old_sign = self._sign

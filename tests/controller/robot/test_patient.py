@@ -455,3 +455,12 @@ def test_spasm_and_task_are_checked() -> None:
         patient.start_task(DEFAULT_CIRCLE, "motomed", cadence_cpm=-1.0)
     patient.start_task(DEFAULT_LINE, "cpm", cadence_cpm=12.0)
     assert patient.target_speed_mm_s == pytest.approx(12.0 * 2 * DEFAULT_LINE.length_mm / 60.0)
+
+
+def test_a_pedal_on_the_circle_axis_gets_no_voluntary_force_instead_of_an_error() -> None:
+    patient = VirtualPatient(PatientProfile(noise_n=0.0, tremor_n=0.0), seed=1)
+    patient.start_task(DEFAULT_CIRCLE, "motomed", "ccw")
+    centre = DEFAULT_CIRCLE.center
+    forces = [patient.force_n(0.002 * k, centre, (0.0, 0.0, 0.0)) for k in range(200)]
+    assert all(math.isfinite(f) for f in forces)
+    assert max(abs(f) for f in forces) == 0.0
