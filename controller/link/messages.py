@@ -186,7 +186,8 @@ class Event(_Message):
 
 
 class SummaryReport(_Message):
-    """End-of-session figures; features are on the Kalman-filtered MCF of the active phase."""
+    """End-of-session figures; features are on the Kalman-filtered MCF of the active phase
+    (None when it has fewer than two samples: a feature is never a made-up number)."""
 
     final_state: str = Field(max_length=32)
     reason: str = Field(max_length=200, description="Why the session ended.")
@@ -195,11 +196,11 @@ class SummaryReport(_Message):
     distance_mm: float = Field(ge=0.0)
     mean_speed_mm_s: float = Field(ge=0.0)
     rms_error_mm: float = Field(ge=0.0)
-    mav_n: float = Field(ge=0.0)
-    rms_n: float = Field(ge=0.0)
-    var_n2: float = Field(ge=0.0)
-    var_mean_removed_n2: float = Field(ge=0.0)
-    zc: int = Field(ge=0)
+    mav_n: float | None = Field(default=None, ge=0.0)
+    rms_n: float | None = Field(default=None, ge=0.0)
+    var_n2: float | None = Field(default=None, ge=0.0)
+    var_mean_removed_n2: float | None = Field(default=None, ge=0.0)
+    zc: int | None = Field(default=None, ge=0)
     n_samples: int = Field(ge=0)
     first_tick: Tick | None = None
     last_tick: Tick | None = None
