@@ -1,0 +1,279 @@
+"""Exports: the CSV rows and columns, the JSON record, the subject's zip bundle, corrupt data
+refused before the first byte, pseudonymity for every role, and the audit trail."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import tracemalloc
+import zipfile
+import zlib
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
+
+from backend import exports
+from backend.models import (
+    AuditEvent,
+    ParameterChange,
+    Questionnaire,
+    Robot,
+    SafetyEvent,
+    Subject,
+    TelemetryChunk,
+    TrainingSession,
+)
+from backend.telemetry_store import (
+    RawChunk,
+    arrays_to_columns,
+    ingest_chunk,
+    seal_session,
+    session_checksum,
+)
+from controller.telemetry import COLUMN_NAMES
+from tests.backend.conftest import UserClient
+from tests.backend.telemetry_data import sample_arrays
+from tests.factories import make_session, make_subject
+
+IDENTITY = {"full_name": "Margarethe Quintero-Vasquez", "contact": "+49 30 5550 1234"}
+
+
+def _record(
+    db: Session, subject: Subject, robot: Robot | None, n_chunks: int, **session: Any
+) -> tuple[TrainingSession, dict[str, np.ndarray]]:
+    """A completed session with ``n_chunks`` chunks of 50 samples, sealed; returns the row and
+    the column arrays it holds (one NaN included)."""
+    row = make_session(db, subject=subject, robot=robot, status="running", **session)
+    parts = []
+    for seq in range(n_chunks):
+        arrays = sample_arrays(50 * seq, 50, seed=row.id)
+        if seq == 1:
+            arrays["mcf_raw_n"][7] = np.nan
+        ingest_chunk(db=db, session=row, chunk=RawChunk(seq, 50 * seq, 50,
+                                                        arrays_to_columns(arrays)))  # fmt: skip
+        parts.append(arrays)
+    row.status = "completed"
+    row.summary = {"cycles": 3, "mav_n": 21.5, "telemetry_sent": {"n_samples": 50 * n_chunks}}
+    seal_session(db=db, session=row, expected=exports.expected_from_summary(row.summary))
+    db.commit()
+    merged = {name: np.concatenate([part[name] for part in parts]) for name in COLUMN_NAMES}
+    return row, merged
+
+
+def _parse_csv(text: str) -> list[list[str]]:
+    return list(csv.reader(io.StringIO(text)))
+
+
+def _value(text: str) -> float:
+    return float(text)
+
+
+def test_csv_has_the_header_and_one_row_per_sample(
+    researcher_client: UserClient, db: Session
+) -> None:
+    row, arrays = _record(db, make_subject(db), None, 40)  # more than one fetch batch
+    response = researcher_client.get(f"/api/v1/sessions/{row.id}/export.csv")
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"] == "text/csv; charset=utf-8"
+    assert f'filename="session-{row.id}.csv"' in response.headers["content-disposition"]
+    rows = _parse_csv(response.text)
+    assert rows[0] == list(COLUMN_NAMES)
+    assert len(rows) == 1 + 2000
+    assert [int(r[0]) for r in rows[1:]] == list(range(2000))
+    for i in (0, 57, 1999):
+        for j, name in enumerate(COLUMN_NAMES):
+            expected = arrays[name][i]
+            if math.isnan(float(expected)):
+                assert rows[1 + i][j] == "nan"
+            else:
+                # repr round-trips: the exported text reads back to the stored double exactly.
+                assert _value(rows[1 + i][j]) == float(expected), (i, name)
+    assert rows[1 + 57][COLUMN_NAMES.index("mcf_raw_n")] == "nan"
+    assert response.text.endswith("\n")
+
+
+def test_csv_of_a_session_without_telemetry_is_the_header(
+    therapist_client: UserClient, db: Session
+) -> None:
+    row = make_session(db, status="aborted")
+    response = therapist_client.get(f"/api/v1/sessions/{row.id}/export.csv")
+    assert response.status_code == 200
+    assert response.text == ",".join(COLUMN_NAMES) + "\n"
+
+
+def _add_history(db: Session, row: TrainingSession, answered_by: int) -> None:
+    db.add_all([
+        ParameterChange(session_id=row.id, tick=900, time_s=1.8, before={"f_i_n": 10.0},
+                        after={"f_i_n": 12.0}, source="web", changed_by_id=answered_by),
+        SafetyEvent(session_id=row.id, tick=1200, time_s=2.4, kind="spasm", value=131.0,
+                    threshold=120.0, message="spasm: paused 3 s"),
+        Questionnaire(session_id=row.id, feeling="relaxation", score=2,
+                      comment="Mrs Quintero felt fine", answered_by_id=answered_by),
+    ])  # fmt: skip
+    db.commit()
+
+
+def test_json_carries_the_record_and_no_identity(
+    therapist_client: UserClient, researcher_client: UserClient, db: Session
+) -> None:
+    subject = make_subject(db, identity=IDENTITY, notes="lives with daughter Ana Quintero")
+    row, _ = _record(db, subject, None, 3)
+    _add_history(db, row, therapist_client.user.id)
+    response = therapist_client.get(f"/api/v1/sessions/{row.id}/export.json")
+    assert response.status_code == 200, response.text
+    assert f'filename="session-{row.id}.json"' in response.headers["content-disposition"]
+    record = response.json()
+    assert record["format"] == "helrr-session-export-v1"
+    assert record["session"]["id"] == row.id
+    assert record["session"]["status"] == "completed"
+    assert record["subject"]["code"] == subject.code
+    assert record["parameter_changes"][0]["after"] == {"f_i_n": 12.0}
+    assert record["safety_events"][0]["kind"] == "spasm"
+    assert record["questionnaire"]["score"] == 2
+    assert record["summary"]["mav_n"] == 21.5
+    telemetry = record["telemetry"]
+    assert (telemetry["n_chunks"], telemetry["n_samples"], telemetry["complete"]) == (3, 150, True)
+    db.expire_all()
+    stored = db.get(TrainingSession, row.id)
+    assert stored is not None
+    checksums = db.scalars(
+        sa.select(TelemetryChunk.checksum)
+        .where(TelemetryChunk.session_id == row.id)
+        .order_by(TelemetryChunk.seq)
+    ).all()
+    assert telemetry["checksum"] == telemetry["stored_checksum"] == stored.checksum
+    assert telemetry["checksum"] == session_checksum(checksums)
+    assert [column["name"] for column in telemetry["columns"]] == list(COLUMN_NAMES)
+    assert telemetry["columns"][5]["unit"] == "mm"
+    for secret in (IDENTITY["full_name"], IDENTITY["contact"], "date_of_birth"):
+        assert secret not in response.text
+    assert record["subject"]["notes"] == "lives with daughter Ana Quintero"
+    assert record["questionnaire"]["comment"] == "Mrs Quintero felt fine"
+    research = researcher_client.get(f"/api/v1/sessions/{row.id}/export.json")
+    assert research.status_code == 200
+    assert "Quintero" not in research.text
+    assert "notes" not in research.json()["subject"]
+    assert "comment" not in research.json()["questionnaire"]
+
+
+def test_zip_bundles_every_session_of_the_subject(
+    researcher_client: UserClient, db: Session
+) -> None:
+    subject = make_subject(db, code="HB/07 pilot", identity=IDENTITY)
+    first, first_arrays = _record(db, subject, None, 2)
+    second, _ = _record(db, subject, None, 1, mode="cpm", direction=None)
+    _record(db, make_subject(db), None, 1)  # someone else's
+    response = researcher_client.get(f"/api/v1/subjects/{subject.id}/export.zip")
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"] == "application/zip"
+    assert 'filename="subject-HB_07_pilot.zip"' in response.headers["content-disposition"]
+    archive = zipfile.ZipFile(io.BytesIO(response.content))
+    assert archive.testzip() is None
+    folder = "subject-HB_07_pilot"
+    assert sorted(archive.namelist()) == sorted([
+        f"{folder}/subject.json",
+        f"{folder}/session-{first.id}.json", f"{folder}/session-{first.id}.csv",
+        f"{folder}/session-{second.id}.json", f"{folder}/session-{second.id}.csv",
+    ])  # fmt: skip
+    subject_json = json.loads(archive.read(f"{folder}/subject.json"))
+    assert subject_json["subject"]["code"] == "HB/07 pilot"
+    rows = _parse_csv(archive.read(f"{folder}/session-{first.id}.csv").decode())
+    assert rows[0] == list(COLUMN_NAMES)
+    assert len(rows) == 101
+    assert _value(rows[100][COLUMN_NAMES.index("len2_mm")]) == float(first_arrays["len2_mm"][99])
+    cpm = json.loads(archive.read(f"{folder}/session-{second.id}.json"))
+    assert cpm["session"]["mode"] == "cpm"
+    everything = b"".join(archive.read(name) for name in archive.namelist())
+    assert IDENTITY["full_name"].encode() not in everything
+    assert researcher_client.get("/api/v1/subjects/999999/export.zip").status_code == 404
+
+
+def _flip(db: Session, session_id: int, seq: int) -> None:
+    stored = db.scalar(
+        sa.select(TelemetryChunk).where(
+            TelemetryChunk.session_id == session_id, TelemetryChunk.seq == seq
+        )
+    )
+    assert stored is not None
+    raw = bytearray(zlib.decompress(stored.data))
+    raw[100] ^= 0x04
+    stored.data = zlib.compress(bytes(raw))
+    db.commit()
+
+
+def test_a_flipped_byte_fails_every_export_loudly(
+    therapist_client: UserClient, db: Session
+) -> None:
+    subject = make_subject(db)
+    row, _ = _record(db, subject, None, 3)
+    _flip(db, row.id, 2)
+    for url in (
+        f"/api/v1/sessions/{row.id}/export.csv",
+        f"/api/v1/sessions/{row.id}/export.json",
+        f"/api/v1/subjects/{subject.id}/export.zip",
+    ):
+        response = therapist_client.get(url)
+        assert response.status_code == 500, url
+        detail = response.json()["detail"]
+        assert f"telemetry of session {row.id}, chunk seq 2, is corrupt" in detail
+        assert "checksum mismatch" in detail
+    db.expire_all()
+    failed = db.scalars(
+        sa.select(AuditEvent.action).where(AuditEvent.outcome == "error").order_by(AuditEvent.id)
+    ).all()
+    assert failed == ["export.csv", "export.json", "export.zip"]
+
+
+def test_exports_are_audited(therapist_client: UserClient, db: Session) -> None:
+    subject = make_subject(db)
+    row, _ = _record(db, subject, None, 1)
+    therapist_client.get(f"/api/v1/sessions/{row.id}/export.csv")
+    therapist_client.get(f"/api/v1/sessions/{row.id}/export.json")
+    therapist_client.get(f"/api/v1/subjects/{subject.id}/export.zip")
+    db.expire_all()
+    events = db.execute(
+        sa.select(AuditEvent.action, AuditEvent.object_type, AuditEvent.object_id,
+                  AuditEvent.actor, AuditEvent.outcome)
+        .where(AuditEvent.action.like("export.%"))
+        .order_by(AuditEvent.id)
+    ).all()  # fmt: skip
+    name = therapist_client.user.username
+    assert [tuple(event) for event in events] == [
+        ("export.csv", "session", str(row.id), name, "ok"),
+        ("export.json", "session", str(row.id), name, "ok"),
+        ("export.zip", "subject", str(subject.id), name, "ok"),
+    ]
+
+
+def test_exports_need_a_signed_in_user(
+    client: TestClient, robot_client: TestClient, db: Session
+) -> None:
+    row = make_session(db, status="completed")
+    assert client.get(f"/api/v1/sessions/{row.id}/export.csv").status_code == 401
+    assert robot_client.get(f"/api/v1/sessions/{row.id}/export.json").status_code == 403
+    assert client.get(f"/api/v1/sessions/{row.id + 1}/export.csv").status_code == 401
+
+
+def _peak_csv_bytes(db: Session, session_id: int) -> tuple[int, int]:
+    tracemalloc.start()
+    try:
+        total = sum(len(piece) for piece in exports.iter_csv(db=db, session_id=session_id))
+        return tracemalloc.get_traced_memory()[1], total
+    finally:
+        tracemalloc.stop()
+
+
+def test_csv_memory_does_not_grow_with_the_session(db: Session) -> None:
+    subject = make_subject(db)
+    short, _ = _record(db, subject, None, 10)
+    long, _ = _record(db, subject, None, 100)
+    short_peak, short_bytes = _peak_csv_bytes(db, short.id)
+    long_peak, long_bytes = _peak_csv_bytes(db, long.id)
+    assert long_bytes > 9 * short_bytes
+    # Ten times the data, about the same peak: what is held is a few chunks and one piece.
+    assert long_peak < 1.5 * short_peak + 64 * 1024, (short_peak, long_peak)
