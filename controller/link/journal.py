@@ -800,7 +800,11 @@ class Journal:
                         acked.append(entry)
                     break
             if stream == "summary":
+                # The backend handles a link's frames in order and the summary is a session's
+                # last item: everything of the session went before it and has been processed
+                # (stored, or refused with an error), acknowledged or not (e.g. after a gap).
                 log.summary_acked = True
+                acked = [entry for entry in log.entries if not entry.acked]
         for entry in acked:
             self._release(entry)
         if acked or stream == "summary":
@@ -818,6 +822,13 @@ class Journal:
         if log is not None:
             self._note(log, _K_SETTLED, entry.stream, entry.seq)
             self._settle_front(log)
+
+    def unload(self, entry: Entry) -> None:
+        """Drop a durable, sent entry's payload from memory when over the memory budget (it is
+        read back from disk should it have to be sent again)."""
+        if self.held_bytes > self.memory_bytes and entry.index <= self.durable_index:
+            self.held_bytes -= entry.held_bytes
+            entry.payload = None
 
     def _release(self, entry: Entry) -> None:
         entry.acked = True
@@ -877,6 +888,11 @@ class Journal:
         """The smallest index of an entry not yet sent on this connection (or past the end)."""
         pending = (log.next_unsent() for log in self.sessions.values())
         return min((e.index for e in pending if e is not None), default=self._next_index)
+
+    @property
+    def next_index(self) -> int:
+        """The index the next entry will take."""
+        return self._next_index
 
     def unfinished_sessions(self) -> list[str]:
         """Sessions that still have unacknowledged items or no acknowledged summary."""
