@@ -11,6 +11,7 @@ import json
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any, Final
 
 from fastapi import FastAPI
@@ -23,6 +24,7 @@ from backend import viser_proxy
 from backend.api.main import api_router
 from backend.db import check_migrations_current, engine_from_settings, make_session_factory
 from backend.errors import install_error_handlers
+from backend.frontend_static import DEFAULT_DIST_DIR, mount_frontend
 from backend.link.hub import LinkHub
 from backend.security import (
     CSRF_HEADER,
@@ -186,6 +188,7 @@ def create_app(
     *,
     clock: Clock | None = None,
     check_migrations: bool = True,
+    frontend_dist: Path | None = DEFAULT_DIST_DIR,
 ) -> FastAPI:
     """Build the backend application.
 
@@ -194,6 +197,7 @@ def create_app(
         clock: the source of "now" (aware UTC) for sessions, lockouts and timestamps.
         check_migrations: refuse to start (at lifespan start-up) on a database that is not at
             the code's migration head.
+        frontend_dist: the built web UI to serve (``backend.frontend_static``); None serves none.
     """
     settings = settings if settings is not None else Settings()
     engine = engine_from_settings(settings)
@@ -238,6 +242,8 @@ def create_app(
     install_error_handlers(app)
     app.include_router(api_router, prefix=API_PREFIX)
     app.include_router(viser_proxy.router)
+    if frontend_dist is not None:
+        mount_frontend(app, frontend_dist)
 
     if settings.allowed_origins:
         app.add_middleware(

@@ -1,0 +1,515 @@
+/**
+ * The live session: start, pause, resume, stop and an emergency stop that is always on screen;
+ * live charts of the MCF (raw and filtered), desired and actual speed and the normal error;
+ * elapsed time, cycles and cadence against the target in large type; the robot's 3-D view;
+ * live parameter tuning, each change confirmed by the robot and marked on the charts'
+ * timeline; safety events the moment they arrive, with their cause; banners when the robot or
+ * the link to the server is lost.
+ *
+ * The charts draw from a bounded buffer once per animation frame (never through a Preact
+ * render per message), so they keep up with the stream's full rate (≤ 60 samples/s).
+ */
+import { useEffect, useMemo, useRef, useState } from "preact/hooks";
+import type uPlot from "uplot";
+import { api, asApiError, type ApiError } from "../api/client";
+import type { ParameterChange, SafetyEvent, Session } from "../api/types";
+import { Chart, type Marker } from "../components/Chart";
+import { EStopButton } from "../components/EStop";
+import { ErrorNotice } from "../components/ErrorNotice";
+import { NumberField } from "../components/NumberField";
+import { canRunSessions, holdIdle, useAuth } from "../lib/auth";
+import { field, numberProblem } from "../lib/fields";
+import { DIRECTION_LABEL, MODE_LABEL, clock, num } from "../lib/format";
+import { LiveBuffer, LiveStream, wsUrl, type LinkState, type LiveEvent, type LiveMessage, type RobotPresence, type RobotStatus } from "../lib/live";
+import { refreshRobotLinks } from "../lib/robots";
+import { navigate } from "../lib/router";
+import { isLive, targetCadencePerMin } from "../lib/sessions";
+import { useAction, useApi } from "../lib/useApi";
+import { PARAM_FIELDS, changeText, type ParamName } from "../lib/params";
+
+const WINDOW_S = 30;
+const PHASES = ["warm-up (passive)", "active (FPVC)", "cool-down (passive)"];
+
+interface SafetyItem {
+  key: string;
+  time_s: number;
+  kind: string;
+  message: string;
+  value: number | null;
+  threshold: number | null;
+  fresh: boolean;
+}
+
+interface ChangeItem {
+  key: string;
+  time_s: number | null;
+  text: string;
+  state: "pending" | "applied" | "stored";
+  sentAt: number;
+}
+
+function sameValues(a: Record<string, unknown>, b: Record<string, unknown>, keys: string[]): boolean {
+  return keys.every((k) => Number(a[k]) === Number(b[k]) || a[k] === b[k]);
+}
+
+export function LiveSessionPage({ sessionId }: { sessionId: number }) {
+  const { user } = useAuth();
+  const clinical = canRunSessions(user);
+  const loaded = useApi((signal) => api.get("/api/v1/sessions/{session_id}", { path: { session_id: sessionId }, signal }), [sessionId]);
+  const [session, setSession] = useState<Session | null>(null);
+  const [linkState, setLinkState] = useState<LinkState>("connecting");
+  const [linkReason, setLinkReason] = useState<string | null>(null);
+  const [presence, setPresence] = useState<RobotPresence | null>(null);
+  const [status, setStatus] = useState<RobotStatus | null>(null);
+  const [viewAvailable, setViewAvailable] = useState(false);
+  const [safety, setSafety] = useState<SafetyItem[]>([]);
+  const [changes, setChanges] = useState<ChangeItem[]>([]);
+  const [dropped, setDropped] = useState(0);
+  const [endReason, setEndReason] = useState<string | null>(null);
+  const [figures, setFigures] = useState({ t: null as number | null, cycles: null as number | null, cadence: null as number | null,
+    phase: null as number | null, mcf: null as number | null, speed: null as number | null, error: null as number | null });
+
+  const buffer = useRef(new LiveBuffer(WINDOW_S));
+  const dirty = useRef(false);
+  const charts = useRef<uPlot[]>([]);
+  const markers = useRef<Marker[]>([]);
+  const chartsHost = useRef<HTMLElement>(null);
+  const sessionRef = useRef<Session | null>(null);
+  sessionRef.current = session;
+  const pendingRef = useRef<ChangeItem[]>([]);
+  pendingRef.current = changes;
+  const command = useAction();
+
+  useEffect(() => {
+    if (loaded.data) setSession(loaded.data);
+  }, [loaded.data]);
+
+  // Hold the idle logoff while the robot may move.
+  useEffect(() => {
+    if (session && (session.status === "running" || session.status === "paused")) return holdIdle();
+    return undefined;
+  }, [session?.status]);
+
+  // What happened before this page opened: stored parameter changes and safety events.
+  useEffect(() => {
+    void api.get("/api/v1/sessions/{session_id}/safety-events", { path: { session_id: sessionId }, query: { limit: 200 } })
+      .then((answer) => setSafety((items) => mergeSafety(items, answer.items.map(safetyFromStored))))
+      .catch(() => undefined);
+    void api.get("/api/v1/sessions/{session_id}/parameter-changes", { path: { session_id: sessionId }, query: { limit: 200 } })
+      .then((answer) => {
+        const stored = answer.items.filter((c) => c.source === "controller").map(changeFromStored);
+        setChanges((items) => [...stored, ...items]);
+        for (const c of stored) if (c.time_s !== null) markers.current.push({ x: c.time_s, label: c.text.split(" →")[0] ?? "", color: "#2563eb" });
+        dirty.current = true;
+      })
+      .catch(() => undefined);
+  }, [sessionId]);
+
+  const robotId = session?.robot_id ?? null;
+  useEffect(() => {
+    if (robotId === null) return;
+    void api.get("/api/v1/robots/{robot_id}/link", { path: { robot_id: robotId } })
+      .then((link) => setViewAvailable(link.view_available ?? false))
+      .catch(() => setViewAvailable(false));
+  }, [robotId, presence?.online, presence?.view_port]);
+
+  // The live stream.
+  useEffect(() => {
+    let history: Promise<void> | null = null;
+    const queued: Record<string, (number | null)[]>[] = [];
+    const addTelemetry = (columns: Record<string, (number | null)[]>) => {
+      if (history) queued.push(columns);
+      else if (buffer.current.add(columns) > 0) dirty.current = true;
+    };
+    const onEvent = (event: LiveEvent) => {
+      if (event.kind === "safety" && event.safety) {
+        const item: SafetyItem = {
+          key: `${event.tick}-${event.safety.kind}`, time_s: event.time_s, kind: event.safety.kind,
+          message: event.safety.message, value: event.safety.value ?? null, threshold: event.safety.threshold ?? null, fresh: true,
+        };
+        setSafety((items) => mergeSafety(items, [item]));
+        markers.current.push({ x: event.time_s, label: `⚠ ${event.safety.kind}`, color: "#dc2626" });
+        dirty.current = true;
+      } else if (event.kind === "parameter_change" && event.parameter_change) {
+        const change = event.parameter_change;
+        const text = changeText(change.before, change.after);
+        markers.current.push({ x: event.time_s, label: text.split(" →")[0] ?? "", color: "#2563eb" });
+        dirty.current = true;
+        setChanges((items) => {
+          const keys = Object.keys(change.after).filter((k) => change.before[k] !== change.after[k]);
+          const pending = items.find((c) => c.state === "pending");
+          const match = pending && sameValues(change.after, pendingAfter.current.get(pending.key) ?? {}, keys);
+          if (match && pending) {
+            return items.map((c) => (c === pending ? { ...c, state: "applied", time_s: event.time_s, text } : c));
+          }
+          return [...items, { key: `ev-${event.seq}`, time_s: event.time_s, text: `${text} (${change.source})`, state: "applied", sentAt: Date.now() }];
+        });
+      } else if (event.kind === "state" && event.state) {
+        setStatus((s) => (s ? { ...s, state: event.state as string } : s));
+      }
+    };
+    const onMessage = (message: LiveMessage) => {
+      switch (message.type) {
+        case "hello": {
+          const s = message.session;
+          setSession((current) => (current ? { ...current, status: s.status as Session["status"], params_current: (s.params_current as Session["params_current"]) ?? current.params_current } : current));
+          setPresence(message.robot);
+          if (message.robot?.status) setStatus(message.robot.status);
+          const lastTick = typeof s.last_tick === "number" ? s.last_tick : null;
+          const period = typeof s.period_s === "number" ? s.period_s : 0.002;
+          if (lastTick !== null && buffer.current.length === 0) {
+            history = loadRecent(sessionId, lastTick, period, message.every)
+              .then((columns) => {
+                if (columns) buffer.current.add(columns);
+              })
+              .catch(() => undefined)
+              .finally(() => {
+                history = null;
+                for (const columns of queued.splice(0)) buffer.current.add(columns);
+                dirty.current = true;
+              });
+          }
+          break;
+        }
+        case "telemetry":
+          addTelemetry(message.columns);
+          break;
+        case "event":
+          onEvent(message.event);
+          break;
+        case "session":
+          setSession((current) => (current ? { ...current, status: message.status as Session["status"] } : current));
+          if (message.reason) setEndReason(message.reason);
+          refreshRobotLinks();
+          break;
+        case "status":
+          setStatus(message.status);
+          break;
+        case "robot":
+          setPresence(message);
+          if (message.status) setStatus(message.status);
+          break;
+        case "dropped":
+          setDropped((n) => n + message.messages);
+          break;
+        default:
+          break;
+      }
+    };
+    const stream = new LiveStream(wsUrl(`/api/v1/sessions/${sessionId}/live`), {
+      onMessage,
+      onLink: (state, reason) => {
+        setLinkState(state);
+        setLinkReason(reason);
+      },
+    });
+    return () => stream.close();
+  }, [sessionId]);
+
+  // One draw per animation frame when new samples arrived.
+  useEffect(() => {
+    let frame = 0;
+    let lastFigures = 0;
+    const tick = (now: number) => {
+      frame = requestAnimationFrame(tick);
+      if (!dirty.current) return;
+      dirty.current = false;
+      const c = buffer.current.columns;
+      const data: uPlot.AlignedData[] = [
+        [c.t_s, c.mcf_raw_n, c.mcf_filtered_n] as uPlot.AlignedData,
+        [c.t_s, c.desired_speed_mm_s, c.speed_mm_s] as uPlot.AlignedData,
+        [c.t_s, c.error_mm, c.v_n_mm_s] as uPlot.AlignedData,
+      ];
+      charts.current.forEach((chart, i) => {
+        const d = data[i];
+        if (d) chart.setData(d);
+      });
+      chartsHost.current?.setAttribute("data-samples", String(buffer.current.total));
+      if (now - lastFigures > 250) {
+        lastFigures = now;
+        setFigures(currentFigures(buffer.current));
+      }
+    };
+    frame = requestAnimationFrame(tick);
+    return () => cancelAnimationFrame(frame);
+  }, []);
+
+  if (loaded.error) return <main class="page"><ErrorNotice error={loaded.error} action="load the session" /></main>;
+  if (!session) return <main class="page"><p aria-busy="true">Loading…</p></main>;
+
+  const run = (name: "start" | "pause" | "resume" | "stop" | "reset") =>
+    void command.run(async () => {
+      const paths = {
+        start: "/api/v1/sessions/{session_id}/start",
+        pause: "/api/v1/sessions/{session_id}/pause",
+        resume: "/api/v1/sessions/{session_id}/resume",
+        stop: "/api/v1/sessions/{session_id}/stop",
+        reset: "/api/v1/sessions/{session_id}/reset",
+      } as const;
+      const answer = await api.post(paths[name], { path: { session_id: session.id } });
+      setSession(answer.session);
+      if (name === "start") buffer.current.clear();
+      refreshRobotLinks();
+    });
+
+  const robotState = status?.state ?? presence?.state ?? null;
+  const latched = robotState === "fault" || robotState === "estop";
+  const live = isLive(session.status);
+  const target = targetCadencePerMin(session);
+  const elapsed = figures.t ?? status?.time_s ?? null;
+  const cycles = figures.cycles ?? status?.cycles ?? null;
+  const cadenceOk = figures.cadence !== null && Math.abs(figures.cadence - target) <= 0.15 * target;
+  const fresh = safety.filter((s) => s.fresh);
+
+  return (
+    <main class="page live-page">
+      <div class="live-banners" aria-live="assertive">
+        {linkState === "lost" || (linkState === "connecting" && buffer.current.total > 0) ? (
+          <div class="banner danger" role="alert" data-testid="banner-link">
+            Connection to the server lost — reconnecting… The robot keeps its own safety checks; use the robot's hardware stop if needed.
+          </div>
+        ) : null}
+        {linkState === "closed" ? (
+          <div class="banner danger" role="alert">Live stream refused: {linkReason}. <a href={`/login?next=/sessions/${session.id}/live`}>Sign in again</a>.</div>
+        ) : null}
+        {presence && !presence.online && session.robot_id !== null ? (
+          <div class="banner danger" role="alert" data-testid="banner-robot">
+            Robot {session.robot_name ?? presence.name ?? ""} is offline: its link to the server is lost.
+            {presence.abort_at ? ` The session will be aborted at ${new Date(presence.abort_at).toLocaleTimeString()} unless it returns.` : ""}
+          </div>
+        ) : null}
+        {latched ? (
+          <div class="banner danger" role="alert" data-testid="banner-latched">
+            Robot in {robotState === "estop" ? "EMERGENCY STOP" : "FAULT"}
+            {safety.length ? `: ${safety[safety.length - 1]?.message}` : ""}. It stays stopped until it is reset.
+            {clinical ? <button type="button" onClick={() => run("reset")} disabled={command.busy}>Reset the robot</button> : null}
+          </div>
+        ) : null}
+        {fresh.map((item) => (
+          <div class="banner warning" role="alert" data-testid="safety-alert" key={item.key}>
+            <strong>Safety: {item.kind}</strong> at {num(item.time_s, 1)} s — {item.message}
+            {item.value !== null ? ` (value ${num(item.value, 1)}${item.threshold !== null ? `, threshold ${num(item.threshold, 1)}` : ""})` : ""}
+            <button type="button" class="link" onClick={() => setSafety((items) => items.map((s) => (s.key === item.key ? { ...s, fresh: false } : s)))}>
+              Dismiss
+            </button>
+          </div>
+        ))}
+      </div>
+
+      <div class="page-title">
+        <h1>
+          Session {session.id} · {session.subject_code}
+        </h1>
+        <span class={`status big status-${session.status}`} data-testid="session-status">{session.status}</span>
+      </div>
+      <p class="muted">
+        {MODE_LABEL[session.mode]}
+        {session.direction ? `, ${DIRECTION_LABEL[session.direction]}` : ""} · robot {session.robot_name ?? "none"}
+        {robotState ? ` (${robotState})` : ""} · stream {linkState}
+        {dropped ? ` · ${dropped} live messages skipped (slow connection)` : ""}
+      </p>
+
+      <section class="readouts" aria-label="Session figures">
+        <div class="readout"><span class="label">Elapsed</span><span class="value" data-testid="elapsed">{clock(elapsed)}</span></div>
+        <div class="readout"><span class="label">Cycles</span><span class="value" data-testid="cycles">{cycles ?? "—"}{session.cycle_target ? <small> / {session.cycle_target}</small> : null}</span></div>
+        <div class={`readout ${figures.cadence === null ? "" : cadenceOk ? "ok" : "off"}`}>
+          <span class="label">Cadence (cycles/min)</span>
+          <span class="value">{num(figures.cadence, 1)} <small>target {num(target, 1)}</small></span>
+        </div>
+        <div class="readout"><span class="label">Phase</span><span class="value small">{figures.phase !== null ? PHASES[figures.phase] ?? "—" : status?.phase ?? "—"}</span></div>
+        <div class="readout"><span class="label">MCF</span><span class="value">{num(figures.mcf ?? status?.mcf_n, 0, "N")}</span></div>
+        <div class="readout"><span class="label">Speed</span><span class="value">{num(figures.speed ?? status?.speed_mm_s, 0, "mm/s")}</span></div>
+        <div class="readout"><span class="label">Error</span><span class="value">{num(figures.error ?? status?.error_mm, 1, "mm")}</span></div>
+      </section>
+
+      <section class="controls" aria-label="Session controls">
+        {clinical && session.status === "planned" ? (
+          <button type="button" class="primary big" onClick={() => run("start")} disabled={command.busy || latched}>▶ Start</button>
+        ) : null}
+        {clinical && session.status === "running" ? (
+          <button type="button" class="big" onClick={() => run("pause")} disabled={command.busy}>❚❚ Pause</button>
+        ) : null}
+        {clinical && session.status === "paused" ? (
+          <button type="button" class="primary big" onClick={() => run("resume")} disabled={command.busy}>▶ Resume</button>
+        ) : null}
+        {clinical && (session.status === "running" || session.status === "paused") ? (
+          <button type="button" class="big stop" onClick={() => run("stop")} disabled={command.busy}>■ Stop</button>
+        ) : null}
+        {!live ? (
+          <div class="ended" role="status" data-testid="session-ended">
+            Session {session.status}{endReason ? `: ${endReason}` : ""}.{" "}
+            {clinical && !session.has_questionnaire ? (
+              <button type="button" class="primary big" onClick={() => navigate(`/sessions/${session.id}/questionnaire`)}>Answer the questionnaire</button>
+            ) : null}
+            <button type="button" class="big" onClick={() => navigate(`/sessions/${session.id}/report`)}>Open the report</button>
+          </div>
+        ) : null}
+        {command.busy ? <span aria-busy="true">Waiting for the robot…</span> : null}
+        <ErrorNotice error={command.error} action="send the command" />
+      </section>
+
+      <div class="live-grid">
+        <section class="live-charts" ref={chartsHost} data-samples="0" data-testid="live-charts" aria-label="Live charts">
+          <Chart title="Contact force (MCF)" xLabel="time (s)" yLabel="N" markers={markers} height={190}
+            series={[{ label: "raw (N)", stroke: "#9ca3af", width: 1 }, { label: "filtered (N)", stroke: "#dc2626", width: 2 }]}
+            onReady={(u) => (charts.current[0] = u)} testId="chart-mcf" />
+          <Chart title="Speed along the path" xLabel="time (s)" yLabel="mm/s" markers={markers} height={190}
+            series={[{ label: "desired |V_t| (mm/s)", stroke: "#2563eb", width: 2 }, { label: "actual (mm/s)", stroke: "#059669", width: 2 }]}
+            onReady={(u) => (charts.current[1] = u)} testId="chart-speed" />
+          <Chart title="Normal error" xLabel="time (s)" yLabel="mm" y2Label="V_n (mm/s)" markers={markers} height={190}
+            series={[{ label: "signed error (mm)", stroke: "#7c3aed", width: 2 }, { label: "V_n (mm/s)", stroke: "#f59e0b", width: 1, scale: "y2" }]}
+            onReady={(u) => (charts.current[2] = u)} testId="chart-error" />
+        </section>
+        <aside class="live-side">
+          <section class="card view3d" aria-label="3-D view">
+            <h2>3-D view</h2>
+            {session.robot_id !== null && viewAvailable ? (
+              <iframe src={`/robots/${session.robot_id}/view/`} title={`3-D view of robot ${session.robot_name ?? ""}`} loading="lazy" data-testid="view3d" />
+            ) : (
+              <p class="empty">{presence?.online ? "This robot has no 3-D view." : "The 3-D view appears when the robot is online."}</p>
+            )}
+          </section>
+          {clinical && live ? (
+            <Tuning session={session} onSent={(item, after) => { pendingAfter.current.set(item.key, after); setChanges((c) => [...c, item]); }}
+              onStored={(key, change) => setChanges((items) => items.map((c) => (c.key === key ? { ...c, text: changeText(change.before, change.after), state: session.status === "planned" ? "stored" : c.state } : c)))}
+              onFailed={(key) => setChanges((items) => items.filter((c) => c.key !== key))} />
+          ) : null}
+          <section class="card" aria-label="Parameter changes">
+            <h2>Parameter changes</h2>
+            {changes.length === 0 ? <p class="empty">None yet.</p> : (
+              <ol class="timeline" data-testid="param-timeline">
+                {changes.map((c) => (
+                  <li key={c.key} class={c.state} data-state={c.state}>
+                    <span class="when">{c.time_s !== null ? `${num(c.time_s, 1)} s` : "—"}</span> {c.text}{" "}
+                    <span class="badge">{c.state === "pending" ? (Date.now() - c.sentAt > 5000 ? "not confirmed by the robot yet" : "waiting for the robot…") : c.state === "applied" ? "applied by the robot" : "stored (applies at start)"}</span>
+                  </li>
+                ))}
+              </ol>
+            )}
+          </section>
+          <section class="card" aria-label="Safety events">
+            <h2>Safety events</h2>
+            {safety.length === 0 ? <p class="empty">None.</p> : (
+              <ol class="timeline" data-testid="safety-list">
+                {safety.map((s) => <li key={s.key}><span class="when">{num(s.time_s, 1)} s</span> <strong>{s.kind}</strong>: {s.message}</li>)}
+              </ol>
+            )}
+          </section>
+        </aside>
+      </div>
+      {session.robot_id !== null ? (
+        <div class="estop-dock">
+          <EStopButton robotId={session.robot_id} robotName={session.robot_name} sessionId={live ? session.id : undefined} onDone={() => loaded.reload()} />
+        </div>
+      ) : null}
+    </main>
+  );
+}
+
+// Values sent with each pending change, to recognise the robot's confirmation.
+const pendingAfter = { current: new Map<string, Record<string, unknown>>() };
+
+function Tuning(props: {
+  session: Session;
+  onSent: (item: ChangeItem, after: Record<string, unknown>) => void;
+  onStored: (key: string, change: ParameterChange) => void;
+  onFailed: (key: string) => void;
+}) {
+  const current = props.session.params_current as Record<string, unknown>;
+  const initial = useMemo(() => Object.fromEntries(PARAM_FIELDS.map((f) => [f.name, String(current[f.name] ?? "")])) as Record<ParamName, string>, [props.session.id]);
+  const [values, setValues] = useState<Record<string, string>>(initial);
+  const [error, setError] = useState<ApiError | null>(null);
+  const [busy, setBusy] = useState(false);
+  const changed = PARAM_FIELDS.filter((f) => values[f.name] !== undefined && Number(values[f.name]) !== Number(current[f.name]));
+  const invalid = PARAM_FIELDS.some((f) => numberProblem(field("FPVCParams", f.name), values[f.name] ?? "", true));
+  const server = error?.fieldMessages() ?? {};
+
+  const apply = async (event: Event) => {
+    event.preventDefault();
+    if (invalid || changed.length === 0) return;
+    const params = Object.fromEntries(changed.map((f) => [f.name, Number(values[f.name])]));
+    const key = `sent-${Date.now()}`;
+    props.onSent({ key, time_s: null, text: changeText(current, { ...current, ...params }), state: "pending", sentAt: Date.now() }, params);
+    setBusy(true);
+    setError(null);
+    try {
+      const change = await api.post("/api/v1/sessions/{session_id}/parameters", { path: { session_id: props.session.id }, body: { params } });
+      props.onStored(key, change);
+    } catch (exc) {
+      setError(asApiError(exc));
+      props.onFailed(key);
+    } finally {
+      setBusy(false);
+    }
+  };
+
+  return (
+    <form class="card tuning" onSubmit={(e) => void apply(e)} aria-label="Live parameter tuning" noValidate>
+      <h2>Tune parameters</h2>
+      <div class="row wrap">
+        {PARAM_FIELDS.map((f) => (
+          <NumberField label={f.label} unit={f.unit} name={`live.${f.name}`} schema={field("FPVCParams", f.name)} required
+            value={values[f.name] ?? ""} onInput={(v) => setValues((vs) => ({ ...vs, [f.name]: v }))} serverError={server[`params.${f.name}`]} />
+        ))}
+      </div>
+      <ErrorNotice error={error} action="change the parameters" />
+      <button type="submit" class="primary" disabled={busy || invalid || changed.length === 0}>
+        {busy ? "Sending…" : changed.length ? `Apply ${changed.length} change${changed.length > 1 ? "s" : ""}` : "No changes"}
+      </button>
+    </form>
+  );
+}
+
+function safetyFromStored(e: SafetyEvent): SafetyItem {
+  return { key: `${e.tick}-${e.kind}`, time_s: e.time_s, kind: e.kind, message: e.message, value: e.value ?? null, threshold: e.threshold ?? null, fresh: false };
+}
+
+function changeFromStored(c: ParameterChange): ChangeItem {
+  return { key: `stored-${c.id}`, time_s: c.time_s, text: changeText(c.before, c.after), state: "applied", sentAt: Date.parse(c.created_at) };
+}
+
+function mergeSafety(items: SafetyItem[], more: SafetyItem[]): SafetyItem[] {
+  const seen = new Set(items.map((i) => i.key));
+  return [...items, ...more.filter((m) => !seen.has(m.key))].sort((a, b) => a.time_s - b.time_s);
+}
+
+function currentFigures(buffer: LiveBuffer) {
+  const c = buffer.columns;
+  const t = buffer.latest("t_s");
+  const cycles = buffer.latest("cycles");
+  let cadence: number | null = null;
+  const n = c.t_s.length;
+  if (t !== null && cycles !== null && n > 1) {
+    const t0 = c.t_s[0] ?? t;
+    const c0 = c.cycles[0] ?? cycles;
+    const span = t - t0;
+    // The cadence over the charts' window (up to 30 s); from the start while shorter.
+    cadence = span >= 20 ? ((cycles - c0) * 60) / span : t > 0 ? (cycles * 60) / t : null;
+  }
+  return {
+    t,
+    cycles,
+    cadence,
+    phase: buffer.latest("phase"),
+    mcf: buffer.latest("mcf_filtered_n"),
+    speed: buffer.latest("speed_mm_s"),
+    error: buffer.latest("error_mm"),
+  };
+}
+
+async function loadRecent(sessionId: number, lastTick: number, periodS: number, every: number): Promise<Record<string, (number | null)[]> | null> {
+  const fromTick = Math.max(0, lastTick - Math.round(WINDOW_S / periodS));
+  try {
+    const window = await api.get("/api/v1/sessions/{session_id}/telemetry", {
+      path: { session_id: sessionId },
+      query: {
+        from_tick: fromTick, to_tick: lastTick, every,
+        columns: ["t_s", "pedal_x_mm", "pedal_y_mm", "pedal_z_mm", "mcf_raw_n", "mcf_filtered_n", "v_t_mm_s", "v_n_mm_s", "error_mm", "cycles", "phase"],
+      },
+    });
+    return window.columns as Record<string, (number | null)[]>;
+  } catch (exc) {
+    console.warn("recent telemetry not loaded:", asApiError(exc).message);
+    return null;
+  }
+}

@@ -1,0 +1,486 @@
+/**
+ * Plan a session: subject, robot (with its online status), mode with the trajectory's
+ * parameters and a to-scale sagittal preview, direction, the FPVC parameters with the Eq. 20
+ * map redrawn as they change, the program and the end (duration and/or cycle target).
+ *
+ * Every number is checked against the backend's own constraint (OpenAPI schema) and the
+ * robot's reported hard caps before the plan can be sent; the backend checks again (reach,
+ * caps) and its refusal names the field. The form is kept as a draft across reloads.
+ */
+import { useEffect, useMemo, useState } from "preact/hooks";
+import type uPlot from "uplot";
+import { api } from "../api/client";
+import type { FPVCParams, Robot, RobotLink, SessionCreate, TrajectorySpec } from "../api/types";
+import { Chart } from "../components/Chart";
+import { ErrorNotice } from "../components/ErrorNotice";
+import { NumberField, parseNumber } from "../components/NumberField";
+import { SagittalView } from "../components/SagittalView";
+import { clearDraft, loadDraft, saveDraft } from "../lib/drafts";
+import { defaultOf, field, numberProblem, type ModelName } from "../lib/fields";
+import { clock, num } from "../lib/format";
+import { linearThresholdN, sampleMap, type MapParams } from "../lib/fpvc";
+import { ADVANCED_PARAMS, PARAM_FIELDS, PRESET_OVERRIDES, type ParamName } from "../lib/params";
+import { DEFAULT_CADENCE_PER_MIN, speedForCadenceMmS } from "../lib/path";
+import { useRobotLinks } from "../lib/robots";
+import { navigate, useLocation } from "../lib/router";
+import { useAction, useApi } from "../lib/useApi";
+
+
+interface Form {
+  subject_id: string;
+  robot_id: string;
+  mode: "motomed" | "cpm";
+  direction: "ccw" | "cw";
+  center_y: string;
+  center_z: string;
+  radius_mm: string;
+  start_y: string;
+  start_z: string;
+  inclination_deg: string;
+  length_mm: string;
+  params: Record<ParamName, string>;
+  feedforward: boolean;
+  feedforward_normal: boolean;
+  warmup_s: string;
+  cooldown_s: string;
+  passive_speed_mm_s: string;
+  duration_s: string;
+  cycle_target: string;
+  period_ms: string;
+  spasm_threshold_n: string;
+  synthetic: boolean;
+}
+
+function text(value: unknown): string {
+  return value === null || value === undefined ? "" : String(value);
+}
+
+function defaultForm(subjectId: string): Form {
+  const center = defaultOf<number[]>("TrajectorySpec", "center_mm");
+  const start = defaultOf<number[]>("TrajectorySpec", "start_mm");
+  const params = {} as Record<ParamName, string>;
+  for (const f of [...PARAM_FIELDS, ...ADVANCED_PARAMS]) params[f.name] = text(defaultOf("FPVCParams", f.name));
+  return {
+    subject_id: subjectId,
+    robot_id: "",
+    mode: "motomed",
+    direction: "ccw",
+    center_y: text(center[1]),
+    center_z: text(center[2]),
+    radius_mm: text(defaultOf("TrajectorySpec", "radius_mm")),
+    start_y: text(start[1]),
+    start_z: text(start[2]),
+    inclination_deg: text(defaultOf("TrajectorySpec", "inclination_deg")),
+    length_mm: text(defaultOf("TrajectorySpec", "length_mm")),
+    params,
+    feedforward: defaultOf<boolean>("FPVCParams", "feedforward"),
+    feedforward_normal: defaultOf<boolean>("FPVCParams", "feedforward_normal"),
+    warmup_s: text(defaultOf("ProgramSpec", "warmup_s")),
+    cooldown_s: text(defaultOf("ProgramSpec", "cooldown_s")),
+    passive_speed_mm_s: text(defaultOf("ProgramSpec", "passive_speed_mm_s")),
+    duration_s: "600",
+    cycle_target: "",
+    period_ms: "2",
+    spasm_threshold_n: text(defaultOf("SafetyConfig", "spasm_threshold_n")),
+    synthetic: true,
+  };
+}
+
+/** The robot's reported hard caps (from its device file), when it has connected once. */
+function robotLimits(robot: Robot | undefined): Record<string, number> {
+  const device = robot?.device as { limits?: Record<string, number> } | null | undefined;
+  return device?.limits ?? {};
+}
+
+function robotGeometry(robot: Robot | undefined): { l1: number; l2: number } {
+  const device = robot?.device as { geometry?: Record<string, number> } | null | undefined;
+  // Without a report, the default geometry of DESIGN.md §5 (l1 650 mm, l2 450 mm).
+  return { l1: device?.geometry?.l1_mm ?? 650, l2: device?.geometry?.l2_mm ?? 450 };
+}
+
+function trajectoryOf(form: Form): TrajectorySpec {
+  if (form.mode === "motomed") {
+    return {
+      kind: "circle",
+      center_mm: [0, Number(form.center_y), Number(form.center_z)],
+      radius_mm: Number(form.radius_mm),
+    };
+  }
+  return {
+    kind: "line",
+    start_mm: [0, Number(form.start_y), Number(form.start_z)],
+    inclination_deg: Number(form.inclination_deg),
+    length_mm: Number(form.length_mm),
+  };
+}
+
+function mapParams(form: Form): MapParams | null {
+  const p = {
+    f_i_n: Number(form.params.f_i_n),
+    k_l_mm_per_n_s: Number(form.params.k_l_mm_per_n_s),
+    v_lm_mm_s: Number(form.params.v_lm_mm_s),
+    v_max_mm_s: Number(form.params.v_max_mm_s),
+  };
+  for (const name of ["f_i_n", "k_l_mm_per_n_s", "v_lm_mm_s", "v_max_mm_s"] as const) {
+    if (numberProblem(field("FPVCParams", name), form.params[name], true)) return null;
+  }
+  return p;
+}
+
+interface Check {
+  key: string;
+  label: string;
+  problem: string;
+}
+
+/** Every reason the form cannot be sent yet, each naming its field. */
+function checks(form: Form, robot: Robot | undefined): Check[] {
+  const out: Check[] = [];
+  const need = (key: string, label: string, model: ModelName, name: string, value: string, required = true) => {
+    const problem = numberProblem(field(model, name), value, required);
+    if (problem) out.push({ key, label, problem });
+  };
+  if (!form.subject_id) out.push({ key: "subject_id", label: "Subject", problem: "choose one" });
+  if (!form.robot_id) out.push({ key: "robot_id", label: "Robot", problem: "choose one" });
+  if (form.mode === "motomed") {
+    need("radius_mm", "Radius", "TrajectorySpec", "radius_mm", form.radius_mm);
+    for (const [key, label] of [["center_y", "Centre Y"], ["center_z", "Centre Z"]] as const) {
+      if (form[key].trim() === "" || !Number.isFinite(Number(form[key]))) out.push({ key, label, problem: "not a number" });
+    }
+  } else {
+    need("inclination_deg", "Inclination", "TrajectorySpec", "inclination_deg", form.inclination_deg);
+    need("length_mm", "Segment length", "TrajectorySpec", "length_mm", form.length_mm);
+    for (const [key, label] of [["start_y", "Start Y"], ["start_z", "Start Z"]] as const) {
+      if (form[key].trim() === "" || !Number.isFinite(Number(form[key]))) out.push({ key, label, problem: "not a number" });
+    }
+  }
+  for (const f of [...PARAM_FIELDS, ...ADVANCED_PARAMS]) need(`params.${f.name}`, f.label, "FPVCParams", f.name, form.params[f.name]);
+  need("warmup_s", "Warm-up", "ProgramSpec", "warmup_s", form.warmup_s);
+  need("cooldown_s", "Cool-down", "ProgramSpec", "cooldown_s", form.cooldown_s);
+  need("passive_speed_mm_s", "Passive speed", "ProgramSpec", "passive_speed_mm_s", form.passive_speed_mm_s);
+  need("duration_s", "Duration", "SessionCreate", "duration_s", form.duration_s, false);
+  need("cycle_target", "Cycle target", "SessionCreate", "cycle_target", form.cycle_target, false);
+  if (form.duration_s.trim() === "" && form.cycle_target.trim() === "") {
+    out.push({ key: "duration_s", label: "Duration or cycle target", problem: "give at least one to end the session" });
+  }
+  need("spasm_threshold_n", "Spasm threshold", "SafetyConfig", "spasm_threshold_n", form.spasm_threshold_n);
+  const limits = robotLimits(robot);
+  const cap = (key: string, label: string, value: string, limit: number | undefined, capName: string) => {
+    if (limit !== undefined && Number(value) > limit) {
+      out.push({ key, label, problem: `exceeds the robot's hard cap ${capName} = ${limit}` });
+    }
+  };
+  cap("params.v_max_mm_s", "Speed cap", form.params.v_max_mm_s, limits.max_pedal_speed_mm_s, "max_pedal_speed_mm_s");
+  cap("passive_speed_mm_s", "Passive speed", form.passive_speed_mm_s, limits.max_pedal_speed_mm_s, "max_pedal_speed_mm_s");
+  if (limits.max_mcf_n !== undefined && Number(form.spasm_threshold_n) >= limits.max_mcf_n) {
+    out.push({ key: "spasm_threshold_n", label: "Spasm threshold", problem: `must be below the robot's MCF cap ${limits.max_mcf_n} N` });
+  }
+  return out;
+}
+
+function body(form: Form): SessionCreate {
+  const params: Record<string, number | boolean> = {};
+  for (const f of [...PARAM_FIELDS, ...ADVANCED_PARAMS]) params[f.name] = Number(form.params[f.name]);
+  params.feedforward = form.feedforward;
+  params.feedforward_normal = form.feedforward_normal;
+  return {
+    subject_id: Number(form.subject_id),
+    robot_id: Number(form.robot_id),
+    mode: form.mode,
+    direction: form.direction,
+    trajectory: trajectoryOf(form),
+    params: params as unknown as FPVCParams,
+    program: {
+      warmup_s: Number(form.warmup_s),
+      cooldown_s: Number(form.cooldown_s),
+      passive_speed_mm_s: Number(form.passive_speed_mm_s),
+    },
+    duration_s: parseNumber(form.duration_s),
+    cycle_target: parseNumber(form.cycle_target),
+    period_s: Number(form.period_ms) / 1000,
+    safety: { spasm_threshold_n: Number(form.spasm_threshold_n) } as SessionCreate["safety"],
+    synthetic: form.synthetic,
+  };
+}
+
+function onlineText(link: RobotLink | undefined): string {
+  if (!link || !link.online) return "offline";
+  return link.state ? `online · ${link.state}` : "online";
+}
+
+export function SessionSetupPage() {
+  const { query } = useLocation();
+  const preselect = query.get("subject") ?? "";
+  const subjects = useApi((signal) => api.get("/api/v1/subjects", { query: { limit: 200 }, signal }), []);
+  const robots = useApi((signal) => api.get("/api/v1/robots", { query: { limit: 200 }, signal }), []);
+  const links = useRobotLinks();
+  const draftName = "session.setup";
+  const [form, setForm] = useState<Form>(() => {
+    const draft = loadDraft<Form>(draftName);
+    const base = defaultForm(preselect);
+    if (!draft) return base;
+    return { ...base, ...draft, params: { ...base.params, ...draft.params }, subject_id: preselect || draft.subject_id };
+  });
+  const action = useAction();
+
+  useEffect(() => saveDraft(draftName, form), [form]);
+
+  // Choose the first online robot when none is chosen yet.
+  useEffect(() => {
+    if (form.robot_id || !robots.data) return;
+    const online = robots.data.items.find((r) => links.find((l) => l.robot_id === r.id)?.online);
+    const first = online ?? robots.data.items[0];
+    if (first) setForm((f) => ({ ...f, robot_id: String(first.id), synthetic: (first.device as { driver?: string } | null)?.driver !== "modbus" }));
+  }, [robots.data, links]);
+
+  const robot = robots.data?.items.find((r) => String(r.id) === form.robot_id);
+  const problems = useMemo(() => checks(form, robot), [form, robot]);
+  const problemOf = (key: string) => problems.find((p) => p.key === key)?.problem;
+  const server = action.error?.fieldMessages() ?? {};
+  const serverOf = (key: string) => server[key] ?? server[`params.${key}`];
+  const trajectory = useMemo(() => trajectoryOf(form), [form.mode, form.center_y, form.center_z, form.radius_mm,
+    form.start_y, form.start_z, form.inclination_deg, form.length_mm]);
+  const trajectoryValid = !problems.some((p) =>
+    ["radius_mm", "center_y", "center_z", "inclination_deg", "length_mm", "start_y", "start_z"].includes(p.key));
+  const geometry = robotGeometry(robot);
+
+  const targetCadence = form.cycle_target && form.duration_s
+    ? (Number(form.cycle_target) * 60) / Number(form.duration_s)
+    : DEFAULT_CADENCE_PER_MIN[form.mode];
+  const cadenceSpeed = trajectoryValid ? speedForCadenceMmS(trajectory, targetCadence) : null;
+
+  const map = mapParams(form);
+  const mapData = useMemo<uPlot.AlignedData | undefined>(() => {
+    if (!map) return undefined;
+    const maxForce = Math.max(60, Math.ceil((linearThresholdN(map) * 2) / 10) * 10);
+    const [f, v] = sampleMap(map, maxForce);
+    const cadenceLine = f.map(() => cadenceSpeed);
+    return [f, v, cadenceLine] as uPlot.AlignedData;
+  }, [map?.f_i_n, map?.k_l_mm_per_n_s, map?.v_lm_mm_s, map?.v_max_mm_s, cadenceSpeed]);
+
+  const set = <K extends keyof Form>(key: K, value: Form[K]) => setForm((f) => ({ ...f, [key]: value }));
+  const setParam = (name: ParamName) => (value: string) => setForm((f) => ({ ...f, params: { ...f.params, [name]: value } }));
+  const applyPreset = (preset: string) => {
+    const base = defaultForm("").params;
+    const overrides = PRESET_OVERRIDES[preset] ?? {};
+    const params = { ...base };
+    for (const [name, value] of Object.entries(overrides)) params[name as ParamName] = String(value);
+    setForm((f) => ({ ...f, params }));
+  };
+
+  const submit = (event: Event) => {
+    event.preventDefault();
+    if (problems.length > 0) return;
+    void action.run(async () => {
+      const session = await api.post("/api/v1/sessions", { body: body(form) });
+      clearDraft(draftName);
+      navigate(`/sessions/${session.id}/live`);
+    });
+  };
+
+  return (
+    <main class="page">
+      <h1>Plan a session</h1>
+      <form onSubmit={submit} noValidate aria-label="Session plan" class="setup">
+        <div class="setup-grid">
+          <div>
+            <fieldset>
+              <legend>Who and where</legend>
+              <div class="field">
+                <label for="setup-subject">Subject</label>
+                <select id="setup-subject" value={form.subject_id} onChange={(e) => set("subject_id", (e.currentTarget as HTMLSelectElement).value)}>
+                  <option value="">— choose —</option>
+                  {(subjects.data?.items ?? []).map((s) => <option value={String(s.id)}>{s.code}{s.diagnosis ? ` · ${s.diagnosis}` : ""}</option>)}
+                </select>
+                <ErrorNotice error={subjects.error} action="load the subjects" />
+              </div>
+              <div class="field" role="radiogroup" aria-labelledby="robot-label">
+                <span id="robot-label" class="label">Robot</span>
+                {(robots.data?.items ?? []).length === 0 && robots.data ? <p class="empty">No robot is registered: an admin registers one under Admin.</p> : null}
+                {(robots.data?.items ?? []).map((r) => {
+                  const link = links.find((l) => l.robot_id === r.id);
+                  return (
+                    <label class="choice">
+                      <input type="radio" name="robot" value={String(r.id)} checked={form.robot_id === String(r.id)}
+                        onChange={() => set("robot_id", String(r.id))} />
+                      <span>{r.name}</span>{" "}
+                      <span class={`badge ${link?.online ? "online" : "offline"}`} data-testid={`robot-status-${r.name}`}>{onlineText(link)}</span>
+                    </label>
+                  );
+                })}
+                <ErrorNotice error={robots.error} action="load the robots" />
+              </div>
+              <label class="choice">
+                <input type="checkbox" checked={form.synthetic} onChange={(e) => set("synthetic", (e.currentTarget as HTMLInputElement).checked)} />
+                Simulated session (virtual patient, not a person)
+              </label>
+            </fieldset>
+
+            <fieldset>
+              <legend>Mode and path (sagittal plane, mm in the robot frame)</legend>
+              <div class="segmented" role="radiogroup" aria-label="Mode">
+                {(["motomed", "cpm"] as const).map((m) => (
+                  <label class={`seg${form.mode === m ? " on" : ""}`}>
+                    <input type="radio" name="mode" value={m} checked={form.mode === m} onChange={() => set("mode", m)} />
+                    {m === "motomed" ? "MOTomed (circle)" : "CPM (line)"}
+                  </label>
+                ))}
+              </div>
+              {form.mode === "motomed" ? (
+                <>
+                  <div class="row">
+                    <NumberField label="Centre Y" unit="mm" name="center_y" schema={{ nullable: false, type: "number" }}
+                      value={form.center_y} onInput={(v) => set("center_y", v)} required />
+                    <NumberField label="Centre Z" unit="mm" name="center_z" schema={{ nullable: false, type: "number" }}
+                      value={form.center_z} onInput={(v) => set("center_z", v)} required />
+                    <NumberField label="Radius" unit="mm" name="radius_mm" schema={field("TrajectorySpec", "radius_mm")}
+                      value={form.radius_mm} onInput={(v) => set("radius_mm", v)} required serverError={server["trajectory.radius_mm"]} />
+                  </div>
+                  <div class="segmented" role="radiogroup" aria-label="Direction">
+                    {(["ccw", "cw"] as const).map((d) => (
+                      <label class={`seg${form.direction === d ? " on" : ""}`}>
+                        <input type="radio" name="direction" value={d} checked={form.direction === d} onChange={() => set("direction", d)} />
+                        {d === "ccw" ? "Counter-clockwise" : "Clockwise"}
+                      </label>
+                    ))}
+                  </div>
+                </>
+              ) : (
+                <>
+                  <div class="row">
+                    <NumberField label="Start P₀ Y" unit="mm" name="start_y" schema={{ nullable: false, type: "number" }}
+                      value={form.start_y} onInput={(v) => set("start_y", v)} required />
+                    <NumberField label="Start P₀ Z" unit="mm" name="start_z" schema={{ nullable: false, type: "number" }}
+                      value={form.start_z} onInput={(v) => set("start_z", v)} required />
+                  </div>
+                  <div class="row">
+                    <NumberField label="Inclination" unit="°" name="inclination_deg" schema={field("TrajectorySpec", "inclination_deg")}
+                      value={form.inclination_deg} onInput={(v) => set("inclination_deg", v)} required />
+                    <NumberField label="Segment length" unit="mm" name="length_mm" schema={field("TrajectorySpec", "length_mm")}
+                      value={form.length_mm} onInput={(v) => set("length_mm", v)} required />
+                  </div>
+                  <p class="muted">CPM direction follows the force: a push moves forward along the line, a pull back.</p>
+                </>
+              )}
+              {server.trajectory ? <p class="field-error" role="alert">Path: {server.trajectory}</p> : null}
+            </fieldset>
+          </div>
+          <div>
+            <figure class="card">
+              {trajectoryValid ? (
+                <SagittalView trajectory={trajectory} direction={form.mode === "motomed" ? form.direction : null}
+                  thighMm={geometry.l1} calfMm={geometry.l2} height={330}
+                  label={`To-scale preview of the ${form.mode === "motomed" ? "circle" : "line"} in the sagittal plane`} />
+              ) : <p class="empty">Correct the path's values to see the preview.</p>}
+              <figcaption>To scale, seen from +X (Y right, Z up); grid 100 mm; leg from O at the path's start.</figcaption>
+            </figure>
+          </div>
+        </div>
+
+        <fieldset>
+          <legend>FPVC parameters</legend>
+          <div class="row">
+            <div class="field">
+              <label for="setup-preset">Preset</label>
+              <select id="setup-preset" onChange={(e) => applyPreset((e.currentTarget as HTMLSelectElement).value)} value="">
+                <option value="">— apply a preset —</option>
+                <option value="default">Defaults (paper in cm: k_l 7.5, V_lm 70)</option>
+                <option value="paper-literal">Paper as printed (k_l 0.75, V_lm 7)</option>
+              </select>
+            </div>
+          </div>
+          <div class="setup-grid">
+            <div>
+              <div class="row wrap">
+                {PARAM_FIELDS.map((f) => (
+                  <NumberField label={f.label} unit={f.unit} name={`params.${f.name}`} schema={field("FPVCParams", f.name)}
+                    value={form.params[f.name]} onInput={setParam(f.name)} required
+                    serverError={problemOf(`params.${f.name}`) ?? serverOf(f.name)} />
+                ))}
+              </div>
+              <label class="choice">
+                <input type="checkbox" checked={form.feedforward} onChange={(e) => set("feedforward", (e.currentTarget as HTMLInputElement).checked)} />
+                Lag/curvature feed-forward (beyond the paper)
+              </label>
+              <details>
+                <summary>Advanced</summary>
+                <div class="row wrap">
+                  {ADVANCED_PARAMS.map((f) => (
+                    <NumberField label={f.label} unit={f.unit} name={`params.${f.name}`} schema={field("FPVCParams", f.name)}
+                      value={form.params[f.name]} onInput={setParam(f.name)} required serverError={serverOf(f.name)} />
+                  ))}
+                </div>
+                <label class="choice">
+                  <input type="checkbox" checked={form.feedforward_normal}
+                    onChange={(e) => set("feedforward_normal", (e.currentTarget as HTMLInputElement).checked)} />
+                  Feed-forward also leads the normal loop
+                </label>
+              </details>
+            </div>
+            <div data-testid="eq20-plot">
+              {mapData ? (
+                <Chart title="Tangential speed vs contact force (Eq. 20)" xLabel="|MCF| (N)" yLabel="|V_t| (mm/s)" data={mapData} height={240}
+                  series={[{ label: "|V_t| (mm/s)", stroke: "#2563eb", width: 3 }, { label: `speed for ${num(targetCadence, 1)} cycles/min`, stroke: "#9ca3af", dash: [6, 4] }]} />
+              ) : <p class="empty">Correct the parameters to see the map.</p>}
+              {map ? (
+                <p class="muted">
+                  No speed up to F_i = {num(map.f_i_n, 1)} N; linear up to F_b = {num(linearThresholdN(map), 1)} N
+                  (V_lm = {num(map.v_lm_mm_s, 0)} mm/s), then √(k_l·V_lm·(|F| − F_i)) up to the cap {num(map.v_max_mm_s, 0)} mm/s.
+                </p>
+              ) : null}
+            </div>
+          </div>
+        </fieldset>
+
+        <fieldset>
+          <legend>Program and end</legend>
+          <div class="row wrap">
+            <NumberField label="Warm-up (passive)" unit="s" name="warmup_s" schema={field("ProgramSpec", "warmup_s")}
+              value={form.warmup_s} onInput={(v) => set("warmup_s", v)} required hint={clock(Number(form.warmup_s))} />
+            <NumberField label="Cool-down (passive)" unit="s" name="cooldown_s" schema={field("ProgramSpec", "cooldown_s")}
+              value={form.cooldown_s} onInput={(v) => set("cooldown_s", v)} required hint={clock(Number(form.cooldown_s))} />
+            <NumberField label="Passive speed" unit="mm/s" name="passive_speed_mm_s" schema={field("ProgramSpec", "passive_speed_mm_s")}
+              value={form.passive_speed_mm_s} onInput={(v) => set("passive_speed_mm_s", v)} required
+              serverError={problemOf("passive_speed_mm_s") ?? server["program.passive_speed_mm_s"]} />
+            <NumberField label="Active duration" unit="s" name="duration_s" schema={field("SessionCreate", "duration_s")}
+              value={form.duration_s} onInput={(v) => set("duration_s", v)} hint={form.duration_s ? clock(Number(form.duration_s)) : "empty: cycles only"}
+              serverError={problemOf("duration_s") ?? server.duration_s} />
+            <NumberField label="Cycle target" unit="cycles" name="cycle_target" schema={field("SessionCreate", "cycle_target")} step="1"
+              value={form.cycle_target} onInput={(v) => set("cycle_target", v)} hint="empty: duration only" serverError={server.cycle_target} />
+          </div>
+          <p class="muted">Target cadence {num(targetCadence, 1)} cycles/min{cadenceSpeed ? ` ≈ ${num(cadenceSpeed, 0)} mm/s mean pedal speed` : ""}.</p>
+          <details>
+            <summary>Safety and timing</summary>
+            <div class="row wrap">
+              <NumberField label="Spasm threshold" unit="N" name="spasm_threshold_n" schema={field("SafetyConfig", "spasm_threshold_n")}
+                value={form.spasm_threshold_n} onInput={(v) => set("spasm_threshold_n", v)} required
+                serverError={problemOf("spasm_threshold_n") ?? server["safety.spasm_threshold_n"]} />
+              <div class="field">
+                <label for="setup-period">Control period</label>
+                <select id="setup-period" value={form.period_ms} onChange={(e) => set("period_ms", (e.currentTarget as HTMLSelectElement).value)}>
+                  <option value="2">2 ms (500 Hz)</option>
+                  <option value="5">5 ms (200 Hz)</option>
+                  <option value="10">10 ms (100 Hz)</option>
+                </select>
+              </div>
+            </div>
+          </details>
+        </fieldset>
+
+        {problems.length > 0 ? (
+          <div class="problems" role="status" aria-live="polite" data-testid="setup-problems">
+            <strong>Not ready to plan:</strong>
+            <ul>{problems.map((p) => <li>{p.label}: {p.problem}</li>)}</ul>
+          </div>
+        ) : null}
+        <ErrorNotice error={action.error} action="plan the session" />
+        <div class="form-actions">
+          <button type="submit" class="primary big" disabled={action.busy || problems.length > 0}>
+            {action.busy ? "Planning…" : "Plan session and open the live view"}
+          </button>
+          <button type="button" onClick={() => { clearDraft(draftName); setForm(defaultForm(preselect)); }}>Reset the form</button>
+        </div>
+      </form>
+    </main>
+  );
+}
