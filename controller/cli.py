@@ -10,6 +10,8 @@ Commands:
 
 - ``helrr experiment trajectory``: the trajectory measurements of the paper's Figs. 5–6.
 - ``helrr experiment force-velocity``: the force and velocity measurements of Figs. 7–8.
+- ``helrr controller``: one robot's controller process on the backend's robot link
+  (``controller.link.runner``).
 """
 
 from __future__ import annotations
@@ -40,6 +42,122 @@ _PARAM_OPTIONS: Final = {
 def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register the controller's commands on ``helrr``'s subcommand parser."""
     _add_experiment(subparsers)
+    _add_controller(subparsers)
+
+
+# -- helrr controller ---------------------------------------------------------------------------
+
+TOKEN_ENV: Final = "HELRR_ROBOT_TOKEN"
+
+
+def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    controller = subparsers.add_parser(
+        "controller",
+        help="run one robot's controller on the backend's robot link",
+        description="Run the FPVC control loop of one robot (simulated or real, as its device "
+        "file says), dial out to the backend's robot link with the robot token, and run the "
+        "sessions the backend sends. Telemetry is journaled in --data-dir before it is sent. "
+        f"The token comes from --robot-token-file or the {TOKEN_ENV} environment variable.",
+    )
+    controller.add_argument(
+        "--device", type=Path, required=True, metavar="FILE", help="the robot's device file (TOML)"
+    )
+    controller.add_argument(
+        "--backend", required=True, metavar="URL", help="the backend, e.g. http://127.0.0.1:8000"
+    )
+    controller.add_argument(
+        "--robot-token-file",
+        type=Path,
+        metavar="F",
+        help=f"file holding the robot token (else ${TOKEN_ENV})",
+    )
+    view = controller.add_mutually_exclusive_group()
+    view.add_argument(
+        "--view-port",
+        type=int,
+        default=8080,
+        metavar="N",
+        help="port of the 3-D view on 127.0.0.1 (8080; 0 = any free port)",
+    )
+    view.add_argument("--no-view", action="store_true", help="run without the 3-D view")
+    controller.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path("data/controller"),
+        metavar="D",
+        help="journal directory (data/controller)",
+    )
+    controller.add_argument(
+        "--period",
+        type=float,
+        default=0.002,
+        metavar="S",
+        help="control period until a session sets its own (0.002 s)",
+    )
+    controller.add_argument(
+        "--link-hold",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="stop a session held this long without the backend (30 s)",
+    )
+    controller.add_argument(
+        "--watchdog",
+        type=float,
+        default=0.25,
+        metavar="S",
+        help="halt the robot when no tick ran for this long (0.25 s)",
+    )
+    controller.add_argument(
+        "--seed", type=int, default=0, help="seed of the simulator and its virtual patient (0)"
+    )
+    controller.add_argument(
+        "--realtime",
+        action="store_true",
+        help="ask for SCHED_FIFO scheduling (needs the privilege)",
+    )
+    controller.set_defaults(handler=_cmd_controller)
+
+
+def _robot_token(args: argparse.Namespace) -> str:
+    import os  # noqa: PLC0415
+
+    path: Path | None = args.robot_token_file
+    if path is not None:
+        try:
+            token = path.read_text(encoding="utf-8").strip()
+        except OSError as exc:
+            raise ValueError(f"--robot-token-file: cannot read {path}: {exc.strerror}") from exc
+        if not token:
+            raise ValueError(f"--robot-token-file: {path} is empty")
+        return token
+    token = os.environ.get(TOKEN_ENV, "").strip()
+    if not token:
+        raise ValueError(f"give --robot-token-file or set {TOKEN_ENV}")
+    return token
+
+
+def _cmd_controller(args: argparse.Namespace) -> int:
+    import asyncio  # noqa: PLC0415
+
+    from controller.link.runner import ControllerApp, ControllerOptions  # noqa: PLC0415
+
+    if not math.isfinite(args.link_hold) or args.link_hold <= 0.0:
+        raise ValueError(f"--link-hold must be > 0 s, got {args.link_hold}")
+    options = ControllerOptions(
+        device_path=args.device,
+        backend_url=args.backend,
+        token=_robot_token(args),
+        data_dir=args.data_dir,
+        view_port=None if args.no_view else args.view_port,
+        period_s=args.period,
+        seed=args.seed,
+        watchdog_s=args.watchdog,
+        link_hold_s=args.link_hold,
+        realtime=args.realtime,
+    )
+    app = ControllerApp(options)
+    return asyncio.run(app.run())
 
 
 # -- helrr experiment ---------------------------------------------------------------------------

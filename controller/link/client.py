@@ -5,8 +5,9 @@ ever waits for (DESIGN.md §2, §3):
 
 - the **pump** (every ``pump_s``) drains the loop's bounded telemetry and event queues: every
   telemetry chunk, session event and summary goes into the journal (``controller.link.journal``)
-  first; a request the loop rejected becomes an ``error`` for its request id; events outside a
-  session (nothing the backend stores) are sent as they are, in order after the journal's items.
+  first; a request the loop rejected becomes an ``error`` for its request id; state changes
+  outside a session (nothing the backend stores) are sent as they are, after the journal's
+  items.
   Observers (``observers``) see every loop event here, off the tick.
 - the **connection** dials ``url`` with the robot token (``Authorization: Bearer …``), sends
   ``hello`` (device, state, session, sessions the journal still holds, view port), then runs a
@@ -364,12 +365,13 @@ class LinkClient:
             self.journal.append_summary(summary_message(event, events))
             return
         sid = event.session_id
-        seq = 0 if sid is None else self.journal.next_event_seq(sid)
-        message = self._event_message(event, sid, seq)
         if sid is None:
-            self._send_transient(encode(message))
-        else:
-            self.journal.append_event(message)
+            # Outside a session the backend stores nothing; a state change still tells it
+            # (and a waiting reset) where the robot stands.
+            if isinstance(event, StateChanged):
+                self._send_transient(encode(self._event_message(event, None, 0)))
+            return
+        self.journal.append_event(self._event_message(event, sid, self.journal.next_event_seq(sid)))
 
     @staticmethod
     def _event_message(
