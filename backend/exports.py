@@ -1,15 +1,16 @@
 """Session exports, streamed: telemetry as CSV, the session record as JSON, a zip per subject.
 
 CSV (``session-<id>.csv``)
-    UTF-8, comma-separated, ``\\n`` line ends. One header row holding the column names of
-    ``controller.telemetry.TELEMETRY_COLUMNS`` in that order, then one row per stored sample in
-    tick order. There are no comment lines, so any CSV reader takes the file as it is. Each
-    name ends in its unit (``_mm`` millimetres, ``_mm_s`` mm/s, ``_n`` newtons, ``_s``
-    seconds; ``tick``, ``state``, ``phase``, ``flags``, ``path_phase`` and ``cycles`` are
-    dimensionless); the JSON export's ``telemetry.columns`` lists every column's name, dtype,
-    unit and description. Integers are written in decimal; floats with Python's ``repr`` (the
-    shortest text that reads back to the same double), a non-finite sample as ``nan``,
-    ``inf`` or ``-inf``. A gap in the stored ticks is a jump in ``tick``, never a filled row.
+    UTF-8, comma-separated, ``\\n`` line ends, nothing quoted (every value is a number). One
+    header row holding the column names of ``controller.telemetry.TELEMETRY_COLUMNS`` in that
+    order, then one row per stored sample in tick order. There are no comment lines, so any CSV
+    reader takes the file as it is. Each name ends in its unit (``_mm`` millimetres, ``_mm_s``
+    mm/s, ``_n`` newtons, ``_s`` seconds; ``tick``, ``state``, ``phase``, ``flags``,
+    ``path_phase`` and ``cycles`` are dimensionless); the JSON export's ``telemetry.columns``
+    lists every column's name, dtype, unit and description. Integers are written in decimal;
+    floats with Python's ``repr`` (the shortest text that reads back to the same double), a
+    non-finite sample as ``nan``, ``inf`` or ``-inf``. A gap in the stored ticks is a jump in
+    ``tick``, never a filled row.
 
 JSON (``session-<id>.json``), format ``helrr-session-export-v1``
     ``session`` (plan, status, times), ``subject`` (pseudonymous fields only), the
@@ -30,9 +31,7 @@ and again while streaming; corrupt data raises ``TelemetryCorruptError``.
 
 from __future__ import annotations
 
-import csv
 import datetime as dt
-import io
 import json
 import logging
 import re
@@ -54,8 +53,8 @@ from backend.models import (
 )
 from backend.telemetry_store import (
     CODEC_V1,
+    Columns,
     expected_from_summary,
-    iter_rows,
     iter_samples,
     verify_session,
 )
@@ -74,6 +73,16 @@ def csv_header() -> str:
     return ",".join(COLUMN_NAMES) + "\n"
 
 
+def csv_rows(block: Columns, names: Sequence[str]) -> str:
+    """CSV text of one block of samples (one row per sample, each ending in ``\n``).
+
+    Every value is a number, so nothing needs quoting; formatting a column at a time with
+    ``repr`` is what the csv module does per value, about a third faster.
+    """
+    texts = [list(map(repr, block[name].tolist())) for name in names]
+    return "".join(",".join(row) + "\n" for row in zip(*texts, strict=True))
+
+
 def iter_csv(*, db: Session, session_id: int, names: Sequence[str] = COLUMN_NAMES) -> Iterator[str]:
     """The session's telemetry as CSV text, in pieces of about ``CSV_FLUSH_BYTES``.
 
@@ -81,16 +90,18 @@ def iter_csv(*, db: Session, session_id: int, names: Sequence[str] = COLUMN_NAME
     session length. Raises ``TelemetryCorruptError`` when a chunk fails its checksum.
     """
     yield ",".join(names) + "\n"
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
+    pending: list[str] = []
+    pending_chars = 0
     for block in iter_samples(db=db, session_id=session_id, columns=names):
-        writer.writerows(iter_rows(block, names))
-        if buffer.tell() >= CSV_FLUSH_BYTES:
-            yield buffer.getvalue()
-            buffer.seek(0)
-            buffer.truncate()
-    if buffer.tell():
-        yield buffer.getvalue()
+        text = csv_rows(block, names)
+        pending.append(text)
+        pending_chars += len(text)
+        if pending_chars >= CSV_FLUSH_BYTES:
+            yield "".join(pending)
+            pending.clear()
+            pending_chars = 0
+    if pending:
+        yield "".join(pending)
 
 
 def _iso(value: dt.datetime | None) -> str | None:

@@ -52,6 +52,7 @@ import numpy.typing as npt
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.attributes import set_committed_value
 
 from backend.errors import ApiError, Conflict, InvalidInput
 from backend.models import SessionStatus, TelemetryChunk, TrainingSession
@@ -434,12 +435,6 @@ def _grid_points(lo: int, hi: int, every: int, origin: int) -> int:
     return (hi - first) // every + 1
 
 
-def iter_rows(columns: Columns, names: Sequence[str]) -> Iterator[tuple[int | float, ...]]:
-    """Rows (one tuple per sample) of Python ints/floats in the order of ``names``."""
-    lists = [columns[name].tolist() for name in names]
-    return zip(*lists, strict=True)
-
-
 # --- Storage -------------------------------------------------------------------------------
 
 INGESTABLE_STATUSES: Final[frozenset[SessionStatus]] = frozenset(
@@ -494,22 +489,29 @@ def _resend_outcome(
     )
 
 
-def _check_overlap(db: Session, session_id: int, chunk: RawChunk) -> None:
-    # Stored chunks never overlap, so the only candidate is the one starting last at or
-    # before this chunk's last tick.
+def _neighbour(db: Session, session_id: int, chunk: RawChunk) -> ChunkMeta | None:
+    """The stored chunk starting last at or before ``chunk``'s last tick.
+
+    Stored chunks never overlap, so it is the only one that can overlap ``chunk``, and a resend
+    of a stored chunk finds itself.
+    """
     last_tick = chunk.first_tick + chunk.n_samples - 1
     row = db.execute(
-        sa.select(TelemetryChunk.seq, TelemetryChunk.first_tick, TelemetryChunk.n_samples)
+        sa.select(
+            TelemetryChunk.seq,
+            TelemetryChunk.first_tick,
+            TelemetryChunk.n_samples,
+            TelemetryChunk.checksum,
+        )
         .where(TelemetryChunk.session_id == session_id, TelemetryChunk.first_tick <= last_tick)
         .order_by(TelemetryChunk.first_tick.desc())
         .limit(1)
     ).one_or_none()
-    if row is not None and row.first_tick + row.n_samples - 1 >= chunk.first_tick:
-        raise ChunkConflictError(
-            f"first_tick: chunk {chunk.seq} (ticks {chunk.first_tick}..{last_tick}) overlaps "
-            f"stored chunk {row.seq} (ticks {row.first_tick}.."
-            f"{row.first_tick + row.n_samples - 1}) of session {session_id}"
-        )
+    if row is None:
+        return None
+    return ChunkMeta(
+        seq=row.seq, first_tick=row.first_tick, n_samples=row.n_samples, checksum=row.checksum
+    )
 
 
 def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> IngestResult:
@@ -526,9 +528,11 @@ def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> I
     """
     raw = validate_chunk(chunk)
     checksum = chunk_checksum(raw)
-    stored = _stored_meta(db, session.id, chunk.seq)
-    if stored is not None:
-        return _resend_outcome(session, chunk, checksum, stored)
+    last_tick = chunk.first_tick + chunk.n_samples - 1
+    # Three statements and a commit per new chunk: this runs ten times a second per robot.
+    neighbour = _neighbour(db, session.id, chunk)
+    if neighbour is not None and neighbour.seq == chunk.seq:
+        return _resend_outcome(session, chunk, checksum, neighbour)
     if session.status not in INGESTABLE_STATUSES:
         raise ChunkConflictError(
             f"session {session.id} is {session.status}: it takes telemetry once it has started"
@@ -538,30 +542,34 @@ def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> I
             f"seq: the telemetry of session {session.id} is complete and sealed (checksum "
             f"{session.checksum}); chunk {chunk.seq} is not part of it"
         )
-    _check_overlap(db, session.id, chunk)
-    db.add(
-        TelemetryChunk(
-            session_id=session.id,
-            seq=chunk.seq,
-            first_tick=chunk.first_tick,
-            n_samples=chunk.n_samples,
-            codec=CODEC_V1,
-            data=encode_raw(raw),
-            checksum=checksum,
+    if neighbour is not None and neighbour.last_tick >= chunk.first_tick:
+        raise ChunkConflictError(
+            f"first_tick: chunk {chunk.seq} (ticks {chunk.first_tick}..{last_tick}) overlaps "
+            f"stored chunk {neighbour.seq} (ticks {neighbour.first_tick}..{neighbour.last_tick})"
+            f" of session {session.id}"
         )
-    )
     try:
-        db.flush()
+        db.execute(
+            sa.insert(TelemetryChunk).values(
+                session_id=session.id,
+                seq=chunk.seq,
+                first_tick=chunk.first_tick,
+                n_samples=chunk.n_samples,
+                codec=CODEC_V1,
+                data=encode_raw(raw),
+                checksum=checksum,
+            )
+        )
     except IntegrityError:
-        # A concurrent request stored the same seq first: answer as if it had come before.
+        # The seq is taken, by a chunk elsewhere in the session or by a concurrent request:
+        # answer as a resend of what is stored.
         db.rollback()
         stored = _stored_meta(db, session.id, chunk.seq)
         if stored is None:
             raise
         return _resend_outcome(session, chunk, checksum, stored)
-    last_tick = chunk.first_tick + chunk.n_samples - 1
     # One UPDATE with column arithmetic, so concurrent ingests cannot lose a count.
-    db.execute(
+    counters = db.execute(
         sa.update(TrainingSession)
         .where(TrainingSession.id == session.id)
         .values(
@@ -577,15 +585,22 @@ def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> I
                 else_=TrainingSession.last_tick,
             ),
         )
+        .returning(
+            TrainingSession.n_samples,
+            TrainingSession.first_tick,
+            TrainingSession.last_tick,
+            TrainingSession.summary,
+        )
         .execution_options(synchronize_session=False)
-    )
-    db.refresh(session, ["n_samples", "first_tick", "last_tick", "summary"])
-    if session.summary is not None:
-        seal_session(db=db, session=session, expected=expected_from_summary(session.summary))
+    ).one()
+    for name in ("n_samples", "first_tick", "last_tick", "summary"):
+        set_committed_value(session, name, getattr(counters, name))
+    if counters.summary is not None:
+        seal_session(db=db, session=session, expected=expected_from_summary(counters.summary))
     db.commit()
     logger.debug("session %s: stored chunk %s (%s samples)", session.id, chunk.seq, chunk.n_samples)
     return IngestResult(
-        status="stored", seq=chunk.seq, checksum=checksum, session_n_samples=session.n_samples
+        status="stored", seq=chunk.seq, checksum=checksum, session_n_samples=counters.n_samples
     )
 
 

@@ -279,14 +279,23 @@ def list_sessions(
     answered = (
         sa.select(Questionnaire.id).where(Questionnaire.session_id == TrainingSession.id).exists()
     )
-    rows = db.execute(
-        sa.select(TrainingSession, Subject.code, Robot.name, answered)
-        .join(Subject, Subject.id == TrainingSession.subject_id)
-        .outerjoin(Robot, Robot.id == TrainingSession.robot_id)
+    # The page's ids first: sorting narrow rows, then loading only the page's wide ones
+    # (JSON plans), is several times faster than sorting whole rows (SQLite sorts what it
+    # carries).
+    page_ids = (
+        sa.select(TrainingSession.id)
         .where(*conditions)
         .order_by(when.desc(), TrainingSession.id.desc())
         .limit(page.limit)
         .offset(page.offset)
+        .subquery()
+    )
+    rows = db.execute(
+        sa.select(TrainingSession, Subject.code, Robot.name, answered)
+        .join(page_ids, page_ids.c.id == TrainingSession.id)
+        .join(Subject, Subject.id == TrainingSession.subject_id)
+        .outerjoin(Robot, Robot.id == TrainingSession.robot_id)
+        .order_by(when.desc(), TrainingSession.id.desc())
     ).all()
     items = [
         SessionPublic.build(row, subject_code=code, robot_name=name, has_questionnaire=has_q)
