@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 from backend.models import AuditEvent, Robot, TelemetryChunk, TrainingSession
-from backend.telemetry_store import RawChunk, arrays_to_columns
+from backend.telemetry_store import MAX_CHUNK_SAMPLES, RawChunk, arrays_to_columns
 from tests.backend.conftest import UserClient
 from tests.backend.telemetry_data import chunk_body, make_chunk, sample_arrays
 from tests.factories import make_robot, make_session
@@ -302,3 +302,13 @@ def test_nan_is_stored_bit_for_bit(robot_client: TestClient, robot: Robot, db: S
     assert stored is not None
     assert zlib.decompress(stored.data) == b"".join(chunk.columns.values())
     assert all(math.isnan(x) for x in np.frombuffer(chunk.columns["pedal_x_mm"], "<f8"))
+
+
+def test_the_largest_chunk_fits_the_default_body_limit(
+    robot_client: TestClient, robot: Robot, db: Session
+) -> None:
+    row = make_session(db, robot=robot, status="running")
+    largest = make_chunk(0, 0, MAX_CHUNK_SAMPLES)
+    response = _send(robot_client, row.id, largest)
+    assert response.status_code == 201, response.text[:300]
+    assert response.json()["session_n_samples"] == MAX_CHUNK_SAMPLES
