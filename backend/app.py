@@ -198,6 +198,8 @@ def create_app(
         check_migrations: refuse to start (at lifespan start-up) on a database that is not at
             the code's migration head.
         frontend_dist: the built web UI to serve (``backend.frontend_static``); None serves none.
+    Returns:
+        The app; whoever runs it disposes ``app.state.engine`` when done (``helrr serve`` does).
     """
     settings = settings if settings is not None else Settings()
     engine = engine_from_settings(settings)
@@ -208,7 +210,8 @@ def create_app(
             await run_in_threadpool(check_migrations_current, engine)
         async with app.state.link_hub.running():
             yield
-        engine.dispose()
+        # The engine is not disposed here: a test client runs the lifespan once per `with`
+        # over the same app while other sessions may hold connections. Its owner disposes it.
 
     app = FastAPI(
         title="HE-LRR Studio",
