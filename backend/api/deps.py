@@ -173,14 +173,16 @@ def require_role(*roles: Role) -> Callable[..., User]:
     def dependency(connection: HTTPConnection, user: CurrentUser, db: SessionDep) -> User:
         if user.role in allowed:
             return user
-        route = connection.scope.get("route")
-        path = getattr(route, "path", connection.url.path)
         record_denied(
             db,
             actor=user,
             action="auth.role",
             object_type="route",
-            detail={"method": connection.scope.get("method"), "path": path, "role": user.role},
+            detail={
+                "method": connection.scope.get("method"),
+                "path": connection.url.path,
+                "role": user.role,
+            },
         )
         raise Forbidden(f"this needs the role {' or '.join(roles)}; you are {user.role}")
 
