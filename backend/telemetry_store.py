@@ -55,7 +55,7 @@ from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
 from backend.errors import ApiError, Conflict, InvalidInput
-from backend.models import SessionStatus, TelemetryChunk, TrainingSession
+from backend.models import SessionStatus, TelemetryChunk, TrainingSession, utcnow
 from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS
 
 logger = logging.getLogger(__name__)
@@ -489,6 +489,48 @@ def _resend_outcome(
     )
 
 
+# Ingest runs ten times a second per robot: its statements are built once, with bound
+# parameters, rather than per call (building and keying a statement costs more than running it).
+_NEIGHBOUR: Final = (
+    sa.select(
+        TelemetryChunk.seq, TelemetryChunk.first_tick, TelemetryChunk.n_samples,
+        TelemetryChunk.checksum,
+    )
+    .where(
+        TelemetryChunk.session_id == sa.bindparam("session_id"),
+        TelemetryChunk.first_tick <= sa.bindparam("last_tick"),
+    )
+    .order_by(TelemetryChunk.first_tick.desc())
+    .limit(1)
+)  # fmt: skip
+_INSERT_CHUNK: Final = sa.insert(TelemetryChunk)
+_COUNT_CHUNK: Final = (
+    sa.update(TrainingSession)
+    .where(TrainingSession.id == sa.bindparam("b_session_id"))
+    .values(
+        # Column arithmetic in one UPDATE, so concurrent ingests cannot lose a count.
+        n_samples=TrainingSession.n_samples + sa.bindparam("b_n_samples"),
+        first_tick=sa.case(
+            (TrainingSession.first_tick.is_(None), sa.bindparam("b_first_tick")),
+            (TrainingSession.first_tick > sa.bindparam("b_first_tick"),
+             sa.bindparam("b_first_tick")),
+            else_=TrainingSession.first_tick,
+        ),
+        last_tick=sa.case(
+            (TrainingSession.last_tick.is_(None), sa.bindparam("b_last_tick")),
+            (TrainingSession.last_tick < sa.bindparam("b_last_tick"),
+             sa.bindparam("b_last_tick")),
+            else_=TrainingSession.last_tick,
+        ),
+    )
+    .returning(
+        TrainingSession.n_samples, TrainingSession.first_tick, TrainingSession.last_tick,
+        TrainingSession.summary,
+    )
+    .execution_options(synchronize_session=False)
+)  # fmt: skip
+
+
 def _neighbour(db: Session, session_id: int, chunk: RawChunk) -> ChunkMeta | None:
     """The stored chunk starting last at or before ``chunk``'s last tick.
 
@@ -496,17 +538,7 @@ def _neighbour(db: Session, session_id: int, chunk: RawChunk) -> ChunkMeta | Non
     of a stored chunk finds itself.
     """
     last_tick = chunk.first_tick + chunk.n_samples - 1
-    row = db.execute(
-        sa.select(
-            TelemetryChunk.seq,
-            TelemetryChunk.first_tick,
-            TelemetryChunk.n_samples,
-            TelemetryChunk.checksum,
-        )
-        .where(TelemetryChunk.session_id == session_id, TelemetryChunk.first_tick <= last_tick)
-        .order_by(TelemetryChunk.first_tick.desc())
-        .limit(1)
-    ).one_or_none()
+    row = db.execute(_NEIGHBOUR, {"session_id": session_id, "last_tick": last_tick}).one_or_none()
     if row is None:
         return None
     return ChunkMeta(
@@ -550,15 +582,17 @@ def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> I
         )
     try:
         db.execute(
-            sa.insert(TelemetryChunk).values(
-                session_id=session.id,
-                seq=chunk.seq,
-                first_tick=chunk.first_tick,
-                n_samples=chunk.n_samples,
-                codec=CODEC_V1,
-                data=encode_raw(raw),
-                checksum=checksum,
-            )
+            _INSERT_CHUNK,
+            {
+                "session_id": session.id,
+                "seq": chunk.seq,
+                "first_tick": chunk.first_tick,
+                "n_samples": chunk.n_samples,
+                "codec": CODEC_V1,
+                "data": encode_raw(raw),
+                "checksum": checksum,
+                "received_at": utcnow(),
+            },
         )
     except IntegrityError:
         # The seq is taken, by a chunk elsewhere in the session or by a concurrent request:
@@ -568,30 +602,14 @@ def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> I
         if stored is None:
             raise
         return _resend_outcome(session, chunk, checksum, stored)
-    # One UPDATE with column arithmetic, so concurrent ingests cannot lose a count.
     counters = db.execute(
-        sa.update(TrainingSession)
-        .where(TrainingSession.id == session.id)
-        .values(
-            n_samples=TrainingSession.n_samples + chunk.n_samples,
-            first_tick=sa.case(
-                (TrainingSession.first_tick.is_(None), chunk.first_tick),
-                (TrainingSession.first_tick > chunk.first_tick, chunk.first_tick),
-                else_=TrainingSession.first_tick,
-            ),
-            last_tick=sa.case(
-                (TrainingSession.last_tick.is_(None), last_tick),
-                (TrainingSession.last_tick < last_tick, last_tick),
-                else_=TrainingSession.last_tick,
-            ),
-        )
-        .returning(
-            TrainingSession.n_samples,
-            TrainingSession.first_tick,
-            TrainingSession.last_tick,
-            TrainingSession.summary,
-        )
-        .execution_options(synchronize_session=False)
+        _COUNT_CHUNK,
+        {
+            "b_session_id": session.id,
+            "b_n_samples": chunk.n_samples,
+            "b_first_tick": chunk.first_tick,
+            "b_last_tick": last_tick,
+        },
     ).one()
     for name in ("n_samples", "first_tick", "last_tick", "summary"):
         set_committed_value(session, name, getattr(counters, name))

@@ -106,6 +106,8 @@ def make_bench_app(url: str, data_dir: Path) -> FastAPI:
         argon2_memory_kib=8,
         argon2_parallelism=1,
         max_body_bytes=4 * 1024 * 1024,
+        # Robots here upload over REST, with no link: the hub must not abort their sessions.
+        link_grace_s=24 * 3600.0,
     )
     return create_app(settings)
 
