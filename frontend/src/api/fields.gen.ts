@@ -1131,19 +1131,19 @@ export const FIELDS = {
       "length_mm": {
         "nullable": false,
         "type": "number",
+        "minimum": 50,
         "maximum": 1000,
-        "exclusiveMinimum": 0,
         "default": 250,
-        "description": "Line segment length along d, mm.",
+        "description": "Line segment length along d, mm (50–1000).",
         "title": "Length Mm"
       },
       "radius_mm": {
         "nullable": false,
         "type": "number",
+        "minimum": 20,
         "maximum": 400,
-        "exclusiveMinimum": 0,
         "default": 100,
-        "description": "Circle radius, mm.",
+        "description": "Circle radius, mm (20–400).",
         "title": "Radius Mm"
       },
       "start_mm": {

@@ -2259,13 +2259,13 @@ export interface components {
             kind: "circle" | "line";
             /**
              * Length Mm
-             * @description Line segment length along d, mm.
+             * @description Line segment length along d, mm (50–1000).
              * @default 250
              */
             length_mm?: number;
             /**
              * Radius Mm
-             * @description Circle radius, mm.
+             * @description Circle radius, mm (20–400).
              * @default 100
              */
             radius_mm?: number;
