@@ -66,6 +66,9 @@ JSON_FORMAT: Final = "helrr-session-export-v1"
 CSV_FLUSH_BYTES: Final = 64 * 1024
 """CSV text is handed on in pieces of about this size (a few stored chunks' worth)."""
 _SAFE_NAME: Final = re.compile(r"[^A-Za-z0-9._-]")
+ZIP_LEVEL: Final = 1
+"""Deflate level of zip members: on this CSV, level 1 runs ~5x faster than the default 6 for
+an archive ~7 % larger (bench/bench_export.py)."""
 
 
 def csv_header() -> str:
@@ -297,6 +300,8 @@ class _Sink:
 def _zip_info(name: str, when: dt.datetime) -> zipfile.ZipInfo:
     info = zipfile.ZipInfo(name, date_time=when.timetuple()[:6])
     info.compress_type = zipfile.ZIP_DEFLATED
+    # Python 3.13 names this ``compress_level``; 3.11 and 3.12 only have the private attribute.
+    info._compresslevel = ZIP_LEVEL  # type: ignore[attr-defined]
     info.external_attr = 0o644 << 16
     return info
 
@@ -318,7 +323,9 @@ def iter_subject_zip(
     sink = _Sink()
     # Timestamps of zip members are local-free wall time; the export time in UTC is honest.
     stamp = now.astimezone(dt.UTC)
-    with zipfile.ZipFile(sink, mode="w", compression=zipfile.ZIP_DEFLATED) as archive:
+    with zipfile.ZipFile(
+        sink, mode="w", compression=zipfile.ZIP_DEFLATED, compresslevel=ZIP_LEVEL
+    ) as archive:
         archive.writestr(
             _zip_info(f"{folder}/subject.json", stamp), dumps(subject_record(subject, role=role))
         )
