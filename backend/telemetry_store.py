@@ -575,6 +575,11 @@ def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> I
             f"{session.checksum}); chunk {chunk.seq} is not part of it"
         )
     if neighbour is not None and neighbour.last_tick >= chunk.first_tick:
+        # Only if overlapping chunks were ever stored (two requests racing) can a resend miss
+        # itself above; look it up by seq before calling it a conflict.
+        stored = _stored_meta(db, session.id, chunk.seq)
+        if stored is not None:
+            return _resend_outcome(session, chunk, checksum, stored)
         raise ChunkConflictError(
             f"first_tick: chunk {chunk.seq} (ticks {chunk.first_tick}..{last_tick}) overlaps "
             f"stored chunk {neighbour.seq} (ticks {neighbour.first_tick}..{neighbour.last_tick})"

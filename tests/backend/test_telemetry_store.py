@@ -448,3 +448,20 @@ def test_read_window_bounds_and_decimates(db: Session) -> None:
     with pytest.raises(InvalidInput, match="every >= 5"):
         ts.read_window(db=db, session_id=row.id, tick_from=None, tick_to=None, every=2,
                        columns=None, max_samples=120)  # fmt: skip
+
+
+def test_a_resend_is_recognised_even_beside_overlapping_chunks(db: Session) -> None:
+    row = make_session(db, status="running")
+    first = make_chunk(0, 0)
+    ts.ingest_chunk(db=db, session=row, chunk=first)
+    # What two racing requests could leave behind: a chunk overlapping seq 0's ticks.
+    racer = make_chunk(1, 30)
+    raw = ts.validate_chunk(racer)
+    db.add(TelemetryChunk(session_id=row.id, seq=1, first_tick=30, n_samples=50,
+                          codec=ts.CODEC_V1, data=ts.encode_raw(raw),
+                          checksum=ts.chunk_checksum(raw)))  # fmt: skip
+    db.commit()
+    assert ts.ingest_chunk(db=db, session=row, chunk=first).status == "duplicate"
+    with pytest.raises(ts.ChunkConflictError, match="overlaps"):
+        ts.ingest_chunk(db=db, session=row, chunk=make_chunk(2, 40))
+    assert ts.verify_session(db=db, session_id=row.id).n_overlaps == 1
