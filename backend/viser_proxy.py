@@ -213,7 +213,7 @@ async def view_socket(websocket: WebSocket, robot_id: str) -> None:
             asyncio.create_task(_browser_to_view(websocket, upstream)),
             asyncio.create_task(_view_to_browser(websocket, upstream)),
         ]
-        done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        _done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         for task in pending:
             task.cancel()
         for task in tasks:

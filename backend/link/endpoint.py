@@ -478,8 +478,8 @@ class LinkConnection:
         period = self._periods.get(row.id)
         if period is None:
             value = (row.program or {}).get("period_s", DEFAULT_PERIOD_S)
-            period = float(value) if isinstance(value, int | float) and value > 0 else (
-                DEFAULT_PERIOD_S
+            period = (
+                float(value) if isinstance(value, int | float) and value > 0 else (DEFAULT_PERIOD_S)
             )
             self._periods[row.id] = period
         return period

@@ -43,7 +43,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from contextlib import asynccontextmanager, suppress
 from dataclasses import asdict, dataclass, field
 from functools import partial
-from typing import Annotated, Any, Final, Literal
+from typing import Annotated, Any, Final, Literal, TypeVar
 
 import anyio.from_thread
 import sqlalchemy as sa
@@ -77,6 +77,8 @@ PRESENCE_TTL_S: Final = 10.0
 """A robot linked to another worker counts as offline when not heard of for this long (status
 messages arrive at 1–10 Hz)."""
 REMOTE_MARGIN_S: Final = 1.0
+THREAD_DRAIN_S: Final = 10.0
+"""How long closing the hub waits for database work still running in threads."""
 """Extra wait for a command relayed through Redis (two hops)."""
 LIVE_SESSION_STATUSES: Final = ("running", "paused")
 MAX_TRACKED_SESSIONS: Final = 10_000
@@ -177,6 +179,7 @@ class _Pending:
         _resolve_on(self.loop, self.future, result)
 
 
+T = TypeVar("T")
 SendText = Callable[[str], Awaitable[None]]
 _Waiting = tuple[asyncio.AbstractEventLoop, asyncio.Future[CommandResult]]
 
@@ -260,8 +263,10 @@ class RobotLink:
         """A state the controller reported (state event or status): confirm what it answers."""
         self.state = state
         for pending in self._take(
-            lambda p: state in p.expect.states
-            and (p.expect.session_id is None or p.expect.session_id == session_id)
+            lambda p: (
+                state in p.expect.states
+                and (p.expect.session_id is None or p.expect.session_id == session_id)
+            )
         ):
             pending.resolve(CommandResult(pending.request_id, "done", state=state))
 
@@ -360,6 +365,7 @@ class LinkHub:
         self._live_ticks: dict[int, int] = {}
         self._home: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
+        self._threads: set[asyncio.Future[Any]] = set()
         self._starts = 0
 
     # --- lifecycle ----------------------------------------------------------------------------
@@ -386,6 +392,13 @@ class LinkHub:
             task.cancel()
         self._grace.clear()
         self._tasks.clear()
+        # A cancelled task leaves its database work running in a thread: let it finish before
+        # the application disposes of the engine, or its connection would leak.
+        loop = asyncio.get_running_loop()
+        with self._lock:
+            working = [future for future in self._threads if future.get_loop() is loop]
+        if working:
+            await asyncio.wait(working, timeout=THREAD_DRAIN_S)
         await self.broker.close()
         self._home = None
 
@@ -397,6 +410,19 @@ class LinkHub:
             yield self
         finally:
             await self.close()
+
+    async def _in_thread(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run blocking (database) work in a worker thread; :meth:`close` waits for it."""
+        future = asyncio.get_running_loop().run_in_executor(None, partial(fn, *args))
+        with self._lock:
+            self._threads.add(future)
+
+        def forget(done: asyncio.Future[T]) -> None:
+            with self._lock:
+                self._threads.discard(done)
+
+        future.add_done_callback(forget)
+        return await asyncio.shield(future)
 
     def _spawn(self, coro: Awaitable[Any]) -> None:
         async def run() -> None:
@@ -499,8 +525,11 @@ class LinkHub:
             current = self._presence.get(robot_id)
             # An offline notice from a worker that no longer holds the link (the robot moved to
             # another worker) must not hide the live link elsewhere.
-            if not presence.online and current is not None and current.online and (
-                current.worker != presence.worker
+            if (
+                not presence.online
+                and current is not None
+                and current.online
+                and (current.worker != presence.worker)
             ):
                 return
             self._presence[robot_id] = presence
@@ -743,7 +772,7 @@ class LinkHub:
             self._spawn(self._announce_back(robot_id))
 
     async def _announce_back(self, robot_id: int) -> None:
-        sessions = await asyncio.to_thread(self._live_sessions_of, robot_id)
+        sessions = await self._in_thread(self._live_sessions_of, robot_id)
         for session_id in sessions:
             self.publish_session(
                 session_id, {"type": "robot", "robot_id": robot_id, "online": True}
@@ -768,7 +797,7 @@ class LinkHub:
 
     async def _grace_then_abort(self, robot_id: int, robot_name: str) -> None:
         grace_s = self.settings.link_grace_s
-        sessions = await asyncio.to_thread(self._live_sessions_of, robot_id)
+        sessions = await self._in_thread(self._live_sessions_of, robot_id)
         if not sessions:
             return
         deadline = self.clock() + dt.timedelta(seconds=grace_s)
@@ -786,12 +815,12 @@ class LinkHub:
         if self.is_online(robot_id):
             return
         reason = f"robot {robot_name!r} stayed offline for more than {grace_s:g} s"
-        aborted = await asyncio.to_thread(self._abort_sessions, robot_id, reason)
+        aborted = await self._in_thread(self._abort_sessions, robot_id, reason)
         for session_id, extra in aborted:
             self.publish_session_status(session_id, "aborted", reason=reason, **extra)
 
     async def _arm_orphaned_sessions(self) -> None:
-        robots = await asyncio.to_thread(self._robots_with_live_sessions)
+        robots = await self._in_thread(self._robots_with_live_sessions)
         for robot_id, robot_name in robots:
             if not self.is_online(robot_id):
                 self._on_home(self._start_grace, robot_id, robot_name)

@@ -155,6 +155,11 @@ class ClientQueue:
             count, self._unreported = self._unreported, 0
             return count
 
+    def get_nowait(self) -> str | None:
+        """The oldest message, or None when empty."""
+        with self._lock:
+            return self._items.popleft() if self._items else None
+
     async def get(self) -> str:
         """Wait for and return the oldest message."""
         self._loop = asyncio.get_running_loop()

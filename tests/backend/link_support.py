@@ -194,6 +194,7 @@ class FakeController:
         while True:
             message = self.receive()
             if isinstance(message, Error) and "malformed" in message.reason:
+                self.received.remove(message)
                 return
 
     def serve(self) -> None:

@@ -79,9 +79,11 @@ def wait_for(condition: Callable[[], bool], timeout_s: float = 3.0) -> None:
 
 
 def refused_with(client: TestClient, headers: dict[str, str]) -> WebSocketDisconnect:
-    with client.websocket_connect(LINK_URL, headers=headers) as websocket:
-        with pytest.raises(WebSocketDisconnect) as refused:
-            websocket.receive_text()
+    with (
+        client.websocket_connect(LINK_URL, headers=headers) as websocket,
+        pytest.raises(WebSocketDisconnect) as refused,
+    ):
+        websocket.receive_text()
     return refused.value
 
 
@@ -190,9 +192,7 @@ def test_telemetry_sent_twice_is_stored_once_and_acked_each_time(
         expect_ack(controller, "telemetry", 1)
         controller.send(telemetry(session.id, 0, 0))
         expect_ack(controller, "telemetry", 1)
-    count = db.scalar(
-        sa.select(sa.func.count()).where(TelemetryChunk.session_id == session.id)
-    )
+    count = db.scalar(sa.select(sa.func.count()).where(TelemetryChunk.session_id == session.id))
     assert count == 2
     db.expire_all()
     assert db.get(TrainingSession, session.id).n_samples == 100  # type: ignore[union-attr]
@@ -330,8 +330,11 @@ def test_a_session_lifecycle_through_events_and_summary(
     ]
     changes = db.scalars(sa.select(ParameterChange).where(ParameterChange.session_id == sid)).all()
     assert len(changes) == 1
-    assert (changes[0].tick, changes[0].source, changes[0].changed_by_id) == (80, "web",
-                                                                             therapist.id)
+    assert (changes[0].tick, changes[0].source, changes[0].changed_by_id) == (
+        80,
+        "web",
+        therapist.id,
+    )
     assert changes[0].before["f_i_n"] == 10.0
     assert changes[0].after["f_i_n"] == 12.0
 

@@ -34,6 +34,7 @@ from backend.api.deps import (
     Pagination,
     SessionDep,
 )
+from backend.api.routes.session_control import relay_parameter_change
 from backend.api.routes.sessions import (
     apply_status,
     check_against_robot,
@@ -42,6 +43,7 @@ from backend.api.routes.sessions import (
 )
 from backend.audit import record_audit
 from backend.errors import Conflict
+from backend.link.hub import LinkHubDep
 from backend.models import ParameterChange, ParameterSource, Robot, SafetyEvent, TrainingSession
 from backend.schemas.events import (
     ParametersAppliedIn,
@@ -92,17 +94,21 @@ def _validated_params(
     status_code=status.HTTP_201_CREATED,
 )
 def change_parameters(
+    *,
     session_id: IdPath,
     body: ParameterChangeIn,
     principal: CurrentPrincipal,
     _clinical: ClinicalUser,
     db: SessionDep,
     clock: ClockDep,
+    hub: LinkHubDep,
 ) -> ParameterChangePublic:
     """Change a planned, running or paused session's FPVC parameters (admin, therapist).
 
-    A planned session's starting parameters change with it. 409 for an ended session; 422
-    names a parameter out of range or beyond the robot's cap.
+    A planned session's starting parameters change with it. A running or paused session's
+    change is relayed to its robot and stored once the loop applied it (409 when the robot is
+    offline or refuses, 504 without an answer). 409 for an ended session; 422 names a
+    parameter out of range or beyond the robot's cap.
     """
     row = get_session_or_404(db, session_id)
     if row.status not in LIVE_STATUSES:
@@ -114,6 +120,10 @@ def change_parameters(
     now = clock()
     elapsed_s = 0.0 if row.started_at is None else (now - row.started_at).total_seconds()
     source: ParameterSource = "web" if principal.via == "cookie" else "api"
+    if row.status != "planned" and robot is not None:
+        return relay_parameter_change(
+            db, hub, row=row, robot=robot, params=params, source=source, user=principal.user
+        )
     change = ParameterChange(
         session_id=row.id,
         tick=row.last_tick or 0,

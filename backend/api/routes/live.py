@@ -97,16 +97,16 @@ def _session_hello(websocket: WebSocket, session_id: int, hub: LinkHub) -> dict[
         row = db.get(TrainingSession, session_id)
         if row is None:
             raise _Refused(f"no session with id {session_id}")
-        robot_name = None if row.robot_id is None else db.scalar(
-            sa.select(Robot.name).where(Robot.id == row.robot_id)
+        robot_name = (
+            None
+            if row.robot_id is None
+            else db.scalar(sa.select(Robot.name).where(Robot.id == row.robot_id))
         )
-        record_audit(
-            db, actor=user, action="session.live", object_type="session", object_id=row.id
-        )
+        record_audit(db, actor=user, action="session.live", object_type="session", object_id=row.id)
         db.commit()
         period = (row.program or {}).get("period_s", DEFAULT_PERIOD_S)
-        period_s = float(period) if isinstance(period, int | float) and period > 0 else (
-            DEFAULT_PERIOD_S
+        period_s = (
+            float(period) if isinstance(period, int | float) and period > 0 else (DEFAULT_PERIOD_S)
         )
         presence = None if row.robot_id is None else hub.presence(row.robot_id)
         return {

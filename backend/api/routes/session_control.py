@@ -53,10 +53,18 @@ from backend.link.hub import (
     RobotOffline,
     RobotPresence,
     new_request_id,
+    relay_set_params,
 )
-from backend.models import Robot, TrainingSession, User
+from backend.models import ParameterChange, ParameterSource, Robot, TrainingSession, User
 from backend.schemas.common import ResponseModel
-from backend.schemas.sessions import ENDED_STATUSES, SessionPublic, TargetStatus, session_spec
+from backend.schemas.sessions import (
+    ENDED_STATUSES,
+    ParameterChangePublic,
+    SessionPublic,
+    TargetStatus,
+    session_spec,
+)
+from controller.fpvc import FPVCParams
 from controller.link.messages import EStop, Pause, Reset, Resume, Start, Stop
 
 logger = logging.getLogger(__name__)
@@ -417,9 +425,7 @@ async def _robot_command(
     command: RobotCommand, *, robot_id: int, user: User, db: Session, hub: LinkHub, clock: ClockDep
 ) -> RobotCommandPublic:
     try:
-        plan, live = await run_in_threadpool(
-            _plan_robot_command, db, hub, command, robot_id, user
-        )
+        plan, live = await run_in_threadpool(_plan_robot_command, db, hub, command, robot_id, user)
     except ApiError as exc:
         reason = exc.detail
         await run_in_threadpool(
@@ -449,9 +455,7 @@ async def estop_robot(
     robot_id: IdPath, user: CurrentUser, db: SessionDep, hub: LinkHubDep, clock: ClockDep
 ) -> RobotCommandPublic:
     """Emergency stop of a robot (any signed-in user); its live sessions are aborted."""
-    return await _robot_command(
-        "estop", robot_id=robot_id, user=user, db=db, hub=hub, clock=clock
-    )
+    return await _robot_command("estop", robot_id=robot_id, user=user, db=db, hub=hub, clock=clock)
 
 
 @router.post("/robots/{robot_id}/reset", response_model=RobotCommandPublic)
@@ -459,9 +463,7 @@ async def reset_robot(
     robot_id: IdPath, user: ClinicalUser, db: SessionDep, hub: LinkHubDep, clock: ClockDep
 ) -> RobotCommandPublic:
     """Clear a robot's latched fault or emergency stop (admin, therapist; never moves it)."""
-    return await _robot_command(
-        "reset", robot_id=robot_id, user=user, db=db, hub=hub, clock=clock
-    )
+    return await _robot_command("reset", robot_id=robot_id, user=user, db=db, hub=hub, clock=clock)
 
 
 @router.get("/robots/{robot_id}/link", response_model=RobotLinkPublic)
@@ -481,3 +483,44 @@ def robot_links(user: CurrentUser, db: SessionDep, hub: LinkHubDep) -> RobotLink
     rows = db.execute(sa.select(Robot.id, Robot.name).order_by(Robot.name)).all()
     items = [_link_public(row.id, row.name, hub.presence(row.id)) for row in rows]
     return RobotLinksPublic(items=items, count=len(items))
+
+
+def relay_parameter_change(
+    db: Session,
+    hub: LinkHub,
+    *,
+    row: TrainingSession,
+    robot: Robot,
+    params: FPVCParams,
+    source: ParameterSource,
+    user: User,
+) -> ParameterChangePublic:
+    """A live parameter change of a running or paused session: relayed to its controller as
+    ``set_params``, applied at a tick boundary, and stored by the link as the controller reports
+    it (exact tick, before/after, source, who). For the synchronous parameter route (call it
+    from its worker thread); audited as ``session.parameters``.
+
+    Raises:
+        RobotOffline, CommandRefused (409), CommandTimeout (504): the change did not reach the
+            loop; nothing is stored.
+    """
+    before = dict(row.params_current)
+    session_id, robot_id, label = row.id, robot.id, f"robot {robot.name!r}"
+    relayed: Literal["web", "api"] = "api" if source == "api" else "web"
+    db.rollback()  # no transaction stays open while the robot answers
+    change_id = relay_set_params(
+        hub, robot_id=robot_id, robot_label=label, session_id=session_id, params=params,
+        source=relayed, changed_by=user.username,
+    )  # fmt: skip
+    change = db.get(ParameterChange, change_id)
+    if change is None:
+        raise NotFound(f"parameter change {change_id} of session {session_id} is not stored")
+    after = change.after
+    record_audit(
+        db, actor=user, action="session.parameters", object_type="session",
+        object_id=session_id,
+        detail={"change_id": change.id, "source": source, "relayed_to": robot_id,
+                "fields": sorted(key for key in after if before.get(key) != after[key])},
+    )  # fmt: skip
+    db.commit()
+    return ParameterChangePublic.model_validate(change)
