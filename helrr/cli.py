@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 
 from pydantic import ValidationError
 
-COMMAND_MODULES = ("controller.cli", "backend.cli")
+COMMAND_MODULES = ("controller.cli", "backend.cli", "backend.participation_cli")
 
 Handler = Callable[[argparse.Namespace], int | None]
 
