@@ -112,6 +112,22 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
         "--seed", type=int, default=0, help="seed of the simulator and its virtual patient (0)"
     )
     controller.add_argument(
+        "--max-missed-deadlines",
+        type=int,
+        default=None,
+        metavar="N",
+        help="between sessions: consecutive late ticks that fault the loop (3; sessions set "
+        "their own)",
+    )
+    controller.add_argument(
+        "--stale-periods",
+        type=float,
+        default=None,
+        metavar="X",
+        help="between sessions: a reading older than X periods is stale (2; sessions set "
+        "their own)",
+    )
+    controller.add_argument(
         "--realtime",
         action="store_true",
         help="ask for SCHED_FIFO scheduling (needs the privilege)",
@@ -141,9 +157,15 @@ def _cmd_controller(args: argparse.Namespace) -> int:
     import asyncio  # noqa: PLC0415
 
     from controller.link.runner import ControllerApp, ControllerOptions  # noqa: PLC0415
+    from controller.session import SafetyConfig  # noqa: PLC0415
 
     if not math.isfinite(args.link_hold) or args.link_hold <= 0.0:
         raise ValueError(f"--link-hold must be > 0 s, got {args.link_hold}")
+    safety: dict[str, Any] = {}
+    if args.max_missed_deadlines is not None:
+        safety["max_missed_deadlines"] = args.max_missed_deadlines
+    if args.stale_periods is not None:
+        safety["stale_periods"] = args.stale_periods
     options = ControllerOptions(
         device_path=args.device,
         backend_url=args.backend,
@@ -155,6 +177,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
         watchdog_s=args.watchdog,
         link_hold_s=args.link_hold,
         realtime=args.realtime,
+        idle_safety=SafetyConfig(**safety),
     )
     app = ControllerApp(options)
     return asyncio.run(app.run())

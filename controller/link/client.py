@@ -130,7 +130,7 @@ class Backoff:
 
     initial_s: float = 0.5
     factor: float = 2.0
-    max_s: float = 15.0
+    max_s: float = 5.0
     jitter: float = 0.5
 
     def __post_init__(self) -> None:

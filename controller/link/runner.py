@@ -18,8 +18,8 @@ through the API. Mode and direction are part of a planned session and change onl
 sessions (they then set what the view shows); reset is not offered by the view (DESIGN.md §2).
 
 In simulation (device driver ``"sim"``) the app also plays the patient's part: it puts the
-pedal on the default circle at start, starts the virtual patient's task with each session and
-ends it with the summary, and applies the view's patient strength and manual force.
+pedal on the default circle at start, has the virtual patient pedal while a session runs and
+rest while it is paused or over, and applies the view's patient strength and manual force.
 
 On start the journal is recovered: a session an earlier run left without a summary (the
 process died) is closed as interrupted (``Journal.close_interrupted``) and everything not
@@ -51,8 +51,8 @@ from controller.loop import ControlLoop, LoopEvent, SessionSummary, StateChanged
 from controller.robot.factory import make_robot
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
-from controller.session import Mode, SessionSpec
-from controller.states import Trigger
+from controller.session import DEFAULT_SAFETY, Mode, SafetyConfig, SessionSpec
+from controller.states import State
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Circle, Line
 from controller.view.process import DEFAULT_RATE_HZ, ViewProcess
 from controller.view.snapshot import (
@@ -88,7 +88,8 @@ class ControllerOptions:
 
     ``view_port`` None runs no view; 0 lets viser pick a free port. ``period_s`` is the control
     period until a session asks for its own; ``watchdog_s`` the loop watchdog's timeout;
-    ``link_hold_s`` how long a session is held without the backend before it is stopped.
+    ``link_hold_s`` how long a session is held without the backend before it is stopped;
+    ``idle_safety`` the supervisor's thresholds between sessions.
     """
 
     device_path: Path
@@ -103,6 +104,8 @@ class ControllerOptions:
     status_hz: float = 5.0
     realtime: bool = False
     backoff: Backoff = dataclasses.field(default_factory=Backoff)
+    idle_safety: SafetyConfig = DEFAULT_SAFETY
+    """The supervisor's thresholds outside sessions (each session brings its own)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 0.0 < self.period_s <= 0.1):
@@ -134,6 +137,7 @@ class ControllerApp:
             # The patient needs the pedal on a path; the simulator starts at the circle's centre.
             self.robot.place(DEFAULT_CIRCLE.point_at(0.0))
         self.loop = ControlLoop(self.robot, self.device, self.clock, period_s=options.period_s,
+                                safety=options.idle_safety,
                                 watchdog_timeout_s=options.watchdog_s)  # fmt: skip
         self.journal = Journal(options.data_dir / "journal")
         self.view: ViewProcess | None = None
@@ -236,15 +240,23 @@ class ControllerApp:
     # --- simulation ---------------------------------------------------------------------------
 
     def _observe(self, event: LoopEvent) -> None:
-        """Loop events (from the link's pump, off the tick): the virtual patient's task."""
+        """Loop events (from the link's pump, off the tick): the virtual patient's task.
+
+        The patient pedals while the session runs and rests while it is paused: the virtual
+        patient keeps trying to hold its cadence, and against a held pedal its effort would
+        wind up to its full strength, far above the spasm threshold a resume must be under.
+        """
         patient = self.patient
         if patient is None or self.client is None:
             return
-        if isinstance(event, StateChanged) and event.trigger is Trigger.START:
-            spec = self.client.specs.get(event.session_id or "")
-            if spec is not None:
-                patient.start_task(spec.trajectory.build(), spec.mode, spec.direction)
-        elif isinstance(event, SessionSummary):
+        if isinstance(event, StateChanged):
+            if event.to_state is State.RUNNING:
+                spec = self.client.specs.get(event.session_id or "")
+                if spec is not None:
+                    patient.start_task(spec.trajectory.build(), spec.mode, spec.direction)
+            elif patient.in_task:
+                patient.end_task()
+        elif isinstance(event, SessionSummary) and patient.in_task:
             patient.end_task()
 
     # --- the view -----------------------------------------------------------------------------

@@ -1,0 +1,1 @@
+"""End-to-end tests: the backend and the controller as separate processes."""

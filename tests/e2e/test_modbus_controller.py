@@ -1,0 +1,95 @@
+"""End to end on the fieldbus: ``helrr controller`` driving the Modbus device simulator (a separate
+process serving the register map from SimRobot and its virtual patient), run from the backend.
+
+Driving a physical robot is a change of the device file, not of code: the device file here is
+the shipped ``helrr-modbus.toml`` with only the address pointed at the simulator.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import pytest
+
+from controller.device import DEVICES_DIR, load_device
+from tests.e2e.processes import (
+    FEATURES,
+    PERIOD_S,
+    Api,
+    BackendProcess,
+    ControllerProcess,
+    DeviceSimProcess,
+    check_stored_whole,
+    recompute_summary,
+)
+
+pytestmark = pytest.mark.slow
+
+
+def modbus_device_file(directory: Path, port: int) -> Path:
+    """The shipped Modbus device file, pointed at 127.0.0.1:``port``. The per-request timeout
+    is widened from the 3 ms a robot PC on its own network keeps: this machine is shared by
+    several test runs, and the simulator is a Python process competing for the same cores."""
+    text = (DEVICES_DIR / "helrr-modbus.toml").read_text(encoding="utf-8")
+    text = re.sub(r'(?m)^host = "[^"]*"', 'host = "127.0.0.1"', text)
+    text = re.sub(r"(?m)^port = \d+", f"port = {port}", text)
+    text = re.sub(r"(?m)^timeout_s = [0-9.]+", "timeout_s = 0.05", text)
+    path = directory / "helrr-modbus-sim.toml"
+    path.write_text(text, encoding="utf-8")
+    device = load_device(path)
+    assert device.driver == "modbus" and device.driver_options["port"] == port
+    return path
+
+
+def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: Path) -> None:
+    device_sim = DeviceSimProcess(tmp_path / "device_sim", task="motomed")
+    backend = BackendProcess(tmp_path / "backend", f"sqlite:///{tmp_path / 'helrr.db'}")
+    controller: ControllerProcess | None = None
+    api: Api | None = None
+    try:
+        backend.prepare()
+        backend.start()
+        # Deadlines and staleness at this load belong to bench/, not to this test.
+        controller = ControllerProcess(
+            tmp_path / "controller", backend, device=modbus_device_file(tmp_path, device_sim.port),
+            extra=("--max-missed-deadlines", "100", "--stale-periods", "10"),
+        )  # fmt: skip
+        controller.start()
+        api = Api(backend)
+        api.wait_robot("ready")
+        robot = api.call("GET", f"/robots/{backend.robot_id}")
+        assert robot["device"]["driver"] == "modbus"
+        # The simulator's patient pedals from the moment the simulator starts; held still until
+        # the session begins, it pushes with its whole strength (~150 N): above the default
+        # spasm threshold, so this session sets a higher one (still below the 250 N cap).
+        session_id = api.plan_session(
+            "E2E-MB1",
+            safety={"max_missed_deadlines": 100, "stale_periods": 10.0, "spasm_threshold_n": 200.0},
+        )
+        assert api.command(session_id, "start")["robot_state"] == "running"
+        time.sleep(3.0)
+        assert api.command(session_id, "stop")["robot_state"] == "stopped"
+        summary = api.summary(session_id)
+        report, columns = check_stored_whole(api, session_id)
+        recomputed = recompute_summary(columns)
+        for name in (*FEATURES, "distance_mm", "rms_error_mm", "mean_speed_mm_s"):
+            assert report[name] == pytest.approx(recomputed[name], rel=1e-9), name
+        assert (report["zc"], report["cycles"]) == (recomputed["zc"], recomputed["cycles"])
+        assert report["final_state"] == "stopped"
+        assert report["n_samples"] * PERIOD_S >= 2.5
+        assert report["distance_mm"] > 20.0  # the device's patient moved the pedal, we followed
+        assert summary["status"] == "completed"
+    except BaseException:
+        if controller is not None:
+            print(controller.log()[-6000:])
+        print(device_sim.log_path.read_text(errors="replace")[-3000:])
+        raise
+    finally:
+        if api is not None:
+            api.close()
+        if controller is not None:
+            controller.stop()
+        backend.stop()
+        device_sim.stop()
