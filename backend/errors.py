@@ -111,6 +111,9 @@ class InternalErrorBody(BaseModel):
     error_id: str
 
 
+_FASTAPI_BODY_PARSE_ERROR = "There was an error parsing the body"
+
+
 def _field_name(loc: Sequence[Any]) -> str:
     # FastAPI prefixes the source ("body", "query", "path"); the field is what the client sent.
     parts = [str(part) for part in loc]
@@ -158,6 +161,8 @@ async def _request_validation_error(_request: Request, exc: Exception) -> JSONRe
 async def _http_exception(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+    if exc.status_code == 400 and detail == _FASTAPI_BODY_PARSE_ERROR:
+        detail = "body: not valid JSON"
     return _error_response(exc.status_code, {"detail": detail}, exc.headers)
 
 

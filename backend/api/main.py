@@ -25,6 +25,7 @@ from backend.link import endpoint as robot_link
 
 #: Error responses every authenticated route may give, documented once for the OpenAPI schema.
 COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorBody, "description": "malformed request (e.g. a body that is not JSON)"},
     401: {"model": ErrorBody, "description": "no valid credentials"},
     403: {"model": ErrorBody, "description": "not allowed (role, CSRF, token kind)"},
     404: {"model": ErrorBody, "description": "no such object"},

@@ -116,7 +116,7 @@ def _cleaning_engines() -> Iterator[dict[str, Engine]]:
         engine.dispose()
 
 
-def _delete_all_rows(engine: Engine) -> None:
+def delete_all_rows(engine: Engine) -> None:
     with engine.begin() as connection:
         for table in reversed(Base.metadata.sorted_tables):
             connection.execute(table.delete())
@@ -129,7 +129,7 @@ def db_url(request: pytest.FixtureRequest, _cleaning_engines: dict[str, Engine])
     engine = _cleaning_engines.get(url)
     if engine is None:
         engine = _cleaning_engines[url] = make_engine(url)
-    _delete_all_rows(engine)
+    delete_all_rows(engine)
     return url
 
 
