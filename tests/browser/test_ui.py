@@ -128,6 +128,15 @@ def test_therapist_runs_a_session_end_to_end(page: Page, stack: Stack, shot: Sho
     page.wait_for_timeout(1000)
     shot(page, "05-live-session")
 
+    # The robot's 3-D view, through the backend's authenticated proxy, while the pedal moves.
+    expect(page.get_by_test_id("toggle-view3d")).to_have_text("Show the 3-D view")
+    view = page.context.new_page()
+    view.goto(f"/robots/{stack.robot_id}/view/")
+    view.wait_for_selector("canvas", timeout=30_000)
+    view.wait_for_timeout(4000)
+    shot(view, "05b-view3d")
+    view.close()
+
     page.get_by_role("button", name="■ Stop").click()
     expect(page.get_by_test_id("session-status")).to_have_text("completed", timeout=15_000)
     expect(page.get_by_test_id("session-ended")).to_be_visible()

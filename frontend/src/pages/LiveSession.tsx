@@ -28,6 +28,8 @@ import { useAction, useApi } from "../lib/useApi";
 import { PARAM_FIELDS, changeText, type ParamName } from "../lib/params";
 
 const WINDOW_S = 30;
+/** Whether the 3-D view is shown (a per-browser choice, remembered). */
+const VIEW_PREF = "helrr.pref.view3d";
 const PHASES = ["warm-up (passive)", "active (FPVC)", "cool-down (passive)"];
 
 interface SafetyItem {
@@ -79,6 +81,15 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const pendingRef = useRef<ChangeItem[]>([]);
   pendingRef.current = changes;
   const command = useAction();
+  const [showView, setShowView] = useState(() => localStorage.getItem(VIEW_PREF) === "shown");
+  const toggleView = (shown: boolean) => {
+    setShowView(shown);
+    try {
+      localStorage.setItem(VIEW_PREF, shown ? "shown" : "hidden");
+    } catch {
+      // Storage disabled: the choice lasts for this page only.
+    }
+  };
 
   useEffect(() => {
     if (loaded.data) setSession(loaded.data);
@@ -256,44 +267,79 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const latched = robotState === "fault" || robotState === "estop";
   const live = isLive(session.status);
   const target = targetCadencePerMin(session);
-  const elapsed = figures.t ?? status?.time_s ?? null;
-  const cycles = figures.cycles ?? status?.cycles ?? null;
+  // The robot's status counts its own time and cycles: only this session's are shown.
+  const ours = status !== null && status.session_id === String(session.id);
+  const elapsed = figures.t ?? (ours ? status.time_s : null);
+  const cycles = figures.cycles ?? (ours ? status.cycles : null);
   const cadenceOk = figures.cadence !== null && Math.abs(figures.cadence - target) <= 0.15 * target;
   const fresh = safety.filter((s) => s.fresh);
 
   return (
     <main class="page live-page">
-      <div class="live-banners" aria-live="assertive">
-        {linkState === "lost" || (linkState === "connecting" && buffer.current.total > 0) ? (
-          <div class="banner danger" role="alert" data-testid="banner-link">
-            Connection to the server lost — reconnecting… The robot keeps its own safety checks; use the robot's hardware stop if needed.
-          </div>
-        ) : null}
-        {linkState === "closed" ? (
-          <div class="banner danger" role="alert">Live stream refused: {linkReason}. <a href={`/login?next=/sessions/${session.id}/live`}>Sign in again</a>.</div>
-        ) : null}
-        {presence && !presence.online && session.robot_id !== null ? (
-          <div class="banner danger" role="alert" data-testid="banner-robot">
-            Robot {session.robot_name ?? presence.name ?? ""} is offline: its link to the server is lost.
-            {presence.abort_at ? ` The session will be aborted at ${new Date(presence.abort_at).toLocaleTimeString()} unless it returns.` : ""}
-          </div>
-        ) : null}
-        {latched ? (
-          <div class="banner danger" role="alert" data-testid="banner-latched">
-            Robot in {robotState === "estop" ? "EMERGENCY STOP" : "FAULT"}
-            {safety.length ? `: ${safety[safety.length - 1]?.message}` : ""}. It stays stopped until it is reset.
-            {clinical ? <button type="button" onClick={() => run("reset")} disabled={command.busy}>Reset the robot</button> : null}
-          </div>
-        ) : null}
-        {fresh.map((item) => (
-          <div class="banner warning" role="alert" data-testid="safety-alert" key={item.key}>
-            <strong>Safety: {item.kind}</strong> at {num(item.time_s, 1)} s — {item.message}
-            {item.value !== null ? ` (value ${num(item.value, 1)}${item.threshold !== null ? `, threshold ${num(item.threshold, 1)}` : ""})` : ""}
-            <button type="button" class="link" onClick={() => setSafety((items) => items.map((s) => (s.key === item.key ? { ...s, fresh: false } : s)))}>
-              Dismiss
-            </button>
-          </div>
-        ))}
+      <div class="live-bar">
+        <div class="live-bar-row">
+          <section class="controls" aria-label="Session controls">
+            {clinical && session.status === "planned" ? (
+              <button type="button" class="primary big" onClick={() => run("start")} disabled={command.busy || latched}>▶ Start</button>
+            ) : null}
+            {clinical && session.status === "running" ? (
+              <button type="button" class="big" onClick={() => run("pause")} disabled={command.busy}>❚❚ Pause</button>
+            ) : null}
+            {clinical && session.status === "paused" ? (
+              <button type="button" class="primary big" onClick={() => run("resume")} disabled={command.busy}>▶ Resume</button>
+            ) : null}
+            {clinical && (session.status === "running" || session.status === "paused") ? (
+              <button type="button" class="big stop" onClick={() => run("stop")} disabled={command.busy}>■ Stop</button>
+            ) : null}
+            {!live ? (
+              <div class="ended" role="status" data-testid="session-ended">
+                Session {session.status}{endReason ? `: ${endReason}` : ""}.{" "}
+                {clinical && !session.has_questionnaire ? (
+                  <button type="button" class="primary big" onClick={() => navigate(`/sessions/${session.id}/questionnaire`)}>Answer the questionnaire</button>
+                ) : null}
+                <button type="button" class="big" onClick={() => navigate(`/sessions/${session.id}/report`)}>Open the report</button>
+              </div>
+            ) : null}
+            {command.busy ? <span aria-busy="true">Waiting for the robot…</span> : null}
+            <ErrorNotice error={command.error} action="send the command" />
+          </section>
+          {session.robot_id !== null ? (
+            <EStopButton robotId={session.robot_id} robotName={session.robot_name} sessionId={live ? session.id : undefined}
+              onDone={() => loaded.reload()} />
+          ) : null}
+        </div>
+        <div class="live-banners" aria-live="assertive">
+          {linkState === "lost" || (linkState === "connecting" && buffer.current.total > 0) ? (
+            <div class="banner danger" role="alert" data-testid="banner-link">
+              Connection to the server lost — reconnecting… The robot keeps its own safety checks; use the robot's hardware stop if needed.
+            </div>
+          ) : null}
+          {linkState === "closed" ? (
+            <div class="banner danger" role="alert">Live stream refused: {linkReason}. <a href={`/login?next=/sessions/${session.id}/live`}>Sign in again</a>.</div>
+          ) : null}
+          {presence && !presence.online && session.robot_id !== null ? (
+            <div class="banner danger" role="alert" data-testid="banner-robot">
+              Robot {session.robot_name ?? presence.name ?? ""} is offline: its link to the server is lost.
+              {presence.abort_at ? ` The session will be aborted at ${new Date(presence.abort_at).toLocaleTimeString()} unless it returns.` : ""}
+            </div>
+          ) : null}
+          {latched ? (
+            <div class="banner danger" role="alert" data-testid="banner-latched">
+              Robot in {robotState === "estop" ? "EMERGENCY STOP" : "FAULT"}
+              {safety.length ? `: ${safety[safety.length - 1]?.message}` : ""}. It stays stopped until it is reset.
+              {clinical ? <button type="button" onClick={() => run("reset")} disabled={command.busy}>Reset the robot</button> : null}
+            </div>
+          ) : null}
+          {fresh.map((item) => (
+            <div class="banner warning" role="alert" data-testid="safety-alert" key={item.key}>
+              <strong>Safety: {item.kind}</strong> at {num(item.time_s, 1)} s — {item.message}
+              {item.value !== null ? ` (value ${num(item.value, 1)}${item.threshold !== null ? `, threshold ${num(item.threshold, 1)}` : ""})` : ""}
+              <button type="button" class="link" onClick={() => setSafety((items) => items.map((s) => (s.key === item.key ? { ...s, fresh: false } : s)))}>
+                Dismiss
+              </button>
+            </div>
+          ))}
+        </div>
       </div>
 
       <div class="page-title">
@@ -316,37 +362,12 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           <span class="label">Cadence (cycles/min)</span>
           <span class="value">{num(figures.cadence, 1)} <small>target {num(target, 1)}</small></span>
         </div>
-        <div class="readout"><span class="label">Phase</span><span class="value small">{figures.phase !== null ? PHASES[figures.phase] ?? "—" : status?.phase ?? "—"}</span></div>
-        <div class="readout"><span class="label">MCF</span><span class="value">{num(figures.mcf ?? status?.mcf_n, 0, "N")}</span></div>
-        <div class="readout"><span class="label">Speed</span><span class="value">{num(figures.speed ?? status?.speed_mm_s, 0, "mm/s")}</span></div>
-        <div class="readout"><span class="label">Error</span><span class="value">{num(figures.error ?? status?.error_mm, 1, "mm")}</span></div>
+        <div class="readout"><span class="label">Phase</span><span class="value small">{figures.phase !== null ? PHASES[figures.phase] ?? "—" : (ours ? status.phase : null) ?? "—"}</span></div>
+        <div class="readout"><span class="label">MCF</span><span class="value">{num(figures.mcf ?? (ours ? status.mcf_n : null), 0, "N")}</span></div>
+        <div class="readout"><span class="label">Speed</span><span class="value">{num(figures.speed ?? (ours ? status.speed_mm_s : null), 0, "mm/s")}</span></div>
+        <div class="readout"><span class="label">Error</span><span class="value">{num(figures.error ?? (ours ? status.error_mm : null), 1, "mm")}</span></div>
       </section>
 
-      <section class="controls" aria-label="Session controls">
-        {clinical && session.status === "planned" ? (
-          <button type="button" class="primary big" onClick={() => run("start")} disabled={command.busy || latched}>▶ Start</button>
-        ) : null}
-        {clinical && session.status === "running" ? (
-          <button type="button" class="big" onClick={() => run("pause")} disabled={command.busy}>❚❚ Pause</button>
-        ) : null}
-        {clinical && session.status === "paused" ? (
-          <button type="button" class="primary big" onClick={() => run("resume")} disabled={command.busy}>▶ Resume</button>
-        ) : null}
-        {clinical && (session.status === "running" || session.status === "paused") ? (
-          <button type="button" class="big stop" onClick={() => run("stop")} disabled={command.busy}>■ Stop</button>
-        ) : null}
-        {!live ? (
-          <div class="ended" role="status" data-testid="session-ended">
-            Session {session.status}{endReason ? `: ${endReason}` : ""}.{" "}
-            {clinical && !session.has_questionnaire ? (
-              <button type="button" class="primary big" onClick={() => navigate(`/sessions/${session.id}/questionnaire`)}>Answer the questionnaire</button>
-            ) : null}
-            <button type="button" class="big" onClick={() => navigate(`/sessions/${session.id}/report`)}>Open the report</button>
-          </div>
-        ) : null}
-        {command.busy ? <span aria-busy="true">Waiting for the robot…</span> : null}
-        <ErrorNotice error={command.error} action="send the command" />
-      </section>
 
       <div class="live-grid">
         <section class="live-charts" ref={chartsHost} data-samples="0" data-testid="live-charts" aria-label="Live charts">
@@ -362,16 +383,35 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         </section>
         <aside class="live-side">
           <section class="card view3d" aria-label="3-D view">
-            <h2>3-D view</h2>
-            {session.robot_id !== null && viewAvailable ? (
-              <iframe src={`/robots/${session.robot_id}/view/`} title={`3-D view of robot ${session.robot_name ?? ""}`} loading="lazy" data-testid="view3d" />
+            <div class="card-title">
+              <h2>3-D view</h2>
+              {session.robot_id !== null && viewAvailable && clinical ? (
+                <button type="button" onClick={() => toggleView(!showView)} aria-pressed={showView} data-testid="toggle-view3d">
+                  {showView ? "Hide the 3-D view" : "Show the 3-D view"}
+                </button>
+              ) : null}
+            </div>
+            {session.robot_id !== null && viewAvailable && clinical ? (
+              showView ? (
+                <iframe src={`/robots/${session.robot_id}/view/`} title={`3-D view of robot ${session.robot_name ?? ""}`} data-testid="view3d" />
+              ) : (
+                <p class="muted">
+                  The robot's 3-D view draws in this browser; without graphics acceleration it can slow this page down,
+                  so it opens on request.
+                </p>
+              )
             ) : (
-              <p class="empty">{presence?.online ? "This robot has no 3-D view." : "The 3-D view appears when the robot is online."}</p>
+              <p class="empty">{!clinical ? "The 3-D view is for admins and therapists." : presence?.online ? "This robot has no 3-D view." : "The 3-D view appears when the robot is online."}</p>
             )}
           </section>
           {clinical && live ? (
             <Tuning session={session} onSent={(item, after) => { pendingAfter.current.set(item.key, after); setChanges((c) => [...c, item]); }}
-              onStored={(key, change) => setChanges((items) => items.map((c) => (c.key === key ? { ...c, text: changeText(change.before, change.after), state: session.status === "planned" ? "stored" : c.state } : c)))}
+              onStored={(key, change) => {
+                setSession((current) => (current ? { ...current, params_current: change.after } : current));
+                // Stored by the controller's report: the robot applied it; otherwise wait for its event.
+                const state = session.status === "planned" ? "stored" : change.source === "controller" ? "applied" : null;
+                setChanges((items) => items.map((c) => (c.key === key ? { ...c, text: changeText(change.before, change.after), state: state ?? c.state, time_s: state === "applied" ? change.time_s : c.time_s } : c)));
+              }}
               onFailed={(key) => setChanges((items) => items.filter((c) => c.key !== key))} />
           ) : null}
           <section class="card" aria-label="Parameter changes">
@@ -381,7 +421,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
                 {changes.map((c) => (
                   <li key={c.key} class={c.state} data-state={c.state}>
                     <span class="when">{c.time_s !== null ? `${num(c.time_s, 1)} s` : "—"}</span> {c.text}{" "}
-                    <span class="badge">{c.state === "pending" ? (Date.now() - c.sentAt > 5000 ? "not confirmed by the robot yet" : "waiting for the robot…") : c.state === "applied" ? "applied by the robot" : "stored (applies at start)"}</span>
+                    <span class="badge">{c.state === "pending" ? (!live ? "not confirmed by the robot" : Date.now() - c.sentAt > 5000 ? "not confirmed by the robot yet" : "waiting for the robot…") : c.state === "applied" ? "applied by the robot" : "stored (applies at start)"}</span>
                   </li>
                 ))}
               </ol>
@@ -397,11 +437,6 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           </section>
         </aside>
       </div>
-      {session.robot_id !== null ? (
-        <div class="estop-dock">
-          <EStopButton robotId={session.robot_id} robotName={session.robot_name} sessionId={live ? session.id : undefined} onDone={() => loaded.reload()} />
-        </div>
-      ) : null}
     </main>
   );
 }
@@ -416,8 +451,11 @@ function Tuning(props: {
   onFailed: (key: string) => void;
 }) {
   const current = props.session.params_current as Record<string, unknown>;
-  const initial = useMemo(() => Object.fromEntries(PARAM_FIELDS.map((f) => [f.name, String(current[f.name] ?? "")])) as Record<ParamName, string>, [props.session.id]);
+  const currentKey = PARAM_FIELDS.map((f) => String(current[f.name])).join("|");
+  const initial = useMemo(() => Object.fromEntries(PARAM_FIELDS.map((f) => [f.name, String(current[f.name] ?? "")])) as Record<ParamName, string>, [currentKey]);
   const [values, setValues] = useState<Record<string, string>>(initial);
+  // A change applied from elsewhere (the 3-D view's panel, another browser) shows here too.
+  useEffect(() => setValues(initial), [initial]);
   const [error, setError] = useState<ApiError | null>(null);
   const [busy, setBusy] = useState(false);
   const changed = PARAM_FIELDS.filter((f) => values[f.name] !== undefined && Number(values[f.name]) !== Number(current[f.name]));
