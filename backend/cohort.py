@@ -28,14 +28,17 @@ and scales with it (≈ 2 per cycle).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import datetime as dt
 import logging
 import math
 import random
 import secrets
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from multiprocessing import get_context
 from typing import Any, Final
 
 import sqlalchemy as sa
@@ -176,6 +179,18 @@ def plan_tasks(
         rng.shuffle(order)
         planned.extend(order)
     return tuple(planned[:n_tasks])
+
+
+def _simulate_all(
+    profile: PatientProfile,
+    tasks: Sequence[CohortTask],
+    seed: int,
+    task_s: float,
+    period_s: float,
+) -> list[SimulatedTask]:
+    """A worker process's job: one subject's tasks (the device is the default one)."""
+    logging.getLogger("controller").setLevel(logging.WARNING)
+    return list(simulate_subject(profile, tasks, seed=seed, task_s=task_s, period_s=period_s))
 
 
 def _start_point(trajectory: Trajectory, mode: Mode) -> tuple[float, float, float]:
@@ -495,7 +510,8 @@ class CohortReport:
         session_ids: the sessions stored, subject by subject, in task order.
         statuses: session status → count.
         simulated_s: active task time simulated, s.
-        wall_s, cpu_s: time the run took (simulation and storage), s.
+        wall_s: time the run took (simulation and storage), s.
+        cpu_s: CPU time of this process, s (with workers, their simulation is not in it).
     """
 
     subject_ids: tuple[int, ...]
@@ -535,6 +551,7 @@ def run_cohort(
     device: DeviceConfig | None = None,
     now: Callable[[], dt.datetime] = lambda: dt.datetime.now(dt.UTC),
     progress: Callable[[str, int, int], None] | None = None,
+    workers: int = 1,
 ) -> CohortReport:
     """Simulate and store a cohort; each subject's sessions are committed together.
 
@@ -545,6 +562,8 @@ def run_cohort(
         device: the simulated robot (default: the default device).
         now: wall clock for the sessions' start times.
         progress: called with (subject code, task done, tasks) after each task.
+        workers: processes simulating subjects in parallel (1: this process); storage stays
+            in this process, subject by subject, and the cohort is the same for any number.
 
     Raises:
         CohortError: a subject code already exists (another seed or prefix is needed).
@@ -554,51 +573,78 @@ def run_cohort(
     taken = db.scalars(sa.select(Subject.code).where(Subject.code.in_(codes))).all()
     if taken:
         raise CohortError(f"subject {taken[0]} already exists: choose another --seed or --prefix")
+    if workers < 1:
+        raise CohortError(f"--workers must be ≥ 1, got {workers}")
+    if workers > 1 and device is not None:
+        raise CohortError("a cohort on a device other than the default runs with --workers 1")
     device = device if device is not None else load_default_device()
     rng = random.Random(config.seed)
+    # Every random draw happens here, in subject order, so the cohort does not depend on how
+    # many processes simulate it.
+    plans = []
+    for code in codes:
+        profile = sample_profile(rng)
+        tasks = plan_tasks(config.tasks, rng)
+        plans.append((code, profile, tasks, rng.getrandbits(32)))
     subject_ids: list[int] = []
     session_ids: list[int] = []
     statuses: dict[str, int] = {}
     simulated_s = 0.0
-    for code in codes:
-        profile = sample_profile(rng)
-        tasks = plan_tasks(config.tasks, rng)
-        subject = Subject(
-            code=code,
-            sex="unknown",
-            affected_side="none",
-            diagnosis="virtual patient (synthetic cohort)",
-            notes=f"simulated by helrr simulate cohort, seed {config.seed}",
-        )
-        db.add(subject)
-        db.flush()
-        runs = simulate_subject(
-            profile,
-            tasks,
-            seed=rng.getrandbits(32),
-            task_s=config.task_s,
-            period_s=config.period_s,
-            device=device,
-        )
-        for done, sim in enumerate(runs, start=1):
-            row = store_task(db, subject=subject, therapist=therapist, sim=sim, started_at=now())
-            session_ids.append(row.id)
-            statuses[row.status] = statuses.get(row.status, 0) + 1
-            simulated_s += sim.summary.active_s
-            if progress is not None:
-                progress(code, done, len(tasks))
-        record_audit(
-            db,
-            actor=SYSTEM_ACTOR,
-            action="cohort.simulate",
-            object_type="subject",
-            object_id=subject.id,
-            detail={"code": code, "tasks": len(tasks), "seed": config.seed,
-                    "task_s": config.task_s, "period_s": config.period_s},
+    with contextlib.ExitStack() as stack:
+        pool = None
+        if workers > 1:
+            pool = stack.enter_context(
+                ProcessPoolExecutor(min(workers, len(plans)), mp_context=get_context("spawn"))
+            )
+        futures = (
+            [pool.submit(_simulate_all, profile, tasks, seed, config.task_s, config.period_s)
+             for _, profile, tasks, seed in plans]
+            if pool is not None
+            else None
         )  # fmt: skip
-        db.commit()
-        subject_ids.append(subject.id)
-        logger.info("cohort subject %s: %d synthetic sessions stored", code, len(tasks))
+        for n, (code, profile, tasks, seed) in enumerate(plans):
+            subject = Subject(
+                code=code,
+                sex="unknown",
+                affected_side="none",
+                diagnosis="virtual patient (synthetic cohort)",
+                notes=f"simulated by helrr simulate cohort, seed {config.seed}",
+            )
+            db.add(subject)
+            db.flush()
+            runs: Iterable[SimulatedTask] = (
+                futures[n].result()
+                if futures is not None
+                else simulate_subject(
+                    profile,
+                    tasks,
+                    seed=seed,
+                    task_s=config.task_s,
+                    period_s=config.period_s,
+                    device=device,
+                )
+            )
+            for done, sim in enumerate(runs, start=1):
+                row = store_task(
+                    db, subject=subject, therapist=therapist, sim=sim, started_at=now()
+                )
+                session_ids.append(row.id)
+                statuses[row.status] = statuses.get(row.status, 0) + 1
+                simulated_s += sim.summary.active_s
+                if progress is not None:
+                    progress(code, done, len(tasks))
+            record_audit(
+                db,
+                actor=SYSTEM_ACTOR,
+                action="cohort.simulate",
+                object_type="subject",
+                object_id=subject.id,
+                detail={"code": code, "tasks": len(tasks), "seed": config.seed,
+                        "task_s": config.task_s, "period_s": config.period_s},
+            )  # fmt: skip
+            db.commit()
+            subject_ids.append(subject.id)
+            logger.info("cohort subject %s: %d synthetic sessions stored", code, len(tasks))
     return CohortReport(
         subject_ids=tuple(subject_ids),
         subject_codes=tuple(codes),

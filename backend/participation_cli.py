@@ -50,6 +50,10 @@ def add_commands(subparsers: Any) -> None:
         "--period", type=float, default=0.01, help="control period, s (default 0.01)"
     )
     cohort.add_argument("--prefix", default="SIM", help="subject code prefix (default SIM)")
+    cohort.add_argument(
+        "--workers", type=int, default=1,
+        help="processes simulating subjects in parallel (default 1; the cohort is the same)",
+    )  # fmt: skip
     cohort.add_argument("--json", action="store_true", help="print one JSON object")
     cohort.set_defaults(handler=_simulate_cohort)
 
@@ -167,7 +171,7 @@ def _simulate_cohort(args: argparse.Namespace) -> int:
         with _database(args) as (db, settings):
             hasher = make_password_hasher(settings)
             user = ensure_cohort_user(db, lambda secret: hash_password(hasher, secret))
-            report = run_cohort(db, config, therapist=user, progress=progress)
+            report = run_cohort(db, config, therapist=user, progress=progress, workers=args.workers)
     except DatabaseError as exc:
         return _fail(str(exc))
     if args.json:
@@ -179,8 +183,8 @@ def _simulate_cohort(args: argparse.Namespace) -> int:
         f"{len(report.subject_codes)} virtual patients: {', '.join(report.subject_codes)}"
     )
     print(
-        f"simulated {report.simulated_s:.0f} s of training in {report.wall_s:.1f} s wall "
-        f"({report.cpu_s:.1f} s CPU): {report.sessions_per_s:.2f} sessions/s"
+        f"simulated {report.simulated_s:.0f} s of training in {report.wall_s:.1f} s wall: "
+        f"{report.sessions_per_s:.2f} sessions/s"
     )
     return 0
 

@@ -182,6 +182,22 @@ def test_run_cohort_stores_subjects_sessions_and_records(
         run_cohort(db, config, therapist=user)
 
 
+@pytest.mark.slow
+def test_worker_processes_make_the_same_cohort(db: Session) -> None:
+    user = ensure_cohort_user(db, _hash)
+    serial = CohortConfig(subjects=2, tasks=1, seed=4, task_s=TASK_S)
+    parallel = CohortConfig(subjects=2, tasks=1, seed=4, task_s=TASK_S, code_prefix="PAR")
+    run_cohort(db, serial, therapist=user)
+    run_cohort(db, parallel, therapist=user, workers=2)
+    records = session_records(db)
+    by_code = {r.subject: (r.mav_n, r.zc, r.score, r.mode) for r in records}
+    assert by_code["SIM-4-01"] == by_code["PAR-4-01"]
+    assert by_code["SIM-4-02"] == by_code["PAR-4-02"]
+    assert by_code["SIM-4-01"] != by_code["SIM-4-02"]
+    with pytest.raises(CohortError, match="--workers must be ≥ 1"):
+        run_cohort(db, CohortConfig(seed=99), therapist=user, workers=0)
+
+
 def test_unanswered_and_unfinished_sessions_are_not_training_data(
     db: Session, two_tasks: list[SimulatedTask]
 ) -> None:
