@@ -1,15 +1,17 @@
 """Property test of the whole HTTP API against its own OpenAPI document (schemathesis).
 
-Every operation gets 50 generated requests, authenticated as an admin with a personal API
-token; no response may be a 5xx and every response must match the documented schema (status
-code, content type, body). Before each request the admin is made active and an admin again,
-and given a fresh token, because the generated requests themselves may revoke the token,
-demote or deactivate the account (after creating another admin) or sign it out.
+Every operation gets 50 generated requests on SQLite (10 on PostgreSQL, for what only it
+refuses), authenticated as an admin with a personal API token. No response may be a 5xx and
+every response must match the documented schema (status code, content type, body). Before each
+request the admin is made an active admin again, with a working token, because the generated
+requests themselves may revoke the token, demote, deactivate or delete the account (once they
+created another admin) or sign it out.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import schemathesis
@@ -24,10 +26,11 @@ from schemathesis.checks import (
 from sqlalchemy import select
 from sqlalchemy.engine import Engine
 
+from backend.app import create_app
 from backend.db import make_engine
 from backend.models import ApiToken, User
 from backend.security import hash_token, new_token, token_display_prefix
-from tests.backend.conftest import delete_all_rows
+from tests.backend.conftest import FakeClock, delete_all_rows, make_test_settings
 from tests.factories import make_user
 
 pytestmark = pytest.mark.slow
@@ -40,15 +43,35 @@ CHECKS = [
 ]
 
 
-@pytest.fixture(params=["sqlite"])
-def db_url(request: pytest.FixtureRequest, _cleaning_engines: dict[str, Engine]) -> str:
-    """SQLite only: 50 cases per operation on both databases would take minutes."""
-    url: str = request.getfixturevalue("_sqlite_database")
-    engine = _cleaning_engines.get(url)
+def _fuzz_app(
+    url: str, engines: dict[str, Engine], data_dir: Path, clock: FakeClock
+) -> Iterator[FastAPI]:
+    engine = engines.get(url)
     if engine is None:
-        engine = _cleaning_engines[url] = make_engine(url)
+        engine = engines[url] = make_engine(url)
     delete_all_rows(engine)
-    return url
+    app = create_app(make_test_settings(data_dir, url), clock=clock)
+    try:
+        yield app
+    finally:
+        app.state.engine.dispose()
+
+
+@pytest.fixture
+def sqlite_app(
+    _sqlite_database: str, _cleaning_engines: dict[str, Engine], tmp_path: Path, clock: FakeClock
+) -> Iterator[FastAPI]:
+    yield from _fuzz_app(_sqlite_database, _cleaning_engines, tmp_path / "data", clock)
+
+
+@pytest.fixture
+def postgres_app(
+    _postgres_database: str,
+    _cleaning_engines: dict[str, Engine],
+    tmp_path: Path,
+    clock: FakeClock,
+) -> Iterator[FastAPI]:
+    yield from _fuzz_app(_postgres_database, _cleaning_engines, tmp_path / "data", clock)
 
 
 class AdminCredentials:
@@ -92,30 +115,46 @@ class AdminCredentials:
 
 
 @pytest.fixture
-def admin_credentials(app: FastAPI) -> AdminCredentials:
-    return AdminCredentials(app)
+def sqlite_admin(sqlite_app: FastAPI) -> AdminCredentials:
+    return AdminCredentials(sqlite_app)
 
 
 @pytest.fixture
-def api_schema(app: FastAPI) -> Iterator[schemathesis.BaseSchema]:
-    yield schemathesis.openapi.from_asgi("/api/v1/openapi.json", app)
+def postgres_admin(postgres_app: FastAPI) -> AdminCredentials:
+    return AdminCredentials(postgres_app)
 
 
-schema = schemathesis.pytest.from_fixture("api_schema")
+@pytest.fixture
+def sqlite_schema(sqlite_app: FastAPI) -> schemathesis.BaseSchema:
+    return schemathesis.openapi.from_asgi("/api/v1/openapi.json", sqlite_app)
 
 
-@schema.parametrize()
-@settings(
-    max_examples=50,
-    deadline=None,
-    suppress_health_check=[
-        HealthCheck.function_scoped_fixture,
-        HealthCheck.too_slow,
-        HealthCheck.filter_too_much,
-        HealthCheck.data_too_large,
-    ],
-)
-def test_api_conforms_to_its_schema(
-    case: schemathesis.Case, admin_credentials: AdminCredentials
+@pytest.fixture
+def postgres_schema(postgres_app: FastAPI) -> schemathesis.BaseSchema:
+    return schemathesis.openapi.from_asgi("/api/v1/openapi.json", postgres_app)
+
+
+HEALTH_CHECKS = [
+    HealthCheck.function_scoped_fixture,
+    HealthCheck.too_slow,
+    HealthCheck.filter_too_much,
+    HealthCheck.data_too_large,
+]
+
+
+@schemathesis.pytest.from_fixture("sqlite_schema").parametrize()
+@settings(max_examples=50, deadline=None, suppress_health_check=HEALTH_CHECKS)
+def test_api_conforms_to_its_schema_on_sqlite(
+    case: schemathesis.Case, sqlite_admin: AdminCredentials
 ) -> None:
-    case.call_and_validate(headers=admin_credentials.fresh_headers(), checks=CHECKS)
+    case.call_and_validate(headers=sqlite_admin.fresh_headers(), checks=CHECKS)
+
+
+@pytest.mark.postgres
+@schemathesis.pytest.from_fixture("postgres_schema").parametrize()
+@settings(max_examples=10, deadline=None, suppress_health_check=HEALTH_CHECKS)
+def test_api_conforms_to_its_schema_on_postgres(
+    case: schemathesis.Case, postgres_admin: AdminCredentials
+) -> None:
+    """Fewer cases: this catches what only PostgreSQL refuses (e.g. out-of-range integers)."""
+    case.call_and_validate(headers=postgres_admin.fresh_headers(), checks=CHECKS)
