@@ -132,7 +132,11 @@ def validation_body(errors: Sequence[Any]) -> dict[str, Any]:
         }
         for error in errors
     ]
-    summary = "; ".join(f"{_field_name(item['loc'])}: {item['msg']}" for item in items)
+    summary = "; ".join(
+        # A JSON syntax error's location is a character offset in the body, not a field.
+        f"{'body' if item['type'] == 'json_invalid' else _field_name(item['loc'])}: {item['msg']}"
+        for item in items
+    )
     return {"detail": summary or "invalid request", "errors": items}
 
 

@@ -1,9 +1,12 @@
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Iterator
 
 import pytest
 from argon2 import PasswordHasher
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
@@ -190,3 +193,75 @@ def test_check_origin(tmp_path: object, origin: str | None, allowed: bool) -> No
     if origin is not None:
         headers["origin"] = origin
     assert check_origin(_connection(headers, scheme="wss"), settings) is allowed
+
+
+def test_bodies_over_the_limit_are_refused_with_413(client: TestClient, settings: Settings) -> None:
+    big = b'{"username": "' + b"x" * settings.max_body_bytes + b'", "password": "y"}'
+    response = client.post(
+        "/api/v1/auth/login", content=big, headers={"content-type": "application/json"}
+    )
+    assert response.status_code == 413
+    assert response.json() == {
+        "detail": f"request body larger than {settings.max_body_bytes} bytes"
+    }
+
+    def chunks() -> Iterator[bytes]:  # no Content-Length: the limit is counted while reading
+        yield b'{"username": "'
+        for _ in range(settings.max_body_bytes // 65536 + 1):
+            yield b"x" * 65536
+        yield b'", "password": "y"}'
+
+    response = client.post(
+        "/api/v1/auth/login", content=chunks(), headers={"content-type": "application/json"}
+    )
+    assert response.status_code == 413
+    # A body just under the limit reaches the route (which then refuses the credentials).
+    small = b'{"username": "nobody", "password": "' + b"y" * 200 + b'"}'
+    response = client.post(
+        "/api/v1/auth/login", content=small, headers={"content-type": "application/json"}
+    )
+    assert response.status_code == 401
+
+
+def test_a_bad_content_length_is_a_400(client: TestClient) -> None:
+    response = client.post("/api/v1/auth/login", content=b"{}", headers={"content-length": "lots"})
+    assert response.status_code == 400 and "Content-Length" in response.json()["detail"]
+
+
+def test_malformed_json_names_the_body(client: TestClient) -> None:
+    response = client.post(
+        "/api/v1/auth/login", content=b"{not json", headers={"content-type": "application/json"}
+    )
+    assert response.status_code in {400, 422}
+    assert response.json()["detail"].startswith("body")
+
+
+def test_an_unexpected_error_is_a_generic_500_with_an_id_in_the_log(
+    app: FastAPI, caplog: pytest.LogCaptureFixture
+) -> None:
+    def broken() -> None:
+        raise RuntimeError("secret internals: /srv/helrr/db.py line 42")
+
+    app.add_api_route("/api/v1/test-broken", broken, methods=["GET"])
+    with TestClient(app, raise_server_exceptions=False) as client:
+        response = client.get("/api/v1/test-broken")
+    assert response.status_code == 500
+    body = response.json()
+    assert set(body) == {"detail", "error_id"} and body["detail"] == "internal error"
+    assert "secret internals" not in response.text and "Traceback" not in response.text
+    [record] = [r for r in caplog.records if body["error_id"] in r.getMessage()]
+    assert record.exc_info is not None and "secret internals" in str(record.exc_info[1])
+
+
+def test_security_headers_and_no_caching_of_api_responses(client: TestClient) -> None:
+    response = client.get("/api/v1/health")
+    assert response.headers["x-content-type-options"] == "nosniff"
+    assert response.headers["x-frame-options"] == "SAMEORIGIN"
+    assert response.headers["referrer-policy"] == "no-referrer"
+    assert response.headers["cache-control"] == "no-store"
+
+
+def test_a_page_size_that_is_not_a_number_names_limit(therapist_client: TestClient) -> None:
+    response = therapist_client.get("/api/v1/subjects", params={"limit": "ten"})
+    assert response.status_code == 422
+    assert response.json()["detail"].startswith("limit: ")
