@@ -23,6 +23,7 @@ import logging
 import os
 import sys
 import time
+from collections.abc import Sized
 from typing import Final, Protocol, runtime_checkable
 
 logger = logging.getLogger(__name__)
@@ -49,15 +50,36 @@ class Clock(Protocol):
         ...
 
 
+DEFAULT_IDLE_YIELD_EVERY: Final = 16
+"""``SimClock``: with nothing else ready to run, yield to the event loop on every this-many
+sleeps (so timers and I/O are still polled, every few hundred microseconds of wall time)."""
+
+
 class SimClock:
     """Virtual time that jumps to each deadline, so a loop runs as fast as the CPU allows.
 
     ``sleep_until`` moves the time to the deadline (never backwards) and yields to the event
-    loop exactly once, so other tasks (commands, consumers) still run between ticks.
+    loop once whenever another callback or task is ready to run, so other tasks (commands,
+    consumers) still run between ticks, at the same tick boundaries as if it yielded on every
+    sleep. When nothing else is ready, a yield would only cost an event-loop iteration (a few
+    microseconds, a large part of a simulated tick): it then yields only on every
+    ``idle_yield_every``-th sleep, which is what polls timers and I/O (only ready callbacks are
+    seen between polls). The ready queue is read from asyncio's own event loop (its ``_ready``
+    deque, in every CPython release so far); on a loop without one (e.g. uvloop) it yields on
+    every sleep, as ``idle_yield_every=1`` does everywhere.
     """
 
-    def __init__(self, start_s: float = 0.0) -> None:
+    def __init__(
+        self, start_s: float = 0.0, *, idle_yield_every: int = DEFAULT_IDLE_YIELD_EVERY
+    ) -> None:
+        valid = isinstance(idle_yield_every, int) and not isinstance(idle_yield_every, bool)
+        if not valid or idle_yield_every < 1:
+            raise ValueError(f"idle_yield_every must be an integer >= 1, got {idle_yield_every!r}")
         self._now_s = float(start_s)
+        self._idle_yield_every = idle_yield_every
+        self._idle_sleeps = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._ready: Sized | None = None
 
     def now(self) -> float:
         """The virtual time in seconds."""
@@ -70,8 +92,20 @@ class SimClock:
         self._now_s += dt_s
 
     async def sleep_until(self, deadline_s: float) -> None:
-        """Jump the virtual time to ``deadline_s`` (s) if it lies ahead, then yield once."""
+        """Jump the virtual time to ``deadline_s`` (s) if it lies ahead, then yield to the event
+        loop if anything else is ready to run (and on every ``idle_yield_every``-th call)."""
         self._now_s = max(self._now_s, deadline_s)
+        self._idle_sleeps += 1
+        if self._idle_sleeps < self._idle_yield_every:
+            loop = asyncio.get_running_loop()
+            if loop is not self._loop:
+                self._loop = loop
+                ready = getattr(loop, "_ready", None)
+                self._ready = ready if isinstance(ready, Sized) else None
+            ready_queue = self._ready
+            if ready_queue is not None and not len(ready_queue):
+                return
+        self._idle_sleeps = 0
         await asyncio.sleep(0)
 
 

@@ -135,14 +135,26 @@ class Geometry:
         big_b = math.hypot(self.m2_mm, self.b3_mm)
         r_min = abs(self.l1_mm - self.l2_mm) + REACH_MARGIN_MM
         r_max = self.l1_mm + self.l2_mm - REACH_MARGIN_MM
+        r1 = math.hypot(self.b1_mm, self.l_ob_mm)
+        a1, a2, b2, l_ob = self.a1_mm, self.a2_mm, self.b2_mm, self.l_ob_mm
         return _Derived(
-            r1=math.hypot(self.b1_mm, self.l_ob_mm),
-            theta1=math.atan2(self.l_ob_mm, self.b1_mm),
+            r1=r1,
+            theta1=math.atan2(l_ob, self.b1_mm),
             big_a=big_a,
             big_b=big_b,
             delta=math.atan2(self.b3_mm, self.m2_mm) + math.atan2(self.a3_mm, self.m1_mm),
             r_min_sq=r_min * r_min,
             r_max_sq=r_max * r_max,
+            fk1_sum_sq=a1 * a1 + r1 * r1,
+            fk1_two_prod=2.0 * a1 * r1,
+            fk2_sum_sq=a2 * a2 + b2 * b2 + l_ob * l_ob,
+            fk2_two_a2=2.0 * a2,
+            fk3_sum_sq=big_a * big_a + big_b * big_b,
+            fk3_two_prod=2.0 * big_a * big_b,
+            min_lever=MIN_SIN * l_ob,
+            stroke_lo=self.stroke_min_mm - STROKE_TOLERANCE_MM,
+            stroke_hi=self.stroke_max_mm + STROKE_TOLERANCE_MM,
+            max_condition_sq=self.max_condition * self.max_condition,
         )
 
 
@@ -154,6 +166,17 @@ class _Derived(NamedTuple):
     delta: float  # δ = atan(b3/m2) + atan(a3/m1), rad
     r_min_sq: float  # smallest accepted |OF|², mm²
     r_max_sq: float  # largest accepted |OF|², mm²
+    # Constants of the forward chain (angles_from_lengths), so the hot path only adds lengths.
+    fk1_sum_sq: float  # a1² + R1², mm²
+    fk1_two_prod: float  # 2·a1·R1, mm²
+    fk2_sum_sq: float  # a2² + b2² + l_OB², mm²
+    fk2_two_a2: float  # 2·a2, mm
+    fk3_sum_sq: float  # A² + B², mm²
+    fk3_two_prod: float  # 2·A·B, mm²
+    min_lever: float  # smallest accepted lever arm of actuator 2, MIN_SIN·l_OB, mm
+    stroke_lo: float  # stroke_min_mm − STROKE_TOLERANCE_MM, mm
+    stroke_hi: float  # stroke_max_mm + STROKE_TOLERANCE_MM, mm
+    max_condition_sq: float  # max_condition², dimensionless
 
 
 DEFAULT_GEOMETRY: Final = Geometry(
@@ -337,6 +360,45 @@ def _acos_checked(cos_value: float, what: str) -> float:
     return math.acos(cos_value)
 
 
+def _angles(lengths: Vec3, geometry: Geometry) -> tuple[float, float, float]:
+    """α, β, γ (rad) of actuator lengths (mm): ``angles_from_lengths`` as plain floats.
+
+    The hot path of the loop and the simulator: the constants come precomputed from
+    ``Geometry._derived`` (the same sums in the same order, so the results are bit-identical to
+    the formulas written out) and the checks only branch into their error messages on failure.
+    """
+    l01, l02, l03 = lengths
+    derived = geometry._derived
+    lo = derived.stroke_lo
+    hi = derived.stroke_hi
+    if not (lo <= l01 <= hi and lo <= l02 <= hi and lo <= l03 <= hi):
+        check_stroke(lengths, geometry)  # raises, naming the actuator (a NaN included)
+    cos1 = (derived.fk1_sum_sq - l01 * l01) / derived.fk1_two_prod
+    if not -1.0 <= cos1 <= 1.0:
+        _acos_checked(cos1, "actuator 1")
+    alpha = math.acos(cos1) - derived.theta1
+    b2 = geometry.b2_mm
+    lever = geometry.l_ob_mm * math.cos(alpha)
+    m = math.hypot(b2, lever)
+    if m < derived.min_lever:
+        raise KinematicsError(
+            f"actuator 2 has no lever arm at α = {alpha:.4f} rad (singular configuration)"
+        )
+    cos2 = (derived.fk2_sum_sq - l02 * l02) / derived.fk2_two_a2 / m
+    if not -1.0 <= cos2 <= 1.0:
+        _acos_checked(cos2, "actuator 2")
+    beta = math.atan2(lever, b2) - math.acos(cos2)
+    cos3 = (derived.fk3_sum_sq - l03 * l03) / derived.fk3_two_prod
+    if not -1.0 <= cos3 <= 1.0:
+        _acos_checked(cos3, "actuator 3")
+    gamma = math.pi - math.acos(cos3) - derived.delta
+    if not MIN_SIN < gamma < math.pi - MIN_SIN:
+        raise KinematicsError(
+            f"actuator 3 length {l03:.1f} mm gives γ = {gamma:.4f} rad, outside the knee's (0, π)"
+        )
+    return alpha, beta, gamma
+
+
 def angles_from_lengths(lengths: Vec3, geometry: Geometry) -> JointAngles:
     """Joint angles of an actuator-length set (the forward chain of DESIGN.md §5).
 
@@ -355,39 +417,7 @@ def angles_from_lengths(lengths: Vec3, geometry: Geometry) -> JointAngles:
         KinematicsError: a length outside the stroke window, a length no triangle closes with,
             or a γ outside (0, π).
     """
-    check_stroke(lengths, geometry)
-    l01, l02, l03 = lengths
-    derived = geometry._derived
-    a1 = geometry.a1_mm
-    r1 = derived.r1
-    alpha = (
-        _acos_checked((a1 * a1 + r1 * r1 - l01 * l01) / (2.0 * a1 * r1), "actuator 1")
-        - derived.theta1
-    )
-    a2 = geometry.a2_mm
-    b2 = geometry.b2_mm
-    l_ob = geometry.l_ob_mm
-    k = (a2 * a2 + b2 * b2 + l_ob * l_ob - l02 * l02) / (2.0 * a2)
-    lever = l_ob * math.cos(alpha)
-    m = math.hypot(b2, lever)
-    if m < MIN_SIN * l_ob:
-        raise KinematicsError(
-            f"actuator 2 has no lever arm at α = {alpha:.4f} rad (singular configuration)"
-        )
-    beta = math.atan2(lever, b2) - _acos_checked(k / m, "actuator 2")
-    big_a = derived.big_a
-    big_b = derived.big_b
-    gamma = (
-        math.pi
-        - _acos_checked(
-            (big_a * big_a + big_b * big_b - l03 * l03) / (2.0 * big_a * big_b), "actuator 3"
-        )
-        - derived.delta
-    )
-    if not MIN_SIN < gamma < math.pi - MIN_SIN:
-        raise KinematicsError(
-            f"actuator 3 length {l03:.1f} mm gives γ = {gamma:.4f} rad, outside the knee's (0, π)"
-        )
+    alpha, beta, gamma = _angles(lengths, geometry)
     return JointAngles(alpha, beta, gamma)
 
 
@@ -404,7 +434,38 @@ def forward(lengths: Vec3, geometry: Geometry) -> Vec3:
     Raises:
         KinematicsError: as ``angles_from_lengths``.
     """
-    return pedal_position(angles_from_lengths(lengths, geometry), geometry)
+    alpha, beta, gamma = _angles(lengths, geometry)
+    # Eq. 1 (pedal_position) inline: the angles of a forward chain are finite by construction.
+    l1 = geometry.l1_mm
+    l2 = geometry.l2_mm
+    rho = l1 * math.cos(alpha) + l2 * math.cos(alpha + gamma)
+    fy = -(l1 * math.sin(alpha) + l2 * math.sin(alpha + gamma))
+    return (rho * math.sin(beta), fy, rho * math.cos(beta))
+
+
+def forward_angles(lengths: Vec3, geometry: Geometry) -> tuple[Vec3, JointAngles]:
+    """Pedal position and the joint angles it follows from (forward kinematics; hot path).
+
+    The control loop keeps the angles for ``actuator_velocities_from_angles``, which then skips
+    the inverse position kinematics of the pedal it already knows.
+
+    Args:
+        lengths: l01, l02, l03 pin to pin, mm.
+        geometry: the mechanism.
+
+    Returns:
+        (pedal centre F in {O-XYZ}, mm; α, β, γ in radians), exactly ``forward(lengths)`` and
+        ``angles_from_lengths(lengths)``.
+
+    Raises:
+        KinematicsError: as ``angles_from_lengths``.
+    """
+    alpha, beta, gamma = _angles(lengths, geometry)
+    l1 = geometry.l1_mm
+    l2 = geometry.l2_mm
+    rho = l1 * math.cos(alpha) + l2 * math.cos(alpha + gamma)
+    fy = -(l1 * math.sin(alpha) + l2 * math.sin(alpha + gamma))
+    return (rho * math.sin(beta), fy, rho * math.cos(beta)), JointAngles(alpha, beta, gamma)
 
 
 def inverse(point: Vec3, geometry: Geometry) -> Vec3:
@@ -430,53 +491,81 @@ def _jacobian_rows(point: Vec3, geometry: Geometry) -> Rows:
     """J_i = J2·J1 as three row tuples; the exact derivative of actuator_lengths ∘ joint_angles."""
     alpha, beta, gamma = joint_angles(point, geometry)
     fx, fy, fz = point
+    return _rows(fx, fy, fz, fx * fx + fz * fz, alpha, beta, gamma, geometry)
+
+
+def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packing
+    fx: float,
+    fy: float,
+    fz: float,
+    rho_sq: float,
+    alpha: float,
+    beta: float,
+    gamma: float,
+    geometry: Geometry,
+) -> Rows:
+    """J_i at pedal F = (fx, fy, fz) mm, ρ² = fx² + fz², whose joint angles are α, β, γ (rad)."""
     l1 = geometry.l1_mm
     l2 = geometry.l2_mm
     sin_gamma = math.sin(gamma)
     if sin_gamma < MIN_SIN:
         raise KinematicsError(f"knee angle γ = {gamma:.6f} rad is singular (sin γ ≈ 0)")
-    rho_sq = fx * fx + fz * fz
     rho = math.sqrt(rho_sq)
     r_sq = rho_sq + fy * fy
 
     # J1 = ∂(α, β, γ)/∂F, from Eq. 2.
     # γ = acos((r² − l1² − l2²)/(2 l1 l2))  ⇒  ∂γ/∂F = −F/(l1 l2 sin γ).
     g = -1.0 / (l1 * l2 * sin_gamma)
-    dgamma = (g * fx, g * fy, g * fz)
-    # β = atan2(Fx, Fz).
-    dbeta = (fz / rho_sq, 0.0, -fx / rho_sq)
+    # β = atan2(Fx, Fz): ∂β/∂F = (Fz, 0, −Fx)/ρ².
+    dbeta_x = fz / rho_sq
+    dbeta_z = -fx / rho_sq
     # α = atan2(−Fy, ρ) − acos(e),  e = (l1² + r² − l2²)/(2 l1 r); √(1 − e²) = l2 sin γ / r
     # (law of sines in triangle ODF), so ∂acos(e)/∂r = −(r² − l1² + l2²)/(2 l1 r l2 sin γ).
     t = fy / (rho * r_sq)
     de = (r_sq - l1 * l1 + l2 * l2) / (2.0 * l1 * r_sq * l2 * sin_gamma)
-    dalpha = (t * fx + de * fx, -rho / r_sq + de * fy, t * fz + de * fz)
+    dalpha_x = t * fx + de * fx
+    dalpha_y = -rho / r_sq + de * fy
+    dalpha_z = t * fz + de * fz
 
-    # J2 = ∂(l01, l02, l03)/∂(α, β, γ), Eq. 9 with J33's sign corrected.
-    l01, l02, l03 = _lengths_unchecked(JointAngles(alpha, beta, gamma), geometry)
-    if min(l01, l02, l03) <= 0.0:
-        raise KinematicsError(f"an actuator has zero length at {_fmt(point)}")
+    # J2 = ∂(l01, l02, l03)/∂(α, β, γ), Eq. 9 with J33's sign corrected; the lengths are
+    # _lengths_unchecked's, written out to share the sines and cosines.
     derived = geometry._derived
     a1 = geometry.a1_mm
+    b1 = geometry.b1_mm
     a2 = geometry.a2_mm
+    b2 = geometry.b2_mm
     l_ob = geometry.l_ob_mm
     sin_alpha = math.sin(alpha)
     cos_alpha = math.cos(alpha)
     sin_beta = math.sin(beta)
     cos_beta = math.cos(beta)
-    j11 = (a1 * l_ob * cos_alpha + a1 * geometry.b1_mm * sin_alpha) / l01
+    big_a = derived.big_a
+    big_b = derived.big_b
+    knee = gamma + derived.delta
+    sq1 = a1 * a1 + b1 * b1 + l_ob * l_ob - 2.0 * a1 * b1 * cos_alpha + 2.0 * a1 * l_ob * sin_alpha
+    sq2 = (
+        a2 * a2
+        + b2 * b2
+        + l_ob * l_ob
+        - 2.0 * a2 * b2 * cos_beta
+        - 2.0 * a2 * l_ob * cos_alpha * sin_beta
+    )
+    sq3 = big_a * big_a + big_b * big_b + 2.0 * big_a * big_b * math.cos(knee)
+    l01 = math.sqrt(max(sq1, 0.0))
+    l02 = math.sqrt(max(sq2, 0.0))
+    l03 = math.sqrt(max(sq3, 0.0))
+    if l01 <= 0.0 or l02 <= 0.0 or l03 <= 0.0:
+        raise KinematicsError(f"an actuator has zero length at {_fmt((fx, fy, fz))}")
+    j11 = (a1 * l_ob * cos_alpha + a1 * b1 * sin_alpha) / l01
     j21 = a2 * l_ob * sin_alpha * sin_beta / l02
-    j22 = (a2 * geometry.b2_mm * sin_beta - a2 * l_ob * cos_alpha * cos_beta) / l02
-    j33 = -derived.big_a * derived.big_b * math.sin(gamma + derived.delta) / l03
+    j22 = (a2 * b2 * sin_beta - a2 * l_ob * cos_alpha * cos_beta) / l02
+    j33 = -big_a * big_b * math.sin(knee) / l03
 
     # Eq. 11 in the right order: l̇ = J2·(J1·Ḟ).
     return (
-        (j11 * dalpha[0], j11 * dalpha[1], j11 * dalpha[2]),
-        (
-            j21 * dalpha[0] + j22 * dbeta[0],
-            j21 * dalpha[1],
-            j21 * dalpha[2] + j22 * dbeta[2],
-        ),
-        (j33 * dgamma[0], j33 * dgamma[1], j33 * dgamma[2]),
+        (j11 * dalpha_x, j11 * dalpha_y, j11 * dalpha_z),
+        (j21 * dalpha_x + j22 * dbeta_x, j21 * dalpha_y, j21 * dalpha_z + j22 * dbeta_z),
+        (j33 * (g * fx), j33 * (g * fy), j33 * (g * fz)),
     )
 
 
@@ -528,14 +617,54 @@ def _condition(rows: Rows) -> float:
     return math.sqrt(lam1 / lam3)
 
 
-def _checked_rows(point: Vec3, geometry: Geometry) -> Rows:
-    rows = _jacobian_rows(point, geometry)
+def _within_condition(rows: Rows, max_condition_sq: float) -> bool:
+    """Whether cond(J) ≤ √max_condition_sq is guaranteed by a closed-form bound (no eigenvalues).
+
+    κ₂(J) = ‖J‖₂·‖J⁻¹‖₂ ≤ ‖J‖_F·‖J⁻¹‖_F, and J⁻¹ = adj(J)/det J, so
+    κ₂² ≤ ‖J‖_F²·‖adj J‖_F² / det². The bound over-estimates κ₂ by at most a factor 3 (each
+    Frobenius norm is at most √3 times the 2-norm), so True proves the guard holds; False only
+    means the exact condition number has to decide. A NaN, an infinity, an underflowing or zero
+    determinant all give False.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = rows
+    c11 = e * i - f * h
+    c12 = f * g - d * i
+    c13 = d * h - e * g
+    c21 = c * h - b * i
+    c22 = a * i - c * g
+    c23 = b * g - a * h
+    c31 = b * f - c * e
+    c32 = c * d - a * f
+    c33 = a * e - b * d
+    det = a * c11 + b * c12 + c * c13
+    det_sq = det * det
+    if not det_sq > 0.0:
+        return False
+    frobenius_sq = a * a + b * b + c * c + d * d + e * e + f * f + g * g + h * h + i * i
+    adjugate_sq = (
+        c11 * c11 + c12 * c12 + c13 * c13
+        + c21 * c21 + c22 * c22 + c23 * c23
+        + c31 * c31 + c32 * c32 + c33 * c33
+    )  # fmt: skip
+    return frobenius_sq * adjugate_sq / det_sq <= max_condition_sq
+
+
+def _guard(rows: Rows, point: Vec3, geometry: Geometry) -> None:
+    """Raise unless cond(J_i) ≤ geometry.max_condition: the cheap bound first, then the exact
+    condition number only where the bound cannot decide (the accepted set is the exact one)."""
+    if _within_condition(rows, geometry._derived.max_condition_sq):
+        return
     cond = _condition(rows)
     if not cond <= geometry.max_condition:
         raise KinematicsError(
             f"pedal point {_fmt(point)} is too near a singular configuration: cond(J_i) = "
             f"{cond:.3g} exceeds {geometry.max_condition:g}"
         )
+
+
+def _checked_rows(point: Vec3, geometry: Geometry) -> Rows:
+    rows = _jacobian_rows(point, geometry)
+    _guard(rows, point, geometry)
     return rows
 
 
@@ -555,11 +684,54 @@ def inverse_jacobian(point: Vec3, geometry: Geometry) -> npt.NDArray[np.float64]
     return np.array(_checked_rows(point, geometry), dtype=np.float64)
 
 
-def actuator_velocities(point: Vec3, velocity_mm_s: Vec3, geometry: Geometry) -> Vec3:
+def actuator_velocities(
+    point: Vec3,
+    velocity_mm_s: Vec3,
+    geometry: Geometry,
+    angles: JointAngles | None = None,
+) -> Vec3:
     """Actuator velocities that move the pedal at a velocity (J_i·v in plain floats; hot path).
 
     Args:
         point: pedal centre F in {O-XYZ}, mm.
+        velocity_mm_s: desired pedal velocity in {O-XYZ}, mm/s.
+        geometry: the mechanism.
+        angles: the joint angles of ``point`` if the caller has them (``forward_angles``):
+            they replace its inverse position kinematics (Eq. 2); they must put the pedal
+            within 1e-6 mm of ``point``.
+
+    Returns:
+        l̇01, l̇02, l̇03, mm/s (positive = extending).
+
+    Raises:
+        KinematicsError: as ``inverse_jacobian``, a non-finite velocity, or (with ``angles``)
+            as ``actuator_velocities_from_angles`` and angles that do not match the point.
+    """
+    if angles is not None:
+        return _velocities_from_angles(angles, velocity_mm_s, geometry, point)
+    vx, vy, vz = velocity_mm_s
+    if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
+        raise KinematicsError(f"pedal velocity must be finite, got {velocity_mm_s} mm/s")
+    r1, r2, r3 = _checked_rows(point, geometry)
+    return (
+        r1[0] * vx + r1[1] * vy + r1[2] * vz,
+        r2[0] * vx + r2[1] * vy + r2[2] * vz,
+        r3[0] * vx + r3[1] * vy + r3[2] * vz,
+    )
+
+
+def actuator_velocities_from_angles(
+    angles: JointAngles, velocity_mm_s: Vec3, geometry: Geometry
+) -> Vec3:
+    """``actuator_velocities`` at the pedal of a joint-angle set (hot path, plain floats).
+
+    For a caller that already has the angles, e.g. from ``forward_angles``: the pedal point
+    follows from Eq. 1, so the inverse position kinematics (Eq. 2) is skipped. The result, and
+    every configuration refused, is that of ``actuator_velocities(pedal_position(angles), …)``
+    to rounding.
+
+    Args:
+        angles: α, β, γ in radians on the working branch (γ ∈ (0, π), ρ > 0).
         velocity_mm_s: desired pedal velocity in {O-XYZ}, mm/s.
         geometry: the mechanism.
 
@@ -567,12 +739,53 @@ def actuator_velocities(point: Vec3, velocity_mm_s: Vec3, geometry: Geometry) ->
         l̇01, l̇02, l̇03, mm/s (positive = extending).
 
     Raises:
-        KinematicsError: as ``inverse_jacobian``, or a non-finite velocity.
+        KinematicsError: non-finite angles or velocity, a pedal outside the reach annulus or
+            within MIN_RHO_MM of the Y axis (as ``joint_angles``), angles off the working
+            branch, or cond(J_i) > geometry.max_condition.
     """
+    return _velocities_from_angles(angles, velocity_mm_s, geometry, None)
+
+
+_POINT_MATCH_MM: Final = 1e-6
+"""How far the pedal of given joint angles may lie from the point they are said to be of (mm)."""
+
+
+def _velocities_from_angles(
+    angles: JointAngles, velocity_mm_s: Vec3, geometry: Geometry, point: Vec3 | None
+) -> Vec3:
     vx, vy, vz = velocity_mm_s
     if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
         raise KinematicsError(f"pedal velocity must be finite, got {velocity_mm_s} mm/s")
-    r1, r2, r3 = _checked_rows(point, geometry)
+    alpha, beta, gamma = angles
+    if not (math.isfinite(alpha) and math.isfinite(beta) and math.isfinite(gamma)):
+        raise KinematicsError(f"joint angles must be finite, got {tuple(angles)}")
+    l1 = geometry.l1_mm
+    l2 = geometry.l2_mm
+    rho = l1 * math.cos(alpha) + l2 * math.cos(alpha + gamma)
+    fy = -(l1 * math.sin(alpha) + l2 * math.sin(alpha + gamma))
+    fx = rho * math.sin(beta)
+    fz = rho * math.cos(beta)
+    if point is not None and not (
+        abs(point[0] - fx) <= _POINT_MATCH_MM
+        and abs(point[1] - fy) <= _POINT_MATCH_MM
+        and abs(point[2] - fz) <= _POINT_MATCH_MM
+    ):
+        raise KinematicsError(
+            f"joint angles {tuple(angles)} put the pedal at {_fmt((fx, fy, fz))}, not at the "
+            f"point {_fmt(point)} they were given for"
+        )
+    rho_sq = fx * fx + fz * fz
+    r_sq = rho_sq + fy * fy
+    derived = geometry._derived
+    if not (derived.r_min_sq <= r_sq <= derived.r_max_sq and rho_sq >= MIN_RHO_MM * MIN_RHO_MM):
+        joint_angles((fx, fy, fz), geometry)  # raises with its message (unreachable, Y axis)
+    if rho < 0.0 or math.sin(gamma) <= -MIN_SIN:
+        raise KinematicsError(
+            f"joint angles {tuple(angles)} are off the working branch (γ ∈ (0, π), ρ > 0)"
+        )
+    rows = _rows(fx, fy, fz, rho_sq, alpha, beta, gamma, geometry)
+    _guard(rows, (fx, fy, fz), geometry)
+    r1, r2, r3 = rows
     return (
         r1[0] * vx + r1[1] * vy + r1[2] * vz,
         r2[0] * vx + r2[1] * vy + r2[2] * vz,

@@ -57,7 +57,13 @@ from controller.fpvc import (
     passive_velocity,
 )
 from controller.kalman import DEFAULT_MEASUREMENT_VAR_N2, DEFAULT_PROCESS_VAR_N2, ScalarKalman
-from controller.kinematics import KinematicsError, Vec3, actuator_velocities, forward
+from controller.kinematics import (
+    JointAngles,
+    KinematicsError,
+    Vec3,
+    actuator_velocities,
+    forward_angles,
+)
 from controller.robot.base import CommandRejected, Robot, RobotError, RobotFlags, RobotState
 from controller.safety import (
     OK,
@@ -741,8 +747,9 @@ class ControlLoop:
 
         # 2. forward kinematics
         kinematics_error: str | None = None
+        angles: JointAngles | None = None
         try:
-            pedal = forward(lengths, self.geometry)
+            pedal, angles = forward_angles(lengths, self.geometry)
         except KinematicsError as exc:
             kinematics_error = f"forward kinematics: {exc}"
             pedal = self._pedal
@@ -832,7 +839,7 @@ class ControlLoop:
         planned = _ZERO
         if state is _RUNNING and session is not None and located:
             try:
-                planned, v_n, v_t = self._plan(session, pedal, filtered, where)
+                planned, v_n, v_t = self._plan(session, pedal, angles, filtered, where)
             except (KinematicsError, PlannerError, TrajectoryError) as exc:
                 planned = _ZERO
                 v_n = v_t = 0.0
@@ -959,10 +966,15 @@ class ControlLoop:
     # --- planning and limiting -----------------------------------------------------------------
 
     def _plan(
-        self, session: _Session, pedal: Vec3, filtered_n: float, where: PathPoint
+        self,
+        session: _Session,
+        pedal: Vec3,
+        angles: JointAngles | None,
+        filtered_n: float,
+        where: PathPoint,
     ) -> tuple[Vec3, float, float]:
         # ``where`` is this tick's ``locate(pedal)``: handed on so the planner does not project
-        # the pedal a second time.
+        # the pedal a second time; ``angles`` are the forward kinematics' joint angles of it.
         spec = session.spec
         params = session.params
         trajectory = session.trajectory
@@ -995,7 +1007,11 @@ class ControlLoop:
             vy *= scale
             vz *= scale
         at = desired.jacobian_point_mm
-        planned = actuator_velocities(pedal if at is None else at, (vx, vy, vz), self.geometry)
+        if at is None or at == pedal:
+            # At the pedal itself the forward kinematics' angles spare the inverse position.
+            planned = actuator_velocities(pedal, (vx, vy, vz), self.geometry, angles)
+        else:
+            planned = actuator_velocities(at, (vx, vy, vz), self.geometry)
         return planned, desired.v_n_mm_s, v_t
 
     # --- transitions ---------------------------------------------------------------------------

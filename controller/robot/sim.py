@@ -14,6 +14,18 @@ Physics per actuator and substep dt:
 - the length integrates v (trapezoidal rule) and stops hard at the stroke ends
   (``Geometry.stroke_min_mm``/``stroke_max_mm``), which zeroes the velocity into the stop and
   raises STROKE_LIMIT;
+
+Speed: the physics advances in blocks of ``patient_period_s`` on the substep grid (the patient
+feels the pedal at every block end). Within a block with fixed inputs, an actuator that touches
+no limit follows the recurrence in closed form — v_m = u + (v₀ − u)·q^m with q = e^(−dt/τ),
+and the trapezoidal sum of the lengths as a geometric series — which is the same recurrence
+to rounding, not an approximation of it. No limit is touched over the block when the first
+substep's change is within the acceleration step (later ones are smaller), both v₀ and u
+within the speed limit (v stays between them), v_m outside the rest band when u = 0, and the
+length at least m·dt·max(|v₀|, |u|) from both stops. Otherwise (an e-stop brake, a large step,
+a stop nearby) that actuator steps substep by substep as written above. Every state is computed
+from the last block end or input change (a command, enable, fault edge …), never from a
+read in between, so reading more or less often never changes the motion.
 - disabled drives track u = 0 (a controlled stop) and brake at rest; an e-stop brakes at the
   acceleration limit at once and latches until ``enable()``.
 
@@ -390,12 +402,25 @@ class SimRobot:
         ) * self._dt_s
         self._lag_blend = 1.0 - math.exp(-self._dt_s / cfg.velocity_time_constant_s)
         self._patient_every = round(cfg.patient_period_s / cfg.substep_s)
+        # Closed-form block tables for m = 0 … every substeps: q^m and Σ_{j=0..m} q^j.
+        q = 1.0 - self._lag_blend
+        self._q_pow = [q**m for m in range(self._patient_every + 1)]
+        self._q_sum = [sum(q**j for j in range(m + 1)) for m in range(self._patient_every + 1)]
+        self._res_mm = cfg.encoder_resolution_mm
+        self._vres_mm_s = cfg.velocity_resolution_mm_s
         self._stroke_lo = geometry.stroke_min_mm
         self._stroke_hi = geometry.stroke_max_mm
 
         self._k = math.floor(now() / self._dt_s + 1e-9)
         self._x = [0.0, 0.0, 0.0]
         self._v = [0.0, 0.0, 0.0]
+        # The state at the last block end or input change, from which the physics goes on.
+        self._seg_k = self._k
+        self._seg_x = [0.0, 0.0, 0.0]
+        self._seg_v = [0.0, 0.0, 0.0]
+        self._dirty = False
+        self._targets = [0.0, 0.0, 0.0]
+        self._moving = [True, True, True]
         self._cmd = [0.0, 0.0, 0.0]
         self._enabled = False
         self._estop = False
@@ -473,6 +498,10 @@ class SimRobot:
         self._pedal_lengths = lengths
         self._pedal_t_s = self.time_s
         self._at_stop = False
+        self._seg_k = self._k
+        self._seg_x = list(lengths)
+        self._seg_v = [0.0, 0.0, 0.0]
+        self._rebase()
 
     def inject(
         self, fault: SimFault, at_s: float | None = None, duration_s: float | None = None
@@ -547,6 +576,7 @@ class SimRobot:
             self._enabled = False
             self._cmd = [0.0, 0.0, 0.0]
         self._drive_fault = drive_fault
+        self._rebase()
 
     def _active(self, kind: str, t_s: float) -> SimFault | None:
         for fault in self._faults:
@@ -556,16 +586,44 @@ class SimRobot:
 
     # -- physics --------------------------------------------------------------------------------
 
+    def _rebase(self) -> None:
+        """The inputs just changed: make the current state the start of the next segment and
+        work out each actuator's set-point for it."""
+        self._dirty = False
+        driven = self._enabled and not self._estop
+        targets = [0.0, 0.0, 0.0]
+        moving = [True, True, True]
+        for i in range(3):
+            forced = self._forced_speed[i]
+            if self._stalled[i]:
+                moving[i] = False
+            elif forced is not None:
+                targets[i] = forced
+            elif driven:
+                targets[i] = self._cmd[i]
+        self._targets = targets
+        self._moving = moving
+        if self._seg_k == self._k:
+            return
+        self._seg_k = self._k
+        x = self._x
+        v = self._v
+        self._seg_x = [x[0], x[1], x[2]]
+        self._seg_v = [v[0], v[1], v[2]]
+
     def _advance(self, now_s: float) -> None:
         dt = self._dt_s
         target_k = math.floor(now_s / dt + 1e-9)
         if target_k <= self._k:
             return
+        if self._dirty:
+            self._rebase()
         settle = round(_IDLE_SETTLE_S / dt)
         if target_k - self._k > settle and not self._faults and self._at_rest():
             # Nothing moves and nothing will start moving: skip to shortly before now.
             self._k = target_k - settle
             self._pedal_t_s = self._k * dt
+            self._rebase()
         while self._k < target_k:
             # Fault effects are constant between fault edges: integrate segment by segment.
             end_k = target_k
@@ -586,78 +644,120 @@ class SimRobot:
         return cmd[0] == 0.0 and cmd[1] == 0.0 and cmd[2] == 0.0
 
     def _integrate(self, end_k: int) -> None:
-        """Step the actuators (and the patient) from substep k to ``end_k`` with fixed inputs."""
+        """Step the actuators (and the patient) from the segment start to ``end_k`` with fixed
+        inputs, block by block; block ends become segment starts, ``end_k`` need not be one."""
+        targets = self._targets
+        moving = self._moving
+        patient = self.patient
+        every = self._patient_every
         dt = self._dt_s
-        half_dt = 0.5 * dt
+        k = self._seg_k
         x = self._x
         v = self._v
-        driven = self._enabled and not self._estop
-        brake = self._estop
-        targets = [0.0, 0.0, 0.0]
-        moving = [True, True, True]
-        for i in range(3):
-            forced = self._forced_speed[i]
-            if self._stalled[i]:
-                moving[i] = False
-                v[i] = 0.0
-            elif forced is not None:
-                targets[i] = forced
-            elif driven:
-                targets[i] = self._cmd[i]
-        lo = self._lo
-        hi = self._hi
+        while True:
+            block_end = (k // every + 1) * every
+            stop = block_end if block_end <= end_k else end_k
+            self._piece(stop - k, targets, moving)
+            self._k = stop
+            if stop != block_end:
+                break
+            # A block end: the segment goes on from here, and the patient feels the pedal.
+            self._seg_k = stop
+            self._seg_x = [x[0], x[1], x[2]]
+            self._seg_v = [v[0], v[1], v[2]]
+            if patient is not None:
+                self._feel(patient, stop * dt)
+            k = stop
+            if stop == end_k:
+                break
         stroke_lo = self._stroke_lo
         stroke_hi = self._stroke_hi
+        self._at_stop = not (
+            stroke_lo < x[0] < stroke_hi
+            and stroke_lo < x[1] < stroke_hi
+            and stroke_lo < x[2] < stroke_hi
+        )
+
+    def _piece(self, m: int, targets: list[float], moving: list[bool]) -> None:
+        """Set the state ``m`` substeps (at most one block) after the segment start."""
+        dt = self._dt_s
+        half_dt = 0.5 * dt
+        seg_x = self._seg_x
+        seg_v = self._seg_v
+        x = self._x
+        v = self._v
+        brake = self._estop
+        lo = self._lo
+        hi = self._hi
         max_dv = self._max_step_dv
         max_speed = self._max_speed
         blend = self._lag_blend
-        patient = self.patient
-        every = self._patient_every
-        k = self._k
-        while k < end_k:
-            k += 1
-            for i in 0, 1, 2:
-                if not moving[i]:
-                    continue
-                v0 = v[i]
-                target = targets[i]
+        q_m = self._q_pow[m]
+        sum_m = self._q_sum[m]
+        span = m * dt
+        for i in 0, 1, 2:
+            x0 = seg_x[i]
+            v0 = seg_v[i]
+            if not moving[i]:
+                x[i] = x0
+                v[i] = 0.0
+                continue
+            target = targets[i]
+            if not brake:
+                fast = v0 == target
+                if not fast and -max_dv <= (target - v0) * blend <= max_dv:
+                    vm = target + (v0 - target) * q_m
+                    fast = (
+                        -max_speed <= v0 <= max_speed
+                        and -max_speed <= target <= max_speed
+                        and (target != 0.0 or not -_REST_SPEED_MM_S < vm < _REST_SPEED_MM_S)
+                    )
+                if fast:
+                    reach = span * (abs(v0) if abs(v0) > abs(target) else abs(target))
+                    if lo[i] < x0 - reach and x0 + reach < hi[i]:
+                        if v0 == target:
+                            x[i] = x0 + m * (v0 + v0) * half_dt
+                            v[i] = v0
+                        else:
+                            vm = target + (v0 - target) * q_m
+                            # Trapezoid sum: Σ_{j<m} (v_j + v_{j+1}) = 2·Σ_{j≤m} v_j − v_0 − v_m.
+                            total = 2.0 * ((m + 1) * target + (v0 - target) * sum_m) - v0 - vm
+                            x[i] = x0 + total * half_dt
+                            v[i] = vm
+                        continue
+            # A limit may act within the block: step it substep by substep.
+            xi = x0
+            vi = v0
+            for _ in range(m):
                 if brake:
                     # The e-stop cuts the power stages (a runaway drive included) and brakes:
                     # straight to rest at the acceleration limit.
-                    v1 = v0 - max_dv if v0 > max_dv else (v0 + max_dv if v0 < -max_dv else 0.0)
-                elif v0 == target:
-                    v1 = v0
+                    v1 = vi - max_dv if vi > max_dv else (vi + max_dv if vi < -max_dv else 0.0)
+                elif vi == target:
+                    v1 = vi
                 else:
-                    dv = (target - v0) * blend
+                    dv = (target - vi) * blend
                     if dv > max_dv:
                         dv = max_dv
                     elif dv < -max_dv:
                         dv = -max_dv
-                    v1 = v0 + dv
+                    v1 = vi + dv
                     if v1 > max_speed:
                         v1 = max_speed
                     elif v1 < -max_speed:
                         v1 = -max_speed
                     if target == 0.0 and -_REST_SPEED_MM_S < v1 < _REST_SPEED_MM_S:
                         v1 = 0.0
-                xi = x[i] + (v0 + v1) * half_dt
+                xi += (vi + v1) * half_dt
                 if xi <= lo[i]:
                     xi = lo[i]
                     v1 = max(v1, 0.0)
                 elif xi >= hi[i]:
                     xi = hi[i]
                     v1 = min(v1, 0.0)
-                x[i] = xi
-                v[i] = v1
-            if patient is not None and k % every == 0:
-                self._k = k
-                self._feel(patient, k * dt)
-        self._k = k
-        self._at_stop = not (
-            stroke_lo < x[0] < stroke_hi
-            and stroke_lo < x[1] < stroke_hi
-            and stroke_lo < x[2] < stroke_hi
-        )
+                vi = v1
+            x[i] = xi
+            v[i] = vi
 
     def _feel(self, patient: VirtualPatient, t_s: float) -> None:
         x = self._x
@@ -693,8 +793,8 @@ class SimRobot:
     def _sample(self) -> RobotState:
         t_s = self._k * self._dt_s
         cfg = self.config
-        res = cfg.encoder_resolution_mm
-        vres = cfg.velocity_resolution_mm_s
+        res = self._res_mm
+        vres = self._vres_mm_s
         x = self._x
         v = self._v
         lengths: Vec3 = (round(x[0] / res) * res, round(x[1] / res) * res, round(x[2] / res) * res)
@@ -790,15 +890,19 @@ class SimRobot:
         v1, v2, v3 = velocities_mm_s
         if not (math.isfinite(v1) and math.isfinite(v2) and math.isfinite(v3)):
             self._cmd = [0.0, 0.0, 0.0]
+            self._rebase()
             raise CommandRejected(f"non-finite actuator velocity command {velocities_mm_s}")
         if not self._enabled or self._estop:
             return
         limit = self._max_speed
-        self._cmd = [
+        cmd = [
             min(max(v1, -limit), limit),
             min(max(v2, -limit), limit),
             min(max(v3, -limit), limit),
         ]
+        if cmd != self._cmd:
+            self._cmd = cmd
+            self._rebase()
 
     async def enable(self) -> None:
         """Power the drives at a zero set-point and clear a latched e-stop.
@@ -814,6 +918,7 @@ class SimRobot:
         self._cmd = [0.0, 0.0, 0.0]
         self._estop = False
         self._enabled = True
+        self._rebase()
 
     async def disable(self) -> None:
         """Switch the drives off: a controlled stop, then the brakes close.
@@ -825,6 +930,7 @@ class SimRobot:
         self._check_comm()
         self._cmd = [0.0, 0.0, 0.0]
         self._enabled = False
+        self._rebase()
 
     async def estop(self) -> None:
         """Latch the e-stop and brake at once (works even while communication is lost)."""
@@ -832,6 +938,7 @@ class SimRobot:
         self._cmd = [0.0, 0.0, 0.0]
         self._estop = True
         self._enabled = False
+        self._rebase()
 
     def emergency_halt(self) -> None:
         """Latch the e-stop from any thread without the event loop (the loop watchdog's stop).
@@ -843,3 +950,5 @@ class SimRobot:
         self._cmd = [0.0, 0.0, 0.0]
         self._estop = True
         self._enabled = False
+        # The next _advance re-bases the physics at the last integrated instant.
+        self._dirty = True

@@ -44,6 +44,64 @@ async def test_sim_clock_yields_once_per_sleep_so_other_tasks_run() -> None:
     await task
 
 
+async def test_sim_clock_yields_at_the_next_sleep_whenever_another_task_is_ready() -> None:
+    clock = SimClock(idle_yield_every=1000)
+    seen: list[float] = []
+
+    async def other() -> None:
+        for _ in range(3):
+            seen.append(clock.now())
+            await asyncio.sleep(0)
+
+    task = asyncio.create_task(other())
+    for k in range(1, 4):
+        await clock.sleep_until(k * 0.002)
+    assert seen == [0.002, 0.004, 0.006]
+    await task
+
+
+async def test_sim_clock_with_nothing_ready_yields_only_every_n_sleeps() -> None:
+    clock = SimClock(idle_yield_every=5)
+    fired: list[bool] = []
+    # A due timer is not ready until the event loop polls it, which only a yield lets it do.
+    asyncio.get_running_loop().call_later(0.0, lambda: fired.append(True))
+    polled_after: list[bool] = []
+    for k in range(1, 12):
+        await clock.sleep_until(k * 0.002)
+        polled_after.append(bool(fired))
+    assert polled_after[:4] == [False] * 4  # the first four sleeps did not yield
+    assert polled_after[5]  # the fifth yielded (its callback ran by the sixth at the latest)
+    assert clock.now() == pytest.approx(0.022)
+
+
+async def test_sim_clock_yields_every_sleep_on_a_loop_without_a_ready_queue(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    yields = 0
+    real_sleep = asyncio.sleep
+
+    async def counting_sleep(delay: float) -> None:
+        nonlocal yields
+        yields += 1
+        await real_sleep(delay)
+
+    class OpaqueLoop:
+        """Stands for an event loop that keeps its ready queue to itself (e.g. uvloop)."""
+
+    monkeypatch.setattr(clock_module.asyncio, "get_running_loop", OpaqueLoop)
+    monkeypatch.setattr(clock_module.asyncio, "sleep", counting_sleep)
+    clock = SimClock()
+    for k in range(1, 8):
+        await clock.sleep_until(k * 0.002)
+    assert yields == 7
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
+def test_sim_clock_refuses_a_bad_idle_yield_count(bad: object) -> None:
+    with pytest.raises(ValueError, match="idle_yield_every"):
+        SimClock(idle_yield_every=bad)  # type: ignore[arg-type]
+
+
 def test_clocks_satisfy_the_protocol() -> None:
     real = RealClock()
     try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import numpy.typing as npt
@@ -12,6 +13,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from controller import kinematics
 from controller.kinematics import (
     DEFAULT_GEOMETRY,
     MIN_RHO_MM,
@@ -22,10 +24,12 @@ from controller.kinematics import (
     Vec3,
     actuator_lengths,
     actuator_velocities,
+    actuator_velocities_from_angles,
     angles_from_lengths,
     check_stroke,
     condition_number,
     forward,
+    forward_angles,
     inverse,
     inverse_jacobian,
     joint_angles,
@@ -596,3 +600,129 @@ def test_geometry_is_frozen_and_hashable() -> None:
 
 def test_kinematics_error_is_a_value_error() -> None:
     assert issubclass(KinematicsError, ValueError)
+
+
+# --- the hot-path forms (forward_angles, angles handed to the Jacobian, the condition bound) ---
+
+
+@given(stroke_lengths)
+def test_forward_angles_is_forward_and_angles_from_lengths(lengths: Vec3) -> None:
+    try:
+        expected_point = forward(lengths, G)
+    except KinematicsError:
+        with pytest.raises(KinematicsError):
+            forward_angles(lengths, G)
+        return
+    point, angles = forward_angles(lengths, G)
+    assert point == expected_point
+    assert angles == angles_from_lengths(lengths, G)
+    assert type(angles) is JointAngles
+
+
+@given(stroke_lengths, st.tuples(*(st.floats(-200.0, 200.0) for _ in range(3))))
+def test_actuator_velocities_with_the_forward_angles_match_the_point_form(
+    lengths: Vec3, v: Vec3
+) -> None:
+    point, angles = forward_angles(lengths, G)
+    try:
+        expected = actuator_velocities(point, v, G)
+    except KinematicsError as exc:
+        # The same configurations are refused, for the same reason.
+        reason = "cond" if "cond(J_i)" in str(exc) else str(exc)[:20]
+        with pytest.raises(KinematicsError, match=re.escape(reason)):
+            actuator_velocities(point, v, G, angles)
+        return
+    scale = 1.0 + max(abs(c) for c in v)
+    for got in (
+        actuator_velocities(point, v, G, angles),
+        actuator_velocities_from_angles(angles, v, G),
+    ):
+        assert got == pytest.approx(expected, rel=1e-9, abs=1e-9 * scale)
+
+
+def test_angles_that_do_not_match_the_point_are_refused() -> None:
+    point, angles = forward_angles((450.0, 431.4, 480.0), G)
+    moved = (point[0], point[1] + 0.01, point[2])
+    with pytest.raises(KinematicsError, match="not at the point"):
+        actuator_velocities(moved, (10.0, 0.0, 0.0), G, angles)
+
+
+def test_angles_form_refuses_what_the_point_form_refuses() -> None:
+    v = (1.0, 2.0, 3.0)
+    with pytest.raises(KinematicsError, match="finite"):
+        actuator_velocities_from_angles(JointAngles(math.nan, 0.0, 1.0), v, G)
+    with pytest.raises(KinematicsError, match="velocity"):
+        actuator_velocities_from_angles(JointAngles(0.3, 0.0, 1.5), (math.inf, 0.0, 0.0), G)
+    # The other knee branch and a pedal behind the Y axis are not the mechanism's.
+    with pytest.raises(KinematicsError, match="working branch"):
+        actuator_velocities_from_angles(JointAngles(0.3, 0.0, -1.5), v, WIDE)
+    with pytest.raises(KinematicsError, match="working branch"):
+        actuator_velocities_from_angles(JointAngles(2.6, 0.0, 1.5), v, WIDE)
+    # Fully stretched: unreachable, as joint_angles says; near the Y axis: β undefined.
+    with pytest.raises(KinematicsError, match="unreachable"):
+        actuator_velocities_from_angles(JointAngles(0.3, 0.0, 0.0), v, WIDE)
+    alpha = math.atan2(G.l1_mm, G.l2_mm)  # l1·cos α = l2·sin α: ρ = 0 with γ = π/2
+    with pytest.raises(KinematicsError, match="Y axis"):
+        actuator_velocities_from_angles(JointAngles(alpha, 0.0, math.pi / 2), v, WIDE)
+    # Near-singular, as the point form: the condition bound of the geometry.
+    angles = JointAngles(0.4, 0.0, 0.1)
+    tight = dataclasses.replace(WIDE, max_condition=10.0)
+    with pytest.raises(KinematicsError, match=r"cond\(J_i\)|singular"):
+        actuator_velocities_from_angles(angles, v, tight)
+    actuator_velocities_from_angles(JointAngles(0.4, 0.0, math.pi / 2), v, WIDE)
+
+
+def _random_rows(rng: np.random.Generator) -> tuple[Vec3, Vec3, Vec3]:
+    # Matrices from well conditioned to nearly singular: singular values spread over decades.
+    u, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    w, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    s = np.sort(10.0 ** rng.uniform(-3.0, 1.0, size=3))[::-1]
+    m = u @ np.diag(s) @ w.T
+    return (
+        (float(m[0, 0]), float(m[0, 1]), float(m[0, 2])),
+        (float(m[1, 0]), float(m[1, 1]), float(m[1, 2])),
+        (float(m[2, 0]), float(m[2, 1]), float(m[2, 2])),
+    )
+
+
+def test_the_condition_bound_never_accepts_a_matrix_beyond_the_limit() -> None:
+    rng = np.random.default_rng(7)
+    accepted = 0
+    for _ in range(3000):
+        rows = _random_rows(rng)
+        limit = float(10.0 ** rng.uniform(0.2, 2.0))
+        cond = float(np.linalg.cond(np.array(rows)))
+        if kinematics._within_condition(rows, limit * limit):
+            accepted += 1
+            assert cond <= limit * (1.0 + 1e-12)
+        elif cond * 3.0 < limit * (1.0 - 1e-9):
+            # The bound over-estimates by at most √3·√3 = 3.
+            raise AssertionError(f"bound refused cond {cond} with limit {limit}")
+    assert accepted > 300
+    assert not kinematics._within_condition(((0.0,) * 3,) * 3, 100.0)
+    assert not kinematics._within_condition(
+        ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 0.0)), 1e6
+    )
+    assert not kinematics._within_condition(
+        ((math.nan, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), 1e6
+    )
+
+
+@pytest.mark.parametrize("point", workspace_points()[::5])
+def test_the_guard_accepts_exactly_the_points_within_the_condition_limit(point: Vec3) -> None:
+    cond = condition_number(point, WIDE)
+    for limit in (cond * 0.999, cond * 1.001, 2.0 * cond, 4.0 * cond):
+        geometry = dataclasses.replace(WIDE, max_condition=limit)
+        if cond <= limit:
+            actuator_velocities(point, (1.0, 1.0, 1.0), geometry)
+        else:
+            with pytest.raises(KinematicsError, match=r"cond\(J_i\)"):
+                actuator_velocities(point, (1.0, 1.0, 1.0), geometry)
+
+
+def test_the_bound_decides_alone_on_the_reference_workspace() -> None:
+    # Over both reference trajectories and 100 mm around them the closed-form bound proves
+    # cond(J_i) ≤ 10 everywhere, so the eigenvalue solution is never needed there.
+    for point in workspace_points():
+        rows = kinematics._jacobian_rows(point, WIDE)
+        assert kinematics._within_condition(rows, G.max_condition**2)

@@ -612,3 +612,68 @@ async def test_faults_expire_and_are_listed_until_then() -> None:
 def test_sim_config_names_a_bad_field(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
         SimConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def _reference_step(
+    x: float, v: float, target: float, substeps: int, config: SimConfig
+) -> tuple[float, float]:
+    """The per-substep recurrence of the module docstring, written out independently."""
+    dt = config.substep_s
+    blend = 1.0 - math.exp(-dt / config.velocity_time_constant_s)
+    max_dv = LIMITS.max_actuator_accel_mm_s2 * dt
+    max_speed = LIMITS.max_actuator_speed_mm_s
+    for _ in range(substeps):
+        if v == target:
+            v1 = v
+        else:
+            v1 = v + min(max((target - v) * blend, -max_dv), max_dv)
+            v1 = min(max(v1, -max_speed), max_speed)
+            if target == 0.0 and abs(v1) < 1e-3:
+                v1 = 0.0
+        x += (v + v1) * dt / 2.0
+        if x <= GEOMETRY.stroke_min_mm:
+            x, v1 = GEOMETRY.stroke_min_mm, max(v1, 0.0)
+        elif x >= GEOMETRY.stroke_max_mm:
+            x, v1 = GEOMETRY.stroke_max_mm, min(v1, 0.0)
+        v = v1
+    return x, v
+
+
+@settings(max_examples=40, deadline=None)
+@given(command_sequences)
+async def test_block_integration_is_the_substep_recurrence(
+    sequence: list[tuple[float, float, float, int]],
+) -> None:
+    # The closed form for blocks without a limit and the substep loop where one acts give the
+    # recurrence itself, to rounding, whatever the commands (large steps, stops, end stops).
+    robot, clock = make(QUIET)
+    await robot.enable()
+    substeps = round(PERIOD_S / QUIET.substep_s)
+    limit = LIMITS.max_actuator_speed_mm_s
+    x = list(robot.true_lengths_mm)
+    v = list(robot.true_velocities_mm_s)
+    for v1, v2, v3, hold in sequence:
+        await robot.command((v1, v2, v3))
+        targets = [min(max(u, -limit), limit) for u in (v1, v2, v3)]
+        for _ in range(min(hold, 60)):
+            clock.step()
+            await robot.read()
+            for i in range(3):
+                x[i], v[i] = _reference_step(x[i], v[i], targets[i], substeps, QUIET)
+            assert robot.true_lengths_mm == pytest.approx(x, abs=1e-9)
+            assert robot.true_velocities_mm_s == pytest.approx(v, abs=1e-9)
+
+
+async def test_a_command_between_block_ends_takes_effect_at_its_substep() -> None:
+    # Commands at 5 ms ticks fall inside the 2 ms blocks: the physics re-bases there.
+    clock = ManualClock(period_s=0.005)
+    robot = SimRobot(DEVICE, clock.now, config=QUIET)
+    await robot.enable()
+    x, v = robot.true_lengths_mm[0], 0.0
+    for tick, u in enumerate((40.0, 40.0, -25.0, 0.0, 0.0, 10.0) * 4):
+        await robot.command((u, 0.0, 0.0))
+        clock.step()
+        await robot.read()
+        x, v = _reference_step(x, v, u, round(0.005 / QUIET.substep_s), QUIET)
+        assert robot.true_lengths_mm[0] == pytest.approx(x, abs=1e-9), tick
+        assert robot.true_velocities_mm_s[0] == pytest.approx(v, abs=1e-9), tick
