@@ -26,6 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
+import httpx
 from playwright.sync_api import Page, sync_playwright
 
 from tests.browser.stack import (
@@ -48,7 +49,10 @@ COUNTER_JS = """() => {
 }"""
 
 
-def measure(page: Page, seconds: float) -> tuple[float, int, float, int, float]:
+Measured = tuple[float, int, float, int, float]
+
+
+def measure(page: Page, seconds: float) -> Measured:
     """Count animation frames in the page for ``seconds``: mean fps, worst 1-s window (frames),
     longest frame (ms), frames over 33 ms, chart samples received per second."""
     page.evaluate(COUNTER_JS)
@@ -84,48 +88,57 @@ def main() -> int:
         if not stack.controller_available:
             print("this checkout has no `helrr controller`: nothing to measure", file=sys.stderr)
             return 1
-        client = stack.client()
-        subject = client.post("/api/v1/subjects", json={"code": "BENCH1"}).json()
-        session = client.post(
-            "/api/v1/sessions",
-            json={
-                "subject_id": subject["id"],
-                "robot_id": stack.robot_id,
-                "mode": "motomed",
-                "trajectory": {"kind": "circle"},
-                "duration_s": 2 * args.seconds + 30,
-                "period_s": args.period_ms / 1000,
-                "synthetic": True,
-            },
-        ).json()
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
-            page = browser.new_page(viewport={"width": 1280, "height": 900}, base_url=stack.url)
-            page.goto("/login")
-            page.get_by_label("Username").fill(ADMIN_USER)
-            page.get_by_label("Password").fill(ADMIN_PASSWORD)
-            page.get_by_role("button", name="Sign in").click()
-            page.get_by_role("heading", name="Subjects").wait_for()
-            page.goto(f"/sessions/{session['id']}/live")
-            page.get_by_test_id("session-status").wait_for()
-            page.evaluate("() => localStorage.setItem('helrr.pref.view3d', 'hidden')")
-            started = client.post(f"/api/v1/sessions/{session['id']}/start")
-            started.raise_for_status()
-            page.wait_for_function(
-                "() => Number(document.querySelector('[data-testid=live-charts]')"
-                ".dataset.samples) > 50",
-                timeout=30_000,
-            )
-            results = [("3-D view closed", measure(page, args.seconds))]
-            if not args.no_view:
-                page.get_by_test_id("toggle-view3d").click()
-                page.get_by_test_id("view3d").wait_for()
-                time.sleep(3)  # the view loads its scene
-                results.append(("3-D view shown", measure(page, args.seconds)))
-            browser.close()
-        client.post(f"/api/v1/sessions/{session['id']}/stop")
-        client.close()
+        with stack.client() as client:
+            measured = run(stack, client, args)
+    report(args, measured)
+    return 0
 
+
+def run(stack: Stack, client: httpx.Client, args: argparse.Namespace) -> list[tuple[str, Measured]]:
+    """Plan and start a session, measure its live page, stop the session."""
+    subject = client.post("/api/v1/subjects", json={"code": f"BENCH{os.getpid()}"}).json()
+    session = client.post(
+        "/api/v1/sessions",
+        json={
+            "subject_id": subject["id"],
+            "robot_id": stack.robot_id,
+            "mode": "motomed",
+            "trajectory": {"kind": "circle"},
+            "duration_s": 2 * args.seconds + 30,
+            "period_s": args.period_ms / 1000,
+            "synthetic": True,
+        },
+    ).json()
+    results: list[tuple[str, Measured]] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
+        page = browser.new_page(viewport={"width": 1280, "height": 900}, base_url=stack.url)
+        page.goto("/login")
+        page.get_by_label("Username").fill(ADMIN_USER)
+        page.get_by_label("Password").fill(ADMIN_PASSWORD)
+        page.get_by_role("button", name="Sign in").click()
+        page.get_by_role("heading", name="Subjects").wait_for()
+        page.evaluate("() => localStorage.setItem('helrr.pref.view3d', 'hidden')")
+        page.goto(f"/sessions/{session['id']}/live")
+        page.get_by_test_id("session-status").wait_for()
+        client.post(f"/api/v1/sessions/{session['id']}/start").raise_for_status()
+        page.wait_for_function(
+            "() => Number(document.querySelector('[data-testid=live-charts]')"
+            ".dataset.samples) > 50",
+            timeout=30_000,
+        )
+        results.append(("3-D view closed", measure(page, args.seconds)))
+        if not args.no_view:
+            page.get_by_test_id("toggle-view3d").click()
+            page.get_by_test_id("view3d").wait_for()
+            time.sleep(3)  # the view loads its scene
+            results.append(("3-D view shown", measure(page, args.seconds)))
+        browser.close()
+    client.post(f"/api/v1/sessions/{session['id']}/stop")
+    return results
+
+
+def report(args: argparse.Namespace, results: list[tuple[str, Measured]]) -> None:
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, load average "
         f"{os.getloadavg()[0]:.1f}; Chromium headless, software WebGL (SwiftShader), 1280x900"
@@ -136,7 +149,6 @@ def main() -> int:
             f"{label}: mean {fps:.1f} fps, worst 1-s window {worst} fps, longest frame "
             f"{longest_ms:.0f} ms, frames over 33 ms {slow}; live samples drawn {rate:.1f}/s"
         )
-    return 0
 
 
 if __name__ == "__main__":

@@ -256,20 +256,24 @@ class Stack:
             time.sleep(0.2)
         raise StackError(f"the backend did not answer within {timeout_s} s (see {self.logs})")
 
-    def client(self) -> httpx.Client:
-        """An httpx client signed in as the admin (cookie session, CSRF header set)."""
+    @contextlib.contextmanager
+    def client(self) -> Iterator[httpx.Client]:
+        """An httpx client signed in as the admin (cookie session, CSRF header set), closed
+        on leaving the block."""
         client = httpx.Client(base_url=self.url, timeout=10.0)
-        response = client.post(
-            "/api/v1/auth/login", json={"username": ADMIN_USER, "password": ADMIN_PASSWORD}
-        )
-        response.raise_for_status()
-        client.headers["X-CSRF-Token"] = client.cookies["helrr_csrf"]
-        return client
+        try:
+            response = client.post(
+                "/api/v1/auth/login", json={"username": ADMIN_USER, "password": ADMIN_PASSWORD}
+            )
+            response.raise_for_status()
+            client.headers["X-CSRF-Token"] = client.cookies["helrr_csrf"]
+            yield client
+        finally:
+            client.close()
 
     def _wait_robot_online(self, timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
-        client = self.client()
-        try:
+        with self.client() as client:
             while time.monotonic() < deadline:
                 self._check_alive()
                 items = client.get("/api/v1/link/robots").json()["items"]
@@ -278,8 +282,6 @@ class Stack:
                         self.robot_id = int(item["robot_id"])
                         return
                 time.sleep(0.3)
-        finally:
-            client.close()
         raise StackError(f"robot {ROBOT_NAME} did not come online in {timeout_s} s ({self.logs})")
 
     def stop(self) -> None:

@@ -106,7 +106,11 @@ def test_therapist_runs_a_session_end_to_end(page: Page, stack: Stack, shot: Sho
         expect(page.get_by_test_id("banner-latched")).to_have_count(0)
     page.get_by_role("button", name="▶ Start").click()
     expect(page.get_by_test_id("session-status")).to_have_text("running")
-    expect(page.get_by_role("button", name=re.compile("emergency stop", re.I))).to_be_visible()
+    # The emergency stop: in the page's sticky bar, and in the header for the running robot.
+    estops = page.get_by_role("button", name=re.compile("emergency stop", re.I))
+    expect(estops).to_have_count(2)
+    expect(estops.first).to_be_visible()
+    expect(estops.last).to_be_visible()
 
     # Live chart data arrive: the charts' sample count grows while the robot runs.
     charts = page.get_by_test_id("live-charts")
