@@ -13,6 +13,8 @@ Deletion rules, chosen for clinical records:
 - Deleting a robot keeps its sessions (``robot_id`` becomes NULL); a user with sessions cannot
   be deleted (``RESTRICT``), only deactivated; audit events and answers keep their text but
   lose the link to a deleted user (``SET NULL``).
+- Participation model versions cascade with their subject, their predictions with the model
+  version and with the session.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ SessionStatus = Literal["planned", "running", "paused", "completed", "aborted", 
 ParameterSource = Literal["web", "viser", "api", "controller"]
 Feeling = Literal["boredom", "relaxation", "excitement", "stress", "frustration"]
 AuditOutcome = Literal["ok", "denied", "error"]
+ParticipationScope = Literal["subject", "pooled"]
+ParticipationStatus = Literal["training", "ready", "failed"]
 
 ROLES: Final[tuple[Role, ...]] = get_args(Role)
 SEXES: Final[tuple[Sex, ...]] = get_args(Sex)
@@ -44,6 +48,8 @@ SESSION_STATUSES: Final[tuple[SessionStatus, ...]] = get_args(SessionStatus)
 PARAMETER_SOURCES: Final[tuple[ParameterSource, ...]] = get_args(ParameterSource)
 FEELINGS: Final[tuple[Feeling, ...]] = get_args(Feeling)
 AUDIT_OUTCOMES: Final[tuple[AuditOutcome, ...]] = get_args(AuditOutcome)
+PARTICIPATION_SCOPES: Final[tuple[ParticipationScope, ...]] = get_args(ParticipationScope)
+PARTICIPATION_STATUSES: Final[tuple[ParticipationStatus, ...]] = get_args(ParticipationStatus)
 
 NAMING_CONVENTION: Final[dict[str, str]] = {
     "ix": "ix_%(table_name)s_%(column_0_N_name)s",
@@ -313,6 +319,58 @@ class AuditEvent(Base):
     object_id: Mapped[str | None] = mapped_column(sa.String(64))
     outcome: Mapped[AuditOutcome] = mapped_column(_choice(AUDIT_OUTCOMES, "audit_outcome"))
     detail: Mapped[dict[str, Any] | None]
+
+
+class ParticipationModel(Base):
+    """One trained version of a participation model: per subject, or pooled (subject NULL).
+
+    Written by ``backend.participation_service``: ``progress`` (0–1) while training, then the
+    cross-validated ``evaluation`` of every candidate and the ``chosen_model`` (best MAE).
+    """
+
+    __tablename__ = "participation_models"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    scope: Mapped[ParticipationScope] = mapped_column(
+        _choice(PARTICIPATION_SCOPES, "participation_scope")
+    )
+    subject_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("subjects.id", ondelete="CASCADE"), index=True
+    )
+    version: Mapped[int]
+    status: Mapped[ParticipationStatus] = mapped_column(
+        _choice(PARTICIPATION_STATUSES, "participation_status"), default="training"
+    )
+    progress: Mapped[float] = mapped_column(default=0.0)
+    message: Mapped[str] = mapped_column(sa.Text, default="")
+    include_synthetic: Mapped[bool] = mapped_column(default=True)
+    chosen_model: Mapped[str | None] = mapped_column(sa.String(32))
+    n_sessions: Mapped[int] = mapped_column(default=0)
+    training: Mapped[dict[str, Any] | None]
+    evaluation: Mapped[dict[str, Any] | None]
+    created_by_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("users.id", ondelete="SET NULL")
+    )
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[dt.datetime | None]
+
+
+class ParticipationPrediction(Base):
+    """A model version's predicted score for one completed session (answered or not)."""
+
+    __tablename__ = "participation_predictions"
+    __table_args__ = (sa.UniqueConstraint("model_id", "session_id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    model_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("participation_models.id", ondelete="CASCADE")
+    )
+    session_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("training_sessions.id", ondelete="CASCADE"), index=True
+    )
+    predicted_score: Mapped[float]
+    in_training: Mapped[bool] = mapped_column(default=False)
 
 
 #: Tables in an order in which each only references tables before it; delete in reverse.

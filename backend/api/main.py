@@ -12,6 +12,7 @@ from backend.api.routes import (
     exports,
     health,
     live,
+    participation,
     questionnaires,
     robots,
     session_control,
@@ -47,5 +48,6 @@ api_router.include_router(events.router, responses=COMMON_ERRORS)
 api_router.include_router(telemetry.router, responses=COMMON_ERRORS)
 api_router.include_router(exports.router, responses=COMMON_ERRORS)
 api_router.include_router(session_control.router, responses=COMMON_ERRORS)
+api_router.include_router(participation.router, responses=COMMON_ERRORS)
 api_router.include_router(live.router)
 api_router.include_router(robot_link.router)
