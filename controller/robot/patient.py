@@ -19,6 +19,17 @@ Behaviour model (one update per call, O(1), no allocation in the delay line):
 - **Effort.** A PI controller on the perceived speed in the intended direction sets the force
   magnitude, limited by the current strength. Fatigue lowers the strength over a task by
   ``fatigue_per_min`` (fraction per minute); strength recovers between tasks.
+- **Anti-windup.** Once the pedal has followed the patient in its current direction, a pedal
+  that stops under its push (below 2 mm/s) is being held — a pause, a spasm hold, a stop. After
+  0.5 s of pushing against it (at most 5 N harder than when it last moved) the patient rests
+  (its effort fades with a 0.2 s time constant), then tries again for 0.5 s; each try may
+  spend a quarter more effort than the last (up to 60 % of its strength), the first rest lasts
+  1 s and the others 2 s, until the pedal moves: it neither winds its effort up through a
+  hold nor gives up for good. A pedal that never moved keeps it straining (it cannot tell that from
+  needing more force). And while the pedal follows but no longer speeds up with more force
+  (the robot's speed cap, the reduced speed after a spasm), the effort stops a quarter plus
+  5 N above the effort of the last clear gain in speed (over the fastest of 0.5–2 s before),
+  and the integrator is clamped with it.
 - **Sign.** MOTomed: push while the pedal's intended motion has a component away from the hip
   (the extension half of the circle), pull over the flexion half — the force crosses zero twice
   per cycle. CPM: push while heading forward (+d), pull while heading back; the patient turns
@@ -97,6 +108,34 @@ _STALL_SPEED_FRACTION: Final = 0.1
 _STALL_TIME_S: Final = 0.2
 _PACE_LIMITS: Final = (0.7, 1.6)
 _PACE_GAIN: Final = 0.5
+_HELD_TRY_S: Final = 0.5
+"""How long the patient pushes against a pedal that stopped before it rests, s (and how long
+each new try lasts)."""
+_HELD_REST_S: Final = 1.0
+_HELD_REST_MAX_S: Final = 2.0
+"""The first rest, s; each further one lasts twice as long, up to _HELD_REST_MAX_S (so a
+pedal released during a rest is found moving again within that)."""
+_HELD_ESCALATION: Final = 1.25
+_HELD_MAX_FRACTION: Final = 0.6
+"""Each try may spend this factor more effort than the last (the first: _GAIN_EFFORT_N over
+the effort that last moved the pedal), up to _HELD_MAX_FRACTION of the strength."""
+_RELAX_TIME_CONSTANT_S: Final = 0.2
+"""Time constant of the effort's fading while resting, s."""
+_GAIN_SPEED_FRACTION: Final = 0.02
+_GAIN_SPEED_MM_S: Final = 0.5
+"""A speed above the best one by this fraction plus mm/s counts as a gain."""
+_GAIN_EFFORT_FRACTION: Final = 0.25
+_GAIN_EFFORT_N: Final = 5.0
+"""Effort beyond the effort of the last gain, as a fraction plus newtons, the patient spends
+without a further gain."""
+_GAIN_WINDOW_S: Final = 2.0
+_GAIN_LAG_S: Final = 0.5
+_GAIN_BLOCK_S: Final = 0.25
+"""A gain is judged against the fastest speed between _GAIN_WINDOW_S and _GAIN_LAG_S ago (in
+blocks of _GAIN_BLOCK_S): the lag spans the pedal's response to a change of effort, the window
+spans the dips of the force's sign changes, so neither is mistaken for a gain."""
+_MOVING_MM_S: Final = 2.0
+"""Slower than this (mm/s) in the intended direction, the pedal counts as stopped."""
 
 
 class PatientError(ValueError):
@@ -302,15 +341,30 @@ class QuestionnaireAnswer:
 
 
 class _DelayLine:
-    """Pedal position and velocity seen ``delay_s`` late; fixed capacity, amortised O(1)."""
+    """Pedal position and velocity seen ``delay_s`` late; fixed capacity, amortised O(1).
 
-    __slots__ = ("_data", "_delay_s", "_last_push_s", "_read", "_size", "_written")
+    The ring keeps references to the caller's (immutable) tuples, so nothing is copied or
+    allocated per sample.
+    """
+
+    __slots__ = (
+        "_delay_s",
+        "_last_push_s",
+        "_pedals",
+        "_read",
+        "_size",
+        "_times",
+        "_velocities",
+        "_written",
+    )
 
     def __init__(self, delay_s: float) -> None:
         self._delay_s = delay_s
         self._size = math.ceil(delay_s / PERCEPTION_PERIOD_S) + 4
-        # One flat list: [t, px, py, pz, vx, vy, vz] per slot.
-        self._data = [0.0] * (7 * self._size)
+        zero: Vec3 = (0.0, 0.0, 0.0)
+        self._times = [0.0] * self._size
+        self._pedals = [zero] * self._size
+        self._velocities = [zero] * self._size
         self._written = 0
         self._read = 0
         self._last_push_s = -math.inf
@@ -320,31 +374,86 @@ class _DelayLine:
         self._read = 0
         self._last_push_s = -math.inf
 
-    def push(self, t_s: float, pedal_mm: Vec3, velocity_mm_s: Vec3) -> None:
-        if self._written and t_s - self._last_push_s < PERCEPTION_PERIOD_S:
-            return
-        base = 7 * (self._written % self._size)
-        data = self._data
-        data[base] = t_s
-        data[base + 1], data[base + 2], data[base + 3] = pedal_mm
-        data[base + 4], data[base + 5], data[base + 6] = velocity_mm_s
-        self._written += 1
-        self._last_push_s = t_s
-        if self._written - self._read > self._size:
-            self._read = self._written - self._size
-
-    def delayed(self, t_s: float) -> tuple[Vec3, Vec3]:
-        """The newest sample at least ``delay_s`` old (the oldest kept one if none is)."""
-        horizon = t_s - self._delay_s
-        data = self._data
+    def see(self, t_s: float, pedal_mm: Vec3, velocity_mm_s: Vec3) -> tuple[Vec3, Vec3]:
+        """Record the pedal at ``t_s`` (at most every PERCEPTION_PERIOD_S) and return the newest
+        sample at least ``delay_s`` old (the oldest kept one if none is)."""
         size = self._size
-        while self._read + 1 < self._written and data[7 * ((self._read + 1) % size)] <= horizon:
-            self._read += 1
-        base = 7 * (self._read % size)
-        return (
-            (data[base + 1], data[base + 2], data[base + 3]),
-            (data[base + 4], data[base + 5], data[base + 6]),
-        )
+        written = self._written
+        times = self._times
+        if not written or t_s - self._last_push_s >= PERCEPTION_PERIOD_S:
+            slot = written % size
+            times[slot] = t_s
+            self._pedals[slot] = pedal_mm
+            self._velocities[slot] = velocity_mm_s
+            written += 1
+            self._written = written
+            self._last_push_s = t_s
+            if written - self._read > size:
+                self._read = written - size
+        horizon = t_s - self._delay_s
+        read = self._read
+        while read + 1 < written and times[(read + 1) % size] <= horizon:
+            read += 1
+        self._read = read
+        slot = read % size
+        return self._pedals[slot], self._velocities[slot]
+
+
+class _LaggedMax:
+    """The largest value seen between ``window_s`` and ``lag_s`` seconds ago, kept as the
+    maxima of blocks of ``block_s``; O(1) per value, no allocation."""
+
+    __slots__ = ("_block_end_s", "_block_max", "_block_s", "_blocks", "_index", "_lag", "_max")
+
+    def __init__(self, window_s: float, lag_s: float, block_s: float) -> None:
+        self._block_s = block_s
+        self._blocks = [-math.inf] * max(1, round((window_s - lag_s) / block_s))
+        self._lag = [-math.inf] * max(0, round(lag_s / block_s))
+        self.reset()
+
+    def reset(self) -> None:
+        blocks = self._blocks
+        for i in range(len(blocks)):
+            blocks[i] = -math.inf
+        lag = self._lag
+        for i in range(len(lag)):
+            lag[i] = -math.inf
+        self._index = 0
+        self._block_end_s = math.nan
+        self._block_max = -math.inf
+        self._max = -math.inf
+
+    def update(self, t_s: float, value: float) -> float:
+        """Add ``value`` seen at ``t_s`` (s, non-decreasing); return the lagged maximum."""
+        if not t_s < self._block_end_s:  # a block ended (or the first value: NaN)
+            self._close_blocks(t_s)
+        self._block_max = max(self._block_max, value)
+        return self._max
+
+    def _close_blocks(self, t_s: float) -> None:
+        if self._block_end_s != self._block_end_s:
+            self._block_end_s = t_s + self._block_s
+            return
+        blocks = self._blocks
+        lag = self._lag
+        while t_s >= self._block_end_s:
+            # The newest block enters the lag line; the one leaving it enters the window.
+            if lag:
+                leaving = lag[0]
+                lag[:-1] = lag[1:]
+                lag[-1] = self._block_max
+            else:
+                leaving = self._block_max
+            blocks[self._index] = leaving
+            self._index = (self._index + 1) % len(blocks)
+            self._block_max = -math.inf
+            self._block_end_s += self._block_s
+            if t_s - self._block_end_s > self._block_s * (len(blocks) + len(lag)):
+                # A long gap: everything in the window is older than the window.
+                self.reset()
+                self._block_end_s = t_s + self._block_s
+                return
+        self._max = max(blocks)
 
 
 class VirtualPatient:
@@ -360,6 +469,7 @@ class VirtualPatient:
         self.profile = profile if profile is not None else PatientProfile()
         self._rng = random.Random(seed)
         self._delay = _DelayLine(self.profile.reaction_delay_s)
+        self._recent = _LaggedMax(_GAIN_WINDOW_S, _GAIN_LAG_S, _GAIN_BLOCK_S)
         self._trajectory: Trajectory | None = None
         self._mode: TaskMode = "motomed"
         self._direction_sign = 1.0
@@ -375,10 +485,21 @@ class VirtualPatient:
         self._noise_decay = 0.0
         self._noise_gain = 0.0
         self._muscle_blend = 0.0
+        self._relax_decay = 1.0
         self._reset_task_state()
 
     def _reset_task_state(self) -> None:
         self._t0_s: float | None = None
+        self._task_t0_s = 0.0
+        self._engaged = False
+        self._held_s = 0.0
+        self._hold_tries = 0
+        self._hold_resting = False
+        self._hold_phase_end_s = _HELD_TRY_S
+        self._moving_effort_n = 0.0
+        self._gain_effort_n = 0.0
+        self._effort_n = 0.0
+        self._recent.reset()
         self._t_last_s = -math.inf
         self._integral_n = 0.0
         self._muscle_n = 0.0
@@ -514,29 +635,23 @@ class VirtualPatient:
         self._noise_decay = decay
         self._noise_gain = profile.noise_n * math.sqrt(1.0 - decay * decay)
         self._muscle_blend = 1.0 - math.exp(-dt_s / profile.muscle_time_constant_s)
+        self._relax_decay = math.exp(-dt_s / _RELAX_TIME_CONSTANT_S)
         self._factors_dt_s = dt_s
 
     def _begin(self, t_s: float) -> None:
         self._t0_s = t_s
+        self._task_t0_s = t_s
         self._cycle_start_s = t_s
         rate = self.profile.spasm_rate_per_min
         if rate > 0.0:
             self._next_random_spasm_s = t_s + self._rng.expovariate(rate / 60.0)
         self._schedule_spasm_check()
 
-    def _strength_n(self, t_s: float) -> float:
-        if self._fatigue_rate_per_s == 0.0:
-            return self.profile.strength_n
-        elapsed_s = t_s - (self._t0_s if self._t0_s is not None else t_s)
-        return self.profile.strength_n * math.exp(self._fatigue_rate_per_s * elapsed_s)
-
     def _voluntary(self, t_s: float, dt_s: float, pedal_mm: Vec3, velocity_mm_s: Vec3) -> float:
         trajectory = self._trajectory
         assert trajectory is not None
         profile = self.profile
-        delay = self._delay
-        delay.push(t_s, pedal_mm, velocity_mm_s)
-        seen_mm, seen_velocity = delay.delayed(t_s)
+        seen_mm, seen_velocity = self._delay.see(t_s, pedal_mm, velocity_mm_s)
         try:
             tx, ty, tz = trajectory.tangent(seen_mm)
         except TrajectoryError:
@@ -593,15 +708,86 @@ class VirtualPatient:
                 )
                 self._stalled_s = 0.0
             self._sign = sign
+            # A new direction: the pedal has yet to follow the patient in it.
+            self._engaged = False
 
-        strength_n = self._strength_n(t_s)
+        # Anti-windup, 1: once the pedal has followed the patient (engaged), a pedal that stops
+        # under its push is being held by the robot (a pause, a spasm hold, a stop). A person
+        # then relaxes instead of pushing ever harder: after _HELD_TRY_S it rests (its effort
+        # fades), then tries again for _HELD_TRY_S, each try allowed a little more effort than
+        # the last (_HELD_ESCALATION over the effort that last moved the pedal, up to
+        # _HELD_MAX_FRACTION of its strength) and each rest twice as long (up to
+        # _HELD_REST_MAX_S): a robot that now needs more force (a higher F_i) is found out
+        # within seconds, a long pause never winds it up to its strength. A pedal that never
+        # moved (a map the patient is too weak for) keeps it straining: it cannot tell that
+        # from needing more force.
+        moving = speed >= _MOVING_MM_S
+        resting = False
+        hold_ceiling_n = math.inf
+        if moving:
+            self._engaged = True
+            self._held_s = 0.0
+            self._hold_tries = 0
+            self._hold_resting = False
+            self._hold_phase_end_s = _HELD_TRY_S
+        elif self._engaged:
+            held_s = self._held_s + dt_s
+            self._held_s = held_s
+            if held_s >= self._hold_phase_end_s:
+                if self._hold_resting:
+                    self._hold_resting = False
+                    self._hold_tries += 1
+                    self._hold_phase_end_s = held_s + _HELD_TRY_S
+                else:
+                    self._hold_resting = True
+                    self._hold_phase_end_s = held_s + min(
+                        _HELD_REST_S * 2.0**self._hold_tries, _HELD_REST_MAX_S
+                    )
+            resting = self._hold_resting
+            hold_ceiling_n = self._moving_effort_n * _HELD_ESCALATION**self._hold_tries
+            hold_ceiling_n = (
+                max(
+                    min(hold_ceiling_n, _HELD_MAX_FRACTION * profile.strength_n),
+                    self._moving_effort_n,
+                )
+                + _GAIN_EFFORT_N
+            )
+
+        fatigue = self._fatigue_rate_per_s
+        strength_n = (
+            profile.strength_n
+            if fatigue == 0.0
+            else profile.strength_n * math.exp(fatigue * (t_s - self._task_t0_s))
+        )
+        # Anti-windup, 2 (diminishing returns): the patient remembers the effort at which the
+        # pedal last went clearly faster than at any time in a recent window (a gain).
+        # While the pedal follows, pushing beyond that effort (by _GAIN_EFFORT_FRACTION plus
+        # _GAIN_EFFORT_N) without a further gain does not pay, so the effort stops there: the
+        # speed is then capped by the robot (its speed limit, the reduced speed after a spasm),
+        # not by the patient's force, and more force would only strain it.
+        ceiling_n = strength_n if hold_ceiling_n > strength_n else hold_ceiling_n
+        recent_mm_s = self._recent.update(t_s, speed)
+        if speed > recent_mm_s * (1.0 + _GAIN_SPEED_FRACTION) + _GAIN_SPEED_MM_S:
+            self._gain_effort_n = self._effort_n
+        elif moving and self._engaged:
+            ceiling_n = min(
+                strength_n, self._gain_effort_n * (1.0 + _GAIN_EFFORT_FRACTION) + _GAIN_EFFORT_N
+            )
         error_mm_s = target_mm_s - speed
-        integral_n = self._integral_n
-        if t_s >= self._hold_until_s:
-            integral_n += profile.speed_ki_n_per_mm * error_mm_s * dt_s
-        integral_n = min(max(integral_n, 0.0), strength_n)
-        self._integral_n = integral_n
-        effort_n = min(max(integral_n + profile.speed_kp_n_per_mm_s * error_mm_s, 0.0), strength_n)
+        proportional_n = profile.speed_kp_n_per_mm_s * error_mm_s
+        if resting:
+            effort_n = self._effort_n * self._relax_decay
+        else:
+            integral_n = self._integral_n
+            if t_s >= self._hold_until_s:
+                integral_n += profile.speed_ki_n_per_mm * error_mm_s * dt_s
+            # The integrator never holds more than the effort may reach (classic anti-windup).
+            integral_n = min(max(integral_n, 0.0), max(ceiling_n - proportional_n, 0.0))
+            self._integral_n = integral_n
+            effort_n = min(max(integral_n + proportional_n, 0.0), ceiling_n)
+            if moving:
+                self._moving_effort_n = effort_n
+        self._effort_n = effort_n
         if dt_s <= 0.0:
             return self._muscle_n
         muscle_n = self._muscle_n + (sign * effort_n - self._muscle_n) * self._muscle_blend

@@ -359,13 +359,13 @@ def test_a_custom_case_has_no_paper_reference() -> None:
 @pytest.mark.slow
 def test_the_paper_literal_values_are_too_slow_for_the_cadence() -> None:
     """With k_l = 0.75 mm/(N·s) and V_lm = 7 mm/s as printed, 8 cycles/min (≈ 84 mm/s) needs
-    ≈ 1350 N: the patient strains past the spasm threshold, the supervisor pauses the session
-    and, since the patient keeps straining, the pause never ends; the experiment stops it."""
+    ≈ 1350 N: the patient strains past the spasm threshold and the supervisor pauses the
+    session; held, the patient relaxes, so the pause ends, but it strains again after each."""
     config = RunConfig(duration_s=6.0, params=PRESETS["paper-literal"])
     run = run_case(CASES["motomed-cw"], config)
-    assert not run.finished
-    assert "spasm" in run.safety_events
-    assert run.end_reason.startswith("not finished")
+    assert run.finished
+    assert run.safety_events.count("spasm") >= 2  # the first pause ended, the strain came back
+    assert run.end_reason in ("program complete", "safe stop: spasm_limit")
     assert run.final_state == "stopped"
     metrics = force_velocity_metrics(run)
     assert metrics.peak_push_n > 120.0

@@ -8,11 +8,13 @@ from dataclasses import dataclass
 
 import pytest
 
+from controller.clock import SimClock
 from controller.device import load_default_device
 from controller.features import zero_crossings
-from controller.fpvc import FPVCParams, desired_velocity
+from controller.fpvc import DEFAULT_PARAMS, PAPER_LITERAL_PARAMS, FPVCParams, desired_velocity
 from controller.kalman import ScalarKalman
 from controller.kinematics import Vec3, actuator_velocities, forward
+from controller.loop import ControlLoop, SessionSummary, StateChanged, run_session
 from controller.robot.patient import (
     DEFAULT_CADENCE_CPM,
     FEELINGS,
@@ -26,6 +28,9 @@ from controller.robot.patient import (
     sample_profile,
 )
 from controller.robot.sim import SimRobot
+from controller.safety import SafetyEvent
+from controller.session import SessionSpec
+from controller.states import State
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Trajectory
 
 PERIOD_S = 0.002
@@ -464,3 +469,137 @@ def test_a_pedal_on_the_circle_axis_gets_no_voluntary_force_instead_of_an_error(
     forces = [patient.force_n(0.002 * k, centre, (0.0, 0.0, 0.0)) for k in range(200)]
     assert all(math.isfinite(f) for f in forces)
     assert max(abs(f) for f in forces) == 0.0
+
+
+# -- anti-windup: a held pedal, a capped speed, a spasm pause in the control loop ----------------
+
+
+def constrained_loop(
+    profile: PatientProfile,
+    seconds: float,
+    *,
+    hold: tuple[float, float] = (math.inf, math.inf),
+    cap_mm_s: float = math.inf,
+    params_after: tuple[float, FPVCParams] | None = None,
+) -> Run:
+    """``path_loop`` on the circle, with the robot holding the pedal still for ``hold`` (s, from
+    and to), capping its speed at ``cap_mm_s``, or switching the map at a time."""
+    patient = VirtualPatient(profile, seed=0)
+    patient.start_task(DEFAULT_CIRCLE, "motomed", "ccw")
+    kalman = ScalarKalman()
+    sensor = random.Random(1000)
+    blend = 1.0 - math.exp(-PERIOD_S / 0.05)
+    s_mm = 0.75 * DEFAULT_CIRCLE.length_mm
+    v_mm_s = 0.0
+    travelled = 0.0
+    params = FPVCParams()
+    run = Run(patient, [], [], [], [], [])
+    for k in range(round(seconds / PERIOD_S)):
+        t_s = k * PERIOD_S
+        if params_after is not None and t_s >= params_after[0]:
+            params = params_after[1]
+        point = DEFAULT_CIRCLE.point_at(s_mm / DEFAULT_CIRCLE.length_mm)
+        tx, ty, tz = DEFAULT_CIRCLE.tangent(point)
+        force = patient.force_n(t_s, point, (v_mm_s * tx, v_mm_s * ty, v_mm_s * tz))
+        filtered = kalman.update(force + sensor.gauss(0.0, 0.5))
+        target = min(desired_velocity(point, filtered, DEFAULT_CIRCLE, params).v_t_mm_s, cap_mm_s)
+        v_mm_s = 0.0 if hold[0] <= t_s < hold[1] else v_mm_s + (target - v_mm_s) * blend
+        s_mm += v_mm_s * PERIOD_S
+        travelled += abs(v_mm_s) * PERIOD_S
+        run.times_s.append(t_s)
+        run.force_n.append(force)
+        run.filtered_n.append(filtered)
+        run.travelled_mm.append(travelled)
+        run.along_mm.append(s_mm)
+    return run
+
+
+def _between(run: Run, values: list[float], start_s: float, end_s: float) -> list[float]:
+    return [v for t, v in zip(run.times_s, values, strict=True) if start_s <= t < end_s]
+
+
+def test_a_held_pedal_makes_the_patient_rest_and_try_again_without_winding_up() -> None:
+    run = constrained_loop(QUIET, 24.0, hold=(6.0, 16.0))
+    before = statistics.fmean(abs(f) for f in _between(run, run.force_n, 4.0, 6.0))
+    held = [abs(f) for f in _between(run, run.force_n, 6.0, 16.0)]
+    assert 15.0 < before < 35.0
+    # Pushing on against a still pedal for 10 s used to wind the effort up to the strength;
+    # now it stays well below it, and below the 120 N spasm threshold of a session.
+    assert max(held) < 100.0 < QUIET.strength_n
+    magnitude = [abs(f) for f in run.force_n]
+    assert min(_between(run, magnitude, 7.0, 9.0)) < 1.0  # it rests …
+    first_try = max(_between(run, magnitude, 6.0, 7.0))
+    assert max(_between(run, magnitude, 12.0, 16.0)) > 1.5 * first_try  # … and tries harder
+    # Released, it gets the pedal going again with an ordinary effort.
+    moved = run.travelled_mm
+    assert moved[-1] - _between(run, moved, 20.0, 24.0)[0] > 200.0
+    assert max(_between(run, magnitude, 18.0, 24.0)) < 2.5 * before
+
+
+def test_a_pedal_that_needs_more_force_after_a_hold_is_still_found_out() -> None:
+    # The therapist raises F_i to 45 N while the pedal is held: the patient's tries grow.
+    run = constrained_loop(QUIET, 30.0, hold=(6.0, 8.0), params_after=(6.0, FPVCParams(f_i_n=45.0)))
+    moved = run.travelled_mm
+    assert moved[-1] - _between(run, moved, 25.0, 30.0)[0] > 300.0
+    assert max(abs(f) for f in _between(run, run.force_n, 25.0, 30.0)) > 45.0
+
+
+def test_a_speed_cap_below_the_cadence_does_not_wind_the_effort_up() -> None:
+    # The robot goes no faster than 40 mm/s (say, the reduced speed after a spasm): pushing
+    # harder gains nothing, so the patient does not strain toward its strength.
+    run = constrained_loop(QUIET, 30.0, cap_mm_s=40.0)
+    late = [abs(f) for f in _between(run, run.force_n, 10.0, 30.0)]
+    assert max(late) < 0.4 * QUIET.strength_n
+    assert run.cadence_cpm(DEFAULT_CIRCLE.length_mm, start_s=10.0) == pytest.approx(
+        60.0 * 40.0 / DEFAULT_CIRCLE.length_mm, rel=0.1
+    )
+    assert run.patient.answer_questionnaire().hidden.strain == 0.0
+
+
+async def spasm_session(
+    params: FPVCParams, profile: PatientProfile
+) -> tuple[SessionSummary, list[SafetyEvent], list[StateChanged]]:
+    """A 20-s MOTomed session through the control loop on the simulated robot."""
+    device = load_default_device()
+    clock = SimClock()
+    patient = VirtualPatient(profile, seed=3)
+    robot = SimRobot(device, clock.now, patient=patient, seed=3)
+    robot.place(DEFAULT_CIRCLE.point_at(0.0))
+    loop = ControlLoop(robot, device, clock)
+    await loop.run(until=lambda: loop.state is State.READY, max_ticks=10)
+    spec = SessionSpec(session_id="s", mode="motomed", duration_s=20.0, params=params)
+    patient.start_task(spec.trajectory.build(), "motomed", "ccw")
+    summary = await run_session(loop, spec, max_s=60.0)
+    events = loop.events.drain()
+    return (
+        summary,
+        [e for e in events if isinstance(e, SafetyEvent)],
+        [e for e in events if isinstance(e, StateChanged)],
+    )
+
+
+def _resumes(changes: list[StateChanged]) -> list[StateChanged]:
+    return [c for c in changes if c.reason.startswith("spasm pause over")]
+
+
+async def test_a_default_patient_resumes_after_a_spasm_pause_and_carries_on() -> None:
+    # Held through the 3 s pause, the patient used to wind its push up past the 120 N spasm
+    # threshold, so the session paused again right after resuming (and again …).
+    profile = PatientProfile(spasms=(Spasm(at_s=5.0, amplitude_n=180.0, duration_s=0.5),))
+    summary, safety, changes = await spasm_session(DEFAULT_PARAMS, profile)
+    assert [e.kind for e in safety] == ["spasm"]
+    assert len(_resumes(changes)) == 1
+    assert summary.reason == "program complete" and summary.spasms == 1
+    assert summary.cycles >= 2
+
+
+async def test_a_paper_literal_session_resumes_after_each_spasm_pause() -> None:
+    # With the printed values the patient strains past the threshold by itself (≈ 25 mm/s at
+    # full strength, far below its cadence). Held, it relaxes, so every pause ends; it strains
+    # again after each, and the spasm streak ends the session in a safe stop.
+    summary, safety, changes = await spasm_session(PAPER_LITERAL_PARAMS, PatientProfile())
+    spasms = [e for e in safety if e.kind == "spasm"]
+    assert len(spasms) >= 2
+    assert len(_resumes(changes)) == len(spasms)
+    assert summary.final_state is State.STOPPED
+    assert summary.reason in ("program complete", "safe stop: spasm_limit")
