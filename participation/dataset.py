@@ -175,8 +175,7 @@ class Dataset:
 
     def subset(self, indices: Iterable[int] | npt.NDArray[np.intp]) -> Dataset:
         """The sessions at ``indices`` (in that order)."""
-        idx = np.asarray(list(indices) if not isinstance(indices, np.ndarray) else indices)
-        idx = idx.astype(np.intp)
+        idx = np.asarray(indices if isinstance(indices, np.ndarray) else list(indices), np.intp)
         return Dataset(tuple(self.records[i] for i in idx.tolist()), self.y[idx])
 
     def for_subject(self, subject: str) -> Dataset:

@@ -119,6 +119,10 @@ class BPConfig:
             raise ModelError(f"report_every must be ≥ 1, got {self.report_every}")
 
 
+DEFAULT_BP: Final = BPConfig()
+"""Table 3's BP settings."""
+
+
 @dataclass(frozen=True)
 class PSOConfig:
     """Particle swarm settings (Table 3) and the search box (ours).
@@ -254,10 +258,6 @@ def train_bp(
     return BPResult(weights=w, mse=mse, epochs=epoch, stop_reason=reason)
 
 
-DEFAULT_BP: Final = BPConfig()
-"""Table 3's BP settings."""
-
-
 @dataclass(frozen=True)
 class PSOResult:
     """The swarm's best position (flattened weights), its MSE and the best MSE per iteration
@@ -365,8 +365,11 @@ class NetworkPredictor:
         return self.y_scaler.inverse(z[:, None])[:, 0]
 
 
-def _scaled(data: Dataset, inputs: tuple[str, ...]) -> tuple[MinMaxScaler, MinMaxScaler, Array,
-                                                              Array]:  # fmt: skip
+_Scaled = tuple[MinMaxScaler, MinMaxScaler, Array, Array]
+
+
+def _scaled(data: Dataset, inputs: tuple[str, ...]) -> _Scaled:
+    """Input and target scalers fitted on ``data``, and the scaled inputs and targets."""
     if len(data) < MIN_TRAINING_SESSIONS:
         raise ModelError(
             f"a network needs at least {MIN_TRAINING_SESSIONS} sessions with a score, "

@@ -156,3 +156,18 @@ def test_too_few_sessions_and_bad_settings_are_refused() -> None:
         BPConfig(momentum=1.0)
     with pytest.raises(ModelError, match="position_bound"):
         PSOConfig(position_bound=0.0)
+
+
+def test_scaling_is_fitted_on_the_training_data_only() -> None:
+    data = build_dataset(sweep_records("A", preferred_n=25.0))
+    ordered = np.argsort(data.matrix(("mav_n",))[:, 0])
+    train, test = data.subset(ordered[:20]), data.subset(ordered[20:])
+    quick = PSOBP(pso=PSOConfig(swarm=4, iterations=2), bp=BPConfig(epochs=2))
+    predictor = quick.fit(train)
+    z_train = predictor.x_scaler.transform(train.matrix(predictor.inputs))
+    assert z_train[:, 0].min() == -1.0 and z_train[:, 0].max() == 1.0
+    # The held-out sessions (the 10 largest MAVs) lie beyond the training range.
+    z_test = predictor.x_scaler.transform(test.matrix(predictor.inputs))
+    assert z_test[:, 0].min() > 1.0
+    y_span = predictor.y_scaler.inverse(np.array([[-1.0], [1.0]]))[:, 0]
+    assert y_span.tolist() == [train.y.min(), train.y.max()]
