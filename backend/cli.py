@@ -1,5 +1,5 @@
 """Backend commands of ``helrr``: ``serve``, ``db upgrade|current``, ``user create``,
-``robot register``.
+``robot register``, ``up``.
 
 Settings come from the environment (``DATABASE_URL``, ``HELRR_DATA_DIR`` …). Commands that
 touch the data refuse a database that is not at the code's migration head and say to run
@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 from typing import Any
 
 logger = logging.getLogger(__name__)
@@ -51,6 +52,26 @@ def add_commands(subparsers: Any) -> None:
         "--password-stdin", action="store_true", help="read the password from the first stdin line"
     )
     create.set_defaults(handler=_user_create)
+
+    up = subparsers.add_parser(
+        "up",
+        help="run everything on this machine: backend on SQLite, a simulated robot, the web UI",
+        description="Upgrade the SQLite database in --data-dir, create a demo admin on the first "
+        "run (its password is printed once), register the simulated robot 'sim-1', build the web "
+        "UI when needed (npm), then run the backend and one simulated controller with its 3-D "
+        "view until Ctrl-C.",
+    )
+    up.add_argument("--port", type=int, default=8000, help="the backend's TCP port (default 8000)")
+    up.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    up.add_argument(
+        "--data-dir", type=Path, default=Path("data"), help="database, tokens, journal (./data)"
+    )
+    up.add_argument(
+        "--view-port", type=int, default=8080, help="the 3-D view's port on 127.0.0.1 (8080)"
+    )
+    up.add_argument("--no-build", action="store_true", help="do not build the web UI")
+    up.add_argument("--no-controller", action="store_true", help="run the backend alone")
+    up.set_defaults(handler=_up)
 
     robot = subparsers.add_parser("robot", help="robot registrations")
     robot_commands = robot.add_subparsers(
@@ -230,3 +251,19 @@ def _robot_register(args: argparse.Namespace) -> int:
     print(f"registered robot {robot.name!r} (id {robot.id})")
     print(f"robot token (shown once): {token}")
     return 0
+
+
+def _up(args: argparse.Namespace) -> int:
+    _quiet_alembic(args)
+    from backend.up import UpOptions, run  # noqa: PLC0415
+
+    return run(
+        UpOptions(
+            port=args.port,
+            host=args.host,
+            data_dir=args.data_dir,
+            view_port=args.view_port,
+            build_frontend=not args.no_build,
+            controller=not args.no_controller,
+        )
+    )
