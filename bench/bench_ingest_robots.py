@@ -1,0 +1,295 @@
+"""How many simulated robots, each streaming telemetry at the default 500 Hz over the robot link,
+one backend ingests with zero loss on this machine.
+
+The backend runs as ``helrr serve`` in a process of its own (SQLite in a temporary directory by
+default, or ``--database URL``). Each simulated robot is a lightweight sender in this process: it
+dials ``/api/v1/robot/link`` with its own robot token, says hello, then sends one real 50-sample
+``telemetry`` chunk every 100 ms (deadline-scheduled: 500 samples/s) and a ``status`` at 2 Hz,
+and reads the backend's cumulative acks. For each robot count the run reports chunks sent,
+acknowledged and stored, ack latency (send → ack) p50/p99/max, and the verdict: zero loss means
+every chunk sent was acknowledged and is stored, and the backend kept up (p99 ack latency
+under ``--max-p99-s``, no backlog growing at the end).
+
+    .venv/bin/python bench/bench_ingest_robots.py                      # 1, 5, 10, 20, 40, 60, 80
+    .venv/bin/python bench/bench_ingest_robots.py --robots 10 30 --duration 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import sqlalchemy as sa
+from websockets.asyncio.client import ClientConnection, connect
+
+from backend.api.routes.robots import register_robot
+from backend.db import make_engine, make_session_factory, upgrade_database
+from backend.models import Subject, TelemetryChunk, TrainingSession, User
+from controller.device import load_default_device
+from controller.link.messages import PROTOCOL_VERSION
+from controller.telemetry import TELEMETRY_COLUMNS
+
+CHUNK_SAMPLES = 50
+CHUNK_PERIOD_S = 0.1
+STATUS_PERIOD_S = 0.5
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port: int = probe.getsockname()[1]
+    return port
+
+
+def prepare(url: str, n_robots: int) -> list[tuple[str, int]]:
+    """Register ``n_robots`` robots, each with a running session; returns (token, session id)."""
+    upgrade_database(url)
+    engine = make_engine(url)
+    pairs: list[tuple[str, int]] = []
+    try:
+        with make_session_factory(engine)() as db:
+            stamp = time.monotonic_ns()
+            therapist = User(username=f"bench{stamp}", password_hash="!", role="therapist")
+            subject = Subject(code=f"BENCH-{stamp}")
+            db.add_all([therapist, subject])
+            db.flush()
+            for index in range(n_robots):
+                robot, token = register_robot(db=db, name=f"bench-{stamp}-{index}")
+                session = TrainingSession(
+                    subject_id=subject.id, robot_id=robot.id, therapist_id=therapist.id,
+                    mode="motomed", trajectory={"kind": "circle"}, direction="ccw",
+                    program={"period_s": 0.002}, params_at_start={}, params_current={},
+                    duration_target_s=600.0, status="running", synthetic=True,
+                )  # fmt: skip
+                db.add(session)
+                db.flush()
+                pairs.append((token, session.id))
+            db.commit()
+    finally:
+        engine.dispose()
+    return pairs
+
+
+def stored_chunks(url: str, session_ids: list[int]) -> int:
+    engine = make_engine(url)
+    try:
+        with engine.connect() as connection:
+            count = connection.scalar(
+                sa.select(sa.func.count())
+                .select_from(TelemetryChunk)
+                .where(TelemetryChunk.session_id.in_(session_ids))
+            )
+    finally:
+        engine.dispose()
+    return int(count or 0)
+
+
+def hello_frame() -> str:
+    device = load_default_device().to_dict()
+    return json.dumps(
+        {
+            "type": "hello", "protocol_version": PROTOCOL_VERSION,
+            "software_version": "bench", "state": "running",
+            "device": {"name": device["name"], "version": device["version"], "driver": "sim",
+                       "geometry": device["geometry"], "limits": device["limits"]},
+        }
+    )  # fmt: skip
+
+
+def telemetry_frame(session_id: int, seq: int, rng: np.random.Generator) -> str:
+    first_tick = seq * CHUNK_SAMPLES
+    ticks = np.arange(first_tick, first_tick + CHUNK_SAMPLES, dtype="<i8")
+    columns: dict[str, str] = {}
+    for column in TELEMETRY_COLUMNS:
+        if column.name == "tick":
+            values = ticks
+        elif column.name == "t_s":
+            values = (ticks * 0.002).astype("<f8")
+        elif column.dtype == "<f8":
+            values = rng.normal(0.0, 50.0, CHUNK_SAMPLES).astype("<f8")
+        else:
+            values = np.zeros(CHUNK_SAMPLES, dtype=column.dtype)
+        columns[column.name] = base64.b64encode(values.tobytes()).decode("ascii")
+    return json.dumps(
+        {"type": "telemetry", "session_id": str(session_id), "seq": seq,
+         "first_tick": first_tick, "n_samples": CHUNK_SAMPLES, "columns": columns}
+    )  # fmt: skip
+
+
+def status_frame(session_id: int, tick: int) -> str:
+    return json.dumps(
+        {"type": "status", "state": "running", "phase": "active", "session_id": str(session_id),
+         "tick": tick, "time_s": tick * 0.002, "pedal_mm": [0.0, -670.0, 570.0], "error_mm": 0.4,
+         "speed_mm_s": 80.0, "mcf_n": 15.0, "cycles": 0, "overruns": 0, "dropped_samples": 0}
+    )  # fmt: skip
+
+
+@dataclass
+class RobotRun:
+    session_id: int
+    sent_at: dict[int, float] = field(default_factory=dict)
+    acked: int = -1
+    latencies_s: list[float] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+    def on_ack(self, seq: int, now: float) -> None:
+        for acked in range(self.acked + 1, seq + 1):
+            sent = self.sent_at.pop(acked, None)
+            if sent is not None:
+                self.latencies_s.append(now - sent)
+        self.acked = max(self.acked, seq)
+
+
+async def reader(websocket: ClientConnection, run: RobotRun) -> None:
+    async for frame in websocket:
+        message = json.loads(frame)
+        if message["type"] == "ack" and message["stream"] == "telemetry":
+            run.on_ack(int(message["seq"]), time.perf_counter())
+        elif message["type"] == "error":
+            run.errors.append(message["reason"])
+
+
+async def robot(url: str, token: str, run: RobotRun, duration_s: float, drain_s: float) -> int:
+    """One simulated controller; returns the number of chunks it sent."""
+    rng = np.random.default_rng(run.session_id)
+    async with connect(
+        url, additional_headers={"Authorization": f"Bearer {token}"}, max_size=2**22
+    ) as websocket:
+        await websocket.send(hello_frame())
+        listening = asyncio.create_task(reader(websocket, run))
+        start = time.perf_counter()
+        seq = 0
+        next_status = start
+        while time.perf_counter() - start < duration_s:
+            deadline = start + seq * CHUNK_PERIOD_S
+            delay = deadline - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            frame = telemetry_frame(run.session_id, seq, rng)
+            run.sent_at[seq] = time.perf_counter()
+            await websocket.send(frame)
+            seq += 1
+            if time.perf_counter() >= next_status:
+                await websocket.send(status_frame(run.session_id, seq * CHUNK_SAMPLES))
+                next_status += STATUS_PERIOD_S
+        drain_end = time.perf_counter() + drain_s
+        while run.acked < seq - 1 and time.perf_counter() < drain_end:
+            await asyncio.sleep(0.05)
+        listening.cancel()
+        return seq
+
+
+@dataclass(frozen=True)
+class Result:
+    robots: int
+    sent: int
+    acked: int
+    stored: int
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+    errors: int
+    zero_loss: bool
+
+
+async def measure(
+    base_url: str, db_url: str, n_robots: int, duration_s: float, max_p99_s: float
+) -> Result:
+    pairs = prepare(db_url, n_robots)
+    runs = [RobotRun(session_id) for _token, session_id in pairs]
+    link = base_url.replace("http://", "ws://") + "/api/v1/robot/link"
+    sent = await asyncio.gather(
+        *(robot(link, token, run, duration_s, drain_s=10.0)
+          for (token, _sid), run in zip(pairs, runs, strict=True))
+    )  # fmt: skip
+    latencies = sorted(value for run in runs for value in run.latencies_s)
+    acked = sum(run.acked + 1 for run in runs)
+    stored = stored_chunks(db_url, [session_id for _token, session_id in pairs])
+    p99 = latencies[min(len(latencies) - 1, int(0.99 * len(latencies)))] if latencies else 0.0
+    errors = sum(len(run.errors) for run in runs)
+    total = sum(sent)
+    return Result(
+        robots=n_robots, sent=total, acked=acked, stored=stored,
+        p50_ms=1000 * (statistics.median(latencies) if latencies else 0.0), p99_ms=1000 * p99,
+        max_ms=1000 * (latencies[-1] if latencies else 0.0), errors=errors,
+        zero_loss=acked == total == stored and errors == 0 and p99 <= max_p99_s,
+    )  # fmt: skip
+
+
+def wait_for_health(url: str, process: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    import urllib.request  # noqa: PLC0415
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise SystemExit(f"helrr serve exited with {process.returncode}")
+        try:
+            with urllib.request.urlopen(f"{url}/api/v1/health", timeout=2) as response:
+                if response.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.2)
+    raise SystemExit("helrr serve did not come up")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--robots", type=int, nargs="+", default=[1, 5, 10, 20, 40, 60, 80])
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds per robot count")
+    parser.add_argument("--max-p99-s", type=float, default=1.0, help="ack p99 that still keeps up")
+    parser.add_argument("--database", default=None, help="SQLAlchemy URL (default: temp SQLite)")
+    parser.add_argument("--keep-going", action="store_true", help="continue past the first loss")
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as data_dir:
+        db_url = args.database or f"sqlite:///{Path(data_dir) / 'helrr.db'}"
+        upgrade_database(db_url)
+        port = free_port()
+        env = {**os.environ, "HELRR_DATA_DIR": data_dir, "DATABASE_URL": db_url}
+        env.pop("REDIS_URL", None)
+        server = subprocess.Popen(
+            [sys.executable, "-m", "helrr", "serve", "--port", str(port)],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        base = f"http://127.0.0.1:{port}"
+        try:
+            wait_for_health(base, server)
+            print(f"backend: helrr serve (1 worker), {db_url.split(':')[0]}; "
+                  f"{os.cpu_count()} CPUs shared with the senders")  # fmt: skip
+            print(
+                f"each robot: {CHUNK_SAMPLES}-sample chunk every {CHUNK_PERIOD_S * 1000:.0f} ms "
+                f"(500 Hz), status at {1 / STATUS_PERIOD_S:g} Hz, {args.duration:g} s per step"
+            )
+            print(f"{'robots':>6} {'chunks/s':>8} {'sent':>6} {'acked':>6} {'stored':>6} "
+                  f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7}  zero loss")  # fmt: skip
+            best = 0
+            for count in args.robots:
+                result = asyncio.run(measure(base, db_url, count, args.duration, args.max_p99_s))
+                print(f"{result.robots:>6} {result.sent / args.duration:>8.0f} {result.sent:>6} "
+                      f"{result.acked:>6} {result.stored:>6} {result.p50_ms:>7.1f} "
+                      f"{result.p99_ms:>7.1f} {result.max_ms:>7.1f}  "
+                      f"{'yes' if result.zero_loss else 'NO'}", flush=True)  # fmt: skip
+                if result.zero_loss:
+                    best = max(best, count)
+                elif not args.keep_going:
+                    break
+            print(f"most robots ingested with zero loss: {best}")
+        finally:
+            server.terminate()
+            server.wait(timeout=20)
+
+
+if __name__ == "__main__":
+    main()
