@@ -34,6 +34,7 @@ from tests.browser.stack import (
     ADMIN_USER,
     CHROMIUM,
     CHROMIUM_ARGS,
+    MISSED_DEADLINES,
     Stack,
 )
 
@@ -107,6 +108,7 @@ def run(stack: Stack, client: httpx.Client, args: argparse.Namespace) -> list[tu
             "duration_s": 2 * args.seconds + 30,
             "period_s": args.period_ms / 1000,
             "synthetic": True,
+            "safety": {"max_missed_deadlines": MISSED_DEADLINES},
         },
     ).json()
     results: list[tuple[str, Measured]] = []

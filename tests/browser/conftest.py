@@ -96,6 +96,9 @@ def shot() -> Callable[[Page, str], Path]:
     def take(page: Page, name: str) -> Path:
         path = SCREENSHOTS / f"{name}.png"
         page.screenshot(path=str(path), full_page=True)
+        # A full-page screenshot resizes the viewport and back: let the charts re-lay out
+        # before the next click, which would otherwise land on a moving target.
+        page.wait_for_timeout(400)
         return path
 
     return take

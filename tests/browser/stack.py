@@ -34,6 +34,10 @@ DEVICE_FILE: Final = REPO / "controller" / "devices" / "helrr-sim.toml"
 ADMIN_USER: Final = "admin"
 ADMIN_PASSWORD: Final = "browser-test-Passw0rd!"
 ROBOT_NAME: Final = "sim-1"
+MISSED_DEADLINES: Final = 20
+"""Late ticks in a row that fault the loop, between sessions and in the tests' sessions: the
+machine running the tests is shared (browser, backend, other test processes), and the tests
+are about the UI, not the loop's timing (bench/bench_jitter.py measures that)."""
 CHROMIUM: Final = "/usr/bin/chromium"
 CHROMIUM_ARGS: Final = (
     "--headless",

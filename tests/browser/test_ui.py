@@ -20,7 +20,7 @@ from playwright.sync_api import Page, expect
 
 from controller.telemetry import COLUMN_NAMES
 from tests.browser.conftest import ConsoleWatch
-from tests.browser.stack import ADMIN_PASSWORD, ADMIN_USER, ROBOT_NAME, Stack
+from tests.browser.stack import ADMIN_PASSWORD, ADMIN_USER, MISSED_DEADLINES, ROBOT_NAME, Stack
 
 Shot = Callable[[Page, str], Path]
 
@@ -95,9 +95,13 @@ def test_therapist_runs_a_session_end_to_end(page: Page, stack: Stack, shot: Sho
     page.get_by_label("Active duration (s)").fill("40")
     page.get_by_text("Safety and timing").click()
     page.get_by_label("Control period").select_option("10")
+    page.get_by_label("Missed deadlines before a fault (ticks in a row)").fill(
+        str(MISSED_DEADLINES)
+    )
     expect(page.get_by_test_id("setup-problems")).to_have_count(0)
     shot(page, "04-session-setup")
-    page.get_by_role("button", name=re.compile("Plan session")).click()
+    # By keyboard: focus the submit button and press Enter.
+    page.get_by_role("button", name=re.compile("Plan session")).press("Enter")
 
     expect(page.get_by_test_id("session-status")).to_have_text("planned")
     session_id = int(re.search(r"/sessions/(\d+)/live", page.url).group(1))  # type: ignore[union-attr]

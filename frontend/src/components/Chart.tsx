@@ -83,7 +83,16 @@ export function Chart(props: ChartProps) {
       height: p.height ?? 220,
       title: p.title,
       scales: {
-        x: { time: p.xTime ?? false },
+        x: p.xTime
+          ? {
+              time: true,
+              // One session alone would get uPlot's default span of years: show a day around it.
+              range: (_u: uPlot, min: number, max: number): uPlot.Range.MinMax => {
+                const pad = max > min ? (max - min) * 0.04 : 43_200;
+                return [min - pad, max + pad];
+              },
+            }
+          : { time: false },
         y: p.yRange ? { range: p.yRange } : { auto: true },
         ...(hasY2 ? { y2: { auto: true } } : {}),
       },

@@ -37,3 +37,11 @@ export function changeText(before: Record<string, unknown>, after: Record<string
     .map((k) => `${PARAM_SHORT[k] ?? k} ${String(before[k])} → ${String(after[k])}`);
   return parts.length ? parts.join(", ") : "no change";
 }
+
+/** A short label of a change for a chart marker: the new values, e.g. "F_i 12". */
+export function changeLabel(before: Record<string, unknown>, after: Record<string, unknown>): string {
+  const parts = Object.keys(after)
+    .filter((k) => before[k] !== after[k])
+    .map((k) => `${PARAM_SHORT[k] ?? k} ${String(after[k])}`);
+  return parts.length ? parts.join(", ") : "parameters";
+}

@@ -25,7 +25,7 @@ import { refreshRobotLinks } from "../lib/robots";
 import { navigate } from "../lib/router";
 import { isLive, targetCadencePerMin } from "../lib/sessions";
 import { useAction, useApi } from "../lib/useApi";
-import { PARAM_FIELDS, changeText, type ParamName } from "../lib/params";
+import { PARAM_FIELDS, changeLabel, changeText, type ParamName } from "../lib/params";
 
 const WINDOW_S = 30;
 /** Whether the 3-D view is shown (a per-browser choice, remembered). */
@@ -44,6 +44,9 @@ interface SafetyItem {
 
 interface ChangeItem {
   key: string;
+  /** The tick the robot applied it at (null while pending): the same change seen twice, by the
+   * request's answer and by the stream's event, is one entry. */
+  tick: number | null;
   time_s: number | null;
   text: string;
   state: "pending" | "applied" | "stored";
@@ -78,8 +81,14 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const chartsHost = useRef<HTMLElement>(null);
   const sessionRef = useRef<Session | null>(null);
   sessionRef.current = session;
-  const pendingRef = useRef<ChangeItem[]>([]);
-  pendingRef.current = changes;
+  const markedTicks = useRef(new Set<number>());
+  /** Put a change on the charts' timeline once, at the time the robot applied it. */
+  const markChange = (tick: number, timeS: number, label: string) => {
+    if (markedTicks.current.has(tick)) return;
+    markedTicks.current.add(tick);
+    markers.current.push({ x: timeS, label, color: "#2563eb" });
+    dirty.current = true;
+  };
   const command = useAction();
   const [showView, setShowView] = useState(() => localStorage.getItem(VIEW_PREF) === "shown");
   const toggleView = (shown: boolean) => {
@@ -108,10 +117,8 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
       .catch(() => undefined);
     void api.get("/api/v1/sessions/{session_id}/parameter-changes", { path: { session_id: sessionId }, query: { limit: 200 } })
       .then((answer) => {
-        const stored = answer.items.filter((c) => c.source === "controller").map(changeFromStored);
-        setChanges((items) => [...stored, ...items]);
-        for (const c of stored) if (c.time_s !== null) markers.current.push({ x: c.time_s, label: c.text.split(" →")[0] ?? "", color: "#2563eb" });
-        dirty.current = true;
+        setChanges((items) => [...answer.items.filter((c) => !items.some((i) => i.tick === c.tick)).map(changeFromStored), ...items]);
+        for (const c of answer.items) markChange(c.tick, c.time_s, changeLabel(c.before, c.after));
       })
       .catch(() => undefined);
   }, [sessionId]);
@@ -144,16 +151,16 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
       } else if (event.kind === "parameter_change" && event.parameter_change) {
         const change = event.parameter_change;
         const text = changeText(change.before, change.after);
-        markers.current.push({ x: event.time_s, label: text.split(" →")[0] ?? "", color: "#2563eb" });
-        dirty.current = true;
+        markChange(event.tick, event.time_s, changeLabel(change.before, change.after));
         setChanges((items) => {
+          if (items.some((c) => c.tick === event.tick)) return items;
           const keys = Object.keys(change.after).filter((k) => change.before[k] !== change.after[k]);
           const pending = items.find((c) => c.state === "pending");
           const match = pending && sameValues(change.after, pendingAfter.current.get(pending.key) ?? {}, keys);
           if (match && pending) {
-            return items.map((c) => (c === pending ? { ...c, state: "applied", time_s: event.time_s, text } : c));
+            return items.map((c) => (c === pending ? { ...c, state: "applied", tick: event.tick, time_s: event.time_s, text } : c));
           }
-          return [...items, { key: `ev-${event.seq}`, time_s: event.time_s, text: `${text} (${change.source})`, state: "applied", sentAt: Date.now() }];
+          return [...items, { key: `ev-${event.seq}`, tick: event.tick, time_s: event.time_s, text: `${text} (${change.source})`, state: "applied", sentAt: Date.now() }];
         });
       } else if (event.kind === "state" && event.state) {
         setStatus((s) => (s ? { ...s, state: event.state as string } : s));
@@ -408,9 +415,17 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             <Tuning session={session} onSent={(item, after) => { pendingAfter.current.set(item.key, after); setChanges((c) => [...c, item]); }}
               onStored={(key, change) => {
                 setSession((current) => (current ? { ...current, params_current: change.after } : current));
-                // Stored by the controller's report: the robot applied it; otherwise wait for its event.
-                const state = session.status === "planned" ? "stored" : change.source === "controller" ? "applied" : null;
-                setChanges((items) => items.map((c) => (c.key === key ? { ...c, text: changeText(change.before, change.after), state: state ?? c.state, time_s: state === "applied" ? change.time_s : c.time_s } : c)));
+                // A running or paused session's change is answered once the robot applied it.
+                const applied = session.status !== "planned";
+                if (applied) markChange(change.tick, change.time_s, changeLabel(change.before, change.after));
+                setChanges((items) => {
+                  const seen = applied && items.some((c) => c.tick === change.tick && c.key !== key);
+                  if (seen) return items.filter((c) => c.key !== key);
+                  return items.map((c) => (c.key === key
+                    ? { ...c, text: changeText(change.before, change.after), state: applied ? "applied" : "stored",
+                        tick: applied ? change.tick : null, time_s: applied ? change.time_s : null }
+                    : c));
+                });
               }}
               onFailed={(key) => setChanges((items) => items.filter((c) => c.key !== key))} />
           ) : null}
@@ -467,7 +482,7 @@ function Tuning(props: {
     if (invalid || changed.length === 0) return;
     const params = Object.fromEntries(changed.map((f) => [f.name, Number(values[f.name])]));
     const key = `sent-${Date.now()}`;
-    props.onSent({ key, time_s: null, text: changeText(current, { ...current, ...params }), state: "pending", sentAt: Date.now() }, params);
+    props.onSent({ key, tick: null, time_s: null, text: changeText(current, { ...current, ...params }), state: "pending", sentAt: Date.now() }, params);
     setBusy(true);
     setError(null);
     try {
@@ -503,7 +518,7 @@ function safetyFromStored(e: SafetyEvent): SafetyItem {
 }
 
 function changeFromStored(c: ParameterChange): ChangeItem {
-  return { key: `stored-${c.id}`, time_s: c.time_s, text: changeText(c.before, c.after), state: "applied", sentAt: Date.parse(c.created_at) };
+  return { key: `stored-${c.id}`, tick: c.tick, time_s: c.time_s, text: changeText(c.before, c.after), state: "applied", sentAt: Date.parse(c.created_at) };
 }
 
 function mergeSafety(items: SafetyItem[], more: SafetyItem[]): SafetyItem[] {
@@ -522,7 +537,8 @@ function currentFigures(buffer: LiveBuffer) {
     const c0 = c.cycles[0] ?? cycles;
     const span = t - t0;
     // The cadence over the charts' window (up to 30 s); from the start while shorter.
-    cadence = span >= 20 ? ((cycles - c0) * 60) / span : t > 0 ? (cycles * 60) / t : null;
+    if (span >= 20) cadence = ((cycles - c0) * 60) / span;
+    else if (cycles > 0 && t > 0) cadence = (cycles * 60) / t;
   }
   return {
     t,

@@ -13,7 +13,7 @@ import { ErrorNotice } from "../components/ErrorNotice";
 import { SagittalView } from "../components/SagittalView";
 import { canRunSessions, useAuth } from "../lib/auth";
 import { DIRECTION_LABEL, MODE_LABEL, clock, dateTime, num } from "../lib/format";
-import { PARAM_FIELDS, PARAM_SHORT, changeText } from "../lib/params";
+import { PARAM_FIELDS, PARAM_SHORT, changeLabel, changeText } from "../lib/params";
 import { summaryFigures, targetCadencePerMin } from "../lib/sessions";
 import { useApi } from "../lib/useApi";
 
@@ -99,7 +99,7 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
   if (!d) return <main class="page"><p aria-busy="true">Loading the report…</p></main>;
   const s = d.session;
   markers.current = [
-    ...d.changes.map((c) => ({ x: c.time_s, label: changeText(c.before, c.after).split(" →")[0] ?? "", color: "#2563eb" })),
+    ...d.changes.map((c) => ({ x: c.time_s, label: changeLabel(c.before, c.after), color: "#2563eb" })),
     ...d.safety.map((e) => ({ x: e.time_s, label: `⚠ ${e.kind}`, color: "#dc2626" })),
   ];
   const f = summaryFigures(d.summary);

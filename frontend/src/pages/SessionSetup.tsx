@@ -48,6 +48,7 @@ interface Form {
   cycle_target: string;
   period_ms: string;
   spasm_threshold_n: string;
+  max_missed_deadlines: string;
   synthetic: boolean;
 }
 
@@ -82,6 +83,7 @@ function defaultForm(subjectId: string): Form {
     cycle_target: "",
     period_ms: "2",
     spasm_threshold_n: text(defaultOf("SafetyConfig", "spasm_threshold_n")),
+    max_missed_deadlines: text(defaultOf("SafetyConfig", "max_missed_deadlines")),
     synthetic: true,
   };
 }
@@ -164,6 +166,7 @@ function checks(form: Form, robot: Robot | undefined): Check[] {
     out.push({ key: "duration_s", label: "Duration or cycle target", problem: "give at least one to end the session" });
   }
   need("spasm_threshold_n", "Spasm threshold", "SafetyConfig", "spasm_threshold_n", form.spasm_threshold_n);
+  need("max_missed_deadlines", "Missed deadlines", "SafetyConfig", "max_missed_deadlines", form.max_missed_deadlines);
   const limits = robotLimits(robot);
   const cap = (key: string, label: string, value: string, limit: number | undefined, capName: string) => {
     if (limit !== undefined && Number(value) > limit) {
@@ -198,7 +201,10 @@ function body(form: Form): SessionCreate {
     duration_s: parseNumber(form.duration_s),
     cycle_target: parseNumber(form.cycle_target),
     period_s: Number(form.period_ms) / 1000,
-    safety: { spasm_threshold_n: Number(form.spasm_threshold_n) } as SessionCreate["safety"],
+    safety: {
+      spasm_threshold_n: Number(form.spasm_threshold_n),
+      max_missed_deadlines: Number(form.max_missed_deadlines),
+    } as SessionCreate["safety"],
     synthetic: form.synthetic,
   };
 }
@@ -455,6 +461,9 @@ export function SessionSetupPage() {
               <NumberField label="Spasm threshold" unit="N" name="spasm_threshold_n" schema={field("SafetyConfig", "spasm_threshold_n")}
                 value={form.spasm_threshold_n} onInput={(v) => set("spasm_threshold_n", v)} required
                 serverError={problemOf("spasm_threshold_n") ?? server["safety.spasm_threshold_n"]} />
+              <NumberField label="Missed deadlines before a fault" unit="ticks in a row" name="max_missed_deadlines" step="1"
+                schema={field("SafetyConfig", "max_missed_deadlines")} value={form.max_missed_deadlines}
+                onInput={(v) => set("max_missed_deadlines", v)} required serverError={server["safety.max_missed_deadlines"]} />
               <div class="field">
                 <label for="setup-period">Control period</label>
                 <select id="setup-period" value={form.period_ms} onChange={(e) => set("period_ms", (e.currentTarget as HTMLSelectElement).value)}>
