@@ -79,7 +79,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Final, Literal
+from typing import TYPE_CHECKING, Final, Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -97,6 +97,7 @@ __all__ = [
     "DesiredVelocity",
     "Direction",
     "FPVCParams",
+    "PlannedVelocity",
     "PlannerError",
     "desired_velocity",
     "feedforward_velocity",
@@ -104,6 +105,8 @@ __all__ = [
     "next_cpm_heading",
     "normal_velocity",
     "passive_velocity",
+    "plan_passive_velocity",
+    "plan_velocity",
     "tangential_speed",
 ]
 
@@ -211,16 +214,17 @@ def tangential_speed(mcf_n: float, params: FPVCParams) -> float:
     Inputs: MCF in N (either sign), the parameters. Output: speed ≥ 0 in mm/s, at most
     ``params.v_max_mm_s``. Raises :class:`PlannerError` if the force is not finite.
     """
-    if not math.isfinite(mcf_n):
+    if mcf_n - mcf_n != 0.0:  # NaN or infinite
         raise PlannerError(f"mcf_n must be finite (N), got {mcf_n!r}")
-    excess_n = abs(mcf_n) - params.f_i_n
+    excess_n = (mcf_n if mcf_n >= 0.0 else -mcf_n) - params.f_i_n
     if excess_n <= 0.0:
         return 0.0
     k_l = params.k_l_mm_per_n_s
     speed = k_l * excess_n
     if speed > params.v_lm_mm_s:  # |F| > F_b, without dividing by k_l
         speed = math.sqrt(k_l * params.v_lm_mm_s * excess_n)
-    return min(speed, params.v_max_mm_s)
+    cap = params.v_max_mm_s
+    return speed if speed <= cap else cap
 
 
 def normal_velocity(point: Vec3, trajectory: Trajectory, params: FPVCParams) -> Vec3:
@@ -252,9 +256,24 @@ class DesiredVelocity:
     jacobian_point_mm: Vec3 | None = None
 
 
+class PlannedVelocity(NamedTuple):
+    """The planner's output as the control loop uses it, mm/s in {O-XYZ} (a tuple: no dataclass
+    per tick). Fields as in ``DesiredVelocity``: ``total_mm_s`` after the speed cap, its
+    tangential part ``tangential_mm_s``, ``v_n_mm_s`` = |normal part|, ``v_t_mm_s`` signed
+    along +tangent, and ``jacobian_point_mm`` (mm) where to evaluate the inverse Jacobian (the
+    pedal point object itself with the feed-forward off)."""
+
+    total_mm_s: Vec3
+    tangential_mm_s: Vec3
+    v_n_mm_s: float
+    v_t_mm_s: float
+    jacobian_point_mm: Vec3
+
+
 def _check_point(point: Vec3) -> None:
     x, y, z = point
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+    total = x + y + z
+    if total - total != 0.0 and not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         raise PlannerError(f"point must be finite (mm), got {point!r}")
 
 
@@ -308,13 +327,19 @@ def feedforward_velocity(
     return (fx, fy, fz)
 
 
-def _compose(
+_Parts = tuple[
+    float, float, float, float, float, float, float, float, float, float, float, float, float, float
+]
+"""normal (3), tangential (3), feed-forward (3), total (3), v_t, cap scale — after the cap."""
+
+
+def _compose_parts(
     point: Vec3,
     trajectory: Trajectory,
     located: PathPoint,
     v_t_mm_s: float,
     params: FPVCParams,
-) -> DesiredVelocity:
+) -> _Parts:
     px, py, pz = point
     cx, cy, cz = located.closest_mm
     tx, ty, tz = located.tangent
@@ -331,7 +356,7 @@ def _compose(
         fx = fy = fz = 0.0
     vx, vy, vz = nx + sx + fx, ny + sy + fy, nz + sz + fz
     speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-    if not math.isfinite(speed):
+    if speed - speed != 0.0:
         raise PlannerError(
             f"desired velocity is not finite at point {point!r} (trajectory {trajectory.kind})"
         )
@@ -343,20 +368,54 @@ def _compose(
         fx, fy, fz = scale * fx, scale * fy, scale * fz
         vx, vy, vz = scale * vx, scale * vy, scale * vz
         v_t_mm_s *= scale
+    return (nx, ny, nz, sx, sy, sz, fx, fy, fz, vx, vy, vz, v_t_mm_s, scale)
+
+
+def _jacobian_point(point: Vec3, vx: float, vy: float, vz: float, params: FPVCParams) -> Vec3:
     if params.feedforward:
         tau_s = params.actuator_lag_s
-        jacobian_point: Vec3 = (px + tau_s * vx, py + tau_s * vy, pz + tau_s * vz)
-    else:
-        jacobian_point = point
+        return (point[0] + tau_s * vx, point[1] + tau_s * vy, point[2] + tau_s * vz)
+    return point
+
+
+def _compose(
+    point: Vec3,
+    trajectory: Trajectory,
+    located: PathPoint,
+    v_t_mm_s: float,
+    params: FPVCParams,
+) -> DesiredVelocity:
+    nx, ny, nz, sx, sy, sz, fx, fy, fz, vx, vy, vz, v_t, scale = _compose_parts(
+        point, trajectory, located, v_t_mm_s, params
+    )
     return DesiredVelocity(
         normal_mm_s=(nx, ny, nz),
         tangential_mm_s=(sx, sy, sz),
         total_mm_s=(vx, vy, vz),
         v_n_mm_s=math.sqrt(nx * nx + ny * ny + nz * nz),
-        v_t_mm_s=v_t_mm_s,
+        v_t_mm_s=v_t,
         feedforward_mm_s=(fx, fy, fz),
         cap_scale=scale,
-        jacobian_point_mm=jacobian_point,
+        jacobian_point_mm=_jacobian_point(point, vx, vy, vz, params),
+    )
+
+
+def _planned(
+    point: Vec3,
+    trajectory: Trajectory,
+    located: PathPoint,
+    v_t_mm_s: float,
+    params: FPVCParams,
+) -> PlannedVelocity:
+    nx, ny, nz, sx, sy, sz, _, _, _, vx, vy, vz, v_t, _ = _compose_parts(
+        point, trajectory, located, v_t_mm_s, params
+    )
+    return PlannedVelocity(
+        (vx, vy, vz),
+        (sx, sy, sz),
+        math.sqrt(nx * nx + ny * ny + nz * nz),
+        v_t,
+        _jacobian_point(point, vx, vy, vz, params),
     )
 
 
@@ -372,12 +431,40 @@ def _limit_at_ends(
     return speed_mm_s
 
 
+_CIRCLE_SIGNS: Final[dict[str, float]] = {"ccw": 1.0, "cw": -1.0}
+
+
 def _circle_sign(direction: str) -> float:
-    if direction == "ccw":
-        return 1.0
-    if direction == "cw":
-        return -1.0
-    raise PlannerError(f"direction must be 'ccw' or 'cw', got {direction!r}")
+    sign = _CIRCLE_SIGNS.get(direction)
+    if sign is None:
+        raise PlannerError(f"direction must be 'ccw' or 'cw', got {direction!r}")
+    return sign
+
+
+def _active_v_t(
+    point: Vec3,
+    mcf_n: float,
+    trajectory: Trajectory,
+    params: FPVCParams,
+    *,
+    direction: Direction,
+    located: PathPoint | None,
+) -> tuple[float, PathPoint]:
+    _check_point(point)
+    speed = tangential_speed(mcf_n, params)
+    if located is None:
+        located = trajectory.locate(point)
+    kind = trajectory.kind
+    if kind == "circle":
+        v_t = _circle_sign(direction) * speed
+    elif kind == "line":
+        heading = 1.0 if mcf_n > 0.0 else -1.0
+        if speed > 0.0:
+            speed = _limit_at_ends(located.along_mm, trajectory.length_mm, heading, speed, params)
+        v_t = heading * speed
+    else:
+        raise PlannerError(f"unknown trajectory kind {kind!r}")
+    return v_t, located
 
 
 def desired_velocity(
@@ -399,21 +486,58 @@ def desired_velocity(
     kind, and the trajectory's ``TrajectoryError`` where the path is undefined (the circle's
     axis).
     """
+    v_t, located = _active_v_t(
+        point, mcf_n, trajectory, params, direction=direction, located=located
+    )
+    return _compose(point, trajectory, located, v_t, params)
+
+
+def plan_velocity(
+    point: Vec3,
+    mcf_n: float,
+    trajectory: Trajectory,
+    params: FPVCParams,
+    direction: Direction = "ccw",
+    *,
+    located: PathPoint | None = None,
+) -> PlannedVelocity:
+    """``desired_velocity`` as the control loop needs it, in a ``PlannedVelocity`` tuple (the
+    same numbers; no dataclass per tick). Inputs, units and errors as ``desired_velocity``."""
+    v_t, located = _active_v_t(
+        point, mcf_n, trajectory, params, direction=direction, located=located
+    )
+    return _planned(point, trajectory, located, v_t, params)
+
+
+def _passive_v_t(
+    point: Vec3,
+    trajectory: Trajectory,
+    speed_mm_s: float,
+    direction: Direction,
+    params: FPVCParams,
+    *,
+    cpm_heading: int,
+    located: PathPoint | None,
+) -> tuple[float, PathPoint]:
     _check_point(point)
-    speed = tangential_speed(mcf_n, params)
+    if not (math.isfinite(speed_mm_s) and speed_mm_s >= 0.0):
+        raise PlannerError(f"speed_mm_s must be a finite number ≥ 0 (mm/s), got {speed_mm_s!r}")
+    speed = min(speed_mm_s, params.v_max_mm_s)
     if located is None:
         located = trajectory.locate(point)
     kind = trajectory.kind
     if kind == "circle":
         v_t = _circle_sign(direction) * speed
     elif kind == "line":
-        heading = 1.0 if mcf_n > 0.0 else -1.0
-        if speed > 0.0:
-            speed = _limit_at_ends(located.along_mm, trajectory.length_mm, heading, speed, params)
-        v_t = heading * speed
+        if cpm_heading not in (1, -1):
+            raise PlannerError(f"cpm_heading must be +1 or -1, got {cpm_heading!r}")
+        heading = float(cpm_heading)
+        v_t = heading * _limit_at_ends(
+            located.along_mm, trajectory.length_mm, heading, speed, params
+        )
     else:
         raise PlannerError(f"unknown trajectory kind {kind!r}")
-    return _compose(point, trajectory, located, v_t, params)
+    return v_t, located
 
 
 def passive_velocity(
@@ -435,25 +559,27 @@ def passive_velocity(
     feed-forward are those of the active planner. Raises :class:`PlannerError` on a negative or
     non-finite speed or a heading other than ±1.
     """
-    _check_point(point)
-    if not (math.isfinite(speed_mm_s) and speed_mm_s >= 0.0):
-        raise PlannerError(f"speed_mm_s must be a finite number ≥ 0 (mm/s), got {speed_mm_s!r}")
-    speed = min(speed_mm_s, params.v_max_mm_s)
-    if located is None:
-        located = trajectory.locate(point)
-    kind = trajectory.kind
-    if kind == "circle":
-        v_t = _circle_sign(direction) * speed
-    elif kind == "line":
-        if cpm_heading not in (1, -1):
-            raise PlannerError(f"cpm_heading must be +1 or -1, got {cpm_heading!r}")
-        heading = float(cpm_heading)
-        v_t = heading * _limit_at_ends(
-            located.along_mm, trajectory.length_mm, heading, speed, params
-        )
-    else:
-        raise PlannerError(f"unknown trajectory kind {kind!r}")
+    v_t, located = _passive_v_t(
+        point, trajectory, speed_mm_s, direction, params, cpm_heading=cpm_heading, located=located
+    )
     return _compose(point, trajectory, located, v_t, params)
+
+
+def plan_passive_velocity(
+    point: Vec3,
+    trajectory: Trajectory,
+    speed_mm_s: float,
+    direction: Direction,
+    params: FPVCParams,
+    *,
+    cpm_heading: int = 1,
+    located: PathPoint | None = None,
+) -> PlannedVelocity:
+    """``passive_velocity`` in a ``PlannedVelocity`` tuple, for the control loop."""
+    v_t, located = _passive_v_t(
+        point, trajectory, speed_mm_s, direction, params, cpm_heading=cpm_heading, located=located
+    )
+    return _planned(point, trajectory, located, v_t, params)
 
 
 def next_cpm_heading(along_mm: float, length_mm: float, heading: int, tolerance_mm: float) -> int:

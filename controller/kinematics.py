@@ -484,11 +484,12 @@ def inverse(point: Vec3, geometry: Geometry) -> Vec3:
     return actuator_lengths(joint_angles(point, geometry), geometry)
 
 
-Rows = tuple[Vec3, Vec3, Vec3]
+Rows = tuple[float, float, float, float, float, float, float, float, float]
+"""J_i row-major: ∂l01/∂(Fx, Fy, Fz), then ∂l02/∂F, then ∂l03/∂F (one flat tuple)."""
 
 
 def _jacobian_rows(point: Vec3, geometry: Geometry) -> Rows:
-    """J_i = J2·J1 as three row tuples; the exact derivative of actuator_lengths ∘ joint_angles."""
+    """J_i = J2·J1 row-major; the exact derivative of actuator_lengths ∘ joint_angles."""
     alpha, beta, gamma = joint_angles(point, geometry)
     fx, fy, fz = point
     return _rows(fx, fy, fz, fx * fx + fz * fz, alpha, beta, gamma, geometry)
@@ -551,9 +552,9 @@ def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packi
         - 2.0 * a2 * l_ob * cos_alpha * sin_beta
     )
     sq3 = big_a * big_a + big_b * big_b + 2.0 * big_a * big_b * math.cos(knee)
-    l01 = math.sqrt(max(sq1, 0.0))
-    l02 = math.sqrt(max(sq2, 0.0))
-    l03 = math.sqrt(max(sq3, 0.0))
+    l01 = math.sqrt(sq1 if sq1 > 0.0 else 0.0)
+    l02 = math.sqrt(sq2 if sq2 > 0.0 else 0.0)
+    l03 = math.sqrt(sq3 if sq3 > 0.0 else 0.0)
     if l01 <= 0.0 or l02 <= 0.0 or l03 <= 0.0:
         raise KinematicsError(f"an actuator has zero length at {_fmt((fx, fy, fz))}")
     j11 = (a1 * l_ob * cos_alpha + a1 * b1 * sin_alpha) / l01
@@ -563,9 +564,15 @@ def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packi
 
     # Eq. 11 in the right order: l̇ = J2·(J1·Ḟ).
     return (
-        (j11 * dalpha_x, j11 * dalpha_y, j11 * dalpha_z),
-        (j21 * dalpha_x + j22 * dbeta_x, j21 * dalpha_y, j21 * dalpha_z + j22 * dbeta_z),
-        (j33 * (g * fx), j33 * (g * fy), j33 * (g * fz)),
+        j11 * dalpha_x,
+        j11 * dalpha_y,
+        j11 * dalpha_z,
+        j21 * dalpha_x + j22 * dbeta_x,
+        j21 * dalpha_y,
+        j21 * dalpha_z + j22 * dbeta_z,
+        j33 * (g * fx),
+        j33 * (g * fy),
+        j33 * (g * fz),
     )
 
 
@@ -576,7 +583,7 @@ def _condition(rows: Rows) -> float:
     conditioned for the largest root); the smallest from the invariants λ2·λ3 = det²/λ1 and
     λ2 + λ3 = tr − λ1 in the cancellation-free form of the quadratic formula.
     """
-    (a, b, c), (d, e, f), (g, h, i) = rows
+    a, b, c, d, e, f, g, h, i = rows
     # S = JᵀJ (symmetric).
     s11 = a * a + d * d + g * g
     s22 = b * b + e * e + h * h
@@ -626,7 +633,7 @@ def _within_condition(rows: Rows, max_condition_sq: float) -> bool:
     means the exact condition number has to decide. A NaN, an infinity, an underflowing or zero
     determinant all give False.
     """
-    (a, b, c), (d, e, f), (g, h, i) = rows
+    a, b, c, d, e, f, g, h, i = rows
     c11 = e * i - f * h
     c12 = f * g - d * i
     c13 = d * h - e * g
@@ -681,7 +688,7 @@ def inverse_jacobian(point: Vec3, geometry: Geometry) -> npt.NDArray[np.float64]
     Raises:
         KinematicsError: as ``joint_angles``, or cond(J_i) > geometry.max_condition.
     """
-    return np.array(_checked_rows(point, geometry), dtype=np.float64)
+    return np.array(_checked_rows(point, geometry), dtype=np.float64).reshape(3, 3)
 
 
 def actuator_velocities(
@@ -712,12 +719,8 @@ def actuator_velocities(
     vx, vy, vz = velocity_mm_s
     if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
         raise KinematicsError(f"pedal velocity must be finite, got {velocity_mm_s} mm/s")
-    r1, r2, r3 = _checked_rows(point, geometry)
-    return (
-        r1[0] * vx + r1[1] * vy + r1[2] * vz,
-        r2[0] * vx + r2[1] * vy + r2[2] * vz,
-        r3[0] * vx + r3[1] * vy + r3[2] * vz,
-    )
+    a, b, c, d, e, f, g, h, i = _checked_rows(point, geometry)
+    return (a * vx + b * vy + c * vz, d * vx + e * vy + f * vz, g * vx + h * vy + i * vz)
 
 
 def actuator_velocities_from_angles(
@@ -754,21 +757,25 @@ def _velocities_from_angles(
     angles: JointAngles, velocity_mm_s: Vec3, geometry: Geometry, point: Vec3 | None
 ) -> Vec3:
     vx, vy, vz = velocity_mm_s
-    if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
-        raise KinematicsError(f"pedal velocity must be finite, got {velocity_mm_s} mm/s")
     alpha, beta, gamma = angles
-    if not (math.isfinite(alpha) and math.isfinite(beta) and math.isfinite(gamma)):
-        raise KinematicsError(f"joint angles must be finite, got {tuple(angles)}")
+    # One sum instead of six isfinite() calls: a NaN or an infinity makes it non-finite.
+    total = vx + vy + vz + alpha + beta + gamma
+    if total - total != 0.0:
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
+            raise KinematicsError(f"pedal velocity must be finite, got {velocity_mm_s} mm/s")
+        if not (math.isfinite(alpha) and math.isfinite(beta) and math.isfinite(gamma)):
+            raise KinematicsError(f"joint angles must be finite, got {tuple(angles)}")
     l1 = geometry.l1_mm
     l2 = geometry.l2_mm
     rho = l1 * math.cos(alpha) + l2 * math.cos(alpha + gamma)
     fy = -(l1 * math.sin(alpha) + l2 * math.sin(alpha + gamma))
     fx = rho * math.sin(beta)
     fz = rho * math.cos(beta)
+    tol = _POINT_MATCH_MM
     if point is not None and not (
-        abs(point[0] - fx) <= _POINT_MATCH_MM
-        and abs(point[1] - fy) <= _POINT_MATCH_MM
-        and abs(point[2] - fz) <= _POINT_MATCH_MM
+        -tol <= point[0] - fx <= tol
+        and -tol <= point[1] - fy <= tol
+        and -tol <= point[2] - fz <= tol
     ):
         raise KinematicsError(
             f"joint angles {tuple(angles)} put the pedal at {_fmt((fx, fy, fz))}, not at the "
@@ -784,13 +791,10 @@ def _velocities_from_angles(
             f"joint angles {tuple(angles)} are off the working branch (γ ∈ (0, π), ρ > 0)"
         )
     rows = _rows(fx, fy, fz, rho_sq, alpha, beta, gamma, geometry)
-    _guard(rows, (fx, fy, fz), geometry)
-    r1, r2, r3 = rows
-    return (
-        r1[0] * vx + r1[1] * vy + r1[2] * vz,
-        r2[0] * vx + r2[1] * vy + r2[2] * vz,
-        r3[0] * vx + r3[1] * vy + r3[2] * vz,
-    )
+    if not _within_condition(rows, derived.max_condition_sq):
+        _guard(rows, (fx, fy, fz), geometry)
+    a, b, c, d, e, f, g, h, i = rows
+    return (a * vx + b * vy + c * vz, d * vx + e * vy + f * vz, g * vx + h * vy + i * vz)
 
 
 def condition_number(point: Vec3, geometry: Geometry) -> float:

@@ -53,8 +53,8 @@ from controller.fpvc import (
     CPMShuttle,
     FPVCParams,
     PlannerError,
-    desired_velocity,
-    passive_velocity,
+    plan_passive_velocity,
+    plan_velocity,
 )
 from controller.kalman import DEFAULT_MEASUREMENT_VAR_N2, DEFAULT_PROCESS_VAR_N2, ScalarKalman
 from controller.kinematics import (
@@ -773,7 +773,7 @@ class ControlLoop:
 
         mcf = reading.mcf_n
         # A non-finite reading must not poison the filter; the supervisor faults on it.
-        filtered = self._kalman.update(mcf) if math.isfinite(mcf) else self._kalman.value
+        filtered = self._kalman.update(mcf) if mcf - mcf == 0.0 else self._kalman.value
 
         # 4. safety checks
         machine = self.machine
@@ -978,41 +978,39 @@ class ControlLoop:
         spec = session.spec
         params = session.params
         trajectory = session.trajectory
-        if session.program.phase is Phase.ACTIVE:
-            desired = desired_velocity(
+        if session.program.phase is _ACTIVE:
+            desired = plan_velocity(
                 pedal, filtered_n, trajectory, params, spec.direction, located=where
             )
         else:
             heading = session.shuttle.update(where.along_mm) if session.shuttle is not None else 1
-            desired = passive_velocity(
+            desired = plan_passive_velocity(
                 pedal, trajectory, spec.program.passive_speed_mm_s, spec.direction, params,
                 cpm_heading=heading, located=where,
             )  # fmt: skip
-        vx, vy, vz = desired.total_mm_s
-        v_t = desired.v_t_mm_s
+        (vx, vy, vz), tangential, v_n, v_t, at = desired
         if session.reduced_ticks_left:
             session.reduced_ticks_left -= 1
             # After a spasm only the motion along the path slows; the pull to it stays.
             cut = 1.0 - spec.safety.resume_speed_factor
-            tx, ty, tz = desired.tangential_mm_s
+            tx, ty, tz = tangential
             vx -= cut * tx
             vy -= cut * ty
             vz -= cut * tz
             v_t *= spec.safety.resume_speed_factor
-        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         cap = self._max_pedal_speed
-        if speed > cap:
-            scale = cap / speed
+        speed_sq = vx * vx + vy * vy + vz * vz
+        if speed_sq > cap * cap:
+            scale = cap / math.sqrt(speed_sq)
             vx *= scale
             vy *= scale
             vz *= scale
-        at = desired.jacobian_point_mm
-        if at is None or at == pedal:
+        if at is pedal or at == pedal:
             # At the pedal itself the forward kinematics' angles spare the inverse position.
             planned = actuator_velocities(pedal, (vx, vy, vz), self.geometry, angles)
         else:
             planned = actuator_velocities(at, (vx, vy, vz), self.geometry)
-        return planned, desired.v_n_mm_s, v_t
+        return planned, v_n, v_t
 
     # --- transitions ---------------------------------------------------------------------------
 

@@ -408,6 +408,7 @@ class SimRobot:
         self._q_sum = [sum(q**j for j in range(m + 1)) for m in range(self._patient_every + 1)]
         self._res_mm = cfg.encoder_resolution_mm
         self._vres_mm_s = cfg.velocity_resolution_mm_s
+        self._settle_substeps = round(_IDLE_SETTLE_S / self._dt_s)
         self._stroke_lo = geometry.stroke_min_mm
         self._stroke_hi = geometry.stroke_max_mm
 
@@ -618,7 +619,7 @@ class SimRobot:
             return
         if self._dirty:
             self._rebase()
-        settle = round(_IDLE_SETTLE_S / dt)
+        settle = self._settle_substeps
         if target_k - self._k > settle and not self._faults and self._at_rest():
             # Nothing moves and nothing will start moving: skip to shortly before now.
             self._k = target_k - settle
@@ -713,7 +714,9 @@ class SimRobot:
                         and (target != 0.0 or not -_REST_SPEED_MM_S < vm < _REST_SPEED_MM_S)
                     )
                 if fast:
-                    reach = span * (abs(v0) if abs(v0) > abs(target) else abs(target))
+                    a0 = v0 if v0 >= 0.0 else -v0
+                    at = target if target >= 0.0 else -target
+                    reach = span * (a0 if a0 > at else at)
                     if lo[i] < x0 - reach and x0 + reach < hi[i]:
                         if v0 == target:
                             x[i] = x0 + m * (v0 + v0) * half_dt
@@ -874,7 +877,8 @@ class SimRobot:
             CommTimeout: while a ``CommLoss`` fault is active.
         """
         self._advance(self._now())
-        self._check_comm()
+        if self._faults:
+            self._check_comm()
         return self._sample()
 
     async def command(self, velocities_mm_s: Vec3) -> None:
@@ -886,19 +890,24 @@ class SimRobot:
             CommTimeout: while a ``CommLoss`` fault is active (the old set-points stay).
         """
         self._advance(self._now())
-        self._check_comm()
+        if self._faults:
+            self._check_comm()
         v1, v2, v3 = velocities_mm_s
-        if not (math.isfinite(v1) and math.isfinite(v2) and math.isfinite(v3)):
+        total = v1 + v2 + v3
+        if total - total != 0.0 and not (
+            math.isfinite(v1) and math.isfinite(v2) and math.isfinite(v3)
+        ):  # a NaN or an infinity (a finite overflow of the sum is checked one by one)
             self._cmd = [0.0, 0.0, 0.0]
             self._rebase()
             raise CommandRejected(f"non-finite actuator velocity command {velocities_mm_s}")
         if not self._enabled or self._estop:
             return
         limit = self._max_speed
+        low = -limit
         cmd = [
-            min(max(v1, -limit), limit),
-            min(max(v2, -limit), limit),
-            min(max(v3, -limit), limit),
+            v1 if low <= v1 <= limit else (limit if v1 > limit else low),
+            v2 if low <= v2 <= limit else (limit if v2 > limit else low),
+            v3 if low <= v3 <= limit else (limit if v3 > limit else low),
         ]
         if cmd != self._cmd:
             self._cmd = cmd

@@ -672,17 +672,13 @@ def test_angles_form_refuses_what_the_point_form_refuses() -> None:
     actuator_velocities_from_angles(JointAngles(0.4, 0.0, math.pi / 2), v, WIDE)
 
 
-def _random_rows(rng: np.random.Generator) -> tuple[Vec3, Vec3, Vec3]:
+def _random_rows(rng: np.random.Generator) -> kinematics.Rows:
     # Matrices from well conditioned to nearly singular: singular values spread over decades.
     u, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     w, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     s = np.sort(10.0 ** rng.uniform(-3.0, 1.0, size=3))[::-1]
-    m = u @ np.diag(s) @ w.T
-    return (
-        (float(m[0, 0]), float(m[0, 1]), float(m[0, 2])),
-        (float(m[1, 0]), float(m[1, 1]), float(m[1, 2])),
-        (float(m[2, 0]), float(m[2, 1]), float(m[2, 2])),
-    )
+    a, b, c, d, e, f, g, h, i = (float(x) for x in (u @ np.diag(s) @ w.T).ravel())
+    return (a, b, c, d, e, f, g, h, i)
 
 
 def test_the_condition_bound_never_accepts_a_matrix_beyond_the_limit() -> None:
@@ -691,7 +687,7 @@ def test_the_condition_bound_never_accepts_a_matrix_beyond_the_limit() -> None:
     for _ in range(3000):
         rows = _random_rows(rng)
         limit = float(10.0 ** rng.uniform(0.2, 2.0))
-        cond = float(np.linalg.cond(np.array(rows)))
+        cond = float(np.linalg.cond(np.array(rows).reshape(3, 3)))
         if kinematics._within_condition(rows, limit * limit):
             accepted += 1
             assert cond <= limit * (1.0 + 1e-12)
@@ -699,13 +695,9 @@ def test_the_condition_bound_never_accepts_a_matrix_beyond_the_limit() -> None:
             # The bound over-estimates by at most √3·√3 = 3.
             raise AssertionError(f"bound refused cond {cond} with limit {limit}")
     assert accepted > 300
-    assert not kinematics._within_condition(((0.0,) * 3,) * 3, 100.0)
-    assert not kinematics._within_condition(
-        ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 0.0)), 1e6
-    )
-    assert not kinematics._within_condition(
-        ((math.nan, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), 1e6
-    )
+    assert not kinematics._within_condition((0.0,) * 9, 100.0)
+    assert not kinematics._within_condition((1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0), 1e6)
+    assert not kinematics._within_condition((math.nan, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), 1e6)
 
 
 @pytest.mark.parametrize("point", workspace_points()[::5])
