@@ -84,6 +84,7 @@ from controller.telemetry import TelemetryChunk as LoopChunk
 from controller.trajectory import Trajectory
 
 __all__ = [
+    "ANSWER_CUTS",
     "COHORT_USERNAME",
     "DEFAULT_PERIOD_S",
     "DEFAULT_TASK_S",
@@ -94,6 +95,7 @@ __all__ = [
     "CohortTask",
     "SimulatedTask",
     "ensure_cohort_user",
+    "noise_free_score",
     "plan_tasks",
     "run_cohort",
     "simulate_subject",
@@ -123,6 +125,10 @@ DEFAULT_PERIOD_S: Final = 0.01
 COHORT_USERNAME: Final = "synthetic-cohort"
 """The inactive account recorded as the therapist of simulated sessions."""
 
+ANSWER_CUTS: Final = (-1.5, -0.5, 0.5, 1.5)
+"""The virtual patient's cuts of its latent score into 1–5 (``controller.robot.patient``'s
+hidden model); used only to say how predictable a simulated cohort is at best."""
+
 _ARM_TICKS: Final = 100
 _FINISH_MARGIN_S: Final = 60.0
 _FINAL_STATE_TO_STATUS: Final[dict[str, SessionStatus]] = {
@@ -131,6 +137,16 @@ _FINAL_STATE_TO_STATUS: Final[dict[str, SessionStatus]] = {
     "fault": "fault",
     "estop": "aborted",
 }
+
+
+def noise_free_score(answer: QuestionnaireAnswer) -> int:
+    """The score the virtual patient would have given without its answer noise (hidden).
+
+    For the cohort report only: the share of answers equal to it is the accuracy a model that
+    knew everything about a task but the noise could reach. Never stored, never a model input.
+    """
+    latent = answer.hidden.latent - answer.hidden.noise
+    return 1 + sum(1 for cut in ANSWER_CUTS if latent > cut)
 
 
 class CohortError(ValueError):
@@ -510,6 +526,8 @@ class CohortReport:
         session_ids: the sessions stored, subject by subject, in task order.
         statuses: session status → count.
         simulated_s: active task time simulated, s.
+        noise_free_agreement: share of answers equal to the noise-free score
+            (:func:`noise_free_score`): about the best exact-score accuracy any model can reach.
         wall_s: time the run took (simulation and storage), s.
         cpu_s: CPU time of this process, s (with workers, their simulation is not in it).
     """
@@ -519,6 +537,7 @@ class CohortReport:
     session_ids: tuple[int, ...]
     statuses: dict[str, int]
     simulated_s: float
+    noise_free_agreement: float
     wall_s: float
     cpu_s: float
 
@@ -537,6 +556,7 @@ class CohortReport:
             "session_ids": list(self.session_ids),
             "statuses": dict(self.statuses),
             "simulated_s": self.simulated_s,
+            "noise_free_agreement": self.noise_free_agreement,
             "wall_s": self.wall_s,
             "cpu_s": self.cpu_s,
             "sessions_per_s": self.sessions_per_s,
@@ -590,6 +610,7 @@ def run_cohort(
     session_ids: list[int] = []
     statuses: dict[str, int] = {}
     simulated_s = 0.0
+    agreements = 0
     with contextlib.ExitStack() as stack:
         pool = None
         if workers > 1:
@@ -631,6 +652,7 @@ def run_cohort(
                 session_ids.append(row.id)
                 statuses[row.status] = statuses.get(row.status, 0) + 1
                 simulated_s += sim.summary.active_s
+                agreements += sim.answer.score == noise_free_score(sim.answer)
                 if progress is not None:
                     progress(code, done, len(tasks))
             record_audit(
@@ -651,6 +673,7 @@ def run_cohort(
         session_ids=tuple(session_ids),
         statuses=statuses,
         simulated_s=simulated_s,
+        noise_free_agreement=agreements / len(session_ids) if session_ids else math.nan,
         wall_s=time.perf_counter() - wall0,
         cpu_s=time.process_time() - cpu0,
     )

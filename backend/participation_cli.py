@@ -186,6 +186,11 @@ def _simulate_cohort(args: argparse.Namespace) -> int:
         f"simulated {report.simulated_s:.0f} s of training in {report.wall_s:.1f} s wall: "
         f"{report.sessions_per_s:.2f} sessions/s"
     )
+    print(
+        f"{100 * report.noise_free_agreement:.0f} % of the answers are the score the patients "
+        "would give without their answer noise: about the best exact-score accuracy a model "
+        "can reach on this cohort"
+    )
     return 0
 
 

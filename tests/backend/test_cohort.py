@@ -14,12 +14,14 @@ import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
 from backend.cohort import (
+    ANSWER_CUTS,
     COHORT_USERNAME,
     SWEEP_LEVELS,
     CohortConfig,
     CohortError,
     SimulatedTask,
     ensure_cohort_user,
+    noise_free_score,
     plan_tasks,
     run_cohort,
     simulate_subject,
@@ -102,6 +104,14 @@ def two_tasks() -> list[SimulatedTask]:
     return list(simulate_subject(PatientProfile(), tasks, seed=3, task_s=TASK_S))
 
 
+def test_noise_free_score_uses_the_patients_own_cuts(two_tasks: list[SimulatedTask]) -> None:
+    for sim in two_tasks:
+        hidden = sim.answer.hidden
+        assert sim.answer.score == 1 + sum(1 for cut in ANSWER_CUTS if hidden.latent > cut)
+        expected = 1 + sum(1 for cut in ANSWER_CUTS if hidden.latent - hidden.noise > cut)
+        assert noise_free_score(sim.answer) == expected
+
+
 def test_a_simulated_task_is_a_whole_session(two_tasks: list[SimulatedTask]) -> None:
     motomed, cpm = two_tasks
     assert (motomed.task.mode, cpm.task.mode) == ("motomed", "cpm")
@@ -166,6 +176,7 @@ def test_run_cohort_stores_subjects_sessions_and_records(
     assert len(report.session_ids) == 4 and report.statuses == {"completed": 4}
     assert report.simulated_s == pytest.approx(4 * TASK_S, abs=0.1)
     assert report.sessions_per_s > 0.0
+    assert 0.0 <= report.noise_free_agreement <= 1.0
     assert json.loads(json.dumps(report.as_dict()))["sessions"] == 4
     assert db.scalar(sa.select(sa.func.count()).select_from(TrainingSession)) == 4
     assert db.scalar(sa.select(sa.func.count()).select_from(TelemetryChunk)) > 0
