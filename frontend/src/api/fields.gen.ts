@@ -167,6 +167,18 @@ export const FIELDS = {
       }
     }
   },
+  "ParticipationTrainIn": {
+    "required": [],
+    "properties": {
+      "include_synthetic": {
+        "nullable": false,
+        "type": "boolean",
+        "default": true,
+        "description": "also learn from synthetic (virtual patient) sessions",
+        "title": "Include Synthetic"
+      }
+    }
+  },
   "PasswordChange": {
     "required": [
       "current_password",

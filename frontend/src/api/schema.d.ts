@@ -168,6 +168,30 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/participation/pooled": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Read Pooled Model
+         * @description The pooled model's newest version and its predictions.
+         */
+        get: operations["read_pooled_model_api_v1_participation_pooled_get"];
+        put?: never;
+        /**
+         * Train Pooled Model
+         * @description Train a new version of the pooled model (every subject's sessions) in the background.
+         */
+        post: operations["train_pooled_model_api_v1_participation_pooled_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/robot/me": {
         parameters: {
             query?: never;
@@ -549,8 +573,10 @@ export interface paths {
          * Change Parameters
          * @description Change a planned, running or paused session's FPVC parameters (admin, therapist).
          *
-         *     A planned session's starting parameters change with it. 409 for an ended session; 422
-         *     names a parameter out of range or beyond the robot's cap.
+         *     A planned session's starting parameters change with it. A running or paused session's
+         *     change is relayed to its robot and stored once the loop applied it (409 when the robot is
+         *     offline or refuses, 504 without an answer). 409 for an ended session; 422 names a
+         *     parameter out of range or beyond the robot's cap.
          */
         post: operations["change_parameters_api_v1_sessions__session_id__parameters_post"];
         delete?: never;
@@ -862,6 +888,53 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/subjects/{subject_id}/participation": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Read Subject Model
+         * @description The subject's newest version (None if never trained) and its predicted against actual
+         *     scores of every completed session.
+         */
+        get: operations["read_subject_model_api_v1_subjects__subject_id__participation_get"];
+        put?: never;
+        /**
+         * Train Subject Model
+         * @description Train a new version of the subject's participation model in the background (admin,
+         *     therapist); poll ``GET`` for its progress.
+         */
+        post: operations["train_subject_model_api_v1_subjects__subject_id__participation_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/subjects/{subject_id}/recommendation": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Read Recommendation
+         * @description FPVC parameters for the subject's next session that the subject's chosen model expects
+         *     to score closest to ``target``. 409 when no version is trained yet.
+         */
+        get: operations["read_recommendation_api_v1_subjects__subject_id__recommendation_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/users": {
         parameters: {
             query?: never;
@@ -1119,6 +1192,109 @@ export interface components {
              */
             type: "parameters";
         };
+        /**
+         * ParticipationModelPublic
+         * @description One version: its state while training (``progress`` 0–1, ``message``), then the
+         *     cross-validated evaluation of every candidate and the model chosen (lowest MAE).
+         */
+        ParticipationModelPublic: {
+            /** Chosen Model */
+            chosen_model: string | null;
+            /**
+             * Created At
+             * Format: date-time
+             */
+            created_at: string;
+            /** Evaluation */
+            evaluation: {
+                [key: string]: unknown;
+            } | null;
+            /** Finished At */
+            finished_at: string | null;
+            /** Id */
+            id: number;
+            /** Include Synthetic */
+            include_synthetic: boolean;
+            /** Message */
+            message: string;
+            /** N Sessions */
+            n_sessions: number;
+            /** Progress */
+            progress: number;
+            /**
+             * Scope
+             * @enum {string}
+             */
+            scope: "subject" | "pooled";
+            /**
+             * Status
+             * @enum {string}
+             */
+            status: "training" | "ready" | "failed";
+            /** Subject Id */
+            subject_id: number | null;
+            /**
+             * Updated At
+             * Format: date-time
+             */
+            updated_at: string;
+            /** Version */
+            version: number;
+        };
+        /**
+         * ParticipationPredictionPublic
+         * @description A completed session's predicted score beside the questionnaire's (None: not answered).
+         *     ``in_training``: the session was among those the model learnt from (not a test of it).
+         */
+        ParticipationPredictionPublic: {
+            /** Actual Score */
+            actual_score: number | null;
+            /** In Training */
+            in_training: boolean;
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode: "motomed" | "cpm";
+            /** Predicted Rounded */
+            predicted_rounded: number;
+            /** Predicted Score */
+            predicted_score: number;
+            /** Session Id */
+            session_id: number;
+            /** Started At */
+            started_at: string | null;
+            /** Subject Id */
+            subject_id: number;
+        };
+        /**
+         * ParticipationPublic
+         * @description A scope's newest version (None: never trained) and its predictions.
+         */
+        ParticipationPublic: {
+            model: components["schemas"]["ParticipationModelPublic"] | null;
+            /** Predictions */
+            predictions: components["schemas"]["ParticipationPredictionPublic"][];
+            /**
+             * Scope
+             * @enum {string}
+             */
+            scope: "subject" | "pooled";
+            /** Subject Id */
+            subject_id: number | null;
+        };
+        /**
+         * ParticipationTrainIn
+         * @description Train a new version. ``include_synthetic``: learn from simulated sessions too.
+         */
+        ParticipationTrainIn: {
+            /**
+             * Include Synthetic
+             * @description also learn from synthetic (virtual patient) sessions
+             * @default true
+             */
+            include_synthetic?: boolean;
+        };
         /** PasswordChange */
         PasswordChange: {
             /** Current Password */
@@ -1204,6 +1380,54 @@ export interface components {
             score: number;
             /** Session Id */
             session_id: number;
+        };
+        /**
+         * RecommendationPublic
+         * @description Suggested FPVC parameters for the subject's next session — a suggestion for the
+         *     therapist, not a command — with the predicted score and its uncertainty (sd, points).
+         */
+        RecommendationPublic: {
+            /** Current Predicted Score */
+            current_predicted_score: number;
+            /** Expected Features */
+            expected_features: {
+                [key: string]: number;
+            };
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode: "motomed" | "cpm";
+            /** Model */
+            model: string;
+            /** Model Version */
+            model_version: number;
+            /** N Sessions */
+            n_sessions: number;
+            /** P Target */
+            p_target: number;
+            /** Params */
+            params: {
+                [key: string]: unknown;
+            };
+            /** Predicted Score */
+            predicted_score: number;
+            /** Score Sd */
+            score_sd: number;
+            /** Searched */
+            searched: {
+                [key: string]: number[];
+            };
+            /** Subject Id */
+            subject_id: number;
+            /**
+             * Suggestion
+             * @default true
+             * @constant
+             */
+            suggestion?: true;
+            /** Target */
+            target: number;
         };
         /** RobotCommandPublic */
         RobotCommandPublic: {
@@ -2414,6 +2638,15 @@ export interface operations {
                     "application/json": components["schemas"]["UserPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description wrong username or password */
             401: {
                 headers: {
@@ -2498,6 +2731,15 @@ export interface operations {
                 };
                 content?: never;
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -2570,6 +2812,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["UserPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -2647,6 +2898,15 @@ export interface operations {
                     [name: string]: unknown;
                 };
                 content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
             };
             /** @description no valid credentials */
             401: {
@@ -2731,6 +2991,15 @@ export interface operations {
                     "application/json": components["schemas"]["TokensPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -2807,6 +3076,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["TokenCreated"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -2891,6 +3169,15 @@ export interface operations {
                     [name: string]: unknown;
                 };
                 content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
             };
             /** @description no valid credentials */
             401: {
@@ -3004,6 +3291,15 @@ export interface operations {
                     "application/json": components["schemas"]["RobotLinksPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -3060,6 +3356,185 @@ export interface operations {
             };
         };
     };
+    read_pooled_model_api_v1_participation_pooled_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ParticipationPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    train_pooled_model_api_v1_participation_pooled_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: {
+            content: {
+                "application/json": components["schemas"]["ParticipationTrainIn"] | null;
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            202: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ParticipationModelPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
     robot_me_api_v1_robot_me_get: {
         parameters: {
             query?: never;
@@ -3076,6 +3551,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["RobotPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -3154,6 +3638,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["RobotPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -3245,6 +3738,15 @@ export interface operations {
                     "application/json": components["schemas"]["RobotEventsResult"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -3332,6 +3834,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["TelemetryVerificationPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -3432,6 +3943,15 @@ export interface operations {
                     "application/json": components["schemas"]["TelemetryIngestPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -3518,6 +4038,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["RobotsPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -3607,6 +4136,15 @@ export interface operations {
                     "application/json": components["schemas"]["RobotCreated"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -3692,6 +4230,15 @@ export interface operations {
                     "application/json": components["schemas"]["RobotPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -3774,6 +4321,15 @@ export interface operations {
                     [name: string]: unknown;
                 };
                 content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
             };
             /** @description no valid credentials */
             401: {
@@ -3858,6 +4414,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["RobotCommandPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -3945,6 +4510,15 @@ export interface operations {
                     "application/json": components["schemas"]["RobotLinkPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -4030,6 +4604,15 @@ export interface operations {
                     "application/json": components["schemas"]["RobotCommandPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -4113,6 +4696,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["RobotCreated"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -4212,6 +4804,15 @@ export interface operations {
                     "application/json": components["schemas"]["SessionsPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -4299,6 +4900,15 @@ export interface operations {
                     "application/json": components["schemas"]["SessionPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -4382,6 +4992,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SessionPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -4473,6 +5092,15 @@ export interface operations {
                     "application/json": components["schemas"]["SessionPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -4556,6 +5184,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SessionCommandPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -4643,6 +5280,15 @@ export interface operations {
                     "text/csv": unknown;
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -4726,6 +5372,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": unknown;
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -4818,6 +5473,15 @@ export interface operations {
                     "application/json": components["schemas"]["ParameterChangesPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -4907,6 +5571,15 @@ export interface operations {
                     "application/json": components["schemas"]["ParameterChangePublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -4992,6 +5665,15 @@ export interface operations {
                     "application/json": components["schemas"]["SessionCommandPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -5075,6 +5757,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["QuestionnairePublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -5175,6 +5866,15 @@ export interface operations {
                     "application/json": components["schemas"]["QuestionnairePublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -5260,6 +5960,15 @@ export interface operations {
                     "application/json": components["schemas"]["SessionCommandPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -5343,6 +6052,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SessionCommandPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -5435,6 +6153,15 @@ export interface operations {
                     "application/json": components["schemas"]["SafetyEventsPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -5518,6 +6245,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SessionCommandPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -5605,6 +6341,15 @@ export interface operations {
                     "application/json": components["schemas"]["SessionCommandPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -5688,6 +6433,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SessionSummaryPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -5782,6 +6536,15 @@ export interface operations {
                     "application/json": components["schemas"]["TelemetryWindowPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -5868,6 +6631,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["TelemetryVerificationPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -5962,6 +6734,15 @@ export interface operations {
                     "application/json": components["schemas"]["SubjectsPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -6049,6 +6830,15 @@ export interface operations {
                     "application/json": components["schemas"]["SubjectPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -6134,6 +6924,15 @@ export interface operations {
                     "application/json": components["schemas"]["SubjectPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -6217,6 +7016,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SubjectPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -6308,6 +7116,15 @@ export interface operations {
                     "application/json": components["schemas"]["SubjectPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -6393,6 +7210,15 @@ export interface operations {
                     "application/zip": unknown;
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -6476,6 +7302,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SubjectIdentityPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -6565,6 +7400,306 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SubjectIdentityPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    read_subject_model_api_v1_subjects__subject_id__participation_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                subject_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ParticipationPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    train_subject_model_api_v1_subjects__subject_id__participation_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                subject_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: {
+            content: {
+                "application/json": components["schemas"]["ParticipationTrainIn"] | null;
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            202: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ParticipationModelPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    read_recommendation_api_v1_subjects__subject_id__recommendation_get: {
+        parameters: {
+            query: {
+                /** @description mode of the next session */
+                mode: "motomed" | "cpm";
+                /** @description score to aim at (3: excitement) */
+                target?: number;
+            };
+            header?: never;
+            path: {
+                subject_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["RecommendationPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
@@ -6657,6 +7792,15 @@ export interface operations {
                     "application/json": components["schemas"]["UsersPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -6744,6 +7888,15 @@ export interface operations {
                     "application/json": components["schemas"]["UserCreated"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -6829,6 +7982,15 @@ export interface operations {
                     "application/json": components["schemas"]["UserPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -6911,6 +8073,15 @@ export interface operations {
                     [name: string]: unknown;
                 };
                 content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
             };
             /** @description no valid credentials */
             401: {
@@ -7001,6 +8172,15 @@ export interface operations {
                     "application/json": components["schemas"]["UserPublic"];
                 };
             };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
             /** @description no valid credentials */
             401: {
                 headers: {
@@ -7088,6 +8268,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["PasswordResetDone"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
                 };
             };
             /** @description no valid credentials */
