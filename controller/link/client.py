@@ -455,6 +455,10 @@ class LinkClient:
                 raise ValueError(f"backend URL {self.url!r}: {exc}") from exc
             except (OSError, TimeoutError, InvalidHandshake) as exc:
                 self._note_error(f"cannot reach {self.url}: {exc}")
+            except Exception as exc:
+                # A bug must cost one connection, never the link for good.
+                logger.exception("robot link failed")
+                self._note_error(f"link failure: {exc!r}")
             finally:
                 self._disconnected()
             if opened_at is not None and time.monotonic() - opened_at >= self.backoff.max_s:

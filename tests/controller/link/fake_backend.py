@@ -44,7 +44,8 @@ class PacedClock(SimClock):
 
 class FakeBackend:
     """The backend's side of the link: records every message, acks like the real endpoint
-    (telemetry cumulatively up to the first gap), sends commands, drops connections."""
+    (telemetry cumulatively up to the first gap, on the connection the frame came in on),
+    sends commands on the newest connection, drops connections."""
 
     def __init__(self, *, acks: bool = True) -> None:
         self.acks = acks
@@ -60,6 +61,9 @@ class FakeBackend:
         self.url = ""
         self.refuse_token = False
         self.ignored: set[int] = set()
+        self.storing = True
+        """False: frames are received and recorded, but neither stored nor acknowledged (as a
+        backend that dies before it commits)."""
 
     async def start(self) -> None:
         self.server = await serve(self._handler, "127.0.0.1", 0, compression=None)
@@ -81,6 +85,8 @@ class FakeBackend:
         async for frame in ws:
             message = parse_controller_message(frame)
             self.received.append(message)
+            if not self.storing and not isinstance(message, Hello):
+                continue
             if isinstance(message, Hello):
                 self.hellos.append(message)
             elif isinstance(message, Telemetry):
@@ -94,19 +100,20 @@ class FakeBackend:
                     while upto + 1 in stored:
                         upto += 1
                     if upto >= 0:
-                        await self.send(Ack(session_id=message.session_id, stream="telemetry",
-                                            seq=upto))  # fmt: skip
+                        await ws.send(encode(Ack(session_id=message.session_id,
+                                                 stream="telemetry", seq=upto)))  # fmt: skip
             elif isinstance(message, Event) and message.session_id is not None:
                 events = self.events.setdefault(message.session_id, {})
                 self.duplicates += message.seq in events
                 events[message.seq] = message
                 if self.acks:
-                    await self.send(Ack(session_id=message.session_id, stream="event",
-                                        seq=message.seq))  # fmt: skip
+                    ack = Ack(session_id=message.session_id, stream="event", seq=message.seq)
+                    await ws.send(encode(ack))
             elif isinstance(message, Summary):
                 self.summaries[message.session_id] = message
                 if self.acks:
-                    await self.send(Ack(session_id=message.session_id, stream="summary", seq=0))
+                    ack = Ack(session_id=message.session_id, stream="summary", seq=0)
+                    await ws.send(encode(ack))
 
     async def send(self, message: Any) -> None:
         assert self.ws is not None

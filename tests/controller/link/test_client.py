@@ -275,22 +275,20 @@ async def test_a_lost_link_stops_and_holds_and_reconnecting_does_not_resume(
 async def test_unacknowledged_items_are_resent_after_a_reconnect(
     tmp_path: Path, backend: FakeBackend
 ) -> None:
-    backend.acks = False
     async with Rig(tmp_path, backend) as rig:
         await backend.send(Start(request_id="r1", spec=spec("46", duration_s=60.0)))
-        await until(lambda: len(backend.chunks.get("46", {})) >= 5)
-        sent_before = len(backend.chunks["46"])
-        backend.acks = True
+        await until(lambda: len(backend.chunks.get("46", {})) >= 3)
+        backend.storing = False  # what it receives from now on is lost before it is stored
+        await until(lambda: len(backend.received_seqs("46")) >= len(backend.chunks["46"]) + 5)
         await backend.drop()
+        lost = sorted(set(backend.received_seqs("46")) - set(backend.chunks["46"]))
+        assert len(lost) >= 5
+        backend.storing = True
         await until(lambda: len(backend.hellos) == 2)
-        await until(lambda: backend.duplicates >= sent_before)
-        await until(
-            lambda: (
-                all(e.acked or e.sent_on == 0 for e in rig.journal.upcoming(10**6))
-                and rig.journal.sessions["46"].telemetry_acked >= sent_before - 1
-            )
-        )
-        assert rig.client.stats.resent >= sent_before
+        await until(lambda: set(lost) <= set(backend.chunks["46"]))
+        assert rig.client.stats.resent >= len(lost)
+        stored_first = backend.received_seqs("46").count(0)
+        assert stored_first == 1  # acknowledged before the drop: not sent again
         await backend.send(Stop(request_id="r2", session_id="46"))
         await until(lambda: "46" in backend.summaries and not rig.journal.sessions, 20.0)
     assert sorted(backend.chunks["46"]) == list(
