@@ -60,12 +60,14 @@ class Running:
 
     async def __aenter__(self) -> ControllerApp:
         self.task = asyncio.create_task(self.app.run())
+        # Starting the view process (viser) can take a while on a loaded machine.
         await until(
             lambda: (
                 self.app.client is not None
                 and self.app.client.connected
                 and self.app.loop.state is State.READY
-            )
+            ),
+            60.0,
         )
         return self.app
 
