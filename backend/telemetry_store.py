@@ -546,8 +546,14 @@ def _neighbour(db: Session, session_id: int, chunk: RawChunk) -> ChunkMeta | Non
     )
 
 
-def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> IngestResult:
+def ingest_chunk(
+    *, db: Session, session: TrainingSession, chunk: RawChunk, commit: bool = True
+) -> IngestResult:
     """Store one telemetry chunk of ``session``, idempotently on ``(session_id, seq)``; commits.
+
+    With ``commit=False`` the chunk is only flushed, so that a caller can store several chunks
+    in one transaction (one fsync); a seq taken concurrently then raises ``IntegrityError`` for
+    the caller to roll back and retry chunk by chunk.
 
     Input: the session row and the chunk as received. Output: :class:`IngestResult` —
     ``"stored"`` for a new chunk, ``"duplicate"`` for a byte-identical resend (nothing stored).
@@ -600,6 +606,8 @@ def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> I
             },
         )
     except IntegrityError:
+        if not commit:
+            raise
         # The seq is taken, by a chunk elsewhere in the session or by a concurrent request:
         # answer as a resend of what is stored.
         db.rollback()
@@ -620,7 +628,8 @@ def ingest_chunk(*, db: Session, session: TrainingSession, chunk: RawChunk) -> I
         set_committed_value(session, name, getattr(counters, name))
     if counters.summary is not None:
         seal_session(db=db, session=session, expected=expected_from_summary(counters.summary))
-    db.commit()
+    if commit:
+        db.commit()
     logger.debug("session %s: stored chunk %s (%s samples)", session.id, chunk.seq, chunk.n_samples)
     return IngestResult(
         status="stored", seq=chunk.seq, checksum=checksum, session_n_samples=counters.n_samples

@@ -35,15 +35,18 @@ the hub starts the grace period of the robot's running sessions.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import secrets
 import time
+from contextlib import suppress
 from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
 import sqlalchemy as sa
 from fastapi import APIRouter, WebSocket
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
@@ -81,6 +84,7 @@ from controller.link.messages import (
     parse_controller_message,
 )
 from controller.telemetry import TELEMETRY_COLUMNS
+from controller.telemetry import TelemetryChunk as TelemetryChunkMessage
 
 logger = logging.getLogger(__name__)
 
@@ -88,6 +92,10 @@ router = APIRouter(tags=["robot link"])
 
 LINK_PATH: Final = "/robot/link"
 LAST_SEEN_WRITE_S: Final = 30.0
+MAX_BATCH: Final = 64
+"""Telemetry frames stored in one transaction at most."""
+INBOX_FRAMES: Final = 256
+"""Frames read ahead of their handling (then the socket waits: TCP back-pressure)."""
 """``robots.last_seen_at`` is written at most this often from status messages."""
 DEFAULT_PERIOD_S: Final = 0.002
 
@@ -133,6 +141,18 @@ class _Outcome:
     live: list[dict[str, Any]] = field(default_factory=list)
     status: tuple[int, SessionStatus, str] | None = None
     parameter_change: tuple[str, int] | None = None
+    error: Exception | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class _Stored:
+    """A chunk handled inside a batch (before the commit)."""
+
+    session_id: int
+    chunk: TelemetryChunkMessage
+    new: bool
+    started: bool
+    period_s: float
 
 
 def _bearer(websocket: WebSocket) -> str | None:
@@ -231,6 +251,46 @@ class LinkConnection:
                 await run_in_threadpool(self._record_disconnect)
 
     async def _read_frames(self) -> None:
+        inbox: asyncio.Queue[str | bytes] = asyncio.Queue(maxsize=INBOX_FRAMES)
+        receiver = asyncio.create_task(self._receive(inbox))
+        try:
+            held: str | bytes | None = None
+            while True:
+                if held is not None:
+                    message = await self._parse(held)
+                    held = None
+                    if message is None:
+                        continue
+                else:
+                    message = await self._next(inbox, receiver)
+                    if message is None:
+                        return
+                if isinstance(message, Telemetry) and self.link is not None:
+                    # Frames already waiting are stored in one transaction: one fsync for all
+                    # (group commit), which is what keeps up when many robots stream at once.
+                    batch = [message]
+                    while len(batch) < MAX_BATCH and not inbox.empty():
+                        frame = inbox.get_nowait()
+                        try:
+                            following = parse_controller_message(frame)
+                        except LinkProtocolError:
+                            following = None
+                        if not isinstance(following, Telemetry):
+                            held = frame  # handled (or refused) after the batch, in order
+                            break
+                        batch.append(following)
+                    await self._telemetry_frames(self.link, batch)
+                    continue
+                try:
+                    await self._handle(message)
+                except (LinkMessageError, ApiError, LinkProtocolError) as exc:
+                    await self._refused(message.type, exc)
+        finally:
+            receiver.cancel()
+            with suppress(asyncio.CancelledError):
+                await receiver
+
+    async def _receive(self, inbox: asyncio.Queue[str | bytes]) -> None:
         while True:
             frame = await self.websocket.receive()
             if frame["type"] == "websocket.disconnect":
@@ -238,17 +298,42 @@ class LinkConnection:
             data = frame.get("text")
             if data is None:
                 data = frame.get("bytes") or b""
-            try:
-                message = parse_controller_message(data)
-            except LinkProtocolError as exc:
-                await self.send_error(f"malformed message: {exc}")
-                continue
-            try:
-                await self._handle(message)
-            except (LinkMessageError, ApiError, LinkProtocolError) as exc:
-                reason = exc.detail if isinstance(exc, ApiError) else str(exc)
-                logger.info("robot %r: %s refused: %s", self.robot_name, message.type, reason)
-                await self.send_error(f"{message.type}: {reason}")
+            await inbox.put(data)
+
+    async def _next(
+        self, inbox: asyncio.Queue[str | bytes], receiver: asyncio.Task[None]
+    ) -> ControllerMessage | None:
+        """The next valid message (malformed frames are answered and skipped), or None once
+        the socket has closed and every frame received before is handled."""
+        while True:
+            if inbox.empty():
+                if receiver.done():
+                    if not receiver.cancelled() and receiver.exception() is not None:
+                        raise WebSocketDisconnect(code=CLOSE_INTERNAL)
+                    return None
+                getter = asyncio.ensure_future(inbox.get())
+                await asyncio.wait({getter, receiver}, return_when=asyncio.FIRST_COMPLETED)
+                if not getter.done():
+                    getter.cancel()
+                    continue
+                frame = getter.result()
+            else:
+                frame = inbox.get_nowait()
+            message = await self._parse(frame)
+            if message is not None:
+                return message
+
+    async def _parse(self, frame: str | bytes) -> ControllerMessage | None:
+        try:
+            return parse_controller_message(frame)
+        except LinkProtocolError as exc:
+            await self.send_error(f"malformed message: {exc}")
+            return None
+
+    async def _refused(self, kind: str, exc: Exception) -> None:
+        reason = exc.detail if isinstance(exc, ApiError) else str(exc)
+        logger.info("robot %r: %s refused: %s", self.robot_name, kind, reason)
+        await self.send_error(f"{kind}: {reason}")
 
     async def _handle(self, message: ControllerMessage) -> None:
         if isinstance(message, Hello):
@@ -270,13 +355,22 @@ class LinkConnection:
                 logger.warning("robot %r reports an error: %s", self.robot_name, message.reason)
             return
         if isinstance(message, Telemetry):
-            outcome = await run_in_threadpool(self._telemetry, message)
-        elif isinstance(message, Event):
+            await self._telemetry_frames(link, [message])
+            return
+        if isinstance(message, Event):
             outcome = await run_in_threadpool(self._event, message)
             self._observe_event(link, message, outcome)
         else:
             outcome = await run_in_threadpool(self._summary, message)
         await self._finish(link, outcome)
+
+    async def _telemetry_frames(self, link: RobotLink, messages: list[Telemetry]) -> None:
+        outcomes = await run_in_threadpool(self._telemetry_batch, messages)
+        for message, outcome in zip(messages, outcomes, strict=True):
+            if outcome.error is not None:
+                await self._refused(message.type, outcome.error)
+            else:
+                await self._finish(link, outcome)
 
     async def _finish(self, link: RobotLink, outcome: _Outcome) -> None:
         if outcome.ack is not None:
@@ -408,18 +502,38 @@ class LinkConnection:
 
     # --- telemetry ----------------------------------------------------------------------------
 
-    def _telemetry(self, message: Telemetry) -> _Outcome:
-        chunk = message.to_chunk()
-        outcome = _Outcome()
-        with self.factory() as db:
+    def _telemetry_batch(self, messages: list[Telemetry]) -> list[_Outcome]:
+        """Store chunks in one transaction and answer each: the cumulative ack of its session
+        (sent once per session, on its last chunk), the live stream, or why it was refused."""
+        try:
+            with self.factory() as db:
+                stored = [self._store_chunk(db, message) for message in messages]
+                db.commit()
+                return self._answers(db, messages, stored)
+        except IntegrityError:
+            # A seq stored concurrently under our feet: redo one by one, each on its own.
+            logger.info("robot %r: a batch of %s chunks met a concurrent insert; retrying one "
+                        "by one", self.robot_name, len(messages))  # fmt: skip
+            outcomes: list[_Outcome] = []
+            for message in messages:
+                with self.factory() as db:
+                    stored = [self._store_chunk(db, message, commit=True)]
+                    outcomes.extend(self._answers(db, [message], stored))
+            return outcomes
+
+    def _store_chunk(
+        self, db: Session, message: Telemetry, *, commit: bool = False
+    ) -> _Stored | Exception:
+        try:
+            chunk = message.to_chunk()
             row = self._session(db, message.session_id)
+            started = False
             if row.status == "planned":
                 # Telemetry proves the controller runs the session, even if its state event
                 # has not arrived (yet).
                 apply_status(db, row, "running", now=self.clock(), actor=self.actor,
                              reason=f"telemetry from tick {chunk.first_tick}")  # fmt: skip
-                db.commit()
-                outcome.status = (row.id, "running", "telemetry arrived")
+                started = True
             result = ingest_chunk(
                 db=db,
                 session=row,
@@ -429,19 +543,52 @@ class LinkConnection:
                     n_samples=chunk.n_samples,
                     columns=chunk.columns,
                 ),
+                commit=commit,
             )
-            acked = self._acked_upto(db, row.id, chunk.seq)
-            period_s = self._period_s(row)
-        if acked >= 0:
-            outcome.ack = Ack(session_id=message.session_id, stream="telemetry", seq=acked)
-        else:
-            logger.warning("session %s: chunk %s stored, but chunk 0 is still missing",
-                           row.id, chunk.seq)  # fmt: skip
-        if result.status == "stored":
-            live = self._live_telemetry(row.id, chunk.seq, chunk.columns, chunk.last_tick, period_s)
-            if live is not None:
-                outcome.live.append(live)
-        return outcome
+        except (LinkMessageError, ApiError, LinkProtocolError) as exc:
+            return exc
+        return _Stored(
+            session_id=row.id,
+            chunk=chunk,
+            new=result.status == "stored",
+            started=started,
+            period_s=self._period_s(row),
+        )
+
+    def _answers(
+        self, db: Session, messages: list[Telemetry], stored: list[_Stored | Exception]
+    ) -> list[_Outcome]:
+        outcomes = [_Outcome() for _ in messages]
+        last_of_session: dict[int, int] = {}
+        for index, item in enumerate(stored):
+            outcome = outcomes[index]
+            if isinstance(item, Exception):
+                outcome.error = item
+                continue
+            if item.started:
+                outcome.status = (item.session_id, "running", "telemetry arrived")
+            acked = self._acked_upto(db, item.session_id, item.chunk.seq)
+            if acked >= 0:
+                outcome.ack = Ack(
+                    session_id=messages[index].session_id, stream="telemetry", seq=acked
+                )
+                last_of_session[item.session_id] = index
+            else:
+                logger.warning("session %s: chunk %s stored, but chunk 0 is still missing",
+                               item.session_id, item.chunk.seq)  # fmt: skip
+            if item.new:
+                live = self._live_telemetry(
+                    item.session_id, item.chunk.seq, item.chunk.columns, item.chunk.last_tick,
+                    item.period_s,
+                )  # fmt: skip
+                if live is not None:
+                    outcome.live.append(live)
+        # Acks are cumulative: the last one of each session in the batch says it all.
+        keep = set(last_of_session.values())
+        for index, outcome in enumerate(outcomes):
+            if index not in keep:
+                outcome.ack = None
+        return outcomes
 
     def _acked_upto(self, db: Session, session_id: int, seq: int) -> int:
         """The highest seq s such that every chunk 0..s of the session is stored."""

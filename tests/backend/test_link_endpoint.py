@@ -446,3 +446,26 @@ def test_sessions_left_running_at_start_up_are_aborted_unless_their_robot_return
         wait_for(aborted, timeout_s=GRACE_S + 3.0)
         # The lifespan disposes of the engine on exit: hand the connection back first.
         db.close()
+
+
+def test_frames_that_arrive_together_are_stored_together_and_acked_cumulatively(
+    client: TestClient, db: Session, robot: Robot, robot_token: str
+) -> None:
+    session = make_session(db, robot=robot, status="running")
+    with linked_robot(client, robot_token) as controller:
+        for seq in range(12):
+            controller.send(telemetry(session.id, seq, seq * 50))
+            if seq == 5:
+                controller.send(telemetry(session.id, 5, 250, seed=9))  # other data, same seq
+        controller.sync()
+        acks = [message for message in controller.received if isinstance(message, Ack)]
+        errors = [message for message in controller.received if isinstance(message, Error)]
+    assert [error.reason for error in errors] == [
+        error.reason for error in errors if "already stored with other data" in error.reason
+    ]
+    assert len(errors) == 1
+    seqs = [ack.seq for ack in acks]
+    assert seqs == sorted(seqs)
+    assert seqs[-1] == 11
+    count = db.scalar(sa.select(sa.func.count()).where(TelemetryChunk.session_id == session.id))
+    assert count == 12
