@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import base64
+import contextlib
 import json
 import os
 import socket
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import sqlalchemy as sa
 from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed
 
 from backend.api.routes.robots import register_robot
 from backend.db import make_engine, make_session_factory, upgrade_database
@@ -141,6 +143,7 @@ class RobotRun:
     session_id: int
     sent_at: dict[int, float] = field(default_factory=dict)
     acked: int = -1
+    sent: int = 0
     latencies_s: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
 
@@ -153,6 +156,11 @@ class RobotRun:
 
 
 async def reader(websocket: ClientConnection, run: RobotRun) -> None:
+    with contextlib.suppress(ConnectionClosed):
+        await _read(websocket, run)
+
+
+async def _read(websocket: ClientConnection, run: RobotRun) -> None:
     async for frame in websocket:
         message = json.loads(frame)
         if message["type"] == "ack" and message["stream"] == "telemetry":
@@ -164,6 +172,22 @@ async def reader(websocket: ClientConnection, run: RobotRun) -> None:
 async def robot(url: str, token: str, run: RobotRun, duration_s: float, drain_s: float) -> int:
     """One simulated controller; returns the number of chunks it sent."""
     rng = np.random.default_rng(run.session_id)
+    try:
+        await _stream(url, token, run, duration_s=duration_s, drain_s=drain_s, rng=rng)
+    except ConnectionClosed as exc:
+        run.errors.append(f"link closed: {exc}")
+    return run.sent
+
+
+async def _stream(
+    url: str,
+    token: str,
+    run: RobotRun,
+    *,
+    duration_s: float,
+    drain_s: float,
+    rng: np.random.Generator,
+) -> None:
     async with connect(
         url, additional_headers={"Authorization": f"Bearer {token}"}, max_size=2**22
     ) as websocket:
@@ -180,6 +204,7 @@ async def robot(url: str, token: str, run: RobotRun, duration_s: float, drain_s:
             frame = telemetry_frame(run.session_id, seq, rng)
             run.sent_at[seq] = time.perf_counter()
             await websocket.send(frame)
+            run.sent += 1
             seq += 1
             if time.perf_counter() >= next_status:
                 await websocket.send(status_frame(run.session_id, seq * CHUNK_SAMPLES))
@@ -188,7 +213,6 @@ async def robot(url: str, token: str, run: RobotRun, duration_s: float, drain_s:
         while run.acked < seq - 1 and time.perf_counter() < drain_end:
             await asyncio.sleep(0.05)
         listening.cancel()
-        return seq
 
 
 @dataclass(frozen=True)
@@ -228,6 +252,12 @@ async def measure(
     )  # fmt: skip
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def wait_for_health(url: str, process: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
     import urllib.request  # noqa: PLC0415
 
@@ -259,9 +289,11 @@ def main() -> None:
         port = free_port()
         env = {**os.environ, "HELRR_DATA_DIR": data_dir, "DATABASE_URL": db_url}
         env.pop("REDIS_URL", None)
+        log_path = Path(data_dir) / "server.log"
+        log = log_path.open("wb")
         server = subprocess.Popen(
             [sys.executable, "-m", "helrr", "serve", "--port", str(port)],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            env=env, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
         base = f"http://127.0.0.1:{port}"
         try:
@@ -273,22 +305,33 @@ def main() -> None:
                 f"(500 Hz), status at {1 / STATUS_PERIOD_S:g} Hz, {args.duration:g} s per step"
             )
             print(f"{'robots':>6} {'chunks/s':>8} {'sent':>6} {'acked':>6} {'stored':>6} "
-                  f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7}  zero loss")  # fmt: skip
+                  f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'cpu ms/chunk':>12}  "
+                  "zero loss")  # fmt: skip
             best = 0
             for count in args.robots:
+                cpu_before = cpu_seconds(server.pid)
                 result = asyncio.run(measure(base, db_url, count, args.duration, args.max_p99_s))
+                cpu_ms = 1000 * (cpu_seconds(server.pid) - cpu_before) / max(1, result.sent)
                 print(f"{result.robots:>6} {result.sent / args.duration:>8.0f} {result.sent:>6} "
                       f"{result.acked:>6} {result.stored:>6} {result.p50_ms:>7.1f} "
-                      f"{result.p99_ms:>7.1f} {result.max_ms:>7.1f}  "
+                      f"{result.p99_ms:>7.1f} {result.max_ms:>7.1f} {cpu_ms:>12.2f}  "
                       f"{'yes' if result.zero_loss else 'NO'}", flush=True)  # fmt: skip
                 if result.zero_loss:
                     best = max(best, count)
-                elif not args.keep_going:
-                    break
+                else:
+                    problems = [
+                        line for line in log_path.read_text(errors="replace").splitlines()
+                        if " ERROR " in line or "Error" in line
+                    ]  # fmt: skip
+                    for line in problems[-5:]:
+                        print(f"  backend: {line[:160]}")
+                    if not args.keep_going:
+                        break
             print(f"most robots ingested with zero loss: {best}")
         finally:
             server.terminate()
             server.wait(timeout=20)
+            log.close()
 
 
 if __name__ == "__main__":

@@ -46,7 +46,6 @@ from typing import Any, Final
 import numpy as np
 import sqlalchemy as sa
 from fastapi import APIRouter, WebSocket
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
@@ -92,7 +91,7 @@ router = APIRouter(tags=["robot link"])
 
 LINK_PATH: Final = "/robot/link"
 LAST_SEEN_WRITE_S: Final = 30.0
-MAX_BATCH: Final = 64
+MAX_BATCH: Final = 16
 """Telemetry frames stored in one transaction at most."""
 INBOX_FRAMES: Final = 256
 """Frames read ahead of their handling (then the socket waits: TCP back-pressure)."""
@@ -365,7 +364,8 @@ class LinkConnection:
         await self._finish(link, outcome)
 
     async def _telemetry_frames(self, link: RobotLink, messages: list[Telemetry]) -> None:
-        outcomes = await run_in_threadpool(self._telemetry_batch, messages)
+        job = _TelemetryJob(self, messages)
+        outcomes = await asyncio.wrap_future(self.hub.ingest.submit(job))
         for message, outcome in zip(messages, outcomes, strict=True):
             if outcome.error is not None:
                 await self._refused(message.type, outcome.error)
@@ -502,26 +502,16 @@ class LinkConnection:
 
     # --- telemetry ----------------------------------------------------------------------------
 
-    def _telemetry_batch(self, messages: list[Telemetry]) -> list[_Outcome]:
-        """Store chunks in one transaction and answer each: the cumulative ack of its session
-        (sent once per session, on its last chunk), the live stream, or why it was refused."""
-        try:
+    def telemetry_alone(self, messages: list[Telemetry]) -> list[_Outcome]:
+        """Store chunks one transaction each (when a shared transaction failed)."""
+        outcomes: list[_Outcome] = []
+        for message in messages:
             with self.factory() as db:
-                stored = [self._store_chunk(db, message) for message in messages]
-                db.commit()
-                return self._answers(db, messages, stored)
-        except IntegrityError:
-            # A seq stored concurrently under our feet: redo one by one, each on its own.
-            logger.info("robot %r: a batch of %s chunks met a concurrent insert; retrying one "
-                        "by one", self.robot_name, len(messages))  # fmt: skip
-            outcomes: list[_Outcome] = []
-            for message in messages:
-                with self.factory() as db:
-                    stored = [self._store_chunk(db, message, commit=True)]
-                    outcomes.extend(self._answers(db, [message], stored))
-            return outcomes
+                stored = [self.store_chunk(db, message, commit=True)]
+                outcomes.extend(self.answers(db, [message], stored))
+        return outcomes
 
-    def _store_chunk(
+    def store_chunk(
         self, db: Session, message: Telemetry, *, commit: bool = False
     ) -> _Stored | Exception:
         try:
@@ -555,7 +545,7 @@ class LinkConnection:
             period_s=self._period_s(row),
         )
 
-    def _answers(
+    def answers(
         self, db: Session, messages: list[Telemetry], stored: list[_Stored | Exception]
     ) -> list[_Outcome]:
         outcomes = [_Outcome() for _ in messages]
@@ -641,6 +631,8 @@ class LinkConnection:
     ) -> dict[str, Any] | None:
         # Chunks resent after a reconnect were live long ago: stream only what is new.
         if not self.hub.advance_live(session_id, last_tick):
+            return None
+        if not self.hub.has_viewers(session_id):
             return None
         arrays = {
             column.name: np.frombuffer(columns[column.name], dtype=column.dtype)
@@ -819,6 +811,23 @@ class LinkConnection:
         if moved is not None:
             logger.info("session %s ended %s by its summary", session_id, moved)
         return outcome
+
+
+class _TelemetryJob:
+    """One link's waiting telemetry frames, stored in the shared group-commit transaction."""
+
+    def __init__(self, connection: LinkConnection, messages: list[Telemetry]) -> None:
+        self.connection = connection
+        self.messages = messages
+
+    def store(self, db: Session) -> list[_Stored | Exception]:
+        return [self.connection.store_chunk(db, message) for message in self.messages]
+
+    def answer(self, db: Session, stored: list[_Stored | Exception]) -> list[_Outcome]:
+        return self.connection.answers(db, self.messages, stored)
+
+    def alone(self) -> list[_Outcome]:
+        return self.connection.telemetry_alone(self.messages)
 
 
 @router.websocket(LINK_PATH)

@@ -36,14 +36,16 @@ import asyncio
 import datetime as dt
 import json
 import logging
+import queue
 import secrets
 import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
+from concurrent.futures import Future
 from contextlib import asynccontextmanager, suppress
 from dataclasses import asdict, dataclass, field
 from functools import partial
-from typing import Annotated, Any, Final, Literal, TypeVar
+from typing import Annotated, Any, Final, Literal, Protocol, TypeVar
 
 import anyio.from_thread
 import sqlalchemy as sa
@@ -180,6 +182,7 @@ class _Pending:
 
 
 T = TypeVar("T")
+R_co = TypeVar("R_co", covariant=True)
 SendText = Callable[[str], Awaitable[None]]
 _Waiting = tuple[asyncio.AbstractEventLoop, asyncio.Future[CommandResult]]
 
@@ -325,6 +328,103 @@ class RobotPresence:
         }
 
 
+class GroupJob(Protocol[R_co]):
+    """Database work that can share a transaction with other jobs (see GroupCommitWriter)."""
+
+    def store(self, db: Session) -> Any:
+        """Write (flush, never commit); refusals are returned as values, not raised."""
+        ...
+
+    def answer(self, db: Session, stored: Any) -> R_co:
+        """After the commit: what the submitter gets."""
+        ...
+
+    def alone(self) -> R_co:
+        """The same work in transactions of its own (after the shared one failed)."""
+        ...
+
+
+class GroupCommitWriter:
+    """One thread that stores every link's telemetry, as many jobs per transaction as are
+    waiting (group commit): one fsync for all of them, and no two links contending for
+    SQLite's single write lock. Jobs are submitted from any thread or loop and answered
+    through a ``concurrent.futures.Future``; a failed shared transaction is retried job by job.
+    """
+
+    def __init__(self, session_factory: sessionmaker[Session], *, max_jobs: int = 32) -> None:
+        self.session_factory = session_factory
+        self.max_jobs = max_jobs
+        self._queue: queue.SimpleQueue[tuple[GroupJob[Any], Future[Any]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self.transactions = 0
+        self.jobs = 0
+
+    def submit(self, job: GroupJob[T]) -> Future[T]:
+        future: Future[T] = Future()
+        with self._lock:
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(
+                    target=self._run, name="link-group-commit", daemon=True
+                )
+                self._thread.start()
+            self._queue.put((job, future))
+        return future
+
+    def close(self, timeout_s: float = THREAD_DRAIN_S) -> None:
+        """Finish the jobs submitted so far, then stop the thread."""
+        with self._lock:
+            thread, self._thread = self._thread, None
+            if thread is None:
+                return
+            self._queue.put(None)
+        thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            first = self._queue.get()
+            if first is None:
+                return
+            batch = [first]
+            stop = False
+            while len(batch) < self.max_jobs:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    stop = True
+                    break
+                batch.append(item)
+            self._store(batch)
+            if stop:
+                return
+
+    def _store(self, batch: list[tuple[GroupJob[Any], Future[Any]]]) -> None:
+        self.transactions += 1
+        self.jobs += len(batch)
+        try:
+            with self.session_factory() as db:
+                stored = [job.store(db) for job, _future in batch]
+                db.commit()
+                answers = [
+                    job.answer(db, item) for (job, _future), item in zip(batch, stored, strict=True)
+                ]
+        except Exception as exc:
+            logger.info("a shared transaction of %s job(s) failed (%s): retrying one by one",
+                        len(batch), type(exc).__name__)  # fmt: skip
+            for job, future in batch:
+                try:
+                    future.set_result(job.alone())
+                except Exception as error:
+                    future.set_exception(error)
+            return
+        for (_job, future), answer in zip(batch, answers, strict=True):
+            future.set_result(answer)
+
+
 def new_request_id() -> str:
     """A fresh command request id (random, 16 hex characters)."""
     return secrets.token_hex(8)
@@ -363,6 +463,7 @@ class LinkHub:
         self._remote: dict[str, _Waiting] = {}
         self._grace: dict[int, asyncio.Task[None]] = {}
         self._live_ticks: dict[int, int] = {}
+        self.ingest = GroupCommitWriter(session_factory)
         self._home: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self._threads: set[asyncio.Future[Any]] = set()
@@ -400,6 +501,7 @@ class LinkHub:
         if working:
             await asyncio.wait(working, timeout=THREAD_DRAIN_S)
         await self.broker.close()
+        await asyncio.to_thread(self.ingest.close)
         self._home = None
 
     @asynccontextmanager
@@ -636,6 +738,11 @@ class LinkHub:
             if len(self._live_ticks) > MAX_TRACKED_SESSIONS:
                 self._live_ticks.pop(next(iter(self._live_ticks)))
             return True
+
+    def has_viewers(self, session_id: int) -> bool:
+        """Whether anyone may watch the session's stream: a local subscriber, or, with Redis,
+        possibly one on another worker (not known here, so yes)."""
+        return self.broker.distributed or self.live.subscribers(session_channel(session_id)) > 0
 
     # --- commands -----------------------------------------------------------------------------
 
