@@ -4,6 +4,7 @@ refusals that keep the connection, one link per robot, and the grace period of a
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable
 
@@ -14,7 +15,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocketDisconnect
 
-from backend.link.hub import LinkHub
+from backend.link.hub import GroupCommitWriter, LinkHub
 from backend.models import (
     AuditEvent,
     ParameterChange,
@@ -469,3 +470,38 @@ def test_frames_that_arrive_together_are_stored_together_and_acked_cumulatively(
     assert seqs[-1] == 11
     count = db.scalar(sa.select(sa.func.count()).where(TelemetryChunk.session_id == session.id))
     assert count == 12
+
+
+def test_the_group_commit_writer_shares_transactions_and_retries_alone_after_a_failure(
+    app: FastAPI,
+) -> None:
+    release = threading.Event()
+
+    class Job:
+        def __init__(self, name: str, *, fail: bool = False, wait: bool = False) -> None:
+            self.name, self.fail, self.wait = name, fail, wait
+
+        def store(self, db: Session) -> str:
+            if self.wait:
+                release.wait(5.0)
+            if self.fail:
+                raise RuntimeError("the shared transaction fails")
+            return self.name
+
+        def answer(self, db: Session, stored: str) -> str:
+            return f"shared {stored}"
+
+        def alone(self) -> str:
+            return f"alone {self.name}"
+
+    writer = GroupCommitWriter(app.state.session_factory)
+    try:
+        first = writer.submit(Job("first", wait=True))
+        time.sleep(0.1)  # the writer is now inside the first transaction
+        waiting = [writer.submit(Job("ok")), writer.submit(Job("bad", fail=True))]
+        release.set()
+        assert first.result(timeout=5) == "shared first"
+        assert [future.result(timeout=5) for future in waiting] == ["alone ok", "alone bad"]
+        assert (writer.transactions, writer.jobs) == (2, 3)
+    finally:
+        writer.close()
