@@ -17,6 +17,7 @@ import { linkClick, match, navigate, useLocation } from "./lib/router";
 import { AdminPage } from "./pages/Admin";
 import { LiveSessionPage } from "./pages/LiveSession";
 import { LoginPage } from "./pages/Login";
+import { ParticipationPage } from "./pages/Participation";
 import { QuestionnairePage } from "./pages/Questionnaire";
 import { ReportPage } from "./pages/Report";
 import { SessionSetupPage } from "./pages/SessionSetup";
@@ -32,7 +33,10 @@ function Route({ path }: { path: string }) {
   if (path === "/" || path === "/subjects") return <SubjectsPage />;
   if (path === "/subjects/new") return <SubjectFormPage subjectId={null} />;
   if ((params = match("/subjects/:id/edit", path))) return <SubjectFormPage subjectId={Number(params.id)} />;
+  if ((params = match("/subjects/:id/participation", path)))
+    return <ParticipationPage subjectId={Number(params.id)} />;
   if ((params = match("/subjects/:id", path))) return <SubjectPage subjectId={Number(params.id)} />;
+  if (path === "/participation") return <ParticipationPage subjectId={null} />;
   if (path === "/sessions") return <SessionsPage />;
   if (path === "/sessions/new") return <SessionSetupPage />;
   if ((params = match("/sessions/:id/live", path))) return <LiveSessionPage sessionId={Number(params.id)} />;
@@ -80,6 +84,7 @@ function Header({ path }: { path: string }) {
   const nav = [
     { href: "/subjects", label: "Subjects" },
     { href: "/sessions", label: "Sessions" },
+    { href: "/participation", label: "Models" },
     ...(canRunSessions(user) ? [{ href: "/sessions/new", label: "Plan a session" }] : []),
     ...(user?.role === "admin" ? [{ href: "/admin", label: "Admin" }] : []),
   ];

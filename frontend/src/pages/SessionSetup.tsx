@@ -14,6 +14,7 @@ import type { FPVCParams, Robot, RobotLink, SessionCreate, TrajectorySpec } from
 import { Chart } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { NumberField, parseNumber } from "../components/NumberField";
+import { RecommendationPanel } from "../components/RecommendationPanel";
 import { SagittalView } from "../components/SagittalView";
 import { clearDraft, loadDraft, saveDraft } from "../lib/drafts";
 import { defaultOf, field, numberProblem, type ModelName } from "../lib/fields";
@@ -274,6 +275,18 @@ export function SessionSetupPage() {
     setForm((f) => ({ ...f, params }));
   };
 
+  // Only on the therapist's click, only the fields the panel shows (PARAM_FIELDS).
+  const applySuggestion = (suggested: Record<string, unknown>) => {
+    setForm((f) => {
+      const params = { ...f.params };
+      for (const p of PARAM_FIELDS) {
+        const value = suggested[p.name];
+        if (typeof value === "number") params[p.name] = String(value);
+      }
+      return { ...f, params };
+    });
+  };
+
   const submit = (event: Event) => {
     event.preventDefault();
     if (problems.length > 0) return;
@@ -385,6 +398,7 @@ export function SessionSetupPage() {
 
         <fieldset>
           <legend>FPVC parameters</legend>
+          <RecommendationPanel subjectId={form.subject_id} mode={form.mode} current={form.params} onApply={applySuggestion} />
           <div class="row">
             <div class="field">
               <label for="setup-preset">Preset</label>

@@ -95,6 +95,7 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
               <a class="button" href={`/subjects/${s.id}/edit`}>Edit</a>
             </>
           ) : null}
+          <a class="button" href={`/subjects/${s.id}/participation`}>Participation model</a>
           <a class="button" href={apiUrl("/api/v1/subjects/{subject_id}/export.zip", { path: { subject_id: s.id } })} download>
             Download all sessions (zip)
           </a>
