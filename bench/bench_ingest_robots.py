@@ -299,7 +299,8 @@ def main() -> None:
         try:
             wait_for_health(base, server)
             print(f"backend: helrr serve (1 worker), {db_url.split(':')[0]}; "
-                  f"{os.cpu_count()} CPUs shared with the senders")  # fmt: skip
+                  f"{os.cpu_count()} CPUs shared with the senders, load average "
+                  f"{os.getloadavg()[0]:.1f}")  # fmt: skip
             print(
                 f"each robot: {CHUNK_SAMPLES}-sample chunk every {CHUNK_PERIOD_S * 1000:.0f} ms "
                 f"(500 Hz), status at {1 / STATUS_PERIOD_S:g} Hz, {args.duration:g} s per step"
@@ -327,7 +328,8 @@ def main() -> None:
                         print(f"  backend: {line[:160]}")
                     if not args.keep_going:
                         break
-            print(f"most robots ingested with zero loss: {best}")
+            print(f"most robots ingested with zero loss: {best} (load average now "
+                  f"{os.getloadavg()[0]:.1f})")  # fmt: skip
         finally:
             server.terminate()
             server.wait(timeout=20)
