@@ -50,7 +50,7 @@ class Clock(Protocol):
         ...
 
 
-DEFAULT_IDLE_YIELD_EVERY: Final = 16
+DEFAULT_IDLE_YIELD_EVERY: Final = 32
 """``SimClock``: with nothing else ready to run, yield to the event loop on every this-many
 sleeps (so timers and I/O are still polled, every few hundred microseconds of wall time)."""
 
@@ -66,7 +66,8 @@ class SimClock:
     ``idle_yield_every``-th sleep, which is what polls timers and I/O (only ready callbacks are
     seen between polls). The ready queue is read from asyncio's own event loop (its ``_ready``
     deque, in every CPython release so far); on a loop without one (e.g. uvloop) it yields on
-    every sleep, as ``idle_yield_every=1`` does everywhere.
+    every sleep, as ``idle_yield_every=1`` does everywhere. One clock serves one event loop at a
+    time (the loop is looked up again once the one it last ran on has stopped).
     """
 
     def __init__(
@@ -97,9 +98,11 @@ class SimClock:
         self._now_s = max(self._now_s, deadline_s)
         self._idle_sleeps += 1
         if self._idle_sleeps < self._idle_yield_every:
-            loop = asyncio.get_running_loop()
-            if loop is not self._loop:
-                self._loop = loop
+            loop = self._loop
+            # The loop we run on is running; a cached one that is not is stale (is_running() is
+            # a third of the cost of get_running_loop(), which this saves on most sleeps).
+            if loop is None or not loop.is_running():
+                loop = self._loop = asyncio.get_running_loop()
                 ready = getattr(loop, "_ready", None)
                 self._ready = ready if isinstance(ready, Sized) else None
             ready_queue = self._ready

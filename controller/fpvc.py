@@ -415,7 +415,7 @@ def _planned(
         (sx, sy, sz),
         math.sqrt(nx * nx + ny * ny + nz * nz),
         v_t,
-        _jacobian_point(point, vx, vy, vz, params),
+        _jacobian_point(point, vx, vy, vz, params) if params.feedforward else point,
     )
 
 
@@ -450,13 +450,17 @@ def _active_v_t(
     direction: Direction,
     located: PathPoint | None,
 ) -> tuple[float, PathPoint]:
-    _check_point(point)
+    x, y, z = point
+    total = x + y + z
+    if total - total != 0.0:
+        _check_point(point)
     speed = tangential_speed(mcf_n, params)
     if located is None:
         located = trajectory.locate(point)
     kind = trajectory.kind
     if kind == "circle":
-        v_t = _circle_sign(direction) * speed
+        sign = _CIRCLE_SIGNS.get(direction)
+        v_t = (sign if sign is not None else _circle_sign(direction)) * speed
     elif kind == "line":
         heading = 1.0 if mcf_n > 0.0 else -1.0
         if speed > 0.0:

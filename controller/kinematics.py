@@ -155,6 +155,21 @@ class Geometry:
             stroke_lo=self.stroke_min_mm - STROKE_TOLERANCE_MM,
             stroke_hi=self.stroke_max_mm + STROKE_TOLERANCE_MM,
             max_condition_sq=self.max_condition * self.max_condition,
+            l1_l2=self.l1_mm * self.l2_mm,
+            l1_sq=self.l1_mm * self.l1_mm,
+            l2_sq=self.l2_mm * self.l2_mm,
+            two_l1=2.0 * self.l1_mm,
+            len1_sum_sq=a1 * a1 + self.b1_mm * self.b1_mm + l_ob * l_ob,
+            len1_cos=2.0 * a1 * self.b1_mm,
+            len1_sin=2.0 * a1 * l_ob,
+            len2_sum_sq=a2 * a2 + b2 * b2 + l_ob * l_ob,
+            len2_cos=2.0 * a2 * b2,
+            len2_sin=2.0 * a2 * l_ob,
+            a1_l_ob=a1 * l_ob,
+            a1_b1=a1 * self.b1_mm,
+            a2_l_ob=a2 * l_ob,
+            a2_b2=a2 * b2,
+            minus_a_b=-big_a * big_b,
         )
 
 
@@ -177,6 +192,22 @@ class _Derived(NamedTuple):
     stroke_lo: float  # stroke_min_mm − STROKE_TOLERANCE_MM, mm
     stroke_hi: float  # stroke_max_mm + STROKE_TOLERANCE_MM, mm
     max_condition_sq: float  # max_condition², dimensionless
+    # Products of the Jacobian (_rows), each in the association the formulas are written in.
+    l1_l2: float  # l1·l2, mm²
+    l1_sq: float  # l1², mm²
+    l2_sq: float  # l2², mm²
+    two_l1: float  # 2·l1, mm
+    len1_sum_sq: float  # a1² + b1² + l_OB², mm²
+    len1_cos: float  # 2·a1·b1, mm²
+    len1_sin: float  # 2·a1·l_OB, mm²
+    len2_sum_sq: float  # a2² + b2² + l_OB², mm²
+    len2_cos: float  # 2·a2·b2, mm²
+    len2_sin: float  # 2·a2·l_OB, mm²
+    a1_l_ob: float  # a1·l_OB, mm²
+    a1_b1: float  # a1·b1, mm²
+    a2_l_ob: float  # a2·l_OB, mm²
+    a2_b2: float  # a2·b2, mm²
+    minus_a_b: float  # −A·B, mm²
 
 
 DEFAULT_GEOMETRY: Final = Geometry(
@@ -492,7 +523,10 @@ def _jacobian_rows(point: Vec3, geometry: Geometry) -> Rows:
     """J_i = J2·J1 row-major; the exact derivative of actuator_lengths ∘ joint_angles."""
     alpha, beta, gamma = joint_angles(point, geometry)
     fx, fy, fz = point
-    return _rows(fx, fy, fz, fx * fx + fz * fz, alpha, beta, gamma, geometry)
+    return _rows(
+        fx, fy, fz, fx * fx + fz * fz,
+        math.sin(alpha), math.cos(alpha), math.sin(beta), math.cos(beta), gamma, geometry,
+    )  # fmt: skip
 
 
 def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packing
@@ -500,14 +534,17 @@ def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packi
     fy: float,
     fz: float,
     rho_sq: float,
-    alpha: float,
-    beta: float,
+    sin_alpha: float,
+    cos_alpha: float,
+    sin_beta: float,
+    cos_beta: float,
     gamma: float,
     geometry: Geometry,
 ) -> Rows:
-    """J_i at pedal F = (fx, fy, fz) mm, ρ² = fx² + fz², whose joint angles are α, β, γ (rad)."""
-    l1 = geometry.l1_mm
-    l2 = geometry.l2_mm
+    """J_i at pedal F = (fx, fy, fz) mm, ρ² = fx² + fz², whose joint angles are α, β (given by
+    their sines and cosines) and γ (rad). The products of link lengths come precomputed from
+    ``Geometry._derived`` in the association of the formulas written out (the same floats)."""
+    derived = geometry._derived
     sin_gamma = math.sin(gamma)
     if sin_gamma < MIN_SIN:
         raise KinematicsError(f"knee angle γ = {gamma:.6f} rad is singular (sin γ ≈ 0)")
@@ -516,51 +553,37 @@ def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packi
 
     # J1 = ∂(α, β, γ)/∂F, from Eq. 2.
     # γ = acos((r² − l1² − l2²)/(2 l1 l2))  ⇒  ∂γ/∂F = −F/(l1 l2 sin γ).
-    g = -1.0 / (l1 * l2 * sin_gamma)
+    g = -1.0 / (derived.l1_l2 * sin_gamma)
     # β = atan2(Fx, Fz): ∂β/∂F = (Fz, 0, −Fx)/ρ².
     dbeta_x = fz / rho_sq
     dbeta_z = -fx / rho_sq
     # α = atan2(−Fy, ρ) − acos(e),  e = (l1² + r² − l2²)/(2 l1 r); √(1 − e²) = l2 sin γ / r
     # (law of sines in triangle ODF), so ∂acos(e)/∂r = −(r² − l1² + l2²)/(2 l1 r l2 sin γ).
     t = fy / (rho * r_sq)
-    de = (r_sq - l1 * l1 + l2 * l2) / (2.0 * l1 * r_sq * l2 * sin_gamma)
+    de = (r_sq - derived.l1_sq + derived.l2_sq) / (
+        derived.two_l1 * r_sq * geometry.l2_mm * sin_gamma
+    )
     dalpha_x = t * fx + de * fx
     dalpha_y = -rho / r_sq + de * fy
     dalpha_z = t * fz + de * fz
 
     # J2 = ∂(l01, l02, l03)/∂(α, β, γ), Eq. 9 with J33's sign corrected; the lengths are
-    # _lengths_unchecked's, written out to share the sines and cosines.
-    derived = geometry._derived
-    a1 = geometry.a1_mm
-    b1 = geometry.b1_mm
-    a2 = geometry.a2_mm
-    b2 = geometry.b2_mm
-    l_ob = geometry.l_ob_mm
-    sin_alpha = math.sin(alpha)
-    cos_alpha = math.cos(alpha)
-    sin_beta = math.sin(beta)
-    cos_beta = math.cos(beta)
-    big_a = derived.big_a
-    big_b = derived.big_b
+    # _lengths_unchecked's (Eq. 5 corrected, Eq. 8), written out to share the sines and cosines.
     knee = gamma + derived.delta
-    sq1 = a1 * a1 + b1 * b1 + l_ob * l_ob - 2.0 * a1 * b1 * cos_alpha + 2.0 * a1 * l_ob * sin_alpha
+    sq1 = derived.len1_sum_sq - derived.len1_cos * cos_alpha + derived.len1_sin * sin_alpha
     sq2 = (
-        a2 * a2
-        + b2 * b2
-        + l_ob * l_ob
-        - 2.0 * a2 * b2 * cos_beta
-        - 2.0 * a2 * l_ob * cos_alpha * sin_beta
+        derived.len2_sum_sq - derived.len2_cos * cos_beta - derived.len2_sin * cos_alpha * sin_beta
     )
-    sq3 = big_a * big_a + big_b * big_b + 2.0 * big_a * big_b * math.cos(knee)
+    sq3 = derived.fk3_sum_sq + derived.fk3_two_prod * math.cos(knee)
     l01 = math.sqrt(sq1 if sq1 > 0.0 else 0.0)
     l02 = math.sqrt(sq2 if sq2 > 0.0 else 0.0)
     l03 = math.sqrt(sq3 if sq3 > 0.0 else 0.0)
     if l01 <= 0.0 or l02 <= 0.0 or l03 <= 0.0:
         raise KinematicsError(f"an actuator has zero length at {_fmt((fx, fy, fz))}")
-    j11 = (a1 * l_ob * cos_alpha + a1 * b1 * sin_alpha) / l01
-    j21 = a2 * l_ob * sin_alpha * sin_beta / l02
-    j22 = (a2 * b2 * sin_beta - a2 * l_ob * cos_alpha * cos_beta) / l02
-    j33 = -big_a * big_b * math.sin(knee) / l03
+    j11 = (derived.a1_l_ob * cos_alpha + derived.a1_b1 * sin_alpha) / l01
+    j21 = derived.a2_l_ob * sin_alpha * sin_beta / l02
+    j22 = (derived.a2_b2 * sin_beta - derived.a2_l_ob * cos_alpha * cos_beta) / l02
+    j33 = derived.minus_a_b * math.sin(knee) / l03
 
     # Eq. 11 in the right order: l̇ = J2·(J1·Ḟ).
     return (
@@ -767,10 +790,14 @@ def _velocities_from_angles(
             raise KinematicsError(f"joint angles must be finite, got {tuple(angles)}")
     l1 = geometry.l1_mm
     l2 = geometry.l2_mm
-    rho = l1 * math.cos(alpha) + l2 * math.cos(alpha + gamma)
-    fy = -(l1 * math.sin(alpha) + l2 * math.sin(alpha + gamma))
-    fx = rho * math.sin(beta)
-    fz = rho * math.cos(beta)
+    sin_alpha = math.sin(alpha)
+    cos_alpha = math.cos(alpha)
+    sin_beta = math.sin(beta)
+    cos_beta = math.cos(beta)
+    rho = l1 * cos_alpha + l2 * math.cos(alpha + gamma)
+    fy = -(l1 * sin_alpha + l2 * math.sin(alpha + gamma))
+    fx = rho * sin_beta
+    fz = rho * cos_beta
     tol = _POINT_MATCH_MM
     if point is not None and not (
         -tol <= point[0] - fx <= tol
@@ -790,7 +817,7 @@ def _velocities_from_angles(
         raise KinematicsError(
             f"joint angles {tuple(angles)} are off the working branch (γ ∈ (0, π), ρ > 0)"
         )
-    rows = _rows(fx, fy, fz, rho_sq, alpha, beta, gamma, geometry)
+    rows = _rows(fx, fy, fz, rho_sq, sin_alpha, cos_alpha, sin_beta, cos_beta, gamma, geometry)
     if not _within_condition(rows, derived.max_condition_sq):
         _guard(rows, (fx, fy, fz), geometry)
     a, b, c, d, e, f, g, h, i = rows

@@ -183,24 +183,27 @@ def limit_command(
     """
     flags = 0
     p1, p2, p3 = planned_mm_s
-    biggest = max(abs(p1), abs(p2), abs(p3))
     cap = bounds.speed_mm_s
-    if biggest > cap:
-        scale = cap / biggest
-        p1 *= scale
-        p2 *= scale
-        p3 *= scale
-        flags |= _F_LIMITED
+    # The chained comparisons only pick the rare ticks that need the exact test below.
+    if not (-cap <= p1 <= cap and -cap <= p2 <= cap and -cap <= p3 <= cap):
+        biggest = max(abs(p1), abs(p2), abs(p3))
+        if biggest > cap:
+            scale = cap / biggest
+            p1 *= scale
+            p2 *= scale
+            p3 *= scale
+            flags |= _F_LIMITED
     c1, c2, c3 = previous_mm_s
     d1, d2, d3 = p1 - c1, p2 - c2, p3 - c3
-    biggest = max(abs(d1), abs(d2), abs(d3))
     step = bounds.step_mm_s
-    if biggest > step:
-        scale = step / biggest
-        p1 = c1 + d1 * scale
-        p2 = c2 + d2 * scale
-        p3 = c3 + d3 * scale
-        flags |= _F_LIMITED
+    if not (-step <= d1 <= step and -step <= d2 <= step and -step <= d3 <= step):
+        biggest = max(abs(d1), abs(d2), abs(d3))
+        if biggest > step:
+            scale = step / biggest
+            p1 = c1 + d1 * scale
+            p2 = c2 + d2 * scale
+            p3 = c3 + d3 * scale
+            flags |= _F_LIMITED
     # Far from both ends no command can need braking within one tick's worth of room.
     l1, l2, l3 = lengths_mm
     near = bounds.guard_from_mm
@@ -909,12 +912,13 @@ class ControlLoop:
             if not self._link_ok:
                 flags_extra |= _F_LINK
             cycles = session.counter.update(along_mm) if located else session.counter.count
+            px, py, pz = pedal
             if kinematics_error is None:
                 previous = session.prev_pedal
                 if previous is not None:
-                    dx = pedal[0] - previous[0]
-                    dy = pedal[1] - previous[1]
-                    dz = pedal[2] - previous[2]
+                    dx = px - previous[0]
+                    dy = py - previous[1]
+                    dz = pz - previous[2]
                     step_mm = math.sqrt(dx * dx + dy * dy + dz * dz)
                     session.distance_mm += step_mm
                 else:
@@ -927,12 +931,12 @@ class ControlLoop:
                     session.error_sq_sum += error_mm * error_mm
                     session.error_count += 1
             stick = k - session.k0
-            velocities = reading.velocities_mm_s
+            l1, l2, l3 = lengths
+            c1, c2, c3 = command
+            m1, m2, m3 = reading.velocities_mm_s
             self.telemetry.append(
                 stick, stick * period, _STATE_CODE[state], session.program.phase_code,
-                robot_flags | flags_extra,
-                pedal[0], pedal[1], pedal[2], lengths[0], lengths[1], lengths[2],
-                command[0], command[1], command[2], velocities[0], velocities[1], velocities[2],
+                robot_flags | flags_extra, px, py, pz, l1, l2, l3, c1, c2, c3, m1, m2, m3,
                 v_n, v_t, mcf, filtered, error_mm, path_phase, cycles,
             )  # fmt: skip
             session.samples += 1

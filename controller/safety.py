@@ -314,7 +314,19 @@ class SafetySupervisor:
         now_mask = 0
 
         # Non-finite values first: every later comparison with a NaN would be silently False.
-        bad = self._count_non_finite(s)
+        # One sum instead of fourteen isfinite() calls: a NaN or an infinity anywhere makes it
+        # non-finite (an overflow of huge finite values only costs the exact count).
+        a1, a2, a3 = s.lengths_mm
+        b1, b2, b3 = s.velocities_mm_s
+        c1, c2, c3 = s.commanded_mm_s
+        total = (
+            a1 + a2 + a3 + b1 + b2 + b3 + c1 + c2 + c3
+            + s.mcf_n + s.mcf_filtered_n + s.timestamp_s + s.force_timestamp_s
+        )  # fmt: skip
+        if s.kinematics_error is None:
+            p1, p2, p3 = s.pedal_mm
+            total += p1 + p2 + p3 + s.error_mm
+        bad = 0 if total - total == 0.0 else self._count_non_finite(s)
         if bad:
             now_mask |= _BIT[Kind.NON_FINITE]
             self._fire(s, Kind.NON_FINITE, float(bad), 0.0, self._describe_non_finite(s))
@@ -332,7 +344,7 @@ class SafetySupervisor:
 
         mcf = s.mcf_n
         limit = self.mcf_limit_n if s.session_active else self.limits.max_mcf_n
-        if abs(mcf) > limit:
+        if mcf > limit or mcf < -limit:  # |mcf| > limit (a NaN is non_finite's)
             now_mask |= _BIT[Kind.MCF_LIMIT]
             self._fire(
                 s, Kind.MCF_LIMIT, abs(mcf), limit,
@@ -387,7 +399,7 @@ class SafetySupervisor:
             self._fire(s, Kind.KINEMATICS, 1.0, 0.0, s.kinematics_error)
 
         if s.session_active:
-            error = abs(s.error_mm)
+            error = s.error_mm if s.error_mm >= 0.0 else -s.error_mm
             if error > self.position_error_mm:
                 now_mask |= _BIT[Kind.POSITION_ERROR]
                 self._fire(
@@ -451,13 +463,18 @@ class SafetySupervisor:
 
     def _check_motion(self, s: SafetyInputs, now_mask: int) -> int:
         model = self._model
+        runaway = self._runaway
+        stall = self._stall
         tol = self.config.motion_tolerance_mm_s
-        enabled = bool(s.flags & _ENABLED) and not (s.flags & _HALTED)
+        flags = s.flags
+        enabled = bool(flags & _ENABLED) and not (flags & _HALTED)
         gain, step = self._model_gain, self._model_step_mm_s
         commanded = s.commanded_mm_s
         measured = s.velocities_mm_s
+        runaway_ticks = self.runaway_ticks
+        stall_ticks = self.stall_ticks
         runaway_at = stall_at = -1
-        for i in range(3):
+        for i in 0, 1, 2:
             expected = model[i]
             # Drives that are off (or tripped, or e-stopped) follow a zero set-point.
             change = gain * ((commanded[i] if enabled else 0.0) - expected)
@@ -468,21 +485,23 @@ class SafetySupervisor:
             expected += change
             model[i] = expected
             v = measured[i]
-            if abs(v - expected) > tol:
-                if abs(v) >= abs(expected) or v * expected < 0.0:
-                    self._runaway[i] += 1
-                    self._stall[i] = 0
+            deviation = v - expected
+            if deviation > tol or deviation < -tol:  # |v − expected| > tol
+                speed = v if v >= 0.0 else -v
+                if speed >= (expected if expected >= 0.0 else -expected) or v * expected < 0.0:
+                    runaway[i] += 1
+                    stall[i] = 0
                 elif enabled:
-                    self._stall[i] += 1
-                    self._runaway[i] = 0
+                    stall[i] += 1
+                    runaway[i] = 0
                 else:
                     # Braking faster than a controlled stop (an e-stop) is not a fault.
-                    self._runaway[i] = self._stall[i] = 0
+                    runaway[i] = stall[i] = 0
             else:
-                self._runaway[i] = self._stall[i] = 0
-            if self._runaway[i] >= self.runaway_ticks and runaway_at < 0:
+                runaway[i] = stall[i] = 0
+            if runaway[i] >= runaway_ticks and runaway_at < 0:
                 runaway_at = i
-            if self._stall[i] >= self.stall_ticks and stall_at < 0:
+            if stall[i] >= stall_ticks and stall_at < 0:
                 stall_at = i
         if runaway_at >= 0:
             now_mask |= _BIT[Kind.RUNAWAY]
@@ -510,7 +529,8 @@ class SafetySupervisor:
         if not s.running:
             self._above_spasm = 0
             return
-        force = abs(s.mcf_filtered_n)
+        filtered = s.mcf_filtered_n
+        force = filtered if filtered >= 0.0 else -filtered
         if force > cfg.spasm_threshold_n:
             self._above_spasm += 1
         else:
@@ -561,20 +581,6 @@ class SafetySupervisor:
 
     @staticmethod
     def _count_non_finite(s: SafetyInputs) -> int:
-        # One sum instead of fourteen isfinite() calls: a NaN or an infinity anywhere makes the
-        # sum non-finite (an overflow of huge finite values only costs the exact count below).
-        a1, a2, a3 = s.lengths_mm
-        b1, b2, b3 = s.velocities_mm_s
-        c1, c2, c3 = s.commanded_mm_s
-        total = (
-            a1 + a2 + a3 + b1 + b2 + b3 + c1 + c2 + c3
-            + s.mcf_n + s.mcf_filtered_n + s.timestamp_s + s.force_timestamp_s
-        )  # fmt: skip
-        if s.kinematics_error is None:
-            p1, p2, p3 = s.pedal_mm
-            total += p1 + p2 + p3 + s.error_mm
-        if total - total == 0.0:
-            return 0
         return len(SafetySupervisor._non_finite_fields(s))
 
     @staticmethod

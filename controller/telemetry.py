@@ -17,8 +17,7 @@ Sign conventions:
 from __future__ import annotations
 
 import asyncio
-import sys
-from array import array
+import struct
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -64,15 +63,17 @@ TELEMETRY_COLUMNS: Final[tuple[Column, ...]] = (
 )
 
 COLUMN_NAMES: Final[tuple[str, ...]] = tuple(column.name for column in TELEMETRY_COLUMNS)
+_ITEMSIZE: Final[dict[str, int]] = {c.dtype: np.dtype(c.dtype).itemsize for c in TELEMETRY_COLUMNS}
 COLUMN_INDEX: Final[dict[str, int]] = {name: i for i, name in enumerate(COLUMN_NAMES)}
 
 
 # --- The bounded telemetry buffer --------------------------------------------------------------
 #
-# The loop writes one sample per tick into preallocated ``array.array`` columns (a setitem on an
-# array.array costs tens of nanoseconds; numpy's scalar setitem costs several times that), and
-# turns a full chunk into per-column bytes once per chunk. Consumers never block the loop: they
-# read from bounded queues that drop (and count) the oldest chunk when a consumer falls behind.
+# The loop writes one sample per tick as one packed little-endian row into a preallocated buffer
+# (``struct.pack_into``: one C call for the 24 values, ≈ 0.5 µs here, where 24 ``array.array``
+# setitems cost ≈ 1.3 µs), and turns a full chunk into per-column bytes once per chunk (a numpy
+# structured view of the rows with the same layout). Consumers never block the loop: they read
+# from bounded queues that drop (and count) the oldest chunk when a consumer falls behind.
 
 DEFAULT_CHUNK_SAMPLES: Final = 50
 """Samples per chunk: 100 ms at 500 Hz (the link's ``telemetry`` message carries one chunk)."""
@@ -80,7 +81,7 @@ DEFAULT_CHUNK_SAMPLES: Final = 50
 DEFAULT_QUEUE_CHUNKS: Final = 3000
 """Record queue capacity in chunks: 5 minutes at 500 Hz before the oldest chunk is dropped."""
 
-_ARRAY_TYPECODES: Final[dict[str, str]] = {
+_STRUCT_CODES: Final[dict[str, str]] = {
     "<i8": "q",
     "<f8": "d",
     "u1": "B",
@@ -88,18 +89,16 @@ _ARRAY_TYPECODES: Final[dict[str, str]] = {
     "<i4": "i",
 }
 
+_ROW: Final = struct.Struct("<" + "".join(_STRUCT_CODES[c.dtype] for c in TELEMETRY_COLUMNS))
+"""One sample as a packed little-endian row, columns in layout order (standard sizes)."""
 
-def _check_typecodes() -> None:
-    for column in TELEMETRY_COLUMNS:
-        code = _ARRAY_TYPECODES[column.dtype]
-        if array(code).itemsize != np.dtype(column.dtype).itemsize:
-            raise RuntimeError(
-                f"array typecode {code!r} does not match {column.dtype} on this platform"
-            )
+_ROW_DTYPE: Final = np.dtype([(c.name, c.dtype) for c in TELEMETRY_COLUMNS])
+"""The same row as a numpy structured dtype (packed: no padding, like the struct)."""
 
-
-_check_typecodes()
-_SWAP_BYTES: Final = sys.byteorder != "little"
+if _ROW.size != _ROW_DTYPE.itemsize:
+    raise RuntimeError(
+        f"telemetry row is {_ROW.size} bytes packed but {_ROW_DTYPE.itemsize} in numpy"
+    )
 
 
 class TelemetryError(ValueError):
@@ -139,7 +138,7 @@ class TelemetryChunk:
             data = self.columns.get(column.name)
             if data is None:
                 raise TelemetryError(f"columns.{column.name}: missing column")
-            expected = self.n_samples * np.dtype(column.dtype).itemsize
+            expected = self.n_samples * _ITEMSIZE[column.dtype]
             if len(data) != expected:
                 raise TelemetryError(
                     f"columns.{column.name}: expected {expected} bytes for {self.n_samples} "
@@ -271,10 +270,8 @@ class TelemetryBuffer:
         self.chunk_samples = chunk_samples
         self.record: BoundedQueue[TelemetryChunk] = BoundedQueue(record_chunks)
         self._subscribers: list[BoundedQueue[TelemetryChunk]] = []
-        self._cols: list[array[Any]] = [
-            array(_ARRAY_TYPECODES[c.dtype], bytes(chunk_samples * np.dtype(c.dtype).itemsize))
-            for c in TELEMETRY_COLUMNS
-        ]
+        self._rows = bytearray(chunk_samples * _ROW.size)
+        self._pack = _ROW.pack_into
         self._n = 0
         self._session_id: str | None = None
         self._seq = 0
@@ -369,31 +366,15 @@ class TelemetryBuffer:
         i = self._n
         if i == 0:
             self._first_tick = tick
-        c = self._cols
-        c[0][i] = tick
-        c[1][i] = t_s
-        c[2][i] = state
-        c[3][i] = phase
-        c[4][i] = flags
-        c[5][i] = pedal_x_mm
-        c[6][i] = pedal_y_mm
-        c[7][i] = pedal_z_mm
-        c[8][i] = len1_mm
-        c[9][i] = len2_mm
-        c[10][i] = len3_mm
-        c[11][i] = cmd1_mm_s
-        c[12][i] = cmd2_mm_s
-        c[13][i] = cmd3_mm_s
-        c[14][i] = vel1_mm_s
-        c[15][i] = vel2_mm_s
-        c[16][i] = vel3_mm_s
-        c[17][i] = v_n_mm_s
-        c[18][i] = v_t_mm_s
-        c[19][i] = mcf_raw_n
-        c[20][i] = mcf_filtered_n
-        c[21][i] = error_mm
-        c[22][i] = path_phase
-        c[23][i] = cycles
+        try:
+            self._pack(
+                self._rows, i * _ROW.size, tick, t_s, state, phase, flags,
+                pedal_x_mm, pedal_y_mm, pedal_z_mm, len1_mm, len2_mm, len3_mm,
+                cmd1_mm_s, cmd2_mm_s, cmd3_mm_s, vel1_mm_s, vel2_mm_s, vel3_mm_s,
+                v_n_mm_s, v_t_mm_s, mcf_raw_n, mcf_filtered_n, error_mm, path_phase, cycles,
+            )  # fmt: skip
+        except struct.error as exc:
+            raise TelemetryError(f"sample does not fit the telemetry layout: {exc}") from exc
         self._n = i + 1
         self.samples_written += 1
         if self._n == self.chunk_samples:
@@ -403,19 +384,14 @@ class TelemetryBuffer:
         """The most recent sample of the open chunk as name → value (None if it is empty)."""
         if self._n == 0:
             return None
-        i = self._n - 1
-        return {name: col[i] for name, col in zip(COLUMN_NAMES, self._cols, strict=True)}
+        values = _ROW.unpack_from(self._rows, (self._n - 1) * _ROW.size)
+        return dict(zip(COLUMN_NAMES, values, strict=True))
 
     def _publish(self) -> TelemetryChunk:
         n = self._n
-        columns: dict[str, bytes] = {}
-        for name, col in zip(COLUMN_NAMES, self._cols, strict=True):
-            if _SWAP_BYTES:
-                swapped = array(col.typecode, col[:n])
-                swapped.byteswap()
-                columns[name] = swapped.tobytes()
-            else:
-                columns[name] = memoryview(col)[:n].tobytes()
+        rows = np.frombuffer(self._rows, dtype=_ROW_DTYPE, count=n)
+        # Each field of the little-endian rows, copied out contiguous: the column's bytes.
+        columns: dict[str, bytes] = {name: rows[name].tobytes() for name in COLUMN_NAMES}
         assert self._session_id is not None
         chunk = TelemetryChunk(self._session_id, self._seq, self._first_tick, n, columns)
         self._seq += 1

@@ -96,6 +96,8 @@ DEFAULT_CADENCE_CPM: Final[dict[TaskMode, float]] = {"motomed": 8.0, "cpm": 10.0
 PERCEPTION_PERIOD_S: Final = 0.001
 """The delay line samples the pedal at most this often (s); finer is beyond human bandwidth."""
 
+_FACTORS_DT_TOLERANCE_S: Final = 1e-12
+"""Steps closer than this (s) share their exact-discretisation factors."""
 _SCORE_CUTS: Final = (-1.5, -0.5, 0.5, 1.5)
 _SHORTFALL_WEIGHT: Final = 3.0
 _STRAIN_WEIGHT: Final = 2.0
@@ -609,7 +611,10 @@ class VirtualPatient:
             self._noise_n = profile.noise_n * self._rng.gauss(0.0, 1.0)
         else:
             dt_s = t_s - last_s
-            if dt_s != self._factors_dt_s:
+            # Steps of one period differ in their last bits (t = k·T in floats): the factors of
+            # a step within _FACTORS_DT_TOLERANCE_S are the same to far below any noise.
+            ddt = dt_s - self._factors_dt_s
+            if not -_FACTORS_DT_TOLERANCE_S < ddt < _FACTORS_DT_TOLERANCE_S:
                 self._set_factors(dt_s)
             self._noise_n = self._noise_n * self._noise_decay + self._noise_gain * self._rng.gauss(
                 0.0, 1.0
@@ -770,9 +775,8 @@ class VirtualPatient:
         if speed > recent_mm_s * (1.0 + _GAIN_SPEED_FRACTION) + _GAIN_SPEED_MM_S:
             self._gain_effort_n = self._effort_n
         elif moving and self._engaged:
-            ceiling_n = min(
-                strength_n, self._gain_effort_n * (1.0 + _GAIN_EFFORT_FRACTION) + _GAIN_EFFORT_N
-            )
+            gained_n = self._gain_effort_n * (1.0 + _GAIN_EFFORT_FRACTION) + _GAIN_EFFORT_N
+            ceiling_n = gained_n if gained_n < ceiling_n else ceiling_n
         error_mm_s = target_mm_s - speed
         proportional_n = profile.speed_kp_n_per_mm_s * error_mm_s
         if resting:
@@ -782,9 +786,15 @@ class VirtualPatient:
             if t_s >= self._hold_until_s:
                 integral_n += profile.speed_ki_n_per_mm * error_mm_s * dt_s
             # The integrator never holds more than the effort may reach (classic anti-windup).
-            integral_n = min(max(integral_n, 0.0), max(ceiling_n - proportional_n, 0.0))
+            room_n = ceiling_n - proportional_n
+            integral_n = room_n if integral_n > room_n else integral_n
+            integral_n = integral_n if integral_n > 0.0 else 0.0
             self._integral_n = integral_n
-            effort_n = min(max(integral_n + proportional_n, 0.0), ceiling_n)
+            effort_n = integral_n + proportional_n
+            if effort_n < 0.0:
+                effort_n = 0.0
+            elif effort_n > ceiling_n:
+                effort_n = ceiling_n
             if moving:
                 self._moving_effort_n = effort_n
         self._effort_n = effort_n

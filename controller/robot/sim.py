@@ -44,10 +44,11 @@ from __future__ import annotations
 
 import logging
 import math
-import random
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Final, Literal
+
+import numpy as np
 
 from controller.device import DeviceConfig
 from controller.kinematics import KinematicsError, Vec3, forward, inverse
@@ -86,6 +87,9 @@ _REST_SPEED_MM_S: Final = 1e-3
 _TIME_EPS_S: Final = 1e-9
 """Times closer than this (s) count as equal when fault windows meet the substep grid."""
 
+_NOISE_BLOCK: Final = 1024
+"""Standard normal draws generated at once for the force sensor's noise."""
+
 _IDLE_SETTLE_S: Final = 0.5
 """When a long stretch of time passes at rest, only its last this-many seconds are simulated
 (the patient's delay line and muscle settle well within it)."""
@@ -107,8 +111,10 @@ class SimConfig:
         force_saturation_n: the sensor's range, ±N.
         substep_s: physics integration step, s.
         patient_period_s: how often the patient feels the pedal and updates its force, s
-            (a multiple of ``substep_s``; 2 ms: a person's motor control is orders of magnitude
-            slower, and forward kinematics at every substep would double the cost of a read).
+            (a multiple of ``substep_s``). 4 ms (250 Hz): still twenty times a person's motor
+            bandwidth (muscle lag 40–80 ms, reactions 120–250 ms, tremor ≤ 11 Hz), and each
+            update costs a forward kinematics and the patient model, together about a third of
+            a simulated tick; the sensor adds fresh noise to the held force at every read.
         home_mm: where the pedal stands when the robot is created ({O-XYZ}, mm; the default
             is the centre of the reference circle of DESIGN.md §5).
     """
@@ -122,7 +128,7 @@ class SimConfig:
     force_offset_n: float = 0.0
     force_saturation_n: float = 300.0
     substep_s: float = 0.0005
-    patient_period_s: float = 0.002
+    patient_period_s: float = 0.004
     home_mm: Vec3 = (0.0, -670.0, 470.0)
 
     def __post_init__(self) -> None:
@@ -169,6 +175,7 @@ _STROKE_LIMIT: Final = int(RobotFlags.STROKE_LIMIT)
 _COMM_FAULT: Final = int(RobotFlags.COMM_FAULT)
 _BRAKE_ENGAGED: Final = int(RobotFlags.BRAKE_ENGAGED)
 _FLAG_CACHE: Final[dict[int, RobotFlags]] = {}
+_ALL_MOVING: Final = (True, True, True)
 
 
 def _flags(bits: int) -> RobotFlags:
@@ -385,7 +392,11 @@ class SimRobot:
         self.patient = patient
         self.external_force_n = 0.0
         self._now = now
-        self._rng = random.Random(seed)
+        # The sensor's noise comes in blocks of standard normal draws (one numpy call per
+        # _NOISE_BLOCK reads instead of a Python gauss() per read).
+        self._noise_rng = np.random.default_rng(seed)
+        self._noise_block: list[float] = []
+        self._noise_index = 0
         geometry = device.geometry
         self._geometry = geometry
         cfg = self.config
@@ -421,7 +432,7 @@ class SimRobot:
         self._seg_v = [0.0, 0.0, 0.0]
         self._dirty = False
         self._targets = [0.0, 0.0, 0.0]
-        self._moving = [True, True, True]
+        self._moving: tuple[bool, ...] | list[bool] = _ALL_MOVING
         self._cmd = [0.0, 0.0, 0.0]
         self._enabled = False
         self._estop = False
@@ -592,18 +603,23 @@ class SimRobot:
         work out each actuator's set-point for it."""
         self._dirty = False
         driven = self._enabled and not self._estop
-        targets = [0.0, 0.0, 0.0]
-        moving = [True, True, True]
-        for i in range(3):
-            forced = self._forced_speed[i]
-            if self._stalled[i]:
-                moving[i] = False
-            elif forced is not None:
-                targets[i] = forced
-            elif driven:
-                targets[i] = self._cmd[i]
-        self._targets = targets
-        self._moving = moving
+        if driven and not self._faults:
+            # The common case: no fault forces or stalls an actuator, the set-points rule.
+            self._targets = self._cmd
+            self._moving = _ALL_MOVING
+        else:
+            targets = [0.0, 0.0, 0.0]
+            moving = [True, True, True]
+            for i in range(3):
+                forced = self._forced_speed[i]
+                if self._stalled[i]:
+                    moving[i] = False
+                elif forced is not None:
+                    targets[i] = forced
+                elif driven:
+                    targets[i] = self._cmd[i]
+            self._targets = targets
+            self._moving = moving
         if self._seg_k == self._k:
             return
         self._seg_k = self._k
@@ -664,8 +680,8 @@ class SimRobot:
                 break
             # A block end: the segment goes on from here, and the patient feels the pedal.
             self._seg_k = stop
-            self._seg_x = [x[0], x[1], x[2]]
-            self._seg_v = [v[0], v[1], v[2]]
+            self._seg_x[:] = x
+            self._seg_v[:] = v
             if patient is not None:
                 self._feel(patient, stop * dt)
             k = stop
@@ -679,7 +695,7 @@ class SimRobot:
             and stroke_lo < x[2] < stroke_hi
         )
 
-    def _piece(self, m: int, targets: list[float], moving: list[bool]) -> None:
+    def _piece(self, m: int, targets: list[float], moving: tuple[bool, ...] | list[bool]) -> None:
         """Set the state ``m`` substeps (at most one block) after the segment start."""
         dt = self._dt_s
         half_dt = 0.5 * dt
@@ -808,7 +824,15 @@ class SimRobot:
         )
         flags = _SIMULATED
         force_t_s = t_s
-        noise = self._rng.gauss(0.0, cfg.force_noise_n) if cfg.force_noise_n else 0.0
+        noise = 0.0
+        if cfg.force_noise_n:
+            block = self._noise_block
+            index = self._noise_index
+            if index >= len(block):
+                block = self._noise_block = self._noise_rng.standard_normal(_NOISE_BLOCK).tolist()
+                index = 0
+            self._noise_index = index + 1
+            noise = cfg.force_noise_n * block[index]
         force_n = self._patient_force_n + self.external_force_n + cfg.force_offset_n + noise
         if self._faults:
             for injected in self._faults:
@@ -860,7 +884,7 @@ class SimRobot:
             mcf_n=force_n,
             timestamp_s=t_s,
             force_timestamp_s=force_t_s,
-            flags=_flags(flags),
+            flags=_FLAG_CACHE.get(flags) or _flags(flags),
         )
 
     def _check_comm(self) -> None:

@@ -88,6 +88,9 @@ async def test_sim_clock_yields_every_sleep_on_a_loop_without_a_ready_queue(
     class OpaqueLoop:
         """Stands for an event loop that keeps its ready queue to itself (e.g. uvloop)."""
 
+        def is_running(self) -> bool:
+            return True
+
     monkeypatch.setattr(clock_module.asyncio, "get_running_loop", OpaqueLoop)
     monkeypatch.setattr(clock_module.asyncio, "sleep", counting_sleep)
     clock = SimClock()
@@ -218,3 +221,22 @@ def test_realtime_priority_granted(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(os, "sched_setscheduler", grant)
     assert request_realtime_priority(42) is True
     assert calls == [(0, os.SCHED_FIFO, 42)]
+
+
+def test_sim_clock_follows_a_new_event_loop() -> None:
+    # One clock, two event loops one after the other: each sleep sees its own loop's tasks.
+    clock = SimClock(idle_yield_every=1000)
+
+    async def session(start_s: float) -> list[float]:
+        seen: list[float] = []
+
+        async def other() -> None:
+            seen.append(clock.now())
+
+        task = asyncio.create_task(other())
+        await clock.sleep_until(start_s + 0.002)
+        await task
+        return seen
+
+    assert asyncio.run(session(0.0)) == [0.002]
+    assert asyncio.run(session(1.0)) == [1.002]

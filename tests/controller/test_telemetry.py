@@ -104,6 +104,18 @@ def test_append_outside_a_session_is_refused() -> None:
         buffer.append(*sample(0))  # type: ignore[arg-type]
 
 
+def test_a_sample_outside_the_column_types_is_refused_and_not_written() -> None:
+    buffer = TelemetryBuffer(chunk_samples=4)
+    buffer.begin("t")
+    bad = list(sample(0))
+    bad[COLUMN_NAMES.index("state")] = 300  # u1
+    with pytest.raises(TelemetryError, match="layout"):
+        buffer.append(*bad)  # type: ignore[arg-type]
+    assert buffer.pending_samples == 0 and buffer.samples_written == 0
+    write(buffer, range(1))
+    assert buffer.last_sample() == dict(zip(COLUMN_NAMES, sample(0), strict=True))
+
+
 def test_begin_closes_an_open_session_and_restarts_seq() -> None:
     buffer = TelemetryBuffer(chunk_samples=4)
     buffer.begin("a")
