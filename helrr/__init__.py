@@ -1,1 +1,1 @@
-"""The `helrr` command line: one entry point that gathers the commands of `controller` and `backend`."""
+"""The `helrr` command line: one entry point gathering the commands of every package."""
