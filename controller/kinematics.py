@@ -529,7 +529,12 @@ def _jacobian_rows(point: Vec3, geometry: Geometry) -> Rows:
     )  # fmt: skip
 
 
-def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packing
+_Factors = tuple[float, float, float, float, float, float, float, float, float, float]
+"""J1 and J2 of J_i = J2·J1: ∂α/∂F (3), ∂β/∂F (x and z; y is 0), g with ∂γ/∂F = g·F, and
+j11, j21, j22, j33 (Eq. 9)."""
+
+
+def _factors(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packing
     fx: float,
     fy: float,
     fz: float,
@@ -540,10 +545,11 @@ def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packi
     cos_beta: float,
     gamma: float,
     geometry: Geometry,
-) -> Rows:
-    """J_i at pedal F = (fx, fy, fz) mm, ρ² = fx² + fz², whose joint angles are α, β (given by
-    their sines and cosines) and γ (rad). The products of link lengths come precomputed from
-    ``Geometry._derived`` in the association of the formulas written out (the same floats)."""
+) -> _Factors:
+    """J1 and J2 at pedal F = (fx, fy, fz) mm, ρ² = fx² + fz², whose joint angles are α, β
+    (given by their sines and cosines) and γ (rad). The products of link lengths come
+    precomputed from ``Geometry._derived`` in the association of the formulas written out (the
+    same floats)."""
     derived = geometry._derived
     sin_gamma = math.sin(gamma)
     if sin_gamma < MIN_SIN:
@@ -584,7 +590,25 @@ def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packi
     j21 = derived.a2_l_ob * sin_alpha * sin_beta / l02
     j22 = (derived.a2_b2 * sin_beta - derived.a2_l_ob * cos_alpha * cos_beta) / l02
     j33 = derived.minus_a_b * math.sin(knee) / l03
+    return (dalpha_x, dalpha_y, dalpha_z, dbeta_x, dbeta_z, g, j11, j21, j22, j33)
 
+
+def _rows(  # noqa: PLR0917 - private hot-path helper: floats in, no tuple packing
+    fx: float,
+    fy: float,
+    fz: float,
+    rho_sq: float,
+    sin_alpha: float,
+    cos_alpha: float,
+    sin_beta: float,
+    cos_beta: float,
+    gamma: float,
+    geometry: Geometry,
+) -> Rows:
+    """J_i at a pedal point and its joint angles (arguments as ``_factors``)."""
+    dalpha_x, dalpha_y, dalpha_z, dbeta_x, dbeta_z, g, j11, j21, j22, j33 = _factors(
+        fx, fy, fz, rho_sq, sin_alpha, cos_alpha, sin_beta, cos_beta, gamma, geometry
+    )
     # Eq. 11 in the right order: l̇ = J2·(J1·Ḟ).
     return (
         j11 * dalpha_x,
@@ -772,6 +796,7 @@ def actuator_velocities_from_angles(
     return _velocities_from_angles(angles, velocity_mm_s, geometry, None)
 
 
+_MIN_RHO_SQ: Final = MIN_RHO_MM * MIN_RHO_MM
 _POINT_MATCH_MM: Final = 1e-6
 """How far the pedal of given joint angles may lie from the point they are said to be of (mm)."""
 
@@ -794,8 +819,10 @@ def _velocities_from_angles(
     cos_alpha = math.cos(alpha)
     sin_beta = math.sin(beta)
     cos_beta = math.cos(beta)
-    rho = l1 * cos_alpha + l2 * math.cos(alpha + gamma)
-    fy = -(l1 * sin_alpha + l2 * math.sin(alpha + gamma))
+    sin_ag = math.sin(alpha + gamma)
+    cos_ag = math.cos(alpha + gamma)
+    rho = l1 * cos_alpha + l2 * cos_ag
+    fy = -(l1 * sin_alpha + l2 * sin_ag)
     fx = rho * sin_beta
     fz = rho * cos_beta
     tol = _POINT_MATCH_MM
@@ -811,17 +838,51 @@ def _velocities_from_angles(
     rho_sq = fx * fx + fz * fz
     r_sq = rho_sq + fy * fy
     derived = geometry._derived
-    if not (derived.r_min_sq <= r_sq <= derived.r_max_sq and rho_sq >= MIN_RHO_MM * MIN_RHO_MM):
+    if not (derived.r_min_sq <= r_sq <= derived.r_max_sq and rho_sq >= _MIN_RHO_SQ):
         joint_angles((fx, fy, fz), geometry)  # raises with its message (unreachable, Y axis)
     if rho < 0.0 or math.sin(gamma) <= -MIN_SIN:
         raise KinematicsError(
             f"joint angles {tuple(angles)} are off the working branch (γ ∈ (0, π), ρ > 0)"
         )
-    rows = _rows(fx, fy, fz, rho_sq, sin_alpha, cos_alpha, sin_beta, cos_beta, gamma, geometry)
-    if not _within_condition(rows, derived.max_condition_sq):
-        _guard(rows, (fx, fy, fz), geometry)
-    a, b, c, d, e, f, g, h, i = rows
-    return (a * vx + b * vy + c * vz, d * vx + e * vy + f * vz, g * vx + h * vy + i * vz)
+    dax, day, daz, dbx, dbz, g, j11, j21, j22, j33 = _factors(
+        fx, fy, fz, rho_sq, sin_alpha, cos_alpha, sin_beta, cos_beta, gamma, geometry
+    )
+    # The condition guard, in closed form (see _within_condition for the bound): ‖J_i‖_F² from
+    # the rows J2·J1, and ‖J_i⁻¹‖_F² from J_i⁻¹ = J1⁻¹·J2⁻¹, where J1⁻¹ = ∂F/∂(α, β, γ) has the
+    # columns c_α = (Fy sin β, −ρ, Fy cos β), c_β = (Fz, 0, −Fx) and
+    # c_γ = −l2·(sin(α+γ) sin β, cos(α+γ), sin(α+γ) cos β) (Eq. 1), and J2⁻¹ is triangular.
+    r2x = j21 * dax + j22 * dbx
+    r2z = j21 * daz + j22 * dbz
+    gj33 = g * j33
+    j_sq = (
+        j11 * j11 * (dax * dax + day * day + daz * daz)
+        + r2x * r2x + (j21 * day) ** 2 + r2z * r2z
+        + gj33 * gj33 * r_sq
+    )  # fmt: skip
+    try:
+        k21 = j21 / j22
+        e1x = (fy * sin_beta - fz * k21) / j11
+        e1y = -rho / j11
+        e1z = (fy * cos_beta + fx * k21) / j11
+        inverse_sq = (
+            e1x * e1x + e1y * e1y + e1z * e1z
+            + (fz * fz + fx * fx) / (j22 * j22)
+            + l2 * l2 / (j33 * j33)
+        )  # fmt: skip
+        within = j_sq * inverse_sq <= derived.max_condition_sq
+    except ZeroDivisionError:  # an actuator's line through its joint axis: exactly singular
+        within = False
+    if not within:
+        _guard(
+            _rows(fx, fy, fz, rho_sq, sin_alpha, cos_alpha, sin_beta, cos_beta, gamma, geometry),
+            (fx, fy, fz),
+            geometry,
+        )
+    # Eq. 11 as l̇ = J2·(J1·Ḟ): the joint rates first, then the actuator rates.
+    alpha_rate = dax * vx + day * vy + daz * vz
+    beta_rate = dbx * vx + dbz * vz
+    gamma_rate = g * (fx * vx + fy * vy + fz * vz)
+    return (j11 * alpha_rate, j21 * alpha_rate + j22 * beta_rate, j33 * gamma_rate)
 
 
 def condition_number(point: Vec3, geometry: Geometry) -> float:

@@ -84,6 +84,7 @@ from controller.states import (
     ProgramPhases,
     State,
     StateMachine,
+    Transition,
     TransitionError,
     Trigger,
 )
@@ -457,6 +458,10 @@ class ControlLoop:
         self._zc_threshold_n = zc_threshold_n
         self.supervisor = SafetySupervisor(self.limits, self.geometry, safety, period_s)
         self.machine = StateMachine()
+        # The tick reads the state several times: a mirror kept by the machine's own listener
+        # is a plain attribute read instead of a property call each time.
+        self._state_now = self.machine.state
+        self.machine.add_listener(self._follow_state)
         self.telemetry = telemetry if telemetry is not None else TelemetryBuffer()
         self.events: BoundedQueue[LoopEvent] = BoundedQueue(events_maxlen)
         self._kalman = self._new_kalman(period_s)
@@ -805,7 +810,7 @@ class ControlLoop:
         s.link_ok = self._link_ok
         s.estop_requested = self._estop_requested
         self._estop_requested = False
-        state = machine.state
+        state = self._state_now
         s.session_active = state in SESSION_STATES
         s.running = state is _RUNNING
         verdict = self.supervisor.check(s)
@@ -816,7 +821,7 @@ class ControlLoop:
             self._on_verdict(verdict, k)
         if self._requests:
             self._apply_requests(k)
-        if machine.state is _IDLE and self._needs_enable:
+        if self._state_now is _IDLE and self._needs_enable:
             await self._enable(k)
         else:
             self._program(k, robot_flags, verdict is OK)
@@ -834,7 +839,7 @@ class ControlLoop:
                     path_phase = where.phase
                     located = True
         session = self._session
-        state = machine.state
+        state = self._state_now
 
         # 6.–7. planning and the inverse Jacobian
         v_n = 0.0
@@ -865,7 +870,7 @@ class ControlLoop:
                     self._on_verdict(verdict, k)
             if session.reduced_ticks_left:
                 flags_extra |= _F_REDUCED
-            state = machine.state
+            state = self._state_now
 
         # 8. command limiting
         if state in LATCHED_STATES:
@@ -1200,8 +1205,7 @@ class ControlLoop:
 
     def _program(self, k: int, robot_flags: int, healthy: bool) -> None:
         """The loop's own transitions: arming, a pending start, phases, the spasm pause."""
-        machine = self.machine
-        state = machine.state
+        state = self._state_now
         session = self._session
         if state is _IDLE:
             if healthy and robot_flags & _ENABLED and not robot_flags & _NOT_READY:
@@ -1218,7 +1222,7 @@ class ControlLoop:
             except ValueError as exc:  # SessionLimitError, TransitionError, a planner refusal
                 self._reject(_Request("start", spec=spec), k, str(exc))
                 return
-            state = machine.state
+            state = self._state_now
             session = self._session
         if state is _RUNNING:
             if session is None:
@@ -1324,6 +1328,9 @@ class ControlLoop:
             self._on_verdict(verdict, k)
 
     # --- helpers -------------------------------------------------------------------------------
+
+    def _follow_state(self, transition: Transition) -> None:
+        self._state_now = transition.to_state
 
     def _require(self, trigger: Trigger, what: str) -> None:
         # ``target`` raises a TransitionError naming the state and what it allows.

@@ -497,8 +497,10 @@ class SafetySupervisor:
                 else:
                     # Braking faster than a controlled stop (an e-stop) is not a fault.
                     runaway[i] = stall[i] = 0
+                    continue
             else:
                 runaway[i] = stall[i] = 0
+                continue  # both counts are 0, below any threshold (≥ 1 tick)
             if runaway[i] >= runaway_ticks and runaway_at < 0:
                 runaway_at = i
             if stall[i] >= stall_ticks and stall_at < 0:

@@ -14,20 +14,21 @@ Physics per actuator and substep dt:
 - the length integrates v (trapezoidal rule) and stops hard at the stroke ends
   (``Geometry.stroke_min_mm``/``stroke_max_mm``), which zeroes the velocity into the stop and
   raises STROKE_LIMIT;
+- disabled drives track u = 0 (a controlled stop) and brake at rest; an e-stop brakes at the
+  acceleration limit at once and latches until ``enable()``.
 
 Speed: the physics advances in blocks of ``patient_period_s`` on the substep grid (the patient
 feels the pedal at every block end). Within a block with fixed inputs, an actuator that touches
 no limit follows the recurrence in closed form — v_m = u + (v₀ − u)·q^m with q = e^(−dt/τ),
 and the trapezoidal sum of the lengths as a geometric series — which is the same recurrence
 to rounding, not an approximation of it. No limit is touched over the block when the first
-substep's change is within the acceleration step (later ones are smaller), both v₀ and u
-within the speed limit (v stays between them), v_m outside the rest band when u = 0, and the
-length at least m·dt·max(|v₀|, |u|) from both stops. Otherwise (an e-stop brake, a large step,
-a stop nearby) that actuator steps substep by substep as written above. Every state is computed
-from the last block end or input change (a command, enable, fault edge …), never from a
-read in between, so reading more or less often never changes the motion.
-- disabled drives track u = 0 (a controlled stop) and brake at rest; an e-stop brakes at the
-  acceleration limit at once and latches until ``enable()``.
+substep's change is within the acceleration step (later ones are smaller), u within the speed
+limit (v₀ always is: v only ever moves toward a set-point or is clipped to the limit, so it
+stays between them), v_m outside the rest band when u = 0, and the length farther than
+m·dt·v_max from both stops. Otherwise (an e-stop brake, a large step, a stop nearby)
+that actuator steps substep by substep as written above. Every state is computed from the last
+block end or input change (a command, enable, fault edge …), never from a read in between, so
+reading more or less often never changes the motion.
 
 The pedal is kinematically rigid: the velocity-controlled actuators are far stiffer than a leg,
 so the patient's force does not move the pedal, it only shows on the force sensor. The pedal
@@ -412,6 +413,8 @@ class SimRobot:
             else device.limits.max_actuator_accel_mm_s2
         ) * self._dt_s
         self._lag_blend = 1.0 - math.exp(-self._dt_s / cfg.velocity_time_constant_s)
+        # |u − v| up to which the lag's first substep stays within the acceleration step.
+        self._max_lag_gap = self._max_step_dv / self._lag_blend
         self._patient_every = round(cfg.patient_period_s / cfg.substep_s)
         # Closed-form block tables for m = 0 … every substeps: q^m and Σ_{j=0..m} q^j.
         q = 1.0 - self._lag_blend
@@ -707,11 +710,14 @@ class SimRobot:
         lo = self._lo
         hi = self._hi
         max_dv = self._max_step_dv
+        max_gap = self._max_lag_gap
         max_speed = self._max_speed
         blend = self._lag_blend
         q_m = self._q_pow[m]
-        sum_m = self._q_sum[m]
-        span = m * dt
+        twice_sum_m = 2.0 * self._q_sum[m]
+        # No speed exceeds the limit, so no piece travels farther than this.
+        reach = max_speed * m * dt
+        twice_steps = 2.0 * (m + 1)
         for i in 0, 1, 2:
             x0 = seg_x[i]
             v0 = seg_v[i]
@@ -720,30 +726,21 @@ class SimRobot:
                 v[i] = 0.0
                 continue
             target = targets[i]
-            if not brake:
-                fast = v0 == target
-                if not fast and -max_dv <= (target - v0) * blend <= max_dv:
-                    vm = target + (v0 - target) * q_m
-                    fast = (
-                        -max_speed <= v0 <= max_speed
-                        and -max_speed <= target <= max_speed
-                        and (target != 0.0 or not -_REST_SPEED_MM_S < vm < _REST_SPEED_MM_S)
-                    )
-                if fast:
-                    a0 = v0 if v0 >= 0.0 else -v0
-                    at = target if target >= 0.0 else -target
-                    reach = span * (a0 if a0 > at else at)
-                    if lo[i] < x0 - reach and x0 + reach < hi[i]:
-                        if v0 == target:
-                            x[i] = x0 + m * (v0 + v0) * half_dt
-                            v[i] = v0
-                        else:
-                            vm = target + (v0 - target) * q_m
-                            # Trapezoid sum: Σ_{j<m} (v_j + v_{j+1}) = 2·Σ_{j≤m} v_j − v_0 − v_m.
-                            total = 2.0 * ((m + 1) * target + (v0 - target) * sum_m) - v0 - vm
-                            x[i] = x0 + total * half_dt
-                            v[i] = vm
-                        continue
+            gap = target - v0
+            # No limit within the piece (see the module docstring): the first substep's change
+            # gap·blend is within the acceleration step (later ones are smaller); the set-point
+            # is within the speed limit (so is v₀, always: v stays between its set-points); v
+            # stays outside the rest band; the stops are farther than the piece can travel.
+            if not brake and -max_gap <= gap <= max_gap and -max_speed <= target <= max_speed:
+                vm = target - gap * q_m
+                if (target != 0.0 or not -_REST_SPEED_MM_S < vm < _REST_SPEED_MM_S) and (
+                    lo[i] + reach < x0 < hi[i] - reach
+                ):
+                    # Trapezoid sum: Σ_{j<m} (v_j + v_{j+1}) = 2·Σ_{j≤m} v_j − v₀ − v_m, with
+                    # v_j = target − gap·q^j.
+                    x[i] = x0 + (twice_steps * target - gap * twice_sum_m - v0 - vm) * half_dt
+                    v[i] = vm
+                    continue
             # A limit may act within the block: step it substep by substep.
             xi = x0
             vi = v0

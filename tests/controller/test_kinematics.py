@@ -700,16 +700,23 @@ def test_the_condition_bound_never_accepts_a_matrix_beyond_the_limit() -> None:
     assert not kinematics._within_condition((math.nan, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), 1e6)
 
 
-@pytest.mark.parametrize("point", workspace_points()[::5])
+@pytest.mark.parametrize("point", [*workspace_points()[::5], (0.0, -700.0, 3.0)])
 def test_the_guard_accepts_exactly_the_points_within_the_condition_limit(point: Vec3) -> None:
+    # Both forms: the point form (adjugate bound) and the angles form (closed-form bound from
+    # J1⁻¹ = ∂F/∂(α, β, γ)); a bound below the true condition number would accept 0.999·cond.
     cond = condition_number(point, WIDE)
-    for limit in (cond * 0.999, cond * 1.001, 2.0 * cond, 4.0 * cond):
+    angles = joint_angles(point, WIDE)
+    for limit in (cond * 0.999, cond * 1.001, 2.0 * cond, 3.5 * cond):
         geometry = dataclasses.replace(WIDE, max_condition=limit)
-        if cond <= limit:
-            actuator_velocities(point, (1.0, 1.0, 1.0), geometry)
-        else:
-            with pytest.raises(KinematicsError, match=r"cond\(J_i\)"):
-                actuator_velocities(point, (1.0, 1.0, 1.0), geometry)
+        for form in (
+            lambda g: actuator_velocities(point, (1.0, 1.0, 1.0), g),
+            lambda g: actuator_velocities_from_angles(angles, (1.0, 1.0, 1.0), g),
+        ):
+            if cond <= limit:
+                form(geometry)
+            else:
+                with pytest.raises(KinematicsError, match=r"cond\(J_i\)"):
+                    form(geometry)
 
 
 def test_the_bound_decides_alone_on_the_reference_workspace() -> None:
