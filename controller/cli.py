@@ -128,9 +128,10 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
         "their own)",
     )
     controller.add_argument(
-        "--realtime",
+        "--no-realtime",
         action="store_true",
-        help="ask for SCHED_FIFO scheduling (needs the privilege)",
+        help="do not ask for SCHED_FIFO for the control loop (asked by default; granted only "
+        "with the privilege, else a warning)",
     )
     controller.set_defaults(handler=_cmd_controller)
 
@@ -176,7 +177,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
         seed=args.seed,
         watchdog_s=args.watchdog,
         link_hold_s=args.link_hold,
-        realtime=args.realtime,
+        realtime=not args.no_realtime,
         idle_safety=SafetyConfig(**safety),
     )
     app = ControllerApp(options)

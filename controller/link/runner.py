@@ -89,7 +89,9 @@ class ControllerOptions:
     ``view_port`` None runs no view; 0 lets viser pick a free port. ``period_s`` is the control
     period until a session asks for its own; ``watchdog_s`` the loop watchdog's timeout;
     ``link_hold_s`` how long a session is held without the backend before it is stopped;
-    ``idle_safety`` the supervisor's thresholds between sessions.
+    ``idle_safety`` the supervisor's thresholds between sessions; ``realtime`` asks for
+    SCHED_FIFO for the loop's thread once the view process and the journal's writer run (they
+    keep normal priority; ``helrr controller`` asks unless ``--no-realtime``).
     """
 
     device_path: Path
@@ -158,8 +160,6 @@ class ControllerApp:
         """Run until ``request_stop`` (or SIGINT/SIGTERM); returns the exit status."""
         options = self.options
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        if options.realtime:
-            request_realtime_priority()
         self._install_signals()
         recovered = self.journal.recover()
         self.journal.start()
@@ -174,6 +174,11 @@ class ControllerApp:
         if options.view_port is not None:
             self.view = self._make_view(options.view_port)
             view_port = self.view.start()
+        if options.realtime:
+            # Only now: the view process and the journal's writer thread were started at normal
+            # priority and keep it (a SCHED_FIFO policy is inherited by threads and processes
+            # started after it; a view or writer at the loop's priority could starve it).
+            request_realtime_priority()
         self.client = LinkClient(
             self.loop, self.journal, self.device, url=link_url(options.backend_url),
             token=options.token, software_version=SOFTWARE_VERSION, view_port=view_port,

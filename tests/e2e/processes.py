@@ -159,7 +159,7 @@ class ControllerProcess:
         *,
         device: Path = DEFAULT_DEVICE_PATH,
         view_port: int | None = None,
-        extra: tuple[str, ...] = ("--max-missed-deadlines", "20"),
+        extra: tuple[str, ...] = ("--max-missed-deadlines", "20", "--no-realtime"),
     ) -> None:
         self.directory = directory
         directory.mkdir(parents=True, exist_ok=True)
@@ -172,6 +172,8 @@ class ControllerProcess:
             "--robot-token-file", str(self.token_file), "--data-dir", str(directory / "data"),
             "--period", str(PERIOD_S),
         ]  # fmt: skip
+        # --no-realtime (in ``extra``): SCHED_FIFO processes would crowd the other test runs
+        # sharing this machine; the default path asks for it.
         self.args += ["--no-view"] if view_port is None else ["--view-port", str(view_port)]
         self.args += extra
         self.process: subprocess.Popen[bytes] | None = None

@@ -54,7 +54,7 @@ def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: 
         # Deadlines and staleness at this load belong to bench/, not to this test.
         controller = ControllerProcess(
             tmp_path / "controller", backend, device=modbus_device_file(tmp_path, device_sim.port),
-            extra=("--max-missed-deadlines", "100", "--stale-periods", "10"),
+            extra=("--max-missed-deadlines", "100", "--stale-periods", "10", "--no-realtime"),
         )  # fmt: skip
         controller.start()
         api = Api(backend)

@@ -1,0 +1,150 @@
+"""Control-loop jitter of the whole controller process, with and without the view and browsers.
+
+    .venv/bin/python bench/bench_link_jitter.py [--seconds 15] [--period-ms 2] [--realtime]
+                                                [--cases loop link view browsers]
+
+Each case runs a MOTomed session with the virtual patient pedalling at T = ``--period-ms`` for
+``--seconds`` and records when every tick reads the robot:
+
+- ``loop``: the bare ``ControlLoop`` on a ``RealClock`` with the simulated robot, no link;
+- ``link``: the ``ControllerApp`` of ``helrr controller`` (journal, link client to a backend
+  running as ``helrr serve`` in a process of its own), the session started through the API;
+- ``view``: the same plus the viser view in its own process, fed snapshots at 60 Hz;
+- ``browsers``: the same plus a browser on the view (a viser client reading every frame, in its
+  own process) and one on the backend's live session stream (in its own process).
+
+It prints per case the lateness of each tick start after its deadline on the loop's grid
+(t0 + k·T) and the deviation of each period from T, p50 / p99 / max in ms, the ticks that began
+a whole period late (overruns) and this process's CPU share. The DESIGN target: p99 lateness
+below half a period with the view open and a browser connected. ``--realtime`` runs the loop
+under SCHED_FIFO (granted only with the privilege; the view and browsers stay at normal
+priority).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from bench_link_latency import Rig, StampedRobot, machine_line, until
+
+from controller.clock import RealClock, request_realtime_priority
+from controller.device import load_default_device
+from controller.loop import ControlLoop
+from controller.robot.patient import VirtualPatient
+from controller.robot.sim import SimRobot
+from controller.session import SafetyConfig, SessionSpec, TrajectorySpec
+from controller.states import State
+from controller.trajectory import DEFAULT_CIRCLE
+
+CASES = ("loop", "link", "view", "browsers")
+
+
+def figures(robot: StampedRobot, period_s: float) -> dict[str, float]:
+    stamps = np.asarray(robot.stamps)
+    late_ms = np.asarray(robot.late) * 1e3
+    error_ms = np.abs(np.diff(stamps) - period_s) * 1e3
+    return {
+        "ticks": float(len(stamps)),
+        "late_p50": float(np.percentile(late_ms, 50)),
+        "late_p99": float(np.percentile(late_ms, 99)),
+        "late_max": float(late_ms.max()),
+        "err_p50": float(np.percentile(error_ms, 50)),
+        "err_p99": float(np.percentile(error_ms, 99)),
+        "err_max": float(error_ms.max()),
+        "overruns": float(np.count_nonzero(late_ms >= period_s * 1e3)),
+    }
+
+
+async def bare_loop(seconds: float, period_s: float, realtime: bool) -> dict[str, float]:
+    device = load_default_device()
+    clock = RealClock()
+    patient = VirtualPatient(seed=0)
+    sim = SimRobot(device, clock.now, patient=patient)
+    sim.place(DEFAULT_CIRCLE.point_at(0.0))
+    robot = StampedRobot(sim)
+    relaxed = SafetyConfig(max_missed_deadlines=1000)
+    loop = ControlLoop(robot, device, clock, period_s=period_s, safety=relaxed)
+    robot.loop = loop
+    if realtime:
+        request_realtime_priority()
+    try:
+        await loop.run(until=lambda: loop.state is State.READY, max_ticks=100)
+        spec = SessionSpec(
+            session_id="bench", mode="motomed", trajectory=TrajectorySpec(kind="circle"),
+            duration_s=seconds + 30.0, period_s=period_s, safety=relaxed,
+        )  # fmt: skip
+        loop.start(spec)
+        patient.start_task(spec.trajectory.build(), spec.mode, spec.direction)
+        await loop.run_for(round(1.0 / period_s))  # settle
+        robot.recording = True
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        await loop.run_for(round(seconds / period_s))
+        cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+    finally:
+        clock.close()
+    return {**figures(robot, period_s), "cpu": cpu}
+
+
+async def controller(
+    case: str, seconds: float, period_s: float, realtime: bool
+) -> dict[str, float]:
+    with tempfile.TemporaryDirectory(prefix="helrr-jitter-") as tmp:
+        rig = Rig(Path(tmp), period_s=period_s, view=case != "link", realtime=realtime)
+        try:
+            await rig.start()
+            await asyncio.to_thread(rig.start_session, seconds)
+            await until(lambda: rig.robot.session_t0 is not None, 10.0)
+            if case == "browsers":
+                await asyncio.to_thread(rig.open_live_browser, Path(tmp) / "live.json")
+                await asyncio.to_thread(rig.open_view_browser)
+            await asyncio.sleep(2.0)  # settle (browsers connect, the view draws)
+            rig.robot.recording = True
+            cpu0, wall0 = time.process_time(), time.perf_counter()
+            await asyncio.sleep(seconds)
+            rig.robot.recording = False
+            cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+            state = rig.app.loop.state
+        finally:
+            await rig.stop()
+    if state is not State.RUNNING:
+        print(f"  note: the session ended up {state.value} during the run")
+    return {**figures(rig.robot, period_s), "cpu": cpu}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=15.0, help="measured time per case")
+    parser.add_argument("--period-ms", type=float, default=2.0, help="control period (2)")
+    parser.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO")
+    parser.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
+    args = parser.parse_args()
+    logging.basicConfig(
+        level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    period_s = args.period_ms / 1000.0
+    print(machine_line())
+    print(f"T = {args.period_ms:g} ms, {args.seconds:g} s per case, SCHED_FIFO "
+          f"{'asked for' if args.realtime else 'not asked for'}")  # fmt: skip
+    print(f"{'case':9s} {'ticks':>6s} | {'late p50':>8s} {'p99':>6s} {'max':>6s} | "
+          f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'overruns':>8s} "
+          f"{'CPU':>5s}")  # fmt: skip
+    for case in args.cases:
+        if case == "loop":
+            result = asyncio.run(bare_loop(args.seconds, period_s, args.realtime))
+        else:
+            result = asyncio.run(controller(case, args.seconds, period_s, args.realtime))
+        print(f"{case:9s} {result['ticks']:6.0f} | {result['late_p50']:8.3f} "
+              f"{result['late_p99']:6.3f} {result['late_max']:6.2f} | {result['err_p50']:10.3f} "
+              f"{result['err_p99']:6.3f} {result['err_max']:6.2f} | {result['overruns']:8.0f} "
+              f"{result['cpu'] * 100:4.0f}%")  # fmt: skip
+    print("(times in ms; late = tick start after its deadline t0 + k·T)")
+
+
+if __name__ == "__main__":
+    main()
