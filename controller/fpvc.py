@@ -407,15 +407,42 @@ def _planned(
     v_t_mm_s: float,
     params: FPVCParams,
 ) -> PlannedVelocity:
-    nx, ny, nz, sx, sy, sz, _, _, _, vx, vy, vz, v_t, _ = _compose_parts(
-        point, trajectory, located, v_t_mm_s, params
-    )
+    if params.feedforward:
+        nx, ny, nz, sx, sy, sz, _, _, _, vx, vy, vz, v_t, _ = _compose_parts(
+            point, trajectory, located, v_t_mm_s, params
+        )
+        return PlannedVelocity(
+            (vx, vy, vz),
+            (sx, sy, sz),
+            math.sqrt(nx * nx + ny * ny + nz * nz),
+            v_t,
+            _jacobian_point(point, vx, vy, vz, params),
+        )
+    # Without the feed-forward (the default), _compose_parts written out for the hot path:
+    # the same sums in the same order.
+    px, py, pz = point
+    cx, cy, cz = located.closest_mm
+    tx, ty, tz = located.tangent
+    if v_t_mm_s == 0.0:
+        v_t_mm_s = 0.0  # no −0.0 (see _compose_parts)
+    k_n = params.k_n_per_s
+    nx, ny, nz = k_n * (cx - px), k_n * (cy - py), k_n * (cz - pz)
+    sx, sy, sz = v_t_mm_s * tx, v_t_mm_s * ty, v_t_mm_s * tz
+    vx, vy, vz = nx + sx + 0.0, ny + sy + 0.0, nz + sz + 0.0
+    speed_sq = vx * vx + vy * vy + vz * vz
+    if speed_sq - speed_sq != 0.0:
+        raise PlannerError(
+            f"desired velocity is not finite at point {point!r} (trajectory {trajectory.kind})"
+        )
+    cap = params.v_max_mm_s
+    if speed_sq > cap * cap:
+        scale = cap / math.sqrt(speed_sq)
+        nx, ny, nz = scale * nx, scale * ny, scale * nz
+        sx, sy, sz = scale * sx, scale * sy, scale * sz
+        vx, vy, vz = scale * vx, scale * vy, scale * vz
+        v_t_mm_s *= scale
     return PlannedVelocity(
-        (vx, vy, vz),
-        (sx, sy, sz),
-        math.sqrt(nx * nx + ny * ny + nz * nz),
-        v_t,
-        _jacobian_point(point, vx, vy, vz, params) if params.feedforward else point,
+        (vx, vy, vz), (sx, sy, sz), math.sqrt(nx * nx + ny * ny + nz * nz), v_t_mm_s, point
     )
 
 
@@ -441,12 +468,11 @@ def _circle_sign(direction: str) -> float:
     return sign
 
 
-def _active_v_t(
+def _active_v_t(  # noqa: PLR0917 - private, on the hot path: positional is the cheaper call
     point: Vec3,
     mcf_n: float,
     trajectory: Trajectory,
     params: FPVCParams,
-    *,
     direction: Direction,
     located: PathPoint | None,
 ) -> tuple[float, PathPoint]:
@@ -490,9 +516,7 @@ def desired_velocity(
     kind, and the trajectory's ``TrajectoryError`` where the path is undefined (the circle's
     axis).
     """
-    v_t, located = _active_v_t(
-        point, mcf_n, trajectory, params, direction=direction, located=located
-    )
+    v_t, located = _active_v_t(point, mcf_n, trajectory, params, direction, located)
     return _compose(point, trajectory, located, v_t, params)
 
 
@@ -507,9 +531,7 @@ def plan_velocity(
 ) -> PlannedVelocity:
     """``desired_velocity`` as the control loop needs it, in a ``PlannedVelocity`` tuple (the
     same numbers; no dataclass per tick). Inputs, units and errors as ``desired_velocity``."""
-    v_t, located = _active_v_t(
-        point, mcf_n, trajectory, params, direction=direction, located=located
-    )
+    v_t, located = _active_v_t(point, mcf_n, trajectory, params, direction, located)
     return _planned(point, trajectory, located, v_t, params)
 
 

@@ -142,18 +142,28 @@ class CommandLimits:
     soft_hi_mm: float
     brake_2a_mm_s2: float
     guard_from_mm: float
+    clear_lo_mm: float = -math.inf
+    clear_hi_mm: float = math.inf
+    """Lengths within [clear_lo_mm, clear_hi_mm] are farther than ``guard_from_mm`` from both
+    margins (set by ``for_device``; the defaults make every length look near an end)."""
 
     @classmethod
     def for_device(cls, device: DeviceConfig, period_s: float) -> CommandLimits:
         limits = device.limits
         geometry = device.geometry
+        soft_lo_mm = geometry.stroke_min_mm + limits.stroke_margin_mm
+        soft_hi_mm = geometry.stroke_max_mm - limits.stroke_margin_mm
+        guard_from_mm = limits.max_actuator_speed_mm_s**2 / limits.max_actuator_accel_mm_s2
         return cls(
             speed_mm_s=limits.max_actuator_speed_mm_s,
             step_mm_s=limits.max_actuator_accel_mm_s2 * period_s,
-            soft_lo_mm=geometry.stroke_min_mm + limits.stroke_margin_mm,
-            soft_hi_mm=geometry.stroke_max_mm - limits.stroke_margin_mm,
+            soft_lo_mm=soft_lo_mm,
+            soft_hi_mm=soft_hi_mm,
             brake_2a_mm_s2=limits.max_actuator_accel_mm_s2,
-            guard_from_mm=limits.max_actuator_speed_mm_s**2 / limits.max_actuator_accel_mm_s2,
+            guard_from_mm=guard_from_mm,
+            # A hair inside, so that rounding never clears a length the test below would not.
+            clear_lo_mm=soft_lo_mm + guard_from_mm * (1.0 + 1e-9),
+            clear_hi_mm=soft_hi_mm - guard_from_mm * (1.0 + 1e-9),
         )
 
 
@@ -207,6 +217,12 @@ def limit_command(
             flags |= _F_LIMITED
     # Far from both ends no command can need braking within one tick's worth of room.
     l1, l2, l3 = lengths_mm
+    clear_lo = bounds.clear_lo_mm
+    clear_hi = bounds.clear_hi_mm
+    if (
+        clear_lo <= l1 <= clear_hi and clear_lo <= l2 <= clear_hi and clear_lo <= l3 <= clear_hi
+    ):  # the common case: one chained test per actuator
+        return (p1, p2, p3), flags
     near = bounds.guard_from_mm
     lo = bounds.soft_lo_mm
     hi = bounds.soft_hi_mm

@@ -875,13 +875,9 @@ class SimRobot:
             self._comm_failed = False
         if (not self._enabled or self._estop) and v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0:
             flags |= _BRAKE_ENGAGED
+        # Positional (lengths, velocities, force, timestamps, flags): cheaper than keywords.
         return RobotState(
-            lengths_mm=lengths,
-            velocities_mm_s=velocities,
-            mcf_n=force_n,
-            timestamp_s=t_s,
-            force_timestamp_s=force_t_s,
-            flags=_FLAG_CACHE.get(flags) or _flags(flags),
+            lengths, velocities, force_n, t_s, force_t_s, _FLAG_CACHE.get(flags) or _flags(flags)
         )
 
     def _check_comm(self) -> None:

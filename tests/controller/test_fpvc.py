@@ -17,6 +17,7 @@ from controller.fpvc import (
     CPMShuttle,
     DesiredVelocity,
     FPVCParams,
+    PlannedVelocity,
     PlannerError,
     desired_velocity,
     feedforward_velocity,
@@ -24,6 +25,8 @@ from controller.fpvc import (
     next_cpm_heading,
     normal_velocity,
     passive_velocity,
+    plan_passive_velocity,
+    plan_velocity,
     tangential_speed,
 )
 from controller.kinematics import Vec3
@@ -577,3 +580,58 @@ def test_no_negative_zero_speed() -> None:
     for trajectory in (CIRCLE, LINE):
         dv = desired_velocity(TOP, -5.0, trajectory, DEFAULT_PARAMS, "cw")
         assert math.copysign(1.0, dv.v_t_mm_s) == 1.0
+
+
+# --- the loop's tuple form (PlannedVelocity) -----------------------------------------------------
+
+
+@given(
+    st.sampled_from(["circle", "line"]),
+    st.tuples(*(st.floats(-150.0, 150.0) for _ in range(3))),
+    st.floats(-200.0, 200.0),
+    st.sampled_from(
+        [
+            DEFAULT_PARAMS,
+            PAPER_LITERAL_PARAMS,
+            DEFAULT_PARAMS.model_copy(update={"feedforward": True}),
+            DEFAULT_PARAMS.model_copy(update={"v_max_mm_s": 20.0}),
+        ]
+    ),
+    st.sampled_from(["ccw", "cw"]),
+)
+def test_plan_velocity_is_desired_velocity_as_a_tuple(
+    kind: str, offset: Vec3, mcf_n: float, params: FPVCParams, direction: Literal["ccw", "cw"]
+) -> None:
+    trajectory: Trajectory = CIRCLE if kind == "circle" else LINE
+    base = trajectory.point_at(0.3)
+    point = (base[0] + offset[0], base[1] + offset[1], base[2] + offset[2])
+    try:
+        located = trajectory.locate(point)
+    except TrajectoryError:
+        return
+    full = desired_velocity(point, mcf_n, trajectory, params, direction, located=located)
+    plan = plan_velocity(point, mcf_n, trajectory, params, direction, located=located)
+    assert plan == (
+        full.total_mm_s, full.tangential_mm_s, full.v_n_mm_s, full.v_t_mm_s,
+        full.jacobian_point_mm,
+    )  # fmt: skip
+    if not params.feedforward:
+        assert plan.jacobian_point_mm is point
+    passive = passive_velocity(point, trajectory, 60.0, direction, params, located=located)
+    planned = plan_passive_velocity(point, trajectory, 60.0, direction, params, located=located)
+    assert planned == (
+        passive.total_mm_s, passive.tangential_mm_s, passive.v_n_mm_s, passive.v_t_mm_s,
+        passive.jacobian_point_mm,
+    )  # fmt: skip
+    assert isinstance(planned, PlannedVelocity)
+
+
+def test_plan_velocity_refuses_what_desired_velocity_refuses() -> None:
+    with pytest.raises(PlannerError, match="point"):
+        plan_velocity((math.nan, 0.0, 0.0), 30.0, CIRCLE, DEFAULT_PARAMS, "ccw")
+    with pytest.raises(PlannerError, match="mcf_n"):
+        plan_velocity(TOP, math.inf, CIRCLE, DEFAULT_PARAMS, "ccw")
+    with pytest.raises(PlannerError, match="direction"):
+        plan_velocity(TOP, 30.0, CIRCLE, DEFAULT_PARAMS, "up")  # type: ignore[arg-type]
+    with pytest.raises(PlannerError, match="speed_mm_s"):
+        plan_passive_velocity(TOP, CIRCLE, -1.0, "ccw", DEFAULT_PARAMS)
