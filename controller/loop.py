@@ -231,9 +231,10 @@ def limit_command(
         or l2 - lo < near or hi - l2 < near
         or l3 - lo < near or hi - l3 < near
     ):  # fmt: skip
-        g1 = _stroke_guard(p1, l1, bounds)
-        g2 = _stroke_guard(p2, l2, bounds)
-        g3 = _stroke_guard(p3, l3, bounds)
+        # A cleared actuator's guard is a no-op (its √(2a·room) exceeds the speed cap).
+        g1 = p1 if clear_lo <= l1 <= clear_hi else _stroke_guard(p1, l1, bounds)
+        g2 = p2 if clear_lo <= l2 <= clear_hi else _stroke_guard(p2, l2, bounds)
+        g3 = p3 if clear_lo <= l3 <= clear_hi else _stroke_guard(p3, l3, bounds)
         if g1 != p1 or g2 != p2 or g3 != p3:
             flags |= _F_STROKE
             p1, p2, p3 = g1, g2, g3

@@ -6,6 +6,8 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.clock import SimClock
 from controller.device import DeviceConfig, load_default_device
@@ -500,3 +502,54 @@ async def test_cycle_target_ends_the_active_phase() -> None:
     assert 5.0 < summary.active_s < 11.0
     phases = [e.phase for e in rig.of(PhaseChanged)]
     assert phases == [Phase.ACTIVE, Phase.COOLDOWN]
+
+
+def _reference_limit(
+    planned: Vec3, previous: Vec3, lengths: Vec3, bounds: CommandLimits
+) -> tuple[Vec3, int]:
+    """The limiter as first written (every actuator's end test and guard each tick)."""
+    flags = 0
+    p = list(planned)
+    biggest = max(abs(x) for x in p)
+    if biggest > bounds.speed_mm_s:
+        p = [x * (bounds.speed_mm_s / biggest) for x in p]
+        flags |= int(SupervisorFlags.COMMAND_LIMITED)
+    d = [a - b for a, b in zip(p, previous, strict=True)]
+    biggest = max(abs(x) for x in d)
+    if biggest > bounds.step_mm_s:
+        p = [c + x * (bounds.step_mm_s / biggest) for c, x in zip(previous, d, strict=True)]
+        flags |= int(SupervisorFlags.COMMAND_LIMITED)
+    near, lo, hi = bounds.guard_from_mm, bounds.soft_lo_mm, bounds.soft_hi_mm
+    if any(length - lo < near or hi - length < near for length in lengths):
+        guarded = []
+        for v, length in zip(p, lengths, strict=True):
+            room = length - lo if v < 0.0 else hi - length
+            allowed = math.sqrt(bounds.brake_2a_mm_s2 * room) if room > 0.0 else 0.0
+            guarded.append((-allowed if -v > allowed else v) if v < 0.0 else min(v, allowed))
+        if guarded != p:
+            flags |= int(SupervisorFlags.STROKE_GUARD)
+            p = guarded
+    return (p[0], p[1], p[2]), flags
+
+
+_speeds = st.floats(-400.0, 400.0)
+_lengths = st.one_of(
+    st.floats(350.0, 590.0), st.floats(370.0, 410.0), st.floats(530.0, 570.0), st.just(math.nan)
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.tuples(_speeds, _speeds, _speeds),
+    st.tuples(*(st.floats(-160.0, 160.0) for _ in range(3))),
+    st.tuples(_lengths, _lengths, _lengths),
+)
+def test_limiter_matches_the_plain_formulation(
+    planned: Vec3, previous: Vec3, lengths: Vec3
+) -> None:
+    # The fast paths (chained range tests, guards only near an end) change no result.
+    bounds = CommandLimits.for_device(DEVICE, 0.002)
+    got, flags = limit_command(planned, previous, lengths, bounds)
+    want, want_flags = _reference_limit(planned, previous, lengths, bounds)
+    assert flags == want_flags
+    assert got == pytest.approx(want, rel=1e-12, abs=1e-12)
