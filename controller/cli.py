@@ -20,6 +20,7 @@ import argparse
 import json
 import logging
 import math
+import sys
 from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
@@ -157,8 +158,10 @@ def _robot_token(args: argparse.Namespace) -> str:
 def _cmd_controller(args: argparse.Namespace) -> int:
     import asyncio  # noqa: PLC0415
 
+    from controller.link.journal import JournalError  # noqa: PLC0415
     from controller.link.runner import ControllerApp, ControllerOptions  # noqa: PLC0415
     from controller.session import SafetyConfig  # noqa: PLC0415
+    from controller.view.process import ViewProcessError  # noqa: PLC0415
 
     if not math.isfinite(args.link_hold) or args.link_hold <= 0.0:
         raise ValueError(f"--link-hold must be > 0 s, got {args.link_hold}")
@@ -181,7 +184,12 @@ def _cmd_controller(args: argparse.Namespace) -> int:
         idle_safety=SafetyConfig(**safety),
     )
     app = ControllerApp(options)
-    return asyncio.run(app.run())
+    try:
+        return asyncio.run(app.run())
+    except (JournalError, ViewProcessError) as exc:
+        # Not bad input, but no traceback either: one line, and a non-zero status.
+        print(f"helrr controller: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
 
 
 # -- helrr experiment ---------------------------------------------------------------------------

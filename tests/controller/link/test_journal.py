@@ -13,14 +13,9 @@ import pytest
 from controller.clock import SimClock
 from controller.device import load_default_device
 from controller.features import FeatureAccumulator, compute_features
-from controller.link.journal import (
-    Journal,
-    JournalError,
-    SessionTally,
-    _accumulator_state,
-    _restore_accumulator,
-)
+from controller.link.journal import Journal, JournalError
 from controller.link.messages import Event, SafetyEventReport, Summary, SummaryReport
+from controller.link.tally import SessionTally, _accumulator_state, _restore_accumulator
 from controller.loop import ControlLoop, SessionSummary, run_session
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot

@@ -260,3 +260,17 @@ def test_the_command_line_refuses_bad_input_in_one_line(
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err and "Traceback" not in err
+
+
+def test_an_unusable_data_directory_ends_the_command_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "token").write_text(TOKEN)
+    (tmp_path / "a-file").write_text("")
+    argv = ["controller", "--device", str(DEFAULT_DEVICE_PATH), "--backend", "http://h:1",
+            "--robot-token-file", str(tmp_path / "token"), "--no-view", "--no-realtime",
+            "--data-dir", str(tmp_path / "a-file" / "data")]  # fmt: skip
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("helrr controller: error: journal directory")
+    assert not any("Traceback" in line for line in err)
