@@ -19,9 +19,21 @@ The chain used here:
   ``inverse`` = actuator_lengths ∘ joint_angles,
 - ``inverse_jacobian`` J_i = J2·J1 (Eq. 11 in the right order, J33 with the right sign), the
   exact derivative of ``inverse``; ``actuator_velocities`` is the same product in plain floats.
+- ``forward_angles`` is ``forward`` that also returns the joint angles; handed to
+  ``actuator_velocities`` (or ``actuator_velocities_from_angles``) they replace the inverse
+  position kinematics of a pedal the caller has just computed (the control loop's tick).
 
-Hot-path functions (``forward``, ``actuator_velocities``) use ``math`` on plain floats: a numpy
-3×3 operation costs more than the whole control tick in floats.
+Hot-path functions (``forward``, ``forward_angles``, ``actuator_velocities``) use ``math`` on
+plain floats: a numpy 3×3 operation costs more than the whole control tick in floats. Their
+constants (sums and products of link lengths) come precomputed with the geometry, in the
+association the formulas are written in, so they give the same floats as the formulas.
+
+The condition guard (cond(J_i) ≤ ``Geometry.max_condition``) is decided by a closed-form upper
+bound first, κ₂(J) ≤ ‖J‖_F·‖J⁻¹‖_F (at most 3 times κ₂), and by the exact σmax/σmin only when
+the bound cannot decide, so the configurations accepted are exactly those with cond(J_i) within
+the limit (to rounding); on both reference trajectories and 100 mm around them the bound alone
+decides. The point form takes ‖J⁻¹‖_F from the adjugate; the angles form from
+J_i⁻¹ = J1⁻¹·J2⁻¹, with J1⁻¹ = ∂F/∂(α, β, γ) from Eq. 1 and J2 triangular.
 
 Every failure is a ``KinematicsError`` naming the quantity and its value; no function returns a
 NaN. The singular sets are sin γ = 0 (leg straight or folded), ρ = 0 (the pedal on the Y axis,
