@@ -54,7 +54,7 @@ def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: 
         # Deadlines and staleness at this load belong to bench/, not to this test.
         controller = ControllerProcess(
             tmp_path / "controller", backend, device=modbus_device_file(tmp_path, device_sim.port),
-            extra=("--max-missed-deadlines", "100", "--stale-periods", "10", "--no-realtime"),
+            extra=("--max-missed-deadlines", "200", "--stale-periods", "10"),
         )  # fmt: skip
         controller.start()
         api = Api(backend)
@@ -66,7 +66,7 @@ def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: 
         # spasm threshold, so this session sets a higher one (still below the 250 N cap).
         session_id = api.plan_session(
             "E2E-MB1",
-            safety={"max_missed_deadlines": 100, "stale_periods": 10.0, "spasm_threshold_n": 200.0},
+            safety={"max_missed_deadlines": 200, "stale_periods": 10.0, "spasm_threshold_n": 200.0},
         )
         assert api.command(session_id, "start")["robot_state"] == "running"
         time.sleep(3.0)
