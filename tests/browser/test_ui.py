@@ -245,7 +245,10 @@ def test_subject_search_and_validation_from_the_api(page: Page, console: Console
     expect(table).to_contain_text(code)
 
 
-def test_idle_logoff(page: Page) -> None:
+def test_idle_logoff(page: Page, console: ConsoleWatch) -> None:
+    # A poll already in flight when the page signs itself out is answered 401, and Chromium
+    # logs every failed fetch; that one is the expected end of the session, not a page error.
+    console.expect(HTTP_ERROR_LOG.format(status=401))
     page.clock.install()
     sign_in(page)
     page.clock.fast_forward("14:05")
