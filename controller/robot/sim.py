@@ -112,10 +112,14 @@ class SimConfig:
         force_saturation_n: the sensor's range, ±N.
         substep_s: physics integration step, s.
         patient_period_s: how often the patient feels the pedal and updates its force, s
-            (a multiple of ``substep_s``). 4 ms (250 Hz): still twenty times a person's motor
-            bandwidth (muscle lag 40–80 ms, reactions 120–250 ms, tremor ≤ 11 Hz), and each
-            update costs a forward kinematics and the patient model, together about a third of
-            a simulated tick; the sensor adds fresh noise to the held force at every read.
+            (a multiple of ``substep_s``). 10 ms (100 Hz): ten times a person's motor
+            bandwidth (muscle lag 40–80 ms, reactions 120–250 ms, tremor ≤ 11 Hz), while each
+            update costs a forward kinematics and the patient model, about a fifth of a whole
+            simulated control tick; the sensor adds fresh noise to the held force at every read.
+            Measured with the default patient (bench/bench_sim_speed.py, controller.experiments),
+            a session's cycles, speed, path error and MCF features, and the experiments' peak
+            forces, convergence times and Eq. 20 map agreement do not change from 2 ms beyond
+            the run-to-run spread of the patient's noise.
         home_mm: where the pedal stands when the robot is created ({O-XYZ}, mm; the default
             is the centre of the reference circle of DESIGN.md §5).
     """
@@ -129,7 +133,7 @@ class SimConfig:
     force_offset_n: float = 0.0
     force_saturation_n: float = 300.0
     substep_s: float = 0.0005
-    patient_period_s: float = 0.004
+    patient_period_s: float = 0.01
     home_mm: Vec3 = (0.0, -670.0, 470.0)
 
     def __post_init__(self) -> None:
