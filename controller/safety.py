@@ -499,7 +499,8 @@ class SafetySupervisor:
                     runaway[i] = stall[i] = 0
                     continue
             else:
-                runaway[i] = stall[i] = 0
+                if runaway[i] or stall[i]:
+                    runaway[i] = stall[i] = 0
                 continue  # both counts are 0, below any threshold (≥ 1 tick)
             if runaway[i] >= runaway_ticks and runaway_at < 0:
                 runaway_at = i

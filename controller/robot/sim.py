@@ -427,6 +427,9 @@ class SimRobot:
         self._res_mm = cfg.encoder_resolution_mm
         self._vres_mm_s = cfg.velocity_resolution_mm_s
         self._settle_substeps = round(_IDLE_SETTLE_S / self._dt_s)
+        self._force_noise_n = cfg.force_noise_n
+        self._force_offset_n = cfg.force_offset_n
+        self._force_saturation_n = cfg.force_saturation_n
         self._stroke_lo = geometry.stroke_min_mm
         self._stroke_hi = geometry.stroke_max_mm
 
@@ -812,7 +815,6 @@ class SimRobot:
 
     def _sample(self) -> RobotState:
         t_s = self._k * self._dt_s
-        cfg = self.config
         res = self._res_mm
         vres = self._vres_mm_s
         x = self._x
@@ -826,15 +828,16 @@ class SimRobot:
         flags = _SIMULATED
         force_t_s = t_s
         noise = 0.0
-        if cfg.force_noise_n:
+        noise_n = self._force_noise_n
+        if noise_n:
             block = self._noise_block
             index = self._noise_index
             if index >= len(block):
                 block = self._noise_block = self._noise_rng.standard_normal(_NOISE_BLOCK).tolist()
                 index = 0
             self._noise_index = index + 1
-            noise = cfg.force_noise_n * block[index]
-        force_n = self._patient_force_n + self.external_force_n + cfg.force_offset_n + noise
+            noise = noise_n * block[index]
+        force_n = self._patient_force_n + self.external_force_n + self._force_offset_n + noise
         if self._faults:
             for injected in self._faults:
                 fault = injected.fault
@@ -857,7 +860,7 @@ class SimRobot:
             if self._active("force_dropout", t_s) is not None:
                 force_n = self._last_force_n
                 force_t_s = self._last_force_t_s
-        saturation = cfg.force_saturation_n
+        saturation = self._force_saturation_n
         if force_n >= saturation:
             force_n = saturation
             flags |= _FORCE_SATURATED
