@@ -182,8 +182,11 @@ class SafetyConfig(BaseModel):
         description="A force reading bit-identical for this long is frozen, s (a live sensor's "
         "noise always moves its last bits).",
     )
+    # 10 late ticks are 20 ms at 500 Hz: a command held that long moves the pedal at most
+    # 3.2 mm at the 160 mm/s cap, while 3 (6 ms) faulted an idle robot on any scheduler hiccup
+    # of a shared machine. Longer stalls are the watchdog thread's to catch.
     max_missed_deadlines: int = Field(
-        default=3,
+        default=10,
         ge=1,
         le=1000,
         description="Consecutive ticks started a whole period late that fault the loop.",

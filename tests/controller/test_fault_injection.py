@@ -31,6 +31,7 @@ from controller.robot.sim import (
     StrokeOverrun,
 )
 from controller.safety import Action, SafetyEvent, SupervisorFlags
+from controller.session import DEFAULT_SAFETY
 from controller.states import State
 from controller.trajectory import DEFAULT_CIRCLE
 from controller.watchdog import Watchdog
@@ -321,12 +322,13 @@ async def test_missed_deadline_streak_faults() -> None:
     await loop.run_for(20)
     assert loop.state is State.READY
     clock.late = True
-    await loop.run_for(10)
+    streak = DEFAULT_SAFETY.max_missed_deadlines
+    await loop.run_for(streak + 7)
     events = [e for e in loop.events.drain() if isinstance(e, SafetyEvent)]
     assert [e.kind for e in events] == ["deadline_streak"]
-    assert (events[0].value, events[0].threshold) == (3.0, 3.0)
+    assert (events[0].value, events[0].threshold) == (float(streak), float(streak))
     assert loop.state is State.FAULT
-    assert loop.overruns >= 3
+    assert loop.overruns >= streak
 
 
 @pytest.mark.slow
