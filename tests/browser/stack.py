@@ -123,7 +123,7 @@ class Stack:
     root: Path
     port: int = field(default_factory=free_port)
     with_controller: bool = True
-    # 100 Hz and SCHED_FIFO where permitted (--realtime, as on a robot's PC): on a 2-core
+    # 100 Hz and SCHED_FIFO where permitted (the controller asks for it by default): on a 2-core
     # machine shared with the browser, a 500 Hz loop at normal priority misses deadlines.
     period_s: float = 0.01
     controller_available: bool = False
@@ -224,7 +224,6 @@ class Stack:
                     "0",
                     "--period",
                     str(self.period_s),
-                    "--realtime",
                 ],
                 env,
             )
