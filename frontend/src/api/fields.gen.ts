@@ -351,7 +351,7 @@ export const FIELDS = {
         "type": "integer",
         "minimum": 1,
         "maximum": 1000,
-        "default": 3,
+        "default": 10,
         "description": "Consecutive ticks started a whole period late that fault the loop.",
         "title": "Max Missed Deadlines"
       },
@@ -611,7 +611,7 @@ export const FIELDS = {
         "default": {
           "actuator_lag_s": 0.05,
           "frozen_force_s": 0.1,
-          "max_missed_deadlines": 3,
+          "max_missed_deadlines": 10,
           "max_spasms": 3,
           "motion_tolerance_mm_s": 20,
           "reduced_speed_s": 30,

@@ -1620,7 +1620,7 @@ export interface components {
             /**
              * Max Missed Deadlines
              * @description Consecutive ticks started a whole period late that fault the loop.
-             * @default 3
+             * @default 10
              */
             max_missed_deadlines?: number;
             /**
@@ -1843,7 +1843,7 @@ export interface components {
              * @default {
              *       "actuator_lag_s": 0.05,
              *       "frozen_force_s": 0.1,
-             *       "max_missed_deadlines": 3,
+             *       "max_missed_deadlines": 10,
              *       "max_spasms": 3,
              *       "motion_tolerance_mm_s": 20,
              *       "reduced_speed_s": 30,

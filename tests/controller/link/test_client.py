@@ -379,7 +379,11 @@ async def test_items_never_acknowledged_are_given_up_after_some_connections(
             await until(lambda: event_seq in backend.events["49"])  # noqa: B023
             if round_ == MAX_PASSED - 1:
                 break
-            assert log.entries[0].seq == 3 and log.entries[0].passed == round_ + 1
+            # The client counts the pass when it handles the event's ack, a moment after the
+            # backend has the event: wait for it rather than race it.
+            await until(
+                lambda: log.entries[0].seq == 3 and log.entries[0].passed == round_ + 1  # noqa: B023
+            )
             connections = rig.client.stats.connections
             await backend.drop()
             await until(lambda: rig.client.stats.connections > connections)  # noqa: B023
