@@ -1,4 +1,4 @@
-"""What every participation model is, and the package's errors.
+"""What every participation model is.
 
 A *model* is an immutable description (its inputs and hyperparameters, a seed) that can be
 fitted to a :class:`~participation.dataset.Dataset` any number of times; fitting returns a
@@ -6,22 +6,24 @@ fitted to a :class:`~participation.dataset.Dataset` any number of times; fitting
 fold from the same model, and nothing learnt on one fold (weights, input scaling) can leak
 into another.
 
-Errors::
-
-    ParticipationError (ValueError)
-     ├── DatasetError      records that cannot make a dataset (missing or non-finite values)
-     └── ModelError        a model that cannot be fitted or used as asked
+The scalars, the array type and the error tree live in :mod:`participation.errors` (which
+:mod:`participation.dataset` imports too, so the two modules no longer import each other);
+they are re-exported here for the modules and scripts that import them from ``base``.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
-import numpy as np
-import numpy.typing as npt
-
-if TYPE_CHECKING:
-    from participation.dataset import Dataset
+from participation.dataset import Dataset
+from participation.errors import (
+    SCORE_MAX,
+    SCORE_MIN,
+    Array,
+    DatasetError,
+    ModelError,
+    ParticipationError,
+)
 
 __all__ = [
     "SCORE_MAX",
@@ -34,26 +36,6 @@ __all__ = [
     "Predictor",
     "SeededModel",
 ]
-
-Array = npt.NDArray[np.float64]
-
-SCORE_MIN = 1.0
-"""Lowest questionnaire score (boredom)."""
-SCORE_MAX = 5.0
-"""Highest questionnaire score (frustration)."""
-
-
-class ParticipationError(ValueError):
-    """Base of the participation package's errors; the message names the field or option."""
-
-
-class DatasetError(ParticipationError):
-    """Session records that cannot make a dataset: a missing score where one is needed, a
-    non-finite or non-positive feature, an unknown column."""
-
-
-class ModelError(ParticipationError):
-    """A model that cannot be fitted as asked (too few sessions, a bad hyperparameter)."""
 
 
 class Predictor(Protocol):

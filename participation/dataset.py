@@ -25,7 +25,7 @@ from typing import Final, Literal
 import numpy as np
 import numpy.typing as npt
 
-from participation.base import SCORE_MAX, SCORE_MIN, Array, DatasetError
+from participation.errors import SCORE_MAX, SCORE_MIN, Array, DatasetError
 
 __all__ = [
     "COLUMNS",
