@@ -19,7 +19,7 @@ import argparse
 import json
 import logging
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
@@ -27,6 +27,10 @@ if TYPE_CHECKING:
     from sqlalchemy.orm import Session
 
     from backend.settings import Settings
+    from participation.base import Model
+    from participation.dataset import Dataset
+    from participation.evaluate import CVConfig, Evaluation
+    from participation.selection import SelectionEstimate
 
 #: participation.evaluate.MODEL_NAMES, spelled out so that `helrr --help` imports no numpy.
 MODEL_CHOICES = ("pso-bp", "bp", "ridge", "knn", "boosting", "ordinal", "majority")
@@ -81,6 +85,14 @@ def add_commands(subparsers: Any) -> None:
         help="features only: leave k_l, F_i, V_lm out of the networks' inputs (4-9-1)",
     )
     evaluate.add_argument("--no-pooled", action="store_true", help="per-subject rows only")
+    evaluate.add_argument(
+        "--nested",
+        type=int,
+        default=0,
+        metavar="REPEATS",
+        help="also measure the lowest-MAE choice by nested cross-validation with REPEATS outer "
+        "repeats (the error the product reports for the model it chose; default 0: off)",
+    )
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate.set_defaults(handler=_evaluate)
 
@@ -228,6 +240,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         make_models,
     )
 
+    if args.nested < 0:
+        raise ValueError(f"--nested must be ≥ 0 repeats, got {args.nested}")
     names = [name.strip() for name in args.models.split(",") if name.strip()]
     models = make_models(names, seed=args.seed, include_params=not args.no_params)
     config = CVConfig(folds=args.folds, repeats=args.repeats, seed=args.seed)
@@ -244,10 +258,17 @@ def _evaluate(args: argparse.Namespace) -> int:
                   file=sys.stderr)  # fmt: skip
 
     result = evaluate(data, models, config, pooled=not args.no_pooled, progress=progress)
+    selections = (
+        _nested_selections(result, data, models, config, repeats=args.nested, quiet=args.json)
+        if args.nested
+        else {}
+    )
     if args.json:
         out = result.as_dict()
         out["data"] = {"sessions": len(data), "subjects": list(data.subjects),
                        "unanswered_skipped": len(records) - len(data)}  # fmt: skip
+        if selections:
+            out["selection"] = {scope: est.as_dict() for scope, est in selections.items()}
         print(json.dumps(out))
         return 0
     print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
@@ -259,7 +280,56 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(format_table(result))
     print("paper (Fig. 11, 10 test tasks per subject): within ±0.25: 60 %, 80 %, 70 %; "
           "within ±0.5: 100 %")  # fmt: skip
+    if selections:
+        print()
+        print(format_selection_table(selections))
     return 0
+
+
+def _nested_selections(
+    result: Evaluation,
+    data: Dataset,
+    models: Sequence[Model],
+    config: CVConfig,
+    *,
+    repeats: int,
+    quiet: bool,
+) -> dict[str, SelectionEstimate]:
+    """The lowest-MAE choice of every scope, measured by nested cross-validation."""
+    from participation.evaluate import CVConfig  # noqa: PLC0415
+    from participation.selection import choose_by_mae, estimate_selection  # noqa: PLC0415
+
+    outer = CVConfig(folds=config.folds, repeats=repeats, seed=config.seed)
+    out: dict[str, SelectionEstimate] = {}
+    for scope in dict.fromkeys(row.subject for row in result.rows):
+        rows = [row for row in result.rows if row.subject == scope]
+        _, chosen = choose_by_mae([(r.summary.metrics["mae"].value, r.model) for r in rows])
+        subset = data if scope == "pooled" else data.for_subject(scope)
+        if not quiet:
+            print(f"\rnested cross-validation on {scope} ...{' ' * 20}", end="", flush=True,
+                  file=sys.stderr)  # fmt: skip
+        summary = next(r.summary for r in rows if r.model == chosen)
+        out[scope] = estimate_selection(chosen, summary, models, subset, outer)
+    if not quiet:
+        print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
+    return out
+
+
+def format_selection_table(selections: dict[str, SelectionEstimate]) -> str:
+    """A Markdown table of each scope's chosen model: non-nested and nested MAE."""
+    lines = [
+        "| subject | chosen (lowest CV MAE) | MAE, folds that chose it (optimistic) "
+        "| MAE, nested CV (expected on new sessions) | optimism | outer-fold choices |",
+        "|---|---|---|---|---|---|",
+    ]
+    for scope, est in selections.items():
+        a, b = est.non_nested.metrics["mae"], est.nested.metrics["mae"]
+        choices = ", ".join(f"{k} {v}" for k, v in sorted(est.choices.items()))
+        lines.append(
+            f"| {scope} | {est.chosen} | {a.value:.2f} ({a.low:.2f}–{a.high:.2f}) "
+            f"| {b.value:.2f} ({b.low:.2f}–{b.high:.2f}) | {est.optimism_mae:+.2f} | {choices} |"
+        )
+    return "\n".join(lines)
 
 
 def _recommend(args: argparse.Namespace) -> int:

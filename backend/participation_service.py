@@ -17,7 +17,10 @@ server's event loop (live telemetry fan-out) must not share a GIL with it. The j
 (``participation.evaluate``, :data:`PRODUCT_REPEATS` × repeated 3-fold), the model
 cross-validation chose (lowest MAE: :func:`participation.evaluate.best_model`), and that
 model's prediction for every completed session of the scope, answered or not
-(``participation_predictions``). A version whose row has not moved for
+(``participation_predictions``). The error reported for the chosen model is measured by nested
+cross-validation (``participation.selection``: the choice made again inside every outer
+training fold, :data:`NESTED_REPEATS` repeats), beside the optimistic non-nested figure of the
+folds that chose it (``evaluation["selection"]``). A version whose row has not moved for
 :data:`STALE_AFTER_S` (its worker died with the server) reads as failed.
 
 **Recommendations.** :func:`recommend_for_subject` refits the subject's chosen model on its
@@ -68,8 +71,10 @@ from participation.evaluate import (
     summarise,
 )
 from participation.recommend import Recommendation, recommend
+from participation.selection import choose_by_mae, estimate_selection, nested_minimum
 
 __all__ = [
+    "NESTED_REPEATS",
     "PRODUCT_REPEATS",
     "STALE_AFTER_S",
     "ParticipationService",
@@ -86,6 +91,10 @@ logger = logging.getLogger(__name__)
 
 PRODUCT_REPEATS: Final = 5
 """Cross-validation repeats of a product training (the README's table uses 10)."""
+NESTED_REPEATS: Final = 2
+"""Outer repeats of the nested cross-validation that measures the chosen model's error."""
+_EVALUATION_SHARE: Final = 0.6
+"""Fraction of the progress bar the plain cross-validation takes; nested CV the rest."""
 
 STALE_AFTER_S: Final = 600.0
 """A version training without a progress write for this long is taken as interrupted, s."""
@@ -235,11 +244,17 @@ def _evaluate_with_progress(
     return Evaluation(tuple(rows), config, {m.name: type(m).__name__ for m in models})
 
 
-def train_version(database_url: str, model_id: int, repeats: int = PRODUCT_REPEATS) -> None:
+def train_version(
+    database_url: str,
+    model_id: int,
+    repeats: int = PRODUCT_REPEATS,
+    nested_repeats: int = NESTED_REPEATS,
+) -> None:
     """Train version ``model_id`` (the job the worker process runs; see the module docstring).
 
     Writes progress, then the result or the reason it failed, to the version's row;
-    ``repeats`` is the number of cross-validation repeats.
+    ``repeats`` is the number of cross-validation repeats, ``nested_repeats`` the outer
+    repeats of the nested cross-validation.
     """
     from backend.db import make_engine, make_session_factory  # noqa: PLC0415 - worker side
 
@@ -252,7 +267,7 @@ def train_version(database_url: str, model_id: int, repeats: int = PRODUCT_REPEA
                 logger.error("participation model %s vanished before training", model_id)
                 return
             try:
-                _train(db, row, repeats)
+                _train(db, row, repeats, nested_repeats)
             except Exception as exc:
                 db.rollback()
                 row = db.get(ParticipationModel, model_id)
@@ -270,7 +285,7 @@ def train_version(database_url: str, model_id: int, repeats: int = PRODUCT_REPEA
         engine.dispose()
 
 
-def _train(db: Session, row: ParticipationModel, repeats: int) -> None:
+def _train(db: Session, row: ParticipationModel, repeats: int, nested_repeats: int) -> None:
     subject_ids = None if row.subject_id is None else [row.subject_id]
     synthetic = None if row.include_synthetic else False
     records = session_records(db, subject_ids=subject_ids, synthetic=synthetic)
@@ -299,9 +314,37 @@ def _train(db: Session, row: ParticipationModel, repeats: int) -> None:
 
     row.n_sessions = len(data)
     report(0.0, "cross-validating")
-    evaluation = _evaluate_with_progress(scope, data, report, repeats)
+    evaluation = _evaluate_with_progress(
+        scope, data, lambda f, m: report(_EVALUATION_SHARE * f, m), repeats
+    )
     scored = [(r.summary.metrics["mae"].value, r.model) for r in evaluation.rows]
-    mae, chosen = min(scored)
+    mae, chosen = choose_by_mae(scored)
+    chosen_row = next(r for r in evaluation.rows if r.model == chosen)
+
+    def nested_done(done: int, total: int) -> None:
+        share = _EVALUATION_SHARE + (1.0 - _EVALUATION_SHARE) * done / total
+        report(share, "nested cross-validation of the choice")
+
+    selection: dict[str, Any]
+    nested_mae: float | None = None
+    if len(data) >= nested_minimum(CVConfig().folds):
+        estimate = estimate_selection(
+            chosen,
+            chosen_row.summary,
+            default_models(_SEED),
+            data,
+            CVConfig(repeats=nested_repeats, seed=_SEED),
+            progress=nested_done,
+        )
+        selection = estimate.as_dict()
+        nested_mae = estimate.nested.metrics["mae"].value
+    else:
+        selection = {
+            "chosen": chosen,
+            "nested": None,
+            "reason": f"{len(data)} sessions: nested cross-validation needs at least "
+            f"{nested_minimum(CVConfig().folds)}",
+        }
     model = make_models([chosen], seed=_SEED)[0]
     predictor = model.fit(data)
     everything = prediction_dataset(records)
@@ -317,18 +360,28 @@ def _train(db: Session, row: ParticipationModel, repeats: int) -> None:
                 in_training=record.session_id in trained_ids,
             )
         )
-    row.evaluation = evaluation.as_dict()
+    row.evaluation = {**evaluation.as_dict(), "selection": selection}
     row.chosen_model = chosen
     row.training = {
         "session_ids": sorted(int(i) for i in trained_ids),
         "seed": _SEED,
         "cv_mae": mae,
+        "nested_cv_mae": nested_mae,
         "inputs": list(model.inputs),
         "repeats": repeats,
     }
     row.status = "ready"
     row.progress = 1.0
-    row.message = f"chose {chosen} (cross-validated MAE {mae:.2f})"
+    if nested_mae is None:
+        row.message = (
+            f"chose {chosen} (cross-validated MAE {mae:.2f} on the folds that chose it; too few"
+            " sessions for the nested estimate of new sessions)"
+        )
+    else:
+        row.message = (
+            f"chose {chosen}: expected MAE {nested_mae:.2f} on new sessions (nested"
+            f" cross-validation; {mae:.2f} on the folds that chose it)"
+        )
     row.finished_at = row.updated_at = utcnow()
     db.commit()
     logger.info("participation model %s (%s v%s): %s", row.id, scope, row.version, row.message)
@@ -341,14 +394,21 @@ class ParticipationService:
         database_url: the database the jobs read and write (the worker opens its own engine).
         use_process: a spawned worker process (default); a thread is for tests and tools.
         repeats: cross-validation repeats of each training.
+        nested_repeats: outer repeats of the nested cross-validation of the choice.
     """
 
     def __init__(
-        self, database_url: str, *, use_process: bool = True, repeats: int = PRODUCT_REPEATS
+        self,
+        database_url: str,
+        *,
+        use_process: bool = True,
+        repeats: int = PRODUCT_REPEATS,
+        nested_repeats: int = NESTED_REPEATS,
     ) -> None:
         self.database_url = database_url
         self.use_process = use_process
         self.repeats = repeats
+        self.nested_repeats = nested_repeats
         self._executor: Executor | None = None
         self._futures: dict[int, Future[None]] = {}
 
@@ -363,7 +423,9 @@ class ParticipationService:
 
     def submit(self, model_id: int) -> Future[None]:
         """Queue the training of version ``model_id``."""
-        future = self._pool().submit(train_version, self.database_url, model_id, self.repeats)
+        future = self._pool().submit(
+            train_version, self.database_url, model_id, self.repeats, self.nested_repeats
+        )
         self._futures[model_id] = future
         future.add_done_callback(lambda done: self._finished(model_id, done))
         return future

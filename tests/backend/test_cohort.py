@@ -318,6 +318,14 @@ def test_cli_simulate_then_evaluate(
     row = out["rows"][0]
     assert row["n_sessions"] == 8 and row["repeats"] == 2
     assert row["within_025"]["low"] <= row["within_025"]["value"] <= row["within_025"]["high"]
+    assert main(["participation", "evaluate", "--json", "--folds", "2", "--repeats", "1",
+                 "--models", "majority,ridge", "--no-pooled", "--nested", "1"]) == 0  # fmt: skip
+    selection = json.loads(capsys.readouterr().out)["selection"]["SIM-2-01"]
+    assert selection["chosen"] in {"majority", "ridge"}
+    assert sum(selection["choices"].values()) == 2  # one choice per outer fold
+    assert selection["optimism_mae"] == pytest.approx(
+        selection["nested"]["mae"]["value"] - selection["non_nested"]["mae"]["value"]
+    )
     assert main(["participation", "evaluate", "--folds", "2", "--repeats", "1",
                  "--models", "majority", "--no-pooled"]) == 0  # fmt: skip
     table = capsys.readouterr().out
@@ -334,6 +342,7 @@ def test_cli_simulate_then_evaluate(
         (["simulate", "cohort", "--subjects", "0"], "--subjects must be in 1..100"),
         (["participation", "evaluate", "--models", "svm"], "unknown model 'svm'"),
         (["participation", "evaluate", "--folds", "1"], "folds must be ≥ 2"),
+        (["participation", "evaluate", "--nested", "-1"], "--nested must be ≥ 0"),
         (["participation", "evaluate"], "no subject has the 6 sessions"),
         (["participation", "recommend", "--subject", "NOPE", "--mode", "cpm"],
          "--subject: no subject with code 'NOPE'"),

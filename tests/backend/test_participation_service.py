@@ -65,7 +65,9 @@ def threaded(app: FastAPI, therapist_client: UserClient) -> Iterator[Participati
     """The app's training service in a thread instead of a spawned process, with one
     cross-validation repeat instead of five (faster tests)."""
     process_service: ParticipationService = app.state.participation
-    service = ParticipationService(process_service.database_url, use_process=False, repeats=1)
+    service = ParticipationService(
+        process_service.database_url, use_process=False, repeats=1, nested_repeats=1
+    )
     app.state.participation = service
     yield service
     service.shutdown()
@@ -105,6 +107,12 @@ def test_train_read_and_predict_every_completed_session(
     assert {r["subject"] for r in rows} == {subject.code}
     best = min(rows, key=lambda r: r["mae"]["value"])
     assert best["model"] == model["chosen_model"]
+    # The error reported for the choice is the nested estimate, the optimistic one beside it.
+    selection = model["evaluation"]["selection"]
+    assert selection["chosen"] == model["chosen_model"]
+    assert selection["non_nested"]["mae"] == best["mae"]
+    assert sum(selection["choices"].values()) == 3 * selection["nested_repeats"]
+    assert f"expected MAE {selection['nested']['mae']['value']:.2f}" in model["message"]
     # Every completed session is predicted, the unanswered one too; the faulted one is not.
     predictions = {p["session_id"]: p for p in view["predictions"]}
     assert len(predictions) == 31

@@ -1,5 +1,5 @@
 import { describe, expect, it } from "vitest";
-import { evaluationRows, fig11Series, metricText, modelDescriptions } from "./participation";
+import { evaluationRows, fig11Series, metricText, modelDescriptions, selectionEstimate } from "./participation";
 
 const interval = (value: number, low: number, high: number) => ({ value, low, high });
 
@@ -50,5 +50,22 @@ describe("fig11Series", () => {
     expect(x).toEqual([1, 2, 3]);
     expect(predicted).toEqual([2.1, 4.0, 3.2]);
     expect(actual).toEqual([null, 5, 3]);
+  });
+});
+
+describe("selectionEstimate", () => {
+  const iv = (value: number) => ({ value, low: value - 0.1, high: value + 0.1 });
+  it("reads both MAEs of the chosen model", () => {
+    const s = selectionEstimate({ selection: { chosen: "ordinal", non_nested: { mae: iv(0.4) }, nested: { mae: iv(0.55) } } });
+    expect(s).toEqual({ chosen: "ordinal", nonNestedMae: iv(0.4), nestedMae: iv(0.55), reason: null });
+  });
+  it("keeps the reason when nested cross-validation was not possible", () => {
+    const s = selectionEstimate({ selection: { chosen: "ridge", nested: null, reason: "6 sessions" } });
+    expect(s?.nestedMae).toBeNull();
+    expect(s?.reason).toBe("6 sessions");
+  });
+  it("is null for an evaluation made before nested estimates existed", () => {
+    expect(selectionEstimate({ rows: [] })).toBeNull();
+    expect(selectionEstimate(null)).toBeNull();
   });
 });

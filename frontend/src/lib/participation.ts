@@ -77,6 +77,33 @@ export function modelDescriptions(evaluation: Record<string, unknown> | null | u
   return out;
 }
 
+/** The chosen model's error measured two ways: on the folds that chose it (optimistic) and by
+ *  nested cross-validation (the choice made again inside every outer training fold). */
+export interface SelectionEstimate {
+  chosen: string;
+  nonNestedMae: MetricInterval | null;
+  nestedMae: MetricInterval | null;
+  reason: string | null;
+}
+
+export function selectionEstimate(evaluation: Record<string, unknown> | null | undefined): SelectionEstimate | null {
+  const raw = evaluation?.selection;
+  if (!raw || typeof raw !== "object") return null;
+  const s = raw as Record<string, unknown>;
+  if (typeof s.chosen !== "string") return null;
+  const mae = (part: unknown): MetricInterval | null => {
+    if (!part || typeof part !== "object") return null;
+    const m = (part as Record<string, unknown>).mae;
+    return isInterval(m) ? m : null;
+  };
+  return {
+    chosen: s.chosen,
+    nonNestedMae: mae(s.non_nested),
+    nestedMae: mae(s.nested),
+    reason: typeof s.reason === "string" ? s.reason : null,
+  };
+}
+
 /** "83 % [64–93]" for a share, "0.31 [0.22–0.40]" for points. */
 export function metricText(metric: MetricInterval | undefined, kind: MetricColumn["kind"]): string {
   if (!metric) return "—";

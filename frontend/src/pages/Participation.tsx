@@ -20,6 +20,7 @@ import {
   fig11Series,
   metricText,
   modelDescriptions,
+  selectionEstimate,
 } from "../lib/participation";
 import { useAction, useApi } from "../lib/useApi";
 
@@ -100,7 +101,27 @@ function MetricsTable({ model }: { model: ModelVersion }) {
         model has the lowest MAE. The paper (Tian et al. 2024, Fig. 11) reports 60–80 % within ±0.25 and 100 % within
         ±0.5 on 10 test tasks per subject.
       </p>
+      <SelectionNote model={model} />
     </>
+  );
+}
+
+function SelectionNote({ model }: { model: ModelVersion }) {
+  const selection = selectionEstimate(model.evaluation);
+  if (!selection) return null;
+  return (
+    <p data-testid="selection-estimate">
+      <strong>Expected error of the chosen model on new sessions:</strong>{" "}
+      {selection.nestedMae ? (
+        <>
+          MAE <span data-testid="nested-mae">{metricText(selection.nestedMae, "points")}</span> by nested
+          cross-validation (the choice made again inside every training part, tested on sessions it never saw);
+          on the folds that chose it, {metricText(selection.nonNestedMae ?? undefined, "points")}, which flatters it.
+        </>
+      ) : (
+        <>not measured — {selection.reason ?? "no nested cross-validation"}.</>
+      )}
+    </p>
   );
 }
 
