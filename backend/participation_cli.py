@@ -6,6 +6,9 @@
 - ``participation evaluate``: repeated cross-validation of PSO-BP and every baseline, per
   subject and pooled, on the stored sessions with a questionnaire (``participation.evaluate``);
   prints the table, or with ``--json`` one JSON object with a row per model and subject.
+- ``participation figures --plots DIR``: the paper's Figs. 9–10 (features and score against
+  k_l, F_i, V_lm per mode) and Fig. 11 (predicted against answered scores of held-out tasks)
+  from the stored sessions, as PNG files (``backend.participation_figures``).
 - ``participation recommend --subject CODE --mode M``: parameters for the subject's next
   session aiming at a target score, with the predicted score and its uncertainty.
 
@@ -95,6 +98,19 @@ def add_commands(subparsers: Any) -> None:
     )
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate.set_defaults(handler=_evaluate)
+
+    figures = commands.add_parser(
+        "figures",
+        help="the paper's Figs. 9-11 from the stored sessions (PNG files)",
+    )
+    _data_options(figures)
+    figures.add_argument("--plots", required=True, metavar="DIR", help="folder for the PNG files")
+    figures.add_argument(
+        "--model", default="pso-bp", choices=MODEL_CHOICES,
+        help="the model of Fig. 11 (default pso-bp, the paper's)",
+    )  # fmt: skip
+    figures.add_argument("--seed", type=int, default=0, help="held-out split seed (default 0)")
+    figures.set_defaults(handler=_figures)
 
     recommend = commands.add_parser(
         "recommend", help="FPVC parameters for a subject's next session, aiming at a score"
@@ -330,6 +346,32 @@ def format_selection_table(selections: dict[str, SelectionEstimate]) -> str:
             f"| {b.value:.2f} ({b.low:.2f}–{b.high:.2f}) | {est.optimism_mae:+.2f} | {choices} |"
         )
     return "\n".join(lines)
+
+
+def _figures(args: argparse.Namespace) -> int:
+    _quiet(args)
+    from pathlib import Path  # noqa: PLC0415
+
+    from backend.db import DatabaseError  # noqa: PLC0415
+    from backend.participation_figures import draw_figures  # noqa: PLC0415
+
+    out_dir = Path(args.plots)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--plots: {out_dir} is a file, not a folder")
+    try:
+        with _database(args) as (db, _):
+            records = _load(db, args.subject, args.synthetic)
+    except DatabaseError as exc:
+        return _fail(str(exc))
+    try:
+        written = draw_figures(
+            records, out_dir, subjects=args.subject, model_name=args.model, seed=args.seed
+        )
+    except OSError as exc:
+        return _fail(f"--plots: cannot write into {out_dir}: {exc.strerror or exc}")
+    for path in written:
+        print(path)
+    return 0
 
 
 def _recommend(args: argparse.Namespace) -> int:
