@@ -81,7 +81,10 @@ def add_commands(subparsers: Any) -> None:
     )
     evaluate.add_argument("--folds", type=int, default=3, help="K of K-fold (default 3)")
     evaluate.add_argument("--repeats", type=int, default=10, help="CV repeats (default 10)")
-    evaluate.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    evaluate.add_argument(
+        "--seed", type=int, default=None,
+        help="random seed (default 0; with --recommender 1000, a cohort never used for tuning)",
+    )  # fmt: skip
     evaluate.add_argument(
         "--no-params",
         action="store_true",
@@ -96,6 +99,28 @@ def add_commands(subparsers: Any) -> None:
         help="also measure the lowest-MAE choice by nested cross-validation with REPEATS outer "
         "repeats (the error the product reports for the model it chose; default 0: off)",
     )
+    evaluate.add_argument(
+        "--recommender", action="store_true",
+        help="instead: simulate a held-out cohort of virtual patients and compare three sessions "
+        "with recommended parameters against three with the defaults (no database needed)",
+    )  # fmt: skip
+    evaluate.add_argument(
+        "--patients", type=int, default=20, help="--recommender: virtual patients (default 20)"
+    )
+    evaluate.add_argument(
+        "--mode", choices=("motomed", "cpm"), default="motomed",
+        help="--recommender: the mode of the sweep and the follow-up sessions (default motomed)",
+    )  # fmt: skip
+    evaluate.add_argument(
+        "--target", type=float, default=3.0, help="--recommender: score to aim at (default 3)"
+    )
+    evaluate.add_argument(
+        "--workers", type=int, default=1, help="--recommender: processes (default 1)"
+    )
+    evaluate.add_argument(
+        "--task-seconds", type=float, default=60.0,
+        help="--recommender: active seconds per simulated session (default 60)",
+    )  # fmt: skip
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate.set_defaults(handler=_evaluate)
 
@@ -247,6 +272,10 @@ def _load(db: Session, subject_codes: list[str] | None, synthetic: str) -> list[
 
 def _evaluate(args: argparse.Namespace) -> int:
     _quiet(args)
+    if args.recommender:
+        return _evaluate_recommender(args)
+    if args.seed is None:
+        args.seed = 0
     from backend.db import DatabaseError  # noqa: PLC0415
     from participation.dataset import build_dataset  # noqa: PLC0415
     from participation.evaluate import (  # noqa: PLC0415
@@ -299,6 +328,30 @@ def _evaluate(args: argparse.Namespace) -> int:
     if selections:
         print()
         print(format_selection_table(selections))
+    return 0
+
+
+def _evaluate_recommender(args: argparse.Namespace) -> int:
+    from backend.recommender_eval import DEFAULT_SEED, evaluate_recommender  # noqa: PLC0415
+
+    def progress(done: int, total: int) -> None:
+        if not args.json:
+            print(f"\rvirtual patient {done}/{total} ...", end="", flush=True, file=sys.stderr)
+
+    result = evaluate_recommender(
+        patients=args.patients,
+        seed=DEFAULT_SEED if args.seed is None else args.seed,
+        mode=args.mode,
+        target=args.target,
+        task_s=args.task_seconds,
+        workers=args.workers,
+        progress=progress,
+    )
+    if args.json:
+        print(json.dumps(result.as_dict()))
+        return 0
+    print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
+    print(result.format())
     return 0
 
 
