@@ -12,7 +12,7 @@ can still be predicted: :func:`prediction_dataset`). Models read named columns
 ones (logarithms, the mode as 0/1). Input normalisation is each model's own business and is
 fitted on the data the model is fitted on — in cross-validation, the training folds only —
 with :class:`MinMaxScaler` (MATLAB's ``mapminmax`` to [−1, 1], as PSO-BP code uses) or
-:class:`StandardScaler`.
+scikit-learn's ``StandardScaler``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,6 @@ __all__ = [
     "MinMaxScaler",
     "Mode",
     "SessionRecord",
-    "StandardScaler",
     "build_dataset",
     "paper_inputs",
     "prediction_dataset",
@@ -252,27 +251,3 @@ class MinMaxScaler:
     def inverse(self, z: Array) -> Array:
         """Back from the scaled units (a constant column returns its fitted value)."""
         return np.asarray(self._low + (z + 1.0) * 0.5 * self._span, dtype=np.float64)
-
-
-class StandardScaler:
-    """Each column to zero mean and unit (population) standard deviation; a constant column
-    maps to 0."""
-
-    __slots__ = ("_mean", "_std")
-
-    def __init__(self, mean: Array, std: Array) -> None:
-        self._mean = mean
-        self._std = std
-
-    @classmethod
-    def fit(cls, x: Array) -> StandardScaler:
-        """Fit to the columns of ``x`` (n, p); n ≥ 1."""
-        x2 = np.atleast_2d(np.asarray(x, dtype=np.float64))
-        if x2.shape[0] == 0:
-            raise DatasetError("cannot fit a scaler to no samples")
-        return cls(x2.mean(axis=0), x2.std(axis=0))
-
-    def transform(self, x: Array) -> Array:
-        """``x`` (n, p) standardised."""
-        std = np.where(self._std > 0.0, self._std, 1.0)
-        return np.asarray(np.where(self._std > 0.0, (x - self._mean) / std, 0.0), np.float64)

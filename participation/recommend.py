@@ -34,11 +34,12 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 import numpy as np
+from sklearn.preprocessing import StandardScaler
 
 from controller.device import HardLimits
 from controller.fpvc import DEFAULT_PARAMS, FPVCParams
 from participation.base import SCORE_MAX, SCORE_MIN, Array, Model, ModelError
-from participation.dataset import PARAM_COLUMNS, Dataset, Mode, SessionRecord, StandardScaler
+from participation.dataset import PARAM_COLUMNS, Dataset, Mode, SessionRecord
 
 __all__ = [
     "DEFAULT_CHANGE_PENALTY",
@@ -106,7 +107,7 @@ class FeatureResponse:
         zc_mean: mean ZC per mode (and "all").
     """
 
-    scaler: StandardScaler
+    scaler: Any
     coef: Array
     intercept: Array
     residuals: Array
@@ -119,7 +120,7 @@ class FeatureResponse:
             raise ModelError(f"a feature response needs at least 2 sessions, got {len(history)}")
         p = history.matrix((*PARAM_COLUMNS, "mode_cpm"))
         design = _param_design(p[:, 0], p[:, 1], p[:, 2], p[:, 3])
-        scaler = StandardScaler.fit(design)
+        scaler = StandardScaler().fit(design)
         z = scaler.transform(design)
         logs = history.matrix(_LOG_FEATURES)
         intercept = logs.mean(axis=0)

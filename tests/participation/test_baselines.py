@@ -1,6 +1,8 @@
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,10 +16,6 @@ from participation.baselines import (
     OrdinalLogit,
     PlainBP,
     Ridge,
-    _best_split,
-    _fit_tree,
-    ordinal_objective,
-    unpack_ordinal,
 )
 from participation.dataset import Dataset, SessionRecord, build_dataset
 from participation.psobp import PSOBP, BPConfig
@@ -58,18 +56,6 @@ def test_knn_averages_the_k_nearest() -> None:
     assert everyone == pytest.approx(data.y.mean())
 
 
-def test_tree_split_finds_the_step_and_respects_the_leaf_size() -> None:
-    x = np.array([[1.0], [2.0], [3.0], [10.0], [11.0], [12.0]])
-    r = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
-    feature, threshold, gain = _best_split(x, r, min_leaf=1)  # type: ignore[misc]
-    assert (feature, threshold) == (0, 6.5)
-    assert gain == pytest.approx(6 * 0.25)
-    assert _best_split(x, r, min_leaf=4) is None
-    tree = _fit_tree(x, r, max_depth=3, min_leaf=1)
-    np.testing.assert_allclose(tree.predict(x), r)
-    assert tree.predict(np.array([[6.0], [7.0]])).tolist() == [0.0, 1.0]
-
-
 def test_boosting_fits_a_step_and_is_deterministic() -> None:
     xs = [float(v) for v in range(10, 40, 2)]
     ys = [1.0 if x < 25 else 4.0 for x in xs]
@@ -80,25 +66,6 @@ def test_boosting_fits_a_step_and_is_deterministic() -> None:
     np.testing.assert_array_equal(predicted, model.fit(data).predict(data))
     with pytest.raises(ModelError, match="learning_rate"):
         GradientBoosting(learning_rate=0.0)
-
-
-def test_ordinal_gradient_matches_finite_differences() -> None:
-    rng = np.random.default_rng(0)
-    z = rng.normal(size=(25, 3))
-    k = rng.integers(0, 4, size=25).astype(np.intp)
-    params = np.concatenate((rng.normal(size=3), [-1.0], np.log([0.8, 1.1])))
-    _, gradient = ordinal_objective(params, z, k, 3, 0.3)
-    numeric = np.empty_like(params)
-    for i in range(params.size):
-        step = np.zeros_like(params)
-        step[i] = 1e-6
-        plus = ordinal_objective(params + step, z, k, 3, 0.3)[0]
-        minus = ordinal_objective(params - step, z, k, 3, 0.3)[0]
-        numeric[i] = (plus - minus) / 2e-6
-    np.testing.assert_allclose(gradient, numeric, rtol=1e-5, atol=1e-7)
-    beta, theta = unpack_ordinal(params, 3)
-    assert np.all(np.diff(theta) > 0.0)
-    np.testing.assert_array_equal(beta, params[:3])
 
 
 def test_ordinal_recovers_a_proportional_odds_rule() -> None:
@@ -160,3 +127,39 @@ def test_models_refuse_too_little_data() -> None:
         OrdinalLogit().fit(one)
     with pytest.raises(ModelError, match="k must be ≥ 1"):
         KNN(k=0)
+
+
+BEFORE = Path(__file__).parent / "data" / "baselines_before_libraries.json"
+"""Predictions of the hand-written numpy baselines, stored just before they were replaced by
+scikit-learn and statsmodels: three 40/20 splits of two subjects' sweeps."""
+
+
+@pytest.mark.parametrize(
+    ("model", "max_error", "mean_error"),
+    [
+        (Ridge(), 1e-9, 1e-9),
+        (KNN(), 0.0, 0.0),
+        # Trees: two of the three splits agree to the last bit; on the third, scikit-learn's
+        # random feature order breaks ties between equally good splits differently.
+        (GradientBoosting(), 0.1, 0.03),
+        (OrdinalLogit(), 1e-6, 1e-6),
+    ],
+    ids=lambda v: getattr(v, "name", ""),
+)
+def test_library_models_reproduce_the_hand_written_ones(
+    model: Ridge | KNN | GradientBoosting | OrdinalLogit, max_error: float, mean_error: float
+) -> None:
+    with BEFORE.open(encoding="utf-8") as f:
+        before = json.load(f)
+    data = build_dataset(
+        sweep_records("A", preferred_n=25.0, seed=1)
+        + sweep_records("B", preferred_n=18.0, seed=2, start_id=100)
+    )
+    errors = []
+    for split in before["splits"]:
+        train, test = np.array(split["train"]), np.array(split["test"])
+        predicted = model.fit(data.subset(train)).predict(data.subset(test))
+        errors.append(np.abs(predicted - np.array(split["predictions"][model.name])))
+    every = np.concatenate(errors)
+    assert every.max() <= max_error
+    assert every.mean() <= mean_error

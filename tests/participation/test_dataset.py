@@ -13,7 +13,6 @@ from participation.dataset import (
     DatasetError,
     MinMaxScaler,
     SessionRecord,
-    StandardScaler,
     build_dataset,
     paper_inputs,
     prediction_dataset,
@@ -119,13 +118,3 @@ def test_min_max_scaler_maps_the_fitted_range_to_minus_one_one() -> None:
     # Values beyond the fitted range extrapolate linearly, nothing is clipped.
     np.testing.assert_allclose(scaler.transform(np.array([[20.0, 7.0, 1.0]])), [[3.0, 0.0, -2.0]])
     np.testing.assert_allclose(scaler.inverse(z), np.column_stack((x[:, 0], [5.0] * 3, x[:, 2])))
-
-
-def test_standard_scaler() -> None:
-    x = np.array([[1.0, 3.0], [3.0, 3.0], [5.0, 3.0]])
-    z = StandardScaler.fit(x).transform(x)
-    np.testing.assert_allclose(z.mean(axis=0), [0.0, 0.0], atol=1e-12)
-    np.testing.assert_allclose(z[:, 0].std(), 1.0)
-    np.testing.assert_allclose(z[:, 1], 0.0)
-    with pytest.raises(DatasetError, match="no samples"):
-        StandardScaler.fit(np.empty((0, 2)))
