@@ -313,8 +313,12 @@ def iter_subject_zip(
     sessions: Iterable[TrainingSession],
     role: Role,
     now: dt.datetime,
+    extra_members: Sequence[tuple[str, bytes]] = (),
 ) -> Iterator[bytes]:
     """A zip bundle of a subject's sessions, as a stream of bytes (see the module docstring).
+
+    ``extra_members`` (name, content) go into the subject's folder after ``subject.json``
+    (the FHIR bundle, ``fhir-bundle.json``).
 
     Each session's CSV is compressed as it is generated, chunk by chunk. Raises
     ``TelemetryCorruptError`` when a chunk fails its checksum (the caller verifies first).
@@ -329,6 +333,8 @@ def iter_subject_zip(
         archive.writestr(
             _zip_info(f"{folder}/subject.json", stamp), dumps(subject_record(subject, role=role))
         )
+        for name, content in extra_members:
+            archive.writestr(_zip_info(f"{folder}/{name}", stamp), content)
         yield sink.take()
         for row in sessions:
             record = session_record(db=db, row=row, role=role, now=now)

@@ -99,6 +99,14 @@ class Settings(BaseSettings):
     redis_prefix: str = Field(
         default="helrr", min_length=1, max_length=64, description="namespace of the Redis channels"
     )
+    fhir_system: str = Field(
+        default="urn:helrr-studio:local",
+        min_length=5,
+        max_length=200,
+        pattern=r"^(https?://|urn:)[^\s#?]+[^/\s#?]$",
+        description="the installation's base URI for FHIR identifiers and code systems "
+        "(HELRR_FHIR_SYSTEM; a clinic sets it to a URI it owns, e.g. https://rehab.example.org/helrr)",
+    )
 
     argon2_time_cost: int = Field(default=3, ge=1)
     argon2_memory_kib: int = Field(default=64 * 1024, ge=8)

@@ -10,6 +10,7 @@ from backend.api.routes import (
     auth,
     events,
     exports,
+    fhir,
     health,
     live,
     participation,
@@ -47,6 +48,7 @@ api_router.include_router(questionnaires.router, responses=COMMON_ERRORS)
 api_router.include_router(events.router, responses=COMMON_ERRORS)
 api_router.include_router(telemetry.router, responses=COMMON_ERRORS)
 api_router.include_router(exports.router, responses=COMMON_ERRORS)
+api_router.include_router(fhir.router, responses=COMMON_ERRORS)
 api_router.include_router(session_control.router, responses=COMMON_ERRORS)
 api_router.include_router(participation.router, responses=COMMON_ERRORS)
 api_router.include_router(live.router)

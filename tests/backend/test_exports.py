@@ -176,7 +176,7 @@ def test_zip_bundles_every_session_of_the_subject(
     assert archive.testzip() is None
     folder = "subject-HB_07_pilot"
     assert sorted(archive.namelist()) == sorted([
-        f"{folder}/subject.json",
+        f"{folder}/subject.json", f"{folder}/fhir-bundle.json",
         f"{folder}/session-{first.id}.json", f"{folder}/session-{first.id}.csv",
         f"{folder}/session-{second.id}.json", f"{folder}/session-{second.id}.csv",
     ])  # fmt: skip

@@ -10,6 +10,7 @@ off (the client sees an incomplete transfer) rather than finished short.
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Iterator
 from typing import Any, Final
@@ -19,7 +20,7 @@ from fastapi import APIRouter
 from fastapi.responses import Response, StreamingResponse
 from sqlalchemy.orm import Session
 
-from backend.api.deps import ClockDep, CurrentUser, IdPath, SessionDep
+from backend.api.deps import ClockDep, CurrentUser, IdPath, SessionDep, SettingsDep
 from backend.api.routes.sessions import get_session_or_404
 from backend.api.routes.subjects import get_subject
 from backend.audit import record_audit
@@ -33,6 +34,8 @@ from backend.exports import (
     safe_name,
     session_record,
 )
+from backend.fhir import subject_bundle
+from backend.fhir_records import load_parts
 from backend.models import TrainingSession, User
 from backend.telemetry_store import TelemetryCorruptError, check_intact
 
@@ -126,10 +129,11 @@ def export_json(session_id: IdPath, user: CurrentUser, db: SessionDep, clock: Cl
                **_CORRUPT},
 )  # fmt: skip
 def export_subject_zip(
-    subject_id: IdPath, user: CurrentUser, db: SessionDep, clock: ClockDep
+    subject_id: IdPath, user: CurrentUser, db: SessionDep, clock: ClockDep, settings: SettingsDep
 ) -> StreamingResponse:
     """All of a subject's sessions, each as CSV and JSON, with the subject's pseudonymous
-    record, in one zip streamed as it is written."""
+    record and its FHIR R4 bundle (``fhir-bundle.json``), in one zip streamed as it is
+    written."""
     subject = get_subject(db=db, subject_id=subject_id)
     sessions = list(
         db.scalars(
@@ -147,8 +151,15 @@ def export_subject_zip(
                  object_id=subject.id,
                  detail={"session_ids": session_ids, "n_chunks": n_chunks})  # fmt: skip
     db.commit()
-    stream = iter_subject_zip(db=db, subject=subject, sessions=sessions, role=user.role,
-                              now=clock())  # fmt: skip
+    now = clock()
+    fhir = subject_bundle(
+        settings.fhir_system, subject, load_parts(db, sessions), identity=None,
+        free_text=user.role != "researcher", now=now,
+    )  # fmt: skip
+    stream = iter_subject_zip(
+        db=db, subject=subject, sessions=sessions, role=user.role, now=now,
+        extra_members=[("fhir-bundle.json", json.dumps(fhir, ensure_ascii=False).encode())],
+    )  # fmt: skip
     return StreamingResponse(
         stream,
         media_type="application/zip",
