@@ -19,6 +19,7 @@ from typing import Annotated, Final, Literal
 
 from argon2 import PasswordHasher
 from fastapi import Depends, Path, Query
+from fastapi.exceptions import RequestValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.requests import HTTPConnection
@@ -38,6 +39,7 @@ from backend.security import (
     token_kind,
 )
 from backend.settings import Settings
+from backend.text import text_problem
 
 logger = logging.getLogger(__name__)
 
@@ -74,6 +76,21 @@ def get_password_hasher(connection: HTTPConnection) -> PasswordHasher:
 def get_login_throttle(connection: HTTPConnection) -> LoginThrottle:
     throttle: LoginThrottle = connection.app.state.login_throttle
     return throttle
+
+
+def check_query_text(connection: HTTPConnection) -> None:
+    """Refuse (422, naming the parameter) a query parameter holding a character that cannot be
+    stored or searched for (NUL, control characters): one check for every route's query, so
+    ``search=a%00b`` never reaches the database."""
+    if connection.scope["type"] != "http":
+        return  # a WebSocket's query is read by its route, and stores nothing
+    errors = []
+    for name, value in connection.query_params.multi_items():
+        problem = text_problem(name) or text_problem(value)
+        if problem:
+            errors.append({"loc": ("query", name), "msg": problem, "type": "string_character"})
+    if errors:
+        raise RequestValidationError(errors)
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]

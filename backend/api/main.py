@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 
+from backend.api.deps import check_query_text
 from backend.api.routes import (
     auth,
     events,
@@ -35,7 +36,7 @@ COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
     500: {"model": InternalErrorBody, "description": "internal error (logged under error_id)"},
 }
 
-api_router = APIRouter()
+api_router = APIRouter(dependencies=[Depends(check_query_text)])
 api_router.include_router(health.router)
 api_router.include_router(auth.router, responses=COMMON_ERRORS)
 api_router.include_router(users.router, responses=COMMON_ERRORS)

@@ -8,7 +8,7 @@ from typing import Final
 from pydantic import Field, ValidationInfo, field_validator
 
 from backend.models import Feeling
-from backend.schemas.common import RequestModel, ResponseModel
+from backend.schemas.common import MultiLineText, RequestModel, ResponseModel
 
 FEELING_SCORES: Final[dict[Feeling, int]] = {
     "boredom": 1,
@@ -27,7 +27,7 @@ class QuestionnaireIn(RequestModel):
 
     feeling: Feeling | None = None
     score: int | None = Field(default=None, ge=1, le=5, validate_default=True)
-    comment: str | None = Field(default=None, max_length=MAX_COMMENT_CHARS)
+    comment: MultiLineText | None = Field(default=None, max_length=MAX_COMMENT_CHARS)
 
     @field_validator("score")
     @classmethod

@@ -27,7 +27,7 @@ from backend.models import (
     SessionStatus,
     TrainingSession,
 )
-from backend.schemas.common import RequestModel, ResponseModel
+from backend.schemas.common import ChangeModel, RequestModel, ResponseModel, refuse_loose_json_types
 from controller.fpvc import PRESETS
 from controller.session import (
     CIRCLE_FIELDS,
@@ -72,6 +72,12 @@ class SessionCreate(SessionSpec):
         default=False, description="a simulated session with a virtual patient, not a person"
     )
 
+    @model_validator(mode="before")
+    @classmethod
+    def _strict_numbers(cls, data: object) -> object:
+        # The controller's spec converts leniently ("12" → 12.0); a request must not.
+        return refuse_loose_json_types(cls, data)
+
 
 def trajectory_json(trajectory: TrajectorySpec) -> dict[str, Any]:
     """The trajectory's own fields (those of the other kind are left out, as the spec wants)."""
@@ -112,11 +118,14 @@ def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) 
     return SessionSpec.model_validate(data)
 
 
-class SessionUpdate(RequestModel):
+class SessionUpdate(ChangeModel):
     """A change of a session: its ``status`` (planned → running/aborted; running →
     paused/completed/aborted/fault; paused → running/completed/aborted/fault) with an optional
     ``reason``, and/or, while it is planned, the robot it will run on (``robot_id``; null
-    unassigns)."""
+    unassigns). ``{}`` (or a ``reason`` alone) is 422."""
+
+    clearable = frozenset({"robot_id"})
+    qualifiers = frozenset({"reason"})
 
     status: TargetStatus | None = None
     reason: str | None = Field(default=None, max_length=500)
@@ -138,6 +147,12 @@ class ParameterChangeIn(RequestModel):
         if preset is not None and preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
         return preset
+
+    @model_validator(mode="after")
+    def _changes_something(self) -> ParameterChangeIn:
+        if self.preset is None and not self.params:
+            raise ValueError("nothing to change: give a preset or params")
+        return self
 
 
 class SessionPublic(ResponseModel):

@@ -8,7 +8,7 @@ from typing import Annotated
 from pydantic import Field, StringConstraints, field_validator
 
 from backend.models import AffectedSide, Sex
-from backend.schemas.common import RequestModel, ResponseModel
+from backend.schemas.common import MULTILINE, ChangeModel, RequestModel, ResponseModel
 
 SubjectCode = Annotated[
     str,
@@ -17,7 +17,7 @@ SubjectCode = Annotated[
     ),
 ]
 ShortText = Annotated[str, StringConstraints(strip_whitespace=True, max_length=500)]
-LongText = Annotated[str, StringConstraints(strip_whitespace=True, max_length=5000)]
+LongText = Annotated[str, StringConstraints(strip_whitespace=True, max_length=5000), MULTILINE]
 BirthYear = Annotated[int, Field(ge=1900, le=2100)]
 HeightMm = Annotated[float, Field(ge=500, le=2500, description="body height, mm")]
 WeightKg = Annotated[float, Field(ge=10, le=400, description="body mass, kg")]
@@ -72,8 +72,13 @@ class SubjectCreate(RequestModel):
     _birth_year_not_future = field_validator("birth_year")(_not_future)
 
 
-class SubjectUpdate(RequestModel):
-    """Fields to change; absent fields stay, ``null`` clears an optional one."""
+class SubjectUpdate(ChangeModel):
+    """Fields to change; absent fields stay, ``null`` clears an optional one; ``{}`` is 422."""
+
+    clearable = frozenset(
+        {"sex", "birth_year", "height_mm", "weight_kg", "thigh_length_mm", "calf_length_mm",
+         "diagnosis", "notes"}
+    )  # fmt: skip
 
     code: SubjectCode | None = None
     sex: Sex | None = None

@@ -8,7 +8,7 @@ from typing import Annotated
 from pydantic import Field, StringConstraints
 
 from backend.models import Role
-from backend.schemas.common import RequestModel, ResponseModel
+from backend.schemas.common import ChangeModel, RequestModel, ResponseModel
 from backend.security import MAX_PASSWORD_CHARS
 
 Username = Annotated[
@@ -38,7 +38,9 @@ class UserCreate(RequestModel):
     )
 
 
-class UserUpdate(RequestModel):
+class UserUpdate(ChangeModel):
+    """Fields to change (absent or null: unchanged); ``{}`` is 422."""
+
     display_name: DisplayName | None = None
     role: Role | None = None
     active: bool | None = Field(default=None, description="false deactivates the account")

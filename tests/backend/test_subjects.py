@@ -244,5 +244,5 @@ def test_erasure_removes_identifying_details_and_keeps_sessions(
 
 def test_missing_subject_is_404(therapist_client: UserClient) -> None:
     for method, path in (("GET", ""), ("PATCH", ""), ("GET", "/identity")):
-        response = therapist_client.request(method, f"{SUBJECTS}/424242{path}", json={})
+        response = therapist_client.request(method, f"{SUBJECTS}/424242{path}", json={"notes": "x"})
         assert response.status_code == 404 and response.json() == {"detail": "no subject 424242"}

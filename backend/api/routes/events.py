@@ -45,6 +45,7 @@ from backend.audit import record_audit
 from backend.errors import Conflict
 from backend.link.hub import LinkHubDep
 from backend.models import ParameterChange, ParameterSource, Robot, SafetyEvent, TrainingSession
+from backend.schemas.common import model_json_type_problems
 from backend.schemas.events import (
     ParametersAppliedIn,
     RobotEventsIn,
@@ -74,6 +75,12 @@ def _validated_params(
 ) -> FPVCParams:
     """The session's parameters after the change; a bad value is a 422 naming
     ``params.<field>``, like any request validation error."""
+    wrong_types = list(model_json_type_problems(body.params, FPVCParams))
+    if wrong_types:
+        raise RequestValidationError(
+            [{"loc": ("body", "params", *loc), "msg": msg, "type": "json_type"}
+             for loc, msg in wrong_types]
+        )  # fmt: skip
     merged: dict[str, Any] = dict(row.params_current)
     if body.preset is not None:
         merged = PRESETS[body.preset].model_dump(mode="json")
