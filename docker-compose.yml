@@ -78,6 +78,8 @@ services:
     command:
       - helrr
       - controller
+      - --device
+      - /src/controller/devices/helrr-sim.toml
       - --backend
       - ws://backend:8000
       - --robot-token-file

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shlex
 from pathlib import Path
@@ -74,15 +75,62 @@ def test_the_backend_waits_for_healthy_services_and_migrates_first(
     assert services["controller-sim"]["depends_on"]["backend"]["condition"] == "service_healthy"
 
 
-def test_the_backend_commands_exist_in_the_cli(services: dict[str, Any]) -> None:
-    parser = build_parser()
-    script = " ".join(_command(services["backend"]))
-    for part in re.split(r"&&|;", script.removeprefix("sh -c ")):
-        words = shlex.split(part.strip())
-        words = words[1:] if words[0] == "exec" else words
-        assert words[0] == "helrr"
-        args = parser.parse_args(words[1:])
-        assert callable(args.handler)
+def _helrr_invocations(command: list[str]) -> list[list[str]]:
+    """The ``helrr …`` command lines a container command runs (directly or in ``sh -c``)."""
+    if command[:2] == ["sh", "-c"]:
+        lines = [shlex.split(part) for part in re.split(r"&&|;|\|\|", " ".join(command[2:]))]
+        lines = [words[1:] if words and words[0] == "exec" else words for words in lines]
+    else:
+        lines = [command]
+    return [words for words in lines if words and words[0] == "helrr"]
+
+
+def _parse_with_the_cli(words: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    try:
+        args = build_parser().parse_args(words[1:])
+    except SystemExit:
+        usage = capsys.readouterr().err
+        pytest.fail(f"`{shlex.join(words)}` is refused by helrr's parser: {usage}")
+    assert callable(args.handler), words
+
+
+def _commands() -> list[tuple[str, list[str]]]:
+    data = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    found = [
+        (name, _command(service))
+        for name, service in data["services"].items()
+        if "command" in service
+    ]
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    cmd = re.findall(r"^CMD (\[.*\])$", dockerfile, re.MULTILINE)
+    found.append(("Dockerfile CMD", json.loads(cmd[-1])))
+    return found
+
+
+@pytest.mark.parametrize(("name", "command"), _commands(), ids=lambda value: str(value)[:40])
+def test_every_helrr_command_passes_the_clis_own_parser(
+    name: str, command: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A required option missing in a container's command (``--device``) would make the
+    container exit with a usage error; argparse is the judge, not the YAML."""
+    invocations = _helrr_invocations(command)
+    if name in {"postgres", "redis"}:
+        assert not invocations
+        return
+    assert invocations, f"{name} runs no helrr command"
+    for words in invocations:
+        _parse_with_the_cli(words, capsys)
+        for word in words:
+            # The image copies the repository to /src: a file named there must exist here.
+            if word.startswith("/src/"):
+                assert (ROOT / word.removeprefix("/src/")).is_file(), word
+
+
+def test_the_parser_check_catches_a_missing_required_option(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(pytest.fail.Exception, match="--device"):
+        _parse_with_the_cli(["helrr", "controller", "--backend", "ws://backend:8000"], capsys)
 
 
 def test_the_backend_reaches_postgres_and_redis_by_service_name(services: dict[str, Any]) -> None:

@@ -174,9 +174,7 @@ def test_flags_and_integers_are_strict(therapist_client: UserClient, db: Session
     assert _fields(score) == ["score"]
 
 
-def test_an_empty_change_is_422_and_stores_nothing(
-    admin_client: UserClient, db: Session
-) -> None:
+def test_an_empty_change_is_422_and_stores_nothing(admin_client: UserClient, db: Session) -> None:
     subject = make_subject(db)
     before = subject.updated_at
     session = make_session(db)
