@@ -29,6 +29,7 @@ from backend.link.hub import LinkHub
 from backend.security import (
     CSRF_HEADER,
     Clock,
+    DelayPolicy,
     LoginThrottle,
     generate_password,
     hash_password,
@@ -235,7 +236,16 @@ def create_app(
     app.state.dummy_password_hash = hash_password(hasher, generate_password())
     app.state.login_throttle = LoginThrottle(
         window_s=settings.login_failure_window_s,
-        lockout_s=settings.login_lockout_s,
+        account=DelayPolicy(
+            free_failures=settings.login_free_failures,
+            base_delay_s=settings.login_base_delay_s,
+            max_delay_s=settings.login_account_max_delay_s,
+        ),
+        address=DelayPolicy(
+            free_failures=settings.login_ip_free_failures,
+            base_delay_s=settings.login_base_delay_s,
+            max_delay_s=settings.login_ip_max_delay_s,
+        ),
     )
 
     app.state.link_hub = LinkHub(

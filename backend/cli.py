@@ -27,8 +27,10 @@ def add_commands(subparsers: Any) -> None:
     serve.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
     serve.add_argument(
         "--forwarded-allow-ips",
-        default=None,
-        help="proxies whose X-Forwarded-* headers are trusted (uvicorn's option)",
+        default="",
+        metavar="IPS",
+        help="comma-separated addresses or networks of the reverse proxies whose "
+        "X-Forwarded-For/-Proto headers are trusted (default: none, not even 127.0.0.1)",
     )
     serve.set_defaults(handler=_serve)
 
@@ -110,11 +112,25 @@ def _serve(args: argparse.Namespace) -> int:
     finally:
         engine.dispose()
     app = create_app(settings)
-    options: dict[str, Any] = {"host": args.host, "port": args.port, "proxy_headers": True}
-    if args.forwarded_allow_ips:
-        options["forwarded_allow_ips"] = args.forwarded_allow_ips
-    uvicorn.run(app, **options)
+    uvicorn.run(app, **uvicorn_options(args))
     return 0
+
+
+def uvicorn_options(args: argparse.Namespace) -> dict[str, Any]:
+    """uvicorn's options for ``helrr serve``.
+
+    Forwarded headers are honoured only from the proxies given in ``--forwarded-allow-ips``:
+    uvicorn's own default trusts 127.0.0.1 (and reads ``FORWARDED_ALLOW_IPS`` from the
+    environment), so any local process could claim to be any client and dodge the
+    per-address sign-in throttle. The option is therefore always passed explicitly.
+    """
+    proxies = ",".join(part.strip() for part in args.forwarded_allow_ips.split(",") if part.strip())
+    return {
+        "host": args.host,
+        "port": args.port,
+        "proxy_headers": bool(proxies),
+        "forwarded_allow_ips": proxies,
+    }
 
 
 def _db_upgrade(args: argparse.Namespace) -> int:

@@ -8,8 +8,8 @@
   and an absolute timeout. State-changing requests authenticated by the cookie must echo the
   session's CSRF token (also sent as the JS-readable ``helrr_csrf`` cookie) in ``X-CSRF-Token``
   (double submit); bearer-token requests carry no ambient credential and are exempt.
-- Login throttling counts failures per username and per client address in this process; a
-  known user's lockout is also stored on the user row, so it survives a restart.
+- Login throttling (progressive delays per account and per address, never a hard lock) is
+  ``backend.throttle``; its class is re-exported here.
 
 Time is injected (``now: Clock``) so timeouts and lockouts are testable without sleeping.
 """
@@ -21,10 +21,8 @@ import hashlib
 import hmac
 import logging
 import secrets
-import threading
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Final, Literal
 from urllib.parse import urlsplit
 
@@ -37,6 +35,9 @@ from starlette.requests import HTTPConnection
 from backend.errors import Forbidden
 from backend.models import WebSession
 from backend.settings import Settings
+from backend.throttle import DelayPolicy, LoginThrottle
+
+__all__ = ["DelayPolicy", "LoginThrottle"]  # re-exported for the app and its dependencies
 
 logger = logging.getLogger(__name__)
 
@@ -233,70 +234,6 @@ def check_csrf(connection: HTTPConnection, session: WebSession) -> None:
             f"CSRF check failed: send the {CSRF_COOKIE} cookie's value in the {CSRF_HEADER} "
             "header on state-changing requests"
         )
-
-
-# --- login throttling --------------------------------------------------------------------
-
-
-@dataclass
-class _Failures:
-    times_s: deque[float] = field(default_factory=deque)
-    locked_until_s: float = 0.0
-
-
-class LoginThrottle:
-    """Counts failed logins per key (``user:<name>``, ``ip:<address>``) and locks keys out.
-
-    ``max_failures`` failures (given per call, as accounts and addresses have different limits)
-    within ``window_s`` lock a key for ``lockout_s``. In-process and
-    thread-safe; with several workers each keeps its own counts (the per-user lockout is also
-    stored in the database by the login route).
-    """
-
-    def __init__(self, *, window_s: float, lockout_s: float) -> None:
-        self.window_s = window_s
-        self.lockout_s = lockout_s
-        self._entries: dict[str, _Failures] = {}
-        self._lock = threading.Lock()
-
-    def locked_for_s(self, key: str, now_s: float) -> float:
-        """Seconds until ``key`` may try again (0 when it may now)."""
-        with self._lock:
-            entry = self._entries.get(key)
-            if entry is None:
-                return 0.0
-            return max(0.0, entry.locked_until_s - now_s)
-
-    def fail(self, key: str, now_s: float, *, max_failures: int) -> float:
-        """Count a failure for ``key``; returns the lockout it now has (0 when none)."""
-        with self._lock:
-            entry = self._entries.setdefault(key, _Failures())
-            while entry.times_s and entry.times_s[0] <= now_s - self.window_s:
-                entry.times_s.popleft()
-            entry.times_s.append(now_s)
-            if len(entry.times_s) >= max_failures:
-                entry.locked_until_s = now_s + self.lockout_s
-                entry.times_s.clear()
-            self._prune(now_s)
-            return max(0.0, entry.locked_until_s - now_s)
-
-    def succeed(self, key: str) -> None:
-        """Forget the failures of ``key`` after a successful login."""
-        with self._lock:
-            self._entries.pop(key, None)
-
-    def _prune(self, now_s: float) -> None:
-        # Bound memory under a flood of random usernames: drop entries with nothing left.
-        if len(self._entries) < 10_000:
-            return
-        stale = [
-            key
-            for key, entry in self._entries.items()
-            if entry.locked_until_s <= now_s
-            and (not entry.times_s or entry.times_s[-1] <= now_s - self.window_s)
-        ]
-        for key in stale:
-            del self._entries[key]
 
 
 # --- WebSocket origin --------------------------------------------------------------------

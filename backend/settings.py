@@ -83,10 +83,15 @@ class Settings(BaseSettings):
     page_size_default: int = Field(default=50, gt=0)
     page_size_max: int = Field(default=200, gt=0)
 
-    login_max_failures: int = Field(default=5, gt=0)
-    login_lockout_s: float = Field(default=15 * 60, gt=0)
+    # Sign-in throttling (backend.throttle): failures within the window make the next attempt
+    # wait, doubling from the base delay; an account's delay is short because its owner waits
+    # it too, an address's (one client guessing many accounts) grows long.
     login_failure_window_s: float = Field(default=15 * 60, gt=0)
-    login_ip_max_failures: int = Field(default=20, gt=0)
+    login_free_failures: int = Field(default=3, ge=0, description="per account, before delays")
+    login_ip_free_failures: int = Field(default=10, ge=0, description="per address, before delays")
+    login_base_delay_s: float = Field(default=1.0, gt=0)
+    login_account_max_delay_s: float = Field(default=60.0, gt=0)
+    login_ip_max_delay_s: float = Field(default=15 * 60, gt=0)
 
     link_command_timeout_s: float = Field(
         default=5.0, gt=0, le=60, description="how long a session command waits for the robot"

@@ -81,50 +81,6 @@ def test_login_refuses_extra_fields_naming_them(client: TestClient) -> None:
     assert response.json()["detail"] == "remember: Extra inputs are not permitted"
 
 
-def test_five_failures_lock_the_account_with_a_reason_then_it_unlocks(
-    client: TestClient, db: Session, settings: Settings, clock: FakeClock
-) -> None:
-    make_user(db, username="carol")
-    for _ in range(settings.login_max_failures - 1):
-        response = client.post(LOGIN, json={"username": "carol", "password": "guess guess 1"})
-        assert response.status_code == 401
-    response = client.post(LOGIN, json={"username": "carol", "password": "guess guess 1"})
-    assert response.status_code == 429
-    assert "too many failed sign-ins for this account" in response.json()["detail"]
-    assert int(response.headers["retry-after"]) == int(settings.login_lockout_s)
-    # Locked: even the right password is refused, without checking it.
-    response = client.post(LOGIN, json={"username": "carol", "password": DEFAULT_PASSWORD})
-    assert response.status_code == 429
-    assert "try again in 15 minutes" in response.json()["detail"]
-    db.expire_all()
-    user = db.scalar(sa.select(User).where(User.username == "carol"))
-    assert user is not None and user.locked_until is not None
-    clock.advance(settings.login_lockout_s + 1)
-    assert client.post(LOGIN, json={"username": "carol", "password": DEFAULT_PASSWORD}).is_success
-
-
-def test_unknown_usernames_are_locked_out_too(client: TestClient, settings: Settings) -> None:
-    for _ in range(settings.login_max_failures - 1):
-        assert client.post(LOGIN, json={"username": "ghost", "password": "x"}).status_code == 401
-    response = client.post(LOGIN, json={"username": "ghost", "password": "x"})
-    assert response.status_code == 429
-    assert "for this account" in response.json()["detail"]
-
-
-def test_one_address_trying_many_accounts_is_locked_out(
-    client: TestClient, db: Session, settings: Settings
-) -> None:
-    make_user(db, username="dave")
-    for i in range(settings.login_ip_max_failures - 1):
-        response = client.post(LOGIN, json={"username": f"name{i}", "password": "x"})
-        assert response.status_code == 401
-    response = client.post(LOGIN, json={"username": "another", "password": "x"})
-    assert response.status_code == 429
-    assert "from your address" in response.json()["detail"]
-    response = client.post(LOGIN, json={"username": "dave", "password": DEFAULT_PASSWORD})
-    assert response.status_code == 429
-
-
 def test_a_deactivated_account_cannot_sign_in(client: TestClient, db: Session) -> None:
     make_user(db, username="erin", active=False)
     response = client.post(LOGIN, json={"username": "erin", "password": DEFAULT_PASSWORD})

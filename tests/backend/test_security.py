@@ -15,7 +15,6 @@ from backend.models import WebSession
 from backend.security import (
     CSRF_COOKIE,
     CSRF_HEADER,
-    LoginThrottle,
     check_csrf,
     check_origin,
     create_web_session,
@@ -147,26 +146,6 @@ def test_csrf_needs_header_equal_to_cookie_and_session() -> None:
     ):
         with pytest.raises(Forbidden, match="CSRF"):
             check_csrf(_connection(headers, scheme="https"), row)
-
-
-def test_login_throttle_locks_after_the_limit_and_unlocks_later() -> None:
-    throttle = LoginThrottle(window_s=60, lockout_s=300)
-    for i in range(4):
-        assert throttle.fail("user:a", float(i), max_failures=5) == 0
-    assert throttle.locked_for_s("user:a", 4.0) == 0
-    assert throttle.fail("user:a", 4.0, max_failures=5) == pytest.approx(300)
-    assert throttle.locked_for_s("user:a", 100.0) == pytest.approx(204)
-    assert throttle.locked_for_s("user:b", 100.0) == 0
-    assert throttle.locked_for_s("user:a", 305.0) == 0
-
-
-def test_login_throttle_forgets_failures_outside_the_window_and_on_success() -> None:
-    throttle = LoginThrottle(window_s=60, lockout_s=300)
-    for t in (0.0, 20.0, 40.0, 61.0, 81.0):
-        assert throttle.fail("k", t, max_failures=5) == 0  # the first ones fell out of the window
-    throttle.succeed("k")
-    for t in range(4):
-        assert throttle.fail("k", 100.0 + t, max_failures=5) == 0
 
 
 @pytest.mark.parametrize(

@@ -3,7 +3,9 @@
 ``POST /auth/login`` sets two cookies: ``helrr_session`` (HttpOnly, SameSite=Strict: the
 credential) and ``helrr_csrf`` (readable by the page's JavaScript, which echoes it in the
 ``X-CSRF-Token`` header of every state-changing request). Both live as long as the session's
-absolute timeout. Failed sign-ins are throttled per account and per client address.
+absolute timeout. Failed sign-ins make the next attempts wait, progressively, per account
+and per client address (``backend.throttle``); an admin can lift an account's delays
+(``POST /users/{id}/unlock``).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from backend.api.deps import (
     SessionDep,
     SettingsDep,
 )
-from backend.audit import record_audit
+from backend.audit import SYSTEM_ACTOR, record_audit
 from backend.errors import Forbidden, InvalidInput, NotFound, TooManyRequests, Unauthorized
 from backend.models import ApiToken, User, WebSession
 from backend.schemas.auth import (
@@ -50,6 +52,7 @@ from backend.security import (
     verify_password,
 )
 from backend.settings import Settings
+from backend.throttle import Wait
 
 logger = logging.getLogger(__name__)
 
@@ -57,10 +60,19 @@ router = APIRouter(prefix="/auth", tags=["auth"])
 
 
 def _wait_text(seconds: float) -> str:
-    minutes = math.ceil(seconds / 60)
-    if minutes <= 1:
-        return "in a minute"
-    return f"in {minutes} minutes"
+    if seconds < 90:
+        whole = max(1, math.ceil(seconds))
+        return f"in {whole} second{'s' if whole != 1 else ''}"
+    return f"in {math.ceil(seconds / 60)} minutes"
+
+
+def _wait_message(wait: Wait) -> str:
+    if wait.scope == "address":
+        return f"too many failed sign-ins from your address: try again {_wait_text(wait.seconds)}"
+    return (
+        "too many failed sign-ins for this account from your address: "
+        f"try again {_wait_text(wait.seconds)}"
+    )
 
 
 def _set_session_cookies(
@@ -101,7 +113,7 @@ def _clear_session_cookies(response: Response, settings: Settings) -> None:
     responses={
         401: {"description": "wrong username or password"},
         403: {"description": "the account is deactivated"},
-        429: {"description": "too many failed sign-ins; see Retry-After"},
+        429: {"description": "too many failed sign-ins: wait Retry-After seconds"},
     },
 )
 def login(
@@ -116,49 +128,27 @@ def login(
     throttle: LoginThrottleDep,
 ) -> User:
     """Check a username and password; on success start a browser session (cookies) and
-    return the user. Failures count toward a lockout of the account and of the address."""
+    return the user. Failures make further attempts wait, progressively, per account and per
+    address (429 with Retry-After; see ``backend.throttle``) — never a hard lock."""
     now = clock()
     now_s = now.timestamp()
     username = body.username.lower()
+    # The peer as the server sees it: a forwarded header counts only when uvicorn was told to
+    # trust the proxy that sent it (``helrr serve --forwarded-allow-ips``).
     address = request.client.host if request.client else "unknown"
-    address_key = f"ip:{address}"
-    name_key = f"user:{username}"
+    account = f"user:{username}"
 
-    wait_s = throttle.locked_for_s(address_key, now_s)
-    if wait_s > 0:
-        raise TooManyRequests(
-            f"too many failed sign-ins from your address: try again {_wait_text(wait_s)}",
-            retry_after_s=wait_s,
-        )
+    wait = throttle.wait(account=account, address=address, now_s=now_s)
+    if wait is not None:
+        logger.info("sign-in for %r from %s refused for %.0f s (%s)",
+                    username, address, wait.seconds, wait.scope)  # fmt: skip
+        raise TooManyRequests(_wait_message(wait), retry_after_s=wait.seconds)
     user = db.scalar(select(User).where(User.username == username))
-    if user is not None and user.locked_until is not None and user.locked_until > now:
-        wait_s = (user.locked_until - now).total_seconds()
-    elif user is None:
-        wait_s = throttle.locked_for_s(name_key, now_s)
-    if wait_s > 0:
-        raise TooManyRequests(
-            f"too many failed sign-ins for this account: try again {_wait_text(wait_s)}",
-            retry_after_s=wait_s,
-        )
 
     # An unknown user costs one hash too, so timing does not reveal which usernames exist.
     stored_hash = user.password_hash if user is not None else request.app.state.dummy_password_hash
     if user is None or not verify_password(hasher, stored_hash, body.password):
-        address_wait_s = throttle.fail(
-            address_key, now_s, max_failures=settings.login_ip_max_failures
-        )
-        account_wait_s = 0.0
-        if user is None:
-            account_wait_s = throttle.fail(
-                name_key, now_s, max_failures=settings.login_max_failures
-            )
-        else:
-            user.failed_logins += 1
-            if user.failed_logins >= settings.login_max_failures:
-                user.failed_logins = 0
-                user.locked_until = now + dt.timedelta(seconds=settings.login_lockout_s)
-                account_wait_s = settings.login_lockout_s
-                logger.warning("account %s locked after repeated failed sign-ins", user.id)
+        wait, failures = throttle.fail(account=account, address=address, now_s=now_s)
         record_audit(
             db,
             actor=user if user is not None else "anonymous",
@@ -168,19 +158,23 @@ def login(
             outcome="denied",
             detail={"reason": "unknown user" if user is None else "wrong password"},
         )
+        if user is not None:
+            user.failed_logins = failures
+            if wait is not None and wait.scope == "account":
+                user.locked_until = now + dt.timedelta(seconds=wait.seconds)
+                record_audit(
+                    db,
+                    actor=SYSTEM_ACTOR,
+                    action="auth.throttle",
+                    object_type="user",
+                    object_id=user.id,
+                    detail={"failures": failures, "delay_s": round(wait.seconds, 3)},
+                )
+                logger.warning("sign-ins to account %s delayed %.0f s after %d failures",
+                               user.id, wait.seconds, failures)  # fmt: skip
         db.commit()
-        if account_wait_s > 0:
-            raise TooManyRequests(
-                "too many failed sign-ins for this account: "
-                f"try again {_wait_text(account_wait_s)}",
-                retry_after_s=account_wait_s,
-            )
-        if address_wait_s > 0:
-            raise TooManyRequests(
-                "too many failed sign-ins from your address: "
-                f"try again {_wait_text(address_wait_s)}",
-                retry_after_s=address_wait_s,
-            )
+        if wait is not None:
+            raise TooManyRequests(_wait_message(wait), retry_after_s=wait.seconds)
         raise Unauthorized("wrong username or password")
 
     if not user.active:
@@ -196,7 +190,7 @@ def login(
         db.commit()
         raise Forbidden("this account is deactivated: ask an administrator")
 
-    throttle.succeed(name_key)
+    throttle.succeed(account=account, address=address)
     user.failed_logins = 0
     user.locked_until = None
     if hasher.check_needs_rehash(user.password_hash):

@@ -1,5 +1,5 @@
 """Staff accounts, managed by admins: create, read, list, change role or display name,
-deactivate, reset the password, delete.
+deactivate, reset the password, unlock (lift sign-in delays), delete.
 
 A user who has run training sessions cannot be deleted (their records name them): deactivate
 instead. The last active admin cannot be demoted, deactivated or deleted. Deactivating a user
@@ -17,7 +17,14 @@ from fastapi import APIRouter, Query, status
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from backend.api.deps import AdminUser, IdPath, Pagination, PasswordHasherDep, SessionDep
+from backend.api.deps import (
+    AdminUser,
+    IdPath,
+    LoginThrottleDep,
+    Pagination,
+    PasswordHasherDep,
+    SessionDep,
+)
 from backend.audit import record_audit
 from backend.errors import Conflict, InvalidInput, NotFound
 from backend.models import Role, TrainingSession, User
@@ -219,6 +226,27 @@ def reset_password(
     )
     db.commit()
     return PasswordResetDone(password=generated)
+
+
+@router.post("/{user_id}/unlock", response_model=UserPublic)
+def unlock_user(
+    user_id: IdPath, admin: AdminUser, db: SessionDep, throttle: LoginThrottleDep
+) -> User:
+    """Lift the sign-in delays of an account (its failed sign-ins are forgotten, in this
+    process and on the row); audited. The password and sessions stay as they are."""
+    user = get_user(db=db, user_id=user_id)
+    throttle.unlock(f"user:{user.username}")
+    detail = {
+        "failed_logins": user.failed_logins,
+        "was_delayed": user.locked_until is not None,
+    }
+    user.failed_logins = 0
+    user.locked_until = None
+    record_audit(
+        db, actor=admin, action="user.unlock", object_type="user", object_id=user.id, detail=detail
+    )
+    db.commit()
+    return user
 
 
 @router.delete("/{user_id}", status_code=status.HTTP_204_NO_CONTENT)
