@@ -66,6 +66,7 @@ from backend.models import (
 )
 from backend.schemas.sessions import ENDED_STATUSES, SESSION_TRANSITIONS, TargetStatus
 from backend.security import Clock, hash_token, token_kind
+from backend.session_summary import SummaryConflict, store_summary, with_times
 from backend.telemetry_store import SENT_KEY, Expected, RawChunk, ingest_chunk, seal_session
 from controller.device import DEVICE_SCHEMA, DeviceError, parse_device
 from controller.link.messages import (
@@ -783,7 +784,11 @@ class LinkConnection:
                 "last_tick": report.last_tick,
                 "n_samples": report.n_samples,
             }
-            row.summary = features
+            try:
+                features = with_times(features)
+                store_summary(db, row=row, features=features, actor=self.actor)
+            except (ValueError, SummaryConflict) as exc:
+                raise LinkMessageError(str(exc)) from exc
             row.telemetry_complete = None
             result = seal_session(db=db, session=row, expected=sent)
             target = FINAL_STATE_TO_STATUS.get(report.final_state, "aborted")

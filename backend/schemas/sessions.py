@@ -28,6 +28,7 @@ from backend.models import (
     TrainingSession,
 )
 from backend.schemas.common import ChangeModel, RequestModel, ResponseModel, refuse_loose_json_types
+from backend.session_summary import with_times
 from controller.fpvc import PRESETS
 from controller.session import (
     CIRCLE_FIELDS,
@@ -265,11 +266,24 @@ class SessionSummaryIn(RequestModel):
     Features are of the active phase's Kalman-filtered MCF (Eq. 21); a feature the controller
     could not compute (e.g. no active samples) is null. ``first_tick``, ``last_tick`` and
     ``n_samples`` state the telemetry it sent, so that a missing tail is detected.
+
+    Times: ``wall_s`` from start to close (pauses and passive phases included), ``active_s``
+    the active phase's running time (pauses excluded). ``duration_s`` is the wall time under
+    its old name: send either (both only if equal). A summary is written once (409 when a
+    second one differs; see ``backend.session_summary``).
     """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    duration_s: float | None = Field(default=None, ge=0.0, description="running time, s")
+    duration_s: float | None = Field(
+        default=None, ge=0.0, description="wall time, s: the same as wall_s (its old name)"
+    )
+    wall_s: float | None = Field(
+        default=None, ge=0.0, description="start to close, s, pauses and passive phases included"
+    )
+    active_s: float | None = Field(
+        default=None, ge=0.0, description="running time of the active phase, s, pauses excluded"
+    )
     cycles: int | None = Field(default=None, ge=0, description="completed cycles")
     distance_mm: float | None = Field(default=None, ge=0.0, description="pedal path length, mm")
     mean_speed_mm_s: float | None = Field(default=None, ge=0.0, description="mean pedal speed")
@@ -294,4 +308,5 @@ class SessionSummaryIn(RequestModel):
             and self.last_tick < self.first_tick
         ):
             raise ValueError("last_tick must not be before first_tick")
+        with_times(self.model_dump(include={"duration_s", "wall_s", "active_s"}))
         return self

@@ -58,7 +58,10 @@ class UserPublic(ResponseModel):
     display_name: str
     role: Role
     active: bool
-    locked_until: dt.datetime | None
+    failed_logins: int = Field(description="recent failed sign-ins (cleared by success or unlock)")
+    locked_until: dt.datetime | None = Field(
+        description="sign-ins from the addresses that failed wait until then (not a lock)"
+    )
     created_at: dt.datetime
 
 

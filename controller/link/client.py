@@ -202,6 +202,8 @@ def summary_message(summary: SessionSummary, events: int) -> Summary:
             final_state=summary.final_state.value,
             reason=summary.reason[:200],
             duration_s=summary.duration_s,
+            wall_s=summary.duration_s,
+            active_s=summary.active_s,
             cycles=summary.cycles,
             distance_mm=summary.distance_mm,
             mean_speed_mm_s=summary.mean_speed_mm_s,

@@ -191,7 +191,13 @@ class SummaryReport(_Message):
 
     final_state: str = Field(max_length=32)
     reason: str = Field(max_length=200, description="Why the session ended.")
-    duration_s: float = Field(ge=0.0)
+    duration_s: float = Field(ge=0.0, description="Wall time, s (the same as wall_s).")
+    wall_s: float | None = Field(
+        default=None, ge=0.0, description="Start to close, s, pauses and passive phases included."
+    )
+    active_s: float | None = Field(
+        default=None, ge=0.0, description="Running time of the active phase, s, pauses excluded."
+    )
     cycles: int = Field(ge=0)
     distance_mm: float = Field(ge=0.0)
     mean_speed_mm_s: float = Field(ge=0.0)

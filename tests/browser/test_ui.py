@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import httpx
 import pytest
 from playwright.sync_api import Page, expect
 
@@ -275,3 +276,12 @@ def test_admin_lists_users_and_robots(page: Page, stack: Stack, shot: Shot) -> N
     expect(page.get_by_test_id("secret")).to_contain_text(f"Password of {name}")
     expect(page.get_by_test_id("users-table")).to_contain_text(name)
     shot(page, "11-admin")
+    # Someone fails to sign in as the new user: the admin sees it and lifts the delays.
+    for _ in range(4):
+        httpx.post(f"{stack.url}/api/v1/auth/login", json={"username": name, "password": "no"})
+    page.get_by_role("link", name="Sessions").click()
+    page.get_by_role("link", name="Admin").click()
+    expect(page.get_by_test_id(f"failed-{name}")).to_have_text(" · 4 failed sign-ins")
+    page.get_by_role("button", name=f"Unlock {name}").click()
+    expect(page.get_by_test_id(f"failed-{name}")).to_have_count(0)
+    expect(page.get_by_role("button", name=f"Unlock {name}")).to_have_count(0)

@@ -34,6 +34,7 @@ from backend.schemas.telemetry import (
     TelemetryVerificationPublic,
     TelemetryWindowPublic,
 )
+from backend.session_summary import store_summary, with_times
 from backend.telemetry_store import (
     MAX_TICK,
     SENT_KEY,
@@ -105,8 +106,9 @@ def robot_summary(
     session_id: IdPath, body: SessionSummaryIn, robot: CurrentRobot, db: SessionDep
 ) -> TelemetryVerificationPublic:
     """Store the controller's end-of-session summary, check the telemetry's completeness
-    against what it says it sent, and record the session checksum. A resent summary replaces
-    the stored one. The answer lists what is missing, for the controller to resend."""
+    against what it says it sent, and record the session checksum. The summary is written
+    once: the same summary again is accepted (and re-checks the telemetry), a different one is
+    409 and audited. The answer lists what is missing, for the controller to resend."""
     row = get_robot_session(db, robot, session_id)
     if row.status == "planned":
         raise Conflict(f"session {row.id} has not started: it has nothing to summarise")
@@ -118,8 +120,9 @@ def robot_summary(
         "last_tick": body.last_tick,
         "n_samples": body.n_samples,
     }
-    row.summary = features
-    # A resent summary may report more than the first one: the seal is decided afresh.
+    features = with_times(features)
+    store_summary(db, row=row, features=features, actor=robot)
+    # Telemetry may have arrived since the first summary: the seal is decided afresh.
     row.telemetry_complete = None
     result = seal_session(db=db, session=row, expected=sent)
     record_audit(

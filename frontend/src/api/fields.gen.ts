@@ -648,6 +648,13 @@ export const FIELDS = {
   "SessionSummaryIn": {
     "required": [],
     "properties": {
+      "active_s": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "description": "running time of the active phase, s, pauses excluded",
+        "title": "Active S"
+      },
       "cycles": {
         "nullable": true,
         "type": "integer",
@@ -674,7 +681,7 @@ export const FIELDS = {
         "nullable": true,
         "type": "number",
         "minimum": 0,
-        "description": "running time, s",
+        "description": "wall time, s: the same as wall_s (its old name)",
         "title": "Duration S"
       },
       "first_tick": {
@@ -741,6 +748,13 @@ export const FIELDS = {
         "minimum": 0,
         "description": "VAR as printed, N²",
         "title": "Var N2"
+      },
+      "wall_s": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "description": "start to close, s, pauses and passive phases included",
+        "title": "Wall S"
       },
       "zc": {
         "nullable": true,

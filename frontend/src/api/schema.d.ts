@@ -13,7 +13,8 @@ export interface paths {
         /**
          * Login
          * @description Check a username and password; on success start a browser session (cookies) and
-         *     return the user. Failures count toward a lockout of the account and of the address.
+         *     return the user. Failures make further attempts wait, progressively, per account and per
+         *     address (429 with Retry-After; see ``backend.throttle``) — never a hard lock.
          */
         post: operations["login_api_v1_auth_login_post"];
         delete?: never;
@@ -270,8 +271,9 @@ export interface paths {
         /**
          * Robot Summary
          * @description Store the controller's end-of-session summary, check the telemetry's completeness
-         *     against what it says it sent, and record the session checksum. A resent summary replaces
-         *     the stored one. The answer lists what is missing, for the controller to resend.
+         *     against what it says it sent, and record the session checksum. The summary is written
+         *     once: the same summary again is accepted (and re-checks the telemetry), a different one is
+         *     409 and audited. The answer lists what is missing, for the controller to resend.
          */
         post: operations["robot_summary_api_v1_robot_sessions__session_id__summary_post"];
         delete?: never;
@@ -999,6 +1001,27 @@ export interface paths {
          *     and ends the user's browser sessions.
          */
         post: operations["reset_password_api_v1_users__user_id__password_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/users/{user_id}/unlock": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Unlock User
+         * @description Lift the sign-in delays of an account (its failed sign-ins are forgotten, in this
+         *     process and on the row); audited. The password and sessions stay as they are.
+         */
+        post: operations["unlock_user_api_v1_users__user_id__unlock_post"];
         delete?: never;
         options?: never;
         head?: never;
@@ -1954,8 +1977,18 @@ export interface components {
          *     Features are of the active phase's Kalman-filtered MCF (Eq. 21); a feature the controller
          *     could not compute (e.g. no active samples) is null. ``first_tick``, ``last_tick`` and
          *     ``n_samples`` state the telemetry it sent, so that a missing tail is detected.
+         *
+         *     Times: ``wall_s`` from start to close (pauses and passive phases included), ``active_s``
+         *     the active phase's running time (pauses excluded). ``duration_s`` is the wall time under
+         *     its old name: send either (both only if equal). A summary is written once (409 when a
+         *     second one differs; see ``backend.session_summary``).
          */
         SessionSummaryIn: {
+            /**
+             * Active S
+             * @description running time of the active phase, s, pauses excluded
+             */
+            active_s?: number | null;
             /**
              * Cycles
              * @description completed cycles
@@ -1974,7 +2007,7 @@ export interface components {
             dropped_samples?: number;
             /**
              * Duration S
-             * @description running time, s
+             * @description wall time, s: the same as wall_s (its old name)
              */
             duration_s?: number | null;
             /**
@@ -2023,6 +2056,11 @@ export interface components {
              */
             var_n2?: number | null;
             /**
+             * Wall S
+             * @description start to close, s, pauses and passive phases included
+             */
+            wall_s?: number | null;
+            /**
              * Zc
              * @description zero crossings above threshold
              */
@@ -2061,7 +2099,7 @@ export interface components {
          * @description A change of a session: its ``status`` (planned → running/aborted; running →
          *     paused/completed/aborted/fault; paused → running/completed/aborted/fault) with an optional
          *     ``reason``, and/or, while it is planned, the robot it will run on (``robot_id``; null
-         *     unassigns).
+         *     unassigns). ``{}`` (or a ``reason`` alone) is 422.
          */
         SessionUpdate: {
             /** Reason */
@@ -2210,7 +2248,7 @@ export interface components {
         };
         /**
          * SubjectUpdate
-         * @description Fields to change; absent fields stay, ``null`` clears an optional one.
+         * @description Fields to change; absent fields stay, ``null`` clears an optional one; ``{}`` is 422.
          */
         SubjectUpdate: {
             /** Affected Side */
@@ -2545,9 +2583,17 @@ export interface components {
             created_at: string;
             /** Display Name */
             display_name: string;
+            /**
+             * Failed Logins
+             * @description recent failed sign-ins (cleared by success or unlock)
+             */
+            failed_logins: number;
             /** Id */
             id: number;
-            /** Locked Until */
+            /**
+             * Locked Until
+             * @description sign-ins from the addresses that failed wait until then (not a lock)
+             */
             locked_until: string | null;
             /** Password */
             password?: string | null;
@@ -2570,9 +2616,17 @@ export interface components {
             created_at: string;
             /** Display Name */
             display_name: string;
+            /**
+             * Failed Logins
+             * @description recent failed sign-ins (cleared by success or unlock)
+             */
+            failed_logins: number;
             /** Id */
             id: number;
-            /** Locked Until */
+            /**
+             * Locked Until
+             * @description sign-ins from the addresses that failed wait until then (not a lock)
+             */
             locked_until: string | null;
             /**
              * Role
@@ -2589,7 +2643,10 @@ export interface components {
             /** Items */
             items: components["schemas"]["UserPublic"][];
         };
-        /** UserUpdate */
+        /**
+         * UserUpdate
+         * @description Fields to change (absent or null: unchanged); ``{}`` is 422.
+         */
         UserUpdate: {
             /**
              * Active
@@ -2697,7 +2754,7 @@ export interface operations {
                     "application/json": components["schemas"]["HTTPValidationError"];
                 };
             };
-            /** @description too many failed sign-ins; see Retry-After */
+            /** @description too many failed sign-ins: wait Retry-After seconds */
             429: {
                 headers: {
                     [name: string]: unknown;
@@ -8268,6 +8325,100 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["PasswordResetDone"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    unlock_user_api_v1_users__user_id__unlock_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                user_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["UserPublic"];
                 };
             };
             /** @description malformed request (e.g. a body that is not JSON) */

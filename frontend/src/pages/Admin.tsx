@@ -1,6 +1,6 @@
 /**
  * Administration: staff accounts and their roles (create, change role, deactivate, reset the
- * password) and the robots with their tokens (register, rotate, remove). A generated password
+ * password, unlock after failed sign-ins) and the robots with their tokens (register, rotate, remove). A generated password
  * or token is shown once, as the API returns it once.
  */
 import { useState } from "preact/hooks";
@@ -53,6 +53,11 @@ function Users() {
       await api.patch("/api/v1/users/{user_id}", { path: { user_id: id }, body });
       users.reload();
     });
+  const unlock = (id: number) =>
+    void action.run(async () => {
+      await api.post("/api/v1/users/{user_id}/unlock", { path: { user_id: id } });
+      users.reload();
+    });
   const reset = (id: number, name: string) =>
     void action.run(async () => {
       if (!window.confirm(`Reset the password of ${name}? Their browser sessions end.`)) return;
@@ -81,7 +86,11 @@ function Users() {
                     {ROLES.map((r) => <option value={r}>{r}</option>)}
                   </select>
                 </td>
-                <td>{u.active ? "yes" : "no"}{u.locked_until ? ` (locked until ${dateTime(u.locked_until)})` : ""}</td>
+                <td>
+                  {u.active ? "yes" : "no"}
+                  {u.failed_logins > 0 ? <span class="muted" data-testid={`failed-${u.username}`}>{` · ${u.failed_logins} failed sign-in${u.failed_logins === 1 ? "" : "s"}`}</span> : null}
+                  {u.locked_until ? <span class="muted">{` · delayed until ${dateTime(u.locked_until)}`}</span> : null}
+                </td>
                 <td>{dateTime(u.created_at)}</td>
                 <td class="actions">
                   {u.id !== me?.id ? (
@@ -90,6 +99,9 @@ function Users() {
                         {u.active ? "Deactivate" : "Reactivate"}
                       </button>
                       <button type="button" onClick={() => reset(u.id, u.username)} disabled={action.busy}>Reset password</button>
+                      {u.failed_logins > 0 || u.locked_until ? (
+                        <button type="button" onClick={() => unlock(u.id)} disabled={action.busy} aria-label={`Unlock ${u.username}`}>Unlock</button>
+                      ) : null}
                     </>
                   ) : <span class="muted">you</span>}
                 </td>

@@ -1,0 +1,97 @@
+"""A session's end-of-session summary: its time fields, and the rule that it is written once.
+
+Both ways a controller reports a summary — ``POST /robot/sessions/{id}/summary`` and the robot
+link's ``summary`` message — go through :func:`store_summary`, so they store the same shape and
+obey the same rule:
+
+- **Written once.** The first summary is stored; a resend with the same content is accepted
+  again (idempotent: the controller resends until it is acknowledged) and re-checks the
+  telemetry; a differing one is refused (:class:`SummaryConflict`, HTTP 409 / a link error)
+  and audited as denied, so an ended session's figures cannot be rewritten.
+- **Two times.** ``wall_s`` is the session's time from start to close, pauses and passive
+  phases included; ``active_s`` the running time of the active phase, pauses excluded (null
+  when the controller did not report it). ``duration_s`` is kept, equal to ``wall_s``, for
+  readers written before the split.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from backend.audit import Actor, record_denied
+from backend.errors import Conflict
+from backend.models import TrainingSession
+
+
+class SummaryConflict(Conflict):
+    """A second summary differs from the stored one (names the fields that differ)."""
+
+
+def _same(stored: object, new: object) -> bool:
+    if isinstance(stored, float | int) and isinstance(new, float | int):
+        return math.isclose(stored, new, rel_tol=1e-12, abs_tol=1e-12)
+    return stored == new
+
+
+def with_times(features: dict[str, Any]) -> dict[str, Any]:
+    """``features`` with ``wall_s``, ``active_s`` and ``duration_s`` filled consistently.
+
+    Raises:
+        ValueError: ``duration_s`` and ``wall_s`` are both given and differ, or ``active_s``
+            exceeds the wall time.
+    """
+    result = dict(features)
+    duration_s = result.get("duration_s")
+    wall_s = result.get("wall_s")
+    if wall_s is None:
+        wall_s = duration_s
+    elif duration_s is not None and not _same(duration_s, wall_s):
+        raise ValueError("duration_s (kept for compatibility) must equal wall_s")
+    active_s = result.get("active_s")
+    if active_s is not None and wall_s is not None and active_s > wall_s + 1e-9:
+        raise ValueError("active_s must not exceed wall_s")
+    result["wall_s"] = wall_s
+    result["duration_s"] = wall_s
+    result["active_s"] = active_s
+    return result
+
+
+def differing_fields(stored: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """The keys whose values differ between two summaries, sorted."""
+    keys = set(stored) | set(new)
+    return sorted(key for key in keys if not _same(stored.get(key), new.get(key)))
+
+
+def store_summary(
+    db: Session, *, row: TrainingSession, features: dict[str, Any], actor: Actor
+) -> bool:
+    """Store ``features`` as ``row``'s summary unless one is stored (not committed).
+
+    Returns:
+        True when it was stored now, False when the same summary was already there.
+    Raises:
+        SummaryConflict: a different summary is stored; the refusal is audited (committed)
+            with the names of the differing fields, never their values.
+    """
+    if row.summary is None:
+        row.summary = features
+        return True
+    changed = differing_fields(row.summary, features)
+    if not changed:
+        return False
+    session_id = row.id
+    record_denied(
+        db,
+        actor=actor,
+        action="session.summary",
+        object_type="session",
+        object_id=session_id,
+        detail={"reason": "summary already stored", "fields": changed},
+    )
+    raise SummaryConflict(
+        f"session {session_id} already has a summary, which is written once; this one differs "
+        f"in {', '.join(changed)}"
+    )
