@@ -198,6 +198,9 @@ class ChangeModel(RequestModel):
     ``qualifiers`` those that only qualify a change (a reason) and are no change alone.
     """
 
+    # Documents what can be expressed of the rule: an empty object is refused.
+    model_config = ConfigDict(**REQUEST_CONFIG, json_schema_extra={"minProperties": 1})
+
     clearable: ClassVar[frozenset[str]] = frozenset()
     qualifiers: ClassVar[frozenset[str]] = frozenset()
 

@@ -16,7 +16,7 @@ from typing import Annotated, Final, Literal
 from pydantic import ConfigDict, Field, StringConstraints, model_validator
 
 from backend.models import SessionStatus
-from backend.schemas.common import RequestModel, ResponseModel
+from backend.schemas.common import MultiLineText, RequestModel, ResponseModel
 from backend.schemas.sessions import TargetStatus
 from backend.telemetry_store import MAX_TICK
 from controller.fpvc import FPVCParams
@@ -41,7 +41,9 @@ class StateEventIn(RequestModel):
     tick: TickNumber
     time_s: SessionTime
     status: TargetStatus
-    reason: str | None = Field(default=None, max_length=MAX_MESSAGE_CHARS)
+    # The controller's own words (an exception's text may span lines): only what cannot be
+    # stored is refused, so that a robot's report is not lost over a line break.
+    reason: MultiLineText | None = Field(default=None, max_length=MAX_MESSAGE_CHARS)
 
 
 class ParametersAppliedIn(RequestModel):
@@ -70,7 +72,7 @@ class SafetyEventIn(RequestModel):
     kind: SafetyKind
     value: float | None = None
     threshold: float | None = None
-    message: str = Field(default="", max_length=MAX_MESSAGE_CHARS)
+    message: MultiLineText = Field(default="", max_length=MAX_MESSAGE_CHARS)
 
     @model_validator(mode="after")
     def _finite(self) -> SafetyEventIn:

@@ -11,6 +11,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
+from backend.models import Robot
 from backend.schemas.common import RequestModel
 from backend.schemas.sessions import SessionCreate
 from backend.text import text_problem
@@ -195,3 +196,22 @@ def test_an_empty_change_is_422_and_stores_nothing(admin_client: UserClient, db:
     assert subject.updated_at == before
     cleared = admin_client.patch(f"{API}/subjects/{subject.id}", json={"notes": None})
     assert cleared.status_code == 200, cleared.text
+
+
+def test_a_robots_report_keeps_line_breaks_but_not_nul(
+    robot_client: TestClient, robot: Robot, db: Session
+) -> None:
+    row = make_session(db, robot=robot, status="running")
+    url = f"{API}/robot/sessions/{row.id}/events"
+    event = {"type": "safety", "tick": 5, "time_s": 0.01, "kind": "spasm", "value": 130.0,
+             "threshold": 120.0}  # fmt: skip
+    bad = robot_client.post(url, json={"events": [{**event, "message": "a\u0000b"}]})
+    assert bad.status_code == 422 and "NUL" in bad.json()["detail"]
+    good = robot_client.post(url, json={"events": [{**event, "message": "line one\nline two"}]})
+    assert good.status_code < 300, good.text
+
+
+def test_the_schema_says_an_empty_change_is_refused(app: FastAPI) -> None:
+    schemas = app.openapi()["components"]["schemas"]
+    for name in ("SubjectUpdate", "UserUpdate", "SessionUpdate"):
+        assert schemas[name]["minProperties"] == 1, name
