@@ -233,3 +233,17 @@ def test_serve_keys_the_throttle_on_the_client_a_named_proxy_forwards(
     other = {"X-Forwarded-For": "203.0.113.51"}
     response = client.post(LOGIN, json={"username": "n", "password": "x"}, headers=other)
     assert response.status_code == 401
+
+
+def test_a_password_reset_lifts_the_delays_too(
+    client: TestClient, admin_client: UserClient, db: Session
+) -> None:
+    user = make_user(db, username="fay")
+    for _ in range(5):
+        client.post(LOGIN, json={"username": "fay", "password": WRONG})
+    reset = admin_client.post(
+        f"/api/v1/users/{user.id}/password", json={"password": "a new long passphrase"}
+    )
+    assert reset.status_code == 200, reset.text
+    login = {"username": "fay", "password": "a new long passphrase"}
+    assert client.post(LOGIN, json=login).is_success

@@ -201,11 +201,13 @@ def update_user(user_id: IdPath, body: UserUpdate, admin: AdminUser, db: Session
 
 @router.post("/{user_id}/password", response_model=PasswordResetDone)
 def reset_password(
+    *,
     user_id: IdPath,
     body: PasswordReset,
     admin: AdminUser,
     db: SessionDep,
     hasher: PasswordHasherDep,
+    throttle: LoginThrottleDep,
 ) -> PasswordResetDone:
     """Set a new password (generated and returned once when none is given); clears a lockout
     and ends the user's browser sessions."""
@@ -220,6 +222,7 @@ def reset_password(
     user.password_hash = hash_password(hasher, password)
     user.failed_logins = 0
     user.locked_until = None
+    throttle.unlock(f"user:{user.username}")
     end_user_sessions(db, user_id=user.id)
     record_audit(
         db, actor=admin, action="user.password_reset", object_type="user", object_id=user.id
