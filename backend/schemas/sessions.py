@@ -27,7 +27,8 @@ from backend.models import (
     SessionStatus,
     TrainingSession,
 )
-from backend.schemas.common import RequestModel, ResponseModel
+from backend.schemas.common import ChangeModel, RequestModel, ResponseModel, refuse_loose_json_types
+from backend.session_summary import with_times
 from controller.fpvc import PRESETS
 from controller.session import (
     CIRCLE_FIELDS,
@@ -72,6 +73,12 @@ class SessionCreate(SessionSpec):
         default=False, description="a simulated session with a virtual patient, not a person"
     )
 
+    @model_validator(mode="before")
+    @classmethod
+    def _strict_numbers(cls, data: object) -> object:
+        # The controller's spec converts leniently ("12" → 12.0); a request must not.
+        return refuse_loose_json_types(cls, data)
+
 
 def trajectory_json(trajectory: TrajectorySpec) -> dict[str, Any]:
     """The trajectory's own fields (those of the other kind are left out, as the spec wants)."""
@@ -112,11 +119,14 @@ def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) 
     return SessionSpec.model_validate(data)
 
 
-class SessionUpdate(RequestModel):
+class SessionUpdate(ChangeModel):
     """A change of a session: its ``status`` (planned → running/aborted; running →
     paused/completed/aborted/fault; paused → running/completed/aborted/fault) with an optional
     ``reason``, and/or, while it is planned, the robot it will run on (``robot_id``; null
-    unassigns)."""
+    unassigns). ``{}`` (or a ``reason`` alone) is 422."""
+
+    clearable = frozenset({"robot_id"})
+    qualifiers = frozenset({"reason"})
 
     status: TargetStatus | None = None
     reason: str | None = Field(default=None, max_length=500)
@@ -138,6 +148,12 @@ class ParameterChangeIn(RequestModel):
         if preset is not None and preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
         return preset
+
+    @model_validator(mode="after")
+    def _changes_something(self) -> ParameterChangeIn:
+        if self.preset is None and not self.params:
+            raise ValueError("nothing to change: give a preset or params")
+        return self
 
 
 class SessionPublic(ResponseModel):
@@ -250,11 +266,24 @@ class SessionSummaryIn(RequestModel):
     Features are of the active phase's Kalman-filtered MCF (Eq. 21); a feature the controller
     could not compute (e.g. no active samples) is null. ``first_tick``, ``last_tick`` and
     ``n_samples`` state the telemetry it sent, so that a missing tail is detected.
+
+    Times: ``wall_s`` from start to close (pauses and passive phases included), ``active_s``
+    the active phase's running time (pauses excluded). ``duration_s`` is the wall time under
+    its old name: send either (both only if equal). A summary is written once (409 when a
+    second one differs; see ``backend.session_summary``).
     """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    duration_s: float | None = Field(default=None, ge=0.0, description="running time, s")
+    duration_s: float | None = Field(
+        default=None, ge=0.0, description="wall time, s: the same as wall_s (its old name)"
+    )
+    wall_s: float | None = Field(
+        default=None, ge=0.0, description="start to close, s, pauses and passive phases included"
+    )
+    active_s: float | None = Field(
+        default=None, ge=0.0, description="running time of the active phase, s, pauses excluded"
+    )
     cycles: int | None = Field(default=None, ge=0, description="completed cycles")
     distance_mm: float | None = Field(default=None, ge=0.0, description="pedal path length, mm")
     mean_speed_mm_s: float | None = Field(default=None, ge=0.0, description="mean pedal speed")
@@ -279,4 +308,5 @@ class SessionSummaryIn(RequestModel):
             and self.last_tick < self.first_tick
         ):
             raise ValueError("last_tick must not be before first_tick")
+        with_times(self.model_dump(include={"duration_s", "wall_s", "active_s"}))
         return self
