@@ -23,10 +23,11 @@ Zip (``subject-<code>.zip``)
     ``session-<id>.csv`` (deflated), written through a streaming zip writer (sizes in data
     descriptors), so neither the archive nor a session's CSV is ever held whole.
 
-No export carries identifying details (the ``subject_identities`` row) for any role; for
-researchers free-text fields (subject notes, questionnaire comments) are left out too, since
-free text may name a person. Every chunk's checksum is verified before the first byte is sent
-and again while streaming; corrupt data raises ``TelemetryCorruptError``.
+No export carries identifying details (the ``subject_identities`` row) for any role;
+free-text fields (subject notes, questionnaire comments) only go to admins and the subject's
+care team (``free_text``), since free text may name a person. Every chunk's checksum is
+verified before the first byte is sent and again while streaming; corrupt data raises
+``TelemetryCorruptError``.
 """
 
 from __future__ import annotations
@@ -46,7 +47,6 @@ from backend.models import (
     ParameterChange,
     Questionnaire,
     Robot,
-    Role,
     SafetyEvent,
     Subject,
     TrainingSession,
@@ -129,24 +129,23 @@ def _subject_json(subject: Subject, *, free_text: bool) -> dict[str, Any]:
     return record
 
 
-def subject_record(subject: Subject, *, role: Role) -> dict[str, Any]:
-    """The pseudonymous subject fields an export carries (no identity; no free text for a
-    researcher)."""
+def subject_record(subject: Subject, *, free_text: bool) -> dict[str, Any]:
+    """The pseudonymous subject fields an export carries (no identity; free text only with
+    ``free_text``)."""
     return {
         "format": JSON_FORMAT,
-        "subject": _subject_json(subject, free_text=role != "researcher"),
+        "subject": _subject_json(subject, free_text=free_text),
     }
 
 
 def session_record(
-    *, db: Session, row: TrainingSession, role: Role, now: dt.datetime
+    *, db: Session, row: TrainingSession, free_text: bool, now: dt.datetime
 ) -> dict[str, Any]:
     """The JSON export of one session (see the module docstring), JSON-ready.
 
     Verifies the telemetry's completeness from chunk metadata (the payloads are checked by the
-    caller before streaming). ``role`` decides whether free-text fields are included.
+    caller before streaming). ``free_text`` decides whether free-text fields are included.
     """
-    free_text = role != "researcher"
     subject = db.get(Subject, row.subject_id)
     assert subject is not None  # a foreign key with ON DELETE RESTRICT
     robot_name = (
@@ -311,7 +310,7 @@ def iter_subject_zip(
     db: Session,
     subject: Subject,
     sessions: Iterable[TrainingSession],
-    role: Role,
+    free_text: bool,
     now: dt.datetime,
 ) -> Iterator[bytes]:
     """A zip bundle of a subject's sessions, as a stream of bytes (see the module docstring).
@@ -327,11 +326,12 @@ def iter_subject_zip(
         sink, mode="w", compression=zipfile.ZIP_DEFLATED, compresslevel=ZIP_LEVEL
     ) as archive:
         archive.writestr(
-            _zip_info(f"{folder}/subject.json", stamp), dumps(subject_record(subject, role=role))
+            _zip_info(f"{folder}/subject.json", stamp),
+            dumps(subject_record(subject, free_text=free_text)),
         )
         yield sink.take()
         for row in sessions:
-            record = session_record(db=db, row=row, role=role, now=now)
+            record = session_record(db=db, row=row, free_text=free_text, now=now)
             archive.writestr(_zip_info(f"{folder}/{json_filename(row.id)}", stamp), dumps(record))
             yield sink.take()
             info = _zip_info(f"{folder}/{csv_filename(row.id)}", stamp)

@@ -11,8 +11,9 @@ Deletion rules, chosen for clinical records:
 - A session's parameter changes, safety events, telemetry chunks and questionnaire cascade
   with the session.
 - Deleting a robot keeps its sessions (``robot_id`` becomes NULL); a user with sessions cannot
-  be deleted (``RESTRICT``), only deactivated; audit events and answers keep their text but
-  lose the link to a deleted user (``SET NULL``).
+  be deleted (``RESTRICT``), only deactivated; answers lose the link to a deleted user
+  (``SET NULL``); audit events keep the user's id and name as plain values (the audit table is
+  append-only); care-team memberships cascade with the subject and with the user.
 - Participation model versions cascade with their subject, their predictions with the model
   version and with the session.
 """
@@ -306,19 +307,61 @@ class Questionnaire(Base):
     answered_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
+class CareTeamMember(Base):
+    """A therapist on a subject's care team: they (and admins) see its identifying details and
+    free text and plan and run its sessions (``backend.care_team``)."""
+
+    __tablename__ = "care_team_members"
+
+    subject_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("subjects.id", ondelete="CASCADE"), primary_key=True
+    )
+    user_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("users.id", ondelete="CASCADE"), primary_key=True, index=True
+    )
+    added_by_id: Mapped[int | None] = mapped_column(sa.ForeignKey("users.id", ondelete="SET NULL"))
+    added_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 class AuditEvent(Base):
+    """One audit row. Append-only: database triggers refuse UPDATE and DELETE (migration
+    ``v0003_care_teams_audit_trail``), and ``row_hash`` chains each row to the one before
+    (``backend.audit_chain``). ``actor_id`` and ``subject_id`` are plain ids, not foreign keys:
+    a deleted user must not rewrite the rows that record what they did."""
+
     __tablename__ = "audit_events"
-    __table_args__ = (sa.Index("ix_audit_events_object", "object_type", "object_id"),)
+    __table_args__ = (
+        sa.Index("ix_audit_events_object", "object_type", "object_id"),
+        sa.Index("ix_audit_events_subject_id_at", "subject_id", "at"),
+        sa.Index("ix_audit_events_actor_id_at", "actor_id", "at"),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
-    actor_id: Mapped[int | None] = mapped_column(sa.ForeignKey("users.id", ondelete="SET NULL"))
+    actor_id: Mapped[int | None]
     actor: Mapped[str] = mapped_column(sa.String(128))
     action: Mapped[str] = mapped_column(sa.String(64))
     object_type: Mapped[str] = mapped_column(sa.String(64))
     object_id: Mapped[str | None] = mapped_column(sa.String(64))
+    subject_id: Mapped[int | None]
     outcome: Mapped[AuditOutcome] = mapped_column(_choice(AUDIT_OUTCOMES, "audit_outcome"))
     detail: Mapped[dict[str, Any] | None]
+    prev_hash: Mapped[str] = mapped_column(sa.String(64))
+    row_hash: Mapped[str] = mapped_column(sa.String(64))
+
+
+class AuditChainHead(Base):
+    """The single row (id 1) naming the newest audit event and its hash. Writers update it
+    first, which serialises them (a row lock on PostgreSQL, the write lock on SQLite) before
+    they read the previous hash; verification compares it with the last row, so a deleted
+    tail is detected too."""
+
+    __tablename__ = "audit_chain_head"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    last_event_id: Mapped[int | None]
+    last_hash: Mapped[str] = mapped_column(sa.String(64))
+    n_events: Mapped[int] = mapped_column(sa.BigInteger, default=0)
 
 
 class ParticipationModel(Base):

@@ -1,7 +1,7 @@
 """Database-level factories for tests: each makes one valid row, committed, with keyword overrides.
 
     user = make_user(db, role="researcher")
-    subject = make_subject(db, identity={"full_name": "Ada Lovelace"})
+    subject = make_subject(db, identity={"full_name": "Ada Lovelace"}, care_team=[therapist])
     session = make_session(db, subject=subject, status="running")
 
 Passwords are hashed with a deliberately cheap Argon2id (the hash records its own cost, so the
@@ -17,7 +17,17 @@ from typing import Any
 from argon2 import PasswordHasher
 from sqlalchemy.orm import Session
 
-from backend.models import Robot, Role, Subject, SubjectIdentity, TrainingSession, User
+import sqlalchemy as sa
+
+from backend.models import (
+    CareTeamMember,
+    Robot,
+    Role,
+    Subject,
+    SubjectIdentity,
+    TrainingSession,
+    User,
+)
 from backend.security import hash_password, hash_token, new_token, token_display_prefix
 
 DEFAULT_PASSWORD = "correct horse battery staple"
@@ -58,9 +68,14 @@ def make_subject(
     *,
     code: str | None = None,
     identity: dict[str, Any] | None = None,
+    care_team: list[User] | None = None,
     **overrides: Any,
 ) -> Subject:
-    """A pseudonymous subject; ``identity`` (full_name, date_of_birth, contact) adds that row."""
+    """A pseudonymous subject; ``identity`` (full_name, date_of_birth, contact) adds that row.
+
+    ``care_team`` lists the therapists treating it; by default every active therapist that
+    exists at that moment (the access every therapist had before care teams), ``[]`` none.
+    """
     n = _next()
     values: dict[str, Any] = {
         "sex": "female",
@@ -79,8 +94,22 @@ def make_subject(
     db.flush()
     if identity is not None:
         db.add(SubjectIdentity(subject_id=subject.id, **identity))
+    if care_team is None:
+        care_team = list(
+            db.scalars(sa.select(User).where(User.role == "therapist", User.active.is_(True)))
+        )
+    for member in care_team:
+        db.add(CareTeamMember(subject_id=subject.id, user_id=member.id))
     db.commit()
     return subject
+
+
+def join_care_team(db: Session, subject: Subject, *users: User) -> None:
+    """Put ``users`` on the subject's care team (those already on it stay)."""
+    for user in users:
+        if db.get(CareTeamMember, (subject.id, user.id)) is None:
+            db.add(CareTeamMember(subject_id=subject.id, user_id=user.id))
+    db.commit()
 
 
 def make_robot(
@@ -129,9 +158,12 @@ def make_session(
     **overrides: Any,
 ) -> TrainingSession:
     """A training session (default: planned MOTomed circle, counter-clockwise, 10 minutes);
-    a subject and a therapist are made when not given."""
-    subject = subject or make_subject(db)
+    a subject and a therapist are made when not given. A therapist who plans a session for a
+    subject is on its care team."""
     therapist = therapist or make_user(db, role="therapist")
+    subject = subject or make_subject(db)
+    if therapist.role == "therapist":
+        join_care_team(db, subject, therapist)
     values: dict[str, Any] = {
         "mode": "motomed",
         "trajectory": dict(DEFAULT_TRAJECTORY),

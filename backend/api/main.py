@@ -7,7 +7,9 @@ from typing import Any
 from fastapi import APIRouter
 
 from backend.api.routes import (
+    audit,
     auth,
+    care_team,
     events,
     exports,
     health,
@@ -40,6 +42,8 @@ api_router.include_router(health.router)
 api_router.include_router(auth.router, responses=COMMON_ERRORS)
 api_router.include_router(users.router, responses=COMMON_ERRORS)
 api_router.include_router(subjects.router, responses=COMMON_ERRORS)
+api_router.include_router(care_team.router, responses=COMMON_ERRORS)
+api_router.include_router(audit.router, responses=COMMON_ERRORS)
 api_router.include_router(robots.router, responses=COMMON_ERRORS)
 api_router.include_router(robots.robot_router, responses=COMMON_ERRORS)
 api_router.include_router(sessions.router, responses=COMMON_ERRORS)

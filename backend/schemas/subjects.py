@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, StringConstraints, field_validator
 
@@ -90,8 +90,9 @@ class SubjectUpdate(RequestModel):
 
 
 class SubjectPublic(ResponseModel):
-    """The pseudonymous record. ``notes`` (free text, which may identify) is null for
-    researchers; identifying details are never part of it (see ``/subjects/{id}/identity``)."""
+    """The pseudonymous record. ``notes`` (free text, which may identify) is null unless the
+    caller has full access (admins and the subject's care team); identifying details are never
+    part of it (see ``/subjects/{id}/identity``)."""
 
     id: int
     code: str
@@ -107,6 +108,10 @@ class SubjectPublic(ResponseModel):
     created_at: dt.datetime
     updated_at: dt.datetime
     erased_at: dt.datetime | None
+    access: Literal["full", "pseudonymous"] = Field(
+        description="full: the caller is an admin or on the care team (identity, notes, "
+        "planning); pseudonymous: everyone else"
+    )
 
 
 class SubjectsPublic(ResponseModel):

@@ -117,9 +117,26 @@ def _cleaning_engines() -> Iterator[dict[str, Engine]]:
 
 
 def delete_all_rows(engine: Engine) -> None:
+    """Empty every table, the append-only audit tables too: their triggers are bypassed the
+    way only a database owner can (a superuser's ``session_replication_role`` on PostgreSQL;
+    dropping and recreating the triggers on SQLite)."""
     with engine.begin() as connection:
+        sqlite_triggers: list[tuple[str, str]] = []
+        if engine.dialect.name == "postgresql":
+            connection.execute(sa.text("SET LOCAL session_replication_role = replica"))
+        else:
+            sqlite_triggers = [
+                (name, sql)
+                for name, sql in connection.execute(
+                    sa.text("SELECT name, sql FROM sqlite_master WHERE type = 'trigger'")
+                )
+            ]
+            for name, _sql in sqlite_triggers:
+                connection.execute(sa.text(f'DROP TRIGGER "{name}"'))
         for table in reversed(Base.metadata.sorted_tables):
             connection.execute(table.delete())
+        for _name, sql in sqlite_triggers:
+            connection.execute(sa.text(sql))
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])

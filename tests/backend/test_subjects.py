@@ -43,7 +43,8 @@ def test_therapist_creates_a_subject_with_identity_kept_apart(
     identity = db.get(SubjectIdentity, created["id"])
     assert identity is not None and identity.full_name == "Ada Lovelace"
     [event] = _audit(db, "subject.create", created["id"])
-    assert event.actor_id == therapist_client.user.id and event.detail == {"identity": True}
+    assert event.actor_id == therapist_client.user.id
+    assert event.detail == {"identity": True, "care_team": [therapist_client.user.id]}
     assert "Ada" not in str(event.detail)
 
 
@@ -172,7 +173,7 @@ def test_every_read_and_list_is_audited(researcher_client: UserClient, db: Sessi
     reads = _audit(db, "subject.read")
     assert [e.object_id for e in reads] == [str(first.id), str(second.id)]
     [listing] = _audit(db, "subject.list")
-    assert listing.detail == {"ids": [first.id, second.id], "count": 2, "search": True}
+    assert listing.detail == {"ids": [first.id, second.id], "count": 2, "search": True, "full": []}
     assert listing.actor == researcher_client.user.username
 
 

@@ -42,6 +42,7 @@ from backend.api.routes.sessions import (
     get_session_or_404,
 )
 from backend.audit import record_audit
+from backend.care_team import require_session_care_team
 from backend.errors import Conflict
 from backend.link.hub import LinkHubDep
 from backend.models import ParameterChange, ParameterSource, Robot, SafetyEvent, TrainingSession
@@ -111,6 +112,8 @@ def change_parameters(
     parameter out of range or beyond the robot's cap.
     """
     row = get_session_or_404(db, session_id)
+    require_session_care_team(db, user=principal.user, session=row, action="session.parameters",
+                              doing="change the parameters of sessions of")  # fmt: skip
     if row.status not in LIVE_STATUSES:
         raise Conflict(f"session {row.id} is {row.status}: its parameters can no longer change")
     robot = None if row.robot_id is None else db.get(Robot, row.robot_id)

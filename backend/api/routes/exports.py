@@ -23,6 +23,7 @@ from backend.api.deps import ClockDep, CurrentUser, IdPath, SessionDep
 from backend.api.routes.sessions import get_session_or_404
 from backend.api.routes.subjects import get_subject
 from backend.audit import record_audit
+from backend.care_team import access_of
 from backend.errors import ErrorBody
 from backend.exports import (
     csv_filename,
@@ -113,7 +114,8 @@ def export_json(session_id: IdPath, user: CurrentUser, db: SessionDep, clock: Cl
         db, user=user, action="export.json", object_type="session", object_id=row.id,
         session_ids=[row.id],
     )  # fmt: skip
-    body = dumps(session_record(db=db, row=row, role=user.role, now=clock()))
+    free_text = access_of(db, user=user, subject_id=row.subject_id) == "full"
+    body = dumps(session_record(db=db, row=row, free_text=free_text, now=clock()))
     record_audit(db, actor=user, action="export.json", object_type="session", object_id=row.id)
     db.commit()
     return Response(body, media_type="application/json", headers=_attachment(json_filename(row.id)))
@@ -147,7 +149,8 @@ def export_subject_zip(
                  object_id=subject.id,
                  detail={"session_ids": session_ids, "n_chunks": n_chunks})  # fmt: skip
     db.commit()
-    stream = iter_subject_zip(db=db, subject=subject, sessions=sessions, role=user.role,
+    free_text = access_of(db, user=user, subject_id=subject.id) == "full"
+    stream = iter_subject_zip(db=db, subject=subject, sessions=sessions, free_text=free_text,
                               now=clock())  # fmt: skip
     return StreamingResponse(
         stream,

@@ -3,8 +3,8 @@
 One answer per session, given once the session has ended as completed or aborted (a session
 that faulted is not rated: the fault, not the training, would be scored). Answering again
 replaces the answer; the feeling and the score must agree (boredom 1, relaxation 2,
-excitement 3, stress 4, frustration 5). Admins and therapists answer (with or for the subject);
-every role reads.
+excitement 3, stress 4, frustration 5). Admins and the subject's care team answer (with or for
+the subject); every role reads, the free-text comment only admins and the care team.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from fastapi import APIRouter, Response, status
 from backend.api.deps import ClinicalUser, ClockDep, CurrentUser, IdPath, SessionDep
 from backend.api.routes.sessions import get_session_or_404
 from backend.audit import record_audit
+from backend.care_team import access_of, require_session_care_team
 from backend.errors import Conflict, NotFound
 from backend.models import Questionnaire, SessionStatus
 from backend.schemas.questionnaires import QuestionnaireIn, QuestionnairePublic
@@ -46,6 +47,8 @@ def answer_questionnaire(
     """Store (201) or replace (200) the session's questionnaire answer; 409 unless the session
     is completed or aborted; 422 names a feeling/score that disagree."""
     row = get_session_or_404(db, session_id)
+    require_session_care_team(db, user=user, session=row, action="questionnaire.answer",
+                              doing="answer the questionnaire of sessions of")  # fmt: skip
     if row.status not in RATEABLE_STATUSES:
         raise Conflict(
             f"session {row.id} is {row.status}: the questionnaire is answered after a "
@@ -84,11 +87,14 @@ def read_questionnaire(
     """The session's questionnaire answer; 404 while unanswered."""
     row = get_session_or_404(db, session_id)
     answer = db.scalar(sa.select(Questionnaire).where(Questionnaire.session_id == row.id))
+    access = access_of(db, user=user, subject_id=row.subject_id)
     record_audit(
         db, actor=user, action="questionnaire.read", object_type="session", object_id=row.id,
-        detail={"answered": answer is not None},
+        detail={"answered": answer is not None, "access": access},
     )  # fmt: skip
     db.commit()
     if answer is None:
         raise NotFound(f"session {row.id} has no questionnaire answer yet")
-    return QuestionnairePublic.model_validate(answer)
+    public = QuestionnairePublic.model_validate(answer)
+    # The comment is free text that may identify: the care team's and admins' only.
+    return public if access == "full" else public.model_copy(update={"comment": None})

@@ -44,6 +44,7 @@ from backend.api.routes.sessions import (
     session_public,
 )
 from backend.audit import record_audit, record_denied
+from backend.care_team import check_care_team
 from backend.errors import ApiError, Conflict, NotFound
 from backend.link.hub import (
     CommandResult,
@@ -55,7 +56,14 @@ from backend.link.hub import (
     new_request_id,
     relay_set_params,
 )
-from backend.models import ParameterChange, ParameterSource, Robot, TrainingSession, User
+from backend.models import (
+    ParameterChange,
+    ParameterSource,
+    Robot,
+    Subject,
+    TrainingSession,
+    User,
+)
 from backend.schemas.common import ResponseModel
 from backend.schemas.sessions import (
     ENDED_STATUSES,
@@ -180,6 +188,11 @@ def _plan_session_command(
     db: Session, hub: LinkHub, command: SessionCommand, session_id: int, user: User
 ) -> _Plan:
     row = get_session_or_404(db, session_id)
+    if command in ("start", "resume"):
+        # A refusal is audited by the caller, like every other refusal here.
+        subject = db.get(Subject, row.subject_id)
+        assert subject is not None
+        check_care_team(db, user=user, subject=subject, doing=f"{command} sessions of")
     required = _REQUIRED[command]
     if required is not None and row.status not in required:
         raise Conflict(

@@ -1,10 +1,12 @@
 """Training sessions: plan, list (filtered, paginated), read, summary, status and robot changes.
 
 Who may do what: every signed-in role reads sessions (they are pseudonymous: a subject code,
-never an identity); admins and therapists plan and change them. Each read and change is
-audited. Status changes follow :data:`backend.schemas.sessions.SESSION_TRANSITIONS`; the robot
-reports its own through ``POST /robot/sessions/{id}/events`` (``backend.api.routes.events``),
-through the same :func:`apply_status`.
+never an identity); admins and the subject's care team plan and change them, and any admin or
+therapist may halt one (pause, complete, abort: stopping a robot never waits for a
+permission). Each read and change is audited. Status changes follow
+:data:`backend.schemas.sessions.SESSION_TRANSITIONS`; the robot reports its own through
+``POST /robot/sessions/{id}/events`` (``backend.api.routes.events``), through the same
+:func:`apply_status`.
 
 A planned session is validated by the controller's own ``SessionSpec`` and, when its robot has
 reported its device (geometry and hard limits, from the link's ``hello``), against those caps
@@ -23,6 +25,7 @@ from sqlalchemy.orm import Session
 
 from backend.api.deps import ClinicalUser, ClockDep, CurrentUser, IdPath, Pagination, SessionDep
 from backend.audit import Actor, record_audit
+from backend.care_team import require_care_team, require_session_care_team
 from backend.errors import Conflict, Forbidden, InvalidInput, NotFound
 from backend.models import (
     Questionnaire,
@@ -51,6 +54,9 @@ from controller.session import SessionLimitError, SessionSpec
 logger = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+#: Status changes that halt a session: any admin or therapist may make them.
+_HALTING: tuple[TargetStatus, ...] = ("paused", "completed", "aborted", "fault")
 
 
 # --- Shared by the session, event, telemetry, questionnaire and export routes ----------------
@@ -184,6 +190,8 @@ def create_session(body: SessionCreate, user: ClinicalUser, db: SessionDep) -> S
     subject = db.get(Subject, body.subject_id)
     if subject is None:
         raise InvalidInput("subject_id", f"no subject with id {body.subject_id}")
+    require_care_team(db, user=user, subject=subject, action="session.create",
+                      doing="plan a session for")  # fmt: skip
     if subject.erased_at is not None:
         raise Conflict(f"subject_id: subject {subject.code} has been erased")
     robot = _assignable_robot(db, body.robot_id)
@@ -372,6 +380,9 @@ def update_session(
     aborted/fault; paused → running/completed/aborted/fault) or its robot while planned.
     409 names a transition that is not allowed."""
     row = get_session_or_404(db, session_id)
+    if "robot_id" in body.model_fields_set or body.status not in (None, *_HALTING):
+        require_session_care_team(db, user=user, session=row, action="session.update",
+                                  doing="run or re-plan sessions of")  # fmt: skip
     if "robot_id" in body.model_fields_set:
         detail = _reassign_robot(db, row, body.robot_id)
         record_audit(

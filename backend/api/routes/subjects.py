@@ -1,5 +1,7 @@
-"""Subjects: pseudonymous records (all roles read; admins and therapists write), identifying
-details apart (admins and therapists only), and erasure (admins).
+"""Subjects: pseudonymous records (all roles read), identifying details apart, and erasure
+(admins). Identifying details, free-text notes and changes are for admins and the subject's
+care team (``backend.care_team``); other therapists and researchers get the pseudonymous record,
+and a refusal is audited. A therapist who registers a subject joins its care team.
 
 Every read, list, change and erasure of subject data writes an audit event, in the same
 transaction as the change.
@@ -40,8 +42,9 @@ from backend.api.deps import (
 )
 from backend.api.routes.users import like_pattern
 from backend.audit import record_audit
+from backend.care_team import Access, access_by_subject, access_of, add_member, require_care_team
 from backend.errors import Conflict, NotFound
-from backend.models import Subject, SubjectIdentity, User
+from backend.models import Subject, SubjectIdentity
 from backend.schemas.subjects import (
     SubjectCreate,
     SubjectIdentityIn,
@@ -60,6 +63,7 @@ ERASED_CODE_PREFIX = "erased-"
 _ERASED_FIELDS = ("notes", "diagnosis", "birth_year")
 # Never null in the table: a PATCH sending null for these is refused, not applied.
 _REQUIRED_FIELDS = ("code", "affected_side")
+_PUBLIC_FIELDS = tuple(name for name in SubjectPublic.model_fields if name != "access")
 
 
 def get_subject(*, db: Session, subject_id: int) -> Subject:
@@ -70,10 +74,12 @@ def get_subject(*, db: Session, subject_id: int) -> Subject:
     return subject
 
 
-def subject_view(subject: Subject, viewer: User) -> SubjectPublic:
-    """The subject as ``viewer`` may see it (researchers get no free-text notes)."""
-    public = SubjectPublic.model_validate(subject)
-    if viewer.role == "researcher":
+def subject_view(subject: Subject, access: Access) -> SubjectPublic:
+    """The subject as a caller with ``access`` may see it (no free-text notes unless full)."""
+    public = SubjectPublic.model_validate(
+        {**{name: getattr(subject, name) for name in _PUBLIC_FIELDS}, "access": access}
+    )
+    if access != "full":
         public = public.model_copy(update={"notes": None})
     return public
 
@@ -101,16 +107,19 @@ def create_subject(body: SubjectCreate, user: ClinicalUser, db: SessionDep) -> S
     db.flush()
     if body.identity is not None:
         db.add(SubjectIdentity(subject_id=subject.id, **body.identity.model_dump()))
+    joined = user.role == "therapist" and add_member(
+        db, subject_id=subject.id, user_id=user.id, added_by=user
+    )
     record_audit(
         db,
         actor=user,
         action="subject.create",
         object_type="subject",
         object_id=subject.id,
-        detail={"identity": body.identity is not None},
+        detail={"identity": body.identity is not None, "care_team": [user.id] if joined else []},
     )
     _commit_unique_code(db, body.code)
-    return subject_view(subject, user)
+    return subject_view(subject, "full")
 
 
 @router.get("", response_model=SubjectsPublic)
@@ -139,32 +148,37 @@ def list_subjects(
     rows = db.scalars(
         query.order_by(Subject.code, Subject.id).limit(page.limit).offset(page.offset)
     ).all()
+    access = access_by_subject(db, user=user, subject_ids=[row.id for row in rows])
     record_audit(
         db,
         actor=user,
         action="subject.list",
         object_type="subject",
         object_id=None,
-        detail={"ids": [row.id for row in rows], "count": count, "search": bool(search)},
-    )
+        detail={"ids": [row.id for row in rows], "count": count, "search": bool(search),
+                "full": [row.id for row in rows if access[row.id] == "full"]},
+    )  # fmt: skip
     db.commit()
-    return SubjectsPublic(items=[subject_view(row, user) for row in rows], count=count)
+    return SubjectsPublic(items=[subject_view(row, access[row.id]) for row in rows], count=count)
 
 
 @router.get("/{subject_id}", response_model=SubjectPublic)
 def read_subject(subject_id: IdPath, user: CurrentUser, db: SessionDep) -> SubjectPublic:
     subject = get_subject(db=db, subject_id=subject_id)
-    record_audit(db, actor=user, action="subject.read", object_type="subject", object_id=subject.id)
+    access = access_of(db, user=user, subject_id=subject.id)
+    record_audit(db, actor=user, action="subject.read", object_type="subject",
+                 object_id=subject.id, detail={"access": access})  # fmt: skip
     db.commit()
-    return subject_view(subject, user)
+    return subject_view(subject, access)
 
 
 @router.patch("/{subject_id}", response_model=SubjectPublic)
 def update_subject(
     subject_id: IdPath, body: SubjectUpdate, user: ClinicalUser, db: SessionDep
 ) -> SubjectPublic:
-    """Change the fields given; ``null`` clears an optional field."""
+    """Change the fields given; ``null`` clears an optional field (admins and the care team)."""
     subject = get_subject(db=db, subject_id=subject_id)
+    require_care_team(db, user=user, subject=subject, action="subject.update", doing="change")
     _refuse_if_erased(subject)
     changes: dict[str, Any] = body.model_dump(exclude_unset=True)
     for name in _REQUIRED_FIELDS:
@@ -187,7 +201,7 @@ def update_subject(
             detail={"fields": changed},
         )
     _commit_unique_code(db, subject.code)
-    return subject_view(subject, user)
+    return subject_view(subject, "full")
 
 
 @router.delete("/{subject_id}", response_model=SubjectPublic)
@@ -198,7 +212,7 @@ def erase_subject(
     docstring for what is kept); returns the erased record. Erasing twice is a no-op."""
     subject = get_subject(db=db, subject_id=subject_id)
     if subject.erased_at is not None:
-        return subject_view(subject, admin)
+        return subject_view(subject, "full")
     had_identity = db.get(SubjectIdentity, subject.id) is not None
     db.execute(sa.delete(SubjectIdentity).where(SubjectIdentity.subject_id == subject.id))
     subject.code = ERASED_CODE_PREFIX + secrets.token_hex(8)
@@ -215,13 +229,15 @@ def erase_subject(
     )
     db.commit()
     logger.info("subject %s erased", subject.id)
-    return subject_view(subject, admin)
+    return subject_view(subject, "full")
 
 
 @router.get("/{subject_id}/identity", response_model=SubjectIdentityPublic)
 def read_identity(subject_id: IdPath, user: ClinicalUser, db: SessionDep) -> SubjectIdentity:
-    """The subject's identifying details (admins and therapists only)."""
+    """The subject's identifying details (admins and the subject's care team only)."""
     subject = get_subject(db=db, subject_id=subject_id)
+    require_care_team(db, user=user, subject=subject, action="subject.identity.read",
+                      doing="see the identifying details of")  # fmt: skip
     identity = db.get(SubjectIdentity, subject.id)
     record_audit(
         db,
@@ -243,8 +259,10 @@ def read_identity(subject_id: IdPath, user: ClinicalUser, db: SessionDep) -> Sub
 def put_identity(
     subject_id: IdPath, body: SubjectIdentityIn, user: ClinicalUser, db: SessionDep
 ) -> SubjectIdentity:
-    """Store (replace) the subject's identifying details (admins and therapists only)."""
+    """Store (replace) the subject's identifying details (admins and the care team only)."""
     subject = get_subject(db=db, subject_id=subject_id)
+    require_care_team(db, user=user, subject=subject, action="subject.identity.update",
+                      doing="change the identifying details of")  # fmt: skip
     _refuse_if_erased(subject)
     identity = db.get(SubjectIdentity, subject.id)
     values = body.model_dump()
