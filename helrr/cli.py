@@ -17,7 +17,12 @@ from collections.abc import Callable, Sequence
 
 from pydantic import ValidationError
 
-COMMAND_MODULES = ("controller.cli", "backend.cli", "backend.participation_cli")
+COMMAND_MODULES = (
+    "controller.cli",
+    "backend.cli",
+    "backend.participation_cli",
+    "backend.audit_cli",
+)
 
 Handler = Callable[[argparse.Namespace], int | None]
 
