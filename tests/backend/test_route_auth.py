@@ -1,21 +1,27 @@
 """Every route of the app, enumerated from ``app.routes``, refuses requests without credentials;
 robot-only routes (``/api/v1/robot/...``) refuse user credentials and every other route refuses
-robot tokens. Public: login, health, the OpenAPI document and docs, the web UI's static files."""
+robot tokens. Public: login, health, the OpenAPI document and docs, the web UI's static files.
+Every route about one subject is classified for care teams and checked with a therapist on the
+subject's team and one off it."""
 
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import pytest
+import sqlalchemy as sa
 from fastapi import FastAPI
 from fastapi.routing import APIWebSocketRoute, iter_route_contexts
 from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
 from starlette.routing import Mount
 from starlette.websockets import WebSocketDisconnect
 
 from backend.api.deps import ROBOT_ROUTE_PREFIX
+from backend.models import AuditEvent
 from tests.backend.conftest import UserClient
+from tests.factories import make_session, make_subject, make_user
 
 PUBLIC_HTTP = {
     ("POST", "/api/v1/auth/login"),
@@ -150,3 +156,107 @@ def test_a_robot_token_is_refused_with_a_reason(robot_client: TestClient, path: 
     response = robot_client.get(path)
     assert response.status_code == 403
     assert "robot token can only use the robot routes" in response.json()["detail"]
+
+
+# --- Care teams: every route about one subject (or one of its sessions), on-team vs off-team ---
+
+TEAM = "team"  # admins and the subject's care team only: off-team therapists get 403
+OPEN = "open"  # every clinician (pseudonymous answers, or halting a robot)
+ADMIN = "admin"  # admins only, whatever the team
+SUBJECT_ROUTES: dict[tuple[str, str], str] = {
+    ("GET", "/api/v1/subjects/{subject_id}"): OPEN,
+    ("PATCH", "/api/v1/subjects/{subject_id}"): TEAM,
+    ("DELETE", "/api/v1/subjects/{subject_id}"): ADMIN,
+    ("GET", "/api/v1/subjects/{subject_id}/identity"): TEAM,
+    ("PUT", "/api/v1/subjects/{subject_id}/identity"): TEAM,
+    ("GET", "/api/v1/subjects/{subject_id}/care-team"): OPEN,
+    ("PUT", "/api/v1/subjects/{subject_id}/care-team/{user_id}"): TEAM,
+    ("DELETE", "/api/v1/subjects/{subject_id}/care-team/{user_id}"): TEAM,
+    ("GET", "/api/v1/subjects/{subject_id}/export.zip"): OPEN,
+    ("POST", "/api/v1/subjects/{subject_id}/participation"): OPEN,
+    ("GET", "/api/v1/subjects/{subject_id}/participation"): OPEN,
+    ("GET", "/api/v1/subjects/{subject_id}/recommendation"): OPEN,
+    ("POST", "/api/v1/sessions"): TEAM,
+    ("GET", "/api/v1/sessions/{session_id}"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/summary"): OPEN,
+    ("PATCH", "/api/v1/sessions/{session_id}"): TEAM,
+    ("PUT", "/api/v1/sessions/{session_id}/questionnaire"): TEAM,
+    ("GET", "/api/v1/sessions/{session_id}/questionnaire"): OPEN,
+    ("POST", "/api/v1/sessions/{session_id}/parameters"): TEAM,
+    ("GET", "/api/v1/sessions/{session_id}/parameter-changes"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/safety-events"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/telemetry"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/telemetry/verify"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/export.csv"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/export.json"): OPEN,
+    ("POST", "/api/v1/sessions/{session_id}/start"): TEAM,
+    ("POST", "/api/v1/sessions/{session_id}/pause"): OPEN,
+    ("POST", "/api/v1/sessions/{session_id}/resume"): TEAM,
+    ("POST", "/api/v1/sessions/{session_id}/stop"): OPEN,
+    ("POST", "/api/v1/sessions/{session_id}/estop"): OPEN,
+    ("POST", "/api/v1/sessions/{session_id}/reset"): OPEN,
+}
+
+
+def _bodies(subject_id: int) -> dict[tuple[str, str], object]:
+    """A valid body per route, so that the care-team check, not validation, answers."""
+    return {
+        ("PATCH", "/api/v1/subjects/{subject_id}"): {"notes": "x"},
+        ("PUT", "/api/v1/subjects/{subject_id}/identity"): {"full_name": "A B"},
+        ("POST", "/api/v1/subjects/{subject_id}/participation"): {},
+        ("POST", "/api/v1/sessions"): {
+            "subject_id": subject_id,
+            "mode": "cpm",
+            "duration_s": 60.0,
+        },
+        ("PATCH", "/api/v1/sessions/{session_id}"): {"status": "running"},
+        ("PUT", "/api/v1/sessions/{session_id}/questionnaire"): {
+            "feeling": "boredom",
+            "score": 1,
+        },
+        ("POST", "/api/v1/sessions/{session_id}/parameters"): {"params": {"f_i_n": 11.0}},
+    }
+
+
+def test_every_subject_route_is_classified_for_care_teams(app: FastAPI) -> None:
+    templates = {
+        (method, context.path)
+        for context in iter_route_contexts(app.routes)
+        if context.path
+        and ("{subject_id}" in context.path or "{session_id}" in context.path)
+        and not _is_robot_route(context.path)
+        for method in (context.methods or {"WS"}) - {"HEAD"}
+    }
+    templates.discard(("WS", "/api/v1/sessions/{session_id}/live"))  # pseudonymous telemetry
+    assert templates <= set(SUBJECT_ROUTES), sorted(templates - set(SUBJECT_ROUTES))
+
+
+def test_on_team_and_off_team_therapists_by_route(
+    user_client_factory: Callable[..., UserClient], db: Session
+) -> None:
+    """The role-by-route matrix for therapists: on the subject's care team, every route but the
+    admin's answers without 403; off the team, exactly the TEAM routes answer 403."""
+    on_team, off_team = user_client_factory("therapist"), user_client_factory("therapist")
+    colleague = make_user(db, role="therapist")
+    failures = []
+    for (method, template), rule in SUBJECT_ROUTES.items():
+        subject = make_subject(db, care_team=[on_team.user, colleague])
+        session = make_session(db, subject=subject, therapist=on_team.user, status="paused")
+        path = template.format(subject_id=subject.id, session_id=session.id, user_id=colleague.id)
+        body = _bodies(subject.id).get((method, template))
+        for label, client in (("on-team", on_team), ("off-team", off_team)):
+            status = client.request(method, path, json=body).status_code
+            refused = rule == ADMIN or (rule == TEAM and label == "off-team")
+            if (status == 403) != refused:
+                failures.append(f"{label} {method} {template}: {status}")
+    assert failures == []
+    db.expire_all()
+    denied = db.scalars(
+        sa.select(AuditEvent).where(
+            AuditEvent.outcome == "denied", AuditEvent.actor_id == off_team.user.id
+        )
+    ).all()
+    # Every refusal for the team is audited (other refusals here: the robot is offline).
+    for_team = [e for e in denied if "care team" in str((e.detail or {}).get("reason"))]
+    assert len(for_team) == sum(rule == TEAM for rule in SUBJECT_ROUTES.values())
+    assert [e.action for e in denied if e.action == "auth.role"] == ["auth.role"]
