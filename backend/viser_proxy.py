@@ -3,7 +3,10 @@
 viser has no authentication, so the controller's view binds 127.0.0.1 (DESIGN.md §1) and
 reports its port in the link's ``hello``; browsers reach it only through here, signed in as an
 admin or therapist (the view's GUI panel pauses, stops and tunes the robot, so it is a control
-surface like the session page). The browser's cookies and credentials are never forwarded.
+surface like the session page). The browser's cookies and credentials are never forwarded;
+the upstream handshake carries the signed-in user's name instead (``X-Helrr-User``), and the
+view attributes every GUI request to that user: a parameter change made in the view is stored
+as made by them (``parameter_changes.changed_by_id``, audited with ``changed_by``).
 
 - ``GET /robots/{id}/view`` redirects to ``/robots/{id}/view/``: the viser page derives its
   socket URL from the page URL minus a trailing slash, so it connects to ``…/view``.
@@ -41,6 +44,7 @@ from websockets.typing import Subprotocol
 from backend.api.deps import MAX_ID, ClinicalUser, IdPath, get_principal
 from backend.errors import ApiError, Forbidden, NotFound
 from backend.link.hub import LinkHub, LinkHubDep, get_hub
+from controller.view.snapshot import VIEW_USER_HEADER
 
 logger = logging.getLogger(__name__)
 
@@ -143,7 +147,8 @@ async def view_asset(
     )
 
 
-def _check_clinical(websocket: WebSocket) -> None:
+def _check_clinical(websocket: WebSocket) -> str:
+    """The signed-in clinician's username; the view attributes its GUI requests to them."""
     factory: sessionmaker[Session] = websocket.app.state.session_factory
     with factory() as db:
         principal = get_principal(
@@ -152,6 +157,7 @@ def _check_clinical(websocket: WebSocket) -> None:
     if principal.user.role not in ("admin", "therapist"):
         raise Forbidden(f"the 3-D view needs the role admin or therapist; you are "
                         f"{principal.user.role}")  # fmt: skip
+    return principal.user.username
 
 
 async def _browser_to_view(websocket: WebSocket, upstream: ClientConnection) -> None:
@@ -187,7 +193,7 @@ async def view_socket(websocket: WebSocket, robot_id: str) -> None:
         await _refuse(websocket, subprotocols, CLOSE_POLICY, f"no robot {robot_id[:20]!r}")
         return
     try:
-        await run_in_threadpool(_check_clinical, websocket)
+        username = await run_in_threadpool(_check_clinical, websocket)
         port = view_port(get_hub(websocket), int(robot_id))
     except ViewUnavailable as exc:
         await _refuse(websocket, subprotocols, CLOSE_TRY_AGAIN, exc.detail)
@@ -199,6 +205,7 @@ async def view_socket(websocket: WebSocket, robot_id: str) -> None:
         upstream = await connect(
             f"ws://{VIEW_HOST}:{port}/",
             subprotocols=[Subprotocol(item) for item in subprotocols] or None,
+            additional_headers={VIEW_USER_HEADER: username},
             max_size=MAX_FRAME_BYTES,
             compression=None,
             open_timeout=UPSTREAM_TIMEOUT_S,

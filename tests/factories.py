@@ -14,10 +14,9 @@ import datetime as dt
 import itertools
 from typing import Any
 
+import sqlalchemy as sa
 from argon2 import PasswordHasher
 from sqlalchemy.orm import Session
-
-import sqlalchemy as sa
 
 from backend.models import (
     CareTeamMember,

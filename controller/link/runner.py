@@ -347,9 +347,12 @@ class ControllerApp:
         loop = self.loop
         self._view_requests += 1
         request_id = f"viser-{self._view_requests}"
+        who = request.by or "anonymous (not through the backend's proxy)"
         try:
             if isinstance(request, SetParams):
-                loop.set_params(request.params, source="viser", request_id=request_id)
+                # ``by`` reaches the record: the backend stores the change as made by that user.
+                loop.set_params(request.params, source="viser", by=request.by,
+                                request_id=request_id)  # fmt: skip
             elif isinstance(request, Pause):
                 loop.pause(request_id=request_id)
             elif isinstance(request, Resume):
@@ -377,6 +380,6 @@ class ControllerApp:
                     raise ValueError("a manual force needs the simulated robot")
                 self.robot.external_force_n = request.force_n
         except ValueError as exc:
-            logger.warning("view request %s refused: %s", request.kind, exc)
+            logger.warning("view request %s by %s refused: %s", request.kind, who, exc)
         else:
-            logger.info("view request %s applied (%s)", request.kind, request_id)
+            logger.info("view request %s by %s applied (%s)", request.kind, who, request_id)

@@ -170,6 +170,7 @@ class ControlPanel:
         server: the running viser server.
         setup: the robot (limits bound the sliders; ``simulated`` adds the patient controls).
         submit: thread-safe, non-blocking sink for requests (e.g. ``queue.SimpleQueue.put``).
+        identify: the signed-in user of a viser client id (``by`` on every request it causes).
         params: the parameters shown before the first snapshot.
         mode: the mode shown before the first snapshot.
         direction: the direction shown before the first snapshot.
@@ -181,6 +182,7 @@ class ControlPanel:
         setup: ViewSetup,
         submit: Submit,
         *,
+        identify: Callable[[int], str | None] | None = None,
         params: FPVCParams = DEFAULT_PARAMS,
         mode: Mode = "motomed",
         direction: Direction = "ccw",
@@ -188,6 +190,7 @@ class ControlPanel:
         self.server = server
         self.setup = setup
         self._submit = submit
+        self._identify = identify
         # Updates made by sync() run their callbacks synchronously on the syncing thread; a
         # per-thread flag lets those callbacks send nothing while a browser's callbacks, on
         # viser's threads, still do.
@@ -260,25 +263,26 @@ class ControlPanel:
                 self.release_button = gui.add_button("Release manual force")
         self.status = gui.add_markdown("", order=4)
 
-        self.mode.on_update(self._on_mode)
-        self.direction.on_update(self._on_direction)
-        self.preset.on_update(self._on_preset)
-        self.apply_button.on_click(self._on_apply)
-        self.revert_button.on_click(self._on_revert)
-        self.pause_button.on_click(lambda _: self._send(Pause()))
-        self.resume_button.on_click(lambda _: self._send(Resume()))
-        self.stop_button.on_click(lambda _: self._send(Stop()))
-        self.estop_button.on_click(lambda _: self._send(EStop()))
+        by = self._attributed
+        self.mode.on_update(by(self._on_mode))
+        self.direction.on_update(by(self._on_direction))
+        self.preset.on_update(by(self._on_preset))
+        self.apply_button.on_click(by(self._on_apply))
+        self.revert_button.on_click(by(self._on_revert))
+        self.pause_button.on_click(by(lambda _: self._send(Pause())))
+        self.resume_button.on_click(by(lambda _: self._send(Resume())))
+        self.stop_button.on_click(by(lambda _: self._send(Stop())))
+        self.estop_button.on_click(by(lambda _: self._send(EStop())))
         for slider in self.sliders.values():
-            slider.on_update(self._on_edit)
+            slider.on_update(by(self._on_edit))
         for box in self.toggles.values():
-            box.on_update(self._on_edit)
+            box.on_update(by(self._on_edit))
         if self.strength is not None:
-            self.strength.on_update(self._on_strength)
+            self.strength.on_update(by(self._on_strength))
         if self.manual_force is not None:
-            self.manual_force.on_update(self._on_manual_force)
+            self.manual_force.on_update(by(self._on_manual_force))
         if self.release_button is not None:
-            self.release_button.on_click(self._on_release)
+            self.release_button.on_click(by(self._on_release))
 
     # -- callbacks (viser's threads) -----------------------------------------------------------
 
@@ -295,7 +299,24 @@ class ControlPanel:
         finally:
             self._local.quiet = previous
 
+    def _attributed(self, callback: Callable[[Any], None]) -> Callable[[Any], None]:
+        """``callback`` with the viser client that caused the event remembered on this thread,
+        so that :meth:`_send` can name its user."""
+
+        def run(event: Any) -> None:
+            previous = getattr(self._local, "client_id", None)
+            self._local.client_id = getattr(event, "client_id", None)
+            try:
+                callback(event)
+            finally:
+                self._local.client_id = previous
+
+        return run
+
     def _send(self, request: ViewRequest) -> None:
+        client_id = getattr(self._local, "client_id", None)
+        if self._identify is not None and client_id is not None:
+            request = request.model_copy(update={"by": self._identify(int(client_id))})
         try:
             self._submit(request)
         except Exception:

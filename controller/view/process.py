@@ -41,18 +41,20 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType, TracebackType
-from typing import TYPE_CHECKING, Final
+from typing import TYPE_CHECKING, Any, Final
 
 from controller.device import load_default_device, load_device
 from controller.fpvc import DEFAULT_PARAMS
 from controller.kinematics import forward, inverse
 from controller.trajectory import DEFAULT_CIRCLE
 from controller.view.snapshot import (
+    VIEW_USER_HEADER,
     SnapshotDecoder,
     SnapshotEncoder,
     ViewProtocolError,
@@ -595,10 +597,58 @@ class _Link:
             logger.debug("view status not sent: %s", exc)
 
 
+class ClientUsers:
+    """Which signed-in user each viser client is, from the proxy's handshake header
+    (``VIEW_USER_HEADER``); any thread may ask."""
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        # viser 1.1 keeps each client's websockets connection (with its handshake request) in
+        # its private websocket server, whose connect callbacks run at the handshake (the
+        # public ones only after the first camera message); tests/backend/test_viser_proxy.py
+        # covers this against the pinned viser.
+        self._infra: Any = server._websock_server
+        self._users: dict[int, str] = {}
+        self._lock = threading.Lock()
+        self._infra.on_client_connect(self._connected)
+        self._infra.on_client_disconnect(self._disconnected)
+
+    def _connected(self, client: Any) -> None:
+        connection = self._infra._live_connections.get(client.client_id)
+        request = getattr(connection, "request", None)
+        user = None if request is None else request.headers.get(VIEW_USER_HEADER)
+        if user:
+            with self._lock:
+                self._users[client.client_id] = user[:64]
+            logger.info("view client %s is %s", client.client_id, user[:64])
+        else:
+            logger.warning("view client %s came without the proxy: its requests are anonymous",
+                           client.client_id)  # fmt: skip
+
+    def _disconnected(self, client: Any) -> None:
+        with self._lock:
+            self._users.pop(client.client_id, None)
+
+    def get(self, client_id: int) -> str | None:
+        """The username of the client, None if it did not come through the proxy."""
+        with self._lock:
+            return self._users.get(client_id)
+
+    def snapshot(self) -> dict[int, str]:
+        """Every connected client's username, by client id."""
+        with self._lock:
+            return dict(self._users)
+
+
 class _Session:
     """The scene, the panel and the request queue for one setup."""
 
-    def __init__(self, server: viser.ViserServer, setup: ViewSetup, wake: socket.socket) -> None:
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        setup: ViewSetup,
+        wake: socket.socket,
+        users: ClientUsers | None = None,
+    ) -> None:
         # viser-importing modules load in the view process only (see the module docstring).
         from controller.view.gui import ControlPanel  # noqa: PLC0415
         from controller.view.scene import RobotScene  # noqa: PLC0415
@@ -606,7 +656,9 @@ class _Session:
         self.requests: queue.SimpleQueue[ViewRequest] = queue.SimpleQueue()
         self._wake = wake
         self.scene = RobotScene(server, setup)
-        self.panel = ControlPanel(server, setup, self.submit)
+        self.panel = ControlPanel(
+            server, setup, self.submit, identify=None if users is None else users.get
+        )
 
     def submit(self, request: ViewRequest) -> None:
         """Enqueue a GUI request and wake the main loop (any thread; never blocks)."""
@@ -668,7 +720,8 @@ def run_view(
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     server = make_server(host, port, label=f"HE-LRR — {setup.robot_name}")
-    session = _Session(server, setup, wake_tx)
+    users = ClientUsers(server)
+    session = _Session(server, setup, wake_tx, users)
     decoder = SnapshotDecoder()
     link.send(_TAG_READY, json.dumps({"port": server.get_port()}).encode())
     logger.info("view of %s on http://%s:%d", setup.robot_name, host, server.get_port())
@@ -707,7 +760,7 @@ def run_view(
                 if new_setup is not None and new_setup != setup:
                     session.close()
                     setup = new_setup
-                    session = _Session(server, setup, wake_tx)
+                    session = _Session(server, setup, wake_tx, users)
                     drawn_tick = None
                     pending = pending or last_drawn
             while not session.requests.empty():

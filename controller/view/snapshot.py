@@ -184,9 +184,21 @@ class ViewSetup:
 
 # --- Requests (view → controller) ----------------------------------------------------------
 
+#: The header the backend's authenticated proxy sets on the view's WebSocket handshake: the
+#: signed-in user's username. viser binds 127.0.0.1, so only the proxy (or someone already on
+#: the host) can reach it; a browser's own headers are never forwarded.
+VIEW_USER_HEADER: Final = "X-Helrr-User"
+
 
 class _Request(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+    by: str | None = Field(
+        default=None,
+        max_length=64,
+        description="the signed-in user who used the control, as the backend's authenticated "
+        "proxy names them (VIEW_USER_HEADER); None for a browser that came another way",
+    )
 
 
 class SetMode(_Request):
@@ -277,8 +289,9 @@ def _describe(exc: ValidationError) -> str:
 
 
 def encode_request(request: ViewRequest) -> bytes:
-    """A request as compact JSON bytes (UTF-8), e.g. ``{"kind":"pause"}``."""
-    return request.model_dump_json().encode()
+    """A request as compact JSON bytes (UTF-8), e.g. ``{"kind":"pause"}`` or
+    ``{"by":"alice","kind":"pause"}`` (``by`` only when a user is known)."""
+    return request.model_dump_json(exclude=None if request.by is not None else {"by"}).encode()
 
 
 def decode_request(data: bytes) -> ViewRequest:

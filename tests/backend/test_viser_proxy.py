@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -12,6 +13,7 @@ from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from backend.models import Robot
+from controller.view.process import ClientUsers
 from controller.view.scene import make_server
 from tests.backend.conftest import UserClient
 from tests.backend.link_support import linked_robot
@@ -73,6 +75,28 @@ def test_the_view_page_and_its_socket_come_through_the_proxy(
                     break
             else:
                 raise AssertionError("the scene change never came through the proxy")
+
+
+def test_the_view_learns_the_signed_in_user_from_the_proxy(
+    client: TestClient,
+    therapist_client: UserClient,
+    robot: Robot,
+    robot_token: str,
+    view_server: viser.ViserServer,
+) -> None:
+    """The proxy names the user on the upstream handshake; the view maps its client to them,
+    so every GUI request it sends carries ``by`` (test_gui, test_runner take it from there)."""
+    users = ClientUsers(view_server)
+    base = f"/robots/{robot.id}/view"
+    with (
+        linked_robot(client, robot_token, view_port=view_server.get_port()),
+        therapist_client.websocket_connect(base, subprotocols=[SUBPROTOCOL]) as websocket,
+    ):
+        websocket.receive_bytes()
+        deadline = time.monotonic() + 10.0
+        while not users.snapshot() and time.monotonic() < deadline:
+            time.sleep(0.02)  # viser runs its callbacks on a thread of its own
+        assert list(users.snapshot().values()) == [therapist_client.user.username]
 
 
 def test_the_view_needs_a_clinical_sign_in(

@@ -210,7 +210,7 @@ async def test_view_requests_take_the_loops_command_path(
         running = app.snapshot()
         assert running is not None and running.mode == "motomed" and running.state == "running"
         faster = DEFAULT_PARAMS.model_copy(update={"f_i_n": 12.5})
-        app.apply_view_request(SetParams(params=faster))
+        app.apply_view_request(SetParams(params=faster, by="therapist1"))
         await until(lambda: any(e.kind == "parameter_change"
                                 for e in backend.events.get("64", {}).values()))  # fmt: skip
         app.apply_view_request(EStop())
@@ -218,6 +218,8 @@ async def test_view_requests_take_the_loops_command_path(
     change = next(e for e in backend.events["64"].values() if e.kind == "parameter_change")
     assert change.parameter_change is not None
     assert change.parameter_change.source == "viser"
+    # The signed-in user the proxy named reaches the record (the backend stores changed_by_id).
+    assert change.parameter_change.changed_by == "therapist1"
     assert change.parameter_change.after == faster
     assert backend.summaries["64"].summary.final_state == "estop"
     assert isinstance(backend.summaries["64"], Summary)

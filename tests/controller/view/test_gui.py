@@ -68,6 +68,22 @@ def set_value(handle: Any, value: object) -> None:
     handle.value = value
 
 
+def test_a_request_names_the_signed_in_user_of_the_client_that_caused_it(
+    server: viser.ViserServer, requests: queue.SimpleQueue[ViewRequest]
+) -> None:
+    server.gui.reset()
+    users = {7: "alice"}
+    panel = ControlPanel(server, SETUP, requests.put, identify=users.get)
+    # What viser does when client 7 clicks: each registered callback gets a GuiEvent.
+    for callback in panel.pause_button._impl.update_cb:
+        callback(viser.GuiEvent(client=None, client_id=7, target=panel.pause_button))
+    for callback in panel.stop_button._impl.update_cb:
+        callback(viser.GuiEvent(client=None, client_id=8, target=panel.stop_button))
+    assert drain(requests) == [Pause(by="alice"), Stop(by=None)]
+    press(panel.estop_button)  # not from any browser: no client, no user
+    assert drain(requests) == [EStop()]
+
+
 def test_sliders_carry_the_fpvc_field_bounds(panel: ControlPanel) -> None:
     assert set(panel.sliders) == {
         "f_i_n",
