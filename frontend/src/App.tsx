@@ -15,6 +15,7 @@ import {
 import { isActive, useRobotLinks } from "./lib/robots";
 import { linkClick, match, navigate, useLocation } from "./lib/router";
 import { AdminPage } from "./pages/Admin";
+import { AuditLogPage } from "./pages/AuditLog";
 import { LiveSessionPage } from "./pages/LiveSession";
 import { LoginPage } from "./pages/Login";
 import { ParticipationPage } from "./pages/Participation";
@@ -44,6 +45,7 @@ function Route({ path }: { path: string }) {
     return <QuestionnairePage sessionId={Number(params.id)} />;
   if ((params = match("/sessions/:id/report", path))) return <ReportPage sessionId={Number(params.id)} />;
   if (path === "/admin") return <AdminPage />;
+  if (path === "/audit") return <AuditLogPage />;
   return (
     <main class="page">
       <h1>Page not found</h1>
@@ -86,7 +88,7 @@ function Header({ path }: { path: string }) {
     { href: "/sessions", label: "Sessions" },
     { href: "/participation", label: "Models" },
     ...(canRunSessions(user) ? [{ href: "/sessions/new", label: "Plan a session" }] : []),
-    ...(user?.role === "admin" ? [{ href: "/admin", label: "Admin" }] : []),
+    ...(user?.role === "admin" ? [{ href: "/admin", label: "Admin" }, { href: "/audit", label: "Audit log" }] : []),
   ];
   return (
     <header class="app-header">

@@ -19,3 +19,5 @@ export type SafetyEvent = Schemas["SafetyEventPublic"];
 export type Questionnaire = Schemas["QuestionnairePublic"];
 export type Feeling = Schemas["QuestionnairePublic"]["feeling"];
 export type TelemetryWindow = Schemas["TelemetryWindowPublic"];
+export type CareTeam = Schemas["CareTeamPublic"];
+export type AuditEvent = Schemas["AuditEventPublic"];

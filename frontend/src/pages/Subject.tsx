@@ -7,6 +7,7 @@ import { useMemo, useState } from "preact/hooks";
 import type uPlot from "uplot";
 import { api, apiUrl } from "../api/client";
 import type { Questionnaire, Session, SessionSummary } from "../api/types";
+import { CareTeamCard } from "../components/CareTeam";
 import { Chart } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { canRunSessions, useAuth } from "../lib/auth";
@@ -76,6 +77,8 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
   if (subject.error) return <main class="page"><ErrorNotice error={subject.error} action="load the subject" /></main>;
   const s = subject.data;
   if (!s) return <main class="page"><p aria-busy="true">Loading…</p></main>;
+  // Admins and the care team: identity, notes, planning. Everyone else: the pseudonym only.
+  const treats = canRunSessions(user) && s.access === "full";
 
   const showIdentity = () =>
     void identity.run(async () => {
@@ -87,7 +90,7 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
       <div class="page-title">
         <h1>Subject {s.code}</h1>
         <div class="actions">
-          {canRunSessions(user) ? (
+          {treats ? (
             <>
               <button type="button" class="primary" onClick={() => navigate(`/sessions/new?subject=${s.id}`)}>
                 Plan a session
@@ -101,6 +104,12 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
           </a>
         </div>
       </div>
+      {canRunSessions(user) && !treats ? (
+        <p class="notice" data-testid="not-on-care-team">
+          You are not on this subject's care team, so you see its pseudonymous record only: no identifying
+          details or notes, and you cannot plan or run its sessions. An admin or a member of its care team can add you.
+        </p>
+      ) : null}
       <section class="card">
         <dl class="facts">
           <div><dt>Sex</dt><dd>{s.sex ?? "—"}</dd></div>
@@ -113,7 +122,7 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
           <div><dt>Calf length</dt><dd>{num(s.calf_length_mm, 0, "mm")}</dd></div>
         </dl>
         {s.notes ? <p class="notes"><strong>Notes:</strong> {s.notes}</p> : null}
-        {canRunSessions(user) ? (
+        {treats ? (
           shownIdentity ? (
             <p class="identity">
               <strong>Identity:</strong> {shownIdentity.full_name}
@@ -129,6 +138,7 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
         ) : null}
         <ErrorNotice error={identity.error} action="show the identifying details" />
       </section>
+      {canRunSessions(user) ? <CareTeamCard subjectId={s.id} onChange={subject.reload} /> : null}
 
       <h2>History</h2>
       <ErrorNotice error={history.error} action="load the sessions" />
@@ -175,7 +185,7 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
                   <td class="actions">
                     {isLive(session.status) ? <a href={`/sessions/${session.id}/live`}>Live</a> : null}
                     {!isLive(session.status) ? <a href={`/sessions/${session.id}/report`}>Report</a> : null}
-                    {!isLive(session.status) && !session.has_questionnaire && canRunSessions(user) ? (
+                    {!isLive(session.status) && !session.has_questionnaire && treats ? (
                       <a href={`/sessions/${session.id}/questionnaire`}>Questionnaire</a>
                     ) : null}
                   </td>
