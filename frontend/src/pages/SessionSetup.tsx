@@ -309,7 +309,7 @@ export function SessionSetupPage() {
                 <label for="setup-subject">Subject</label>
                 <select id="setup-subject" value={form.subject_id} onChange={(e) => set("subject_id", (e.currentTarget as HTMLSelectElement).value)}>
                   <option value="">— choose —</option>
-                  {(subjects.data?.items ?? []).map((s) => <option value={String(s.id)}>{s.code}{s.diagnosis ? ` · ${s.diagnosis}` : ""}</option>)}
+                  {(subjects.data?.items ?? []).filter((s) => s.access === "full").map((s) => <option value={String(s.id)}>{s.code}{s.diagnosis ? ` · ${s.diagnosis}` : ""}</option>)}
                 </select>
                 <ErrorNotice error={subjects.error} action="load the subjects" />
               </div>

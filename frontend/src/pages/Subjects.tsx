@@ -81,10 +81,12 @@ export function SubjectsPage() {
                   <td>{s.diagnosis ?? "—"}</td>
                   <td>{dateOnly(s.created_at)}</td>
                   <td class="actions">
-                    {canRunSessions(user) ? (
+                    {canRunSessions(user) && s.access === "full" ? (
                       <button type="button" onClick={() => navigate(`/sessions/new?subject=${s.id}`)}>
                         Plan session
                       </button>
+                    ) : canRunSessions(user) ? (
+                      <span class="muted" title="Only the subject's care team and admins plan its sessions">not on its care team</span>
                     ) : null}
                   </td>
                 </tr>
