@@ -301,8 +301,8 @@ def test_two_workers_share_live_streams_and_commands_through_redis(
     robot_worker, browser_worker = two_workers
     with browser_worker.state.session_factory() as db:
         robot = make_robot(db, token=robot_token)
-        session = make_session(db, robot=robot)
         user = make_user(db, role="therapist")
+        session = make_session(db, robot=robot, therapist=user)  # on the subject's care team
         robot_id, robot_name, session_id = robot.id, robot.name, session.id
     with (
         TestClient(robot_worker) as robot_side,
