@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "backend.cli",
     "backend.participation_cli",
     "backend.export_cli",
+    "backend.audit_cli",
 )
 
 Handler = Callable[[argparse.Namespace], int | None]

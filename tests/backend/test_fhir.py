@@ -114,14 +114,18 @@ def test_identity_only_when_asked_by_a_clinical_role(
     assert patient["name"] == [{"text": "Erika Mustermann"}]
     assert patient["birthDate"] == "1960-05-01"
     refused = researcher_client.get(f"/api/v1/sessions/{session_id}/fhir?identity=true")
-    assert refused.status_code == 403 and "identity" in refused.json()["detail"]
+    assert refused.status_code == 403 and "identifying details" in refused.json()["detail"]
     plain = researcher_client.get(f"/api/v1/sessions/{session_id}/fhir")
     resources = _resources(_validated(plain.text))
     assert "name" not in resources["Patient"][0]
     assert len(resources["QuestionnaireResponse"][0]["item"]) == 1  # no free text
-    actions = [(a.action, a.detail) for a in db.query(AuditEvent).order_by(AuditEvent.id)
+    actions = [(a.outcome, a.detail) for a in db.query(AuditEvent).order_by(AuditEvent.id)
                if a.action == "export.fhir"]  # fmt: skip
-    assert actions == [("export.fhir", {"identity": True}), ("export.fhir", {"identity": False})]
+    assert actions == [
+        ("ok", {"identity": True}),
+        ("denied", {"reason": "not on the care team"}),
+        ("ok", {"identity": False}),
+    ]
 
 
 def test_subject_bundle_holds_every_session_once(therapist_client: UserClient, db: Session) -> None:
