@@ -1,4 +1,16 @@
 # HE-LRR Studio: one image for the backend and the simulated controller (docker-compose.yml).
+
+# The wheel, with the control loop's pure core compiled by mypyc (docs/realtime.md); built where
+# gcc and the Python headers are, installed into the slim image below. The package's
+# dependencies are installed here only for mypyc's type check.
+FROM python:3.11 AS wheel
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+COPY . .
+RUN pip install "mypy~=1.17" . \
+    && HELRR_COMPILE_CORE=1 pip wheel --no-build-isolation --no-deps --wheel-dir /wheels . \
+    && python -m zipfile -l /wheels/*.whl | grep -q 'controller/kinematics\..*\.so'
+
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -7,9 +19,10 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     HELRR_DATA_DIR=/data
 
-WORKDIR /src
-COPY . .
-RUN pip install . \
+COPY --from=wheel /wheels /wheels
+RUN pip install /wheels/*.whl \
+    && rm -rf /wheels \
+    && python -c "from controller import core; print(core.describe())" \
     && useradd --system --uid 10001 --home-dir /nonexistent --shell /usr/sbin/nologin helrr \
     && mkdir -p /data \
     && chown helrr /data \

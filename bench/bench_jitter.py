@@ -1,39 +1,47 @@
-"""Real-time period jitter of the control loop at T = 2 ms: timerfd versus the sleep fallbacks.
+"""Real-time lateness of the control loop at T = 2 ms, per wake-up mechanism and spin window.
 
 Runs the real ``ControlLoop`` on a ``RealClock`` driving a ``SimRobot`` (idle, robot armed:
-the full tick runs, without a session) for ``--seconds`` per wake-up mechanism, and records
-when each tick starts. Prints, per mechanism, the lateness of each tick start after its
-deadline (t0 + k·T) and the deviation of each period from T, as p50 / p99 / max in ms, the
-ticks that started a whole period late (the loop's overrun count), and the process CPU share.
-SCHED_FIFO is requested first (and reported); without it the figures include the scheduler's
-noise of a shared machine.
+the full tick runs, without a session) for ``--seconds`` per mechanism, and records when each
+tick starts. Prints, per mechanism, the lateness of each tick start after its deadline
+(t0 + k·T) and the deviation of each period from T, as p50 / p99 / max in ms, the ticks later
+than 1.5 T per 10,000 ticks, the ticks that started a whole period late (the loop's overrun
+count), the process CPU share and the spin's own share of a core. The load average is printed
+before each mechanism.
 
-    .venv/bin/python bench/bench_jitter.py [--seconds S] [--period-ms T] [--modes ...]
+The real-time set-up is the controller's (``controller.realtime.prepare_realtime``):
+SCHED_FIFO, ``mlockall``, the garbage collector frozen and run between ticks, ``--cpu N``;
+each part is reported as granted or not. ``--no-realtime`` leaves all of it out.
+
+    .venv/bin/python bench/bench_jitter.py [--seconds S] [--period-ms T] [--spins-us 0 500 ...]
+        [--sleep] [--cpu N] [--no-realtime] [--load N]
+
+``--spins-us`` lists the spin windows measured with the timerfd (0 = the timerfd alone);
+``--sleep`` adds the asyncio-sleep fallback with a 1 ms spin. ``--load N`` starts N busy
+normal-priority processes for the run (the "loaded machine" case).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import ctypes
+import multiprocessing
 import os
 import platform
+import signal
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
-from controller.clock import RealClock, request_realtime_priority
+from controller.clock import RealClock
 from controller.device import load_default_device
 from controller.kinematics import Vec3
 from controller.loop import ControlLoop
+from controller.realtime import TickGc, prepare_realtime
 from controller.robot.base import RobotState
 from controller.robot.sim import SimRobot
 from controller.states import State
-
-MODES = {
-    "timerfd": {"use_timerfd": True},
-    "sleep+spin": {"use_timerfd": False},
-    "sleep": {"use_timerfd": False, "spin_s": 0.0},
-}
 
 
 class StampedRobot:
@@ -66,8 +74,23 @@ class StampedRobot:
         await self.sim.estop()
 
 
-async def measure(mode: str, seconds: float, period_s: float) -> dict[str, float]:
-    clock = RealClock(**MODES[mode])  # type: ignore[arg-type]
+@dataclass(frozen=True)
+class Mechanism:
+    name: str
+    use_timerfd: bool
+    spin_s: float
+
+
+def load_line() -> str:
+    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+async def measure(
+    mechanism: Mechanism, seconds: float, period_s: float, tick_gc: TickGc | None
+) -> dict[str, float | str]:
+    clock = RealClock(
+        use_timerfd=mechanism.use_timerfd, spin_s=mechanism.spin_s, between_ticks=tick_gc
+    )
     try:
         device = load_default_device()
         robot = StampedRobot(SimRobot(device, clock.now))
@@ -77,6 +100,7 @@ async def measure(mode: str, seconds: float, period_s: float) -> dict[str, float
         robot.stamps.clear()
         robot.late.clear()
         overruns_before = loop.overruns
+        spun_before = clock.spun_s
         ticks = round(seconds / period_s)
         wall0 = time.perf_counter()
         cpu0 = time.process_time()
@@ -84,13 +108,16 @@ async def measure(mode: str, seconds: float, period_s: float) -> dict[str, float
         wall = time.perf_counter() - wall0
         cpu = time.process_time() - cpu0
         actual_mode = clock.mode
+        spun = clock.spun_s - spun_before
     finally:
         clock.close()
     stamps = np.asarray(robot.stamps)
     late_ms = np.asarray(robot.late) * 1e3
     period_error_ms = np.abs(np.diff(stamps) - period_s) * 1e3
+    late_15 = np.count_nonzero(late_ms > 1.5 * period_s * 1e3)
+    spin_us = mechanism.spin_s * 1e6
     return {
-        "mode": actual_mode,  # type: ignore[dict-item]
+        "mode": f"{actual_mode} {spin_us:.0f}µs" if spin_us else actual_mode,
         "ticks": float(len(stamps)),
         "late_p50": float(np.percentile(late_ms, 50)),
         "late_p99": float(np.percentile(late_ms, 99)),
@@ -98,40 +125,86 @@ async def measure(mode: str, seconds: float, period_s: float) -> dict[str, float
         "err_p50": float(np.percentile(period_error_ms, 50)),
         "err_p99": float(np.percentile(period_error_ms, 99)),
         "err_max": float(np.max(period_error_ms)),
+        "late_15_per_10k": late_15 * 10_000 / len(late_ms),
         "overruns": float(loop.overruns - overruns_before),
         "cpu": cpu / wall,
+        "spin": spun / wall,
     }
+
+
+def _burn() -> None:
+    # Die with the bench even when it is killed (PR_SET_PDEATHSIG = 1).
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)
+    while True:
+        pass
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="run time per mechanism")
     parser.add_argument("--period-ms", type=float, default=2.0, help="control period")
-    parser.add_argument("--modes", nargs="+", choices=sorted(MODES), default=list(MODES))
+    parser.add_argument(
+        "--spins-us", type=float, nargs="+", default=[0.0, 500.0],
+        help="spin windows to measure with the timerfd, µs (0 500)",
+    )  # fmt: skip
+    parser.add_argument("--sleep", action="store_true", help="add the asyncio-sleep fallback")
+    parser.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    parser.add_argument("--no-realtime", action="store_true", help="no FIFO/mlock/GC set-up")
+    parser.add_argument("--load", type=int, default=0, help="busy normal-priority processes")
     args = parser.parse_args()
     period_s = args.period_ms / 1000.0
-    fifo = request_realtime_priority()
+    mechanisms = [Mechanism("timerfd", True, us / 1e6) for us in args.spins_us]
+    if args.sleep:
+        mechanisms.append(Mechanism("sleep", False, 0.001))
+
+    burners = [multiprocessing.Process(target=_burn, daemon=True) for _ in range(args.load)]
+    for burner in burners:
+        burner.start()  # before the FIFO set-up, so they keep normal priority
+    tick_gc = None if args.no_realtime else TickGc()
+    if args.no_realtime:
+        granted = "real-time set-up not asked for"
+    else:
+        report = prepare_realtime(cpu=args.cpu, tick_gc=tick_gc)
+        granted = (
+            f"SCHED_FIFO {'granted' if report.fifo else 'not granted'}, mlockall "
+            f"{'granted' if report.memory_locked else 'not granted'}, GC frozen, CPU "
+            f"{'any' if report.cpu is None else report.cpu}"
+        )
     print(
         f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, Python {platform.python_version()}, load average "
-        + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+        f"{os.cpu_count()} CPUs, Python {platform.python_version()}"
     )
     print(
-        f"SCHED_FIFO: {'granted' if fifo else 'not granted'}; T = {args.period_ms:g} ms, "
-        f"{args.seconds:g} s per mechanism"
+        f"{granted}; T = {args.period_ms:g} ms, {args.seconds:g} s per mechanism, "
+        f"{args.load} busy normal-priority processes"
     )
     print(
-        f"{'mechanism':11s} {'ticks':>6s} | {'late p50':>8s} {'p99':>6s} {'max':>6s} | "
-        f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'overruns':>8s} {'CPU':>5s}"
+        f"{'mechanism':17s} {'ticks':>6s} | {'late p50':>8s} {'p99':>6s} {'max':>6s} | "
+        f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'>1.5T/10k':>9s} {'overruns':>8s} "
+        f"{'CPU':>5s} {'spin':>5s}"
     )
-    for mode in args.modes:
-        r = asyncio.run(measure(mode, args.seconds, period_s))
+    try:
+        for mechanism in mechanisms:
+            print(f"  ({load_line()})")
+            r = asyncio.run(measure(mechanism, args.seconds, period_s, tick_gc))
+            print(
+                f"{r['mode']!s:17s} {r['ticks']:6.0f} | {r['late_p50']:8.3f} "
+                f"{r['late_p99']:6.3f} {r['late_max']:6.2f} | {r['err_p50']:10.3f} "
+                f"{r['err_p99']:6.3f} {r['err_max']:6.2f} | {r['late_15_per_10k']:9.1f} "
+                f"{r['overruns']:8.0f} {float(r['cpu']) * 100:4.0f}% "
+                f"{float(r['spin']) * 100:4.0f}%"
+            )
+    finally:
+        for burner in burners:
+            burner.kill()
+    if tick_gc is not None:
+        stats = tick_gc.stats
         print(
-            f"{r['mode']!s:11s} {r['ticks']:6.0f} | {r['late_p50']:8.3f} {r['late_p99']:6.3f} "
-            f"{r['late_max']:6.2f} | {r['err_p50']:10.3f} {r['err_p99']:6.3f} "
-            f"{r['err_max']:6.2f} | {r['overruns']:8.0f} {r['cpu'] * 100:4.0f}%"
+            f"GC between ticks: collections per generation {stats.collections}, longest "
+            f"{stats.longest_s * 1e3:.3f} ms, put off {stats.deferred}, forced {stats.forced}"
         )
-    print("(times in ms; late = tick start after its deadline t0 + k·T)")
+    print(f"({load_line()}; times in ms; late = tick start after its deadline t0 + k·T; "
+          "spin = the clock's busy-wait as a share of one core)")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -131,8 +131,19 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
     controller.add_argument(
         "--no-realtime",
         action="store_true",
-        help="do not ask for SCHED_FIFO for the control loop (asked by default; granted only "
-        "with the privilege, else a warning)",
+        help="do not ask for SCHED_FIFO, mlockall and the between-ticks garbage collector for "
+        "the control loop (asked by default; granted only with the privilege, else a warning)",
+    )
+    controller.add_argument(
+        "--spin",
+        type=float,
+        default=None,
+        metavar="S",
+        help="wake this long before each deadline and busy-wait the rest (0.0005 s; 0 = the "
+        "timer alone; see docs/realtime.md)",
+    )
+    controller.add_argument(
+        "--cpu", type=int, default=None, metavar="N", help="run the control loop on CPU N only"
     )
     controller.set_defaults(handler=_cmd_controller)
 
@@ -158,6 +169,7 @@ def _robot_token(args: argparse.Namespace) -> str:
 def _cmd_controller(args: argparse.Namespace) -> int:
     import asyncio  # noqa: PLC0415
 
+    from controller.clock import DEFAULT_SPIN_S  # noqa: PLC0415
     from controller.link.journal import JournalError  # noqa: PLC0415
     from controller.link.runner import ControllerApp, ControllerOptions  # noqa: PLC0415
     from controller.session import SafetyConfig  # noqa: PLC0415
@@ -181,6 +193,8 @@ def _cmd_controller(args: argparse.Namespace) -> int:
         watchdog_s=args.watchdog,
         link_hold_s=args.link_hold,
         realtime=not args.no_realtime,
+        spin_s=DEFAULT_SPIN_S if args.spin is None else args.spin,
+        cpu=args.cpu,
         idle_safety=SafetyConfig(**safety),
     )
     app = ControllerApp(options)

@@ -5,13 +5,16 @@ clock two things: the time now, and to wake at an absolute deadline. Swapping th
 what lets the same loop run a 10-minute session in seconds (``SimClock``) or drive hardware
 at 500 Hz (``RealClock``).
 
-Timer choice for ``RealClock`` (DESIGN.md §2, measured on the development machine): asyncio's
-own sleep wakes ≈ 0.6 ms late at the median because epoll waits in whole milliseconds, giving
-a p99 period error ≈ 0.9 ms at T = 2 ms; a Linux timerfd armed with an absolute
-CLOCK_MONOTONIC deadline and read through ``loop.add_reader`` gives p99 ≈ 0.1–0.26 ms at a
-few percent of a core; sleeping short and spinning the rest gives ≈ 0.03 ms but burns up to
-half a core. ``RealClock`` uses the timerfd where the kernel offers it and falls back to
-sleep-then-spin otherwise. ``os.timerfd_create`` only exists from Python 3.13, hence ctypes.
+Timer choice for ``RealClock`` (DESIGN.md §2 and §7, measured on the development machine, see
+docs/realtime.md): asyncio's own sleep wakes ≈ 0.6 ms late at the median because epoll waits in
+whole milliseconds; a Linux timerfd armed with an absolute CLOCK_MONOTONIC deadline and read
+through ``loop.add_reader`` does well while the CPUs are busy (p99 ≈ 0.19 ms) but an idle vCPU
+wakes late from it (p99 ≈ 1.7 ms, 9 ticks in 10,000 later than 1.5 T). ``RealClock`` therefore
+arms the timerfd ``spin_s`` before the deadline and busy-waits the rest: a late wake-up that
+stays within the spin window costs nothing, at a CPU cost of about ``spin_s / T`` of a core.
+Without a timerfd it sleeps through asyncio and spins the same way (asyncio's sleep may
+overshoot by a millisecond, so the fallback wants a window of 1 ms or more).
+``os.timerfd_create`` only exists from Python 3.13, hence ctypes.
 """
 
 from __future__ import annotations
@@ -20,10 +23,11 @@ import asyncio
 import ctypes
 import errno
 import logging
+import math
 import os
 import sys
 import time
-from collections.abc import Sized
+from collections.abc import Callable, Sized
 from typing import Final, Protocol, runtime_checkable
 
 logger = logging.getLogger(__name__)
@@ -33,8 +37,9 @@ TFD_TIMER_ABSTIME: Final = 1
 TFD_NONBLOCK: Final = os.O_NONBLOCK
 TFD_CLOEXEC: Final = getattr(os, "O_CLOEXEC", 0o2000000)
 
-DEFAULT_SPIN_S: Final = 0.001
-"""Sleep-fallback default: wake this long before the deadline and spin the rest (seconds)."""
+DEFAULT_SPIN_S: Final = 0.0005
+"""Wake this long before each deadline and busy-wait the rest (s); chosen from bench_jitter.py's
+spin sweep (docs/realtime.md): it costs ≈ a quarter of a core at T = 2 ms."""
 
 
 @runtime_checkable
@@ -188,18 +193,30 @@ class TimerFd:
 
 
 class RealClock:
-    """Monotonic time; wakes at deadlines through a timerfd, or sleep-then-spin as a fallback.
+    """Monotonic time; wakes shortly before each deadline and spins the rest.
 
-    ``use_timerfd=False`` forces the fallback (for comparisons); if the timerfd cannot be
-    created the fallback is used with one warning. ``spin_s`` is how long before a deadline the
-    fallback stops sleeping and busy-waits (s); 0 gives plain ``asyncio.sleep``. ``mode`` says
-    which mechanism is in use: ``"timerfd"``, ``"sleep+spin"`` or ``"sleep"``.
+    The coarse wait is a timerfd (or asyncio's sleep when ``use_timerfd=False`` or no timerfd
+    can be created, then with one warning); it ends ``spin_s`` before the deadline and the
+    clock busy-waits from there, so a late wake-up within the window does not delay the tick.
+    ``spin_s=0`` waits on the timer alone. A deadline nearer than ``spin_s`` is spun for
+    entirely. ``between_ticks``, when given, is called with the deadline before each wait
+    (the loop's slack: ``realtime.TickGc`` collects garbage there). ``mode`` says which
+    mechanism is in use: ``"timerfd+spin"``, ``"timerfd"``, ``"sleep+spin"`` or ``"sleep"``.
     """
 
-    def __init__(self, *, use_timerfd: bool = True, spin_s: float = DEFAULT_SPIN_S) -> None:
-        if not spin_s >= 0.0:
+    def __init__(
+        self,
+        *,
+        use_timerfd: bool = True,
+        spin_s: float = DEFAULT_SPIN_S,
+        between_ticks: Callable[[float], object] | None = None,
+    ) -> None:
+        if not (spin_s >= 0.0 and math.isfinite(spin_s)):
             raise ValueError(f"spin_s must be a non-negative number of seconds, got {spin_s!r}")
         self.spin_s = spin_s
+        self.between_ticks = between_ticks
+        self.spun_s = 0.0
+        """Total time spent busy-waiting (s), for the CPU cost of the spin window."""
         self._timer: TimerFd | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._waiter: asyncio.Future[None] | None = None
@@ -212,9 +229,8 @@ class RealClock:
     @property
     def mode(self) -> str:
         """The wake-up mechanism in use."""
-        if self._timer is not None:
-            return "timerfd"
-        return "sleep+spin" if self.spin_s > 0.0 else "sleep"
+        base = "timerfd" if self._timer is not None else "sleep"
+        return f"{base}+spin" if self.spin_s > 0.0 else base
 
     def now(self) -> float:
         """``time.monotonic()`` in seconds."""
@@ -225,10 +241,22 @@ class RealClock:
         if deadline_s <= time.monotonic():
             await asyncio.sleep(0)
             return
-        if self._timer is not None:
-            await self._wait_timerfd(self._timer, deadline_s)
+        if self.between_ticks is not None:
+            self.between_ticks(deadline_s)
+        wake_s = deadline_s - self.spin_s
+        if wake_s > time.monotonic():
+            if self._timer is not None:
+                await self._wait_timerfd(self._timer, wake_s)
+            else:
+                await asyncio.sleep(wake_s - time.monotonic())
         else:
-            await self._wait_sleep(deadline_s)
+            # Spinning through the whole wait: still let the other tasks run once.
+            await asyncio.sleep(0)
+        start_s = now_s = time.monotonic()
+        # The spin deliberately holds the thread: the tick must start at its deadline.
+        while now_s < deadline_s:
+            now_s = time.monotonic()
+        self.spun_s += now_s - start_s
 
     async def _wait_timerfd(self, timer: TimerFd, deadline_s: float) -> None:
         loop = asyncio.get_running_loop()
@@ -254,14 +282,6 @@ class RealClock:
         waiter = self._waiter
         if waiter is not None and not waiter.done():
             waiter.set_result(None)
-
-    async def _wait_sleep(self, deadline_s: float) -> None:
-        coarse_s = deadline_s - self.spin_s - time.monotonic()
-        if coarse_s > 0.0:
-            await asyncio.sleep(coarse_s)
-        # The spin deliberately holds the thread: asyncio's epoll timeout is whole milliseconds.
-        while time.monotonic() < deadline_s:
-            pass
 
     def _detach(self) -> None:
         if self._loop is not None and self._timer is not None and not self._loop.is_closed():

@@ -182,7 +182,8 @@ class Verdict:
 OK: Final = Verdict(Action.NONE)
 """The shared verdict of a tick in which nothing tripped."""
 
-_ZERO3: Final[Vec3] = (0.0, 0.0, 0.0)
+# Not Final: mypyc (1.20) loses a Final tuple of floats ("value for final name was not set").
+_ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
 
 @dataclass(slots=True)

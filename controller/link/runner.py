@@ -34,6 +34,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import os
 import signal
 import sys
 import time
@@ -41,13 +42,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-from controller.clock import RealClock, request_realtime_priority
+from controller.clock import DEFAULT_SPIN_S, RealClock
 from controller.device import DeviceConfig, load_device
 from controller.fpvc import DEFAULT_PARAMS, Direction
 from controller.kinematics import KinematicsError, Vec3, inverse
 from controller.link.client import Backoff, LinkClient, link_url
 from controller.link.journal import Journal
 from controller.loop import ControlLoop, LoopEvent, SessionSummary, StateChanged
+from controller.realtime import TickGc, prepare_realtime
 from controller.robot.factory import make_robot
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
@@ -91,7 +93,10 @@ class ControllerOptions:
     ``link_hold_s`` how long a session is held without the backend before it is stopped;
     ``idle_safety`` the supervisor's thresholds between sessions; ``realtime`` asks for
     SCHED_FIFO for the loop's thread once the view process and the journal's writer run (they
-    keep normal priority; ``helrr controller`` asks unless ``--no-realtime``).
+    keep normal priority; ``helrr controller`` asks unless ``--no-realtime``), and with it
+    ``mlockall`` and the garbage collector frozen after start-up and run between ticks only
+    (``controller.realtime``); ``spin_s`` is the clock's spin window before each deadline;
+    ``cpu`` pins the loop's thread to one CPU (None: any).
     """
 
     device_path: Path
@@ -105,6 +110,8 @@ class ControllerOptions:
     link_hold_s: float | None = 30.0
     status_hz: float = 5.0
     realtime: bool = False
+    spin_s: float = DEFAULT_SPIN_S
+    cpu: int | None = None
     backoff: Backoff = dataclasses.field(default_factory=Backoff)
     idle_safety: SafetyConfig = DEFAULT_SAFETY
     """The supervisor's thresholds outside sessions (each session brings its own)."""
@@ -114,6 +121,11 @@ class ControllerOptions:
             raise ValueError(f"--period must be within (0, 0.1] s, got {self.period_s}")
         if not (math.isfinite(self.watchdog_s) and self.watchdog_s >= 2 * self.period_s):
             raise ValueError(f"--watchdog must be at least two periods, got {self.watchdog_s}")
+        if not (math.isfinite(self.spin_s) and 0.0 <= self.spin_s < self.period_s):
+            raise ValueError(f"--spin must be within [0, --period) s, got {self.spin_s}")
+        if self.cpu is not None and self.cpu not in os.sched_getaffinity(0):
+            allowed = sorted(os.sched_getaffinity(0))
+            raise ValueError(f"--cpu must be one of this machine's CPUs {allowed}, got {self.cpu}")
         if self.view_port is not None and not 0 <= self.view_port <= 65535:
             raise ValueError(f"--view-port must be within 0–65535, got {self.view_port}")
         link_url(self.backend_url)  # raises ValueError naming --backend
@@ -130,7 +142,8 @@ class ControllerApp:
     def __init__(self, options: ControllerOptions) -> None:
         self.options = options
         self.device: DeviceConfig = load_device(options.device_path)
-        self.clock = RealClock()
+        self.tick_gc = TickGc() if options.realtime else None
+        self.clock = RealClock(spin_s=options.spin_s, between_ticks=self.tick_gc)
         simulated = self.device.driver == "sim"
         self.patient = VirtualPatient(seed=options.seed) if simulated else None
         self.robot = make_robot(self.device, self.clock.now, patient=self.patient,
@@ -174,11 +187,12 @@ class ControllerApp:
         if options.view_port is not None:
             self.view = self._make_view(options.view_port)
             view_port = self.view.start()
-        if options.realtime:
-            # Only now: the view process and the journal's writer thread were started at normal
-            # priority and keep it (a SCHED_FIFO policy is inherited by threads and processes
-            # started after it; a view or writer at the loop's priority could starve it).
-            request_realtime_priority()
+        # Only now: the view process and the journal's writer thread were started at normal
+        # priority on any CPU and keep it (a SCHED_FIFO policy and an affinity are inherited by
+        # threads and processes started after it; a view or writer at the loop's priority could
+        # starve it).
+        prepare_realtime(fifo=options.realtime, lock=options.realtime, cpu=options.cpu,
+                         tick_gc=self.tick_gc)  # fmt: skip
         self.client = LinkClient(
             self.loop, self.journal, self.device, url=link_url(options.backend_url),
             token=options.token, software_version=SOFTWARE_VERSION, view_port=view_port,
@@ -217,6 +231,8 @@ class ControllerApp:
                 with contextlib.suppress(Exception):
                     await close()
             self.clock.close()
+            if self.tick_gc is not None:
+                self.tick_gc.stop()
         return status
 
     async def _shutdown(self, tasks: list[asyncio.Task[None]]) -> None:

@@ -135,7 +135,9 @@ def test_the_postgres_password_is_required_from_the_environment(services: dict[s
 def test_the_dockerfile_installs_the_package_and_serves() -> None:
     dockerfile = (ROOT / "Dockerfile").read_text()
     assert re.search(r"^FROM python:3\.1[1-9]", dockerfile, re.MULTILINE)
-    assert re.search(r"pip install \.", dockerfile)
+    # The wheel is built with the compiled pure core, and that wheel is what the image installs.
+    assert re.search(r"HELRR_COMPILE_CORE=1 pip wheel .*--wheel-dir /wheels \.", dockerfile)
+    assert re.search(r"pip install /wheels/\*\.whl", dockerfile)
     assert re.search(r"^USER (?!root)\S+", dockerfile, re.MULTILINE)
     assert '"helrr", "serve"' in dockerfile
     ignored = (ROOT / ".dockerignore").read_text().split()

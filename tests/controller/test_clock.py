@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import os
 import sys
 import time
@@ -118,7 +119,7 @@ def test_clocks_satisfy_the_protocol() -> None:
 async def test_timerfd_clock_never_wakes_before_the_deadline() -> None:
     clock = RealClock()
     try:
-        assert clock.mode == "timerfd"
+        assert clock.mode == "timerfd+spin"
         for _ in range(20):
             deadline = clock.now() + 0.002
             await clock.sleep_until(deadline)
@@ -240,3 +241,84 @@ def test_sim_clock_follows_a_new_event_loop() -> None:
 
     assert asyncio.run(session(0.0)) == [0.002]
     assert asyncio.run(session(1.0)) == [1.002]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timerfd is Linux only")
+@pytest.mark.parametrize("spin_s", [0.0, 0.0005, 0.0015])
+async def test_timerfd_is_armed_the_spin_window_before_the_deadline(spin_s: float) -> None:
+    clock = RealClock(spin_s=spin_s)
+    assert clock.mode == ("timerfd+spin" if spin_s else "timerfd")
+    timer = clock._timer
+    assert timer is not None
+    armed: list[float] = []
+    arm = timer.arm
+
+    def recording_arm(deadline_s: float) -> None:
+        armed.append(deadline_s)
+        arm(deadline_s)
+
+    timer.arm = recording_arm  # type: ignore[method-assign]
+    try:
+        deadline = clock.now() + 0.005
+        await clock.sleep_until(deadline)
+        assert clock.now() >= deadline
+        assert armed == [deadline - spin_s]
+        if spin_s == 0.0:
+            assert clock.spun_s == 0.0
+    finally:
+        clock.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timerfd is Linux only")
+async def test_a_deadline_inside_the_spin_window_is_spun_for_without_the_timer() -> None:
+    clock = RealClock(spin_s=0.05)
+    timer = clock._timer
+    assert timer is not None
+
+    def refuse(deadline_s: float) -> None:
+        raise AssertionError("the timer must not be armed inside the spin window")
+
+    timer.arm = refuse  # type: ignore[method-assign]
+    try:
+        deadline = clock.now() + 0.003
+        await clock.sleep_until(deadline)
+        assert clock.now() >= deadline
+        assert clock.spun_s > 0.0
+    finally:
+        clock.close()
+
+
+async def test_sleep_fallback_sleeps_until_the_spin_window(monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = RealClock(use_timerfd=False, spin_s=0.004)
+    slept: list[float] = []
+    real_sleep = asyncio.sleep
+
+    async def recording_sleep(delay: float) -> None:
+        slept.append(delay)
+        await real_sleep(delay)
+
+    monkeypatch.setattr(asyncio, "sleep", recording_sleep)
+    start = clock.now()
+    deadline = start + 0.010
+    await clock.sleep_until(deadline)
+    assert clock.now() >= deadline
+    assert len(slept) == 1
+    assert 0.0 < slept[0] <= deadline - 0.004 - start
+
+
+async def test_between_ticks_runs_before_each_wait_with_the_deadline() -> None:
+    seen: list[float] = []
+    clock = RealClock(spin_s=0.0, between_ticks=seen.append)
+    try:
+        deadline = clock.now() + 0.002
+        await clock.sleep_until(deadline)
+        await clock.sleep_until(clock.now() - 1.0)  # a passed deadline: no slack, no call
+        assert seen == [deadline]
+    finally:
+        clock.close()
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -0.001])
+def test_real_clock_rejects_a_bad_spin_window(bad: float) -> None:
+    with pytest.raises(ValueError, match="spin_s"):
+        RealClock(spin_s=bad)

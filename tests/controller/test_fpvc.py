@@ -616,7 +616,8 @@ def test_plan_velocity_is_desired_velocity_as_a_tuple(
         full.jacobian_point_mm,
     )  # fmt: skip
     if not params.feedforward:
-        assert plan.jacobian_point_mm is point
+        # Equal, not necessarily the same object: the compiled core re-boxes tuples of floats.
+        assert plan.jacobian_point_mm == point
     passive = passive_velocity(point, trajectory, 60.0, direction, params, located=located)
     planned = plan_passive_velocity(point, trajectory, 60.0, direction, params, located=located)
     assert planned == (

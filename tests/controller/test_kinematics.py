@@ -574,10 +574,17 @@ def test_geometry_allows_zero_offsets_but_not_negative(field: str) -> None:
         dataclasses.replace(G, **{field: -1.0})
 
 
-@pytest.mark.parametrize("value", [math.nan, math.inf, True, "650"])
+@pytest.mark.parametrize("value", [math.nan, math.inf, True])
 def test_geometry_rejects_non_finite_or_non_numbers(value: object) -> None:
     with pytest.raises(KinematicsError, match="l1_mm"):
         dataclasses.replace(G, l1_mm=value)
+
+
+def test_geometry_rejects_a_string() -> None:
+    # The compiled core's typed constructor refuses it before __post_init__ (TypeError); the
+    # sources raise KinematicsError. Device files are checked before either (DeviceError).
+    with pytest.raises((KinematicsError, TypeError)):
+        dataclasses.replace(G, l1_mm="650")
 
 
 def test_geometry_rejects_empty_stroke_and_bad_condition_bound() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -98,6 +99,13 @@ def test_options_are_checked() -> None:
         ControllerOptions(**{**base, "backend_url": "h:1"})
     with pytest.raises(ValueError, match="--watchdog"):
         ControllerOptions(**base, watchdog_s=0.001)
+    with pytest.raises(ValueError, match="--spin"):
+        ControllerOptions(**base, spin_s=-0.0001)
+    with pytest.raises(ValueError, match="--spin"):
+        ControllerOptions(**base, spin_s=0.002)  # not below the period
+    with pytest.raises(ValueError, match="--cpu"):
+        ControllerOptions(**base, cpu=-1)
+    ControllerOptions(**base, spin_s=0.0, cpu=min(os.sched_getaffinity(0)))
 
 
 async def test_a_session_runs_with_the_virtual_patient_pedalling(
@@ -243,6 +251,8 @@ async def test_the_view_process_is_fed_snapshots_and_announced_in_hello(
         (["--robot-token-file", "{tmp}/empty"], "is empty"),
         (["--robot-token-file", "{tmp}/token", "--link-hold", "0"], "--link-hold"),
         (["--robot-token-file", "{tmp}/token", "--period", "0.5"], "--period"),
+        (["--robot-token-file", "{tmp}/token", "--spin", "0.002"], "--spin"),
+        (["--robot-token-file", "{tmp}/token", "--cpu", "4096"], "--cpu"),
     ],
 )
 def test_the_command_line_refuses_bad_input_in_one_line(
@@ -274,3 +284,21 @@ def test_an_unusable_data_directory_ends_the_command_in_one_line(
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("helrr controller: error: journal directory")
     assert not any("Traceback" in line for line in err)
+
+
+def test_the_real_time_options_reach_the_clock_and_the_collector(tmp_path: Path) -> None:
+    base: dict[str, Any] = {
+        "device_path": DEFAULT_DEVICE_PATH, "backend_url": "http://h:1", "token": "t",
+        "data_dir": tmp_path, "view_port": None,
+    }  # fmt: skip
+    app = ControllerApp(ControllerOptions(**base, realtime=True, spin_s=0.0003))
+    try:
+        assert app.clock.spin_s == 0.0003
+        assert app.tick_gc is not None and app.clock.between_ticks is app.tick_gc
+    finally:
+        app.clock.close()
+    plain = ControllerApp(ControllerOptions(**base, realtime=False))
+    try:
+        assert plain.tick_gc is None and plain.clock.between_ticks is None
+    finally:
+        plain.clock.close()

@@ -1,0 +1,150 @@
+"""The per-tick pure core and its compiled build (docs/realtime.md).
+
+The modules in ``CORE_MODULES`` (kinematics, trajectory, FPVC, command limiter, supervisor,
+Kalman filter) are plain, strictly typed Python. ``scripts/build_core.py`` (run by
+``./scripts/setup`` and the Dockerfile) compiles them ahead of time with mypyc into extension
+modules beside their sources (``controller/kinematics.cpython-311-….so`` next to
+``kinematics.py``); Python's import system prefers an extension module to a source file of the
+same name, so a build, when present, is used everywhere, and the sources are the fallback when
+there is none. The sources stay the reference: ``HELRR_PURE_CORE=1`` makes a process import
+them even when a build is present (``install_pure_finder``), and the tests load both side by side
+and require the same results. A build older than its sources (``build_state() == "stale"``,
+checked against the SHA-256 stamp the build writes) is never used: ``import controller`` then
+imports the sources, with one warning to rebuild.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from types import ModuleType
+from typing import Final
+
+CORE_MODULES: Final = (
+    "controller.kinematics",
+    "controller.trajectory",
+    "controller.fpvc",
+    "controller.limiter",
+    "controller.safety",
+    "controller.kalman",
+)
+"""The modules compiled by ``scripts/build_core.py``, in import order."""
+
+PURE_ENV: Final = "HELRR_PURE_CORE"
+"""Set to ``1`` to import the core's Python sources even where a compiled build exists."""
+
+PACKAGE_DIR: Final = Path(__file__).resolve().parent
+
+STAMP_PATH: Final = PACKAGE_DIR / "core-build.json"
+"""Written with every compiled build: the SHA-256 of each source it was compiled from."""
+
+
+def source_path(module: str) -> Path:
+    """The Python source file of a core module."""
+    return PACKAGE_DIR / (module.rpartition(".")[2] + ".py")
+
+
+def source_digests() -> dict[str, str]:
+    """SHA-256 (hex) of each core module's source, as the build stamp records them."""
+    return {
+        name: hashlib.sha256(source_path(name).read_bytes()).hexdigest() for name in CORE_MODULES
+    }
+
+
+def write_stamp() -> None:
+    """Record the sources a build is being made from (by the build, before compiling)."""
+    STAMP_PATH.write_text(json.dumps(source_digests(), indent=1, sort_keys=True) + "\n")
+
+
+def extension_paths() -> list[Path]:
+    """The compiled build's files present beside the sources (empty without a build)."""
+    names = {name.rpartition(".")[2] for name in CORE_MODULES} | {"_core__mypyc"}
+    return sorted(
+        path
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES
+        for path in PACKAGE_DIR.glob(f"*{suffix}")
+        if path.name[: -len(suffix)] in names
+    )
+
+
+def build_state() -> str:
+    """``"none"`` (no compiled build), ``"current"`` or ``"stale"`` (the sources changed since
+    the build, or the build has no stamp: the sources must be used, not the build)."""
+    if not extension_paths():
+        return "none"
+    try:
+        stamp = json.loads(STAMP_PATH.read_text())
+    except (OSError, ValueError):
+        return "stale"
+    return "current" if stamp == source_digests() else "stale"
+
+
+class PureSourceFinder(importlib.abc.MetaPathFinder):
+    """Finds the core modules' ``.py`` sources, ahead of any compiled extension module."""
+
+    def find_spec(
+        self,
+        fullname: str,
+        path: Sequence[str] | None,
+        target: ModuleType | None = None,
+    ) -> importlib.machinery.ModuleSpec | None:
+        if fullname not in CORE_MODULES:
+            return None
+        return importlib.util.spec_from_file_location(fullname, source_path(fullname))
+
+
+def install_pure_finder() -> None:
+    """Make this process import the core's sources (idempotent; before the core is imported)."""
+    if not any(isinstance(finder, PureSourceFinder) for finder in sys.meta_path):
+        sys.meta_path.insert(0, PureSourceFinder())
+
+
+def compiled_modules() -> dict[str, bool]:
+    """For each core module (imported now if it was not yet): loaded from a compiled build?"""
+    result: dict[str, bool] = {}
+    for name in CORE_MODULES:
+        module = importlib.import_module(name)
+        result[name] = isinstance(
+            getattr(module, "__loader__", None), importlib.machinery.ExtensionFileLoader
+        )
+    return result
+
+
+def describe() -> str:
+    """One line for logs and benches: which form of the core this process runs."""
+    flags = compiled_modules()
+    if all(flags.values()):
+        return "compiled core (mypyc)"
+    if not any(flags.values()):
+        if os.environ.get(PURE_ENV) == "1":
+            reason = f"{PURE_ENV}=1"
+        else:
+            reason = {"none": "no compiled build", "stale": "the compiled build is stale"}.get(
+                build_state(), "compiled build not loaded"
+            )
+        return f"pure-Python core ({reason})"
+    pure = ", ".join(name.rpartition(".")[2] for name, flag in flags.items() if not flag)
+    return f"partly compiled core (pure: {pure})"
+
+
+__all__ = [
+    "CORE_MODULES",
+    "PURE_ENV",
+    "STAMP_PATH",
+    "PureSourceFinder",
+    "build_state",
+    "compiled_modules",
+    "describe",
+    "extension_paths",
+    "install_pure_finder",
+    "source_digests",
+    "source_path",
+    "write_stamp",
+]

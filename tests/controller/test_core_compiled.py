@@ -1,0 +1,287 @@
+"""The compiled pure core gives bit-identical results to its Python sources (controller.core).
+
+The Python sources are loaded a second time, as a world of their own (every ``controller.*``
+module imported afresh with ``PureSourceFinder`` ahead of the compiled build), and the same
+randomised inputs go through both worlds: kinematics, the path, the FPVC planner, the command
+limiter, the supervisor over a sequence of ticks and the Kalman filter. Floats are compared by
+their bits (``float.hex``), exceptions by type and message. Without a compiled build the
+comparison tests skip (``scripts/build_core.py`` makes one); the fallback tests run always.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import importlib
+import math
+import os
+import subprocess
+import sys
+from types import ModuleType, SimpleNamespace
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from controller import core
+
+WORLD_MODULES = (
+    "kinematics", "trajectory", "fpvc", "limiter", "safety", "kalman", "device", "session",
+)  # fmt: skip
+
+
+def _load_pure_world() -> SimpleNamespace:
+    saved = {name: mod for name, mod in sys.modules.items() if name.startswith("controller.")}
+    for name in saved:
+        del sys.modules[name]
+    finder = core.PureSourceFinder()
+    sys.meta_path.insert(0, finder)
+    try:
+        modules = {short: importlib.import_module(f"controller.{short}") for short in WORLD_MODULES}
+    finally:
+        sys.meta_path.remove(finder)
+        for name in [name for name in sys.modules if name.startswith("controller.")]:
+            del sys.modules[name]
+        sys.modules.update(saved)
+        # Importing a submodule also set it as an attribute of its package: put ours back.
+        for name, module in saved.items():
+            package, _, child = name.rpartition(".")
+            if package in sys.modules:
+                setattr(sys.modules[package], child, module)
+    return SimpleNamespace(**modules)
+
+
+def _compiled_world() -> SimpleNamespace:
+    return SimpleNamespace(
+        **{short: importlib.import_module(f"controller.{short}") for short in WORLD_MODULES}
+    )
+
+
+COMPILED = all(core.compiled_modules().values())
+needs_build = pytest.mark.skipif(
+    not COMPILED, reason="no compiled core here (scripts/build_core.py builds it)"
+)
+PURE = _load_pure_world() if COMPILED else None
+NATIVE = _compiled_world()
+
+
+def plain(value: Any) -> Any:
+    """A comparable, type-blind form: floats by their bits, containers and records by value."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, enum.Enum):
+        return ("enum", type(value).__name__, plain(value.value))
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float):
+        return float.hex(value)
+    if isinstance(value, tuple | list):
+        return tuple(plain(item) for item in value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        fields = dataclasses.fields(value)
+        return (type(value).__name__, *(plain(getattr(value, f.name)) for f in fields))
+    raise TypeError(f"no plain form for {type(value).__name__}")
+
+
+def run(fn: Any) -> Any:
+    try:
+        return plain(fn())
+    except (ValueError, ArithmeticError) as exc:
+        return ("raised", type(exc).__name__, str(exc))
+
+
+def both(fn: Any) -> None:
+    """Run ``fn(world)`` in the pure and the compiled world; the results must be identical."""
+    assert PURE is not None
+    assert run(lambda: fn(PURE)) == run(lambda: fn(NATIVE))
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+offset = st.floats(-40.0, 40.0)
+force = st.floats(-250.0, 250.0) | st.sampled_from([0.0, 10.0, -10.0, 1e-300, math.nan])
+speed = st.floats(-400.0, 400.0)
+vec = st.tuples(speed, speed, speed)
+angle = st.floats(0.0, 2.0 * math.pi)
+direction = st.sampled_from(["ccw", "cw"])
+path_kind = st.sampled_from(["circle", "line"])
+
+
+def pedal_point(world: SimpleNamespace, theta: float, dr: float, dx: float) -> tuple[float, ...]:
+    circle = world.trajectory.DEFAULT_CIRCLE
+    cx, cy, cz = circle.center
+    r = circle.radius_mm + dr
+    return (cx + dx, cy + r * math.cos(theta), cz + r * math.sin(theta))
+
+
+def path(world: SimpleNamespace, kind: str) -> Any:
+    return world.trajectory.DEFAULT_CIRCLE if kind == "circle" else world.trajectory.DEFAULT_LINE
+
+
+def params(world: SimpleNamespace, feedforward: bool, end_approach_s: float) -> Any:
+    return world.fpvc.FPVCParams(feedforward=feedforward, end_approach_s=end_approach_s)
+
+
+SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@needs_build
+@SETTINGS
+@given(theta=angle, dr=offset, dx=offset, v=vec)
+def test_kinematics_identical(theta: float, dr: float, dx: float, v: tuple[float, ...]) -> None:
+    def fk(w: SimpleNamespace) -> Any:
+        geometry = w.device.load_default_device().geometry
+        lengths = w.kinematics.inverse(pedal_point(w, theta, dr, dx), geometry)
+        pedal, angles = w.kinematics.forward_angles(lengths, geometry)
+        return (
+            lengths,
+            pedal,
+            w.kinematics.forward(lengths, geometry),
+            w.kinematics.actuator_velocities(pedal, v, geometry, angles),
+            w.kinematics.actuator_velocities(pedal, v, geometry),
+        )
+
+    both(fk)
+
+
+@needs_build
+@SETTINGS
+@given(theta=angle, dr=offset, dx=offset, kind=path_kind)
+def test_path_locate_identical(theta: float, dr: float, dx: float, kind: str) -> None:
+    both(lambda w: path(w, kind).locate(pedal_point(w, theta, dr, dx)))
+
+
+@needs_build
+@SETTINGS
+@given(
+    theta=angle, dr=offset, dx=offset, mcf=force, kind=path_kind, way=direction,
+    feedforward=st.booleans(), end_s=st.sampled_from([0.0, 0.1, 0.5]),
+    passive_speed=st.floats(1.0, 200.0),
+)  # fmt: skip
+def test_planner_identical(  # noqa: PLR0917 - hypothesis passes what it draws by name
+    theta: float, dr: float, dx: float, mcf: float, kind: str, way: str, feedforward: bool,
+    end_s: float, passive_speed: float,
+) -> None:  # fmt: skip
+    def plan(w: SimpleNamespace) -> Any:
+        trajectory = path(w, kind)
+        p = pedal_point(w, theta, dr, dx)
+        where = trajectory.locate(p)
+        chosen = params(w, feedforward, end_s)
+        return (
+            w.fpvc.plan_velocity(p, mcf, trajectory, chosen, way, located=where),
+            w.fpvc.plan_velocity(p, mcf, trajectory, chosen, way),
+            w.fpvc.plan_passive_velocity(
+                p, trajectory, passive_speed, way, chosen, cpm_heading=-1, located=where
+            ),
+            w.fpvc.tangential_speed(abs(mcf) if math.isfinite(mcf) else 0.0, chosen),
+        )
+
+    both(plan)
+
+
+@needs_build
+@SETTINGS
+@given(
+    planned=vec, previous=vec,
+    lengths=st.tuples(*[st.floats(-50.0, 700.0)] * 3), period_s=st.sampled_from([0.002, 0.01]),
+)  # fmt: skip
+def test_limiter_identical(
+    planned: tuple[float, ...], previous: tuple[float, ...], lengths: tuple[float, ...],
+    period_s: float,
+) -> None:  # fmt: skip
+    def limit(w: SimpleNamespace) -> Any:
+        bounds = w.limiter.CommandLimits.for_device(w.device.load_default_device(), period_s)
+        return (bounds, w.limiter.limit_command(planned, previous, lengths, bounds))
+
+    both(limit)
+
+
+tick_inputs = st.fixed_dictionaries(
+    {
+        "theta": angle, "dr": offset, "dx": st.floats(-5.0, 5.0), "mcf": force,
+        "filtered": st.floats(-250.0, 250.0), "age_s": st.sampled_from([0.0, 0.001, 0.01, 1.0]),
+        "flags": st.sampled_from([1, 1, 1, 0, 3, 5, 9, 17]), "error_mm": st.floats(-60.0, 60.0),
+        "missed": st.integers(0, 12), "link_ok": st.booleans(), "estop": st.booleans(),
+        "velocity": vec, "commanded": vec,
+        "kinematics_error": st.sampled_from([None, None, None, "unreachable"]),
+    }
+)  # fmt: skip
+
+
+@needs_build
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ticks=st.lists(tick_inputs, min_size=1, max_size=80), session=st.booleans())
+def test_supervisor_sequence_identical(ticks: list[dict[str, Any]], session: bool) -> None:
+    def supervise(w: SimpleNamespace) -> Any:
+        device = w.device.load_default_device()
+        supervisor = w.safety.SafetySupervisor(
+            device.limits, device.geometry, w.session.SafetyConfig(), 0.002
+        )
+        s = w.safety.SafetyInputs(session_active=session, running=session)
+        verdicts = []
+        for k, t in enumerate(ticks):
+            now = k * 0.002
+            p = pedal_point(w, t["theta"], t["dr"], t["dx"])
+            s.tick, s.time_s, s.now_s = k, now, now
+            s.lengths_mm = w.kinematics.inverse(p, device.geometry)
+            s.velocities_mm_s, s.commanded_mm_s = t["velocity"], t["commanded"]
+            s.mcf_n, s.mcf_filtered_n = t["mcf"], t["filtered"]
+            s.timestamp_s = s.force_timestamp_s = now - t["age_s"]
+            s.flags, s.pedal_mm, s.error_mm = t["flags"], p, t["error_mm"]
+            s.kinematics_error, s.missed_deadlines = t["kinematics_error"], t["missed"]
+            s.link_ok, s.estop_requested = t["link_ok"], t["estop"]
+            verdicts.append(supervisor.check(s))
+            verdicts.append(supervisor.check_command(t["commanded"], k, now))
+        return (verdicts, supervisor.spasm_count)
+
+    both(supervise)
+
+
+@needs_build
+@SETTINGS
+@given(zs=st.lists(st.floats(-300.0, 300.0), min_size=1, max_size=200))
+def test_kalman_identical(zs: list[float]) -> None:
+    def filtered(w: SimpleNamespace) -> Any:
+        kalman = w.kalman.ScalarKalman()
+        return [kalman.update(z) for z in zs]
+
+    both(filtered)
+
+
+@needs_build
+def test_the_worlds_really_differ() -> None:
+    # The comparison means something only if one side is the build and the other the sources.
+    assert PURE is not None
+    for short in ("kinematics", "fpvc", "safety", "limiter"):
+        native: ModuleType = getattr(NATIVE, short)
+        pure: ModuleType = getattr(PURE, short)
+        assert str(native.__file__).endswith(".so"), native.__file__
+        assert str(pure.__file__).endswith(".py"), pure.__file__
+
+
+def _describe(env: dict[str, str]) -> str:
+    code = "from controller import core; print(core.describe())"
+    result = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    return result.stdout.strip()
+
+
+def test_pure_env_forces_the_sources() -> None:
+    env = {**os.environ, core.PURE_ENV: "1"}
+    assert _describe(env) == f"pure-Python core ({core.PURE_ENV}=1)"
+
+
+def test_a_stale_build_is_not_used(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Any
+) -> None:
+    # A stamp that does not match the sources (a source edited after the build) makes the
+    # package fall back to the sources, whether or not a build is present.
+    monkeypatch.setattr(core, "STAMP_PATH", tmp_path / "stamp.json")
+    (tmp_path / "stamp.json").write_text('{"controller.kinematics": "0"}')
+    monkeypatch.setattr(core, "extension_paths", lambda: [tmp_path / "kinematics.so"])
+    assert core.build_state() == "stale"
+    core.write_stamp()
+    assert core.build_state() == "current"
+    monkeypatch.setattr(core, "extension_paths", list)
+    assert core.build_state() == "none"
