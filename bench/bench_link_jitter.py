@@ -17,8 +17,9 @@ It prints per case the lateness of each tick start after its deadline on the loo
 (t0 + k·T) and the deviation of each period from T, p50 / p99 / max in ms, the ticks that began
 a whole period late (overruns) and this process's CPU share. The DESIGN target: p99 lateness
 below half a period with the view open and a browser connected. ``--realtime`` runs the loop
-under SCHED_FIFO (granted only with the privilege; the view and browsers stay at normal
-priority).
+with the controller's real-time set-up (SCHED_FIFO, mlockall, the garbage collector between
+ticks; granted only with the privilege; the view and browsers stay at normal priority); the
+clock spins the last 0.5 ms before each deadline either way (``RealClock``'s default).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -33,9 +35,10 @@ from pathlib import Path
 import numpy as np
 from bench_link_latency import Rig, StampedRobot, machine_line, until
 
-from controller.clock import RealClock, request_realtime_priority
+from controller.clock import RealClock
 from controller.device import load_default_device
 from controller.loop import ControlLoop
+from controller.realtime import TickGc, prepare_realtime
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
 from controller.session import SafetyConfig, SessionSpec, TrajectorySpec
@@ -58,12 +61,15 @@ def figures(robot: StampedRobot, period_s: float) -> dict[str, float]:
         "err_p99": float(np.percentile(error_ms, 99)),
         "err_max": float(error_ms.max()),
         "overruns": float(np.count_nonzero(late_ms >= period_s * 1e3)),
+        "late_15_per_10k": float(np.count_nonzero(late_ms > 1.5 * period_s * 1e3))
+        * 10_000 / len(late_ms),
     }
 
 
 async def bare_loop(seconds: float, period_s: float, realtime: bool) -> dict[str, float]:
     device = load_default_device()
-    clock = RealClock()
+    tick_gc = TickGc() if realtime else None
+    clock = RealClock(between_ticks=tick_gc)
     patient = VirtualPatient(seed=0)
     sim = SimRobot(device, clock.now, patient=patient)
     sim.place(DEFAULT_CIRCLE.point_at(0.0))
@@ -72,7 +78,7 @@ async def bare_loop(seconds: float, period_s: float, realtime: bool) -> dict[str
     loop = ControlLoop(robot, device, clock, period_s=period_s, safety=relaxed)
     robot.loop = loop
     if realtime:
-        request_realtime_priority()
+        prepare_realtime(tick_gc=tick_gc)  # as helrr controller: FIFO, mlockall, GC
     try:
         await loop.run(until=lambda: loop.state is State.READY, max_ticks=100)
         spec = SessionSpec(
@@ -88,6 +94,8 @@ async def bare_loop(seconds: float, period_s: float, realtime: bool) -> dict[str
         cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
     finally:
         clock.close()
+        if tick_gc is not None:
+            tick_gc.stop()
     return {**figures(robot, period_s), "cpu": cpu}
 
 
@@ -132,7 +140,7 @@ def main() -> None:
     print(f"T = {args.period_ms:g} ms, {args.seconds:g} s per case, SCHED_FIFO "
           f"{'asked for' if args.realtime else 'not asked for'}")  # fmt: skip
     print(f"{'case':9s} {'ticks':>6s} | {'late p50':>8s} {'p99':>6s} {'max':>6s} | "
-          f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'overruns':>8s} "
+          f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'>1.5T/10k':>9s} {'overruns':>8s} "
           f"{'CPU':>5s}")  # fmt: skip
     for case in args.cases:
         if case == "loop":
@@ -141,9 +149,11 @@ def main() -> None:
             result = asyncio.run(controller(case, args.seconds, period_s, args.realtime))
         print(f"{case:9s} {result['ticks']:6.0f} | {result['late_p50']:8.3f} "
               f"{result['late_p99']:6.3f} {result['late_max']:6.2f} | {result['err_p50']:10.3f} "
-              f"{result['err_p99']:6.3f} {result['err_max']:6.2f} | {result['overruns']:8.0f} "
+              f"{result['err_p99']:6.3f} {result['err_max']:6.2f} | "
+              f"{result['late_15_per_10k']:9.1f} {result['overruns']:8.0f} "
               f"{result['cpu'] * 100:4.0f}%")  # fmt: skip
-    print("(times in ms; late = tick start after its deadline t0 + k·T)")
+    print("(times in ms; late = tick start after its deadline t0 + k·T; load average now "
+          + ", ".join(f"{x:.2f}" for x in os.getloadavg()) + ")")  # fmt: skip
 
 
 if __name__ == "__main__":

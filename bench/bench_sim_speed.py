@@ -19,6 +19,7 @@ import platform
 import pstats
 import time
 
+from controller import core
 from controller.clock import SimClock
 from controller.device import load_default_device
 from controller.loop import ControlLoop, SessionSummary, run_session
@@ -72,6 +73,7 @@ def main() -> None:
         f"{platform.python_version()}, {os.cpu_count()} CPUs, load average "
         + ", ".join(f"{x:.2f}" for x in os.getloadavg())
     )
+    print(f"{core.describe()} (HELRR_PURE_CORE=1 runs the sources)")
     if args.profile:
         profiler = cProfile.Profile()
         profiler.enable()

@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from functools import cached_property
 from typing import Final, NamedTuple
 
 import numpy as np
@@ -139,10 +138,22 @@ class Geometry:
                 f"annulus wider than twice the {REACH_MARGIN_MM} mm margin"
             )
 
-    @cached_property
+    @property
     def _derived(self) -> _Derived:
-        # cached_property writes the instance __dict__ directly, so it works on a frozen
-        # dataclass and stays out of fields(), equality and hashing.
+        # Cached beside the class, not in the instance: it stays out of fields(), equality and
+        # hashing, and the compiled core's Geometry has no instance __dict__ (where a
+        # cached_property would recompute on every read). The cache keeps its geometries alive,
+        # so an id is never reused while cached; it is bounded (a handful in real use).
+        entry = _DERIVED_CACHE.get(id(self))
+        if entry is not None:
+            return entry[1]
+        derived = self._compute_derived()
+        if len(_DERIVED_CACHE) >= _DERIVED_CACHE_SIZE:
+            _DERIVED_CACHE.clear()
+        _DERIVED_CACHE[id(self)] = (self, derived)
+        return derived
+
+    def _compute_derived(self) -> _Derived:
         big_a = math.hypot(self.m1_mm, self.a3_mm)
         big_b = math.hypot(self.m2_mm, self.b3_mm)
         r_min = abs(self.l1_mm - self.l2_mm) + REACH_MARGIN_MM
@@ -185,7 +196,9 @@ class Geometry:
         )
 
 
-class _Derived(NamedTuple):
+@dataclass(frozen=True, slots=True)
+class _Derived:
+    # A slotted dataclass, not a NamedTuple: the compiled core reads its fields natively.
     r1: float  # |B B₁ O| lever of actuator 1: √(b1² + l_OB²), mm
     theta1: float  # atan2(l_OB, b1), rad
     big_a: float  # A = √(m1² + a3²), mm
@@ -220,6 +233,10 @@ class _Derived(NamedTuple):
     a2_l_ob: float  # a2·l_OB, mm²
     a2_b2: float  # a2·b2, mm²
     minus_a_b: float  # −A·B, mm²
+
+
+_DERIVED_CACHE_SIZE: Final = 256
+_DERIVED_CACHE: dict[int, tuple[Geometry, _Derived]] = {}
 
 
 DEFAULT_GEOMETRY: Final = Geometry(
