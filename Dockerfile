@@ -7,7 +7,7 @@ FROM python:3.11 AS wheel
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
 COPY . .
-RUN pip install "mypy~=1.17" . \
+RUN pip install "mypy~=1.17" "setuptools>=69" wheel . \
     && HELRR_COMPILE_CORE=1 pip wheel --no-build-isolation --no-deps --wheel-dir /wheels . \
     && python -m zipfile -l /wheels/*.whl | grep -q 'controller/kinematics\..*\.so'
 

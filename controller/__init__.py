@@ -2,8 +2,10 @@
 
 Layout (dependencies point downwards only; nothing here imports ``backend``):
 
-- pure core, no I/O: ``kinematics``, ``device`` (device-file model), ``trajectory``, ``fpvc``,
-  ``kalman``, ``features``, ``safety``, ``states``, ``telemetry`` (sample layout)
+- pure core, no I/O: ``kinematics``, ``device`` (device-file model), ``trajectory``, ``fpvc``
+  (``fpvc_params``), ``limiter``, ``kalman``, ``features``, ``safety``, ``states``,
+  ``telemetry`` (sample layout); the per-tick part is compiled with mypyc when built (``core``)
+- timing: ``clock`` (virtual and real time), ``realtime`` (priority, memory, GC, CPU)
 - adapters: ``robot`` (the Robot protocol, ``SimRobot``, the virtual patient, drivers),
   ``loop`` (the asyncio runner), ``experiments`` (the paper's experiments), ``cli``
 """
