@@ -10,17 +10,12 @@ Layout (dependencies point downwards only; nothing here imports ``backend``):
   ``loop`` (the asyncio runner), ``experiments`` (the paper's experiments), ``cli``
 """
 
-import logging as _logging
 import os as _os
 
 from controller import core as _core
 
-# A compiled core is used only when it was built from the sources beside it (controller.core).
-if _os.environ.get(_core.PURE_ENV) == "1":
+# A compiled core is used only when it was built from the sources beside it (controller.core);
+# a stale one is reported by core.describe() (helrr controller logs it at start), not here: an
+# import must not write to stderr.
+if _os.environ.get(_core.PURE_ENV) == "1" or _core.build_state() == "stale":
     _core.install_pure_finder()
-elif _core.build_state() == "stale":
-    _core.install_pure_finder()
-    _logging.getLogger(__name__).warning(
-        "the compiled core is older than its sources and is not used; rebuild it with "
-        "./scripts/setup (or scripts/build_core.py)"
-    )

@@ -10,7 +10,7 @@ there is none. The sources stay the reference: ``HELRR_PURE_CORE=1`` makes a pro
 them even when a build is present (``install_pure_finder``), and the tests load both side by side
 and require the same results. A build older than its sources (``build_state() == "stale"``,
 checked against the SHA-256 stamp the build writes) is never used: ``import controller`` then
-imports the sources, with one warning to rebuild.
+imports the sources, and ``describe()`` says why (``helrr controller`` logs it at start).
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-# This process only reads the sources; a stale build must not warn here (it is being replaced).
+# This process only reads the sources: the build it replaces must not be loaded here.
 os.environ["HELRR_PURE_CORE"] = "1"
 
 from controller import core  # noqa: E402 - the checkout's own package, not an installed one

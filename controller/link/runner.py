@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
+from controller import core
 from controller.clock import DEFAULT_SPIN_S, RealClock
 from controller.device import DeviceConfig, load_device
 from controller.fpvc import DEFAULT_PARAMS, Direction
@@ -203,6 +204,7 @@ class ControllerApp:
         logger.info("controller for %r (%s driver) at %.0f Hz, backend %s, view %s",
                     self.device.name, self.device.driver, 1.0 / options.period_s,
                     self.client.url, f"port {view_port}" if view_port else "off")  # fmt: skip
+        logger.info("per-tick pure core: %s", core.describe())
         tasks = [
             asyncio.create_task(self.loop.run(), name="helrr-control-loop"),
             asyncio.create_task(self.client.run(), name="helrr-link"),
