@@ -382,8 +382,11 @@ class LinkConnection:
             self.hub.publish_session_status(session_id, status, reason=reason)
 
     def _observe_event(self, link: RobotLink, event: Event, outcome: _Outcome) -> None:
+        latch_changed = link.observe_latch(event)
         if event.kind == "state" and event.state is not None:
             link.observe_state(event.state, event.session_id)
+            self.hub.update_presence(link)
+        elif latch_changed:
             self.hub.update_presence(link)
         if outcome.parameter_change is not None:
             request_id, change_id = outcome.parameter_change

@@ -59,6 +59,7 @@ from backend.audit import SYSTEM_ACTOR
 from backend.errors import ApiError, Conflict
 from backend.link.live import (
     ROBOTS_CHANNEL,
+    SESSIONS_CHANNEL,
     LiveFanOut,
     LocalBroker,
     RedisBroker,
@@ -71,7 +72,7 @@ from backend.security import Clock
 from backend.settings import Settings
 from backend.telemetry_store import expected_from_summary, seal_session
 from controller.fpvc import FPVCParams
-from controller.link.messages import SetParams, Status, encode, parse_backend_message
+from controller.link.messages import Event, SetParams, Status, encode, parse_backend_message
 
 logger = logging.getLogger(__name__)
 
@@ -83,6 +84,8 @@ THREAD_DRAIN_S: Final = 10.0
 """How long closing the hub waits for database work still running in threads."""
 """Extra wait for a command relayed through Redis (two hops)."""
 LIVE_SESSION_STATUSES: Final = ("running", "paused")
+LATCHED_STATES: Final = frozenset({"fault", "estop"})
+"""Controller states that hold the robot until a reset."""
 MAX_TRACKED_SESSIONS: Final = 10_000
 """Sessions whose live progress is remembered (the oldest is forgotten first)."""
 
@@ -211,6 +214,13 @@ class RobotLink:
         self.session_id = session_id
         self.connected_at = connected_at
         self.last_status: dict[str, Any] | None = None
+        self.cause: dict[str, Any] | None = (
+            {"state": state, "kind": state, "message": "it was latched before it connected",
+             "session_id": session_id, "time_s": None}
+            if state in LATCHED_STATES else None
+        )  # fmt: skip
+        """Why the robot is latched in fault or e-stop (see :meth:`observe_latch`), else None."""
+        self._last_safety: dict[str, Any] | None = None
         self.loop = asyncio.get_running_loop()
         self._send_text = send_text
         self._close = close
@@ -273,6 +283,32 @@ class RobotLink:
         ):
             pending.resolve(CommandResult(pending.request_id, "done", state=state))
 
+    def observe_latch(self, event: Event) -> bool:
+        """Keep the cause of a latched state from the controller's events: the last safety
+        event before a state event into fault or estop (or that state change itself), cleared
+        when the robot leaves the latch. Returns whether the cause changed."""
+        before = self.cause
+        if event.kind == "safety" and event.safety is not None:
+            self._last_safety = {
+                "kind": event.safety.kind,
+                "message": event.safety.message,
+                "session_id": event.session_id,
+                "time_s": event.time_s,
+            }
+        elif event.kind == "state" and event.state is not None:
+            if event.state in LATCHED_STATES:
+                self.cause = {"state": event.state, **(self._last_safety or {
+                    "kind": event.state,
+                    "message": f"the controller went from {event.previous_state} to "
+                               f"{event.state}",
+                    "session_id": event.session_id,
+                    "time_s": event.time_s,
+                })}  # fmt: skip
+            else:
+                self.cause = None
+                self._last_safety = None
+        return self.cause != before
+
     def observe_parameter_change(self, request_id: str, change_id: int | None) -> bool:
         """The controller applied the parameter change of ``request_id`` (stored as
         ``change_id``); returns whether a command was waiting for it."""
@@ -309,6 +345,7 @@ class RobotPresence:
     view_port: int | None = None
     connected_at: str | None = None
     status: dict[str, Any] | None = None
+    cause: dict[str, Any] | None = None
     seen_monotonic_s: float = field(default=0.0, repr=False)
 
     def message(self) -> dict[str, Any]:
@@ -325,6 +362,7 @@ class RobotPresence:
             "view_port": self.view_port,
             "connected_at": self.connected_at,
             "status": self.status,
+            "cause": self.cause,
         }
 
 
@@ -569,12 +607,12 @@ class LinkHub:
     def publish_session_status(
         self, session_id: int, status: str, *, reason: str | None = None, **extra: Any
     ) -> None:
-        """Tell a session's viewers its new status (``session`` message)."""
-        self.publish_session(
-            session_id,
-            {"type": "session", "session_id": session_id, "status": status, "reason": reason,
-             **extra},
-        )  # fmt: skip
+        """Tell a session's viewers, and every page listing sessions, its new status
+        (``session`` message on the session's channel and on ``sessions``)."""
+        message = {"type": "session", "session_id": session_id, "status": status,
+                   "reason": reason, **extra}  # fmt: skip
+        self.publish_session(session_id, message)
+        self.publish(SESSIONS_CHANNEL, message)
 
     def _dispatch(self, channel: str, text: str) -> None:
         """Every message published anywhere arrives here (per worker)."""
@@ -600,6 +638,7 @@ class LinkHub:
             view_port=link.view_port if online else None,
             connected_at=link.connected_at.isoformat() if online else None,
             status=link.last_status if online else None,
+            cause=link.cause if online else None,
         )
         self.publish(ROBOTS_CHANNEL, presence.message())
 
@@ -618,6 +657,7 @@ class LinkHub:
                 view_port=data.get("view_port"),
                 connected_at=data.get("connected_at"),
                 status=data.get("status"),
+                cause=data.get("cause"),
                 seen_monotonic_s=time.monotonic(),
             )
         except (ValueError, KeyError, TypeError) as exc:
@@ -661,6 +701,7 @@ class LinkHub:
                 view_port=link.view_port,
                 connected_at=link.connected_at.isoformat(),
                 status=link.last_status,
+                cause=link.cause,
                 seen_monotonic_s=time.monotonic(),
             )
         if known is None:

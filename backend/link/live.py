@@ -7,6 +7,8 @@ Channels (names are plain text; with Redis they are prefixed by ``settings.redis
   ``status`` (the controller's status while it runs this session) and ``robot`` (its robot went
   on- or offline).
 - ``robots``: every robot's presence and status (``robot`` messages).
+- ``sessions``: every session's status changes (``session`` messages, as on its own channel),
+  for pages that list sessions or robots.
 - ``robot.<id>.command`` and ``reply.<worker>``: session commands relayed between workers
   (``backend.link.hub``); browsers never see these.
 
@@ -59,6 +61,7 @@ def session_channel(session_id: int) -> str:
 
 
 ROBOTS_CHANNEL: Final = "robots"
+SESSIONS_CHANNEL: Final = "sessions"
 
 
 def live_every(period_s: float, max_rate_hz: float = LIVE_MAX_RATE_HZ) -> int:
@@ -178,9 +181,12 @@ class LiveFanOut:
         self._channels: dict[str, set[ClientQueue]] = {}
         self._lock = threading.Lock()
 
-    def subscribe(self, channel: str, maxlen: int = CLIENT_QUEUE_MESSAGES) -> ClientQueue:
-        """A new queue receiving every message later delivered on ``channel``."""
-        queue = ClientQueue(maxlen)
+    def subscribe(
+        self, channel: str, maxlen: int = CLIENT_QUEUE_MESSAGES, *, queue: ClientQueue | None = None
+    ) -> ClientQueue:
+        """A queue receiving every message later delivered on ``channel``: a new one, or
+        ``queue`` (one browser's queue may follow several channels)."""
+        queue = ClientQueue(maxlen) if queue is None else queue
         with self._lock:
             self._channels.setdefault(channel, set()).add(queue)
         return queue

@@ -207,10 +207,39 @@ def test_the_robots_stream_lists_every_robot_and_follows_their_status(
             "type": "robot", "robot_id": robot.id, "name": robot.name, "online": False,
             "worker": presence["worker"], "state": None, "session_id": None,
             "software_version": "0.1.0-test", "view_port": None, "connected_at": None,
-            "status": None,
+            "status": None, "cause": None,
         }  # fmt: skip
         browser.send_text('{"type": "ping"}')
         assert receive_until(browser, "pong") == {"type": "pong"}
+
+
+def test_the_robots_stream_pushes_a_latch_with_its_cause_its_reset_and_session_changes(
+    client: TestClient, therapist_client: UserClient, db: Session, robot: Robot, robot_token: str
+) -> None:
+    session = make_session(db, robot=robot)
+    with (
+        therapist_client.websocket_connect("/api/v1/robots/live") as browser,
+        linked_robot(client, robot_token) as controller,
+    ):
+        receive_json(browser)
+        assert receive_until(browser, "robot")["cause"] is None
+        # A fault in a session: the safety event names the cause, the state event latches it.
+        controller.send(state_event(session.id, 0, 0, "running", "ready"))
+        assert receive_until(browser, "session")["status"] == "running"
+        controller.send(safety_event(session.id, 1, 40, kind="force_spike"))
+        controller.send(state_event(session.id, 2, 41, "fault", "running"))
+        while (latched := receive_until(browser, "robot"))["state"] != "fault":
+            pass
+        assert latched["cause"]["state"] == "fault"
+        assert latched["cause"]["kind"] == "force_spike"
+        assert latched["cause"]["session_id"] == str(session.id)
+        ended = receive_until(browser, "session")
+        assert (ended["session_id"], ended["status"]) == (session.id, "fault")
+        # The reset (a state event outside any session) clears it at once.
+        controller.send(state_event(None, 3, 50, "idle", "fault"))
+        while (reset := receive_until(browser, "robot"))["state"] != "idle":
+            pass
+        assert reset["cause"] is None
 
 
 def test_live_handshakes_need_a_sign_in_a_good_origin_and_a_real_session(

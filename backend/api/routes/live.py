@@ -23,7 +23,10 @@ Server → browser messages (JSON objects with ``type``):
   error_mm, speed_mm_s, mcf_n, cycles, overruns, dropped_samples}}`` (1–10 Hz).
 - ``robot``: a robot's presence: ``online`` (false: the link is lost; a session stream adds
   ``grace_s`` and ``abort_at``, when the session will be aborted unless the robot returns),
-  its ``state``, last ``status`` and ``view_port``.
+  its ``state``, last ``status``, ``view_port`` and ``cause`` (while it is latched in fault or
+  estop: ``{state, kind, message, session_id, time_s}`` of the safety event that latched it,
+  else null). ``/robots/live`` sends one on every state change and status (1–10 Hz).
+- ``session`` on ``/robots/live``: every session's status changes, as on its own stream.
 - ``dropped``: ``{"messages": n}`` — this browser fell behind and missed n messages.
 
 Browser → server: ``{"type": "ping"}`` is answered ``{"type": "pong"}``; anything else is
@@ -50,6 +53,7 @@ from backend.errors import ApiError
 from backend.link.hub import LinkHub, get_hub
 from backend.link.live import (
     ROBOTS_CHANNEL,
+    SESSIONS_CHANNEL,
     ClientQueue,
     encode_live,
     live_every,
@@ -183,7 +187,9 @@ async def _revalidate(websocket: WebSocket) -> str:
             return exc.reason
 
 
-async def _stream(websocket: WebSocket, hub: LinkHub, channel: str, queue: ClientQueue) -> None:
+async def _stream(
+    websocket: WebSocket, hub: LinkHub, channels: tuple[str, ...], queue: ClientQueue
+) -> None:
     tasks = [
         asyncio.create_task(_pump(websocket, queue)),
         asyncio.create_task(_listen(websocket)),
@@ -197,14 +203,15 @@ async def _stream(websocket: WebSocket, hub: LinkHub, channel: str, queue: Clien
             elif not task.cancelled() and task.exception() is not None:
                 error = task.exception()
                 if not isinstance(error, WebSocketDisconnect | RuntimeError | OSError):
-                    logger.error("live stream %s failed", channel, exc_info=error)
+                    logger.error("live stream %s failed", channels[0], exc_info=error)
     finally:
         for task in tasks:
             task.cancel()
         for task in tasks:
             with suppress(asyncio.CancelledError, Exception):
                 await task
-        hub.live.unsubscribe(channel, queue)
+        for channel in channels:
+            hub.live.unsubscribe(channel, queue)
         if websocket.client_state == WebSocketState.CONNECTED:
             with suppress(Exception):
                 await websocket.close()
@@ -231,20 +238,24 @@ async def session_live(websocket: WebSocket, session_id: str) -> None:
         await _refuse(websocket, exc.reason)
         return
     await websocket.send_text(encode_live(hello))
-    await _stream(websocket, hub, channel, queue)
+    await _stream(websocket, hub, (channel,), queue)
 
 
 @router.websocket("/robots/live")
 async def robots_live(websocket: WebSocket) -> None:
-    """Every robot's presence and status as it changes (``robot`` messages)."""
+    """Every robot's presence and status as it changes (``robot`` messages) and every
+    session's status changes (``session`` messages)."""
     hub = get_hub(websocket)
     await websocket.accept()
+    channels = (ROBOTS_CHANNEL, SESSIONS_CHANNEL)
     queue = hub.live.subscribe(ROBOTS_CHANNEL)
+    hub.live.subscribe(SESSIONS_CHANNEL, queue=queue)
     try:
         hello = await run_in_threadpool(_robots_hello, websocket, hub)
     except _Refused as exc:
-        hub.live.unsubscribe(ROBOTS_CHANNEL, queue)
+        for channel in channels:
+            hub.live.unsubscribe(channel, queue)
         await _refuse(websocket, exc.reason)
         return
     await websocket.send_text(encode_live(hello))
-    await _stream(websocket, hub, ROBOTS_CHANNEL, queue)
+    await _stream(websocket, hub, channels, queue)
