@@ -26,8 +26,9 @@ logger = logging.getLogger(__name__)
 DEFAULT_DIST_DIR: Final = Path(__file__).resolve().parent.parent / "frontend" / "dist"
 """Where ``npm run build`` in ``frontend/`` puts the UI."""
 
-CLIENT_ROUTES: Final = frozenset({"", "login", "subjects", "sessions", "admin"})
-"""First path segments the UI routes itself (frontend/src/App.tsx)."""
+CLIENT_ROUTES: Final = frozenset({"", "login", "subjects", "sessions", "participation", "admin"})
+"""First path segments the UI routes itself (``ROUTES`` in frontend/src/routes.ts; a test checks
+that every route there is served)."""
 
 ASSET_CACHE: Final = "public, max-age=31536000, immutable"
 CONTENT_SECURITY_POLICY: Final = (

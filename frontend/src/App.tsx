@@ -1,4 +1,5 @@
 /** The application shell: sign-in gate, header with navigation and emergency stop, routes. */
+import type { VNode } from "preact";
 import { useEffect, useState } from "preact/hooks";
 import { onUnauthorized } from "./api/client";
 import { EStopButton } from "./components/EStop";
@@ -12,8 +13,10 @@ import {
   signOut,
   useAuth,
 } from "./lib/auth";
-import { isActive, useRobotLinks } from "./lib/robots";
+import { LatchNotice } from "./components/RobotState";
+import { isActive, isLatched, useLiveState } from "./lib/robots";
 import { linkClick, match, navigate, useLocation } from "./lib/router";
+import { ROUTES, type RoutePattern } from "./routes";
 import { AdminPage } from "./pages/Admin";
 import { LiveSessionPage } from "./pages/LiveSession";
 import { LoginPage } from "./pages/Login";
@@ -28,22 +31,31 @@ import { SubjectsPage } from "./pages/Subjects";
 
 onUnauthorized((error) => setUser(null, error.message));
 
+type Params = Record<string, string>;
+
+/** The page of each route (the sign-in page is the shell's, below). */
+const PAGES: Record<Exclude<RoutePattern, "/login">, (params: Params) => VNode> = {
+  "/": () => <SubjectsPage />,
+  "/subjects": () => <SubjectsPage />,
+  "/subjects/new": () => <SubjectFormPage subjectId={null} />,
+  "/subjects/:id/edit": (p) => <SubjectFormPage subjectId={Number(p.id)} />,
+  "/subjects/:id/participation": (p) => <ParticipationPage subjectId={Number(p.id)} />,
+  "/subjects/:id": (p) => <SubjectPage subjectId={Number(p.id)} />,
+  "/participation": () => <ParticipationPage subjectId={null} />,
+  "/sessions": () => <SessionsPage />,
+  "/sessions/new": () => <SessionSetupPage />,
+  "/sessions/:id/live": (p) => <LiveSessionPage sessionId={Number(p.id)} />,
+  "/sessions/:id/questionnaire": (p) => <QuestionnairePage sessionId={Number(p.id)} />,
+  "/sessions/:id/report": (p) => <ReportPage sessionId={Number(p.id)} />,
+  "/admin": () => <AdminPage />,
+};
+
 function Route({ path }: { path: string }) {
-  let params: Record<string, string> | null;
-  if (path === "/" || path === "/subjects") return <SubjectsPage />;
-  if (path === "/subjects/new") return <SubjectFormPage subjectId={null} />;
-  if ((params = match("/subjects/:id/edit", path))) return <SubjectFormPage subjectId={Number(params.id)} />;
-  if ((params = match("/subjects/:id/participation", path)))
-    return <ParticipationPage subjectId={Number(params.id)} />;
-  if ((params = match("/subjects/:id", path))) return <SubjectPage subjectId={Number(params.id)} />;
-  if (path === "/participation") return <ParticipationPage subjectId={null} />;
-  if (path === "/sessions") return <SessionsPage />;
-  if (path === "/sessions/new") return <SessionSetupPage />;
-  if ((params = match("/sessions/:id/live", path))) return <LiveSessionPage sessionId={Number(params.id)} />;
-  if ((params = match("/sessions/:id/questionnaire", path)))
-    return <QuestionnairePage sessionId={Number(params.id)} />;
-  if ((params = match("/sessions/:id/report", path))) return <ReportPage sessionId={Number(params.id)} />;
-  if (path === "/admin") return <AdminPage />;
+  for (const pattern of ROUTES) {
+    if (pattern === "/login") continue;
+    const params = pattern === "/" ? (path === "/" ? {} : null) : match(pattern, path);
+    if (params) return PAGES[pattern](params);
+  }
   return (
     <main class="page">
       <h1>Page not found</h1>
@@ -79,8 +91,10 @@ function IdleWarning() {
 
 function Header({ path }: { path: string }) {
   const { user } = useAuth();
-  const links = useRobotLinks();
-  const active = links.filter(isActive);
+  const live = useLiveState();
+  const robots = [...live.robots.values()];
+  const active = robots.filter(isActive);
+  const latched = robots.filter(isLatched);
   const nav = [
     { href: "/subjects", label: "Subjects" },
     { href: "/sessions", label: "Sessions" },
@@ -99,9 +113,10 @@ function Header({ path }: { path: string }) {
         ))}
       </nav>
       <div class="header-right">
-        {active.map((link) => (
-          <EStopButton robotId={link.robot_id} robotName={link.name} compact />
+        {active.map((robot) => (
+          <EStopButton robotId={robot.robot_id} robotName={robot.name} compact />
         ))}
+        {latched.map((robot) => <LatchNotice robot={robot} compact />)}
         <span class="who">
           {user?.display_name || user?.username} <span class="role">{user?.role}</span>
         </span>

@@ -3,6 +3,7 @@ changed (the API's 404s and 405s stay as they were)."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -51,6 +52,34 @@ def test_client_routes_answer_the_index_uncached(ui: TestClient, path: str) -> N
     assert response.headers["content-type"].startswith("text/html")
     assert response.headers["cache-control"] == "no-cache"
     assert "default-src 'self'" in response.headers["content-security-policy"]
+
+
+ROUTES_TS = Path(__file__).resolve().parents[2] / "frontend" / "src" / "routes.ts"
+
+
+def ui_routes() -> list[str]:
+    """The patterns of the UI's router (``ROUTES`` in frontend/src/routes.ts)."""
+    text = ROUTES_TS.read_text(encoding="utf-8")
+    body = text[text.index("export const ROUTES = [") : text.index("] as const")]
+    return re.findall(r'"(/[^"]*)"', body)
+
+
+def test_the_router_list_is_what_the_app_routes() -> None:
+    routes = ui_routes()
+    assert "/participation" in routes and "/sessions/:id/live" in routes
+    app = (ROUTES_TS.parent / "App.tsx").read_text(encoding="utf-8")
+    # The shell routes through the list only: no route literal of its own.
+    assert not re.search(r"match\(\s*\"/", app)
+    assert not re.search(r'path === "/(?!login")[a-z]', app)
+
+
+@pytest.mark.parametrize("pattern", ui_routes())
+def test_every_route_of_the_ui_router_serves_the_ui_on_reload(ui: TestClient, pattern: str) -> None:
+    path = re.sub(r":[a-z_]+", "7", pattern)
+    for url in (path, f"{path}?from=bookmark"):
+        response = ui.get(url)
+        assert response.status_code == 200, url
+        assert response.text == INDEX, url
 
 
 def test_every_client_route_prefix_is_served(ui: TestClient) -> None:

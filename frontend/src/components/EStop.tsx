@@ -1,10 +1,10 @@
 /**
  * The emergency stop: one click, no confirmation, accepted for any signed-in role. It stops
- * the robot (POST /robots/{id}/estop, or the session's estop) and latches it until a reset.
+ * the robot (POST /robots/{id}/estop, or the session's estop) and latches it until a reset;
+ * the pages learn the new state from the live state's push (lib/robots.ts).
  */
 import { api } from "../api/client";
 import { useAction } from "../lib/useApi";
-import { refreshRobotLinks } from "../lib/robots";
 import { ErrorNotice } from "./ErrorNotice";
 
 export interface EStopProps {
@@ -25,7 +25,6 @@ export function EStopButton(props: EStopProps) {
         } else {
           await api.post("/api/v1/robots/{robot_id}/estop", { path: { robot_id: props.robotId } });
         }
-        refreshRobotLinks();
         props.onDone?.();
       });
   return (

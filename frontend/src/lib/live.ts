@@ -6,6 +6,7 @@
 
 export type LiveMessage =
   | { type: "hello"; session: Record<string, unknown>; robot: RobotPresence | null; columns: string[]; every: number }
+  | { type: "hello"; robots: RobotPresence[]; session?: undefined }
   | { type: "telemetry"; session_id: number; seq: number; period_s: number; every: number; n_samples: number; columns: Record<string, (number | null)[]> }
   | { type: "event"; session_id: number; event: LiveEvent }
   | { type: "session"; session_id: number; status: string; reason?: string | null }
@@ -34,10 +35,21 @@ export interface RobotPresence {
   name?: string;
   online: boolean;
   state?: string | null;
+  session_id?: string | null;
   status?: RobotStatus | null;
   view_port?: number | null;
+  /** While latched in fault or estop: the safety event that latched it. */
+  cause?: RobotCause | null;
   grace_s?: number | null;
   abort_at?: string | null;
+}
+
+export interface RobotCause {
+  state: string;
+  kind: string;
+  message: string;
+  session_id?: string | null;
+  time_s?: number | null;
 }
 
 export interface LiveEvent {

@@ -1,59 +1,177 @@
 /**
- * The robots' link status (online, state, session), polled for every page that shows it: the
- * header's emergency stop and the session setup's robot list.
+ * The one place the UI learns what robots and sessions are doing now: the `/api/v1/robots/live`
+ * stream (backend/api/routes/live.py). Its `hello` is a full snapshot of every robot, sent on
+ * every (re)connect; `robot` messages push each robot's state, status and latch cause as they
+ * change; `session` messages push every session's status changes. Every page that shows a
+ * robot or a session (the header's e-stop pills, the plan page, the live page, the sessions
+ * list) reads from here, so a Reset, an e-stop, a fault or a Stop shows everywhere within one
+ * push, without a reload.
+ *
+ * The stream is open while a page uses it (a signed-in page: the header always does) and
+ * reconnects with backoff; `generation` counts the snapshots received, so a page re-reads its
+ * REST data when it changes (after a reconnect it may have missed pushes).
  */
 import { useEffect, useState } from "preact/hooks";
-import { api } from "../api/client";
-import type { RobotLink } from "../api/types";
+import { LiveStream, wsUrl, type LinkState, type RobotPresence } from "./live";
 
-const POLL_MS = 3000;
-type Listener = (links: RobotLink[]) => void;
+/** What a session status push says. */
+export interface SessionChange {
+  session_id: number;
+  status: string;
+  reason?: string | null;
+}
+
+export interface LiveState {
+  /** Every registered robot by id, as last pushed. */
+  robots: ReadonlyMap<number, RobotPresence>;
+  /** The stream's link: "open" once a snapshot arrived. */
+  link: LinkState;
+  /** Snapshots received so far (0 before the first). */
+  generation: number;
+  /** The latest pushed status of each session seen changing since the page loaded. */
+  sessions: ReadonlyMap<number, SessionChange>;
+}
+
+type Listener = (state: LiveState) => void;
+type SessionListener = (change: SessionChange) => void;
+
 const listeners = new Set<Listener>();
-let links: RobotLink[] = [];
-let timer: number | null = null;
+const sessionListeners = new Set<SessionListener>();
+let state: LiveState = { robots: new Map(), link: "closed", generation: 0, sessions: new Map() };
+let stream: LiveStream | null = null;
+let closeTimer: number | null = null;
 
-async function poll(): Promise<void> {
-  try {
-    const answer = await api.get("/api/v1/link/robots");
-    links = answer.items;
-    for (const listener of listeners) listener(links);
-  } catch {
-    // A failed poll keeps the last answer; pages show their own request errors.
+function publish(next: Partial<LiveState>): void {
+  state = { ...state, ...next };
+  for (const listener of listeners) listener(state);
+}
+
+function onMessage(message: { type: string } & Record<string, unknown>): void {
+  if (message.type === "hello" && Array.isArray(message.robots)) {
+    const robots = new Map<number, RobotPresence>();
+    for (const robot of message.robots as RobotPresence[]) robots.set(robot.robot_id, robot);
+    publish({ robots, link: "open", generation: state.generation + 1 });
+  } else if (message.type === "robot") {
+    const robot = message as unknown as RobotPresence;
+    const robots = new Map(state.robots);
+    // Presence messages carry the whole picture; keep the name a bare offline notice may omit.
+    robots.set(robot.robot_id, { ...robot, name: robot.name ?? state.robots.get(robot.robot_id)?.name });
+    publish({ robots });
+  } else if (message.type === "session") {
+    noteSession(message as unknown as SessionChange);
   }
 }
 
-function start(): void {
-  if (timer !== null) return;
-  void poll();
-  timer = window.setInterval(() => void poll(), POLL_MS);
-}
-
-function stop(): void {
-  if (timer !== null && listeners.size === 0) {
-    window.clearInterval(timer);
-    timer = null;
+function open(): void {
+  if (closeTimer !== null) {
+    window.clearTimeout(closeTimer);
+    closeTimer = null;
   }
+  if (stream !== null) return;
+  stream = new LiveStream(wsUrl("/api/v1/robots/live"), {
+    onMessage: (message) => onMessage(message as unknown as { type: string } & Record<string, unknown>),
+    onLink: (link) => {
+      // "open" is announced by the snapshot, not the socket: until then nothing is known.
+      if (link !== "open") publish({ link });
+      if (link === "closed") stream = null;
+    },
+  });
 }
 
-/** Every registered robot's link status, refreshed every few seconds. */
-export function useRobotLinks(): RobotLink[] {
-  const [value, setValue] = useState<RobotLink[]>(links);
+function release(): void {
+  if (listeners.size > 0 || sessionListeners.size > 0 || closeTimer !== null) return;
+  // Across a page change the next page subscribes at once: keep the socket for a moment.
+  closeTimer = window.setTimeout(() => {
+    closeTimer = null;
+    if (listeners.size > 0 || sessionListeners.size > 0) return;
+    stream?.close();
+    stream = null;
+    publish({ link: "closed" });
+  }, 2000);
+}
+
+/**
+ * A session's status change from any push (this stream or a session's own stream): remembered
+ * and told to the pages listening.
+ */
+export function noteSession(change: SessionChange): void {
+  const current = state.sessions.get(change.session_id);
+  const status = laterStatus(current?.status ?? null, change.status);
+  if (current && status === current.status && change.reason === current.reason) return;
+  const sessions = new Map(state.sessions);
+  sessions.set(change.session_id, { ...change, status });
+  publish({ sessions });
+  for (const listener of sessionListeners) listener({ ...change, status });
+}
+
+const ENDED = new Set(["completed", "aborted", "fault"]);
+
+/**
+ * The status to show when `incoming` arrives while `current` is shown: an ended session never
+ * comes back to life and nothing returns to "planned", whatever order the answers and pushes
+ * arrive in (a command's answer may be overtaken by the fault it raced).
+ */
+export function laterStatus(current: string | null, incoming: string): string {
+  if (current === null) return incoming;
+  if (ENDED.has(current)) return current;
+  if (incoming === "planned" && current !== "planned") return current;
+  return incoming;
+}
+
+/** The live state; re-renders the caller on every change. */
+export function useLiveState(): LiveState {
+  const [value, setValue] = useState<LiveState>(state);
   useEffect(() => {
     listeners.add(setValue);
-    start();
+    open();
+    setValue(state);
     return () => {
       listeners.delete(setValue);
-      stop();
+      release();
     };
   }, []);
   return value;
 }
 
-export function refreshRobotLinks(): void {
-  void poll();
+/** One robot's presence (undefined until the first snapshot or when it is not registered). */
+export function useRobot(robotId: number | null | undefined): RobotPresence | undefined {
+  const live = useLiveState();
+  return robotId === null || robotId === undefined ? undefined : live.robots.get(robotId);
+}
+
+/** Call `listener` on every session status push (for lists that show statuses). */
+export function useSessionChanges(listener: SessionListener): void {
+  useEffect(() => {
+    sessionListeners.add(listener);
+    open();
+    return () => {
+      sessionListeners.delete(listener);
+      release();
+    };
+  }, [listener]);
+}
+
+/** The states that hold a robot until a reset. */
+export function isLatched(robot: Pick<RobotPresence, "online" | "state"> | undefined): boolean {
+  return !!robot && robot.online && (robot.state === "fault" || robot.state === "estop");
 }
 
 /** A robot that is moving or may move: running or paused with a session. */
-export function isActive(link: RobotLink): boolean {
-  return link.online && (link.state === "running" || link.state === "paused");
+export function isActive(robot: Pick<RobotPresence, "online" | "state">): boolean {
+  return robot.online && (robot.state === "running" || robot.state === "paused");
+}
+
+/** A robot a session can start on now. */
+export function isReady(robot: Pick<RobotPresence, "online" | "state"> | undefined): boolean {
+  return !!robot && robot.online && robot.state === "ready";
+}
+
+/** The plain name of a robot's state for a badge. */
+export function robotStateText(robot: RobotPresence | undefined): string {
+  if (!robot) return "unknown";
+  if (!robot.online) return "offline";
+  if (robot.state === "estop") return "EMERGENCY STOP";
+  if (robot.state === "fault") return "FAULT";
+  if (robot.state === "idle") return "online · getting ready";
+  return `online · ${robot.state ?? "connecting"}`;
 }

@@ -58,3 +58,46 @@ export function targetCadencePerMin(session: Pick<Session, "mode" | "cycle_targe
 export function isLive(status: Session["status"]): boolean {
   return status === "planned" || status === "running" || status === "paused";
 }
+
+/** The whole program's planned length, s (warm-up + active + cool-down), or null without a
+ * duration target (a session that ends on its cycle count). */
+export function targetDurationS(session: Pick<Session, "duration_target_s" | "program">): number | null {
+  if (!session.duration_target_s) return null;
+  const program = (session.program ?? {}) as { warmup_s?: unknown; cooldown_s?: unknown };
+  const part = (value: unknown) => (typeof value === "number" && Number.isFinite(value) ? value : 0);
+  return part(program.warmup_s) + session.duration_target_s + part(program.cooldown_s);
+}
+
+/** Program phase names of the robot's status (controller/states.py) as the live page says them. */
+const PHASE_NAMES: Record<string, string> = {
+  warmup: "warm-up (passive)",
+  active: "active (FPVC)",
+  cooldown: "cool-down (passive)",
+};
+
+/**
+ * What the phase card says: the program phase while the session runs, and otherwise the
+ * session's own state (a paused session is paused, an ended one says how it ended), so the
+ * card never shows a phase that is not happening.
+ */
+export function phaseText(status: Session["status"], robotState: string | null, phase: string | null): string {
+  const named = phase === null ? null : PHASE_NAMES[phase] ?? phase;
+  if (status === "planned") return "not started";
+  if (status === "paused") return named ? `paused (in ${named})` : "paused";
+  if (status === "completed") return "completed";
+  if (status === "aborted") return "aborted";
+  if (status === "fault") return "stopped by a fault";
+  if (robotState === "fault" || robotState === "estop") return "stopped";
+  return named ?? "running";
+}
+
+/** Why Start cannot be pressed now, in the therapist's words (empty when it can). */
+export function startBlocker(robot: { online: boolean; state?: string | null; session_id?: string | null } | undefined): string {
+  if (!robot) return "Waiting for the robot's state…";
+  if (!robot.online) return "The robot is offline: Start is possible once it is back.";
+  if (robot.state === "fault" || robot.state === "estop") return "Reset the robot first.";
+  if (robot.state === "idle") return "The robot is getting ready; Start is possible in a moment.";
+  if (robot.state === "running" || robot.state === "paused") return "The robot is running another session.";
+  if (robot.state === "ready") return "";
+  return `The robot is ${robot.state ?? "connecting"}.`;
+}

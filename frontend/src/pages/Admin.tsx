@@ -10,7 +10,8 @@ import { ErrorNotice } from "../components/ErrorNotice";
 import { useAuth } from "../lib/auth";
 import { field, textProblem } from "../lib/fields";
 import { dateTime } from "../lib/format";
-import { useRobotLinks } from "../lib/robots";
+import { LatchNotice, RobotBadge } from "../components/RobotState";
+import { useLiveState } from "../lib/robots";
 import { useAction, useApi } from "../lib/useApi";
 
 const ROLES = (field("UserCreate", "role").enum ?? ["admin", "therapist", "researcher"]) as Role[];
@@ -127,7 +128,7 @@ function Users() {
 
 function Robots() {
   const robots = useApi((signal) => api.get("/api/v1/robots", { query: { limit: 200 }, signal }), []);
-  const links = useRobotLinks();
+  const live = useLiveState();
   const action = useAction();
   const [name, setName] = useState("");
   const [secret, setSecret] = useState<{ label: string; value: string } | null>(null);
@@ -167,11 +168,11 @@ function Robots() {
           <thead><tr><th scope="col">Name</th><th scope="col">Link</th><th scope="col">Token</th><th scope="col">Software</th><th scope="col">Last seen</th><th scope="col"><span class="sr-only">Actions</span></th></tr></thead>
           <tbody>
             {robots.data.items.map((r) => {
-              const link = links.find((l) => l.robot_id === r.id);
+              const link = live.robots.get(r.id);
               return (
                 <tr key={r.id}>
                   <th scope="row">{r.name}</th>
-                  <td><span class={`badge ${link?.online ? "online" : "offline"}`}>{link?.online ? `online · ${link.state ?? ""}` : "offline"}</span></td>
+                  <td><RobotBadge robot={link} /> <LatchNotice robot={link} compact /></td>
                   <td><code>{r.token_prefix}…</code></td>
                   <td>{r.software_version ?? "—"}</td>
                   <td>{dateTime(r.last_seen_at)}</td>

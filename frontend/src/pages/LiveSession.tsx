@@ -20,17 +20,19 @@ import { NumberField } from "../components/NumberField";
 import { canRunSessions, holdIdle, useAuth } from "../lib/auth";
 import { field, numberProblem } from "../lib/fields";
 import { DIRECTION_LABEL, MODE_LABEL, clock, num } from "../lib/format";
-import { LiveBuffer, LiveStream, wsUrl, type LinkState, type LiveEvent, type LiveMessage, type RobotPresence, type RobotStatus } from "../lib/live";
-import { refreshRobotLinks } from "../lib/robots";
+import { LatchNotice } from "../components/RobotState";
+import { LiveBuffer, LiveStream, wsUrl, type LinkState, type LiveEvent, type LiveMessage, type RobotStatus } from "../lib/live";
+import { isLatched, isReady, laterStatus, noteSession, useLiveState } from "../lib/robots";
 import { navigate } from "../lib/router";
-import { isLive, targetCadencePerMin } from "../lib/sessions";
+import { isLive, phaseText, startBlocker, targetCadencePerMin, targetDurationS } from "../lib/sessions";
 import { useAction, useApi } from "../lib/useApi";
 import { PARAM_FIELDS, changeLabel, changeText, type ParamName } from "../lib/params";
 
 const WINDOW_S = 30;
 /** Whether the 3-D view is shown (a per-browser choice, remembered). */
 const VIEW_PREF = "helrr.pref.view3d";
-const PHASES = ["warm-up (passive)", "active (FPVC)", "cool-down (passive)"];
+/** Telemetry phase codes (controller/states.py Phase) by name. */
+const PHASES = ["warmup", "active", "cooldown"];
 
 interface SafetyItem {
   key: string;
@@ -64,8 +66,9 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const [session, setSession] = useState<Session | null>(null);
   const [linkState, setLinkState] = useState<LinkState>("connecting");
   const [linkReason, setLinkReason] = useState<string | null>(null);
-  const [presence, setPresence] = useState<RobotPresence | null>(null);
-  const [status, setStatus] = useState<RobotStatus | null>(null);
+  /** When the session will be aborted unless its lost robot returns (the session stream's
+   * `robot` message; null once it is back). */
+  const [abortAt, setAbortAt] = useState<string | null>(null);
   const [viewAvailable, setViewAvailable] = useState(false);
   const [safety, setSafety] = useState<SafetyItem[]>([]);
   const [changes, setChanges] = useState<ChangeItem[]>([]);
@@ -100,9 +103,32 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
     }
   };
 
+  // The session's record: every writer goes through laterStatus, so an answer overtaken by a
+  // push (a Start answered after the fault it raced) never shows a stale status.
+  const applySession = (next: Session) =>
+    setSession((current) => ({ ...next, status: laterStatus(current?.status ?? null, next.status) as Session["status"] }));
+  const applyStatus = (status: string, reason?: string | null) => {
+    setSession((current) => (current ? { ...current, status: laterStatus(current.status, status) as Session["status"] } : current));
+    if (reason) setEndReason(reason);
+  };
   useEffect(() => {
-    if (loaded.data) setSession(loaded.data);
+    if (loaded.data) applySession(loaded.data);
   }, [loaded.data]);
+
+  // The robot, from the one live state every page shares (pushed, refreshed on reconnect).
+  const live = useLiveState();
+  const robotIdKnown = session?.robot_id ?? loaded.data?.robot_id ?? null;
+  const robot = robotIdKnown === null ? undefined : live.robots.get(robotIdKnown);
+  const status: RobotStatus | null = robot?.online ? robot.status ?? null : null;
+  // Session pushes seen by the shared stream (e.g. while this page's own stream reconnects).
+  const pushed = live.sessions.get(sessionId);
+  useEffect(() => {
+    if (pushed) applyStatus(pushed.status, pushed.reason);
+  }, [pushed?.status, pushed?.reason]);
+  // After a reconnect of the shared stream, re-read the record: pushes may have been missed.
+  useEffect(() => {
+    if (live.generation > 1) loaded.reload();
+  }, [live.generation]);
 
   // Hold the idle logoff while the robot may move.
   useEffect(() => {
@@ -129,7 +155,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
     void api.get("/api/v1/robots/{robot_id}/link", { path: { robot_id: robotId } })
       .then((link) => setViewAvailable(link.view_available ?? false))
       .catch(() => setViewAvailable(false));
-  }, [robotId, presence?.online, presence?.view_port]);
+  }, [robotId, robot?.online, robot?.view_port]);
 
   // The live stream.
   useEffect(() => {
@@ -162,17 +188,15 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           }
           return [...items, { key: `ev-${event.seq}`, tick: event.tick, time_s: event.time_s, text: `${text} (${change.source})`, state: "applied", sentAt: Date.now() }];
         });
-      } else if (event.kind === "state" && event.state) {
-        setStatus((s) => (s ? { ...s, state: event.state as string } : s));
       }
     };
     const onMessage = (message: LiveMessage) => {
       switch (message.type) {
         case "hello": {
           const s = message.session;
-          setSession((current) => (current ? { ...current, status: s.status as Session["status"], params_current: (s.params_current as Session["params_current"]) ?? current.params_current } : current));
-          setPresence(message.robot);
-          if (message.robot?.status) setStatus(message.robot.status);
+          if (!s) break;
+          setSession((current) => (current ? { ...current, status: laterStatus(current.status, s.status as string) as Session["status"], params_current: (s.params_current as Session["params_current"]) ?? current.params_current } : current));
+          if (message.robot?.online) setAbortAt(null);
           const lastTick = typeof s.last_tick === "number" ? s.last_tick : null;
           const period = typeof s.period_s === "number" ? s.period_s : 0.002;
           if (lastTick !== null && buffer.current.length === 0) {
@@ -196,16 +220,11 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           onEvent(message.event);
           break;
         case "session":
-          setSession((current) => (current ? { ...current, status: message.status as Session["status"] } : current));
-          if (message.reason) setEndReason(message.reason);
-          refreshRobotLinks();
-          break;
-        case "status":
-          setStatus(message.status);
+          noteSession({ session_id: message.session_id, status: message.status, reason: message.reason });
+          applyStatus(message.status, message.reason);
           break;
         case "robot":
-          setPresence(message);
-          if (message.status) setStatus(message.status);
+          setAbortAt(message.online ? null : message.abort_at ?? null);
           break;
         case "dropped":
           setDropped((n) => n + message.messages);
@@ -265,19 +284,27 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         reset: "/api/v1/sessions/{session_id}/reset",
       } as const;
       const answer = await api.post(paths[name], { path: { session_id: session.id } });
-      setSession(answer.session);
+      applySession(answer.session);
       if (name === "start") buffer.current.clear();
-      refreshRobotLinks();
     });
+  const stopEarly = () => {
+    // Ending a session early cannot be undone (Pause can): ask first.
+    if (window.confirm(`End session ${session.id} now? It is stored as it is and cannot be resumed.`)) run("stop");
+  };
 
-  const robotState = status?.state ?? presence?.state ?? null;
-  const latched = robotState === "fault" || robotState === "estop";
-  const live = isLive(session.status);
+  const robotState = robot?.online ? robot.state ?? null : null;
+  const latched = isLatched(robot);
+  const ready = isReady(robot);
+  const isLiveSession = isLive(session.status);
   const target = targetCadencePerMin(session);
   // The robot's status counts its own time and cycles: only this session's are shown.
   const ours = status !== null && status.session_id === String(session.id);
   const elapsed = figures.t ?? (ours ? status.time_s : null);
   const cycles = figures.cycles ?? (ours ? status.cycles : null);
+  const targetS = targetDurationS(session);
+  const remaining = targetS !== null && elapsed !== null ? Math.max(0, targetS - elapsed) : null;
+  const phaseIndex = figures.phase ?? null;
+  const phase = phaseText(session.status, robotState, phaseIndex !== null ? PHASES[phaseIndex] ?? null : (ours ? status.phase ?? null : null));
   const cadenceOk = figures.cadence !== null && Math.abs(figures.cadence - target) <= 0.15 * target;
   const fresh = safety.filter((s) => s.fresh);
 
@@ -287,7 +314,11 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         <div class="live-bar-row">
           <section class="controls" aria-label="Session controls">
             {clinical && session.status === "planned" ? (
-              <button type="button" class="primary big" onClick={() => run("start")} disabled={command.busy || latched}>▶ Start</button>
+              <button type="button" class="primary big" onClick={() => run("start")} disabled={command.busy || !ready}
+                title={ready ? undefined : startBlocker(robot)}>▶ Start</button>
+            ) : null}
+            {clinical && session.status === "planned" && !ready && !latched ? (
+              <span class="muted" data-testid="start-blocked">{startBlocker(robot)}</span>
             ) : null}
             {clinical && session.status === "running" ? (
               <button type="button" class="big" onClick={() => run("pause")} disabled={command.busy}>❚❚ Pause</button>
@@ -296,9 +327,9 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
               <button type="button" class="primary big" onClick={() => run("resume")} disabled={command.busy}>▶ Resume</button>
             ) : null}
             {clinical && (session.status === "running" || session.status === "paused") ? (
-              <button type="button" class="big stop" onClick={() => run("stop")} disabled={command.busy}>■ Stop</button>
+              <button type="button" class="big stop" onClick={stopEarly} disabled={command.busy}>■ Stop</button>
             ) : null}
-            {!live ? (
+            {!isLiveSession ? (
               <div class="ended" role="status" data-testid="session-ended">
                 Session {session.status}{endReason ? `: ${endReason}` : ""}.{" "}
                 {clinical && !session.has_questionnaire ? (
@@ -311,12 +342,11 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             <ErrorNotice error={command.error} action="send the command" />
           </section>
           {session.robot_id !== null ? (
-            <EStopButton robotId={session.robot_id} robotName={session.robot_name} sessionId={live ? session.id : undefined}
-              onDone={() => loaded.reload()} />
+            <EStopButton robotId={session.robot_id} robotName={session.robot_name} sessionId={isLiveSession ? session.id : undefined} />
           ) : null}
         </div>
         <div class="live-banners" aria-live="assertive">
-          {linkState === "lost" || (linkState === "connecting" && buffer.current.total > 0) ? (
+          {linkState === "lost" || live.link === "lost" || (linkState === "connecting" && buffer.current.total > 0) ? (
             <div class="banner danger" role="alert" data-testid="banner-link">
               Connection to the server lost — reconnecting… The robot keeps its own safety checks; use the robot's hardware stop if needed.
             </div>
@@ -324,17 +354,15 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           {linkState === "closed" ? (
             <div class="banner danger" role="alert">Live stream refused: {linkReason}. <a href={`/login?next=/sessions/${session.id}/live`}>Sign in again</a>.</div>
           ) : null}
-          {presence && !presence.online && session.robot_id !== null ? (
+          {robot && !robot.online && live.link === "open" && session.robot_id !== null ? (
             <div class="banner danger" role="alert" data-testid="banner-robot">
-              Robot {session.robot_name ?? presence.name ?? ""} is offline: its link to the server is lost.
-              {presence.abort_at ? ` The session will be aborted at ${new Date(presence.abort_at).toLocaleTimeString()} unless it returns.` : ""}
+              Robot {session.robot_name ?? robot.name ?? ""} is offline: its link to the server is lost.
+              {abortAt && isLiveSession ? ` The session will be aborted at ${new Date(abortAt).toLocaleTimeString()} unless it returns.` : ""}
             </div>
           ) : null}
           {latched ? (
-            <div class="banner danger" role="alert" data-testid="banner-latched">
-              Robot in {robotState === "estop" ? "EMERGENCY STOP" : "FAULT"}
-              {safety.length ? `: ${safety[safety.length - 1]?.message}` : ""}. It stays stopped until it is reset.
-              {clinical ? <button type="button" onClick={() => run("reset")} disabled={command.busy}>Reset the robot</button> : null}
+            <div class="banner danger" data-testid="banner-latched">
+              <LatchNotice robot={robot} />
             </div>
           ) : null}
           {fresh.map((item) => (
@@ -364,12 +392,22 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
 
       <section class="readouts" aria-label="Session figures">
         <div class="readout"><span class="label">Elapsed</span><span class="value" data-testid="elapsed">{clock(elapsed)}</span></div>
+        <div class="readout" data-testid="remaining">
+          <span class="label">Time remaining{targetS !== null ? ` of ${clock(targetS)}` : ""}</span>
+          <span class="value">{remaining !== null && isLiveSession ? clock(remaining) : targetS === null ? "no target" : "—"}</span>
+          {targetS !== null && elapsed !== null ? (
+            <div class="progress" role="progressbar" aria-label="Session progress" aria-valuemin={0} aria-valuemax={Math.round(targetS)}
+              aria-valuenow={Math.round(Math.min(elapsed, targetS))}>
+              <span style={{ width: `${Math.min(100, (100 * elapsed) / targetS)}%` }} />
+            </div>
+          ) : null}
+        </div>
         <div class="readout"><span class="label">Cycles</span><span class="value" data-testid="cycles">{cycles ?? "—"}{session.cycle_target ? <small> / {session.cycle_target}</small> : null}</span></div>
         <div class={`readout ${figures.cadence === null ? "" : cadenceOk ? "ok" : "off"}`}>
           <span class="label">Cadence (cycles/min)</span>
           <span class="value">{num(figures.cadence, 1)} <small>target {num(target, 1)}</small></span>
         </div>
-        <div class="readout"><span class="label">Phase</span><span class="value small">{figures.phase !== null ? PHASES[figures.phase] ?? "—" : (ours ? status.phase : null) ?? "—"}</span></div>
+        <div class="readout"><span class="label">Phase</span><span class="value small" data-testid="phase">{phase}</span></div>
         <div class="readout"><span class="label">MCF</span><span class="value">{num(figures.mcf ?? (ours ? status.mcf_n : null), 0, "N")}</span></div>
         <div class="readout"><span class="label">Speed</span><span class="value">{num(figures.speed ?? (ours ? status.speed_mm_s : null), 0, "mm/s")}</span></div>
         <div class="readout"><span class="label">Error</span><span class="value">{num(figures.error ?? (ours ? status.error_mm : null), 1, "mm")}</span></div>
@@ -389,29 +427,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             onReady={(u) => (charts.current[2] = u)} testId="chart-error" />
         </section>
         <aside class="live-side">
-          <section class="card view3d" aria-label="3-D view">
-            <div class="card-title">
-              <h2>3-D view</h2>
-              {session.robot_id !== null && viewAvailable && clinical ? (
-                <button type="button" onClick={() => toggleView(!showView)} aria-pressed={showView} data-testid="toggle-view3d">
-                  {showView ? "Hide the 3-D view" : "Show the 3-D view"}
-                </button>
-              ) : null}
-            </div>
-            {session.robot_id !== null && viewAvailable && clinical ? (
-              showView ? (
-                <iframe src={`/robots/${session.robot_id}/view/`} title={`3-D view of robot ${session.robot_name ?? ""}`} data-testid="view3d" />
-              ) : (
-                <p class="muted">
-                  The robot's 3-D view draws in this browser; without graphics acceleration it can slow this page down,
-                  so it opens on request.
-                </p>
-              )
-            ) : (
-              <p class="empty">{!clinical ? "The 3-D view is for admins and therapists." : presence?.online ? "This robot has no 3-D view." : "The 3-D view appears when the robot is online."}</p>
-            )}
-          </section>
-          {clinical && live ? (
+          {clinical && isLiveSession ? (
             <Tuning session={session} onSent={(item, after) => { pendingAfter.current.set(item.key, after); setChanges((c) => [...c, item]); }}
               onStored={(key, change) => {
                 setSession((current) => (current ? { ...current, params_current: change.after } : current));
@@ -436,7 +452,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
                 {changes.map((c) => (
                   <li key={c.key} class={c.state} data-state={c.state}>
                     <span class="when">{c.time_s !== null ? `${num(c.time_s, 1)} s` : "—"}</span> {c.text}{" "}
-                    <span class="badge">{c.state === "pending" ? (!live ? "not confirmed by the robot" : Date.now() - c.sentAt > 5000 ? "not confirmed by the robot yet" : "waiting for the robot…") : c.state === "applied" ? "applied by the robot" : "stored (applies at start)"}</span>
+                    <span class="badge">{c.state === "pending" ? (!isLiveSession ? "not confirmed by the robot" : Date.now() - c.sentAt > 5000 ? "not confirmed by the robot yet" : "waiting for the robot…") : c.state === "applied" ? "applied by the robot" : "stored (applies at start)"}</span>
                   </li>
                 ))}
               </ol>
@@ -451,6 +467,28 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             )}
           </section>
         </aside>
+        <section class={`card view3d${showView ? " open" : ""}`} aria-label="3-D view">
+          <div class="card-title">
+            <h2>3-D view</h2>
+            {session.robot_id !== null && viewAvailable && clinical ? (
+              <button type="button" onClick={() => toggleView(!showView)} aria-pressed={showView} data-testid="toggle-view3d">
+                {showView ? "Hide the 3-D view" : "Show the 3-D view"}
+              </button>
+            ) : null}
+          </div>
+          {session.robot_id !== null && viewAvailable && clinical ? (
+            showView ? (
+              <iframe src={`/robots/${session.robot_id}/view/`} title={`3-D view of robot ${session.robot_name ?? ""}`} data-testid="view3d" />
+            ) : (
+              <p class="muted">
+                The robot's 3-D view draws in this browser; without graphics acceleration it can slow this page down,
+                so it opens on request.
+              </p>
+            )
+          ) : (
+            <p class="empty">{!clinical ? "The 3-D view is for admins and therapists." : robot?.online ? "This robot has no 3-D view." : "The 3-D view appears when the robot is online."}</p>
+          )}
+        </section>
       </div>
     </main>
   );

@@ -10,7 +10,7 @@
 import { useEffect, useMemo, useState } from "preact/hooks";
 import type uPlot from "uplot";
 import { api } from "../api/client";
-import type { FPVCParams, Robot, RobotLink, SessionCreate, TrajectorySpec } from "../api/types";
+import type { FPVCParams, Robot, SessionCreate, TrajectorySpec } from "../api/types";
 import { Chart } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { NumberField, parseNumber } from "../components/NumberField";
@@ -22,7 +22,8 @@ import { clock, num } from "../lib/format";
 import { linearThresholdN, sampleMap, type MapParams } from "../lib/fpvc";
 import { ADVANCED_PARAMS, PARAM_FIELDS, PRESET_OVERRIDES, type ParamName } from "../lib/params";
 import { DEFAULT_CADENCE_PER_MIN, speedForCadenceMmS } from "../lib/path";
-import { useRobotLinks } from "../lib/robots";
+import { LatchNotice, RobotBadge } from "../components/RobotState";
+import { isLatched, useLiveState } from "../lib/robots";
 import { navigate, useLocation } from "../lib/router";
 import { useAction, useApi } from "../lib/useApi";
 
@@ -210,17 +211,13 @@ function body(form: Form): SessionCreate {
   };
 }
 
-function onlineText(link: RobotLink | undefined): string {
-  if (!link || !link.online) return "offline";
-  return link.state ? `online · ${link.state}` : "online";
-}
 
 export function SessionSetupPage() {
   const { query } = useLocation();
   const preselect = query.get("subject") ?? "";
   const subjects = useApi((signal) => api.get("/api/v1/subjects", { query: { limit: 200 }, signal }), []);
   const robots = useApi((signal) => api.get("/api/v1/robots", { query: { limit: 200 }, signal }), []);
-  const links = useRobotLinks();
+  const live = useLiveState();
   const draftName = "session.setup";
   const [form, setForm] = useState<Form>(() => {
     const draft = loadDraft<Form>(draftName);
@@ -235,13 +232,20 @@ export function SessionSetupPage() {
   // Choose the first online robot when none is chosen yet.
   useEffect(() => {
     if (form.robot_id || !robots.data) return;
-    const online = robots.data.items.find((r) => links.find((l) => l.robot_id === r.id)?.online);
+    const online = robots.data.items.find((r) => live.robots.get(r.id)?.online);
     const first = online ?? robots.data.items[0];
     if (first) setForm((f) => ({ ...f, robot_id: String(first.id), synthetic: (first.device as { driver?: string } | null)?.driver !== "modbus" }));
-  }, [robots.data, links]);
+  }, [robots.data, live.robots]);
 
   const robot = robots.data?.items.find((r) => String(r.id) === form.robot_id);
-  const problems = useMemo(() => checks(form, robot), [form, robot]);
+  const chosen = robot ? live.robots.get(robot.id) : undefined;
+  const chosenLatched = isLatched(chosen);
+  const problems = useMemo(() => {
+    const found = checks(form, robot);
+    // A latched robot cannot run what is planned on it: reset it first (right here).
+    if (chosenLatched) found.unshift({ key: "robot_id", label: "Robot", problem: `is in ${chosen?.state === "estop" ? "EMERGENCY STOP" : "FAULT"}: reset it first` });
+    return found;
+  }, [form, robot, chosenLatched, chosen?.state]);
   const problemOf = (key: string) => problems.find((p) => p.key === key)?.problem;
   const server = action.error?.fieldMessages() ?? {};
   const serverOf = (key: string) => server[key] ?? server[`params.${key}`];
@@ -317,13 +321,14 @@ export function SessionSetupPage() {
                 <span id="robot-label" class="label">Robot</span>
                 {(robots.data?.items ?? []).length === 0 && robots.data ? <p class="empty">No robot is registered: an admin registers one under Admin.</p> : null}
                 {(robots.data?.items ?? []).map((r) => {
-                  const link = links.find((l) => l.robot_id === r.id);
+                  const link = live.robots.get(r.id);
                   return (
                     <label class="choice">
                       <input type="radio" name="robot" value={String(r.id)} checked={form.robot_id === String(r.id)}
                         onChange={() => set("robot_id", String(r.id))} />
                       <span>{r.name}</span>{" "}
-                      <span class={`badge ${link?.online ? "online" : "offline"}`} data-testid={`robot-status-${r.name}`}>{onlineText(link)}</span>
+                      <RobotBadge robot={link} testId={`robot-status-${r.name}`} />
+                      <LatchNotice robot={link} />
                     </label>
                   );
                 })}

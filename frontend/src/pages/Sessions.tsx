@@ -1,9 +1,14 @@
-/** Every session, newest first, filtered by status and mode; live ones link to the live view. */
-import { useState } from "preact/hooks";
+/**
+ * Every session, newest first, filtered by status and mode; live ones link to the live view.
+ * Statuses follow the live state's pushes (lib/robots.ts) and the list is read again after a
+ * reconnect, so a session that starts, pauses or ends elsewhere shows it here without a reload.
+ */
+import { useEffect, useState } from "preact/hooks";
 import { api } from "../api/client";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { Pager } from "../components/Pager";
 import { MODE_LABEL, dateTime } from "../lib/format";
+import { laterStatus, useLiveState } from "../lib/robots";
 import { isLive } from "../lib/sessions";
 import { useApi } from "../lib/useApi";
 
@@ -18,6 +23,15 @@ export function SessionsPage() {
     (signal) => api.get("/api/v1/sessions", { query: { status: status || null, mode: mode || null, limit: PAGE, offset }, signal }),
     [status, mode, offset],
   );
+  const live = useLiveState();
+  // A reconnect may have missed pushes, and a filtered list changes its rows: read it again.
+  useEffect(() => {
+    if (live.generation > 1) sessions.reload();
+  }, [live.generation]);
+  const pushedCount = live.sessions.size;
+  useEffect(() => {
+    if (status && pushedCount > 0) sessions.reload();
+  }, [pushedCount, status]);
   return (
     <main class="page">
       <div class="page-title">
@@ -46,19 +60,23 @@ export function SessionsPage() {
           <thead><tr><th scope="col">#</th><th scope="col">When</th><th scope="col">Subject</th><th scope="col">Mode</th>
             <th scope="col">Robot</th><th scope="col">Status</th><th scope="col">Open</th></tr></thead>
           <tbody>
-            {sessions.data.items.map((s) => (
-              <tr key={s.id}>
+            {sessions.data.items.map((row) => {
+              const pushed = live.sessions.get(row.id);
+              const s = pushed ? { ...row, status: laterStatus(row.status, pushed.status) as typeof row.status } : row;
+              return (
+              <tr key={s.id} data-testid={`session-row-${s.id}`}>
                 <td>{s.id}</td>
                 <td>{dateTime(s.started_at ?? s.created_at)}</td>
                 <td><a href={`/subjects/${s.subject_id}`}>{s.subject_code}</a></td>
                 <td>{MODE_LABEL[s.mode]}</td>
                 <td>{s.robot_name ?? "—"}</td>
-                <td><span class={`status status-${s.status}`}>{s.status}</span>{s.synthetic ? " (simulated)" : ""}</td>
+                <td><span class={`status status-${s.status}`} data-testid="session-row-status">{s.status}</span>{s.synthetic ? " (simulated)" : ""}</td>
                 <td class="actions">
                   {isLive(s.status) ? <a href={`/sessions/${s.id}/live`}>Live view</a> : <a href={`/sessions/${s.id}/report`}>Report</a>}
                 </td>
               </tr>
-            ))}
+              );
+            })}
           </tbody>
         </table>
       ) : null}
