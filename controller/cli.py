@@ -134,6 +134,14 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
         help="do not ask for SCHED_FIFO for the control loop (asked by default; granted only "
         "with the privilege, else a warning)",
     )
+    controller.add_argument(
+        "--sim-fault-socket",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="DEBUG, simulator only: accept fault injections on this Unix socket "
+        "(controller/robot/fault_socket.py); refused for a real robot",
+    )
     controller.set_defaults(handler=_cmd_controller)
 
 
@@ -182,6 +190,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
         link_hold_s=args.link_hold,
         realtime=not args.no_realtime,
         idle_safety=SafetyConfig(**safety),
+        sim_fault_socket=args.sim_fault_socket,
     )
     app = ControllerApp(options)
     try:

@@ -49,6 +49,7 @@ from controller.link.client import Backoff, LinkClient, link_url
 from controller.link.journal import Journal
 from controller.loop import ControlLoop, LoopEvent, SessionSummary, StateChanged
 from controller.robot.factory import make_robot
+from controller.robot.fault_socket import FaultSocket
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
 from controller.session import DEFAULT_SAFETY, Mode, SafetyConfig, SessionSpec
@@ -108,6 +109,8 @@ class ControllerOptions:
     backoff: Backoff = dataclasses.field(default_factory=Backoff)
     idle_safety: SafetyConfig = DEFAULT_SAFETY
     """The supervisor's thresholds outside sessions (each session brings its own)."""
+    sim_fault_socket: Path | None = None
+    """Debug only, simulator only: the Unix socket of ``controller.robot.fault_socket``."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 0.0 < self.period_s <= 0.1):
@@ -138,6 +141,14 @@ class ControllerApp:
         if isinstance(self.robot, SimRobot):
             # The patient needs the pedal on a path; the simulator starts at the circle's centre.
             self.robot.place(DEFAULT_CIRCLE.point_at(0.0))
+        self.fault_socket: FaultSocket | None = None
+        if options.sim_fault_socket is not None:
+            if not isinstance(self.robot, SimRobot):
+                raise ValueError(
+                    f"--sim-fault-socket is for the simulator only; {options.device_path} "
+                    f"drives a real robot ({self.device.driver})"
+                )
+            self.fault_socket = FaultSocket(self.robot, options.sim_fault_socket)
         self.loop = ControlLoop(self.robot, self.device, self.clock, period_s=options.period_s,
                                 safety=options.idle_safety,
                                 watchdog_timeout_s=options.watchdog_s)  # fmt: skip
@@ -189,6 +200,8 @@ class ControllerApp:
         logger.info("controller for %r (%s driver) at %.0f Hz, backend %s, view %s",
                     self.device.name, self.device.driver, 1.0 / options.period_s,
                     self.client.url, f"port {view_port}" if view_port else "off")  # fmt: skip
+        if self.fault_socket is not None:
+            await self.fault_socket.start()
         tasks = [
             asyncio.create_task(self.loop.run(), name="helrr-control-loop"),
             asyncio.create_task(self.client.run(), name="helrr-link"),
@@ -210,6 +223,8 @@ class ControllerApp:
                 task.cancel()
             await asyncio.gather(*tasks, stop, return_exceptions=True)
             await self.journal.close()
+            if self.fault_socket is not None:
+                await self.fault_socket.close()
             if self.view is not None:
                 self.view.stop()
             close = getattr(self.robot, "close", None)
@@ -251,6 +266,12 @@ class ControllerApp:
         patient keeps trying to hold its cadence, and against a held pedal its effort would
         wind up to its full strength, far above the spasm threshold a resume must be under.
         """
+        if isinstance(event, StateChanged) and event.to_state is State.RUNNING:
+            spec = None if self.client is None else self.client.specs.get(event.session_id or "")
+            if spec is not None:
+                # Between sessions the view names the last session's mode, not a default the
+                # therapist never chose (until the view's own Mode control changes it).
+                self.view_mode, self.view_direction = spec.mode, spec.direction
         patient = self.patient
         if patient is None or self.client is None:
             return

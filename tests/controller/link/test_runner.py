@@ -15,6 +15,7 @@ from controller.link.client import Backoff
 from controller.link.journal import Journal
 from controller.link.messages import Event, Start, Stop, Summary
 from controller.link.runner import ControllerApp, ControllerOptions
+from controller.robot.fault_socket import inject_fault
 from controller.robot.sim import SimRobot
 from controller.session import SafetyConfig, SessionSpec, TrajectorySpec
 from controller.states import State
@@ -274,3 +275,60 @@ def test_an_unusable_data_directory_ends_the_command_in_one_line(
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("helrr controller: error: journal directory")
     assert not any("Traceback" in line for line in err)
+
+
+def cpm_spec(session_id: str, duration_s: float = 60.0) -> SessionSpec:
+    return SessionSpec(
+        session_id=session_id, mode="cpm", trajectory=TrajectorySpec(kind="line"),
+        duration_s=duration_s, period_s=PERIOD_S,
+        safety=SafetyConfig(max_missed_deadlines=20),
+    )  # fmt: skip
+
+
+async def test_the_view_names_the_sessions_real_mode_during_and_after_it(
+    tmp_path: Path, backend: FakeBackend
+) -> None:
+    app = ControllerApp(options(backend, tmp_path))
+    async with Running(app):
+        await backend.send(Start(request_id="c1", spec=cpm_spec("71")))
+        await until(lambda: app.loop.state is State.RUNNING)
+        running = app.snapshot()
+        assert running is not None
+        assert (running.mode, running.trajectory.kind) == ("cpm", "line")
+        app.apply_view_request(EStop())
+        await until(lambda: "71" in backend.summaries, 20.0)
+        # After the session the view keeps naming the CPM mode it ran, not the default MOTomed.
+        after = app.snapshot()
+        assert after is not None and after.mode == "cpm"
+
+
+async def test_sim_faults_are_injected_through_the_debug_socket(
+    tmp_path: Path, backend: FakeBackend
+) -> None:
+    path = tmp_path / "faults.sock"
+    app = ControllerApp(options(backend, tmp_path / "data", sim_fault_socket=path))
+    async with Running(app):
+        assert path.stat().st_mode & 0o077 == 0  # the controller's user only
+        refused = await asyncio.to_thread(inject_fault, path, {"kind": "melt"})
+        assert refused["ok"] is False and "unknown fault kind 'melt'" in refused["error"]
+        bad = await asyncio.to_thread(inject_fault, path, {"kind": "drive_fault", "actuator": 9})
+        assert bad["ok"] is False and "actuator" in bad["error"]
+        answer = await asyncio.to_thread(
+            inject_fault, path, {"kind": "drive_fault", "duration_s": 0.3}
+        )
+        assert answer["ok"] is True and answer["end_s"] > answer["start_s"]
+        await until(lambda: app.loop.state is State.FAULT, 10.0)
+        await asyncio.sleep(0.4)  # the fault's window ends; a reset then clears the latch
+        app.loop.reset(by="test")
+        await until(lambda: app.loop.state is State.READY, 20.0)
+    assert not path.exists()  # removed with the app
+
+
+def test_the_fault_socket_is_refused_for_a_real_robot(tmp_path: Path) -> None:
+    modbus = DEFAULT_DEVICE_PATH.with_name("helrr-modbus.toml")
+    real = ControllerOptions(
+        device_path=modbus, backend_url="http://127.0.0.1:1", token=TOKEN,
+        data_dir=tmp_path, view_port=None, sim_fault_socket=tmp_path / "f.sock",
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="--sim-fault-socket is for the simulator only"):
+        ControllerApp(real)
