@@ -129,6 +129,7 @@ class Stack:
     controller_available: bool = False
     robot_id: int | None = None
     _procs: list[tuple[str, subprocess.Popen[bytes], IO[bytes]]] = field(default_factory=list)
+    _commands: dict[str, list[str]] = field(default_factory=dict)
 
     @property
     def url(self) -> str:
@@ -137,6 +138,11 @@ class Stack:
     @property
     def logs(self) -> Path:
         return self.root / "logs"
+
+    @property
+    def fault_socket(self) -> Path:
+        """The controller's debug fault-injection socket (controller/robot/fault_socket.py)."""
+        return self.root / "sim-faults.sock"
 
     def env(self) -> dict[str, str]:
         data = self.root / "data"
@@ -224,6 +230,8 @@ class Stack:
                     "0",
                     "--period",
                     str(self.period_s),
+                    "--sim-fault-socket",
+                    str(self.fault_socket),
                 ],
                 env,
             )
@@ -237,7 +245,8 @@ class Stack:
         return result.returncode == 0
 
     def _spawn(self, name: str, command: list[str], env: dict[str, str]) -> None:
-        log = (self.logs / f"{name}.log").open("wb")
+        self._commands[name] = command
+        log = (self.logs / f"{name}.log").open("ab")
         proc = subprocess.Popen(
             command, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
         )
@@ -286,6 +295,28 @@ class Stack:
                         return
                 time.sleep(0.3)
         raise StackError(f"robot {ROBOT_NAME} did not come online in {timeout_s} s ({self.logs})")
+
+    def kill(self, name: str) -> None:
+        """Kill one of the stack's processes ("backend" or "controller") at once (SIGKILL, as
+        a crash would): its own process group (it started one), so its children go too."""
+        for entry in list(self._procs):
+            proc_name, proc, log = entry
+            if proc_name == name:
+                if proc.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait(timeout=10)
+                log.close()
+                self._procs.remove(entry)
+
+    def restart(self, name: str) -> None:
+        """Start a killed process again with its first command line; waits until the backend
+        answers or the robot is online again."""
+        self._spawn(name, self._commands[name], self.env())
+        if name == "backend":
+            self._wait_http()
+        else:
+            self._wait_robot_online()
 
     def stop(self) -> None:
         """Stop the processes this stack started (controller first), each by its own pid."""

@@ -145,6 +145,8 @@ def test_therapist_runs_a_session_end_to_end(page: Page, stack: Stack, shot: Sho
     shot(view, "05b-view3d")
     view.close()
 
+    # Stop ends the session early: it asks first.
+    page.once("dialog", lambda dialog: dialog.accept())
     page.get_by_role("button", name="■ Stop").click()
     expect(page.get_by_test_id("session-status")).to_have_text("completed", timeout=15_000)
     expect(page.get_by_test_id("session-ended")).to_be_visible()

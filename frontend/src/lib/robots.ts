@@ -72,7 +72,9 @@ function open(): void {
     onMessage: (message) => onMessage(message as unknown as { type: string } & Record<string, unknown>),
     onLink: (link) => {
       // "open" is announced by the snapshot, not the socket: until then nothing is known.
-      if (link !== "open") publish({ link });
+      // While reconnecting the link flips between "connecting" and "lost": both are lost.
+      if (link === "connecting" && state.generation > 0) publish({ link: "lost" });
+      else if (link !== "open") publish({ link });
       if (link === "closed") stream = null;
     },
   });
@@ -161,9 +163,10 @@ export function isActive(robot: Pick<RobotPresence, "online" | "state">): boolea
   return robot.online && (robot.state === "running" || robot.state === "paused");
 }
 
-/** A robot a session can start on now. */
+/** A robot a session can start on now: ready, or stopped after its last session
+ * (controller/states.py: READY and STOPPED take START). */
 export function isReady(robot: Pick<RobotPresence, "online" | "state"> | undefined): boolean {
-  return !!robot && robot.online && robot.state === "ready";
+  return !!robot && robot.online && (robot.state === "ready" || robot.state === "stopped");
 }
 
 /** The plain name of a robot's state for a badge. */
@@ -173,5 +176,6 @@ export function robotStateText(robot: RobotPresence | undefined): string {
   if (robot.state === "estop") return "EMERGENCY STOP";
   if (robot.state === "fault") return "FAULT";
   if (robot.state === "idle") return "online · getting ready";
+  if (robot.state === "stopped") return "online · ready (last session stopped)";
   return `online · ${robot.state ?? "connecting"}`;
 }

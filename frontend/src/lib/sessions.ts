@@ -98,6 +98,6 @@ export function startBlocker(robot: { online: boolean; state?: string | null; se
   if (robot.state === "fault" || robot.state === "estop") return "Reset the robot first.";
   if (robot.state === "idle") return "The robot is getting ready; Start is possible in a moment.";
   if (robot.state === "running" || robot.state === "paused") return "The robot is running another session.";
-  if (robot.state === "ready") return "";
+  if (robot.state === "ready" || robot.state === "stopped") return "";
   return `The robot is ${robot.state ?? "connecting"}.`;
 }

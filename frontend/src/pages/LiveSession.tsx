@@ -78,6 +78,8 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
     phase: null as number | null, mcf: null as number | null, speed: null as number | null, error: null as number | null });
 
   const buffer = useRef(new LiveBuffer(WINDOW_S));
+  /** Whether this page's stream was ever open: only then is a reconnect a lost connection. */
+  const streamOpened = useRef(false);
   const dirty = useRef(false);
   const charts = useRef<uPlot[]>([]);
   const markers = useRef<Marker[]>([]);
@@ -236,6 +238,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
     const stream = new LiveStream(wsUrl(`/api/v1/sessions/${sessionId}/live`), {
       onMessage,
       onLink: (state, reason) => {
+        if (state === "open") streamOpened.current = true;
         setLinkState(state);
         setLinkReason(reason);
       },
@@ -346,7 +349,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           ) : null}
         </div>
         <div class="live-banners" aria-live="assertive">
-          {linkState === "lost" || live.link === "lost" || (linkState === "connecting" && buffer.current.total > 0) ? (
+          {((linkState === "lost" || linkState === "connecting") && streamOpened.current) || live.link === "lost" ? (
             <div class="banner danger" role="alert" data-testid="banner-link">
               Connection to the server lost — reconnecting… The robot keeps its own safety checks; use the robot's hardware stop if needed.
             </div>
