@@ -367,8 +367,9 @@ class LinkClient:
         sid = event.session_id
         if sid is None:
             # Outside a session the backend stores nothing; a state change still tells it
-            # (and a waiting reset) where the robot stands.
-            if isinstance(event, StateChanged):
+            # (and a waiting reset) where the robot stands, and a safety event why it latched
+            # (the dashboard shows the cause with its Reset).
+            if isinstance(event, StateChanged | SafetyEvent):
                 self._send_transient(encode(self._event_message(event, None, 0)))
             return
         self.journal.append_event(self._event_message(event, sid, self.journal.next_event_seq(sid)))
