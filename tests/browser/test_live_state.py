@@ -255,9 +255,13 @@ def test_the_backend_killed_and_back(live_page: Page, stack: Stack, console: Con
         expect(page.get_by_test_id("banner-link")).to_contain_text(
             "Connection to the server lost", timeout=PUSH_MS
         )
+        # Nothing can be started while the robot's state is unknown.
+        expect(start_button(page)).to_be_disabled()
+        expect(page.get_by_test_id("start-blocked")).to_contain_text("No connection")
         # It stays up while the server is away (no flicker between reconnect attempts).
         page.wait_for_timeout(1500)
         expect(page.get_by_test_id("banner-link")).to_be_visible()
+        expect(live_bar_estop(page)).to_be_enabled()
     finally:
         stack.restart("backend")
     expect(page.get_by_test_id("banner-link")).to_have_count(0, timeout=RESTART_MS)

@@ -297,7 +297,10 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
 
   const robotState = robot?.online ? robot.state ?? null : null;
   const latched = isLatched(robot);
-  const ready = isReady(robot);
+  // While the server is unreachable the robot's state is unknown: nothing may be started on it
+  // (the emergency stop stays enabled: it is tried whatever the state).
+  const connectionLost = ((linkState === "lost" || linkState === "connecting") && streamOpened.current) || live.link === "lost";
+  const ready = isReady(robot) && !connectionLost;
   const isLiveSession = isLive(session.status);
   const target = targetCadencePerMin(session);
   // The robot's status counts its own time and cycles: only this session's are shown.
@@ -318,19 +321,19 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           <section class="controls" aria-label="Session controls">
             {clinical && session.status === "planned" ? (
               <button type="button" class="primary big" onClick={() => run("start")} disabled={command.busy || !ready}
-                title={ready ? undefined : startBlocker(robot)}>▶ Start</button>
+                title={ready ? undefined : connectionLost ? "No connection to the server" : startBlocker(robot)}>▶ Start</button>
             ) : null}
             {clinical && session.status === "planned" && !ready && !latched ? (
-              <span class="muted" data-testid="start-blocked">{startBlocker(robot)}</span>
+              <span class="muted" data-testid="start-blocked">{connectionLost ? "No connection to the server." : startBlocker(robot)}</span>
             ) : null}
             {clinical && session.status === "running" ? (
-              <button type="button" class="big" onClick={() => run("pause")} disabled={command.busy}>❚❚ Pause</button>
+              <button type="button" class="big" onClick={() => run("pause")} disabled={command.busy || connectionLost}>❚❚ Pause</button>
             ) : null}
             {clinical && session.status === "paused" ? (
-              <button type="button" class="primary big" onClick={() => run("resume")} disabled={command.busy}>▶ Resume</button>
+              <button type="button" class="primary big" onClick={() => run("resume")} disabled={command.busy || connectionLost}>▶ Resume</button>
             ) : null}
             {clinical && (session.status === "running" || session.status === "paused") ? (
-              <button type="button" class="big stop" onClick={stopEarly} disabled={command.busy}>■ Stop</button>
+              <button type="button" class="big stop" onClick={stopEarly} disabled={command.busy || connectionLost}>■ Stop</button>
             ) : null}
             {!isLiveSession ? (
               <div class="ended" role="status" data-testid="session-ended">
@@ -349,7 +352,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           ) : null}
         </div>
         <div class="live-banners" aria-live="assertive">
-          {((linkState === "lost" || linkState === "connecting") && streamOpened.current) || live.link === "lost" ? (
+          {connectionLost ? (
             <div class="banner danger" role="alert" data-testid="banner-link">
               Connection to the server lost — reconnecting… The robot keeps its own safety checks; use the robot's hardware stop if needed.
             </div>
