@@ -230,6 +230,11 @@ def test_the_controller_killed_and_back(
     session_id = plan_session(stack)
     open_live(page, session_id)
     expect(start_button(page)).to_be_enabled(timeout=PUSH_MS)
+    # The 3-D view spans the page, so the robot has room beside viser's panel (~20 rem).
+    page.get_by_test_id("toggle-view3d").click()
+    box = page.get_by_test_id("view3d").bounding_box()
+    assert box is not None and box["width"] >= 1000 and box["height"] >= 500, box
+    page.get_by_test_id("toggle-view3d").click()
     stack.kill("controller")
     try:
         lost = page.get_by_test_id("banner-robot")
