@@ -280,6 +280,26 @@ def test_the_backend_killed_and_back(live_page: Page, stack: Stack, console: Con
     assert_not_reloaded(page)
 
 
+def test_the_figures_survive_a_reload(live_page: Page, stack: Stack) -> None:
+    page = live_page
+    session_id = plan_session(stack)
+    open_live(page, session_id)
+    expect(start_button(page)).to_be_enabled(timeout=PUSH_MS)
+    start_button(page).click()
+    expect(page.get_by_test_id("session-status")).to_have_text("running")
+    expect(page.get_by_test_id("cycles")).not_to_have_text(re.compile(r"^(—|0)"), timeout=30_000)
+    page.reload()
+    # At once from the robot's latest status and the stored samples, not blank until new data.
+    expect(page.get_by_test_id("elapsed")).not_to_have_text("—", timeout=PUSH_MS)
+    expect(page.get_by_test_id("cycles")).not_to_have_text(re.compile(r"^(—|0)"), timeout=PUSH_MS)
+    expect(page.get_by_test_id("phase")).to_have_text("active (FPVC)")
+    expect(page.get_by_test_id("remaining").get_by_role("progressbar")).to_be_visible()
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.get_by_role("button", name="■ Stop").click()
+    expect(page.get_by_test_id("session-status")).to_have_text("completed", timeout=15_000)
+    expect(page.get_by_test_id("phase")).to_have_text("completed")
+
+
 ROUTES = [
     "/", "/subjects", "/subjects/new", "/participation", "/sessions", "/sessions/new", "/admin",
 ]  # fmt: skip
