@@ -21,7 +21,7 @@ from playwright.sync_api import Dialog, Page, expect
 from controller.robot.fault_socket import inject_fault
 from tests.browser.conftest import ConsoleWatch
 from tests.browser.stack import MISSED_DEADLINES, ROBOT_NAME, Stack
-from tests.browser.test_ui import sign_in, unique
+from tests.browser.test_ui import Shot, sign_in, unique
 
 PUSH_MS = 3000
 """How long a pushed change may take to show (1 s required; the margin is the machine's load)."""
@@ -172,7 +172,7 @@ def test_estop_reset_and_start_again_without_a_reload(live_page: Page, stack: St
 
 
 def test_an_injected_fault_shows_everywhere_and_resets_without_a_reload(
-    live_page: Page, stack: Stack
+    live_page: Page, stack: Stack, shot: Shot
 ) -> None:
     page = live_page
     session_id = plan_session(stack)
@@ -186,6 +186,7 @@ def test_an_injected_fault_shows_everywhere_and_resets_without_a_reload(
     expect(banner).to_contain_text("FAULT", timeout=PUSH_MS)
     expect(banner).to_contain_text("drive reports a fault")
     expect(start_button(page)).to_be_disabled()
+    shot(page, "live-state-01-idle-fault")
 
     # The plan page shows it in red with its cause and Reset, and refuses to plan on it.
     page.locator(".app-header").get_by_role("link", name="Plan a session").click()
@@ -196,6 +197,7 @@ def test_an_injected_fault_shows_everywhere_and_resets_without_a_reload(
     expect(page.get_by_test_id("setup-problems")).to_contain_text("reset it first")
     latch = page.get_by_role("main").get_by_test_id(f"latch-{ROBOT_NAME}")
     expect(latch).to_contain_text("drive reports a fault")
+    shot(page, "live-state-02-plan-fault")
     latch.get_by_role("button", name="Reset the robot").click()
     expect(badge).to_contain_text("ready", timeout=30_000)
     expect(badge).to_have_class(re.compile(r"\brobot-online\b"))
@@ -216,6 +218,7 @@ def test_an_injected_fault_shows_everywhere_and_resets_without_a_reload(
     expect(page.get_by_test_id("phase")).to_have_text("stopped by a fault")
     expect(page.get_by_role("button", name="■ Stop")).to_have_count(0)
     expect(page.get_by_role("button", name="❚❚ Pause")).to_have_count(0)
+    shot(page, "live-state-03-session-fault")
     page.wait_for_timeout(600)  # the injected fault's window ends; then the reset holds
     banner.get_by_role("button", name="Reset the robot").click()
     expect(banner).to_have_count(0, timeout=PUSH_MS)

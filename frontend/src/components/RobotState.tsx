@@ -47,8 +47,10 @@ export function LatchNotice({ robot, compact }: { robot: RobotPresence | undefin
   const what = robot.state === "estop" ? "EMERGENCY STOP" : "FAULT";
   return (
     <span class={compact ? "latch compact" : "latch"} role="alert" data-testid={`latch-${robot.name ?? robot.robot_id}`}>
-      <strong>{compact ? `${robot.name ?? "robot"} ${what}` : `Robot ${robot.name ?? ""} in ${what}`}</strong>
-      {compact ? null : <>: {latchCause(robot)}. It stays stopped until it is reset.</>}{" "}
+      <span>
+        <strong>{compact ? `${robot.name ?? "robot"} ${what}` : `Robot ${robot.name ?? ""} in ${what}`}</strong>
+        {compact ? null : <>: {latchCause(robot)}. It stays stopped until it is reset.</>}
+      </span>
       {canRunSessions(user) ? (
         <button type="button" onClick={reset} disabled={action.busy} title={latchCause(robot)}>
           {action.busy ? "Resetting…" : compact ? "Reset" : "Reset the robot"}

@@ -323,13 +323,15 @@ export function SessionSetupPage() {
                 {(robots.data?.items ?? []).map((r) => {
                   const link = live.robots.get(r.id);
                   return (
+                    <div class="robot-choice">
                     <label class="choice">
                       <input type="radio" name="robot" value={String(r.id)} checked={form.robot_id === String(r.id)}
                         onChange={() => set("robot_id", String(r.id))} />
                       <span>{r.name}</span>{" "}
                       <RobotBadge robot={link} testId={`robot-status-${r.name}`} />
-                      <LatchNotice robot={link} />
                     </label>
+                    <LatchNotice robot={link} />
+                    </div>
                   );
                 })}
                 <ErrorNotice error={robots.error} action="load the robots" />
