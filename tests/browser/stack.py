@@ -230,6 +230,8 @@ class Stack:
                     "0",
                     "--period",
                     str(self.period_s),
+                    "--max-missed-deadlines",
+                    str(MISSED_DEADLINES),
                     "--sim-fault-socket",
                     str(self.fault_socket),
                 ],

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import re
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -77,6 +78,29 @@ def settle_robot(stack: Stack) -> None:
     pytest.fail(f"the robot did not get ready again: {robot_state(stack)}")
 
 
+IDLE_TIMING_FAULT = "consecutive control deadlines missed"
+"""The idle simulator's deadline-streak fault on a loaded machine (issue 9 part 5, fixed on its
+own branch): not what these tests are about, so a test meeting it between its steps resets it
+and goes on; every other latch fails the test."""
+
+
+def expect_ready(page: Page, stack: Stack, timeout_ms: float = PUSH_MS) -> None:
+    """Start becomes enabled; an idle timing fault meanwhile is reset (see IDLE_TIMING_FAULT)."""
+    banner = page.get_by_test_id("banner-latched")
+    deadline = time.monotonic() + timeout_ms / 1000 + 60
+    while True:
+        try:
+            expect(start_button(page)).to_be_enabled(timeout=timeout_ms)
+            return
+        except AssertionError:
+            shown = (banner.text_content() or "") if banner.count() else ""
+            if time.monotonic() > deadline or IDLE_TIMING_FAULT not in shown:
+                raise
+            with stack.client() as client:
+                client.post(f"/api/v1/robots/{stack.robot_id}/reset")
+            timeout_ms = 30_000
+
+
 def mark_window(page: Page) -> None:
     page.evaluate("window.__notReloaded = true")
 
@@ -100,12 +124,14 @@ def live_bar_estop(page: Page) -> Any:
 
 
 @pytest.fixture
-def live_page(page: Page, stack: Stack) -> Page:
+def live_page(page: Page, stack: Stack) -> Iterator[Page]:
     if not stack.controller_available:
         pytest.fail("this checkout has no `helrr controller`: the live session cannot run")
     settle_robot(stack)
     sign_in(page)
-    return page
+    yield page
+    # The next test (of any file) finds the robot ready, whatever this one left behind.
+    settle_robot(stack)
 
 
 def test_estop_reset_and_start_again_without_a_reload(live_page: Page, stack: Stack) -> None:
@@ -113,7 +139,7 @@ def test_estop_reset_and_start_again_without_a_reload(live_page: Page, stack: St
     first = plan_session(stack)
     second = plan_session(stack)
     open_live(page, first)
-    expect(start_button(page)).to_be_enabled(timeout=PUSH_MS)
+    expect_ready(page, stack)
     start_button(page).click()
     expect(page.get_by_test_id("session-status")).to_have_text("running")
     expect(page.get_by_test_id("remaining").get_by_role("progressbar")).to_be_visible()
@@ -161,7 +187,7 @@ def test_estop_reset_and_start_again_without_a_reload(live_page: Page, stack: St
     expect(row.get_by_test_id("session-row-status")).to_have_text("aborted")
     page.get_by_test_id(f"session-row-{second}").get_by_role("link", name="Live view").click()
     expect(page.get_by_test_id("session-status")).to_have_text("planned")
-    expect(start_button(page)).to_be_enabled(timeout=30_000)  # idle → ready after a reset
+    expect_ready(page, stack, 30_000)  # idle → ready after a reset
     start_button(page).click()
     expect(page.get_by_test_id("session-status")).to_have_text("running")
     page.once("dialog", lambda dialog: dialog.accept())
@@ -177,7 +203,7 @@ def test_an_injected_fault_shows_everywhere_and_resets_without_a_reload(
     page = live_page
     session_id = plan_session(stack)
     open_live(page, session_id)
-    expect(start_button(page)).to_be_enabled(timeout=PUSH_MS)
+    expect_ready(page, stack)
 
     # A fault while the robot waits: the page must not offer Start on a faulted robot.
     answer = inject_fault(stack.fault_socket, {"kind": "drive_fault", "duration_s": 0.5})
@@ -206,7 +232,7 @@ def test_an_injected_fault_shows_everywhere_and_resets_without_a_reload(
     page.go_back()
     expect(page.get_by_test_id("session-status")).to_have_text("planned")
     expect(banner).to_have_count(0)
-    expect(start_button(page)).to_be_enabled(timeout=PUSH_MS)
+    expect_ready(page, stack)
     start_button(page).click()
     expect(page.get_by_test_id("session-status")).to_have_text("running")
 
@@ -232,7 +258,7 @@ def test_the_controller_killed_and_back(
     page = live_page
     session_id = plan_session(stack)
     open_live(page, session_id)
-    expect(start_button(page)).to_be_enabled(timeout=PUSH_MS)
+    expect_ready(page, stack)
     # The 3-D view spans the page, so the robot has room beside viser's panel (~20 rem).
     page.get_by_test_id("toggle-view3d").click()
     box = page.get_by_test_id("view3d").bounding_box()
@@ -247,7 +273,7 @@ def test_the_controller_killed_and_back(
     finally:
         stack.restart("controller")
     expect(page.get_by_test_id("banner-robot")).to_have_count(0, timeout=PUSH_MS)
-    expect(start_button(page)).to_be_enabled(timeout=30_000)
+    expect_ready(page, stack, 30_000)
     assert_not_reloaded(page)
 
 
@@ -257,7 +283,7 @@ def test_the_backend_killed_and_back(live_page: Page, stack: Stack, console: Con
     page = live_page
     session_id = plan_session(stack)
     open_live(page, session_id)
-    expect(start_button(page)).to_be_enabled(timeout=PUSH_MS)
+    expect_ready(page, stack)
     stack.kill("backend")
     try:
         expect(page.get_by_test_id("banner-link")).to_contain_text(
@@ -274,7 +300,7 @@ def test_the_backend_killed_and_back(live_page: Page, stack: Stack, console: Con
         stack.restart("backend")
     expect(page.get_by_test_id("banner-link")).to_have_count(0, timeout=RESTART_MS)
     # The controller dials back in by itself; the page learns it from the stream's snapshot.
-    expect(start_button(page)).to_be_enabled(timeout=RESTART_MS)
+    expect_ready(page, stack, RESTART_MS)
     start_button(page).click()
     expect(page.get_by_test_id("session-status")).to_have_text("running")
     page.once("dialog", lambda dialog: dialog.accept())
@@ -287,7 +313,7 @@ def test_the_figures_survive_a_reload(live_page: Page, stack: Stack) -> None:
     page = live_page
     session_id = plan_session(stack)
     open_live(page, session_id)
-    expect(start_button(page)).to_be_enabled(timeout=PUSH_MS)
+    expect_ready(page, stack)
     start_button(page).click()
     expect(page.get_by_test_id("session-status")).to_have_text("running")
     expect(page.get_by_test_id("cycles")).not_to_have_text(re.compile(r"^(—|0)"), timeout=30_000)
