@@ -19,6 +19,7 @@ from controller.robot.fault_socket import inject_fault
 from controller.robot.sim import SimRobot
 from controller.session import SafetyConfig, SessionSpec, TrajectorySpec
 from controller.states import State
+from controller.trajectory import DEFAULT_LINE
 from controller.view.snapshot import (
     EStop,
     SetDirection,
@@ -290,6 +291,10 @@ async def test_the_view_names_the_sessions_real_mode_during_and_after_it(
 ) -> None:
     app = ControllerApp(options(backend, tmp_path))
     async with Running(app):
+        # On the line's start: the session runs (without an approach phase a CPM session
+        # started at the circle faults at once on its trajectory error, issue 9 part 2).
+        assert isinstance(app.robot, SimRobot)
+        app.robot.place(DEFAULT_LINE.point_at(0.0))
         await backend.send(Start(request_id="c1", spec=cpm_spec("71")))
         await until(lambda: app.loop.state is State.RUNNING)
         running = app.snapshot()
