@@ -145,6 +145,14 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
     controller.add_argument(
         "--cpu", type=int, default=None, metavar="N", help="run the control loop on CPU N only"
     )
+    controller.add_argument(
+        "--sim-fault-socket",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="DEBUG, simulator only: accept fault injections on this Unix socket "
+        "(controller/robot/fault_socket.py); refused for a real robot",
+    )
     controller.set_defaults(handler=_cmd_controller)
 
 
@@ -196,6 +204,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
         spin_s=DEFAULT_SPIN_S if args.spin is None else args.spin,
         cpu=args.cpu,
         idle_safety=SafetyConfig(**safety),
+        sim_fault_socket=args.sim_fault_socket,
     )
     app = ControllerApp(options)
     try:
