@@ -52,6 +52,10 @@ TOKEN_ENV: Final = "HELRR_ROBOT_TOKEN"
 
 
 def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    # Every default below comes from controller.defaults, and the help prints it from there
+    # (an earlier help text said the streak was 3 while the code used 10).
+    from controller import defaults  # noqa: PLC0415
+
     controller = subparsers.add_parser(
         "controller",
         help="run one robot's controller on the backend's robot link",
@@ -76,38 +80,38 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
     view.add_argument(
         "--view-port",
         type=int,
-        default=8080,
+        default=defaults.VIEW_PORT,
         metavar="N",
-        help="port of the 3-D view on 127.0.0.1 (8080; 0 = any free port)",
+        help=f"port of the 3-D view on 127.0.0.1 ({defaults.VIEW_PORT}; 0 = any free port)",
     )
     view.add_argument("--no-view", action="store_true", help="run without the 3-D view")
     controller.add_argument(
         "--data-dir",
         type=Path,
-        default=Path("data/controller"),
+        default=defaults.DATA_DIR,
         metavar="D",
-        help="journal directory (data/controller)",
+        help=f"data directory; the journal lives in D/journal ({defaults.DATA_DIR})",
     )
     controller.add_argument(
         "--period",
         type=float,
-        default=0.002,
+        default=defaults.PERIOD_S,
         metavar="S",
-        help="control period until a session sets its own (0.002 s)",
+        help=f"control period until a session sets its own ({defaults.PERIOD_S:g} s)",
     )
     controller.add_argument(
         "--link-hold",
         type=float,
-        default=30.0,
+        default=defaults.LINK_HOLD_S,
         metavar="S",
-        help="stop a session held this long without the backend (30 s)",
+        help=f"stop a session held this long without the backend ({defaults.LINK_HOLD_S:g} s)",
     )
     controller.add_argument(
         "--watchdog",
         type=float,
-        default=0.25,
+        default=defaults.WATCHDOG_S,
         metavar="S",
-        help="halt the robot when no tick ran for this long (0.25 s)",
+        help=f"halt the robot when no tick ran for this long ({defaults.WATCHDOG_S:g} s)",
     )
     controller.add_argument(
         "--seed", type=int, default=0, help="seed of the simulator and its virtual patient (0)"
@@ -117,16 +121,33 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
         type=int,
         default=None,
         metavar="N",
-        help="between sessions: consecutive late ticks that fault the loop (3; sessions set "
-        "their own)",
+        help="between sessions: consecutive late ticks that make a deadline streak, a fault "
+        "on a robot that enforces deadlines (modbus), a recorded warning on the simulator "
+        f"({defaults.MAX_MISSED_DEADLINES}; sessions set their own)",
     )
     controller.add_argument(
         "--stale-periods",
         type=float,
         default=None,
         metavar="X",
-        help="between sessions: a reading older than X periods is stale (2; sessions set "
-        "their own)",
+        help="between sessions: a reading older than X periods is stale "
+        f"({defaults.STALE_PERIODS:g}; sessions set their own)",
+    )
+    controller.add_argument(
+        "--arm-after-ticks",
+        type=int,
+        default=defaults.ARM_AFTER_TICKS,
+        metavar="N",
+        help="arm the robot only after N consecutive on-time ticks, so a slow start never "
+        f"faults ({defaults.ARM_AFTER_TICKS})",
+    )
+    controller.add_argument(
+        "--journal-reserve",
+        type=float,
+        default=defaults.JOURNAL_RESERVE_S,
+        metavar="S",
+        help="refuse a session unless the data directory is writable and has room for S "
+        f"seconds of journal at the session's rate ({defaults.JOURNAL_RESERVE_S:g} s)",
     )
     controller.add_argument(
         "--no-realtime",
@@ -182,6 +203,8 @@ def _cmd_controller(args: argparse.Namespace) -> int:
         link_hold_s=args.link_hold,
         realtime=not args.no_realtime,
         idle_safety=SafetyConfig(**safety),
+        arm_after_ticks=args.arm_after_ticks,
+        journal_reserve_s=args.journal_reserve,
     )
     app = ControllerApp(options)
     try:

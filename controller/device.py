@@ -11,6 +11,8 @@ silently ignored)::
     name = "..."               # robot name
     version = "..."            # revision of this robot's configuration
     driver = "sim" | "modbus"
+    enforce_deadlines = true   # optional: a missed-deadline streak faults (default: modbus
+                               # robots fault, the simulator records a timing warning)
 
     [geometry]                 # controller.kinematics.Geometry fields, mm
     [limits]                   # HardLimits fields
@@ -104,6 +106,16 @@ class DeviceConfig:
     limits: HardLimits
     driver: DriverName
     driver_options: Mapping[str, DriverOption]
+    enforce_deadlines: bool | None = None
+    """Real-time enforcement asked by the device file; None: the driver's default."""
+
+    @property
+    def deadlines_enforced(self) -> bool:
+        """Whether a missed-deadline streak faults: a real robot's late command is a hazard, a
+        simulator's late tick endangers no one (a timing warning), unless the file asks."""
+        if self.enforce_deadlines is not None:
+            return self.enforce_deadlines
+        return self.driver != "sim"
 
     def __post_init__(self) -> None:
         if not self.name.strip():
@@ -187,7 +199,8 @@ def _driver_name(value: str) -> DriverName:
 
 
 _TOP_LEVEL: Final = frozenset(
-    {"schema", "name", "version", "driver", "geometry", "limits", "driver_options"}
+    {"schema", "name", "version", "driver", "enforce_deadlines", "geometry", "limits"}
+    | {"driver_options"}
 )
 
 
@@ -222,6 +235,9 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
     options = data.get("driver_options", {})
     if not isinstance(options, dict):
         raise DeviceError(f"{source}: driver_options must be a table, got {options!r}")
+    enforce = data.get("enforce_deadlines")
+    if enforce is not None and not isinstance(enforce, bool):
+        raise DeviceError(f"{source}: enforce_deadlines must be true or false, got {enforce!r}")
     try:
         geometry = Geometry(**geometry_values)
         limits = HardLimits(**limit_values)
@@ -232,6 +248,7 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
             limits=limits,
             driver=_driver_name(driver),
             driver_options=options,
+            enforce_deadlines=enforce,
         )
     except KinematicsError as exc:
         raise DeviceError(f"{source}: {exc}") from exc

@@ -46,6 +46,7 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Final, Literal
 
+from controller.arming import DEFAULT_ARM_AFTER_TICKS, ArmingGate
 from controller.clock import Clock
 from controller.device import DeviceConfig
 from controller.features import FeatureAccumulator, MCFFeatures
@@ -444,6 +445,8 @@ class ControlLoop:
         watchdog_timeout_s: start a watchdog thread that halts the robot when no tick ran for
             this long (s); the robot must then provide ``emergency_halt()``.
         zc_threshold_n: the zero-crossing hysteresis of the features, N (None: the default).
+        arm_after_ticks: consecutive on-time ticks before the robot is armed
+            (``controller.arming``).
 
     Raises:
         ValueError: a bad period, or a watchdog for a robot without ``emergency_halt()``.
@@ -462,6 +465,7 @@ class ControlLoop:
         events_maxlen: int = DEFAULT_EVENTS_MAXLEN,
         watchdog_timeout_s: float | None = None,
         zc_threshold_n: float | None = None,
+        arm_after_ticks: int = DEFAULT_ARM_AFTER_TICKS,
     ) -> None:
         if not (math.isfinite(period_s) and 0.0 < period_s <= 0.1):
             raise ValueError(f"period_s must be in (0, 0.1] s, got {period_s!r}")
@@ -473,7 +477,11 @@ class ControlLoop:
         self.period_s = period_s
         self._default_safety = safety
         self._zc_threshold_n = zc_threshold_n
-        self.supervisor = SafetySupervisor(self.limits, self.geometry, safety, period_s)
+        enforce = device.deadlines_enforced
+        self.supervisor = SafetySupervisor(
+            self.limits, self.geometry, safety, period_s, enforce_deadlines=enforce
+        )
+        self._arming = ArmingGate(arm_after_ticks)
         self.machine = StateMachine()
         # The tick reads the state several times: a mirror kept by the machine's own listener
         # is a plain attribute read instead of a property call each time.
@@ -743,6 +751,7 @@ class ControlLoop:
                 self._session.overruns += 1
         else:
             self._missed_streak = 0
+        self._arming.note(late_s < period)
         watchdog = self.watchdog
         if watchdog is not None:
             watchdog.beat()
@@ -823,7 +832,8 @@ class ControlLoop:
         s.pedal_mm = pedal
         s.error_mm = error_mm
         s.kinematics_error = kinematics_error
-        s.missed_deadlines = self._missed_streak
+        s.missed_deadlines = 0 if self._state_now is _IDLE else self._missed_streak
+        s.late_s = late_s
         s.link_ok = self._link_ok
         s.estop_requested = self._estop_requested
         self._estop_requested = False
@@ -1225,7 +1235,8 @@ class ControlLoop:
         state = self._state_now
         session = self._session
         if state is _IDLE:
-            if healthy and robot_flags & _ENABLED and not robot_flags & _NOT_READY:
+            if healthy and robot_flags & _ENABLED and not robot_flags & _NOT_READY \
+                    and self._arming.ready:  # fmt: skip
                 self._fire(Trigger.ARM, k, "robot enabled and healthy")
             return
         if state is _READY:

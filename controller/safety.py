@@ -17,17 +17,25 @@ action             triggers (event kinds)                              loop outc
                    stroke_limit, position_error, kinematics, runaway,  (reset needed)
                    stall, deadline_streak, drive_fault, loop_stall
 ``SAFE_STOP``      spasm_limit (more than ``max_spasms`` spasms in     desired velocity zero
-                   ``spasm_window_s``)                                 now, ramp to rest at
-                                                                       the acceleration cap,
+                   ``spasm_window_s``), shutdown (the controller       now, ramp to rest at
+                   process is exiting)                                 the acceleration cap,
                                                                        session ends
                                                                        (``stopped``)
-``HOLD``           link_lost (backend link lost during a session)      controlled stop, then
-                                                                       ``paused`` until an
-                                                                       explicit resume
+``HOLD``           link_lost (backend link lost during a session),     controlled stop, then
+                   journal_failed (the local journal cannot be         ``paused`` until an
+                   written)                                            explicit resume
+``NONE``           deadline_warning (a missed-deadline streak on a     recorded, the session
+                   robot whose device does not enforce real time)      goes on
 ``SPASM_PAUSE``    spasm (|filtered MCF| above ``spasm_threshold_n``   controlled stop, hold
                    for ``spasm_min_s``)                                ``spasm_pause_s``, then
                                                                        resume at reduced speed
 =================  ==================================================  ======================
+
+Missed deadlines: what a streak means is the robot's (``DeviceConfig.deadlines_enforced``). A
+late tick on the simulator endangers no one, so by default its streak is a ``deadline_warning``
+with its figures; a real robot (or a device file with ``enforce_deadlines = true``) faults on
+``deadline_streak``. The loop only feeds the streak once the robot is armed (see
+``controller.arming``), so a slow start-up never latches a fault.
 
 Events are edge-triggered: a condition that persists is reported once, when it appears, and
 re-armed when it clears (or on ``reset``), so a latched fault does not flood the event stream.
@@ -93,6 +101,9 @@ class Kind(StrEnum):
     ESTOP_INPUT = "estop_input"
     SPASM = "spasm"
     SPASM_LIMIT = "spasm_limit"
+    DEADLINE_WARNING = "deadline_warning"
+    JOURNAL_FAILED = "journal_failed"
+    SHUTDOWN = "shutdown"
 
 
 ACTIONS: Final[dict[Kind, Action]] = {
@@ -115,6 +126,9 @@ ACTIONS: Final[dict[Kind, Action]] = {
     Kind.ESTOP_INPUT: Action.ESTOP,
     Kind.SPASM: Action.SPASM_PAUSE,
     Kind.SPASM_LIMIT: Action.SAFE_STOP,
+    Kind.DEADLINE_WARNING: Action.NONE,
+    Kind.JOURNAL_FAILED: Action.HOLD,
+    Kind.SHUTDOWN: Action.SAFE_STOP,
 }
 """Which action each trigger leads to (the table of the module docstring)."""
 
@@ -200,7 +214,9 @@ class SafetyInputs:
             ``kinematics_error``).
         error_mm: signed trajectory error, mm (only judged when ``session_active``).
         kinematics_error: the message of a KinematicsError raised this tick, else None.
-        missed_deadlines: current streak of ticks started a whole period late.
+        missed_deadlines: current streak of ticks started a whole period late (0 while the
+            robot is not armed).
+        late_s: how late this tick started, s (the figure of a deadline event).
         link_ok: False while the backend link is down.
         estop_requested: an emergency stop was requested since the previous tick.
         session_active: a session is running or paused.
@@ -222,6 +238,7 @@ class SafetyInputs:
     error_mm: float = 0.0
     kinematics_error: str | None = None
     missed_deadlines: int = 0
+    late_s: float = 0.0
     link_ok: bool = True
     estop_requested: bool = False
     session_active: bool = False
@@ -245,6 +262,8 @@ class SafetySupervisor:
     and the control period (s). ``check`` is called once per tick; ``trigger`` reports a
     condition the loop detected itself (a kinematics error while planning, a loop stall, a
     non-finite planned command). ``reset`` clears every latch and counter.
+    ``enforce_deadlines`` False makes a missed-deadline streak a ``deadline_warning`` (recorded,
+    no action) instead of a ``deadline_streak`` fault.
     """
 
     def __init__(
@@ -253,11 +272,14 @@ class SafetySupervisor:
         geometry: Geometry,
         config: SafetyConfig,
         period_s: float,
+        *,
+        enforce_deadlines: bool = True,
     ) -> None:
         if not (math.isfinite(period_s) and period_s > 0.0):
             raise ValueError(f"period_s must be a positive number of seconds, got {period_s!r}")
         self.limits = limits
         self.geometry = geometry
+        self.deadline_kind = Kind.DEADLINE_STREAK if enforce_deadlines else Kind.DEADLINE_WARNING
         guard_mm = 0.5 * limits.stroke_margin_mm
         self.stroke_low_mm = geometry.stroke_min_mm + guard_mm
         self.stroke_high_mm = geometry.stroke_max_mm - guard_mm
@@ -411,11 +433,13 @@ class SafetySupervisor:
                 self._fire(s, Kind.LINK_LOST, 1.0, 0.0, "backend link lost during a session")
 
         if s.missed_deadlines >= cfg.max_missed_deadlines:
-            now_mask |= _BIT[Kind.DEADLINE_STREAK]
+            kind = self.deadline_kind
+            now_mask |= _BIT[kind]
             self._fire(
-                s, Kind.DEADLINE_STREAK, float(s.missed_deadlines),
-                float(cfg.max_missed_deadlines),
-                f"{s.missed_deadlines} consecutive control deadlines missed",
+                s, kind, float(s.missed_deadlines), float(cfg.max_missed_deadlines),
+                f"{s.missed_deadlines} consecutive control deadlines missed (limit "
+                f"{cfg.max_missed_deadlines}); this tick started {s.late_s * 1e3:.1f} ms late "
+                f"at a {self.period_s * 1e3:g} ms period",
             )  # fmt: skip
 
         now_mask = self._check_motion(s, now_mask)

@@ -19,6 +19,7 @@ from typing import Final, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from controller import defaults
 from controller.device import DeviceConfig, HardLimits
 from controller.fpvc import DEFAULT_PARAMS, Direction, FPVCParams
 from controller.kinematics import KinematicsError, inverse
@@ -170,7 +171,7 @@ class SafetyConfig(BaseModel):
         "(None: the device's max_position_error_mm).",
     )
     stale_periods: float = Field(
-        default=2.0,
+        default=defaults.STALE_PERIODS,
         ge=1.0,
         le=50.0,
         description="A position or force sample older than this many periods is stale (2 = 2T).",
@@ -186,10 +187,11 @@ class SafetyConfig(BaseModel):
     # 3.2 mm at the 160 mm/s cap, while 3 (6 ms) faulted an idle robot on any scheduler hiccup
     # of a shared machine. Longer stalls are the watchdog thread's to catch.
     max_missed_deadlines: int = Field(
-        default=10,
+        default=defaults.MAX_MISSED_DEADLINES,
         ge=1,
         le=1000,
-        description="Consecutive ticks started a whole period late that fault the loop.",
+        description="Consecutive ticks started a whole period late that make a deadline streak "
+        "(a fault on a robot that enforces deadlines, else a recorded timing warning).",
     )
     motion_tolerance_mm_s: float = Field(
         default=20.0,

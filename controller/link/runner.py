@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
+from controller import defaults
 from controller.clock import RealClock, request_realtime_priority
 from controller.device import DeviceConfig, load_device
 from controller.fpvc import DEFAULT_PARAMS, Direction
@@ -98,22 +99,30 @@ class ControllerOptions:
     backend_url: str
     token: str
     data_dir: Path
-    view_port: int | None = 8080
-    period_s: float = 0.002
+    view_port: int | None = defaults.VIEW_PORT
+    period_s: float = defaults.PERIOD_S
     seed: int = 0
-    watchdog_s: float = 0.25
-    link_hold_s: float | None = 30.0
+    watchdog_s: float = defaults.WATCHDOG_S
+    link_hold_s: float | None = defaults.LINK_HOLD_S
     status_hz: float = 5.0
     realtime: bool = False
     backoff: Backoff = dataclasses.field(default_factory=Backoff)
     idle_safety: SafetyConfig = DEFAULT_SAFETY
     """The supervisor's thresholds outside sessions (each session brings its own)."""
+    arm_after_ticks: int = defaults.ARM_AFTER_TICKS
+    """Consecutive on-time ticks before the robot is armed (``controller.arming``)."""
+    journal_reserve_s: float = defaults.JOURNAL_RESERVE_S
+    """A session starts only with this many seconds of journal free in the data directory."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 0.0 < self.period_s <= 0.1):
             raise ValueError(f"--period must be within (0, 0.1] s, got {self.period_s}")
         if not (math.isfinite(self.watchdog_s) and self.watchdog_s >= 2 * self.period_s):
             raise ValueError(f"--watchdog must be at least two periods, got {self.watchdog_s}")
+        if self.arm_after_ticks < 1:
+            raise ValueError(f"--arm-after-ticks must be ≥ 1, got {self.arm_after_ticks}")
+        if not (math.isfinite(self.journal_reserve_s) and self.journal_reserve_s >= 0.0):
+            raise ValueError(f"--journal-reserve must be ≥ 0 s, got {self.journal_reserve_s}")
         if self.view_port is not None and not 0 <= self.view_port <= 65535:
             raise ValueError(f"--view-port must be within 0–65535, got {self.view_port}")
         link_url(self.backend_url)  # raises ValueError naming --backend
@@ -140,7 +149,8 @@ class ControllerApp:
             self.robot.place(DEFAULT_CIRCLE.point_at(0.0))
         self.loop = ControlLoop(self.robot, self.device, self.clock, period_s=options.period_s,
                                 safety=options.idle_safety,
-                                watchdog_timeout_s=options.watchdog_s)  # fmt: skip
+                                watchdog_timeout_s=options.watchdog_s,
+                                arm_after_ticks=options.arm_after_ticks)  # fmt: skip
         self.journal = Journal(options.data_dir / "journal")
         self.view: ViewProcess | None = None
         self.client: LinkClient | None = None

@@ -214,3 +214,40 @@ def test_custom_start_plot(capsys: pytest.CaptureFixture[str], tmp_path: Path) -
     )  # fmt: skip
     assert status == 0
     assert [p.name for p in tmp_path.iterdir()] == ["custom_trajectory.png"]
+
+
+def test_controller_help_states_the_defaults_the_code_uses(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The help text is built from the code's defaults (it once said the streak was 3 while the
+    code used 10): every default printed is the one the options and the loop really take."""
+    import re
+
+    from controller.arming import DEFAULT_ARM_AFTER_TICKS
+    from controller.link.runner import ControllerOptions
+    from controller.session import SafetyConfig
+
+    with pytest.raises(SystemExit):
+        main(["controller", "--help"])
+    text = " ".join(capsys.readouterr().out.split()).split("options:", 1)[1]
+    safety = SafetyConfig()
+    options = ControllerOptions(
+        device_path=Path("x.toml"), backend_url="http://h", token="t", data_dir=Path("d")
+    )
+
+    def default_of(option: str) -> str:
+        match = re.search(re.escape(option) + r" \S+ (.*?)(?= --|$)", text)
+        assert match, f"{option} not in the help"
+        found = re.findall(r"\(([^()]*)\)\s*$", match.group(1))
+        assert found, f"no default stated for {option}: {match.group(1)!r}"
+        return found[-1].split(";")[0].split(" s")[0].strip()
+
+    assert default_of("--max-missed-deadlines") == str(safety.max_missed_deadlines)
+    assert float(default_of("--stale-periods")) == safety.stale_periods
+    assert float(default_of("--period")) == options.period_s
+    assert float(default_of("--watchdog")) == options.watchdog_s
+    assert float(default_of("--link-hold")) == options.link_hold_s
+    assert int(default_of("--view-port")) == options.view_port
+    assert int(default_of("--arm-after-ticks")) == options.arm_after_ticks
+    assert options.arm_after_ticks == DEFAULT_ARM_AFTER_TICKS
+    assert float(default_of("--journal-reserve")) == options.journal_reserve_s

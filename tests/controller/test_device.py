@@ -276,6 +276,7 @@ def test_device_error_is_a_value_error() -> None:
         "limits",
         "driver",
         "driver_options",
+        "enforce_deadlines",
     }
 
 

@@ -306,7 +306,7 @@ async def test_more_than_three_spasms_in_a_minute_end_the_session() -> None:
     assert summary.reason == "safe stop: spasm_limit"
 
 
-async def test_missed_deadline_streak_faults() -> None:
+async def test_missed_deadline_streak_faults_a_real_robot() -> None:
     class LateClock(SimClock):
         """Virtual time that wakes 1.5 periods late once ``late`` is set."""
 
@@ -318,8 +318,9 @@ async def test_missed_deadline_streak_faults() -> None:
     clock = LateClock()
     sim = SimRobot(DEVICE, clock.now)
     sim.place(LINE_START)
-    loop = ControlLoop(RecordingRobot(sim, clock), DEVICE, clock)  # type: ignore[arg-type]
-    await loop.run_for(20)
+    modbus = dataclasses.replace(DEVICE, driver="modbus")  # a real robot keeps the fault
+    loop = ControlLoop(RecordingRobot(sim, clock), modbus, clock)  # type: ignore[arg-type]
+    await loop.run_for(200)
     assert loop.state is State.READY
     clock.late = True
     streak = DEFAULT_SAFETY.max_missed_deadlines

@@ -97,7 +97,7 @@ class Rig:
         self.seen: list[LoopEvent] = []
 
     async def ready(self) -> None:
-        await self.loop.run(until=lambda: self.loop.state is State.READY, max_ticks=10)
+        await self.loop.run(until=lambda: self.loop.state is State.READY, max_ticks=200)
         assert self.loop.state is State.READY
 
     def begin(self, spec: SessionSpec) -> None:
