@@ -248,6 +248,7 @@ class PauseCause(StrEnum):
     USER = "user"
     SPASM = "spasm"
     LINK = "link"
+    JOURNAL = "journal"
 
 
 # --- events ------------------------------------------------------------------------------------
@@ -518,6 +519,8 @@ class ControlLoop:
         self._estop_requested = False
         self._estop_robot = False
         self._link_ok = True
+        self._reports: deque[tuple[Kind, str, float, float]] = deque()
+        self._storage_error: str | None = None
         self._no_state_ticks = 0
         self._reading: RobotState | None = None
         self._command: Vec3 = _ZERO
@@ -570,6 +573,8 @@ class ControlLoop:
         """
         spec.validate_for(self.device)
         self._require(Trigger.START, "start")
+        if self._storage_error is not None:
+            raise TransitionError(f"cannot start: the journal failed ({self._storage_error})")
         if any(r.kind == "start" for r in self._requests):
             raise TransitionError("a session start is already pending")
         self._requests.append(_Request("start", request_id, spec=spec))
@@ -593,6 +598,8 @@ class ControlLoop:
         self._require(Trigger.RESUME, "resume")
         if not self._link_ok:
             raise TransitionError("cannot resume while the backend link is lost")
+        if self._storage_error is not None:
+            raise TransitionError(f"cannot resume: the journal failed ({self._storage_error})")
         self._requests.append(_Request("resume", request_id))
 
     def stop(self, *, request_id: str | None = None) -> None:
@@ -636,6 +643,14 @@ class ControlLoop:
         self._requests.append(
             _Request("set_params", request_id, params=params, source=source, by=by)
         )
+
+    def report(self, kind: Kind, message: str, *, value: float = 1.0,
+               threshold: float = 0.0) -> None:  # fmt: skip
+        """A condition another task detected (``journal_failed``, ``shutdown``): a safety event
+        judged at the next tick (``controller.safety`` says what each kind does)."""
+        self._reports.append((kind, message, value, threshold))
+        if kind is Kind.JOURNAL_FAILED:
+            self._storage_error = message
 
     def link_lost(self) -> None:
         """The backend link is down: a running session stops under control and holds."""
@@ -846,6 +861,13 @@ class ControlLoop:
         if verdict is not OK:
             flags_extra |= _F_TRIGGERED
             self._on_verdict(verdict, k)
+        while self._reports:
+            flags_extra |= _F_TRIGGERED
+            kind, message, value, threshold = self._reports.popleft()
+            tick, time_s = self._labels(k)
+            self._on_verdict(self.supervisor.trigger(kind, value=value, threshold=threshold,
+                                                     tick=tick, time_s=time_s, message=message),
+                             k)  # fmt: skip
         if self._requests:
             self._apply_requests(k)
         if self._state_now is _IDLE and self._needs_enable:
@@ -1100,7 +1122,8 @@ class ControlLoop:
             if state is State.RUNNING:
                 self._fire(Trigger.PAUSE, k, reason)
             if self.machine.state is State.PAUSED:
-                session.pause_cause = PauseCause.LINK
+                journal = any(e.kind == Kind.JOURNAL_FAILED for e in verdict.events)
+                session.pause_cause = PauseCause.JOURNAL if journal else PauseCause.LINK
         elif action is Action.SPASM_PAUSE and session is not None:
             session.spasms += 1
             if state is State.RUNNING:

@@ -52,7 +52,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from controller.device import DeviceConfig
-from controller.link.journal import Entry, Journal
+from controller.link.journal import Entry, Journal, JournalFailure
 from controller.link.messages import (
     MAX_MESSAGE_BYTES,
     PROTOCOL_VERSION,
@@ -79,6 +79,7 @@ from controller.link.messages import (
     parse_backend_message,
 )
 from controller.link.messages import Error as ErrorMessage
+from controller.link.storage import check_room, reserve_bytes
 from controller.loop import (
     ControlLoop,
     LoopEvent,
@@ -88,7 +89,7 @@ from controller.loop import (
     SessionSummary,
     StateChanged,
 )
-from controller.safety import SafetyEvent
+from controller.safety import Kind, SafetyEvent
 from controller.session import SessionSpec
 from controller.states import State
 from controller.telemetry import TelemetryChunk
@@ -249,6 +250,8 @@ class LinkClient:
         window: journal entries in flight (sent, not acknowledged) at most.
         pump_s: how often the loop's queues are drained, s.
         seed: seeds the backoff jitter.
+        journal_reserve_s: a ``start`` is refused unless the journal's directory is writable
+            and has room for this many seconds of journal at the session's period.
     """
 
     def __init__(
@@ -269,6 +272,7 @@ class LinkClient:
         open_timeout_s: float = 10.0,
         ping_s: float = 5.0,
         seed: int | None = None,
+        journal_reserve_s: float = 0.0,
     ) -> None:
         if not 1.0 <= status_hz <= 10.0:
             raise ValueError(f"status_hz must be within 1–10 Hz, got {status_hz}")
@@ -311,6 +315,8 @@ class LinkClient:
         self._lost_at: float | None = time.monotonic()
         self._held_session: str | None = None
         journal.on_durable.append(self._wake.set)
+        journal.on_failure.append(self._journal_failed)
+        self.journal_reserve_s = journal_reserve_s
         loop.link_lost()
 
     # --- running ----------------------------------------------------------------------------
@@ -604,10 +610,10 @@ class LinkClient:
                                self._in_flight, silent_s)  # fmt: skip
                 self._in_flight = 0
             entry = journal.next_unsent()
-            if entry is None or entry.index > journal.durable_index:
+            if entry is None or entry.index > journal.sendable_index:
                 return 0.0 if sent else None
             if entry.payload is None:
-                durable = journal.durable_index
+                durable = journal.sendable_index
                 ahead = [e for e in journal.upcoming(_LOAD_AHEAD) if e.index <= durable]
                 await journal.load(ahead)
                 continue
@@ -677,6 +683,10 @@ class LinkClient:
         elif isinstance(message, Start):
             if loop.state is State.IDLE:
                 raise ValueError("the robot is not ready yet (idle); try again in a moment")
+            refusal = self.storage_refusal(message.spec.period_s)
+            if refusal is not None:
+                logger.error("session %s refused: %s", message.spec.session_id, refusal)
+                raise ValueError(refusal)
             loop.start(message.spec, request_id=message.request_id)
             self.specs[message.spec.session_id] = message.spec
         elif isinstance(message, SetParams):
@@ -696,6 +706,22 @@ class LinkClient:
             loop.reset(by=message.by, request_id=message.request_id)
         else:  # Ack and Error are handled before; the union has nothing else
             raise ValueError(f"unexpected message {message.type}")
+
+    def storage_refusal(self, period_s: float) -> str | None:
+        """Why a session must not start for want of a journal (one line), or None."""
+        failure = self.journal.failure
+        if failure is not None:
+            return (f"the journal cannot be written ({failure.message}); free or repair "
+                    f"{self.journal.directory} and restart the controller")  # fmt: skip
+        need = reserve_bytes(self.journal_reserve_s, period_s)
+        return check_room(self.journal.directory, need, self.journal_reserve_s)
+
+    def _journal_failed(self, failure: JournalFailure) -> None:
+        """The journal stopped writing: the loop stops the session under control and holds;
+        what is not on disk goes to the backend from memory."""
+        self.loop.report(Kind.JOURNAL_FAILED, self.journal.describe_failure(),
+                         value=float(failure.errno or 0))  # fmt: skip
+        self._wake.set()
 
     def _require_session(self, session_id: str | None) -> None:
         current = self.loop.session_id or self.loop.pending_session_id

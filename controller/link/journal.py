@@ -35,12 +35,25 @@ which only writes, fsyncs (once per batch: whatever queued up during the previou
 deletes files — system calls that release the GIL, so the control loop's thread keeps running
 (DESIGN.md §2 on the GIL). The writer reports durability back with ``call_soon_threadsafe``.
 ``recover`` reads and checks the segments synchronously: call it before the control loop runs.
+
+A journal that cannot be written (issue 9, part 4): the first write, segment creation or fsync
+that fails (ENOSPC, EIO, a read-only file system, …) makes the journal *failed*
+(``Journal.failure``, naming the OS error and the first entry that is not on disk). A partly
+written record is cut off again, so the segment stays readable, and from then on nothing more
+is written (a later record behind a missing one would make the file lie about what it holds).
+Everything already durable stays on disk and is resent after a restart. Every later entry is
+kept in memory and becomes sendable at once (``sendable_index``): the backend's
+acknowledgement is then its only safe copy, so the link client tells the loop, which stops the
+session under control and holds (a ``journal_failed`` safety event naming the error and the
+first sample not on disk). An entry that was on neither (beyond the memory budget and not
+written) is counted in ``Journal.lost`` and named in that event: no sample is lost silently.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -70,11 +83,13 @@ from controller.link.tally import SessionTally
 from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS, TelemetryChunk, TelemetryError
 
 __all__ = [
+    "BYTES_PER_SAMPLE",
     "DEFAULT_MEMORY_BYTES",
     "DEFAULT_SEGMENT_BYTES",
     "Entry",
     "Journal",
     "JournalError",
+    "JournalFailure",
     "SessionLog",
     "Stream",
 ]
@@ -116,9 +131,29 @@ _ROW_BYTES: Final = sum(_ITEMSIZES)
 _SEGMENT_NAME: Final = re.compile(r"^(\d{8})\.seg$")
 _LOAD_BATCH: Final = 32
 
+BYTES_PER_SAMPLE: Final = _ROW_BYTES + -(-(_RECORD.size * 3 + _TELEMETRY.size + 2 * _ACK.size)
+                                         // 10)  # fmt: skip
+"""Journal bytes one telemetry sample takes on disk: its row, plus its share of the chunk's
+record header and acknowledgement records (a chunk holds ≥ 10 samples), rounded up."""
+
 
 class JournalError(Exception):
     """The journal cannot be used (e.g. its directory cannot be created)."""
+
+
+@dataclass(frozen=True, slots=True)
+class JournalFailure:
+    """Why the journal stopped writing.
+
+    Attributes:
+        errno: the OS error number (``errno.ENOSPC``, ``errno.EIO``, …), None if it had none.
+        message: one line: the operation, the file and the OS error.
+        first_index: the first entry index that is not on disk (everything before it is).
+    """
+
+    errno: int | None
+    message: str
+    first_index: int
 
 
 def _record(kind: int, payload: bytes) -> bytes:
@@ -232,6 +267,11 @@ class _Parsed:
 
 # --- the writer thread -------------------------------------------------------------------------
 
+
+def _write(fd: int, data: bytes | memoryview) -> int:
+    """``os.write``; a module function so that tests can make it fail (ENOSPC, EIO)."""
+    return os.write(fd, data)
+
 _Op = tuple[Any, ...]
 
 
@@ -244,6 +284,10 @@ class _Writer:
         self.ops: queue.SimpleQueue[_Op] = queue.SimpleQueue()
         self._fds: dict[Path, int] = {}
         self.failures = 0
+        self.failed = False
+        """Set by the writer thread at the first failure; nothing is written after it."""
+        self.last_written = -1
+        """The highest record index written (not necessarily fsync'd yet)."""
         self._thread = threading.Thread(target=self._run, name="helrr-journal", daemon=True)
 
     def start(self) -> None:
@@ -261,26 +305,37 @@ class _Writer:
                 except queue.Empty:
                     break
             top = -1
+            first = -1  # the first entry index this batch writes
             touched: set[int] = set()
             dirs: set[Path] = set()
             stop = False
             for op in batch:
+                kind = op[0]
+                if kind == "stop":
+                    stop = True
+                if self.failed and kind in ("write", "new", "barrier"):
+                    continue  # after a failure nothing more is written (see the module text)
+                if kind == "write" and first < 0:
+                    first = int(op[3])
                 try:
                     top = max(top, self._apply(op, touched, dirs))
                 except OSError as exc:
                     self.failures += 1
-                    logger.error("journal %s failed: %s", op[0], exc)
-                    if op[0] == "write":
-                        top = max(top, op[3])
-                if op[0] == "stop":
-                    stop = True
+                    if kind in ("write", "new"):
+                        at = int(op[3]) if kind == "write" else self.last_written + 1
+                        self._fail(at, f"journal {kind} of {op[1]}", exc)
+                    else:
+                        logger.error("journal %s failed: %s", kind, exc)
             if self._fsync:
                 for fd in touched:
                     try:
                         os.fsync(fd)
                     except OSError as exc:
                         self.failures += 1
-                        logger.error("journal fsync failed: %s", exc)
+                        # What this batch wrote may not be on disk (Linux drops the dirty
+                        # pages of a failed fsync): none of it counts as durable.
+                        self._fail(first if first >= 0 else top, "journal fsync", exc)
+                        top = -1
                 for directory in dirs:
                     self._sync_dir(directory)
             if top >= 0:
@@ -292,6 +347,15 @@ class _Writer:
                 self._fds.clear()
                 return
 
+    def _fail(self, first_index: int, what: str, exc: OSError) -> None:
+        if not self.failed:
+            self.failed = True
+            logger.error("%s failed: %s; the journal stops writing", what, exc)
+            self._on_failure(JournalFailure(exc.errno, f"{what}: {exc}"[:400], first_index))
+
+    def _on_failure(self, failure: JournalFailure) -> None:
+        """Replaced by the journal (reports to the event loop)."""
+
     def _apply(self, op: _Op, touched: set[int], dirs: set[Path]) -> int:
         kind = op[0]
         if kind == "write":
@@ -300,16 +364,26 @@ class _Writer:
             if fd is None:
                 fd = self._fds[path] = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
             view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view) :]
+            written = 0
+            try:
+                while written < len(view):
+                    written += _write(fd, view[written:])
+            except OSError:
+                if written:
+                    # Cut the partial record off, so the segment ends on a whole record.
+                    with contextlib.suppress(OSError):
+                        os.ftruncate(fd, os.fstat(fd).st_size - written)
+                raise
             touched.add(fd)
+            self.last_written = int(index)
             return int(index)
         if kind == "new":
             _, path, header = op
             path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
             fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_TRUNC, 0o600)
             self._fds[path] = fd
-            os.write(fd, header)
+            if _write(fd, header) != len(header):
+                raise OSError(errno.ENOSPC, "short write of a segment header", str(path))
             touched.add(fd)
             dirs.add(path.parent)
             dirs.add(path.parent.parent)
@@ -396,6 +470,13 @@ class Journal:
         self._closed = False
         self.on_durable: list[Any] = []
         """Callables run (on the event loop) whenever entries became durable."""
+        self.failure: JournalFailure | None = None
+        """Set (on the event loop) when the journal could not write; see the module text."""
+        self.on_failure: list[Any] = []
+        """Callables run (on the event loop) with the ``JournalFailure``, once."""
+        self.lost: list[Entry] = []
+        """Entries that were neither on disk nor in memory when the journal failed."""
+        self._writer._on_failure = self._failure_from_thread  # type: ignore[method-assign]
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -475,6 +556,56 @@ class Journal:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self._set_durable, index)
 
+    def _failure_from_thread(self, failure: JournalFailure) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._set_failed, failure)
+
+    def _set_failed(self, failure: JournalFailure) -> None:
+        if self.failure is not None:
+            return
+        self.failure = failure
+        for log in self.sessions.values():
+            for entry in log.entries:
+                if entry.index >= failure.first_index and entry.payload is None \
+                        and not entry.acked:  # fmt: skip
+                    self.lost.append(entry)
+        for entry in self.lost:
+            self.settle(entry)
+        self._durable.set()
+        for callback in list(self.on_failure):
+            callback(failure)
+
+    @property
+    def sendable_index(self) -> int:
+        """Entries up to this index may be sent: the durable ones, or after a failure every
+        entry (memory is then the only copy; the backend's acknowledgement the safe one)."""
+        return self.durable_index if self.failure is None else self._next_index - 1
+
+    def describe_failure(self) -> str:
+        """One line for the ``journal_failed`` event: the OS error, what is not on disk and
+        what (if anything) is lost."""
+        failure = self.failure
+        if failure is None:
+            return ""
+        first = self._first_at_risk(failure.first_index)
+        text = f"{failure.message}; {first}"
+        if self.lost:
+            chunks = [e for e in self.lost if e.stream == "telemetry"]
+            text += (f"; LOST: {len(chunks)} telemetry chunk(s) (seq "
+                     f"{min(e.seq for e in chunks)}–{max(e.seq for e in chunks)})"
+                     if chunks else f"; LOST: {len(self.lost)} item(s)")  # fmt: skip
+        return text
+
+    def _first_at_risk(self, first_index: int) -> str:
+        for log in self.sessions.values():
+            for entry in log.entries:
+                if entry.index >= first_index and entry.stream == "telemetry":
+                    return (f"telemetry from chunk {entry.seq} of session {log.session_id} on "
+                            "is in memory only until the backend acknowledges it")  # fmt: skip
+        return "everything after it is in memory only until the backend acknowledges it"
+
     def _set_durable(self, index: int) -> None:
         if index > self.durable_index:
             self.durable_index = index
@@ -483,8 +614,9 @@ class Journal:
                 callback()
 
     async def wait_durable(self, index: int) -> None:
-        """Wait until the entry ``index`` (and every earlier one) is durable."""
-        while self.durable_index < index:
+        """Wait until the entry ``index`` (and every earlier one) is durable, or the journal
+        has failed (then it never will be: ``failure`` says why)."""
+        while self.durable_index < index and self.failure is None:
             self._durable.clear()
             await self._durable.wait()
 
@@ -516,7 +648,7 @@ class Journal:
         log.segment_last[log.segment] = index
         entry = Entry(index, log.session_id, stream, seq, log.segment, offset, len(payload), item)
         held = entry.held_bytes
-        if held and self.held_bytes + held > self.memory_bytes:
+        if held and self.held_bytes + held > self.memory_bytes and self.failure is None:
             entry.payload = None  # read back from disk when its turn comes
         else:
             self.held_bytes += held

@@ -52,6 +52,7 @@ from controller.loop import ControlLoop, LoopEvent, SessionSummary, StateChanged
 from controller.robot.factory import make_robot
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
+from controller.safety import Kind
 from controller.session import DEFAULT_SAFETY, Mode, SafetyConfig, SessionSpec
 from controller.states import State
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Circle, Line
@@ -159,11 +160,13 @@ class ControllerApp:
         self._view_requests = 0
         self._last_pedal: tuple[float, Vec3] | None = None
         self._stop = asyncio.Event()
+        self._stop_reason = "stop requested"
 
     # --- lifecycle ----------------------------------------------------------------------------
 
-    def request_stop(self) -> None:
+    def request_stop(self, reason: str = "stop requested") -> None:
         """Ask ``run`` to shut down (safe from a signal handler on the event loop)."""
+        self._stop_reason = reason
         self._stop.set()
 
     async def run(self) -> int:
@@ -194,7 +197,11 @@ class ControllerApp:
             token=options.token, software_version=SOFTWARE_VERSION, view_port=view_port,
             status_hz=options.status_hz, backoff=options.backoff,
             link_hold_s=options.link_hold_s, seed=options.seed,
+            journal_reserve_s=options.journal_reserve_s,
         )  # fmt: skip
+        refusal = self.client.storage_refusal(options.period_s)
+        if refusal is not None:
+            logger.error("sessions will be refused until this is fixed: %s", refusal)
         self.client.observers.append(self._observe)
         logger.info("controller for %r (%s driver) at %.0f Hz, backend %s, view %s",
                     self.device.name, self.device.driver, 1.0 / options.period_s,
@@ -234,8 +241,10 @@ class ControllerApp:
         if loop_task.done():
             return
         if self.loop.session_id is not None:
-            with contextlib.suppress(ValueError):
-                self.loop.stop()
+            # Recorded as what it is: a shutdown (a safety event, a safe stop, the summary's
+            # reason "safe stop: shutdown"), never as a therapist's "stopped by request".
+            self.loop.report(Kind.SHUTDOWN, f"the controller process was asked to exit "
+                             f"({self._stop_reason}) during the session")  # fmt: skip
             logger.info("stopping session %s before exit", self.loop.session_id)
             if self.client is not None and not await self.client.settle(SHUTDOWN_SETTLE_S):
                 logger.warning("the session's last items did not all reach the backend; the "
@@ -250,7 +259,7 @@ class ControllerApp:
         loop = asyncio.get_running_loop()
         for signum in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(signum, self.request_stop)
+                loop.add_signal_handler(signum, self.request_stop, signal.Signals(signum).name)
 
     # --- simulation ---------------------------------------------------------------------------
 

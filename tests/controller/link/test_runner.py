@@ -128,7 +128,7 @@ async def test_a_session_runs_with_the_virtual_patient_pedalling(
     assert backend.hellos[0].view_port is None
 
 
-async def test_a_stop_signal_ends_the_session_and_delivers_it_first(
+async def test_a_stop_signal_ends_the_session_as_a_shutdown_and_delivers_it_first(
     tmp_path: Path, backend: FakeBackend
 ) -> None:
     app = ControllerApp(options(backend, tmp_path))
@@ -138,7 +138,11 @@ async def test_a_stop_signal_ends_the_session_and_delivers_it_first(
         await until(lambda: app.loop.state is State.RUNNING)
     assert runner.status == 0
     summary = backend.summaries["62"].summary
-    assert summary.reason == "stopped by request"
+    # A shutdown is recorded as such (issue 9, part 6), never as "stopped by request".
+    assert summary.reason == "safe stop: shutdown"
+    safety = [e.safety for e in backend.events["62"].values() if e.safety is not None]
+    assert [s.kind for s in safety] == ["shutdown"]
+    assert "asked to exit" in safety[0].message
     assert backend.states("62")[-1] == "stopped"
     assert not (tmp_path / "journal" / "62").exists()  # delivered and acknowledged
 
