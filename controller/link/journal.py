@@ -724,6 +724,10 @@ class Journal:
             raise ValueError(f"session {session_id} already has its summary")
         tally = log.tally
         tick = tally.last_tick or 0
+        # Name what the journal holds: samples made after it (in memory when the process
+        # ended) are not in the record, and this event is what says so.
+        held = (f"{reason}; the journal holds {tally.n_samples} sample(s) up to tick "
+                f"{tally.last_tick}")  # fmt: skip
         event = Event(
             session_id=session_id,
             seq=tally.events,
@@ -731,7 +735,7 @@ class Journal:
             time_s=tick * (tally.period_s or 0.0),
             kind="safety",
             safety=SafetyEventReport(
-                kind="controller_restart", value=None, threshold=None, message=reason[:500]
+                kind="controller_restart", value=None, threshold=None, message=held[:500]
             ),
         )
         self.append_event(event)

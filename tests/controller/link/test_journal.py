@@ -14,7 +14,7 @@ from controller.clock import SimClock
 from controller.device import load_default_device
 from controller.features import FeatureAccumulator, compute_features
 from controller.link.journal import Journal, JournalError
-from controller.link.messages import Event, SafetyEventReport, Summary, SummaryReport
+from controller.link.messages import Event, Summary, SummaryReport
 from controller.link.tally import SessionTally, _accumulator_state, _restore_accumulator
 from controller.loop import ControlLoop, SessionSummary, run_session
 from controller.robot.patient import VirtualPatient
@@ -329,9 +329,8 @@ async def test_an_interrupted_session_is_summarised_from_its_journal_after_trimm
     assert report.events == 2  # the state event before the restart and the restart event
     restart = entries[-2].payload
     assert isinstance(restart, Event) and restart.seq == 1
-    assert restart.safety == SafetyEventReport(
-        kind="controller_restart", message="the controller restarted"
-    )
+    assert restart.safety is not None and restart.safety.kind == "controller_restart"
+    assert restart.safety.message.startswith("the controller restarted; the journal holds ")
     with pytest.raises(ValueError, match="already has its summary"):
         again.close_interrupted("77", "twice")
     await again.close()
