@@ -275,7 +275,8 @@ async def simulate_task_async(
         device, clock.now, patient=patient, config=sim_config_from_options(device), seed=robot_seed
     )
     robot.place(_start_point(trajectory, task.mode))
-    loop = ControlLoop(robot, device, clock, period_s=period_s)
+    # Virtual time is never late: arm at the first healthy tick (the cohorts stay as they were).
+    loop = ControlLoop(robot, device, clock, period_s=period_s, arm_after_ticks=1)
     await loop.run(until=lambda: loop.state is State.READY, max_ticks=_ARM_TICKS)
     if loop.state is not State.READY:
         raise CohortError(f"task {session_id}: the simulated robot did not become ready")

@@ -73,7 +73,7 @@ async def measure(mode: str, seconds: float, period_s: float) -> dict[str, float
         robot = StampedRobot(SimRobot(device, clock.now))
         loop = ControlLoop(robot, device, clock, period_s=period_s)
         robot.loop = loop
-        await loop.run(until=lambda: loop.state is State.READY, max_ticks=100)
+        await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
         robot.stamps.clear()
         robot.late.clear()
         overruns_before = loop.overruns

@@ -74,7 +74,7 @@ async def bare_loop(seconds: float, period_s: float, realtime: bool) -> dict[str
     if realtime:
         request_realtime_priority()
     try:
-        await loop.run(until=lambda: loop.state is State.READY, max_ticks=100)
+        await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
         spec = SessionSpec(
             session_id="bench", mode="motomed", trajectory=TrajectorySpec(kind="circle"),
             duration_s=seconds + 30.0, period_s=period_s, safety=relaxed,

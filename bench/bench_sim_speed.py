@@ -36,7 +36,7 @@ async def session(minutes: float, period_s: float) -> tuple[SessionSummary, floa
     robot = SimRobot(device, clock.now, patient=patient, seed=1)
     robot.place((0.0, -670.0, 620.0))
     loop = ControlLoop(robot, device, clock, period_s=period_s)
-    await loop.run(until=lambda: loop.state is State.READY, max_ticks=10)
+    await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
     spec = SessionSpec(
         session_id="bench", mode="motomed", duration_s=minutes * 60.0, period_s=period_s
     )

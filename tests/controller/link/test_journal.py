@@ -267,7 +267,7 @@ async def _loop_session() -> tuple[SessionSummary, list[TelemetryChunk]]:
     robot = SimRobot(DEVICE, clock.now, patient=patient, seed=5)
     robot.place(DEFAULT_CIRCLE.point_at(0.0))
     loop = ControlLoop(robot, DEVICE, clock)
-    await loop.run(until=lambda: loop.state is State.READY, max_ticks=20)
+    await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
     spec = SessionSpec(
         session_id="77", mode="motomed", trajectory=TrajectorySpec(kind="circle"),
         duration_s=3.0, program=ProgramSpec(warmup_s=0.5, cooldown_s=0.5),

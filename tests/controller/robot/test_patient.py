@@ -566,7 +566,7 @@ async def spasm_session(
     robot = SimRobot(device, clock.now, patient=patient, seed=3)
     robot.place(DEFAULT_CIRCLE.point_at(0.0))
     loop = ControlLoop(robot, device, clock)
-    await loop.run(until=lambda: loop.state is State.READY, max_ticks=10)
+    await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
     spec = SessionSpec(session_id="s", mode="motomed", duration_s=20.0, params=params)
     patient.start_task(spec.trajectory.build(), "motomed", "ccw")
     summary = await run_session(loop, spec, max_s=60.0)
