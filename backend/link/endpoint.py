@@ -660,7 +660,14 @@ class LinkConnection:
             self._check_event_seq(row.id, event.seq)
             if event.kind == "state":
                 target = STATE_TO_STATUS.get(event.state or "")
-                if target is not None:
+                if target == "completed" and self._shut_down(db, row):
+                    target = "aborted"
+                    reason = f"controller shutdown: {event.previous_state} -> stopped at tick " \
+                             f"{event.tick}"  # fmt: skip
+                    moved = self._move(db, row, target, reason)
+                    if moved is not None:
+                        outcome.status = (row.id, moved, reason)
+                elif target is not None:
                     reason = f"controller: {event.previous_state} -> {event.state} at tick " \
                              f"{event.tick}"  # fmt: skip
                     moved = self._move(db, row, target, reason)
@@ -732,6 +739,16 @@ class LinkConnection:
             return None
         return change.request_id, existing
 
+    @staticmethod
+    def _shut_down(db: Session, row: TrainingSession) -> bool:
+        """Whether the controller recorded a ``shutdown`` safety event in this session (its
+        stop is then the controller's exit, stored as aborted, never as completed)."""
+        return db.scalar(
+            sa.select(SafetyEvent.id).where(
+                SafetyEvent.session_id == row.id, SafetyEvent.kind == "shutdown"
+            ).limit(1)
+        ) is not None  # fmt: skip
+
     def _store_safety(self, db: Session, row: TrainingSession, event: Event) -> None:
         report = event.safety
         if report is None:
@@ -787,6 +804,8 @@ class LinkConnection:
             row.telemetry_complete = None
             result = seal_session(db=db, session=row, expected=sent)
             target = FINAL_STATE_TO_STATUS.get(report.final_state, "aborted")
+            if target == "completed" and self._shut_down(db, row):
+                target = "aborted"  # the controller shut down: not a completed session
             reason = f"summary: {report.final_state} ({report.reason})"
             moved = self._move(db, row, target, reason)
             record_audit(

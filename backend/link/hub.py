@@ -273,6 +273,14 @@ class RobotLink:
         ):
             pending.resolve(CommandResult(pending.request_id, "done", state=state))
 
+    def observe_executed(self, request_ids: list[str], state: str) -> None:
+        """The controller carried out these commands (e-stops): done, answered with the state
+        the robot is in now, even if another client's reset has moved it on since."""
+        if request_ids:
+            wanted = set(request_ids)
+            for pending in self._take(lambda p: p.request_id in wanted):
+                pending.resolve(CommandResult(pending.request_id, "done", state=state))
+
     def observe_parameter_change(self, request_id: str, change_id: int | None) -> bool:
         """The controller applied the parameter change of ``request_id`` (stored as
         ``change_id``); returns whether a command was waiting for it."""
@@ -716,6 +724,7 @@ class LinkHub:
         """Record a status message: confirms commands, refreshes presence, feeds the UI."""
         link.last_status = status.model_dump(mode="json", exclude={"type"})
         link.session_id = status.session_id
+        link.observe_executed(status.executed, status.state)
         link.observe_state(status.state, status.session_id)
         self._publish_presence(link, online=True)
         if status.session_id is not None and status.session_id.isdigit():

@@ -314,6 +314,9 @@ class LinkClient:
         self._wake = asyncio.Event()
         self._lost_at: float | None = time.monotonic()
         self._held_session: str | None = None
+        self._estops: deque[tuple[str, int]] = deque(maxlen=32)
+        """E-stop requests (id, loop tick when received) not yet confirmed by a status."""
+        self._status_wake = asyncio.Event()
         journal.on_durable.append(self._wake.set)
         journal.on_failure.append(self._journal_failed)
         self.journal_reserve_s = journal_reserve_s
@@ -556,15 +559,21 @@ class LinkClient:
 
     async def _status(self, ws: ClientConnection) -> None:
         while True:
+            self._status_wake.clear()
             await ws.send(encode(self.status_message()))
             self.stats.frames_sent += 1
-            await asyncio.sleep(self.status_period_s)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._status_wake.wait(), self.status_period_s)
 
     def status_message(self) -> Status:
         """The loop's figures as a ``status`` message."""
         status = self.loop.status()
         pedal = status.pedal_mm
+        executed = [rid for rid, tick in self._estops if self.loop.tick > tick]
+        if executed:
+            self._estops = deque((rid, t) for rid, t in self._estops if rid not in executed)
         return Status(
+            executed=executed[-32:],
             state=status.state.value,
             phase=None if status.phase is None else status.phase.name.lower(),
             session_id=status.session_id,
@@ -680,6 +689,10 @@ class LinkClient:
         loop = self.loop
         if isinstance(message, EStop):
             loop.estop(request_id=message.request_id)
+            if message.request_id is not None:
+                # Confirmed by the next status once a tick has carried it out (see Status).
+                self._estops.append((message.request_id, loop.tick))
+                asyncio.get_running_loop().call_later(3 * loop.period_s, self._status_wake.set)
         elif isinstance(message, Start):
             if loop.state is State.IDLE:
                 raise ValueError("the robot is not ready yet (idle); try again in a moment")

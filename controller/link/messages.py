@@ -108,6 +108,13 @@ class Status(_Message):
     cycles: int = Field(ge=0)
     overruns: int = Field(ge=0)
     dropped_samples: int = Field(ge=0)
+    executed: list[RequestId] = Field(
+        default_factory=list,
+        max_length=32,
+        description="Request ids of the emergency stops the loop has carried out since the "
+        "previous status: the confirmation of a stop even when another client's reset has "
+        "already moved the robot on (then ``state`` is where it is now).",
+    )
 
 
 class Telemetry(_Message):

@@ -340,6 +340,41 @@ def test_a_session_lifecycle_through_events_and_summary(
     assert changes[0].after["f_i_n"] == 12.0
 
 
+def test_a_controller_shutdown_is_stored_as_such_never_as_completed(
+    client: TestClient, db: Session, robot: Robot, robot_token: str
+) -> None:
+    """Ctrl-C of ``helrr up`` mid-session: the controller records a ``shutdown`` safety event
+    and stops; the session is aborted with the shutdown as its reason (issue 9, part 6)."""
+    session = make_session(db, robot=robot)
+    with linked_robot(client, robot_token) as controller:
+        sid = session.id
+        controller.send(state_event(sid, 0, 0, "running", "ready"))
+        expect_ack(controller, "event", 0)
+        controller.send(telemetry(sid, 0, 0))
+        expect_ack(controller, "telemetry", 0)
+        controller.send(safety_event(sid, 1, 40, kind="shutdown"))
+        expect_ack(controller, "event", 1)
+        controller.send(state_event(sid, 2, 49, "stopped", "running"))
+        expect_ack(controller, "event", 2)
+        db.expire_all()
+        row = db.get(TrainingSession, sid)
+        assert row is not None and row.status == "aborted"
+        controller.send(summary(sid, first_tick=0, last_tick=49, n_samples=50, chunks=1,
+                                events=3))  # fmt: skip
+        expect_ack(controller, "summary", 0)
+    db.expire_all()
+    row = db.get(TrainingSession, sid)
+    assert row is not None and row.status == "aborted"
+    moves = db.scalars(
+        sa.select(AuditEvent.detail).where(
+            AuditEvent.action == "session.status", AuditEvent.object_id == sid
+        ).order_by(AuditEvent.id)
+    ).all()  # fmt: skip
+    assert [(m["to"], m["reason"].split(":")[0]) for m in moves] == [
+        ("running", "controller"), ("aborted", "controller shutdown")
+    ]
+
+
 def test_a_summary_that_reports_more_than_was_stored_leaves_the_telemetry_incomplete(
     client: TestClient, db: Session, robot: Robot, robot_token: str
 ) -> None:

@@ -14,7 +14,7 @@ from backend.models import AuditEvent, ParameterChange, Robot, TrainingSession
 from backend.settings import Settings
 from controller.link.messages import EStop, Pause, Reset, SetParams, Start, Stop
 from tests.backend.conftest import UserClient, make_test_settings
-from tests.backend.link_support import linked_robot
+from tests.backend.link_support import linked_robot, status
 from tests.factories import make_robot, make_session
 
 TIMEOUT_S = 0.6
@@ -334,3 +334,28 @@ def test_a_planned_sessions_parameters_change_without_the_robot(
     )
     assert response.status_code == 201, response.text
     assert response.json()["after"]["v_lm_mm_s"] == 60.0
+
+
+def test_an_estop_raced_by_a_reset_is_answered_with_the_robots_actual_state(
+    client: TestClient, therapist_client: UserClient, db: Session, robot: Robot, robot_token: str
+) -> None:
+    """The controller carried the stop out, but another client's reset moved the robot on
+    before any "estop" state was reported: the stop is confirmed by its request id in the
+    next status, and the answer is where the robot is now — never a 504 (issue 9, part 6)."""
+    session = make_session(db, robot=robot, status="running")
+    with linked_robot(client, robot_token, state="running",
+                      session_id=str(session.id)) as controller:  # fmt: skip
+        controller.behaviour = "silent"
+
+        def stopped_then_reset(message: object) -> None:
+            if isinstance(message, EStop) and message.request_id is not None:
+                done = status("ready").model_copy(update={"executed": [message.request_id]})
+                controller.send(done)
+
+        controller.on_command = stopped_then_reset
+        controller.serve()
+        response = therapist_client.post(f"/api/v1/sessions/{session.id}/estop")
+        assert response.status_code == 200, response.text
+        assert response.json()["robot_state"] == "ready"
+        assert response.json()["session"]["status"] == "aborted"
+    assert audit_outcomes(db, "session.estop") == ["ok"]

@@ -352,7 +352,7 @@ export const FIELDS = {
         "minimum": 1,
         "maximum": 1000,
         "default": 10,
-        "description": "Consecutive ticks started a whole period late that fault the loop.",
+        "description": "Consecutive ticks started a whole period late that make a deadline streak (a fault on a robot that enforces deadlines, else a recorded timing warning).",
         "title": "Max Missed Deadlines"
       },
       "max_position_error_mm": {

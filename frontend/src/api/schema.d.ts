@@ -137,7 +137,8 @@ export interface paths {
         };
         /**
          * Health
-         * @description Whether the service and its database answer; 503 when the database does not.
+         * @description Whether the service and its database answer (503 when the database does not), and the
+         *     free space of the data directory.
          */
         get: operations["health_api_v1_health_get"];
         put?: never;
@@ -1010,6 +1011,18 @@ export type webhooks = Record<string, never>;
 export interface components {
     schemas: {
         /**
+         * DiskSpace
+         * @description The file system of the backend's data directory.
+         */
+        DiskSpace: {
+            /** Free Bytes */
+            free_bytes: number;
+            /** Path */
+            path: string;
+            /** Total Bytes */
+            total_bytes: number;
+        };
+        /**
          * ErrorBody
          * @description The body of every error response.
          */
@@ -1084,6 +1097,7 @@ export interface components {
              * @enum {string}
              */
             database: "ok" | "unavailable";
+            disk?: components["schemas"]["DiskSpace"] | null;
             /**
              * Status
              * @enum {string}
@@ -1619,7 +1633,7 @@ export interface components {
             frozen_force_s?: number;
             /**
              * Max Missed Deadlines
-             * @description Consecutive ticks started a whole period late that fault the loop.
+             * @description Consecutive ticks started a whole period late that make a deadline streak (a fault on a robot that enforces deadlines, else a recorded timing warning).
              * @default 10
              */
             max_missed_deadlines?: number;

@@ -415,3 +415,20 @@ def test_summary_message_maps_the_loops_summary() -> None:
         events=1,
     ).summary
     assert empty.mav_n is None and empty.zc is None and empty.first_tick is None
+
+
+async def test_an_estop_is_confirmed_by_its_request_id_even_when_a_reset_follows_at_once(
+    tmp_path: Path, backend: FakeBackend
+) -> None:
+    """Already in estop, a second e-stop changes no state, and a reset right behind it moves
+    the robot on: the stop is confirmed by its request id in a status, with the state now."""
+    async with Rig(tmp_path, backend) as rig:
+        await backend.send(EStop(request_id="r1"))
+        await until(lambda: rig.loop.state is State.ESTOP)
+        await backend.send(EStop(request_id="r2"))
+        await backend.send(Reset(request_id="r3", by="bob"))
+        await until(lambda: any("r2" in s.executed for s in backend.of(Status)), 5.0)
+        confirming = next(s for s in backend.of(Status) if "r2" in s.executed)
+        assert confirming.state in ("estop", "idle", "ready")
+        assert sum("r2" in s.executed for s in backend.of(Status)) == 1  # confirmed once
+        assert any("r1" in s.executed for s in backend.of(Status))
