@@ -64,6 +64,7 @@ from backend.models import (
     TrainingSession,
     User,
 )
+from backend.schemas.events import SafetyTextPublic
 from backend.schemas.sessions import ENDED_STATUSES, SESSION_TRANSITIONS, TargetStatus
 from backend.security import Clock, hash_token, token_kind
 from backend.telemetry_store import SENT_KEY, Expected, RawChunk, ingest_chunk, seal_session
@@ -680,10 +681,11 @@ class LinkConnection:
             db.commit()
             session_id = row.id
         outcome.ack = Ack(session_id=event.session_id, stream="event", seq=event.seq)
-        outcome.live.append(
-            {"type": "event", "session_id": session_id,
-             "event": event.model_dump(mode="json", exclude={"type"})}
-        )  # fmt: skip
+        live: dict[str, Any] = {"type": "event", "session_id": session_id,
+                                "event": event.model_dump(mode="json", exclude={"type"})}
+        if event.safety is not None:  # the plain words the UI shows (controller.safety_texts)
+            live["text"] = SafetyTextPublic.of(event.safety.kind).model_dump()
+        outcome.live.append(live)
         return outcome
 
     def _check_event_seq(self, session_id: int, seq: int) -> None:

@@ -13,13 +13,21 @@ import datetime as dt
 import math
 from typing import Annotated, Final, Literal
 
-from pydantic import ConfigDict, Field, StringConstraints, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    computed_field,
+    model_validator,
+)
 
 from backend.models import SessionStatus
 from backend.schemas.common import RequestModel, ResponseModel
 from backend.schemas.sessions import TargetStatus
 from backend.telemetry_store import MAX_TICK
 from controller.fpvc import FPVCParams
+from controller.safety_texts import describe
 
 MAX_EVENTS_PER_BATCH: Final = 500
 MAX_MESSAGE_CHARS: Final = 1000
@@ -105,16 +113,35 @@ class RobotEventsResult(ResponseModel):
     status: SessionStatus = Field(description="the session's status after the batch")
 
 
+class SafetyTextPublic(BaseModel):
+    """A safety event in plain words (``controller.safety_texts``): the UI shows these."""
+
+    title: str
+    happened: str = Field(description="What happened, for the therapist.")
+    todo: str = Field(description="What to do now.")
+
+    @classmethod
+    def of(cls, kind: str) -> SafetyTextPublic:
+        text = describe(kind)
+        return cls(title=text.title, happened=text.happened, todo=text.todo)
+
+
 class SafetyEventPublic(ResponseModel):
     id: int
     session_id: int
     tick: int
     time_s: float
-    kind: str
+    kind: str = Field(description="The technical code (controller.safety.Kind).")
     value: float | None
     threshold: float | None
-    message: str
+    message: str = Field(description="The technical one-line figures of the trigger.")
     created_at: dt.datetime
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def text(self) -> SafetyTextPublic:
+        """What happened and what to do, in plain words."""
+        return SafetyTextPublic.of(self.kind)
 
 
 class SafetyEventsPublic(ResponseModel):

@@ -101,6 +101,10 @@ def test_safety_events_are_stored_once_and_listed(
     assert items[0]["value"] is None
     assert items[0]["message"] == "pedal_x_mm (value nan)"
     assert (items[2]["value"], items[2]["threshold"]) == (182.5, 180.0)
+    # Each carries its plain words; the code and figures stay as recorded.
+    assert items[2]["text"]["title"] == "Force too high"
+    assert "Reset the robot" in items[2]["text"]["todo"]
+    assert items[0]["text"]["title"] == "Invalid sensor value"
     page = therapist_client.get(
         f"/api/v1/sessions/{row.id}/safety-events", params={"limit": 1, "offset": 1}
     ).json()

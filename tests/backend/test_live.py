@@ -152,6 +152,9 @@ def test_a_browser_sees_a_running_sessions_telemetry_events_and_end(
         controller.send(safety_event(session.id, 1, 70))
         safety = receive_until(browser, "event")
         assert safety["event"]["safety"]["kind"] == "spasm"
+        # The plain words come with it (controller.safety_texts), the code stays in the event.
+        assert safety["text"]["title"] == "Spasm detected"
+        assert "resumes" in safety["text"]["happened"] and safety["text"]["todo"]
         controller.send(summary(session.id, first_tick=0, last_tick=99, n_samples=100, chunks=2))
         end = receive_until(browser, "session")
         assert (end["status"], end["telemetry_complete"], end["n_samples"]) == (

@@ -1759,12 +1759,20 @@ export interface components {
             created_at: string;
             /** Id */
             id: number;
-            /** Kind */
+            /**
+             * Kind
+             * @description The technical code (controller.safety.Kind).
+             */
             kind: string;
-            /** Message */
+            /**
+             * Message
+             * @description The technical one-line figures of the trigger.
+             */
             message: string;
             /** Session Id */
             session_id: number;
+            /** @description What happened and what to do, in plain words. */
+            readonly text: components["schemas"]["SafetyTextPublic"];
             /** Threshold */
             threshold: number | null;
             /** Tick */
@@ -1780,6 +1788,24 @@ export interface components {
             count: number;
             /** Items */
             items: components["schemas"]["SafetyEventPublic"][];
+        };
+        /**
+         * SafetyTextPublic
+         * @description A safety event in plain words (``controller.safety_texts``): the UI shows these.
+         */
+        SafetyTextPublic: {
+            /**
+             * Happened
+             * @description What happened, for the therapist.
+             */
+            happened: string;
+            /** Title */
+            title: string;
+            /**
+             * Todo
+             * @description What to do now.
+             */
+            todo: string;
         };
         /**
          * SessionCommandPublic

@@ -3,11 +3,12 @@
  * documented in backend/api/routes/live.py), reconnected with backoff when it drops, and the
  * bounded buffer of decimated samples the live charts draw from.
  */
+import type { SafetyText } from "./safety";
 
 export type LiveMessage =
   | { type: "hello"; session: Record<string, unknown>; robot: RobotPresence | null; columns: string[]; every: number }
   | { type: "telemetry"; session_id: number; seq: number; period_s: number; every: number; n_samples: number; columns: Record<string, (number | null)[]> }
-  | { type: "event"; session_id: number; event: LiveEvent }
+  | { type: "event"; session_id: number; event: LiveEvent; text?: SafetyText }
   | { type: "session"; session_id: number; status: string; reason?: string | null }
   | { type: "status"; robot_id?: number; status: RobotStatus }
   | ({ type: "robot" } & RobotPresence)

@@ -20,6 +20,8 @@ import { NumberField } from "../components/NumberField";
 import { canRunSessions, holdIdle, useAuth } from "../lib/auth";
 import { field, numberProblem } from "../lib/fields";
 import { DIRECTION_LABEL, MODE_LABEL, clock, num } from "../lib/format";
+import { SafetyBanner, SafetyLine, safetyTitle, type SafetyEventView } from "../components/SafetyNotice";
+import type { SafetyText } from "../lib/safety";
 import { LiveBuffer, LiveStream, wsUrl, type LinkState, type LiveEvent, type LiveMessage, type RobotPresence, type RobotStatus } from "../lib/live";
 import { refreshRobotLinks } from "../lib/robots";
 import { navigate } from "../lib/router";
@@ -32,13 +34,8 @@ const WINDOW_S = 30;
 const VIEW_PREF = "helrr.pref.view3d";
 const PHASES = ["warm-up (passive)", "active (FPVC)", "cool-down (passive)"];
 
-interface SafetyItem {
+interface SafetyItem extends SafetyEventView {
   key: string;
-  time_s: number;
-  kind: string;
-  message: string;
-  value: number | null;
-  threshold: number | null;
   fresh: boolean;
 }
 
@@ -139,11 +136,11 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
       if (history) queued.push(columns);
       else if (buffer.current.add(columns) > 0) dirty.current = true;
     };
-    const onEvent = (event: LiveEvent) => {
+    const onEvent = (event: LiveEvent, text?: SafetyText) => {
       if (event.kind === "safety" && event.safety) {
         const item: SafetyItem = {
           key: `${event.tick}-${event.safety.kind}`, time_s: event.time_s, kind: event.safety.kind,
-          message: event.safety.message, value: event.safety.value ?? null, threshold: event.safety.threshold ?? null, fresh: true,
+          message: event.safety.message, value: event.safety.value ?? null, threshold: event.safety.threshold ?? null, fresh: true, text,
         };
         setSafety((items) => mergeSafety(items, [item]));
         markers.current.push({ x: event.time_s, label: `⚠ ${event.safety.kind}`, color: "#dc2626" });
@@ -193,7 +190,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           addTelemetry(message.columns);
           break;
         case "event":
-          onEvent(message.event);
+          onEvent(message.event, message.text);
           break;
         case "session":
           setSession((current) => (current ? { ...current, status: message.status as Session["status"] } : current));
@@ -333,18 +330,16 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           {latched ? (
             <div class="banner danger" role="alert" data-testid="banner-latched">
               Robot in {robotState === "estop" ? "EMERGENCY STOP" : "FAULT"}
-              {safety.length ? `: ${safety[safety.length - 1]?.message}` : ""}. It stays stopped until it is reset.
+              {safety.length ? `: ${safetyTitle(safety[safety.length - 1] as SafetyItem)}` : ""}. It stays stopped until it is reset.
               {clinical ? <button type="button" onClick={() => run("reset")} disabled={command.busy}>Reset the robot</button> : null}
             </div>
           ) : null}
           {fresh.map((item) => (
-            <div class="banner warning" role="alert" data-testid="safety-alert" key={item.key}>
-              <strong>Safety: {item.kind}</strong> at {num(item.time_s, 1)} s — {item.message}
-              {item.value !== null ? ` (value ${num(item.value, 1)}${item.threshold !== null ? `, threshold ${num(item.threshold, 1)}` : ""})` : ""}
+            <SafetyBanner event={item} key={item.key}>
               <button type="button" class="link" onClick={() => setSafety((items) => items.map((s) => (s.key === item.key ? { ...s, fresh: false } : s)))}>
                 Dismiss
               </button>
-            </div>
+            </SafetyBanner>
           ))}
         </div>
       </div>
@@ -446,7 +441,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             <h2>Safety events</h2>
             {safety.length === 0 ? <p class="empty">None.</p> : (
               <ol class="timeline" data-testid="safety-list">
-                {safety.map((s) => <li key={s.key}><span class="when">{num(s.time_s, 1)} s</span> <strong>{s.kind}</strong>: {s.message}</li>)}
+                {safety.map((s) => <li key={s.key}><SafetyLine event={s} /></li>)}
               </ol>
             )}
           </section>
@@ -514,7 +509,7 @@ function Tuning(props: {
 }
 
 function safetyFromStored(e: SafetyEvent): SafetyItem {
-  return { key: `${e.tick}-${e.kind}`, time_s: e.time_s, kind: e.kind, message: e.message, value: e.value ?? null, threshold: e.threshold ?? null, fresh: false };
+  return { key: `${e.tick}-${e.kind}`, time_s: e.time_s, kind: e.kind, message: e.message, value: e.value ?? null, threshold: e.threshold ?? null, fresh: false, text: e.text };
 }
 
 function changeFromStored(c: ParameterChange): ChangeItem {

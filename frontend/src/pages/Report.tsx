@@ -177,7 +177,7 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
       {d.safety.length === 0 ? <p class="empty">None.</p> : (
         <table class="list" data-testid="report-safety">
           <thead><tr><th scope="col">Time</th><th scope="col">Kind</th><th scope="col">Cause</th><th scope="col">Value</th><th scope="col">Threshold</th></tr></thead>
-          <tbody>{d.safety.map((e) => <tr><td>{num(e.time_s, 2, "s")}</td><td>{e.kind}</td><td>{e.message}</td><td>{num(e.value, 1)}</td><td>{num(e.threshold, 1)}</td></tr>)}</tbody>
+          <tbody>{d.safety.map((e) => <tr><td>{num(e.time_s, 2, "s")}</td><td><strong>{e.text.title}</strong><br />{e.text.happened}<br /><small>{e.kind}</small></td><td>{e.message}</td><td>{num(e.value, 1)}</td><td>{num(e.threshold, 1)}</td></tr>)}</tbody>
         </table>
       )}
       <h2>Questionnaire</h2>
