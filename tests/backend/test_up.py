@@ -180,3 +180,67 @@ def test_helrr_up_serves_runs_a_simulated_robot_with_its_view_and_stops_on_sigte
             up.wait()
         if up.stdout is not None:
             up.stdout.close()
+
+
+@pytest.mark.slow
+def test_ctrl_c_of_helrr_up_during_a_session_is_recorded_as_a_shutdown(tmp_path: Path) -> None:
+    """Ctrl-C mid-session: the controller records a ``shutdown`` safety event and stops the
+    session under control, the summary says so, and the session is aborted — never
+    "completed (stopped by request)" (issue 9, part 6)."""
+    port = free_port()
+    env = {key: value for key, value in os.environ.items() if not key.startswith("HELRR_")}
+    env.pop("DATABASE_URL", None)
+    env.pop("REDIS_URL", None)
+    up = subprocess.Popen(
+        [sys.executable, "-m", "helrr", "up", "--port", str(port), "--data-dir", str(tmp_path),
+         "--no-build", "--view-port", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, text=True,
+    )  # fmt: skip
+    try:
+        assert up.stdout is not None
+        banner = [up.stdout.readline() for _ in range(5)]
+        found = re.search(r"demo admin: (\S+) / (\S+)", banner[1])
+        assert found is not None, banner
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}/api/v1", timeout=20.0) as api:
+            login = {"username": found.group(1), "password": found.group(2)}
+            assert api.post("/auth/login", json=login).status_code == 200
+            api.headers["X-CSRF-Token"] = api.cookies["helrr_csrf"]
+
+            def robot_ready() -> bool:
+                items = api.get("/link/robots").json()["items"]
+                return bool(items) and items[0]["online"] and items[0]["state"] == "ready"
+
+            wait_until(robot_ready, 90.0, "the simulated robot came up ready")
+            robot_id = api.get("/link/robots").json()["items"][0]["robot_id"]
+            subject = api.post("/subjects", json={"code": "UP-CTRL-C"}).json()
+            planned = api.post("/sessions", json={
+                "subject_id": subject["id"], "robot_id": robot_id, "mode": "motomed",
+                "trajectory": {"kind": "circle"}, "duration_s": 600.0, "synthetic": True,
+            })  # fmt: skip
+            assert planned.status_code == 201, planned.text
+            sid = planned.json()["id"]
+            started = api.post(f"/sessions/{sid}/start")
+            assert started.status_code == 200, started.text
+            time.sleep(1.0)
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=60) == 0
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+        if up.stdout is not None:
+            up.stdout.close()
+    engine = make_engine(database_url(tmp_path))
+    try:
+        with engine.connect() as db:
+            status, summary = db.execute(
+                sa.text("SELECT status, summary FROM training_sessions WHERE id = :id"), {"id": sid}
+            ).one()
+            kinds = db.scalars(
+                sa.text("SELECT kind FROM safety_events WHERE session_id = :id"), {"id": sid}
+            ).all()
+    finally:
+        engine.dispose()
+    assert status == "aborted"
+    assert kinds == ["shutdown"]
+    assert summary is not None and "shutdown" in str(summary)
