@@ -319,6 +319,7 @@ class LinkClient:
         self._status_wake = asyncio.Event()
         journal.on_durable.append(self._wake.set)
         journal.on_failure.append(self._journal_failed)
+        journal.on_unreadable.append(self._journal_unreadable)
         self.journal_reserve_s = journal_reserve_s
         loop.link_lost()
 
@@ -735,6 +736,15 @@ class LinkClient:
         self.loop.report(Kind.JOURNAL_FAILED, self.journal.describe_failure(),
                          value=float(failure.errno or 0))  # fmt: skip
         self._wake.set()
+
+    def _journal_unreadable(self, entries: list[Entry]) -> None:
+        """Journaled items that cannot be read back to be resent: lost, and said so."""
+        chunks = sorted(e.seq for e in entries if e.stream == "telemetry")
+        what = (f"{len(chunks)} telemetry chunk(s) (seq {chunks[0]}–{chunks[-1]})" if chunks
+                else f"{len(entries)} item(s)")  # fmt: skip
+        sessions = ", ".join(sorted({e.session_id for e in entries}))
+        self.loop.report(Kind.JOURNAL_FAILED, f"journal read-back failed: LOST: {what} of "
+                         f"session {sessions}, journaled but unreadable from the disk")  # fmt: skip
 
     def _require_session(self, session_id: str | None) -> None:
         current = self.loop.session_id or self.loop.pending_session_id

@@ -475,7 +475,10 @@ class Journal:
         self.on_failure: list[Any] = []
         """Callables run (on the event loop) with the ``JournalFailure``, once."""
         self.lost: list[Entry] = []
-        """Entries that were neither on disk nor in memory when the journal failed."""
+        """Entries lost: neither on disk nor in memory when the journal failed, or unreadable
+        when they were to be resent."""
+        self.on_unreadable: list[Any] = []
+        """Callables run with the entries a ``load`` could not read back from disk."""
         self._writer._on_failure = self._failure_from_thread  # type: ignore[method-assign]
 
     # --- lifecycle --------------------------------------------------------------------------
@@ -888,6 +891,7 @@ class Journal:
         """Read the payloads of ``entries`` back from disk (in a worker thread, a small batch
         at a time so the GIL is held only briefly). An unreadable entry is settled (logged)."""
         missing = [e for e in entries if e.payload is None and not e.acked]
+        unreadable: list[Entry] = []
         for start in range(0, len(missing), _LOAD_BATCH):
             batch = missing[start : start + _LOAD_BATCH]
             loaded = await asyncio.to_thread(self._read_payloads, batch)
@@ -900,9 +904,15 @@ class Journal:
                         entry.stream, entry.seq, entry.session_id,
                     )  # fmt: skip
                     self.settle(entry)
+                    unreadable.append(entry)
                     continue
                 entry.payload = payload
                 self.held_bytes += entry.held_bytes
+        if unreadable:
+            # A journaled item that cannot be read back is lost: say so, never silently.
+            self.lost.extend(unreadable)
+            for callback in list(self.on_unreadable):
+                callback(unreadable)
 
     def _read_payloads(self, batch: list[Entry]) -> list[Payload | None]:
         out: list[Payload | None] = []

@@ -324,3 +324,22 @@ async def test_a_tmpfs_that_fills_up_is_a_journal_failure_and_loses_nothing(
     assert ticks_of(backend.chunks["85"]) == list(range(summary.n_samples))
     kinds = [e.safety.kind for e in backend.events["85"].values() if e.safety is not None]
     assert kinds == ["journal_failed"]
+
+
+async def test_a_journaled_chunk_that_cannot_be_read_back_is_named_as_lost(
+    tmp_path: Path,
+) -> None:
+    journal = await started(tmp_path, memory_bytes=0)  # chunks live on disk only
+    entries = [journal.append_telemetry(chunk("s1", seq)) for seq in range(3)]
+    await journal.flush()
+    reported: list[list[object]] = []
+    journal.on_unreadable.append(reported.append)
+    segment = tmp_path / "s1" / "00000000.seg"
+    data = bytearray(segment.read_bytes())
+    data[entries[1].offset + 40] ^= 0xFF  # as a failing disk returns it: the CRC no longer fits
+    segment.write_bytes(bytes(data))
+    await journal.load(entries)
+    assert [e.seq for e in journal.lost] == [1]
+    assert [[e.seq for e in batch] for batch in reported] == [[1]]  # type: ignore[attr-defined]
+    assert entries[0].payload is not None and entries[2].payload is not None
+    await journal.close()
