@@ -130,10 +130,11 @@ SAFETY_TEXTS: Final[dict[str, SafetyText]] = {
         "Check the patient. When it is safe, press Reset the robot.",
     ),
     "estop_input": SafetyText(
-        "Hardware emergency stop",
-        "The robot's own emergency stop input is active, so the robot stopped at once.",
-        "Check the patient. Release the emergency stop button on the robot, then press Reset "
-        "the robot.",
+        "Robot emergency stop engaged",
+        "The robot's own emergency stop is engaged (its button, or a stop sent to it), so the "
+        "robot stopped at once.",
+        "Check the patient. If the emergency stop button on the robot is pressed, release it; "
+        "then press Reset the robot.",
     ),
     "spasm": SafetyText(
         "Spasm detected",
