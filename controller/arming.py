@@ -3,8 +3,10 @@
 A loop that has just started (imports still settling, the link and the view coming up, a busy
 machine) can miss a run of deadlines before it is steady. Judging those ticks would latch a
 fault before anyone asked the robot to move (issue 9, part 5). The loop therefore stays
-``idle`` (drives powered, command zero, deadlines not judged) until ``on_time_ticks``
-consecutive ticks started within their period; a late tick starts the count again. Once armed,
+``idle`` (drives powered, command zero, deadlines not judged) until ``on_time_ticks`` ticks
+started within their period since the last deadline *streak* (as many late ticks in a row as
+the supervisor would judge); a streak starts the count again, an isolated late tick of a busy
+machine does not (requiring every tick on time, a loaded 2-core machine never armed). Once armed,
 every tick's deadline is judged by the safety supervisor as the device asks (a fault on a real
 robot, a recorded warning on the simulator).
 
@@ -20,14 +22,14 @@ from controller import defaults
 __all__ = ["DEFAULT_ARM_AFTER_TICKS", "ArmingGate"]
 
 DEFAULT_ARM_AFTER_TICKS: Final = defaults.ARM_AFTER_TICKS
-"""Consecutive on-time ticks before the robot is armed (0.2 s at the default 500 Hz)."""
+"""On-time ticks since the last deadline streak before the robot is armed (0.2 s at 500 Hz)."""
 
 
 class ArmingGate:
-    """Counts consecutive on-time ticks; ``ready`` once there were ``on_time_ticks`` of them.
+    """Counts on-time ticks since the last deadline streak; ``ready`` at ``on_time_ticks``.
 
     Args:
-        on_time_ticks: how many consecutive on-time ticks arm the robot (≥ 1).
+        on_time_ticks: how many on-time ticks (since the last streak) arm the robot (≥ 1).
 
     Raises:
         ValueError: ``on_time_ticks`` below 1.
@@ -41,9 +43,13 @@ class ArmingGate:
         self.on_time_ticks = on_time_ticks
         self.streak = 0
 
-    def note(self, on_time: bool) -> None:
-        """One tick ran: on time (started within its period) or late."""
-        self.streak = self.streak + 1 if on_time else 0
+    def note(self, on_time: bool, in_streak: bool = False) -> None:
+        """One tick ran: on time (started within its period) or late; ``in_streak``: the late
+        ticks in a row have reached the length the supervisor judges (the count restarts)."""
+        if in_streak:
+            self.streak = 0
+        elif on_time:
+            self.streak += 1
 
     @property
     def ready(self) -> bool:

@@ -138,8 +138,8 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
         type=int,
         default=defaults.ARM_AFTER_TICKS,
         metavar="N",
-        help="arm the robot only after N consecutive on-time ticks, so a slow start never "
-        f"faults ({defaults.ARM_AFTER_TICKS})",
+        help="arm the robot only after N on-time ticks since the last deadline streak, so a "
+        f"slow start never faults ({defaults.ARM_AFTER_TICKS})",
     )
     controller.add_argument(
         "--journal-reserve",

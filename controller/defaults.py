@@ -33,7 +33,7 @@ STALE_PERIODS: Final = 2.0
 """A position or force sample older than this many periods is stale."""
 
 ARM_AFTER_TICKS: Final = 100
-"""Consecutive on-time ticks before the robot is armed (0.2 s at 500 Hz)."""
+"""On-time ticks since the last deadline streak before the robot is armed (0.2 s at 500 Hz)."""
 
 JOURNAL_RESERVE_S: Final = 600.0
 """Free space the data directory must have before a session starts, in seconds of journal at

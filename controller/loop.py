@@ -766,7 +766,9 @@ class ControlLoop:
                 self._session.overruns += 1
         else:
             self._missed_streak = 0
-        self._arming.note(late_s < period)
+        self._arming.note(
+            late_s < period, self._missed_streak >= self.supervisor.config.max_missed_deadlines
+        )
         watchdog = self.watchdog
         if watchdog is not None:
             watchdog.beat()

@@ -116,17 +116,22 @@ async def test_arming_waits_for_on_time_ticks_so_a_late_start_never_faults(devic
     assert safety_events(loop) == []  # nothing judged before arming: no fault, no warning
     clock.late = False
     await loop.run_for(49)
-    assert loop.state is State.IDLE  # 49 on-time ticks are not yet enough
+    assert loop.state is State.IDLE  # 49 on-time ticks after the streak are not yet enough
     await loop.run_for(2)
     assert loop.state is State.READY
     arm = [e for e in loop.events.drain() if isinstance(e, StateChanged)]
     assert arm[-1].to_state is State.READY
 
 
-def test_the_arming_gate_counts_consecutive_on_time_ticks() -> None:
+def test_the_arming_gate_counts_on_time_ticks_since_the_last_streak() -> None:
     gate = ArmingGate(3)
-    for on_time in (True, True, False, True, True):
-        gate.note(on_time)
+    gate.note(True)
+    gate.note(False)  # an isolated late tick of a busy machine: not counted, not a restart
+    gate.note(True)
+    assert not gate.ready
+    gate.note(False, in_streak=True)  # a streak the supervisor would judge: start again
+    gate.note(True)
+    gate.note(True)
     assert not gate.ready
     gate.note(True)
     assert gate.ready

@@ -341,7 +341,10 @@ async def test_watchdog_halts_the_robot_when_the_loop_stalls() -> None:
         robot = RecordingRobot(sim, clock)  # type: ignore[arg-type]
         loop = ControlLoop(robot, DEVICE, clock, period_s=0.005, watchdog_timeout_s=0.2)
         runner = asyncio.create_task(loop.run())
-        await asyncio.sleep(0.3)
+        for _ in range(100):  # armed after its on-time ticks (controller.arming)
+            if loop.state is State.READY:
+                break
+            await asyncio.sleep(0.05)
         assert loop.state is State.READY and sim.enabled
         # Block the event loop's thread: no tick can run, only the watchdog thread can act.
         time.sleep(0.6)
