@@ -367,7 +367,7 @@ def test_a_controller_shutdown_is_stored_as_such_never_as_completed(
     assert row is not None and row.status == "aborted"
     moves = db.scalars(
         sa.select(AuditEvent.detail).where(
-            AuditEvent.action == "session.status", AuditEvent.object_id == sid
+            AuditEvent.action == "session.status", AuditEvent.object_id == str(sid)
         ).order_by(AuditEvent.id)
     ).all()  # fmt: skip
     assert [(m["to"], m["reason"].split(":")[0]) for m in moves] == [
