@@ -148,7 +148,7 @@ def main() -> int:
             "minutes": args.minutes,
             "elapsed_s": round(elapsed, 1),
             "status": row["status"],
-            "status_reason": row.get("status_reason"),
+            "summary_reason": (summary.get("summary") or {}).get("reason"),
             "faults": faults,
             "deadline_warnings": kinds.get("deadline_warning", 0),
             "safety_events": dict(kinds),
