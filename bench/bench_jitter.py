@@ -96,7 +96,7 @@ async def measure(
         robot = StampedRobot(SimRobot(device, clock.now))
         loop = ControlLoop(robot, device, clock, period_s=period_s)
         robot.loop = loop
-        await loop.run(until=lambda: loop.state is State.READY, max_ticks=100)
+        await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
         robot.stamps.clear()
         robot.late.clear()
         overruns_before = loop.overruns

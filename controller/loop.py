@@ -46,6 +46,7 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Final, Literal
 
+from controller.arming import DEFAULT_ARM_AFTER_TICKS, ArmingGate
 from controller.clock import Clock
 from controller.device import DeviceConfig
 from controller.features import FeatureAccumulator, MCFFeatures
@@ -130,6 +131,7 @@ class PauseCause(StrEnum):
     USER = "user"
     SPASM = "spasm"
     LINK = "link"
+    JOURNAL = "journal"
 
 
 # --- events ------------------------------------------------------------------------------------
@@ -327,6 +329,8 @@ class ControlLoop:
         watchdog_timeout_s: start a watchdog thread that halts the robot when no tick ran for
             this long (s); the robot must then provide ``emergency_halt()``.
         zc_threshold_n: the zero-crossing hysteresis of the features, N (None: the default).
+        arm_after_ticks: consecutive on-time ticks before the robot is armed
+            (``controller.arming``).
 
     Raises:
         ValueError: a bad period, or a watchdog for a robot without ``emergency_halt()``.
@@ -345,6 +349,7 @@ class ControlLoop:
         events_maxlen: int = DEFAULT_EVENTS_MAXLEN,
         watchdog_timeout_s: float | None = None,
         zc_threshold_n: float | None = None,
+        arm_after_ticks: int = DEFAULT_ARM_AFTER_TICKS,
     ) -> None:
         if not (math.isfinite(period_s) and 0.0 < period_s <= 0.1):
             raise ValueError(f"period_s must be in (0, 0.1] s, got {period_s!r}")
@@ -356,7 +361,11 @@ class ControlLoop:
         self.period_s = period_s
         self._default_safety = safety
         self._zc_threshold_n = zc_threshold_n
-        self.supervisor = SafetySupervisor(self.limits, self.geometry, safety, period_s)
+        enforce = device.deadlines_enforced
+        self.supervisor = SafetySupervisor(
+            self.limits, self.geometry, safety, period_s, enforce_deadlines=enforce
+        )
+        self._arming = ArmingGate(arm_after_ticks)
         self.machine = StateMachine()
         # The tick reads the state several times: a mirror kept by the machine's own listener
         # is a plain attribute read instead of a property call each time.
@@ -393,6 +402,8 @@ class ControlLoop:
         self._estop_requested = False
         self._estop_robot = False
         self._link_ok = True
+        self._reports: deque[tuple[Kind, str, float, float]] = deque()
+        self._storage_error: str | None = None
         self._no_state_ticks = 0
         self._reading: RobotState | None = None
         self._command: Vec3 = _ZERO
@@ -445,6 +456,8 @@ class ControlLoop:
         """
         spec.validate_for(self.device)
         self._require(Trigger.START, "start")
+        if self._storage_error is not None:
+            raise TransitionError(f"cannot start: the journal failed ({self._storage_error})")
         if any(r.kind == "start" for r in self._requests):
             raise TransitionError("a session start is already pending")
         self._requests.append(_Request("start", request_id, spec=spec))
@@ -468,6 +481,8 @@ class ControlLoop:
         self._require(Trigger.RESUME, "resume")
         if not self._link_ok:
             raise TransitionError("cannot resume while the backend link is lost")
+        if self._storage_error is not None:
+            raise TransitionError(f"cannot resume: the journal failed ({self._storage_error})")
         self._requests.append(_Request("resume", request_id))
 
     def stop(self, *, request_id: str | None = None) -> None:
@@ -511,6 +526,14 @@ class ControlLoop:
         self._requests.append(
             _Request("set_params", request_id, params=params, source=source, by=by)
         )
+
+    def report(self, kind: Kind, message: str, *, value: float = 1.0,
+               threshold: float = 0.0) -> None:  # fmt: skip
+        """A condition another task detected (``journal_failed``, ``shutdown``): a safety event
+        judged at the next tick (``controller.safety`` says what each kind does)."""
+        self._reports.append((kind, message, value, threshold))
+        if kind is Kind.JOURNAL_FAILED:
+            self._storage_error = message
 
     def link_lost(self) -> None:
         """The backend link is down: a running session stops under control and holds."""
@@ -626,6 +649,9 @@ class ControlLoop:
                 self._session.overruns += 1
         else:
             self._missed_streak = 0
+        self._arming.note(
+            late_s < period, self._missed_streak >= self.supervisor.config.max_missed_deadlines
+        )
         watchdog = self.watchdog
         if watchdog is not None:
             watchdog.beat()
@@ -706,7 +732,8 @@ class ControlLoop:
         s.pedal_mm = pedal
         s.error_mm = error_mm
         s.kinematics_error = kinematics_error
-        s.missed_deadlines = self._missed_streak
+        s.missed_deadlines = 0 if self._state_now is _IDLE else self._missed_streak
+        s.late_s = late_s
         s.link_ok = self._link_ok
         s.estop_requested = self._estop_requested
         self._estop_requested = False
@@ -719,6 +746,13 @@ class ControlLoop:
         if verdict is not OK:
             flags_extra |= _F_TRIGGERED
             self._on_verdict(verdict, k)
+        while self._reports:
+            flags_extra |= _F_TRIGGERED
+            kind, message, value, threshold = self._reports.popleft()
+            tick, time_s = self._labels(k)
+            self._on_verdict(self.supervisor.trigger(kind, value=value, threshold=threshold,
+                                                     tick=tick, time_s=time_s, message=message),
+                             k)  # fmt: skip
         if self._requests:
             self._apply_requests(k)
         if self._state_now is _IDLE and self._needs_enable:
@@ -973,7 +1007,8 @@ class ControlLoop:
             if state is State.RUNNING:
                 self._fire(Trigger.PAUSE, k, reason)
             if self.machine.state is State.PAUSED:
-                session.pause_cause = PauseCause.LINK
+                journal = any(e.kind == Kind.JOURNAL_FAILED for e in verdict.events)
+                session.pause_cause = PauseCause.JOURNAL if journal else PauseCause.LINK
         elif action is Action.SPASM_PAUSE and session is not None:
             session.spasms += 1
             if state is State.RUNNING:
@@ -1108,7 +1143,8 @@ class ControlLoop:
         state = self._state_now
         session = self._session
         if state is _IDLE:
-            if healthy and robot_flags & _ENABLED and not robot_flags & _NOT_READY:
+            if healthy and robot_flags & _ENABLED and not robot_flags & _NOT_READY \
+                    and self._arming.ready:  # fmt: skip
                 self._fire(Trigger.ARM, k, "robot enabled and healthy")
             return
         if state is _READY:

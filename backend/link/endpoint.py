@@ -64,6 +64,7 @@ from backend.models import (
     TrainingSession,
     User,
 )
+from backend.schemas.events import SafetyTextPublic
 from backend.schemas.sessions import ENDED_STATUSES, SESSION_TRANSITIONS, TargetStatus
 from backend.security import Clock, hash_token, token_kind
 from backend.session_summary import SummaryConflict, store_summary, with_times
@@ -664,7 +665,14 @@ class LinkConnection:
             self._check_event_seq(row.id, event.seq)
             if event.kind == "state":
                 target = STATE_TO_STATUS.get(event.state or "")
-                if target is not None:
+                if target == "completed" and self._shut_down(db, row):
+                    target = "aborted"
+                    reason = f"controller shutdown: {event.previous_state} -> stopped at tick " \
+                             f"{event.tick}"  # fmt: skip
+                    moved = self._move(db, row, target, reason)
+                    if moved is not None:
+                        outcome.status = (row.id, moved, reason)
+                elif target is not None:
                     reason = f"controller: {event.previous_state} -> {event.state} at tick " \
                              f"{event.tick}"  # fmt: skip
                     moved = self._move(db, row, target, reason)
@@ -677,10 +685,11 @@ class LinkConnection:
             db.commit()
             session_id = row.id
         outcome.ack = Ack(session_id=event.session_id, stream="event", seq=event.seq)
-        outcome.live.append(
-            {"type": "event", "session_id": session_id,
-             "event": event.model_dump(mode="json", exclude={"type"})}
-        )  # fmt: skip
+        live: dict[str, Any] = {"type": "event", "session_id": session_id,
+                                "event": event.model_dump(mode="json", exclude={"type"})}
+        if event.safety is not None:  # the plain words the UI shows (controller.safety_texts)
+            live["text"] = SafetyTextPublic.of(event.safety.kind).model_dump()
+        outcome.live.append(live)
         return outcome
 
     def _check_event_seq(self, session_id: int, seq: int) -> None:
@@ -735,6 +744,16 @@ class LinkConnection:
         if change.request_id is None:
             return None
         return change.request_id, existing
+
+    @staticmethod
+    def _shut_down(db: Session, row: TrainingSession) -> bool:
+        """Whether the controller recorded a ``shutdown`` safety event in this session (its
+        stop is then the controller's exit, stored as aborted, never as completed)."""
+        return db.scalar(
+            sa.select(SafetyEvent.id).where(
+                SafetyEvent.session_id == row.id, SafetyEvent.kind == "shutdown"
+            ).limit(1)
+        ) is not None  # fmt: skip
 
     def _store_safety(self, db: Session, row: TrainingSession, event: Event) -> None:
         report = event.safety
@@ -795,6 +814,8 @@ class LinkConnection:
             row.telemetry_complete = None
             result = seal_session(db=db, session=row, expected=sent)
             target = FINAL_STATE_TO_STATUS.get(report.final_state, "aborted")
+            if target == "completed" and self._shut_down(db, row):
+                target = "aborted"  # the controller shut down: not a completed session
             reason = f"summary: {report.final_state} ({report.reason})"
             moved = self._move(db, row, target, reason)
             record_audit(

@@ -73,6 +73,7 @@ from backend.settings import Settings
 from backend.telemetry_store import expected_from_summary, seal_session
 from controller.fpvc import FPVCParams
 from controller.link.messages import Event, SetParams, Status, encode, parse_backend_message
+from controller.safety_texts import describe as describe_safety
 
 logger = logging.getLogger(__name__)
 
@@ -289,9 +290,11 @@ class RobotLink:
         when the robot leaves the latch. Returns whether the cause changed."""
         before = self.cause
         if event.kind == "safety" and event.safety is not None:
+            text = describe_safety(event.safety.kind)
             self._last_safety = {
                 "kind": event.safety.kind,
                 "message": event.safety.message,
+                "text": {"title": text.title, "happened": text.happened, "todo": text.todo},
                 "session_id": event.session_id,
                 "time_s": event.time_s,
             }
@@ -308,6 +311,14 @@ class RobotLink:
                 self.cause = None
                 self._last_safety = None
         return self.cause != before
+
+    def observe_executed(self, request_ids: list[str], state: str) -> None:
+        """The controller carried out these commands (e-stops): done, answered with the state
+        the robot is in now, even if another client's reset has moved it on since."""
+        if request_ids:
+            wanted = set(request_ids)
+            for pending in self._take(lambda p: p.request_id in wanted):
+                pending.resolve(CommandResult(pending.request_id, "done", state=state))
 
     def observe_parameter_change(self, request_id: str, change_id: int | None) -> bool:
         """The controller applied the parameter change of ``request_id`` (stored as
@@ -757,6 +768,7 @@ class LinkHub:
         """Record a status message: confirms commands, refreshes presence, feeds the UI."""
         link.last_status = status.model_dump(mode="json", exclude={"type"})
         link.session_id = status.session_id
+        link.observe_executed(status.executed, status.state)
         link.observe_state(status.state, status.session_id)
         self._publish_presence(link, online=True)
         if status.session_id is not None and status.session_id.isdigit():

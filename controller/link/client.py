@@ -52,7 +52,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from controller.device import DeviceConfig
-from controller.link.journal import Entry, Journal
+from controller.link.journal import Entry, Journal, JournalFailure
 from controller.link.messages import (
     MAX_MESSAGE_BYTES,
     PROTOCOL_VERSION,
@@ -79,6 +79,7 @@ from controller.link.messages import (
     parse_backend_message,
 )
 from controller.link.messages import Error as ErrorMessage
+from controller.link.storage import check_room, reserve_bytes
 from controller.loop import (
     ControlLoop,
     LoopEvent,
@@ -88,7 +89,7 @@ from controller.loop import (
     SessionSummary,
     StateChanged,
 )
-from controller.safety import SafetyEvent
+from controller.safety import Kind, SafetyEvent
 from controller.session import SessionSpec
 from controller.states import State
 from controller.telemetry import TelemetryChunk
@@ -251,6 +252,8 @@ class LinkClient:
         window: journal entries in flight (sent, not acknowledged) at most.
         pump_s: how often the loop's queues are drained, s.
         seed: seeds the backoff jitter.
+        journal_reserve_s: a ``start`` is refused unless the journal's directory is writable
+            and has room for this many seconds of journal at the session's period.
     """
 
     def __init__(
@@ -271,6 +274,7 @@ class LinkClient:
         open_timeout_s: float = 10.0,
         ping_s: float = 5.0,
         seed: int | None = None,
+        journal_reserve_s: float = 0.0,
     ) -> None:
         if not 1.0 <= status_hz <= 10.0:
             raise ValueError(f"status_hz must be within 1–10 Hz, got {status_hz}")
@@ -312,7 +316,13 @@ class LinkClient:
         self._wake = asyncio.Event()
         self._lost_at: float | None = time.monotonic()
         self._held_session: str | None = None
+        self._estops: deque[tuple[str, int]] = deque(maxlen=32)
+        """E-stop requests (id, loop tick when received) not yet confirmed by a status."""
+        self._status_wake = asyncio.Event()
         journal.on_durable.append(self._wake.set)
+        journal.on_failure.append(self._journal_failed)
+        journal.on_unreadable.append(self._journal_unreadable)
+        self.journal_reserve_s = journal_reserve_s
         loop.link_lost()
 
     # --- running ----------------------------------------------------------------------------
@@ -553,15 +563,21 @@ class LinkClient:
 
     async def _status(self, ws: ClientConnection) -> None:
         while True:
+            self._status_wake.clear()
             await ws.send(encode(self.status_message()))
             self.stats.frames_sent += 1
-            await asyncio.sleep(self.status_period_s)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._status_wake.wait(), self.status_period_s)
 
     def status_message(self) -> Status:
         """The loop's figures as a ``status`` message."""
         status = self.loop.status()
         pedal = status.pedal_mm
+        executed = [rid for rid, tick in self._estops if self.loop.tick > tick]
+        if executed:
+            self._estops = deque((rid, t) for rid, t in self._estops if rid not in executed)
         return Status(
+            executed=executed[-32:],
             state=status.state.value,
             phase=None if status.phase is None else status.phase.name.lower(),
             session_id=status.session_id,
@@ -607,10 +623,10 @@ class LinkClient:
                                self._in_flight, silent_s)  # fmt: skip
                 self._in_flight = 0
             entry = journal.next_unsent()
-            if entry is None or entry.index > journal.durable_index:
+            if entry is None or entry.index > journal.sendable_index:
                 return 0.0 if sent else None
             if entry.payload is None:
-                durable = journal.durable_index
+                durable = journal.sendable_index
                 ahead = [e for e in journal.upcoming(_LOAD_AHEAD) if e.index <= durable]
                 await journal.load(ahead)
                 continue
@@ -677,9 +693,17 @@ class LinkClient:
         loop = self.loop
         if isinstance(message, EStop):
             loop.estop(request_id=message.request_id)
+            if message.request_id is not None:
+                # Confirmed by the next status once a tick has carried it out (see Status).
+                self._estops.append((message.request_id, loop.tick))
+                asyncio.get_running_loop().call_later(3 * loop.period_s, self._status_wake.set)
         elif isinstance(message, Start):
             if loop.state is State.IDLE:
                 raise ValueError("the robot is not ready yet (idle); try again in a moment")
+            refusal = self.storage_refusal(message.spec.period_s)
+            if refusal is not None:
+                logger.error("session %s refused: %s", message.spec.session_id, refusal)
+                raise ValueError(refusal)
             loop.start(message.spec, request_id=message.request_id)
             self.specs[message.spec.session_id] = message.spec
         elif isinstance(message, SetParams):
@@ -699,6 +723,31 @@ class LinkClient:
             loop.reset(by=message.by, request_id=message.request_id)
         else:  # Ack and Error are handled before; the union has nothing else
             raise ValueError(f"unexpected message {message.type}")
+
+    def storage_refusal(self, period_s: float) -> str | None:
+        """Why a session must not start for want of a journal (one line), or None."""
+        failure = self.journal.failure
+        if failure is not None:
+            return (f"the journal cannot be written ({failure.message}); free or repair "
+                    f"{self.journal.directory} and restart the controller")  # fmt: skip
+        need = reserve_bytes(self.journal_reserve_s, period_s)
+        return check_room(self.journal.directory, need, self.journal_reserve_s)
+
+    def _journal_failed(self, failure: JournalFailure) -> None:
+        """The journal stopped writing: the loop stops the session under control and holds;
+        what is not on disk goes to the backend from memory."""
+        self.loop.report(Kind.JOURNAL_FAILED, self.journal.describe_failure(),
+                         value=float(failure.errno or 0))  # fmt: skip
+        self._wake.set()
+
+    def _journal_unreadable(self, entries: list[Entry]) -> None:
+        """Journaled items that cannot be read back to be resent: lost, and said so."""
+        chunks = sorted(e.seq for e in entries if e.stream == "telemetry")
+        what = (f"{len(chunks)} telemetry chunk(s) (seq {chunks[0]}–{chunks[-1]})" if chunks
+                else f"{len(entries)} item(s)")  # fmt: skip
+        sessions = ", ".join(sorted({e.session_id for e in entries}))
+        self.loop.report(Kind.JOURNAL_FAILED, f"journal read-back failed: LOST: {what} of "
+                         f"session {sessions}, journaled but unreadable from the disk")  # fmt: skip
 
     def _require_session(self, session_id: str | None) -> None:
         current = self.loop.session_id or self.loop.pending_session_id

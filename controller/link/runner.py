@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-from controller import core
+from controller import core, defaults
 from controller.clock import DEFAULT_SPIN_S, RealClock
 from controller.device import DeviceConfig, load_device
 from controller.fpvc import DEFAULT_PARAMS, Direction
@@ -55,6 +55,7 @@ from controller.robot.factory import make_robot
 from controller.robot.fault_socket import FaultSocket
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
+from controller.safety import Kind
 from controller.session import DEFAULT_SAFETY, Mode, SafetyConfig, SessionSpec
 from controller.states import State
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Circle, Line
@@ -105,11 +106,11 @@ class ControllerOptions:
     backend_url: str
     token: str
     data_dir: Path
-    view_port: int | None = 8080
-    period_s: float = 0.002
+    view_port: int | None = defaults.VIEW_PORT
+    period_s: float = defaults.PERIOD_S
     seed: int = 0
-    watchdog_s: float = 0.25
-    link_hold_s: float | None = 30.0
+    watchdog_s: float = defaults.WATCHDOG_S
+    link_hold_s: float | None = defaults.LINK_HOLD_S
     status_hz: float = 5.0
     realtime: bool = False
     spin_s: float = DEFAULT_SPIN_S
@@ -119,6 +120,11 @@ class ControllerOptions:
     """The supervisor's thresholds outside sessions (each session brings its own)."""
     sim_fault_socket: Path | None = None
     """Debug only, simulator only: the Unix socket of ``controller.robot.fault_socket``."""
+
+    arm_after_ticks: int = defaults.ARM_AFTER_TICKS
+    """Consecutive on-time ticks before the robot is armed (``controller.arming``)."""
+    journal_reserve_s: float = defaults.JOURNAL_RESERVE_S
+    """A session starts only with this many seconds of journal free in the data directory."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 0.0 < self.period_s <= 0.1):
@@ -130,6 +136,11 @@ class ControllerOptions:
         if self.cpu is not None and self.cpu not in os.sched_getaffinity(0):
             allowed = sorted(os.sched_getaffinity(0))
             raise ValueError(f"--cpu must be one of this machine's CPUs {allowed}, got {self.cpu}")
+
+        if self.arm_after_ticks < 1:
+            raise ValueError(f"--arm-after-ticks must be ≥ 1, got {self.arm_after_ticks}")
+        if not (math.isfinite(self.journal_reserve_s) and self.journal_reserve_s >= 0.0):
+            raise ValueError(f"--journal-reserve must be ≥ 0 s, got {self.journal_reserve_s}")
         if self.view_port is not None and not 0 <= self.view_port <= 65535:
             raise ValueError(f"--view-port must be within 0–65535, got {self.view_port}")
         link_url(self.backend_url)  # raises ValueError naming --backend
@@ -165,7 +176,8 @@ class ControllerApp:
             self.fault_socket = FaultSocket(self.robot, options.sim_fault_socket)
         self.loop = ControlLoop(self.robot, self.device, self.clock, period_s=options.period_s,
                                 safety=options.idle_safety,
-                                watchdog_timeout_s=options.watchdog_s)  # fmt: skip
+                                watchdog_timeout_s=options.watchdog_s,
+                                arm_after_ticks=options.arm_after_ticks)  # fmt: skip
         self.journal = Journal(options.data_dir / "journal")
         self.view: ViewProcess | None = None
         self.client: LinkClient | None = None
@@ -174,11 +186,13 @@ class ControllerApp:
         self._view_requests = 0
         self._last_pedal: tuple[float, Vec3] | None = None
         self._stop = asyncio.Event()
+        self._stop_reason = "stop requested"
 
     # --- lifecycle ----------------------------------------------------------------------------
 
-    def request_stop(self) -> None:
+    def request_stop(self, reason: str = "stop requested") -> None:
         """Ask ``run`` to shut down (safe from a signal handler on the event loop)."""
+        self._stop_reason = reason
         self._stop.set()
 
     async def run(self) -> int:
@@ -210,7 +224,11 @@ class ControllerApp:
             token=options.token, software_version=SOFTWARE_VERSION, view_port=view_port,
             status_hz=options.status_hz, backoff=options.backoff,
             link_hold_s=options.link_hold_s, seed=options.seed,
+            journal_reserve_s=options.journal_reserve_s,
         )  # fmt: skip
+        refusal = self.client.storage_refusal(options.period_s)
+        if refusal is not None:
+            logger.error("sessions will be refused until this is fixed: %s", refusal)
         self.client.observers.append(self._observe)
         logger.info("controller for %r (%s driver) at %.0f Hz, backend %s, view %s",
                     self.device.name, self.device.driver, 1.0 / options.period_s,
@@ -258,8 +276,10 @@ class ControllerApp:
         if loop_task.done():
             return
         if self.loop.session_id is not None:
-            with contextlib.suppress(ValueError):
-                self.loop.stop()
+            # Recorded as what it is: a shutdown (a safety event, a safe stop, the summary's
+            # reason "safe stop: shutdown"), never as a therapist's "stopped by request".
+            self.loop.report(Kind.SHUTDOWN, f"the controller process was asked to exit "
+                             f"({self._stop_reason}) during the session")  # fmt: skip
             logger.info("stopping session %s before exit", self.loop.session_id)
             if self.client is not None and not await self.client.settle(SHUTDOWN_SETTLE_S):
                 logger.warning("the session's last items did not all reach the backend; the "
@@ -274,7 +294,7 @@ class ControllerApp:
         loop = asyncio.get_running_loop()
         for signum in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(signum, self.request_stop)
+                loop.add_signal_handler(signum, self.request_stop, signal.Signals(signum).name)
 
     # --- simulation ---------------------------------------------------------------------------
 

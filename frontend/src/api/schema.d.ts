@@ -218,7 +218,8 @@ export interface paths {
         };
         /**
          * Health
-         * @description Whether the service and its database answer; 503 when the database does not.
+         * @description Whether the service and its database answer (503 when the database does not), and the
+         *     free space of the data directory.
          */
         get: operations["health_api_v1_health_get"];
         put?: never;
@@ -1317,6 +1318,18 @@ export interface components {
             username: string;
         };
         /**
+         * DiskSpace
+         * @description The file system of the backend's data directory.
+         */
+        DiskSpace: {
+            /** Free Bytes */
+            free_bytes: number;
+            /** Path */
+            path: string;
+            /** Total Bytes */
+            total_bytes: number;
+        };
+        /**
          * ErrorBody
          * @description The body of every error response.
          */
@@ -1391,6 +1404,7 @@ export interface components {
              * @enum {string}
              */
             database: "ok" | "unavailable";
+            disk?: components["schemas"]["DiskSpace"] | null;
             /**
              * Status
              * @enum {string}
@@ -1926,7 +1940,7 @@ export interface components {
             frozen_force_s?: number;
             /**
              * Max Missed Deadlines
-             * @description Consecutive ticks started a whole period late that fault the loop.
+             * @description Consecutive ticks started a whole period late that make a deadline streak (a fault on a robot that enforces deadlines, else a recorded timing warning).
              * @default 10
              */
             max_missed_deadlines?: number;
@@ -2052,12 +2066,20 @@ export interface components {
             created_at: string;
             /** Id */
             id: number;
-            /** Kind */
+            /**
+             * Kind
+             * @description The technical code (controller.safety.Kind).
+             */
             kind: string;
-            /** Message */
+            /**
+             * Message
+             * @description The technical one-line figures of the trigger.
+             */
             message: string;
             /** Session Id */
             session_id: number;
+            /** @description What happened and what to do, in plain words. */
+            readonly text: components["schemas"]["SafetyTextPublic"];
             /** Threshold */
             threshold: number | null;
             /** Tick */
@@ -2073,6 +2095,24 @@ export interface components {
             count: number;
             /** Items */
             items: components["schemas"]["SafetyEventPublic"][];
+        };
+        /**
+         * SafetyTextPublic
+         * @description A safety event in plain words (``controller.safety_texts``): the UI shows these.
+         */
+        SafetyTextPublic: {
+            /**
+             * Happened
+             * @description What happened, for the therapist.
+             */
+            happened: string;
+            /** Title */
+            title: string;
+            /**
+             * Todo
+             * @description What to do now.
+             */
+            todo: string;
         };
         /**
          * SessionCommandPublic

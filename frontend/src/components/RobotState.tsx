@@ -31,6 +31,9 @@ export function RobotBadge({ robot, testId }: { robot: RobotPresence | undefined
 export function latchCause(robot: RobotPresence | undefined): string {
   const cause = robot?.cause;
   if (!cause) return robot?.state === "estop" ? "the emergency stop was pressed" : "the cause was not reported";
+  // The backend's plain words first (controller/safety_texts.py); the code stays in the record.
+  const text = (cause as { text?: { title?: string; happened?: string } }).text;
+  if (text?.title) return text.happened ? `${text.title} — ${text.happened}` : text.title;
   return cause.message || cause.kind;
 }
 

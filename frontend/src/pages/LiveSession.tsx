@@ -21,6 +21,8 @@ import { canRunSessions, holdIdle, useAuth } from "../lib/auth";
 import { field, numberProblem } from "../lib/fields";
 import { DIRECTION_LABEL, MODE_LABEL, clock, num } from "../lib/format";
 import { LatchNotice } from "../components/RobotState";
+import { SafetyBanner, SafetyLine, type SafetyEventView } from "../components/SafetyNotice";
+import type { SafetyText } from "../lib/safety";
 import { LiveBuffer, LiveStream, wsUrl, type LinkState, type LiveEvent, type LiveMessage, type RobotStatus } from "../lib/live";
 import { isLatched, isReady, laterStatus, noteSession, useLiveState } from "../lib/robots";
 import { navigate } from "../lib/router";
@@ -34,13 +36,8 @@ const VIEW_PREF = "helrr.pref.view3d";
 /** Telemetry phase codes (controller/states.py Phase) by name. */
 const PHASES = ["warmup", "active", "cooldown"];
 
-interface SafetyItem {
+interface SafetyItem extends SafetyEventView {
   key: string;
-  time_s: number;
-  kind: string;
-  message: string;
-  value: number | null;
-  threshold: number | null;
   fresh: boolean;
 }
 
@@ -167,11 +164,11 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
       if (history) queued.push(columns);
       else if (buffer.current.add(columns) > 0) dirty.current = true;
     };
-    const onEvent = (event: LiveEvent) => {
+    const onEvent = (event: LiveEvent, text?: SafetyText) => {
       if (event.kind === "safety" && event.safety) {
         const item: SafetyItem = {
           key: `${event.tick}-${event.safety.kind}`, time_s: event.time_s, kind: event.safety.kind,
-          message: event.safety.message, value: event.safety.value ?? null, threshold: event.safety.threshold ?? null, fresh: true,
+          message: event.safety.message, value: event.safety.value ?? null, threshold: event.safety.threshold ?? null, fresh: true, text,
         };
         setSafety((items) => mergeSafety(items, [item]));
         markers.current.push({ x: event.time_s, label: `⚠ ${event.safety.kind}`, color: "#dc2626" });
@@ -219,7 +216,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           addTelemetry(message.columns);
           break;
         case "event":
-          onEvent(message.event);
+          onEvent(message.event, message.text);
           break;
         case "session":
           noteSession({ session_id: message.session_id, status: message.status, reason: message.reason });
@@ -372,13 +369,11 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             </div>
           ) : null}
           {fresh.map((item) => (
-            <div class="banner warning" role="alert" data-testid="safety-alert" key={item.key}>
-              <strong>Safety: {item.kind}</strong> at {num(item.time_s, 1)} s — {item.message}
-              {item.value !== null ? ` (value ${num(item.value, 1)}${item.threshold !== null ? `, threshold ${num(item.threshold, 1)}` : ""})` : ""}
+            <SafetyBanner event={item} key={item.key}>
               <button type="button" class="link" onClick={() => setSafety((items) => items.map((s) => (s.key === item.key ? { ...s, fresh: false } : s)))}>
                 Dismiss
               </button>
-            </div>
+            </SafetyBanner>
           ))}
         </div>
       </div>
@@ -468,7 +463,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             <h2>Safety events</h2>
             {safety.length === 0 ? <p class="empty">None.</p> : (
               <ol class="timeline" data-testid="safety-list">
-                {safety.map((s) => <li key={s.key}><span class="when">{num(s.time_s, 1)} s</span> <strong>{s.kind}</strong>: {s.message}</li>)}
+                {safety.map((s) => <li key={s.key}><SafetyLine event={s} /></li>)}
               </ol>
             )}
           </section>
@@ -558,7 +553,7 @@ function Tuning(props: {
 }
 
 function safetyFromStored(e: SafetyEvent): SafetyItem {
-  return { key: `${e.tick}-${e.kind}`, time_s: e.time_s, kind: e.kind, message: e.message, value: e.value ?? null, threshold: e.threshold ?? null, fresh: false };
+  return { key: `${e.tick}-${e.kind}`, time_s: e.time_s, kind: e.kind, message: e.message, value: e.value ?? null, threshold: e.threshold ?? null, fresh: false, text: e.text };
 }
 
 function changeFromStored(c: ParameterChange): ChangeItem {

@@ -14,7 +14,7 @@ from controller.clock import SimClock
 from controller.device import load_default_device
 from controller.features import FeatureAccumulator, compute_features
 from controller.link.journal import Journal, JournalError
-from controller.link.messages import Event, SafetyEventReport, Summary, SummaryReport
+from controller.link.messages import Event, Summary, SummaryReport
 from controller.link.tally import SessionTally, _accumulator_state, _restore_accumulator
 from controller.loop import ControlLoop, SessionSummary, run_session
 from controller.robot.patient import VirtualPatient
@@ -267,7 +267,7 @@ async def _loop_session() -> tuple[SessionSummary, list[TelemetryChunk]]:
     robot = SimRobot(DEVICE, clock.now, patient=patient, seed=5)
     robot.place(DEFAULT_CIRCLE.point_at(0.0))
     loop = ControlLoop(robot, DEVICE, clock)
-    await loop.run(until=lambda: loop.state is State.READY, max_ticks=20)
+    await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
     spec = SessionSpec(
         session_id="77", mode="motomed", trajectory=TrajectorySpec(kind="circle"),
         duration_s=3.0, program=ProgramSpec(warmup_s=0.5, cooldown_s=0.5),
@@ -329,9 +329,8 @@ async def test_an_interrupted_session_is_summarised_from_its_journal_after_trimm
     assert report.events == 2  # the state event before the restart and the restart event
     restart = entries[-2].payload
     assert isinstance(restart, Event) and restart.seq == 1
-    assert restart.safety == SafetyEventReport(
-        kind="controller_restart", message="the controller restarted"
-    )
+    assert restart.safety is not None and restart.safety.kind == "controller_restart"
+    assert restart.safety.message.startswith("the controller restarted; the journal holds ")
     with pytest.raises(ValueError, match="already has its summary"):
         again.close_interrupted("77", "twice")
     await again.close()
