@@ -37,7 +37,8 @@ from backend.exports import (
 )
 from backend.fhir import subject_bundle
 from backend.fhir_records import load_parts
-from backend.models import TrainingSession, User
+from backend.models import Robot, Subject, TrainingSession, User
+from backend.parquet_export import iter_parquet, parquet_filename, session_metadata
 from backend.telemetry_store import TelemetryCorruptError, check_intact
 
 logger = logging.getLogger(__name__)
@@ -70,6 +71,14 @@ def _verified(
         db.commit()
         raise
     return n_chunks
+
+
+def _streamed_bytes(chunks: Iterator[bytes], session_id: int) -> Iterator[bytes]:
+    try:
+        yield from chunks
+    except TelemetryCorruptError:
+        logger.exception("Parquet export of session %s cut off: corrupt chunk", session_id)
+        raise
 
 
 def _streamed(chunks: Iterator[str], session_id: int) -> Iterator[bytes]:
@@ -122,6 +131,36 @@ def export_json(session_id: IdPath, user: CurrentUser, db: SessionDep, clock: Cl
     record_audit(db, actor=user, action="export.json", object_type="session", object_id=row.id)
     db.commit()
     return Response(body, media_type="application/json", headers=_attachment(json_filename(row.id)))
+
+
+@router.get(
+    "/sessions/{session_id}/export.parquet",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"application/vnd.apache.parquet": {}},
+                     "description": "the telemetry as Apache Parquet"}, **_CORRUPT},
+)  # fmt: skip
+def export_parquet(session_id: IdPath, user: CurrentUser, db: SessionDep) -> StreamingResponse:
+    """The session's telemetry as Apache Parquet: typed columns with their units, the coded
+    columns as named categories, the session's identifiers, plan, parameters and checksum in
+    the file's metadata (format: ``backend.parquet_export``)."""
+    row = get_session_or_404(db, session_id)
+    n_chunks = _verified(
+        db, user=user, action="export.parquet", object_type="session", object_id=row.id,
+        session_ids=[row.id],
+    )  # fmt: skip
+    subject = db.get(Subject, row.subject_id)
+    assert subject is not None  # a RESTRICT foreign key
+    robot = db.get(Robot, row.robot_id) if row.robot_id is not None else None
+    metadata = session_metadata(row=row, subject=subject, robot=robot)
+    detail = {"n_chunks": n_chunks, "n_samples": row.n_samples}
+    record_audit(db, actor=user, action="export.parquet", object_type="session",
+                 object_id=row.id, detail=detail)  # fmt: skip
+    db.commit()
+    return StreamingResponse(
+        _streamed_bytes(iter_parquet(db=db, session_id=row.id, metadata=metadata), row.id),
+        media_type="application/vnd.apache.parquet",
+        headers=_attachment(parquet_filename(row.id)),
+    )
 
 
 @router.get(
