@@ -56,6 +56,9 @@ services:
       - backend-data:/data
     ports:
       - "${HELRR_PORT:-8000}:8000"
+      # The robot link, served by the backend's link worker apart from the API (controllers
+      # on the clinic network dial ws://HOST:8001).
+      - "${HELRR_LINK_PORT:-8001}:8001"
     depends_on:
       postgres:
         condition: service_healthy
@@ -79,7 +82,7 @@ services:
       - helrr
       - controller
       - --backend
-      - ws://backend:8000
+      - ws://backend:8001
       - --robot-token-file
       - /run/secrets/robot_token
     environment:

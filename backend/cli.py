@@ -30,6 +30,20 @@ def add_commands(subparsers: Any) -> None:
         default=None,
         help="proxies whose X-Forwarded-* headers are trusted (uvicorn's option)",
     )
+    serve.add_argument(
+        "--link-port",
+        type=int,
+        default=None,
+        help="TCP port of the robot link, served by link worker processes apart from the API "
+        "(default: --port + 1); controllers dial http://HOST:LINK_PORT",
+    )
+    serve.add_argument(
+        "--link-workers",
+        type=int,
+        default=1,
+        help="link worker processes (default 1; 0 serves the robot link in the API process, "
+        "where API load delays it)",
+    )
     serve.set_defaults(handler=_serve)
 
     db = subparsers.add_parser("db", help="database migrations")
@@ -109,11 +123,51 @@ def _serve(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     finally:
         engine.dispose()
-    app = create_app(settings)
+    if args.link_workers < 0:
+        return _fail(f"--link-workers must be 0 or more, got {args.link_workers}")
     options: dict[str, Any] = {"host": args.host, "port": args.port, "proxy_headers": True}
     if args.forwarded_allow_ips:
         options["forwarded_allow_ips"] = args.forwarded_allow_ips
-    uvicorn.run(app, **options)
+    if args.link_workers == 0:
+        uvicorn.run(create_app(settings), **options)
+        return 0
+    return _serve_with_link_workers(args, settings, options)
+
+
+def _serve_with_link_workers(args: argparse.Namespace, settings: Any, options: Any) -> int:
+    import os  # noqa: PLC0415
+    import tempfile  # noqa: PLC0415
+
+    import uvicorn  # noqa: PLC0415
+
+    from backend.app import create_app  # noqa: PLC0415
+    from backend.link.supervisor import LinkSupervisor, bind_link_socket  # noqa: PLC0415
+    from backend.settings import Settings  # noqa: PLC0415
+
+    link_port = args.link_port if args.link_port is not None else args.port + 1
+    if link_port == args.port:
+        return _fail(f"--link-port must differ from --port ({args.port})")
+    try:
+        sock = bind_link_socket(args.host, link_port)
+    except OSError as exc:
+        return _fail(f"cannot listen on the link port {args.host}:{link_port}: {exc.strerror}")
+    env = dict(os.environ)
+    with tempfile.TemporaryDirectory(prefix="helrr-link-") as private:
+        if not settings.redis_url:
+            # The workers talk to this process on a socket in a directory only we can enter.
+            ipc = os.path.join(private, "link.sock")
+            env["HELRR_LINK_IPC_SOCKET"] = ipc
+            settings = Settings(link_ipc_socket=ipc)
+        app = create_app(settings)
+        supervisor = LinkSupervisor(sock, workers=args.link_workers, env=env)
+        app.state.link_supervisor = supervisor
+        supervisor.start()
+        print(f"robot link on {args.host}:{link_port} ({args.link_workers} link worker(s))",
+              file=sys.stderr, flush=True)  # fmt: skip
+        try:
+            uvicorn.run(app, **options)
+        finally:
+            supervisor.stop()
     return 0
 
 

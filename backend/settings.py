@@ -99,6 +99,14 @@ class Settings(BaseSettings):
     redis_prefix: str = Field(
         default="helrr", min_length=1, max_length=64, description="namespace of the Redis channels"
     )
+    link_ipc_socket: Path | None = Field(
+        default=None,
+        description="Unix socket between the API process and its link workers (set by helrr "
+        "serve when there is no Redis); None: no link workers to talk to",
+    )
+    link_ipc_serve: bool = Field(
+        default=True, description="listen on link_ipc_socket (the API process) or connect to it"
+    )
 
     argon2_time_cost: int = Field(default=3, ge=1)
     argon2_memory_kib: int = Field(default=64 * 1024, ge=8)

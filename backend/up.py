@@ -316,14 +316,19 @@ def child_env(data_dir: Path, url: str) -> dict[str, str]:
 
 def backend_argv(options: UpOptions) -> list[str]:
     return [sys.executable, "-m", "helrr", "serve", "--host", options.host,
-            "--port", str(options.port)]  # fmt: skip
+            "--port", str(options.port), "--link-port", str(link_port(options))]  # fmt: skip
+
+
+def link_port(options: UpOptions) -> int:
+    """The robot link's port: served by the backend's link worker, apart from the API."""
+    return options.port + 1
 
 
 def controller_argv(options: UpOptions, setup: Bootstrap) -> list[str]:
     return [
         sys.executable, "-m", "helrr", "controller",
         "--device", str(DEFAULT_DEVICE_PATH),
-        "--backend", f"http://{_client_host(options.host)}:{options.port}",
+        "--backend", f"http://{_client_host(options.host)}:{link_port(options)}",
         "--robot-token-file", str(setup.token_path),
         "--data-dir", str((options.data_dir / "controller").resolve()),
         "--view-port", str(options.view_port),
@@ -351,6 +356,7 @@ def _banner(options: UpOptions, setup: Bootstrap) -> str:
 def run(options: UpOptions) -> int:
     """Run ``helrr up`` until Ctrl-C/SIGTERM (0) or until a child dies (1)."""
     check_port_free(options.host, options.port)
+    check_port_free(options.host, link_port(options), "the robot link port (--port + 1)")
     if options.controller and options.view_port:
         check_port_free("127.0.0.1", options.view_port, "--view-port")
     data_dir = options.data_dir

@@ -57,6 +57,7 @@ from starlette.requests import HTTPConnection
 from backend.api.routes.sessions import apply_status
 from backend.audit import SYSTEM_ACTOR
 from backend.errors import ApiError, Conflict
+from backend.link.ipc import IpcBroker
 from backend.link.live import (
     ROBOTS_CHANNEL,
     LiveFanOut,
@@ -452,8 +453,11 @@ class LinkHub:
         self.clock = clock
         self.worker_id = worker_id or secrets.token_hex(4)
         self.live = LiveFanOut()
-        self.broker: LocalBroker | RedisBroker = make_broker(
-            settings.redis_url, settings.redis_prefix
+        self.broker: LocalBroker | RedisBroker | IpcBroker = make_broker(
+            settings.redis_url,
+            settings.redis_prefix,
+            ipc_socket=settings.link_ipc_socket,
+            ipc_serve=settings.link_ipc_serve,
         )
         if isinstance(self.broker, LocalBroker):
             self.broker.bind(self._dispatch)
@@ -677,6 +681,11 @@ class LinkHub:
             ids = set(self._presence) | set(self._links)
         found = (self.presence(robot_id) for robot_id in sorted(ids))
         return [presence for presence in found if presence is not None]
+
+    def link_count(self) -> int:
+        """How many robots hold a live link to this worker."""
+        with self._lock:
+            return len(self._links)
 
     def is_online(self, robot_id: int) -> bool:
         presence = self.presence(robot_id)

@@ -33,12 +33,16 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from contextlib import suppress
-from typing import Any, Final, Protocol
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from controller.telemetry import COLUMN_NAMES
+
+if TYPE_CHECKING:
+    from backend.link.ipc import IpcBroker
 
 logger = logging.getLogger(__name__)
 
@@ -373,10 +377,21 @@ async def _close_quietly(pubsub: Any, client: Any) -> None:
         logger.debug("closing a Redis connection: %s", exc)
 
 
-def make_broker(redis_url: str | None, prefix: str) -> LocalBroker | RedisBroker:
-    """Redis when ``redis_url`` is set, otherwise in-process."""
+def make_broker(
+    redis_url: str | None,
+    prefix: str,
+    *,
+    ipc_socket: Path | None = None,
+    ipc_serve: bool = True,
+) -> LocalBroker | RedisBroker | IpcBroker:
+    """Redis when ``redis_url`` is set; otherwise the local socket between the API process and
+    its link workers when ``ipc_socket`` is set; otherwise in-process."""
     if redis_url:
         return RedisBroker(redis_url, prefix)
+    if ipc_socket is not None:
+        from backend.link.ipc import IpcBroker  # noqa: PLC0415 - ipc builds on this module
+
+        return IpcBroker(ipc_socket, serve=ipc_serve)
     return LocalBroker()
 
 

@@ -95,7 +95,7 @@ def test_the_backend_reaches_postgres_and_redis_by_service_name(services: dict[s
 def test_the_controller_dials_the_backend_with_a_token_file(services: dict[str, Any]) -> None:
     command = _command(services["controller-sim"])
     assert command[:2] == ["helrr", "controller"]
-    assert command[command.index("--backend") + 1] == "ws://backend:8000"
+    assert command[command.index("--backend") + 1] == "ws://backend:8001"
     token_file = command[command.index("--robot-token-file") + 1]
     assert token_file == "/run/secrets/robot_token"
     assert services["controller-sim"]["secrets"] == ["robot_token"]

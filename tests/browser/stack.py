@@ -201,7 +201,12 @@ class Stack:
         token_file.write_text(token + "\n", encoding="utf-8")
         token_file.chmod(0o600)
 
-        self._spawn("backend", [*helrr, "serve", "--port", str(self.port)], env)
+        self.link_port = free_port()
+        self._spawn(
+            "backend",
+            [*helrr, "serve", "--port", str(self.port), "--link-port", str(self.link_port)],
+            env,
+        )
         self._wait_http()
         self.controller_available = self.with_controller and self._has_controller(helrr, env)
         if self.controller_available:
@@ -213,7 +218,7 @@ class Stack:
                     "--device",
                     str(DEVICE_FILE),
                     "--backend",
-                    self.url,
+                    f"http://127.0.0.1:{self.link_port}",
                     "--robot-token-file",
                     str(token_file),
                     "--view-port",

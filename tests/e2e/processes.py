@@ -85,6 +85,9 @@ class BackendProcess:
         directory.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
+        self.link_port = free_port()
+        self.link_url = f"http://127.0.0.1:{self.link_port}"
+        """Where controllers dial: the link workers' port, apart from the API."""
         self.log_path = directory / "backend.log"
         self.env = {
             **os.environ,
@@ -131,7 +134,8 @@ class BackendProcess:
     def start(self) -> None:
         log = self.log_path.open("ab")
         self.process = subprocess.Popen(
-            [HELRR, "serve", "--port", str(self.port)], env=self.env, stdout=log,
+            [HELRR, "serve", "--port", str(self.port), "--link-port", str(self.link_port)],
+            env=self.env, stdout=log,
             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
         )  # fmt: skip
         log.close()
@@ -173,7 +177,7 @@ class ControllerProcess:
         self.token_file.chmod(0o600)
         self.log_path = directory / "controller.log"
         self.args = [
-            HELRR, "controller", "--device", str(device), "--backend", backend.url,
+            HELRR, "controller", "--device", str(device), "--backend", backend.link_url,
             "--robot-token-file", str(self.token_file), "--data-dir", str(directory / "data"),
             "--period", str(PERIOD_S),
         ]  # fmt: skip
