@@ -7,10 +7,11 @@ CSV (``session-<id>.csv``)
     reader takes the file as it is. Each name ends in its unit (``_mm`` millimetres, ``_mm_s``
     mm/s, ``_n`` newtons, ``_s`` seconds; ``tick``, ``state``, ``phase``, ``flags``,
     ``path_phase`` and ``cycles`` are dimensionless); the JSON export's ``telemetry.columns``
-    lists every column's name, dtype, unit and description. Integers are written in decimal;
-    floats with Python's ``repr`` (the shortest text that reads back to the same double), a
-    non-finite sample as ``nan``, ``inf`` or ``-inf``. A gap in the stored ticks is a jump in
-    ``tick``, never a filled row.
+    lists every column's name, dtype, unit, description and ``decimals``. Integers are written
+    in decimal; floats rounded to their column's resolution (``backend.csv_format``:
+    ``COLUMN_DECIMALS``, e.g. lengths to 0.001 mm), trailing zeros dropped, a non-finite sample
+    as ``nan``, ``inf`` or ``-inf``. A gap in the stored ticks is a jump in ``tick``, never a
+    filled row.
 
 JSON (``session-<id>.json``), format ``helrr-session-export-v1``
     ``session`` (plan, status, times), ``subject`` (pseudonymous fields only), the
@@ -39,9 +40,11 @@ import zipfile
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any, Final
 
+import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
+from backend.csv_format import COLUMN_DECIMALS, csv_header, format_rows
 from backend.models import (
     ParameterChange,
     Questionnaire,
@@ -63,48 +66,42 @@ from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS
 logger = logging.getLogger(__name__)
 
 JSON_FORMAT: Final = "helrr-session-export-v1"
-CSV_FLUSH_BYTES: Final = 64 * 1024
-"""CSV text is handed on in pieces of about this size (a few stored chunks' worth)."""
+CSV_BLOCK_ROWS: Final = 8192
+"""Samples formatted at once (≈ 1.4 MB of text): large enough for numpy to pay off."""
 _SAFE_NAME: Final = re.compile(r"[^A-Za-z0-9._-]")
 ZIP_LEVEL: Final = 1
 """Deflate level of zip members: on this CSV, level 1 runs ~5x faster than the default 6 for
 an archive ~7 % larger (bench/bench_export.py)."""
 
 
-def csv_header() -> str:
-    """The CSV header row (column names in layout order), with its line end."""
-    return ",".join(COLUMN_NAMES) + "\n"
+def iter_csv(
+    *, db: Session, session_id: int, names: Sequence[str] = COLUMN_NAMES
+) -> Iterator[bytes]:
+    """The session's telemetry as CSV (UTF-8 bytes), in pieces of about ``CSV_BLOCK_ROWS``
+    rows, each column at its resolution (``backend.csv_format``).
 
-
-def csv_rows(block: Columns, names: Sequence[str]) -> str:
-    """CSV text of one block of samples (one row per sample, each ending in ``\n``).
-
-    Every value is a number, so nothing needs quoting; formatting a column at a time with
-    ``repr`` is what the csv module does per value, about a third faster.
+    Reads one stored chunk at a time and formats ``CSV_BLOCK_ROWS`` samples at once, so memory
+    stays bounded whatever the session length. Raises ``TelemetryCorruptError`` when a chunk
+    fails its checksum.
     """
-    texts = [list(map(repr, block[name].tolist())) for name in names]
-    return "".join(",".join(row) + "\n" for row in zip(*texts, strict=True))
-
-
-def iter_csv(*, db: Session, session_id: int, names: Sequence[str] = COLUMN_NAMES) -> Iterator[str]:
-    """The session's telemetry as CSV text, in pieces of about ``CSV_FLUSH_BYTES``.
-
-    Reads one stored chunk at a time, so memory stays bounded by the chunk size whatever the
-    session length. Raises ``TelemetryCorruptError`` when a chunk fails its checksum.
-    """
-    yield ",".join(names) + "\n"
-    pending: list[str] = []
-    pending_chars = 0
+    yield csv_header(names).encode()
+    pending: list[Columns] = []
+    pending_rows = 0
     for block in iter_samples(db=db, session_id=session_id, columns=names):
-        text = csv_rows(block, names)
-        pending.append(text)
-        pending_chars += len(text)
-        if pending_chars >= CSV_FLUSH_BYTES:
-            yield "".join(pending)
+        pending.append(block)
+        pending_rows += len(block[names[0]])
+        if pending_rows >= CSV_BLOCK_ROWS:
+            yield format_rows(_joined(pending, names), names)
             pending.clear()
-            pending_chars = 0
+            pending_rows = 0
     if pending:
-        yield "".join(pending)
+        yield format_rows(_joined(pending, names), names)
+
+
+def _joined(blocks: Sequence[Columns], names: Sequence[str]) -> Columns:
+    if len(blocks) == 1:
+        return blocks[0]
+    return {name: np.concatenate([block[name] for block in blocks]) for name in names}
 
 
 def _iso(value: dt.datetime | None) -> str | None:
@@ -246,6 +243,7 @@ def session_record(
                     "dtype": column.dtype,
                     "unit": column.unit,
                     "description": column.description,
+                    "decimals": COLUMN_DECIMALS.get(column.name),
                 }
                 for column in TELEMETRY_COLUMNS
             ],
@@ -337,7 +335,7 @@ def iter_subject_zip(
             info = _zip_info(f"{folder}/{csv_filename(row.id)}", stamp)
             with archive.open(info, mode="w", force_zip64=True) as member:
                 for text in iter_csv(db=db, session_id=row.id):
-                    member.write(text.encode("utf-8"))
+                    member.write(text)
                     data = sink.take()
                     if data:
                         yield data

@@ -13,11 +13,13 @@ import zlib
 from typing import Any
 
 import numpy as np
+import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 from backend import exports
+from backend.csv_format import COLUMN_DECIMALS, format_rows, format_value
 from backend.models import (
     AuditEvent,
     ParameterChange,
@@ -91,8 +93,10 @@ def test_csv_has_the_header_and_one_row_per_sample(
             if math.isnan(float(expected)):
                 assert rows[1 + i][j] == "nan"
             else:
-                # repr round-trips: the exported text reads back to the stored double exactly.
-                assert _value(rows[1 + i][j]) == float(expected), (i, name)
+                decimals = COLUMN_DECIMALS.get(name)
+                assert rows[1 + i][j] == format_value(expected, decimals), (i, name)
+                step = 1.0 if decimals is None else 10.0**-decimals
+                assert abs(_value(rows[1 + i][j]) - float(expected)) <= step / 2, (i, name)
     assert rows[1 + 57][COLUMN_NAMES.index("mcf_raw_n")] == "nan"
     assert response.text.endswith("\n")
 
@@ -185,7 +189,9 @@ def test_zip_bundles_every_session_of_the_subject(
     rows = _parse_csv(archive.read(f"{folder}/session-{first.id}.csv").decode())
     assert rows[0] == list(COLUMN_NAMES)
     assert len(rows) == 101
-    assert _value(rows[100][COLUMN_NAMES.index("len2_mm")]) == float(first_arrays["len2_mm"][99])
+    assert rows[100][COLUMN_NAMES.index("len2_mm")] == _exact_text(
+        float(first_arrays["len2_mm"][99]), COLUMN_DECIMALS["len2_mm"]
+    )
     cpm = json.loads(archive.read(f"{folder}/session-{second.id}.json"))
     assert cpm["session"]["mode"] == "cpm"
     everything = b"".join(archive.read(name) for name in archive.namelist())
@@ -268,7 +274,11 @@ def _peak_csv_bytes(db: Session, session_id: int) -> tuple[int, int]:
         tracemalloc.stop()
 
 
-def test_csv_memory_does_not_grow_with_the_session(db: Session) -> None:
+def test_csv_memory_does_not_grow_with_the_session(
+    db: Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Blocks of 200 rows, so that both sessions span many blocks.
+    monkeypatch.setattr(exports, "CSV_BLOCK_ROWS", 200)
     subject = make_subject(db)
     short, _ = _record(db, subject, None, 10)
     long, _ = _record(db, subject, None, 100)
@@ -277,3 +287,68 @@ def test_csv_memory_does_not_grow_with_the_session(db: Session) -> None:
     assert long_bytes > 9 * short_bytes
     # Ten times the data, about the same peak: what is held is a few chunks and one piece.
     assert long_peak < 1.5 * short_peak + 64 * 1024, (short_peak, long_peak)
+
+
+def _exact_text(value: float, decimals: int | None) -> str:
+    """The stored value correctly rounded to ``decimals`` (Python's own decimal rounding of
+    the exact binary value), trailing zeros dropped: what the CSV must say."""
+    if decimals is None:
+        return str(int(value))
+    if math.isnan(value):
+        return "nan"
+    if math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    text = f"{value:.{decimals}f}".rstrip("0")
+    text = text + "0" if text.endswith(".") else text
+    return "0.0" if text == "-0.0" else text
+
+
+def test_csv_writes_every_column_at_its_resolution_exactly(
+    researcher_client: UserClient, db: Session
+) -> None:
+    subject = make_subject(db)
+    row = make_session(db, subject=subject, status="running")
+    rng = np.random.default_rng(9)
+    n = 3 * 50
+    arrays = sample_arrays(0, n, seed=9)
+    # Encoder readings at 0.01 mm the way the simulator makes them (k · 0.01 in doubles, e.g.
+    # 431.40000000000003), forces with sensor noise, halves at the last decimal, the extremes.
+    arrays["len2_mm"] = np.round(rng.uniform(365, 575, n) / 0.01) * 0.01
+    arrays["len2_mm"][0] = 43140 * 0.01
+    arrays["mcf_raw_n"] = rng.normal(0, 80, n)
+    arrays["mcf_raw_n"][:8] = [0.0005, 0.0015, -0.0025, 2.675, -0.0, -1e-9, np.inf, -np.inf]
+    arrays["error_mm"][:4] = [1e13, -1e13, 123456789.0, np.nan]
+    arrays["cycles"][:2] = [0, -3]
+    for seq in range(3):
+        part = {name: values[50 * seq : 50 * (seq + 1)] for name, values in arrays.items()}
+        ingest_chunk(db=db, session=row, chunk=RawChunk(seq, 50 * seq, 50,
+                                                        arrays_to_columns(part)))  # fmt: skip
+    db.commit()
+    response = researcher_client.get(f"/api/v1/sessions/{row.id}/export.csv")
+    assert response.status_code == 200, response.text
+    rows = _parse_csv(response.text)[1:]
+    assert len(rows) == n
+    assert "431.40000000000003" not in response.text
+    assert rows[0][COLUMN_NAMES.index("len2_mm")] == "431.4"
+    for j, name in enumerate(COLUMN_NAMES):
+        decimals = COLUMN_DECIMALS.get(name)
+        expected = [_exact_text(value, decimals) for value in arrays[name].tolist()]
+        assert [r[j] for r in rows] == expected, name
+
+
+def test_csv_fast_path_matches_the_definition_on_random_blocks() -> None:
+    rng = np.random.default_rng(3)
+    for scale in (1e-4, 1.0, 300.0, 1e6, 1e9):
+        block = sample_arrays(0, 500, seed=int(scale) % 97)
+        for name in COLUMN_DECIMALS:
+            block[name] = rng.normal(0, scale, 500)
+        block["len1_mm"][:3] = [np.nan, 0.0, -0.0]
+        text = format_rows(block, COLUMN_NAMES).decode()
+        expected = "".join(
+            ",".join(
+                _exact_text(block[name][i], COLUMN_DECIMALS.get(name)) for name in COLUMN_NAMES
+            )
+            + "\n"
+            for i in range(500)
+        )
+        assert text == expected, scale

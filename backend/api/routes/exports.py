@@ -68,10 +68,9 @@ def _verified(
     return n_chunks
 
 
-def _streamed(chunks: Iterator[str], session_id: int) -> Iterator[bytes]:
+def _streamed(chunks: Iterator[bytes], session_id: int) -> Iterator[bytes]:
     try:
-        for text in chunks:
-            yield text.encode("utf-8")
+        yield from chunks
     except TelemetryCorruptError:
         logger.exception("CSV export of session %s cut off: corrupt chunk", session_id)
         raise
