@@ -39,13 +39,15 @@ import asyncio
 import logging
 import secrets
 import time
+from collections.abc import Callable
 from contextlib import suppress
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 
 import numpy as np
 import sqlalchemy as sa
 from fastapi import APIRouter, WebSocket
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
@@ -86,6 +88,7 @@ from controller.telemetry import TELEMETRY_COLUMNS
 from controller.telemetry import TelemetryChunk as TelemetryChunkMessage
 
 logger = logging.getLogger(__name__)
+T = TypeVar("T")
 
 router = APIRouter(tags=["robot link"])
 
@@ -102,6 +105,10 @@ CLOSE_POLICY: Final = 1008
 CLOSE_PROTOCOL: Final = 1002
 CLOSE_BAD_DATA: Final = 1007
 CLOSE_INTERNAL: Final = 1011
+CLOSE_TRY_AGAIN: Final = 1013
+DB_PATIENCE_S: Final = 120.0
+"""How long a link's own database work (events, summary, hello) retries a database that is
+locked, busy or gone before the link is closed (1011) for the controller to reconnect."""
 
 #: Controller state → session status; states not listed (idle, ready) change no session.
 STATE_TO_STATUS: Final[dict[str, TargetStatus]] = {
@@ -152,6 +159,25 @@ class _Stored:
     new: bool
     started: bool
     period_s: float
+
+
+async def _patiently(fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` in the thread pool, retried while the database cannot take it
+    (``OperationalError``: SQLite's write lock held elsewhere, a full disk, a lost server), for
+    up to ``DB_PATIENCE_S``: a busy database makes a robot's answers wait, it never drops its
+    link mid-session."""
+    deadline = time.monotonic() + DB_PATIENCE_S
+    pause_s = 0.05
+    while True:
+        try:
+            return await run_in_threadpool(fn, *args)
+        except OperationalError as exc:
+            if time.monotonic() + pause_s > deadline:
+                raise
+            logger.info("database busy (%s): retrying in %.2f s", str(exc).splitlines()[0][:120],
+                        pause_s)  # fmt: skip
+            await asyncio.sleep(pause_s)
+            pause_s = min(1.0, pause_s * 2)
 
 
 def _bearer(websocket: WebSocket) -> str | None:
@@ -221,7 +247,7 @@ class LinkConnection:
     async def run(self) -> None:
         await self.websocket.accept()
         try:
-            self.robot_id, self.robot_name = await run_in_threadpool(
+            self.robot_id, self.robot_name = await _patiently(
                 _authenticate, self.factory, _bearer(self.websocket)
             )
         except LinkRefused as exc:
@@ -247,7 +273,7 @@ class LinkConnection:
         finally:
             if self.link is not None:
                 self.hub.detach(self.link)
-                await run_in_threadpool(self._record_disconnect)
+                await _patiently(self._record_disconnect)
 
     async def _read_frames(self) -> None:
         inbox: asyncio.Queue[str | bytes] = asyncio.Queue(maxsize=INBOX_FRAMES)
@@ -345,7 +371,7 @@ class LinkConnection:
             self.hub.update_status(link, message)
             if time.monotonic() - self._last_seen_written >= LAST_SEEN_WRITE_S:
                 self._last_seen_written = time.monotonic()
-                await run_in_threadpool(self._touch_last_seen)
+                await _patiently(self._touch_last_seen)
             return
         if isinstance(message, Error):
             if message.request_id is None or not link.observe_error(
@@ -357,10 +383,10 @@ class LinkConnection:
             await self._telemetry_frames(link, [message])
             return
         if isinstance(message, Event):
-            outcome = await run_in_threadpool(self._event, message)
+            outcome = await _patiently(self._event, message)
             self._observe_event(link, message, outcome)
         else:
-            outcome = await run_in_threadpool(self._summary, message)
+            outcome = await _patiently(self._summary, message)
         await self._finish(link, outcome)
 
     async def _telemetry_frames(self, link: RobotLink, messages: list[Telemetry]) -> None:
@@ -405,7 +431,15 @@ class LinkConnection:
             parse_device(document, source="hello.device")
         except DeviceError as exc:
             raise LinkRefused(CLOSE_BAD_DATA, str(exc)) from exc
-        await run_in_threadpool(self._record_hello, hello, document)
+        if hello.session_id is None and not self.hub.ingest.admits_new_links():
+            # The database is behind: turn a robot away at connect rather than take one more
+            # and fall further behind the robots in session (one in session always comes in).
+            backlog = self.hub.ingest.backlog_s()
+            raise LinkRefused(
+                CLOSE_TRY_AGAIN,
+                f"the database is {backlog:.0f} s behind storing telemetry: try again later",
+            )
+        await _patiently(self._record_hello, hello, document)
         self._last_seen_written = time.monotonic()
         self.link = RobotLink(
             robot_id=self.robot_id,

@@ -23,11 +23,10 @@ a link's socket is written only on its own loop, so callers may live on any even
 test client runs each socket on a loop of its own). Background work (Redis, grace timers) runs
 on the loop that started the hub.
 
-Errors a route can raise as they are (mapped to HTTP by ``backend.errors``)::
-
-    RobotOffline (Conflict, 409)       the robot has no live link
-    CommandRefused (Conflict, 409)     the controller answered ``error`` with a reason
-    CommandTimeout (ApiError, 504)     no answer within the timeout
+Its parts live beside it: commands and their outcomes (``backend.link.commands``), one link's
+socket and waiting commands (``backend.link.robot_link``), presence (``backend.link.presence``),
+the telemetry writer (``backend.link.ingest``), the channels and fan-out
+(``backend.link.live``, ``backend.link.ipc``).
 """
 
 from __future__ import annotations
@@ -36,18 +35,15 @@ import asyncio
 import datetime as dt
 import json
 import logging
-import queue
 import secrets
 import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
-from concurrent.futures import Future
 from contextlib import asynccontextmanager, suppress
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from functools import partial
-from typing import Annotated, Any, Final, Literal, Protocol, TypeVar
+from typing import Annotated, Any, Final, TypeVar
 
-import anyio.from_thread
 import sqlalchemy as sa
 from fastapi import Depends
 from pydantic import BaseModel
@@ -56,7 +52,19 @@ from starlette.requests import HTTPConnection
 
 from backend.api.routes.sessions import apply_status
 from backend.audit import SYSTEM_ACTOR
-from backend.errors import ApiError, Conflict
+from backend.link.commands import (
+    CommandRefused,
+    CommandResult,
+    CommandTimeout,
+    Expectation,
+    LinkError,
+    RobotOffline,
+    _Pending,
+    _resolve_on,
+    new_request_id,
+    relay_set_params,
+)
+from backend.link.ingest import THREAD_DRAIN_S, GroupCommitWriter, GroupJob
 from backend.link.ipc import IpcBroker
 from backend.link.live import (
     ROBOTS_CHANNEL,
@@ -67,368 +75,42 @@ from backend.link.live import (
     make_broker,
     session_channel,
 )
+from backend.link.presence import PRESENCE_TTL_S, RobotPresence
+from backend.link.robot_link import RobotLink
 from backend.models import TrainingSession
 from backend.security import Clock
 from backend.settings import Settings
 from backend.telemetry_store import expected_from_summary, seal_session
-from controller.fpvc import FPVCParams
-from controller.link.messages import SetParams, Status, encode, parse_backend_message
+from controller.link.messages import Status, encode, parse_backend_message
+
+__all__ = [
+    "CommandRefused",
+    "CommandResult",
+    "CommandTimeout",
+    "Expectation",
+    "GroupCommitWriter",
+    "GroupJob",
+    "LinkError",
+    "LinkHub",
+    "LinkHubDep",
+    "RobotLink",
+    "RobotOffline",
+    "RobotPresence",
+    "get_hub",
+    "new_request_id",
+    "relay_set_params",
+]
 
 logger = logging.getLogger(__name__)
 
-PRESENCE_TTL_S: Final = 10.0
-"""A robot linked to another worker counts as offline when not heard of for this long (status
-messages arrive at 1–10 Hz)."""
 REMOTE_MARGIN_S: Final = 1.0
-THREAD_DRAIN_S: Final = 10.0
-"""How long closing the hub waits for database work still running in threads."""
-"""Extra wait for a command relayed through Redis (two hops)."""
+"""Extra wait for a command relayed to another worker (two hops)."""
 LIVE_SESSION_STATUSES: Final = ("running", "paused")
 MAX_TRACKED_SESSIONS: Final = 10_000
 """Sessions whose live progress is remembered (the oldest is forgotten first)."""
 
-CommandOutcome = Literal["done", "refused", "timeout", "offline"]
-
-
-class LinkError(ApiError):
-    """Base of the live-link errors the API reports."""
-
-
-class RobotOffline(LinkError, Conflict):  # noqa: N818 - reads as the condition
-    """The robot has no live link to this backend."""
-
-
-class CommandRefused(LinkError, Conflict):  # noqa: N818 - reads as the condition
-    """The controller refused the command; the text carries its reason."""
-
-
-class CommandTimeout(LinkError):  # noqa: N818 - reads as the condition
-    """The controller did not confirm the command in time (HTTP 504)."""
-
-    status_code = 504
-
-
-@dataclass(frozen=True, slots=True)
-class Expectation:
-    """What confirms a command: a reported controller state in ``states`` (for the session
-    ``session_id`` when given), or, with ``parameter_change``, the applied parameter change that
-    carries the request id."""
-
-    states: frozenset[str] = frozenset()
-    session_id: str | None = None
-    parameter_change: bool = False
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "states": sorted(self.states),
-            "session_id": self.session_id,
-            "parameter_change": self.parameter_change,
-        }
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> Expectation:
-        return cls(
-            states=frozenset(str(state) for state in data.get("states", ())),
-            session_id=data.get("session_id"),
-            parameter_change=bool(data.get("parameter_change", False)),
-        )
-
-
-@dataclass(frozen=True, slots=True)
-class CommandResult:
-    """How a command ended: ``done`` (with the confirming ``state`` or the stored
-    ``parameter_change_id``), ``refused`` or ``offline`` (with ``reason``), or ``timeout``."""
-
-    request_id: str
-    outcome: CommandOutcome
-    reason: str | None = None
-    state: str | None = None
-    parameter_change_id: int | None = None
-
-    def raise_for_outcome(self, robot_label: str) -> CommandResult:
-        """Self when done; otherwise the API error saying why, naming the robot."""
-        if self.outcome == "done":
-            return self
-        if self.outcome == "offline":
-            raise RobotOffline(self.reason or f"{robot_label} is offline")
-        if self.outcome == "refused":
-            raise CommandRefused(f"{robot_label} refused the command: {self.reason}")
-        raise CommandTimeout(self.reason or f"{robot_label} did not confirm the command in time")
-
-
-def _resolve_on(loop: asyncio.AbstractEventLoop, future: asyncio.Future[Any], value: Any) -> None:
-    def resolve() -> None:
-        if not future.done():
-            future.set_result(value)
-
-    try:
-        running = asyncio.get_running_loop()
-    except RuntimeError:
-        running = None
-    if running is loop:
-        resolve()
-    elif not loop.is_closed():
-        loop.call_soon_threadsafe(resolve)
-
-
-@dataclass(slots=True)
-class _Pending:
-    request_id: str
-    expect: Expectation
-    loop: asyncio.AbstractEventLoop
-    future: asyncio.Future[CommandResult]
-
-    def resolve(self, result: CommandResult) -> None:
-        _resolve_on(self.loop, self.future, result)
-
-
 T = TypeVar("T")
-R_co = TypeVar("R_co", covariant=True)
-SendText = Callable[[str], Awaitable[None]]
 _Waiting = tuple[asyncio.AbstractEventLoop, asyncio.Future[CommandResult]]
-
-
-class RobotLink:
-    """One controller's live connection, as the hub sees it."""
-
-    def __init__(
-        self,
-        *,
-        robot_id: int,
-        robot_name: str,
-        send_text: SendText,
-        close: Callable[[int, str], Awaitable[None]],
-        software_version: str,
-        view_port: int | None,
-        state: str,
-        session_id: str | None,
-        connected_at: dt.datetime,
-    ) -> None:
-        self.robot_id = robot_id
-        self.robot_name = robot_name
-        self.software_version = software_version
-        self.view_port = view_port
-        self.state = state
-        self.session_id = session_id
-        self.connected_at = connected_at
-        self.last_status: dict[str, Any] | None = None
-        self.loop = asyncio.get_running_loop()
-        self._send_text = send_text
-        self._close = close
-        self._send_lock = asyncio.Lock()
-        self._pending: dict[str, _Pending] = {}
-        self._lock = threading.Lock()
-        self.closed = False
-
-    @property
-    def label(self) -> str:
-        return f"robot {self.robot_name!r}"
-
-    async def send(self, message: BaseModel) -> None:
-        """Send a message on this link's socket, from any event loop."""
-        await self._on_link_loop(self._send_locked(encode(message)))
-
-    async def close(self, code: int, reason: str) -> None:
-        """Close the socket (from any event loop)."""
-        await self._on_link_loop(self._close(code, reason))
-
-    async def _on_link_loop(self, coro: Awaitable[None]) -> None:
-        if asyncio.get_running_loop() is self.loop:
-            await coro
-            return
-        if self.loop.is_closed():
-            raise ConnectionError(f"the link of {self.label} is gone")
-
-        async def run() -> None:
-            await coro
-
-        await asyncio.wrap_future(asyncio.run_coroutine_threadsafe(run(), self.loop))
-
-    async def _send_locked(self, text: str) -> None:
-        async with self._send_lock:
-            await self._send_text(text)
-
-    def add_pending(self, pending: _Pending) -> None:
-        with self._lock:
-            self._pending[pending.request_id] = pending
-
-    def remove_pending(self, request_id: str) -> None:
-        with self._lock:
-            self._pending.pop(request_id, None)
-
-    def _take(self, match: Callable[[_Pending], bool]) -> list[_Pending]:
-        with self._lock:
-            taken = [pending for pending in self._pending.values() if match(pending)]
-            for pending in taken:
-                del self._pending[pending.request_id]
-        return taken
-
-    def observe_state(self, state: str, session_id: str | None) -> None:
-        """A state the controller reported (state event or status): confirm what it answers."""
-        self.state = state
-        for pending in self._take(
-            lambda p: (
-                state in p.expect.states
-                and (p.expect.session_id is None or p.expect.session_id == session_id)
-            )
-        ):
-            pending.resolve(CommandResult(pending.request_id, "done", state=state))
-
-    def observe_parameter_change(self, request_id: str, change_id: int | None) -> bool:
-        """The controller applied the parameter change of ``request_id`` (stored as
-        ``change_id``); returns whether a command was waiting for it."""
-        taken = self._take(lambda p: p.request_id == request_id and p.expect.parameter_change)
-        for pending in taken:
-            pending.resolve(CommandResult(request_id, "done", parameter_change_id=change_id))
-        return bool(taken)
-
-    def observe_error(self, request_id: str, reason: str) -> bool:
-        """The controller refused ``request_id``; returns whether a command was waiting."""
-        taken = self._take(lambda p: p.request_id == request_id)
-        for pending in taken:
-            pending.resolve(CommandResult(request_id, "refused", reason=reason))
-        return bool(taken)
-
-    def fail_all(self, reason: str) -> None:
-        """The link closed: every waiting command ends as offline."""
-        self.closed = True
-        for pending in self._take(lambda _p: True):
-            pending.resolve(CommandResult(pending.request_id, "offline", reason=reason))
-
-
-@dataclass(slots=True)
-class RobotPresence:
-    """What the UI shows of a robot's link: online, its last status, and its view."""
-
-    robot_id: int
-    name: str
-    online: bool
-    worker: str
-    state: str | None = None
-    session_id: str | None = None
-    software_version: str | None = None
-    view_port: int | None = None
-    connected_at: str | None = None
-    status: dict[str, Any] | None = None
-    seen_monotonic_s: float = field(default=0.0, repr=False)
-
-    def message(self) -> dict[str, Any]:
-        """The ``robot`` live message of this presence."""
-        return {
-            "type": "robot",
-            "robot_id": self.robot_id,
-            "name": self.name,
-            "online": self.online,
-            "worker": self.worker,
-            "state": self.state,
-            "session_id": self.session_id,
-            "software_version": self.software_version,
-            "view_port": self.view_port,
-            "connected_at": self.connected_at,
-            "status": self.status,
-        }
-
-
-class GroupJob(Protocol[R_co]):
-    """Database work that can share a transaction with other jobs (see GroupCommitWriter)."""
-
-    def store(self, db: Session) -> Any:
-        """Write (flush, never commit); refusals are returned as values, not raised."""
-        ...
-
-    def answer(self, db: Session, stored: Any) -> R_co:
-        """After the commit: what the submitter gets."""
-        ...
-
-    def alone(self) -> R_co:
-        """The same work in transactions of its own (after the shared one failed)."""
-        ...
-
-
-class GroupCommitWriter:
-    """One thread that stores every link's telemetry, as many jobs per transaction as are
-    waiting (group commit): one fsync for all of them, and no two links contending for
-    SQLite's single write lock. Jobs are submitted from any thread or loop and answered
-    through a ``concurrent.futures.Future``; a failed shared transaction is retried job by job.
-    """
-
-    def __init__(self, session_factory: sessionmaker[Session], *, max_jobs: int = 32) -> None:
-        self.session_factory = session_factory
-        self.max_jobs = max_jobs
-        self._queue: queue.SimpleQueue[tuple[GroupJob[Any], Future[Any]] | None] = (
-            queue.SimpleQueue()
-        )
-        self._thread: threading.Thread | None = None
-        self._lock = threading.Lock()
-        self.transactions = 0
-        self.jobs = 0
-
-    def submit(self, job: GroupJob[T]) -> Future[T]:
-        future: Future[T] = Future()
-        with self._lock:
-            if self._thread is None or not self._thread.is_alive():
-                self._thread = threading.Thread(
-                    target=self._run, name="link-group-commit", daemon=True
-                )
-                self._thread.start()
-            self._queue.put((job, future))
-        return future
-
-    def close(self, timeout_s: float = THREAD_DRAIN_S) -> None:
-        """Finish the jobs submitted so far, then stop the thread."""
-        with self._lock:
-            thread, self._thread = self._thread, None
-            if thread is None:
-                return
-            self._queue.put(None)
-        thread.join(timeout_s)
-
-    def _run(self) -> None:
-        while True:
-            first = self._queue.get()
-            if first is None:
-                return
-            batch = [first]
-            stop = False
-            while len(batch) < self.max_jobs:
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if item is None:
-                    stop = True
-                    break
-                batch.append(item)
-            self._store(batch)
-            if stop:
-                return
-
-    def _store(self, batch: list[tuple[GroupJob[Any], Future[Any]]]) -> None:
-        self.transactions += 1
-        self.jobs += len(batch)
-        try:
-            with self.session_factory() as db:
-                stored = [job.store(db) for job, _future in batch]
-                db.commit()
-                answers = [
-                    job.answer(db, item) for (job, _future), item in zip(batch, stored, strict=True)
-                ]
-        except Exception as exc:
-            logger.info("a shared transaction of %s job(s) failed (%s): retrying one by one",
-                        len(batch), type(exc).__name__)  # fmt: skip
-            for job, future in batch:
-                try:
-                    future.set_result(job.alone())
-                except Exception as error:
-                    future.set_exception(error)
-            return
-        for (_job, future), answer in zip(batch, answers, strict=True):
-            future.set_result(answer)
-
-
-def new_request_id() -> str:
-    """A fresh command request id (random, 16 hex characters)."""
-    return secrets.token_hex(8)
 
 
 class LinkHub:
@@ -996,39 +678,3 @@ def get_hub(connection: HTTPConnection) -> LinkHub:
 
 
 LinkHubDep = Annotated[LinkHub, Depends(get_hub)]
-
-
-def relay_set_params(
-    hub: LinkHub,
-    *,
-    robot_id: int,
-    robot_label: str,
-    session_id: int,
-    params: FPVCParams,
-    source: Literal["web", "viser", "api"],
-    changed_by: str | None,
-) -> int:
-    """Send a live parameter change to the robot's controller and wait until it is applied and
-    stored (by the link endpoint, as the controller reports it); returns the id of the stored
-    ``parameter_changes`` row.
-
-    For synchronous routes: call it from the route's worker thread (it hops to the event loop).
-
-    Raises:
-        RobotOffline, CommandRefused, CommandTimeout: the change did not reach the loop.
-    """
-    message = SetParams(
-        request_id=new_request_id(),
-        session_id=str(session_id),
-        params=params,
-        source=source,
-        changed_by=changed_by,
-    )
-    result: CommandResult = anyio.from_thread.run(
-        partial(hub.command, robot_id, message, Expectation(parameter_change=True),
-                robot_label=robot_label)
-    )  # fmt: skip
-    result.raise_for_outcome(robot_label)
-    if result.parameter_change_id is None:
-        raise CommandRefused(f"{robot_label} applied the change but it was not recorded")
-    return result.parameter_change_id

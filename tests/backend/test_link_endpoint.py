@@ -15,7 +15,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocketDisconnect
 
-from backend.link.hub import GroupCommitWriter, LinkHub
+from backend.link.hub import LinkHub
+from backend.link.ingest import GroupCommitWriter
 from backend.models import (
     AuditEvent,
     ParameterChange,
