@@ -2,13 +2,14 @@
 one backend ingests with zero loss on this machine.
 
 The backend runs as ``helrr serve`` in a process of its own (SQLite in a temporary directory by
-default, or ``--database URL``). Each simulated robot is a lightweight sender in this process: it
-dials ``/api/v1/robot/link`` with its own robot token, says hello, then sends one real 50-sample
-``telemetry`` chunk every 100 ms (deadline-scheduled: 500 samples/s) and a ``status`` at 2 Hz,
-and reads the backend's cumulative acks. For each robot count the run reports chunks sent,
-acknowledged and stored, ack latency (send → ack) p50/p99/max, and the verdict: zero loss means
-every chunk sent was acknowledged and is stored, and the backend kept up (p99 ack latency
-under ``--max-p99-s``, no backlog growing at the end).
+default, or ``--database URL``) with ``--link-workers`` link worker processes (default 1; 0 puts
+the link in the API process, as before). Each simulated robot is a lightweight sender in this
+process: it dials the link port's ``/api/v1/robot/link`` with its own robot token, says hello,
+then sends one real 50-sample ``telemetry`` chunk every 100 ms (deadline-scheduled: 500
+samples/s) and a ``status`` at 2 Hz, and reads the backend's cumulative acks. For each robot
+count the run reports chunks sent, acknowledged and stored, ack latency (send → ack)
+p50/p99/max, and the verdict: zero loss means every chunk sent was acknowledged and is stored,
+and the backend kept up (p99 ack latency under ``--max-p99-s``, no backlog growing at the end).
 
     .venv/bin/python bench/bench_ingest_robots.py                      # 1, 5, 10, 20, 40, 60, 80
     .venv/bin/python bench/bench_ingest_robots.py --robots 10 30 --duration 20
@@ -258,6 +259,14 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _worker_pids(base: str) -> list[int]:
+    import urllib.request  # noqa: PLC0415
+
+    with urllib.request.urlopen(f"{base}/api/v1/health", timeout=10) as response:
+        workers = json.loads(response.read()).get("link_workers") or []
+    return [int(worker["pid"]) for worker in workers if worker.get("pid")]
+
+
 def wait_for_health(url: str, process: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
     import urllib.request  # noqa: PLC0415
 
@@ -281,24 +290,32 @@ def main() -> None:
     parser.add_argument("--max-p99-s", type=float, default=1.0, help="ack p99 that still keeps up")
     parser.add_argument("--database", default=None, help="SQLAlchemy URL (default: temp SQLite)")
     parser.add_argument("--keep-going", action="store_true", help="continue past the first loss")
+    parser.add_argument(
+        "--link-workers", type=int, default=1, help="link worker processes (0: the link in the API)"
+    )
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as data_dir:
         db_url = args.database or f"sqlite:///{Path(data_dir) / 'helrr.db'}"
         upgrade_database(db_url)
-        port = free_port()
+        port, link_port = free_port(), free_port()
         env = {**os.environ, "HELRR_DATA_DIR": data_dir, "DATABASE_URL": db_url}
         env.pop("REDIS_URL", None)
         log_path = Path(data_dir) / "server.log"
         log = log_path.open("wb")
         server = subprocess.Popen(
-            [sys.executable, "-m", "helrr", "serve", "--port", str(port)],
+            [sys.executable, "-m", "helrr", "serve", "--port", str(port), "--link-port",
+             str(link_port), "--link-workers", str(args.link_workers)],
             env=env, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
         base = f"http://127.0.0.1:{port}"
+        link_base = f"http://127.0.0.1:{link_port}" if args.link_workers else base
         try:
             wait_for_health(base, server)
-            print(f"backend: helrr serve (1 worker), {db_url.split(':')[0]}; "
+            wait_for_health(link_base, server)
+            pids = [server.pid, *_worker_pids(base)]
+            print(f"backend: helrr serve, {args.link_workers} link worker(s), "
+                  f"{db_url.split(':')[0]}; "
                   f"{os.cpu_count()} CPUs shared with the senders, load average "
                   f"{os.getloadavg()[0]:.1f}")  # fmt: skip
             print(
@@ -310,9 +327,12 @@ def main() -> None:
                   "zero loss")  # fmt: skip
             best = 0
             for count in args.robots:
-                cpu_before = cpu_seconds(server.pid)
-                result = asyncio.run(measure(base, db_url, count, args.duration, args.max_p99_s))
-                cpu_ms = 1000 * (cpu_seconds(server.pid) - cpu_before) / max(1, result.sent)
+                cpu_before = sum(cpu_seconds(pid) for pid in pids)
+                result = asyncio.run(
+                    measure(link_base, db_url, count, args.duration, args.max_p99_s)
+                )
+                cpu_after = sum(cpu_seconds(pid) for pid in pids)
+                cpu_ms = 1000 * (cpu_after - cpu_before) / max(1, result.sent)
                 print(f"{result.robots:>6} {result.sent / args.duration:>8.0f} {result.sent:>6} "
                       f"{result.acked:>6} {result.stored:>6} {result.p50_ms:>7.1f} "
                       f"{result.p99_ms:>7.1f} {result.max_ms:>7.1f} {cpu_ms:>12.2f}  "
