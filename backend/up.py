@@ -349,6 +349,8 @@ def _banner(options: UpOptions, setup: Bootstrap) -> str:
         lines.append(f"  sign in with your account (the demo admin {DEMO_ADMIN!r} was made on the "
                      "first run)")  # fmt: skip
     lines.append(f"  simulated robot: {setup.robot_name} (token in {setup.token_path})")
+    lines.append(f"  robot link: ws://{_client_host(options.host)}:{link_port(options)} "
+                 "(the backend's link worker)")  # fmt: skip
     lines.append("Press Ctrl-C to stop.")
     return "\n".join(lines)
 

@@ -255,6 +255,11 @@ class LinkConnection:
             await self.close(exc.code, exc.reason)
             return
         self.actor = f"robot:{self.robot_name}"
+        if getattr(self.websocket.app.state, "link_supervisor", None) is not None:
+            logger.warning(
+                "robot %r dialled the API port: its link shares the API's CPU; point its "
+                "--backend at the link port for link workers of its own", self.robot_name,
+            )  # fmt: skip
         try:
             await self._read_frames()
         except LinkRefused as exc:
