@@ -20,17 +20,9 @@ import asyncio
 import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import partial
-from typing import TYPE_CHECKING, Any, Literal
-
-import anyio.from_thread
+from typing import Any, Literal
 
 from backend.errors import ApiError, Conflict
-from controller.fpvc import FPVCParams
-from controller.link.messages import SetParams
-
-if TYPE_CHECKING:
-    from backend.link.hub import LinkHub
 
 CommandOutcome = Literal["done", "refused", "timeout", "offline"]
 
@@ -130,39 +122,3 @@ class _Pending:
 def new_request_id() -> str:
     """A fresh command request id (random, 16 hex characters)."""
     return secrets.token_hex(8)
-
-
-def relay_set_params(
-    hub: LinkHub,
-    *,
-    robot_id: int,
-    robot_label: str,
-    session_id: int,
-    params: FPVCParams,
-    source: Literal["web", "viser", "api"],
-    changed_by: str | None,
-) -> int:
-    """Send a live parameter change to the robot's controller and wait until it is applied and
-    stored (by the link endpoint, as the controller reports it); returns the id of the stored
-    ``parameter_changes`` row.
-
-    For synchronous routes: call it from the route's worker thread (it hops to the event loop).
-
-    Raises:
-        RobotOffline, CommandRefused, CommandTimeout: the change did not reach the loop.
-    """
-    message = SetParams(
-        request_id=new_request_id(),
-        session_id=str(session_id),
-        params=params,
-        source=source,
-        changed_by=changed_by,
-    )
-    result: CommandResult = anyio.from_thread.run(
-        partial(hub.command, robot_id, message, Expectation(parameter_change=True),
-                robot_label=robot_label)
-    )  # fmt: skip
-    result.raise_for_outcome(robot_label)
-    if result.parameter_change_id is None:
-        raise CommandRefused(f"{robot_label} applied the change but it was not recorded")
-    return result.parameter_change_id

@@ -42,8 +42,10 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from contextlib import asynccontextmanager, suppress
 from dataclasses import asdict
 from functools import partial
-from typing import Annotated, Any, Final, TypeVar
+from pathlib import Path
+from typing import Annotated, Any, Final, Literal, TypeVar
 
+import anyio.from_thread
 import sqlalchemy as sa
 from fastapi import Depends
 from pydantic import BaseModel
@@ -62,7 +64,6 @@ from backend.link.commands import (
     _Pending,
     _resolve_on,
     new_request_id,
-    relay_set_params,
 )
 from backend.link.ingest import THREAD_DRAIN_S, GroupCommitWriter, GroupJob
 from backend.link.ipc import IpcBroker
@@ -72,7 +73,6 @@ from backend.link.live import (
     LocalBroker,
     RedisBroker,
     encode_live,
-    make_broker,
     session_channel,
 )
 from backend.link.presence import PRESENCE_TTL_S, RobotPresence
@@ -81,7 +81,25 @@ from backend.models import TrainingSession
 from backend.security import Clock
 from backend.settings import Settings
 from backend.telemetry_store import expected_from_summary, seal_session
-from controller.link.messages import Status, encode, parse_backend_message
+from controller.fpvc import FPVCParams
+from controller.link.messages import SetParams, Status, encode, parse_backend_message
+
+
+def make_broker(
+    redis_url: str | None,
+    prefix: str,
+    *,
+    ipc_socket: Path | None = None,
+    ipc_serve: bool = True,
+) -> LocalBroker | RedisBroker | IpcBroker:
+    """Redis when ``redis_url`` is set; otherwise the local socket between the API process and
+    its link workers when ``ipc_socket`` is set; otherwise in-process."""
+    if redis_url:
+        return RedisBroker(redis_url, prefix)
+    if ipc_socket is not None:
+        return IpcBroker(ipc_socket, serve=ipc_serve)
+    return LocalBroker()
+
 
 __all__ = [
     "CommandRefused",
@@ -678,3 +696,39 @@ def get_hub(connection: HTTPConnection) -> LinkHub:
 
 
 LinkHubDep = Annotated[LinkHub, Depends(get_hub)]
+
+
+def relay_set_params(
+    hub: LinkHub,
+    *,
+    robot_id: int,
+    robot_label: str,
+    session_id: int,
+    params: FPVCParams,
+    source: Literal["web", "viser", "api"],
+    changed_by: str | None,
+) -> int:
+    """Send a live parameter change to the robot's controller and wait until it is applied and
+    stored (by the link endpoint, as the controller reports it); returns the id of the stored
+    ``parameter_changes`` row.
+
+    For synchronous routes: call it from the route's worker thread (it hops to the event loop).
+
+    Raises:
+        RobotOffline, CommandRefused, CommandTimeout: the change did not reach the loop.
+    """
+    message = SetParams(
+        request_id=new_request_id(),
+        session_id=str(session_id),
+        params=params,
+        source=source,
+        changed_by=changed_by,
+    )
+    result: CommandResult = anyio.from_thread.run(
+        partial(hub.command, robot_id, message, Expectation(parameter_change=True),
+                robot_label=robot_label)
+    )  # fmt: skip
+    result.raise_for_outcome(robot_label)
+    if result.parameter_change_id is None:
+        raise CommandRefused(f"{robot_label} applied the change but it was not recorded")
+    return result.parameter_change_id

@@ -33,16 +33,12 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from contextlib import suppress
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final, Protocol
+from typing import Any, Final, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from controller.telemetry import COLUMN_NAMES
-
-if TYPE_CHECKING:
-    from backend.link.ipc import IpcBroker
 
 logger = logging.getLogger(__name__)
 
@@ -375,24 +371,6 @@ async def _close_quietly(pubsub: Any, client: Any) -> None:
         await client.aclose()
     except Exception as exc:  # closing a broken connection may fail too
         logger.debug("closing a Redis connection: %s", exc)
-
-
-def make_broker(
-    redis_url: str | None,
-    prefix: str,
-    *,
-    ipc_socket: Path | None = None,
-    ipc_serve: bool = True,
-) -> LocalBroker | RedisBroker | IpcBroker:
-    """Redis when ``redis_url`` is set; otherwise the local socket between the API process and
-    its link workers when ``ipc_socket`` is set; otherwise in-process."""
-    if redis_url:
-        return RedisBroker(redis_url, prefix)
-    if ipc_socket is not None:
-        from backend.link.ipc import IpcBroker  # noqa: PLC0415 - ipc builds on this module
-
-        return IpcBroker(ipc_socket, serve=ipc_serve)
-    return LocalBroker()
 
 
 def encode_live(message: Mapping[str, Any]) -> str:
