@@ -25,6 +25,7 @@ import threading
 import time
 import tracemalloc
 from collections.abc import Callable
+from typing import Any
 
 import sqlalchemy as sa
 from backend_bench_db import (
@@ -50,9 +51,11 @@ from backend.telemetry_store import (
     arrays_to_columns,
     chunk_checksum,
     encode_raw,
+    iter_samples,
     seal_session,
     validate_chunk,
 )
+from controller.telemetry import COLUMN_NAMES
 
 SAMPLES_PER_CHUNK = 50
 PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
@@ -134,7 +137,12 @@ def _download(client: TestClient, url: str) -> int:
     return total
 
 
-def bench(kind: str, postgres_url: str, n_samples: int) -> None:
+def _repr_rows(block: dict[str, Any]) -> str:
+    texts = [list(map(repr, block[name].tolist())) for name in COLUMN_NAMES]
+    return "".join(",".join(row) + "\n" for row in zip(*texts, strict=True))
+
+
+def bench(kind: str, postgres_url: str, n_samples: int, *, baseline: bool = False) -> None:
     if not reachable(kind, postgres_url):  # type: ignore[arg-type]
         return
     with temporary_database(kind, postgres_url) as (url, data_dir):  # type: ignore[arg-type]
@@ -145,17 +153,30 @@ def bench(kind: str, postgres_url: str, n_samples: int) -> None:
               f"(written in {time.perf_counter() - start:.1f} s)")  # fmt: skip
 
         with factory() as db:
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             size = sum(len(piece) for piece in iter_csv(db=db, session_id=session_id))
-            elapsed = time.perf_counter() - start
+            elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
             tracemalloc.start()
             sum(len(piece) for piece in iter_csv(db=db, session_id=session_id))
             peak = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
-        print(
-            f"  iter_csv     {elapsed:6.2f} s  {n_samples / elapsed:9.0f} rows/s  "
-            f"CSV {_mib(size)}   tracemalloc peak {_mib(peak)}"
-        )
+            print(
+                f"  iter_csv     {elapsed:6.2f} s  {n_samples / elapsed:9.0f} rows/s  "
+                f"CSV {_mib(size)}   tracemalloc peak {_mib(peak)}   CPU {cpu:.2f} s"
+            )
+            cpu = time.process_time()
+            for _block in iter_samples(db=db, session_id=session_id):
+                pass
+            print(f"    of which reading and inflating the chunks: CPU "
+                  f"{time.process_time() - cpu:.2f} s")  # fmt: skip
+            if baseline:
+                cpu = time.process_time()
+                size = sum(
+                    len(_repr_rows(block)) for block in iter_samples(db=db, session_id=session_id)
+                )
+                print(f"  yardstick: the same rows with repr per value (the formatter before "
+                      f"the numpy blocks): CPU {time.process_time() - cpu:.2f} s, "
+                      f"{_mib(size)}")  # fmt: skip
 
         app = make_bench_app(url, data_dir)
         with TestClient(app, headers={"Authorization": f"Bearer {token}"}) as client:
@@ -182,12 +203,15 @@ def bench(kind: str, postgres_url: str, n_samples: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--samples", type=int, default=300_000, help="session length (samples)")
+    parser.add_argument(
+        "--baseline", action="store_true", help="also time repr per value, the old formatter"
+    )
     add_database_arguments(parser)
     args = parser.parse_args()
     # The robot-link hub warns about robots without a link; that is not this benchmark's topic.
     logging.getLogger("backend.link").setLevel(logging.ERROR)
     for kind in kinds(args):
-        bench(kind, args.postgres_url, args.samples)
+        bench(kind, args.postgres_url, args.samples, baseline=args.baseline)
 
 
 if __name__ == "__main__":
