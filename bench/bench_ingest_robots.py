@@ -323,8 +323,8 @@ def main() -> None:
                 f"(500 Hz), status at {1 / STATUS_PERIOD_S:g} Hz, {args.duration:g} s per step"
             )
             print(f"{'robots':>6} {'chunks/s':>8} {'sent':>6} {'acked':>6} {'stored':>6} "
-                  f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'cpu ms/chunk':>12}  "
-                  "zero loss")  # fmt: skip
+                  f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'cpu ms/chunk':>12} "
+                  f"{'link errors':>11}  zero loss")  # fmt: skip
             best = 0
             for count in args.robots:
                 cpu_before = sum(cpu_seconds(pid) for pid in pids)
@@ -335,7 +335,8 @@ def main() -> None:
                 cpu_ms = 1000 * (cpu_after - cpu_before) / max(1, result.sent)
                 print(f"{result.robots:>6} {result.sent / args.duration:>8.0f} {result.sent:>6} "
                       f"{result.acked:>6} {result.stored:>6} {result.p50_ms:>7.1f} "
-                      f"{result.p99_ms:>7.1f} {result.max_ms:>7.1f} {cpu_ms:>12.2f}  "
+                      f"{result.p99_ms:>7.1f} {result.max_ms:>7.1f} {cpu_ms:>12.2f} "
+                      f"{result.errors:>11}  "
                       f"{'yes' if result.zero_loss else 'NO'}", flush=True)  # fmt: skip
                 if result.zero_loss:
                     best = max(best, count)

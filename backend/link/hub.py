@@ -341,6 +341,26 @@ class LinkHub:
             self._presence[robot_id] = presence
         if presence.online:
             self._on_home(self._cancel_grace, robot_id, True)
+            self._close_if_superseded(presence)
+
+    def _close_if_superseded(self, presence: RobotPresence) -> None:
+        """A robot now linked to another worker (it reconnected there, and the kernel gave its
+        new connection to another link worker) has no business on an older link here, which
+        may be half-open: close it, as a second connection to the same worker would be."""
+        if presence.worker == self.worker_id or presence.connected_at is None:
+            return
+        local = self.link(presence.robot_id)
+        if local is None or presence.connected_at <= local.connected_at.isoformat():
+            return
+
+        async def replace() -> None:
+            logger.warning("%s connected again to worker %s: closing its older link here",
+                           local.label, presence.worker)  # fmt: skip
+            local.fail_all(f"{local.label} reconnected to another worker")
+            with suppress(Exception):
+                await local.close(4000, "replaced by a newer connection of this robot")
+
+        self._spawn(replace())
 
     def link(self, robot_id: int) -> RobotLink | None:
         """This worker's live link of the robot, if it holds one."""
