@@ -137,7 +137,8 @@ export interface paths {
         };
         /**
          * Health
-         * @description Whether the service and its database answer; 503 when the database does not.
+         * @description Whether the service and its database answer; 503 when the database does not. A link
+         *     worker that is down (being restarted) makes the status ``degraded``.
          */
         get: operations["health_api_v1_health_get"];
         put?: never;
@@ -1084,6 +1085,8 @@ export interface components {
              * @enum {string}
              */
             database: "ok" | "unavailable";
+            /** Link Workers */
+            link_workers?: components["schemas"]["LinkWorkerHealth"][] | null;
             /**
              * Status
              * @enum {string}
@@ -1104,6 +1107,22 @@ export interface components {
             detail: string;
             /** Error Id */
             error_id: string;
+        };
+        /**
+         * LinkWorkerHealth
+         * @description One link worker process (``helrr serve`` supervises them).
+         */
+        LinkWorkerHealth: {
+            /** Alive */
+            alive: boolean;
+            /** Index */
+            index: number;
+            /** Last Exit */
+            last_exit: number | null;
+            /** Pid */
+            pid: number | null;
+            /** Restarts */
+            restarts: number;
         };
         /** LoginRequest */
         LoginRequest: {
