@@ -7,7 +7,7 @@ backlog, and a robot whose link died reconnects and resends from its journal wha
 acknowledged: nothing acknowledged is lost, because an ack is sent only after the commit. The
 health route reports each worker (alive, pid, restarts, last exit) so a worker that cannot stay
 up is visible. Workers run in sessions of their own (a terminal's Ctrl-C reaches the API
-process, which stops them in order) and each is asked to die with its parent
+process, which stops them in order) and each is asked to be killed with its parent
 (``PR_SET_PDEATHSIG``), so that a killed API process leaves no orphan holding the port.
 """
 

@@ -38,6 +38,8 @@ logger = logging.getLogger(__name__)
 
 API_PREFIX: Final = "/api/v1"
 PR_SET_PDEATHSIG: Final = 1
+GRACEFUL_S: Final = 3
+"""On SIGTERM (the supervisor's stop) open links get this long to finish their frame."""
 
 health_router = APIRouter()
 
@@ -76,10 +78,13 @@ def create_link_app(settings: Settings, *, worker_id: str) -> FastAPI:
 
 
 def die_with_parent() -> None:
-    """Ask the kernel for SIGTERM when the parent (the API process) dies, however it dies."""
+    """Ask the kernel to kill this process when its parent (the API process) dies, however it
+    dies: at once, so that a backend restarted on the same ports finds the link port free.
+    Nothing acknowledged is lost by it (an ack follows the commit); the robots resend the rest.
+    """
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     except (OSError, AttributeError):  # not Linux: the supervisor's stop is all there is
         return
 
@@ -101,7 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1  # the parent died before the kernel could be asked to tell us
     settings = Settings(link_ipc_serve=False)
     app = create_link_app(settings, worker_id=f"link-{args.index}-{os.getpid()}")
-    uvicorn.run(app, fd=args.fd, log_level="warning", lifespan="on")
+    uvicorn.run(
+        app, fd=args.fd, log_level="warning", lifespan="on",
+        timeout_graceful_shutdown=GRACEFUL_S,
+    )  # fmt: skip
     return 0
 
 
