@@ -112,6 +112,14 @@ class Settings(BaseSettings):
         description="the installation's base URI for FHIR identifiers and code systems "
         "(HELRR_FHIR_SYSTEM; a clinic sets it to a URI it owns, e.g. https://rehab.example.org/helrr)",
     )
+    link_ipc_socket: Path | None = Field(
+        default=None,
+        description="Unix socket between the API process and its link workers (set by helrr "
+        "serve when there is no Redis); None: no link workers to talk to",
+    )
+    link_ipc_serve: bool = Field(
+        default=True, description="listen on link_ipc_socket (the API process) or connect to it"
+    )
 
     argon2_time_cost: int = Field(default=3, ge=1)
     argon2_memory_kib: int = Field(default=64 * 1024, ge=8)

@@ -379,13 +379,6 @@ async def _close_quietly(pubsub: Any, client: Any) -> None:
         logger.debug("closing a Redis connection: %s", exc)
 
 
-def make_broker(redis_url: str | None, prefix: str) -> LocalBroker | RedisBroker:
-    """Redis when ``redis_url`` is set, otherwise in-process."""
-    if redis_url:
-        return RedisBroker(redis_url, prefix)
-    return LocalBroker()
-
-
 def encode_live(message: Mapping[str, Any]) -> str:
     """The JSON text of a live message (compact; non-finite numbers are refused)."""
     return json.dumps(message, separators=(",", ":"), allow_nan=False)

@@ -73,18 +73,9 @@ def _verified(
     return n_chunks
 
 
-def _streamed_bytes(chunks: Iterator[bytes], session_id: int) -> Iterator[bytes]:
+def _streamed(chunks: Iterator[bytes], session_id: int) -> Iterator[bytes]:
     try:
         yield from chunks
-    except TelemetryCorruptError:
-        logger.exception("Parquet export of session %s cut off: corrupt chunk", session_id)
-        raise
-
-
-def _streamed(chunks: Iterator[str], session_id: int) -> Iterator[bytes]:
-    try:
-        for text in chunks:
-            yield text.encode("utf-8")
     except TelemetryCorruptError:
         logger.exception("CSV export of session %s cut off: corrupt chunk", session_id)
         raise
@@ -157,7 +148,7 @@ def export_parquet(session_id: IdPath, user: CurrentUser, db: SessionDep) -> Str
                  object_id=row.id, detail=detail)  # fmt: skip
     db.commit()
     return StreamingResponse(
-        _streamed_bytes(iter_parquet(db=db, session_id=row.id, metadata=metadata), row.id),
+        _streamed(iter_parquet(db=db, session_id=row.id, metadata=metadata), row.id),
         media_type="application/vnd.apache.parquet",
         headers=_attachment(parquet_filename(row.id)),
     )

@@ -10,7 +10,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Literal
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from sqlalchemy import text
@@ -36,10 +36,22 @@ class DiskSpace(BaseModel):
     total_bytes: int
 
 
+class LinkWorkerHealth(BaseModel):
+    """One link worker process (``helrr serve`` supervises them)."""
+
+    index: int
+    alive: bool
+    pid: int | None
+    restarts: int
+    last_exit: int | None
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded"]
     database: Literal["ok", "unavailable"]
     version: str
+    link_workers: list[LinkWorkerHealth] | None = None
+    """The robot link's worker processes; None when the link is served in this process."""
     disk: DiskSpace | None = None
     """None when the data directory cannot be examined (it does not exist yet)."""
 
@@ -64,14 +76,26 @@ def disk_space(path: Path) -> DiskSpace | None:
     response_model=Health,
     responses={503: {"model": Health, "description": "the database does not answer"}},
 )
-def health(db: SessionDep, settings: SettingsDep) -> Health | JSONResponse:
-    """Whether the service and its database answer (503 when the database does not), and the
-    free space of the data directory."""
+def health(db: SessionDep, settings: SettingsDep, request: Request) -> Health | JSONResponse:
+    """Whether the service and its database answer (503 when the database does not), the free
+    space of the data directory, and the link workers (one down, being restarted, makes the
+    status ``degraded``)."""
     disk = disk_space(settings.data_dir)
+    supervisor = getattr(request.app.state, "link_supervisor", None)
+    workers = None
+    if supervisor is not None:
+        workers = [LinkWorkerHealth.model_validate(item) for item in supervisor.report()]
+    links_ok = workers is None or all(worker.alive for worker in workers)
     try:
         db.execute(text("SELECT 1"))
     except SQLAlchemyError as exc:
         logger.warning("health check: database unavailable: %s", exc)
-        body = Health(status="degraded", database="unavailable", version=VERSION, disk=disk)
+        body = Health(
+            status="degraded", database="unavailable", version=VERSION, disk=disk,
+            link_workers=workers,
+        )  # fmt: skip
         return JSONResponse(body.model_dump(), status_code=503)
-    return Health(status="ok", database="ok", version=VERSION, disk=disk)
+    return Health(
+        status="ok" if links_ok else "degraded", database="ok", version=VERSION, disk=disk,
+        link_workers=workers,
+    )  # fmt: skip

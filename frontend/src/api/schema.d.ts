@@ -218,8 +218,9 @@ export interface paths {
         };
         /**
          * Health
-         * @description Whether the service and its database answer (503 when the database does not), and the
-         *     free space of the data directory.
+         * @description Whether the service and its database answer (503 when the database does not), the free
+         *     space of the data directory, and the link workers (one down, being restarted, makes the
+         *     status ``degraded``).
          */
         get: operations["health_api_v1_health_get"];
         put?: never;
@@ -615,6 +616,28 @@ export interface paths {
          *     questionnaire, summary features, telemetry completeness and checksum.
          */
         get: operations["export_json_api_v1_sessions__session_id__export_json_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/sessions/{session_id}/export.parquet": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Export Parquet
+         * @description The session's telemetry as Apache Parquet: typed columns with their units, the coded
+         *     columns as named categories, the session's identifiers, plan, parameters and checksum in
+         *     the file's metadata (format: ``backend.parquet_export``).
+         */
+        get: operations["export_parquet_api_v1_sessions__session_id__export_parquet_get"];
         put?: never;
         post?: never;
         delete?: never;
@@ -1405,6 +1428,8 @@ export interface components {
              */
             database: "ok" | "unavailable";
             disk?: components["schemas"]["DiskSpace"] | null;
+            /** Link Workers */
+            link_workers?: components["schemas"]["LinkWorkerHealth"][] | null;
             /**
              * Status
              * @enum {string}
@@ -1425,6 +1450,22 @@ export interface components {
             detail: string;
             /** Error Id */
             error_id: string;
+        };
+        /**
+         * LinkWorkerHealth
+         * @description One link worker process (``helrr serve`` supervises them).
+         */
+        LinkWorkerHealth: {
+            /** Alive */
+            alive: boolean;
+            /** Index */
+            index: number;
+            /** Last Exit */
+            last_exit: number | null;
+            /** Pid */
+            pid: number | null;
+            /** Restarts */
+            restarts: number;
         };
         /** LoginRequest */
         LoginRequest: {
@@ -6142,6 +6183,100 @@ export interface operations {
                 };
                 content: {
                     "application/json": unknown;
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description stored telemetry failed its checksum */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+        };
+    };
+    export_parquet_api_v1_sessions__session_id__export_parquet_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description the telemetry as Apache Parquet */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/vnd.apache.parquet": unknown;
                 };
             };
             /** @description malformed request (e.g. a body that is not JSON) */
