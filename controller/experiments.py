@@ -741,7 +741,8 @@ async def run_case_async(case: ExperimentCase, config: RunConfig) -> CaseRun:
         device, clock.now, patient=patient, config=sim_config_from_options(device), seed=seeds.robot
     )
     robot.place(case.start_mm)
-    loop = ControlLoop(robot, device, clock, period_s=config.period_s)
+    # No approach: the case's start is the experiment (the paper's convergence from it).
+    loop = ControlLoop(robot, device, clock, period_s=config.period_s, approach=False)
     # Arm first, so that the patient starts pushing when the session starts, not before.
     await loop.run(until=lambda: loop.state is State.READY, max_ticks=_ARM_TICKS)
     if loop.state is not State.READY:

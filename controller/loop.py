@@ -11,7 +11,8 @@ order (DESIGN.md §2):
    tasks (start, pause, resume, stop, reset, set_params), then the program's own (arming,
    phases, spasm pause over, session complete);
 6. planning: V_d = V_n + V_t (FPVC) in the active phase, ``passive_velocity`` in warm-up and
-   cool-down, nothing otherwise; feed-forward as the parameters say;
+   cool-down, the approach's position control (``controller.approach``) in the approach,
+   nothing otherwise; feed-forward as the parameters say;
 7. inverse Jacobian: actuator velocities at the planner's Jacobian point;
 8. command limiting: actuator speed cap, acceleration cap (which also ramps every controlled
    stop down), and the stroke: within the stroke margin of an end no actuator is commanded
@@ -46,6 +47,7 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Final, Literal
 
+from controller.approach import GAIN_PER_S, REACHED_MM, SETTLE_S, ApproachTracker
 from controller.clock import Clock
 from controller.device import DeviceConfig
 from controller.features import FeatureAccumulator, MCFFeatures
@@ -121,6 +123,9 @@ _READY: Final = State.READY
 _RUNNING: Final = State.RUNNING
 _PAUSED: Final = State.PAUSED
 _ACTIVE: Final = Phase.ACTIVE
+_APPROACH: Final = Phase.APPROACH
+_NOWHERE: Final = PathPoint(_ZERO, _ZERO, 0.0, 0.0, 0.0, 0.0)
+"""``where`` of a tick whose pedal was not located on the path (the approach plans without)."""
 
 Source = Literal["web", "viser", "api", "controller"]
 
@@ -324,6 +329,9 @@ class SessionSummary:
         spasms: spasms detected; safety_events: safety events in the session.
         overruns: ticks that started a whole period late during the session.
         final_params: the FPVC parameters in force at the end.
+        approach_s: running time of the approach, s (None: the session had none).
+        approach_from_mm, approach_to_mm: where the approach started (the pedal, at the first
+            plan) and ended (the path's start), {O-XYZ} mm (None without an approach).
     """
 
     session_id: str
@@ -348,6 +356,9 @@ class SessionSummary:
     safety_events: int
     overruns: int
     final_params: FPVCParams
+    approach_s: float | None = None
+    approach_from_mm: Vec3 | None = None
+    approach_to_mm: Vec3 | None = None
 
 
 LoopEvent = (
@@ -391,7 +402,13 @@ class _Request:
 class _Session:
     """Everything one session accumulates; lives from start until its summary."""
 
-    def __init__(self, spec: SessionSpec, k0: int, zc_threshold_n: float | None) -> None:
+    def __init__(
+        self,
+        spec: SessionSpec,
+        k0: int,
+        zc_threshold_n: float | None,
+        approach: ApproachTracker | None = None,
+    ) -> None:
         self.spec = spec
         self.session_id = spec.session_id
         self.trajectory: Trajectory = spec.trajectory.build()
@@ -403,7 +420,9 @@ class _Session:
             active_ticks=None if spec.duration_s is None else max(1, spec.ticks(spec.duration_s)),
             cycle_target=spec.cycle_target,
             cooldown_ticks=spec.ticks(spec.program.cooldown_s),
+            approach=approach is not None,
         )
+        self.approach = approach
         self.counter = CycleCounter.for_trajectory(self.trajectory)
         self.shuttle = CPMShuttle(self.trajectory.length_mm) if self.is_line else None
         self.features = (
@@ -444,6 +463,9 @@ class ControlLoop:
         watchdog_timeout_s: start a watchdog thread that halts the robot when no tick ran for
             this long (s); the robot must then provide ``emergency_halt()``.
         zc_threshold_n: the zero-crossing hysteresis of the features, N (None: the default).
+        approach: begin every session with the approach to its path's start (the default);
+            False starts the program where the pedal stands, for the paper's experiments,
+            whose convergence from a printed initial point is what they measure.
 
     Raises:
         ValueError: a bad period, or a watchdog for a robot without ``emergency_halt()``.
@@ -462,6 +484,7 @@ class ControlLoop:
         events_maxlen: int = DEFAULT_EVENTS_MAXLEN,
         watchdog_timeout_s: float | None = None,
         zc_threshold_n: float | None = None,
+        approach: bool = True,
     ) -> None:
         if not (math.isfinite(period_s) and 0.0 < period_s <= 0.1):
             raise ValueError(f"period_s must be in (0, 0.1] s, got {period_s!r}")
@@ -473,6 +496,7 @@ class ControlLoop:
         self.period_s = period_s
         self._default_safety = safety
         self._zc_threshold_n = zc_threshold_n
+        self._approach = approach
         self.supervisor = SafetySupervisor(self.limits, self.geometry, safety, period_s)
         self.machine = StateMachine()
         # The tick reads the state several times: a mirror kept by the machine's own listener
@@ -564,6 +588,8 @@ class ControlLoop:
         self._require(Trigger.START, "start")
         if any(r.kind == "start" for r in self._requests):
             raise TransitionError("a session start is already pending")
+        if self._approach:
+            spec.plan_approach(self.device, self._pedal)  # refused now, not at the next tick
         self._requests.append(_Request("start", request_id, spec=spec))
 
     def start_when_ready(self, spec: SessionSpec) -> None:
@@ -778,6 +804,8 @@ class ControlLoop:
         except KinematicsError as exc:
             kinematics_error = f"forward kinematics: {exc}"
             pedal = self._pedal
+        else:
+            self._pedal = pedal  # a session begun at this tick plans its approach from here
 
         # 3. trajectory
         session = self._session
@@ -785,11 +813,14 @@ class ControlLoop:
         along_mm = 0.0
         path_phase = 0.0
         located = False
+        where = _NOWHERE
         if session is not None and kinematics_error is None:
             try:
                 where = session.trajectory.locate(pedal)
             except TrajectoryError as exc:
-                kinematics_error = f"trajectory: {exc}"
+                # Off the path (say, on the circle's axis) is where an approach may begin.
+                if session.program.phase is not _APPROACH:
+                    kinematics_error = f"trajectory: {exc}"
             else:
                 error_mm = where.signed_error_mm
                 along_mm = where.along_mm
@@ -821,7 +852,13 @@ class ControlLoop:
         s.flags = robot_flags
         s.commanded_mm_s = self._command
         s.pedal_mm = pedal
-        s.error_mm = error_mm
+        if session is not None and session.program.phase is _APPROACH and session.approach:
+            # Until the path's start is reached the error judged is the approach's own.
+            s.error_mm = session.approach.tracking_error_mm(pedal)
+            s.approaching = True
+        else:
+            s.error_mm = error_mm
+            s.approaching = False
         s.kinematics_error = kinematics_error
         s.missed_deadlines = self._missed_streak
         s.link_ok = self._link_ok
@@ -849,7 +886,8 @@ class ControlLoop:
                 try:
                     where = session.trajectory.locate(pedal)
                 except TrajectoryError as exc:
-                    kinematics_error = f"trajectory: {exc}"
+                    if session.program.phase is not _APPROACH:
+                        kinematics_error = f"trajectory: {exc}"
                 else:
                     error_mm = where.signed_error_mm
                     along_mm = where.along_mm
@@ -862,7 +900,11 @@ class ControlLoop:
         v_n = 0.0
         v_t = 0.0
         planned = _ZERO
-        if state is _RUNNING and session is not None and located:
+        if (
+            state is _RUNNING
+            and session is not None
+            and (located or (session.program.phase is _APPROACH and kinematics_error is None))
+        ):
             try:
                 planned, v_n, v_t = self._plan(session, pedal, angles, filtered, where)
             except (KinematicsError, PlannerError, TrajectoryError) as exc:
@@ -933,7 +975,8 @@ class ControlLoop:
                 flags_extra |= _F_SPASM
             if not self._link_ok:
                 flags_extra |= _F_LINK
-            cycles = session.counter.update(along_mm) if located else session.counter.count
+            counting = located and session.program.phase is not _APPROACH
+            cycles = session.counter.update(along_mm) if counting else session.counter.count
             px, py, pz = pedal
             if kinematics_error is None:
                 previous = session.prev_pedal
@@ -1004,6 +1047,11 @@ class ControlLoop:
         spec = session.spec
         params = session.params
         trajectory = session.trajectory
+        approach = session.approach
+        if session.program.phase is _APPROACH and approach is not None:
+            (vx, vy, vz), v_t, error = approach.follow(self._k, pedal)
+            v_n = GAIN_PER_S * error  # the speed of the pull back to the reference point
+            return self._approach_command(pedal, angles, vx, vy, vz), v_n, v_t
         if session.program.phase is _ACTIVE:
             desired = plan_velocity(
                 pedal, filtered_n, trajectory, params, spec.direction, located=where
@@ -1037,6 +1085,16 @@ class ControlLoop:
         else:
             planned = actuator_velocities(at, (vx, vy, vz), self.geometry)
         return planned, v_n, v_t
+
+    def _approach_command(
+        self, pedal: Vec3, angles: JointAngles | None, vx: float, vy: float, vz: float
+    ) -> Vec3:
+        cap = self._max_pedal_speed
+        speed_sq = vx * vx + vy * vy + vz * vz
+        if speed_sq > cap * cap:
+            scale = cap / math.sqrt(speed_sq)
+            vx, vy, vz = vx * scale, vy * scale, vz * scale
+        return actuator_velocities(pedal, (vx, vy, vz), self.geometry, angles)
 
     # --- transitions ---------------------------------------------------------------------------
 
@@ -1182,6 +1240,13 @@ class ControlLoop:
             )  # fmt: skip
 
     def _begin_session(self, spec: SessionSpec, k: int, request_id: str | None) -> None:
+        approach = None
+        if self._approach:
+            # From where the pedal stands now; a start it cannot reach is refused (ValueError).
+            approach = ApproachTracker(
+                spec.plan_approach(self.device, self._pedal), spec.period_s, self.geometry,
+                self.limits.stroke_margin_mm,
+            )  # fmt: skip
         if self._session is not None:
             self._close_session(k)
         if not math.isclose(spec.period_s, self.period_s, rel_tol=1e-9):
@@ -1195,7 +1260,7 @@ class ControlLoop:
             self._kalman = self._new_kalman(spec.period_s)
             self._limits = CommandLimits.for_device(self.device, spec.period_s)
         self.supervisor.configure(spec.safety, spec.period_s)
-        session = _Session(spec, k, self._zc_threshold_n)
+        session = _Session(spec, k, self._zc_threshold_n, approach)
         session.dropped_at_start = self.telemetry.dropped_samples
         self._session = session
         self.telemetry.begin(spec.session_id)
@@ -1245,6 +1310,10 @@ class ControlLoop:
             if session is None:
                 return
             program = session.program
+            if program.phase is _APPROACH:
+                self._approach_progress(k, session)
+                if self._state_now is not _RUNNING or program.phase is _APPROACH:
+                    return
             start = session.cycles_at_active_start
             new_phase = program.step(0 if start is None else session.counter.count - start)
             if new_phase is not None:
@@ -1267,6 +1336,32 @@ class ControlLoop:
             session.pause_cause = None
             session.reduced_ticks_left = session.spec.ticks(session.spec.safety.reduced_speed_s)
 
+    def _approach_progress(self, k: int, session: _Session) -> None:
+        """End the approach once the pedal is at the path's start; fault when it is overdue."""
+        tracker = session.approach
+        pedal = self._pedal
+        if tracker is None or tracker.reached(pedal):
+            phase = session.program.end_approach()
+            if phase is _ACTIVE:
+                session.cycles_at_active_start = session.counter.count
+            tick, time_s = self._labels(k)
+            self._publish(PhaseChanged(tick, time_s, session.session_id, phase))
+            logger.info(
+                "session %s: start reached, phase %s", session.session_id, phase.name.lower()
+            )
+        elif tracker.overdue():
+            tick, time_s = self._labels(k)
+            off_mm = math.dist(pedal, tracker.plan.to_mm)
+            self._on_verdict(
+                self.supervisor.trigger(
+                    Kind.POSITION_ERROR, value=off_mm, threshold=REACHED_MM, tick=tick,
+                    time_s=time_s,
+                    message=f"approach did not reach the path's start: {off_mm:.1f} mm away "
+                    f"{SETTLE_S:g} s after its planned end",
+                ),
+                k,
+            )  # fmt: skip
+
     def _at_rest(self, reading: RobotState, command: Vec3, k: int, session: _Session) -> bool:
         assert session.ended_at_k is not None
         if (k - session.ended_at_k) * self.period_s >= FINISH_TIMEOUT_S:
@@ -1287,6 +1382,7 @@ class ControlLoop:
         self._session = None
         period = self.period_s
         features = session.features.features() if session.features.n_samples >= 2 else None
+        approach = session.approach
         active_s = session.active_ticks * period
         active_cycles = (
             session.counter.count - session.cycles_at_active_start
@@ -1320,6 +1416,9 @@ class ControlLoop:
             safety_events=session.safety_events,
             overruns=session.overruns,
             final_params=session.params,
+            approach_s=None if approach is None else approach.running_s,
+            approach_from_mm=None if approach is None else approach.first_plan.from_mm,
+            approach_to_mm=None if approach is None else approach.first_plan.to_mm,
         )
         logger.info(
             "session %s closed (%s): %.1f s, %d cycles, %.0f mm",

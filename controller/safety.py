@@ -198,7 +198,9 @@ class SafetyInputs:
         commanded_mm_s: the actuator command in effect since the previous tick, mm/s.
         pedal_mm: forward kinematics of ``lengths_mm``, mm (only meaningful without a
             ``kinematics_error``).
-        error_mm: signed trajectory error, mm (only judged when ``session_active``).
+        error_mm: signed trajectory error, mm (only judged when ``session_active``); during
+            the approach the distance from its reference point instead (``approaching``).
+        approaching: the session is in its approach (``controller.approach``).
         kinematics_error: the message of a KinematicsError raised this tick, else None.
         missed_deadlines: current streak of ticks started a whole period late.
         link_ok: False while the backend link is down.
@@ -220,6 +222,7 @@ class SafetyInputs:
     commanded_mm_s: Vec3 = _ZERO3
     pedal_mm: Vec3 = _ZERO3
     error_mm: float = 0.0
+    approaching: bool = False
     kinematics_error: str | None = None
     missed_deadlines: int = 0
     link_ok: bool = True
@@ -404,7 +407,8 @@ class SafetySupervisor:
                 now_mask |= _BIT[Kind.POSITION_ERROR]
                 self._fire(
                     s, Kind.POSITION_ERROR, error, self.position_error_mm,
-                    f"trajectory error {s.error_mm:.1f} mm beyond ±{self.position_error_mm:g} mm",
+                    f"{'approach tracking' if s.approaching else 'trajectory'} error "
+                    f"{s.error_mm:.1f} mm beyond ±{self.position_error_mm:g} mm",
                 )  # fmt: skip
             if not s.link_ok:
                 now_mask |= _BIT[Kind.LINK_LOST]

@@ -6,8 +6,10 @@ session can never ask a robot for more than its device file allows. Every model 
 forbids unknown fields; a bad value is a ``ValueError`` (pydantic's ``ValidationError`` or
 ``SessionLimitError``) naming the field.
 
-Program: warm-up (passive, ``program.warmup_s``) → active FPVC training → cool-down (passive,
-``program.cooldown_s``) → stopped. The active phase lasts ``duration_s`` of running time or
+Program: approach (position control from where the pedal stands to the path's start, at
+``program.approach_speed_mm_s``; ``controller.approach``) → warm-up (passive,
+``program.warmup_s``) → active FPVC training → cool-down (passive, ``program.cooldown_s``) →
+stopped. The active phase lasts ``duration_s`` of running time or
 until ``cycle_target`` cycles are completed in it, whichever comes first; time spent paused
 counts toward no phase.
 """
@@ -19,9 +21,17 @@ from typing import Final, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from controller.approach import (
+    DEFAULT_SPEED_MM_S,
+    MAX_SPEED_MM_S,
+    ApproachError,
+    ApproachPlan,
+    plan_approach,
+    start_point,
+)
 from controller.device import DeviceConfig, HardLimits
 from controller.fpvc import DEFAULT_PARAMS, Direction, FPVCParams
-from controller.kinematics import KinematicsError, inverse
+from controller.kinematics import KinematicsError, Vec3, inverse
 from controller.trajectory import Circle, Line, Trajectory
 
 Mode = Literal["motomed", "cpm"]
@@ -105,6 +115,9 @@ class ProgramSpec(BaseModel):
     paper's protocol has none, a clinical program typically uses 60–300 s).
     ``passive_speed_mm_s``: pedal speed along the path in the passive phases, mm/s (50 mm/s is
     4.8 cycles/min on the 100 mm circle).
+    ``approach_speed_mm_s``: cruise speed of the approach that brings the pedal from where it
+    stands to the path's start before everything else, mm/s (gentle ramps either side; at most
+    60 mm/s and the device's pedal-speed cap).
     """
 
     model_config = _FROZEN
@@ -113,6 +126,13 @@ class ProgramSpec(BaseModel):
     cooldown_s: float = Field(default=0.0, ge=0.0, le=3600.0, description="Cool-down time, s.")
     passive_speed_mm_s: float = Field(
         default=50.0, gt=0.0, le=300.0, description="Passive pedal speed, mm/s."
+    )
+    approach_speed_mm_s: float = Field(
+        default=DEFAULT_SPEED_MM_S,
+        ge=1.0,
+        le=MAX_SPEED_MM_S,
+        description="Speed of the approach to the path's start, mm/s (1–60, within the "
+        "device's pedal-speed cap).",
     )
 
 
@@ -306,6 +326,8 @@ class SessionSpec(BaseModel):
              limits.max_pedal_speed_mm_s),
             ("program.passive_speed_mm_s", self.program.passive_speed_mm_s,
              "max_pedal_speed_mm_s", limits.max_pedal_speed_mm_s),
+            ("program.approach_speed_mm_s", self.program.approach_speed_mm_s,
+             "max_pedal_speed_mm_s", limits.max_pedal_speed_mm_s),
             ("safety.mcf_limit_n", self.safety.mcf_limit_n, "max_mcf_n", limits.max_mcf_n),
             ("safety.max_position_error_mm", self.safety.max_position_error_mm,
              "max_position_error_mm", limits.max_position_error_mm),
@@ -345,3 +367,18 @@ class SessionSpec(BaseModel):
                         f"{i + 1} needs {length:.1f} mm, outside {low:g}–{high:g} mm "
                         f"(stroke less the {margin:g} mm margin)",
                     )
+
+    def plan_approach(self, device: DeviceConfig, pedal_mm: Vec3) -> ApproachPlan:
+        """The approach from the pedal at ``pedal_mm`` ({O-XYZ}, mm) to the path's start, at
+        ``program.approach_speed_mm_s``, proved runnable on ``device`` (``controller.approach``).
+
+        Raises ``SessionLimitError`` naming ``trajectory`` (its start cannot be reached safely
+        from where the pedal stands) with the point and the actuator at fault.
+        """
+        try:
+            return plan_approach(
+                pedal_mm, start_point(self.trajectory.build()), self.program.approach_speed_mm_s,
+                device.geometry, stroke_margin_mm=device.limits.stroke_margin_mm,
+            )  # fmt: skip
+        except ApproachError as exc:
+            raise SessionLimitError("trajectory", f"start cannot be reached: {exc}") from exc

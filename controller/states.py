@@ -213,10 +213,18 @@ class Phase(IntEnum):
     WARMUP = 0
     ACTIVE = 1
     COOLDOWN = 2
+    APPROACH = 3
+    """Position control from where the pedal stood to the path's start (``controller.approach``);
+    its code is 3 so that the older phases keep theirs in stored telemetry."""
 
 
 PHASE_CODES: Final[Mapping[str, int]] = MappingProxyType(
-    {"warmup": Phase.WARMUP.value, "active": Phase.ACTIVE.value, "cooldown": Phase.COOLDOWN.value}
+    {
+        "approach": Phase.APPROACH.value,
+        "warmup": Phase.WARMUP.value,
+        "active": Phase.ACTIVE.value,
+        "cooldown": Phase.COOLDOWN.value,
+    }
 )
 """Phase name → u8 code of the telemetry ``phase`` column."""
 
@@ -224,7 +232,10 @@ PASSIVE_PHASES: Final = frozenset({Phase.WARMUP, Phase.COOLDOWN})
 
 
 class ProgramPhases:
-    """Sequences warm-up (passive) → active (FPVC) → cool-down (passive) → done.
+    """Sequences approach → warm-up (passive) → active (FPVC) → cool-down (passive) → done.
+
+    With ``approach=True`` the program starts in the approach, which ends only when the loop
+    calls ``end_approach`` (the pedal reached the path's start: a place, not a time).
 
     Durations are counted in ticks spent *running*: a pause does not eat into the program.
     The active phase ends when ``active_ticks`` have run or ``cycle_target`` cycles were
@@ -239,6 +250,7 @@ class ProgramPhases:
         active_ticks: int | None,
         cycle_target: int | None,
         cooldown_ticks: int,
+        approach: bool = False,
     ) -> None:
         if active_ticks is None and cycle_target is None:
             raise ValueError("the active phase needs a duration or a cycle target")
@@ -258,6 +270,8 @@ class ProgramPhases:
         self.cycle_target = cycle_target
         self.cooldown_ticks = cooldown_ticks
         self.phase = Phase.WARMUP if warmup_ticks > 0 else Phase.ACTIVE
+        if approach:
+            self.phase = Phase.APPROACH
         self.phase_code = int(self.phase)
         self.done = False
         self.ticks_in_phase = 0
@@ -271,6 +285,9 @@ class ProgramPhases:
         counted. ``phase_code`` is ``int(phase)``, kept for the telemetry hot path.
         """
         if self.done:
+            return None
+        if self.phase is Phase.APPROACH:
+            self.ticks_in_phase += 1
             return None
         changed: Phase | None = None
         if self.phase is Phase.WARMUP and self.ticks_in_phase >= self.warmup_ticks:
@@ -289,6 +306,15 @@ class ProgramPhases:
             return None
         self.ticks_in_phase += 1
         return changed
+
+    def end_approach(self) -> Phase:
+        """Leave the approach for the warm-up (or the active phase without one); returns it.
+
+        Raises ``ValueError`` outside the approach.
+        """
+        if self.phase is not Phase.APPROACH:
+            raise ValueError(f"end_approach in phase {self.phase.name.lower()}")
+        return self._enter(Phase.WARMUP if self.warmup_ticks > 0 else Phase.ACTIVE)
 
     def _enter(self, phase: Phase) -> Phase:
         self.phase = phase

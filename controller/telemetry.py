@@ -39,7 +39,9 @@ TELEMETRY_COLUMNS: Final[tuple[Column, ...]] = (
     Column("tick", "<i8", "1", "control tick k; time = k * period"),
     Column("t_s", "<f8", "s", "time since session start"),
     Column("state", "u1", "code", "controller state code (controller.states.STATE_CODES)"),
-    Column("phase", "u1", "code", "program phase code: 0 warm-up, 1 active, 2 cool-down"),
+    Column(
+        "phase", "u1", "code", "program phase code: 0 warm-up, 1 active, 2 cool-down, 3 approach"
+    ),
     Column("flags", "<u4", "bits", "robot and supervisor flags (controller.robot.base.RobotFlags)"),
     Column("pedal_x_mm", "<f8", "mm", "pedal position F, X in {O-XYZ}"),
     Column("pedal_y_mm", "<f8", "mm", "pedal position F, Y in {O-XYZ}"),

@@ -217,6 +217,9 @@ def summary_message(summary: SessionSummary, events: int) -> Summary:
             telemetry_chunks=summary.telemetry_chunks,
             events=events,
             dropped_samples=summary.dropped_samples,
+            approach_s=summary.approach_s,
+            approach_from_mm=summary.approach_from_mm,
+            approach_to_mm=summary.approach_to_mm,
         ),
     )
 

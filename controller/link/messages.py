@@ -207,6 +207,16 @@ class SummaryReport(_Message):
     telemetry_chunks: int = Field(ge=0, description="Telemetry messages sent: seq 0..n-1.")
     events: int = Field(ge=0, description="Event messages sent: seq 0..n-1.")
     dropped_samples: int = Field(ge=0)
+    approach_s: float | None = Field(
+        default=None, ge=0.0, description="Running time of the approach to the path's start, s "
+        "(None: the session had none)."
+    )
+    approach_from_mm: Vec3Model | None = Field(
+        default=None, description="Where the approach began: the pedal, {O-XYZ} mm."
+    )
+    approach_to_mm: Vec3Model | None = Field(
+        default=None, description="Where it ended: the path's start, {O-XYZ} mm."
+    )
 
 
 class Summary(_Message):

@@ -47,12 +47,12 @@ from controller.fpvc import DEFAULT_PARAMS, Direction
 from controller.kinematics import KinematicsError, Vec3, inverse
 from controller.link.client import Backoff, LinkClient, link_url
 from controller.link.journal import Journal
-from controller.loop import ControlLoop, LoopEvent, SessionSummary, StateChanged
+from controller.loop import ControlLoop, LoopEvent, PhaseChanged, SessionSummary, StateChanged
 from controller.robot.factory import make_robot
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
 from controller.session import DEFAULT_SAFETY, Mode, SafetyConfig, SessionSpec
-from controller.states import State
+from controller.states import Phase, State
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Circle, Line
 from controller.view.process import DEFAULT_RATE_HZ, ViewProcess
 from controller.view.snapshot import (
@@ -133,6 +133,7 @@ class ControllerApp:
         self.clock = RealClock()
         simulated = self.device.driver == "sim"
         self.patient = VirtualPatient(seed=options.seed) if simulated else None
+        self._phase: Phase | None = None
         self.robot = make_robot(self.device, self.clock.now, patient=self.patient,
                                 seed=options.seed)  # fmt: skip
         if isinstance(self.robot, SimRobot):
@@ -254,15 +255,29 @@ class ControllerApp:
         patient = self.patient
         if patient is None or self.client is None:
             return
-        if isinstance(event, StateChanged):
+        if isinstance(event, PhaseChanged):
+            # The patient rests while the robot brings the pedal to the path's start (a person
+            # is asked to relax then) and starts pedalling when the program begins.
+            self._phase = event.phase
+            if event.phase is Phase.APPROACH:
+                if patient.in_task:
+                    patient.end_task()
+            elif not patient.in_task and self.loop.state is State.RUNNING:
+                self._start_task(patient, event.session_id)
+        elif isinstance(event, StateChanged):
             if event.to_state is State.RUNNING:
-                spec = self.client.specs.get(event.session_id or "")
-                if spec is not None:
-                    patient.start_task(spec.trajectory.build(), spec.mode, spec.direction)
+                if event.from_state is State.PAUSED and self._phase is not Phase.APPROACH:
+                    self._start_task(patient, event.session_id)
             elif patient.in_task:
                 patient.end_task()
         elif isinstance(event, SessionSummary) and patient.in_task:
             patient.end_task()
+
+    def _start_task(self, patient: VirtualPatient, session_id: str | None) -> None:
+        assert self.client is not None
+        spec = self.client.specs.get(session_id or "")
+        if spec is not None:
+            patient.start_task(spec.trajectory.build(), spec.mode, spec.direction)
 
     # --- the view -----------------------------------------------------------------------------
 

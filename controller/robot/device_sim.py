@@ -45,6 +45,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
+from controller.approach import start_point
 from controller.device import DEFAULT_DEVICE_PATH, DeviceConfig, load_device
 from controller.fpvc import Direction
 from controller.kinematics import Vec3
@@ -544,8 +545,10 @@ def build_simulator(
         if task not in ("motomed", "cpm"):
             raise ValueError(f"task must be none, motomed or cpm, got {task!r}")
         trajectory = DEFAULT_CIRCLE if task == "motomed" else DEFAULT_LINE
-        # The patient needs the pedal on its path (the circle's centre has no tangent).
-        robot.place(trajectory.point_at(0.0))
+        # The patient needs the pedal on its path (the circle's centre has no tangent); at the
+        # path's start a session's approach is over at once, so the patient, who pedals from
+        # the start here, never strains against it.
+        robot.place(start_point(trajectory))
         patient.start_task(trajectory, "motomed" if task == "motomed" else "cpm", direction)
     return DeviceSimulator(robot, now, time_origin_us=time_origin_us, watchdog_ms=watchdog_ms)
 

@@ -93,6 +93,9 @@ class Rig:
         self.sim = SimRobot(device, self.clock.now, patient=self.patient, seed=seed)
         self.sim.place(start)
         self.robot = RecordingRobot(self.sim, self.clock)
+        # These tests judge the FPVC phases from off-path starts, as the paper's experiments do;
+        # the approach that precedes them by default is tested in test_approach_loop.py.
+        loop_options.setdefault("approach", False)
         self.loop = ControlLoop(self.robot, device, self.clock, **loop_options)  # type: ignore[arg-type]
         self.seen: list[LoopEvent] = []
 

@@ -565,7 +565,8 @@ async def spasm_session(
     patient = VirtualPatient(profile, seed=3)
     robot = SimRobot(device, clock.now, patient=patient, seed=3)
     robot.place(DEFAULT_CIRCLE.point_at(0.0))
-    loop = ControlLoop(robot, device, clock)
+    # The patient pedals from the first tick: no approach (which it would strain against).
+    loop = ControlLoop(robot, device, clock, approach=False)
     await loop.run(until=lambda: loop.state is State.READY, max_ticks=10)
     spec = SessionSpec(session_id="s", mode="motomed", duration_s=20.0, params=params)
     patient.start_task(spec.trajectory.build(), "motomed", "ccw")
