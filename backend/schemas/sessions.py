@@ -8,8 +8,11 @@ controller's own, so the backend can never accept a session the controller would
 values are checked against the robot's reported hard limits in the route as well.
 
 Storage: ``trajectory`` holds the trajectory fields of its kind; ``program`` holds the program's
-phases plus ``safety`` (the supervisor thresholds) and ``period_s``; ``params_at_start`` and
-``params_current`` hold ``FPVCParams``. :func:`session_spec` rebuilds the controller's spec.
+phases plus ``safety`` (the supervisor thresholds), ``period_s`` and, when the robot's latest
+status gave the pedal's position at planning time, ``approach`` (:class:`ApproachPublic`: the
+straight way from there to the path's start that the session will begin with);
+``params_at_start`` and ``params_current`` hold ``FPVCParams``. :func:`session_spec` rebuilds
+the controller's spec.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from backend.models import (
     TrainingSession,
 )
 from backend.schemas.common import RequestModel, ResponseModel
+from controller.approach import ApproachPlan
 from controller.fpvc import PRESETS
 from controller.session import (
     CIRCLE_FIELDS,
@@ -79,13 +83,52 @@ def trajectory_json(trajectory: TrajectorySpec) -> dict[str, Any]:
     return trajectory.model_dump(mode="json", exclude=set(foreign))
 
 
-def program_json(program: ProgramSpec, safety: SafetyConfig, period_s: float) -> dict[str, Any]:
-    """What the ``program`` column holds: the phases, ``safety`` and ``period_s``."""
-    return {
+def program_json(
+    program: ProgramSpec,
+    safety: SafetyConfig,
+    period_s: float,
+    approach: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """What the ``program`` column holds: the phases, ``safety``, ``period_s`` and the planned
+    ``approach`` (:func:`approach_json`) when there is one."""
+    data = {
         **program.model_dump(mode="json"),
         "safety": safety.model_dump(mode="json"),
         "period_s": period_s,
     }
+    if approach is not None:
+        data["approach"] = approach
+    return data
+
+
+class ApproachPublic(ResponseModel):
+    """The approach planned with the session: from where the pedal stood (the robot's latest
+    status) to the path's start, straight, checked against the robot's reach and strokes.
+
+    The controller plans it again from where the pedal stands when the session starts; what it
+    ran is in the summary (``approach_s``, ``approach_from_mm``, ``approach_to_mm``).
+    """
+
+    from_mm: tuple[float, float, float] = Field(description="The pedal, {O-XYZ} mm.")
+    to_mm: tuple[float, float, float] = Field(description="The path's start, {O-XYZ} mm.")
+    length_mm: float = Field(description="Length of the straight approach, mm.")
+    speed_mm_s: float = Field(description="Its cruise speed (program.approach_speed_mm_s), mm/s.")
+    duration_s: float = Field(description="Its planned time, ramps included, s.")
+    planned_at: dt.datetime | None = Field(
+        default=None, description="When the pedal's position was read (planning time)."
+    )
+
+
+def approach_json(plan: ApproachPlan, planned_at: dt.datetime) -> dict[str, Any]:
+    """The ``approach`` entry of the ``program`` column (the fields of :class:`ApproachPublic`)."""
+    return ApproachPublic(
+        from_mm=plan.from_mm,
+        to_mm=plan.to_mm,
+        length_mm=plan.length_mm,
+        speed_mm_s=plan.profile.speed_mm_s,
+        duration_s=plan.duration_s,
+        planned_at=planned_at,
+    ).model_dump(mode="json")
 
 
 def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) -> SessionSpec:
@@ -94,6 +137,7 @@ def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) 
     Raises ``pydantic.ValidationError`` if the stored values no longer validate.
     """
     program = dict(row.program)
+    program.pop("approach", None)
     safety = program.pop("safety", {})
     period_s = program.pop("period_s", 0.002)
     data: dict[str, Any] = {
@@ -151,6 +195,11 @@ class SessionPublic(ResponseModel):
     trajectory: dict[str, Any]
     direction: SessionDirection | None
     program: dict[str, Any]
+    approach: ApproachPublic | None = Field(
+        default=None,
+        description="The approach planned from the pedal's position at planning time (None: "
+        "the robot had not reported where the pedal stands).",
+    )
     params_at_start: dict[str, Any]
     params_current: dict[str, Any]
     duration_target_s: float | None
@@ -189,6 +238,7 @@ class SessionPublic(ResponseModel):
             trajectory=row.trajectory,
             direction=row.direction,
             program=row.program,
+            approach=row.program.get("approach"),
             params_at_start=row.params_at_start,
             params_current=row.params_current,
             duration_target_s=row.duration_target_s,

@@ -41,6 +41,7 @@ from backend.api.routes.sessions import (
     apply_status,
     check_against_robot,
     get_session_or_404,
+    pedal_now,
     session_public,
 )
 from backend.audit import record_audit, record_denied
@@ -210,7 +211,7 @@ def _plan_session_command(
             spec = session_spec(row)
         except ValidationError as exc:
             raise Conflict(f"session {row.id}'s stored plan no longer validates: {exc}") from exc
-        check_against_robot(spec, robot)
+        check_against_robot(spec, robot, pedal_now(hub, robot))  # the approach from there
         message = Start(request_id=request_id, spec=spec)
         return _Plan(robot.id, label, message, Expectation(_CONFIRMS[command], session_id=sid))
     if command == "reset":

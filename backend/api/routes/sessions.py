@@ -8,18 +8,25 @@ through the same :func:`apply_status`.
 
 A planned session is validated by the controller's own ``SessionSpec`` and, when its robot has
 reported its device (geometry and hard limits, from the link's ``hello``), against those caps
-and the robot's reach.
+and the robot's reach; when the robot's latest status says where the pedal stands, the
+approach from there to the path's start is planned and checked too (``controller.approach``)
+and stored with the plan (``program.approach``): a start the pedal cannot reach safely is
+refused with 422 naming ``trajectory``.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import logging
-from typing import Annotated, Any
+import math
+from collections.abc import Callable
+from functools import partial
+from typing import TYPE_CHECKING, Annotated, Any
 
 import sqlalchemy as sa
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Depends, Query, status
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
 from backend.api.deps import ClinicalUser, ClockDep, CurrentUser, IdPath, Pagination, SessionDep
 from backend.audit import Actor, record_audit
@@ -41,12 +48,17 @@ from backend.schemas.sessions import (
     SessionSummaryPublic,
     SessionUpdate,
     TargetStatus,
+    approach_json,
     program_json,
     session_spec,
     trajectory_json,
 )
 from controller.device import DeviceConfig, DeviceError, parse_device
+from controller.kinematics import Vec3
 from controller.session import SessionLimitError, SessionSpec
+
+if TYPE_CHECKING:
+    from backend.link.hub import LinkHub
 
 logger = logging.getLogger(__name__)
 
@@ -90,23 +102,67 @@ def robot_device(robot: Robot) -> DeviceConfig | None:
         raise Conflict(f"robot {robot.name!r} reported an unusable device: {exc}") from exc
 
 
-def check_against_robot(spec: SessionSpec, robot: Robot | None) -> None:
-    """Validate a session spec against the robot's hard caps and reach, when it reported them.
+def pedal_now(hub: LinkHub, robot: Robot) -> Vec3 | None:
+    """Where the robot's pedal stands by its latest status over the link, {O-XYZ} mm (None
+    while it is offline or has sent no usable status)."""
+    presence = hub.presence(robot.id)
+    if presence is None or not presence.online or not presence.status:
+        return None
+    value = presence.status.get("pedal_mm")
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        return None
+    if not all(isinstance(c, int | float) and math.isfinite(c) for c in value):
+        return None
+    return (float(value[0]), float(value[1]), float(value[2]))
+
+
+PedalReader = Callable[[Robot], "Vec3 | None"]
+"""Where a robot's pedal stands now (``pedal_now`` on the application's hub)."""
+
+
+def get_pedal_reader(connection: HTTPConnection) -> PedalReader:
+    """The request's ``PedalReader``."""
+    # backend.link.hub imports this module (apply_status): reach it when a request comes.
+    from backend.link.hub import get_hub  # noqa: PLC0415
+
+    return partial(pedal_now, get_hub(connection))
+
+
+PedalDep = Annotated[PedalReader, Depends(get_pedal_reader)]
+
+
+def check_against_robot(
+    spec: SessionSpec,
+    robot: Robot | None,
+    pedal: Vec3 | None = None,
+    *,
+    now: dt.datetime | None = None,
+) -> dict[str, Any] | None:
+    """Validate a session spec against the robot's hard caps and reach, when it reported them,
+    and (given where its ``pedal`` stands, {O-XYZ} mm) plan the approach from there.
+
+    Returns the approach as ``program.approach`` stores it, or None when the robot has not
+    reported its device or the pedal's position.
 
     Raises:
-        InvalidInput: naming the session field beyond a cap or the unreachable trajectory.
+        InvalidInput: naming the session field beyond a cap, the unreachable trajectory, or the
+            path's start that the pedal cannot reach safely (``trajectory``).
     """
     if robot is None:
-        return
+        return None
     device = robot_device(robot)
     if device is None:
-        return
+        return None
     try:
         spec.validate_for(device)
+        plan = None if pedal is None else spec.plan_approach(device, pedal)
     except SessionLimitError as exc:
         raise InvalidInput(
             exc.field, f"{str(exc).removeprefix(exc.field + ': ')} (robot {robot.name!r})"
         ) from exc
+    if plan is None:
+        return None
+    return approach_json(plan, now if now is not None else dt.datetime.now(dt.UTC))
 
 
 def apply_status(
@@ -178,16 +234,20 @@ def _assignable_robot(db: Session, robot_id: int | None) -> Robot | None:
 
 
 @router.post("", response_model=SessionPublic, status_code=status.HTTP_201_CREATED)
-def create_session(body: SessionCreate, user: ClinicalUser, db: SessionDep) -> SessionPublic:
+def create_session(
+    body: SessionCreate, user: ClinicalUser, db: SessionDep, pedal_of: PedalDep, clock: ClockDep
+) -> SessionPublic:
     """Plan a session for a subject (admin, therapist). 422 names the field at fault,
-    including values beyond the robot's reported hard caps."""
+    including values beyond the robot's reported hard caps and a path's start that the pedal
+    cannot reach safely from where the robot's latest status says it stands."""
     subject = db.get(Subject, body.subject_id)
     if subject is None:
         raise InvalidInput("subject_id", f"no subject with id {body.subject_id}")
     if subject.erased_at is not None:
         raise Conflict(f"subject_id: subject {subject.code} has been erased")
     robot = _assignable_robot(db, body.robot_id)
-    check_against_robot(body, robot)
+    pedal = None if robot is None else pedal_of(robot)
+    approach = check_against_robot(body, robot, pedal, now=clock())
     params = body.params.model_dump(mode="json")
     row = TrainingSession(
         subject_id=subject.id,
@@ -196,7 +256,7 @@ def create_session(body: SessionCreate, user: ClinicalUser, db: SessionDep) -> S
         mode=body.mode,
         trajectory=trajectory_json(body.trajectory),
         direction=body.direction if body.mode == "motomed" else None,
-        program=program_json(body.program, body.safety, body.period_s),
+        program=program_json(body.program, body.safety, body.period_s, approach),
         params_at_start=params,
         params_current=dict(params),
         duration_target_s=body.duration_s,
@@ -351,14 +411,24 @@ def read_summary(session_id: IdPath, user: CurrentUser, db: SessionDep) -> Sessi
     )
 
 
-def _reassign_robot(db: Session, row: TrainingSession, robot_id: int | None) -> dict[str, Any]:
+def _reassign_robot(
+    db: Session,
+    row: TrainingSession,
+    robot_id: int | None,
+    pedal_of: PedalReader,
+    now: dt.datetime,
+) -> dict[str, Any]:
     if row.status != "planned":
         raise Conflict(
             f"robot_id: session {row.id} is {row.status}; only a planned session can change robot"
         )
     robot = _assignable_robot(db, robot_id)
+    approach = None
     if robot is not None:
-        check_against_robot(session_spec(row), robot)
+        approach = check_against_robot(session_spec(row), robot, pedal_of(robot), now=now)
+    # The approach planned for the previous robot's pedal does not apply to the new one.
+    program = {k: v for k, v in row.program.items() if k != "approach"}
+    row.program = program if approach is None else {**program, "approach": approach}
     before = row.robot_id
     row.robot_id = None if robot is None else robot.id
     return {"robot_id": {"from": before, "to": row.robot_id}}
@@ -366,14 +436,20 @@ def _reassign_robot(db: Session, row: TrainingSession, robot_id: int | None) -> 
 
 @router.patch("/{session_id}", response_model=SessionPublic)
 def update_session(
-    session_id: IdPath, body: SessionUpdate, user: ClinicalUser, db: SessionDep, clock: ClockDep
+    session_id: IdPath,
+    body: SessionUpdate,
+    user: ClinicalUser,
+    db: SessionDep,
+    *,
+    clock: ClockDep,
+    pedal_of: PedalDep,
 ) -> SessionPublic:
     """Change a session's status (planned → running/aborted; running → paused/completed/
     aborted/fault; paused → running/completed/aborted/fault) or its robot while planned.
     409 names a transition that is not allowed."""
     row = get_session_or_404(db, session_id)
     if "robot_id" in body.model_fields_set:
-        detail = _reassign_robot(db, row, body.robot_id)
+        detail = _reassign_robot(db, row, body.robot_id, pedal_of, clock())
         record_audit(
             db,
             actor=user,

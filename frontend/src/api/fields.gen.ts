@@ -217,6 +217,15 @@ export const FIELDS = {
   "ProgramSpec": {
     "required": [],
     "properties": {
+      "approach_speed_mm_s": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 1,
+        "maximum": 60,
+        "default": 30,
+        "description": "Speed of the approach to the path's start, mm/s (1–60, within the device's pedal-speed cap).",
+        "title": "Approach Speed Mm S"
+      },
       "cooldown_s": {
         "nullable": false,
         "type": "number",
@@ -592,6 +601,7 @@ export const FIELDS = {
         "nullable": false,
         "ref": "ProgramSpec",
         "default": {
+          "approach_speed_mm_s": 30,
           "cooldown_s": 0,
           "passive_speed_mm_s": 50,
           "warmup_s": 0

@@ -443,7 +443,8 @@ export interface paths {
         /**
          * Create Session
          * @description Plan a session for a subject (admin, therapist). 422 names the field at fault,
-         *     including values beyond the robot's reported hard caps.
+         *     including values beyond the robot's reported hard caps and a path's start that the pedal
+         *     cannot reach safely from where the robot's latest status says it stands.
          */
         post: operations["create_session_api_v1_sessions_post"];
         delete?: never;
@@ -1010,6 +1011,54 @@ export type webhooks = Record<string, never>;
 export interface components {
     schemas: {
         /**
+         * ApproachPublic
+         * @description The approach planned with the session: from where the pedal stood (the robot's latest
+         *     status) to the path's start, straight, checked against the robot's reach and strokes.
+         *
+         *     The controller plans it again from where the pedal stands when the session starts; what it
+         *     ran is in the summary (``approach_s``, ``approach_from_mm``, ``approach_to_mm``).
+         */
+        ApproachPublic: {
+            /**
+             * Duration S
+             * @description Its planned time, ramps included, s.
+             */
+            duration_s: number;
+            /**
+             * From Mm
+             * @description The pedal, {O-XYZ} mm.
+             */
+            from_mm: [
+                number,
+                number,
+                number
+            ];
+            /**
+             * Length Mm
+             * @description Length of the straight approach, mm.
+             */
+            length_mm: number;
+            /**
+             * Planned At
+             * @description When the pedal's position was read (planning time).
+             */
+            planned_at?: string | null;
+            /**
+             * Speed Mm S
+             * @description Its cruise speed (program.approach_speed_mm_s), mm/s.
+             */
+            speed_mm_s: number;
+            /**
+             * To Mm
+             * @description The path's start, {O-XYZ} mm.
+             */
+            to_mm: [
+                number,
+                number,
+                number
+            ];
+        };
+        /**
          * ErrorBody
          * @description The body of every error response.
          */
@@ -1326,8 +1375,17 @@ export interface components {
          *     paper's protocol has none, a clinical program typically uses 60–300 s).
          *     ``passive_speed_mm_s``: pedal speed along the path in the passive phases, mm/s (50 mm/s is
          *     4.8 cycles/min on the 100 mm circle).
+         *     ``approach_speed_mm_s``: cruise speed of the approach that brings the pedal from where it
+         *     stands to the path's start before everything else, mm/s (gentle ramps either side; at most
+         *     60 mm/s and the device's pedal-speed cap).
          */
         ProgramSpec: {
+            /**
+             * Approach Speed Mm S
+             * @description Speed of the approach to the path's start, mm/s (1–60, within the device's pedal-speed cap).
+             * @default 30
+             */
+            approach_speed_mm_s?: number;
             /**
              * Cooldown S
              * @description Cool-down time, s.
@@ -1828,6 +1886,7 @@ export interface components {
             period_s?: number;
             /**
              * @default {
+             *       "approach_speed_mm_s": 30,
              *       "cooldown_s": 0,
              *       "passive_speed_mm_s": 50,
              *       "warmup_s": 0
@@ -1870,6 +1929,8 @@ export interface components {
         };
         /** SessionPublic */
         SessionPublic: {
+            /** @description The approach planned from the pedal's position at planning time (None: the robot had not reported where the pedal stands). */
+            approach?: components["schemas"]["ApproachPublic"] | null;
             /** Checksum */
             checksum: string | null;
             /**

@@ -2,11 +2,12 @@
  * A to-scale drawing of the sagittal plane (x = 0) of {O-XYZ}, seen from +X: Y to the right,
  * Z up, equal millimetres per pixel on both axes. Shows the robot's leg linkage from O (the
  * universal joint) through the knee to the pedal, the reference path with its direction, a
- * 100 mm grid and scale bar, and optionally the actual pedal path (report).
+ * 100 mm grid and scale bar, optionally the actual pedal path (report) and the approach: the
+ * straight way from where the pedal stands (the robot's latest status) to the path's start.
  */
 import { useEffect, useRef } from "preact/hooks";
 import type { TrajectorySpec } from "../api/types";
-import { kneeYZ, lineDirection, samplePath, type YZ } from "../lib/path";
+import { kneeYZ, lineDirection, pathStart, samplePath, type YZ } from "../lib/path";
 
 export interface SagittalViewProps {
   trajectory: TrajectorySpec;
@@ -15,6 +16,8 @@ export interface SagittalViewProps {
   calfMm: number;
   /** Where to draw the leg (default: the path's start, the top of the circle or P₀). */
   pedal?: YZ | null;
+  /** Where the pedal stands now: the leg is drawn there, with the approach to the start. */
+  approachFrom?: YZ | null;
   actual?: [ArrayLike<number>, ArrayLike<number>] | null;
   height?: number;
   label: string;
@@ -23,12 +26,8 @@ export interface SagittalViewProps {
 const GRID_MM = 100;
 
 function startPoint(t: TrajectorySpec): YZ {
-  if (t.kind === "circle") {
-    const [, cy, cz] = t.center_mm ?? [0, -670, 470];
-    return [cy, cz + (t.radius_mm ?? 100)];
-  }
-  const [, y0, z0] = t.start_mm ?? [0, -810, 290];
-  return [y0, z0];
+  const [, y, z] = pathStart(t);
+  return [y, z];
 }
 
 export function SagittalView(props: SagittalViewProps) {
@@ -49,7 +48,9 @@ export function SagittalView(props: SagittalViewProps) {
       ctx.clearRect(0, 0, cssWidth, cssHeight);
 
       const [ys, zs] = samplePath(props.trajectory, 180);
-      const pedal = props.pedal ?? startPoint(props.trajectory);
+      const start = startPoint(props.trajectory);
+      const from = props.approachFrom ?? null;
+      const pedal = from ?? props.pedal ?? start;
       const knee = kneeYZ(pedal, props.thighMm, props.calfMm);
       const allY = [0, ...ys, pedal[0], ...(knee ? [knee[0]] : [])];
       const allZ = [0, ...zs, pedal[1], ...(knee ? [knee[1]] : [])];
@@ -145,6 +146,33 @@ export function SagittalView(props: SagittalViewProps) {
         ctx.stroke();
       }
 
+      // The approach: straight from the pedal to the path's start, before the program.
+      if (from && Math.hypot(start[0] - from[0], start[1] - from[1]) > 1) {
+        ctx.strokeStyle = "#d97706";
+        ctx.fillStyle = "#d97706";
+        ctx.lineWidth = 2;
+        ctx.setLineDash([6, 4]);
+        ctx.beginPath();
+        ctx.moveTo(px(from[0]), py(from[1]));
+        ctx.lineTo(px(start[0]), py(start[1]));
+        ctx.stroke();
+        ctx.setLineDash([]);
+        const angle = Math.atan2(py(start[1]) - py(from[1]), px(start[0]) - px(from[0]));
+        const [ax, ay] = [px(start[0]), py(start[1])];
+        ctx.beginPath();
+        ctx.moveTo(ax, ay);
+        ctx.lineTo(ax - 10 * Math.cos(angle - 0.4), ay - 10 * Math.sin(angle - 0.4));
+        ctx.lineTo(ax - 10 * Math.cos(angle + 0.4), ay - 10 * Math.sin(angle + 0.4));
+        ctx.closePath();
+        ctx.fill();
+        ctx.fillText("approach", (px(from[0]) + ax) / 2 + 6, (py(from[1]) + ay) / 2 - 6);
+        ctx.fillStyle = "#2563eb";
+        ctx.beginPath();
+        ctx.arc(ax, ay, 5, 0, 2 * Math.PI);
+        ctx.fill();
+        ctx.fillText("start", ax + 8, ay + 14);
+      }
+
       // Leg linkage O → knee → pedal.
       ctx.strokeStyle = "#374151";
       ctx.lineWidth = 6;
@@ -172,7 +200,8 @@ export function SagittalView(props: SagittalViewProps) {
     const observer = new ResizeObserver(draw);
     observer.observe(element);
     return () => observer.disconnect();
-  }, [props.trajectory, props.direction, props.thighMm, props.calfMm, props.pedal, props.actual, props.height]);
+  }, [props.trajectory, props.direction, props.thighMm, props.calfMm, props.pedal, props.approachFrom?.[0],
+    props.approachFrom?.[1], props.actual, props.height]);
 
   return <canvas ref={canvas} class="sagittal" style={{ height: `${props.height ?? 320}px` }} role="img" aria-label={props.label} />;
 }

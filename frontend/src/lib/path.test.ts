@@ -1,5 +1,5 @@
 import { describe, expect, it } from "vitest";
-import { cycleLengthMm, kneeYZ, samplePath, signedErrorMm, speedForCadenceMmS } from "./path";
+import { approachOf, cycleLengthMm, kneeYZ, pathStart, samplePath, signedErrorMm, speedForCadenceMmS } from "./path";
 
 const circle = { kind: "circle" as const, center_mm: [0, -670, 470] as [number, number, number], radius_mm: 100 };
 const line = {
@@ -33,5 +33,21 @@ describe("paths", () => {
     expect(Math.hypot(ky, kz)).toBeCloseTo(650, 9);
     expect(Math.hypot(ky + 670, kz - 470)).toBeCloseTo(450, 9);
     expect(kneeYZ([-2000, 0], 650, 450)).toBeNull();
+  });
+});
+
+describe("the approach", () => {
+  it("ends at the path's start: P₀ of the line, the top of the circle", () => {
+    expect(pathStart(line)).toEqual([0, -810, 290]);
+    expect(pathStart(circle)).toEqual([0, -670, 570]);
+  });
+  it("takes the controller's trapezoidal time (controller/approach.py)", () => {
+    // From the simulated robot's rest (the circle's right-most point) to P₀: 300 mm.
+    const { lengthMm, durationS } = approachOf([0, -570, 470], line, 30);
+    expect(lengthMm).toBeCloseTo(300, 9);
+    expect(durationS).toBeCloseTo(300 / 30 + 30 / 50, 9);
+    // Too short to reach the speed: a triangle, 2·√(L/a).
+    expect(approachOf([0, -810, 280], line, 30).durationS).toBeCloseTo(2 * Math.sqrt(10 / 50), 9);
+    expect(approachOf([0, -810, 290], line, 30)).toEqual({ lengthMm: 0, durationS: 0 });
   });
 });

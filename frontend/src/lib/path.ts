@@ -72,3 +72,35 @@ export function signedErrorMm(t: TrajectorySpec, p: YZ): number {
   const rad = ((t.inclination_deg ?? 10) * Math.PI) / 180;
   return Math.sin(rad) * (p[0] - y0) - Math.cos(rad) * (p[1] - z0);
 }
+
+/**
+ * Where a session's path begins, and its approach ends (controller/approach.py start_point):
+ * P₀ of the line, the top of the circle. [x, y, z] in mm.
+ */
+export function pathStart(t: TrajectorySpec): [number, number, number] {
+  if (t.kind === "circle") {
+    const [cx, cy, cz] = t.center_mm ?? [0, -670, 470];
+    return [cx, cy, cz + (t.radius_mm ?? 100)];
+  }
+  const [x0, y0, z0] = t.start_mm ?? [0, -810, 290];
+  return [x0, y0, z0];
+}
+
+/** Gentle ramp of the approach's speed profile, mm/s² (controller/approach.py ACCEL_MM_S2). */
+export const APPROACH_ACCEL_MM_S2 = 50;
+
+/**
+ * The approach from the pedal to the path's start: its length (mm) and its time (s) at
+ * ``speedMmS`` with the controller's trapezoidal profile (a triangle on a short way).
+ */
+export function approachOf(
+  pedal: [number, number, number],
+  t: TrajectorySpec,
+  speedMmS: number,
+): { lengthMm: number; durationS: number } {
+  const start = pathStart(t);
+  const lengthMm = Math.hypot(start[0] - pedal[0], start[1] - pedal[1], start[2] - pedal[2]);
+  const peak = Math.min(speedMmS, Math.sqrt(APPROACH_ACCEL_MM_S2 * lengthMm));
+  const durationS = peak > 0 ? peak / APPROACH_ACCEL_MM_S2 + lengthMm / peak : 0;
+  return { lengthMm, durationS };
+}

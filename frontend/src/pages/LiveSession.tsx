@@ -30,7 +30,8 @@ import { PARAM_FIELDS, changeLabel, changeText, type ParamName } from "../lib/pa
 const WINDOW_S = 30;
 /** Whether the 3-D view is shown (a per-browser choice, remembered). */
 const VIEW_PREF = "helrr.pref.view3d";
-const PHASES = ["warm-up (passive)", "active (FPVC)", "cool-down (passive)"];
+// Indexed by the telemetry phase code (controller.states.PHASE_CODES).
+const PHASES = ["warm-up (passive)", "active (FPVC)", "cool-down (passive)", "approach to the path's start"];
 
 interface SafetyItem {
   key: string;

@@ -21,7 +21,7 @@ import { defaultOf, field, numberProblem, type ModelName } from "../lib/fields";
 import { clock, num } from "../lib/format";
 import { linearThresholdN, sampleMap, type MapParams } from "../lib/fpvc";
 import { ADVANCED_PARAMS, PARAM_FIELDS, PRESET_OVERRIDES, type ParamName } from "../lib/params";
-import { DEFAULT_CADENCE_PER_MIN, speedForCadenceMmS } from "../lib/path";
+import { approachOf, DEFAULT_CADENCE_PER_MIN, speedForCadenceMmS } from "../lib/path";
 import { useRobotLinks } from "../lib/robots";
 import { navigate, useLocation } from "../lib/router";
 import { useAction, useApi } from "../lib/useApi";
@@ -45,6 +45,7 @@ interface Form {
   warmup_s: string;
   cooldown_s: string;
   passive_speed_mm_s: string;
+  approach_speed_mm_s: string;
   duration_s: string;
   cycle_target: string;
   period_ms: string;
@@ -80,6 +81,7 @@ function defaultForm(subjectId: string): Form {
     warmup_s: text(defaultOf("ProgramSpec", "warmup_s")),
     cooldown_s: text(defaultOf("ProgramSpec", "cooldown_s")),
     passive_speed_mm_s: text(defaultOf("ProgramSpec", "passive_speed_mm_s")),
+    approach_speed_mm_s: text(defaultOf("ProgramSpec", "approach_speed_mm_s")),
     duration_s: "600",
     cycle_target: "",
     period_ms: "2",
@@ -161,6 +163,7 @@ function checks(form: Form, robot: Robot | undefined): Check[] {
   need("warmup_s", "Warm-up", "ProgramSpec", "warmup_s", form.warmup_s);
   need("cooldown_s", "Cool-down", "ProgramSpec", "cooldown_s", form.cooldown_s);
   need("passive_speed_mm_s", "Passive speed", "ProgramSpec", "passive_speed_mm_s", form.passive_speed_mm_s);
+  need("approach_speed_mm_s", "Approach speed", "ProgramSpec", "approach_speed_mm_s", form.approach_speed_mm_s);
   need("duration_s", "Duration", "SessionCreate", "duration_s", form.duration_s, false);
   need("cycle_target", "Cycle target", "SessionCreate", "cycle_target", form.cycle_target, false);
   if (form.duration_s.trim() === "" && form.cycle_target.trim() === "") {
@@ -176,6 +179,7 @@ function checks(form: Form, robot: Robot | undefined): Check[] {
   };
   cap("params.v_max_mm_s", "Speed cap", form.params.v_max_mm_s, limits.max_pedal_speed_mm_s, "max_pedal_speed_mm_s");
   cap("passive_speed_mm_s", "Passive speed", form.passive_speed_mm_s, limits.max_pedal_speed_mm_s, "max_pedal_speed_mm_s");
+  cap("approach_speed_mm_s", "Approach speed", form.approach_speed_mm_s, limits.max_pedal_speed_mm_s, "max_pedal_speed_mm_s");
   if (limits.max_mcf_n !== undefined && Number(form.spasm_threshold_n) >= limits.max_mcf_n) {
     out.push({ key: "spasm_threshold_n", label: "Spasm threshold", problem: `must be below the robot's MCF cap ${limits.max_mcf_n} N` });
   }
@@ -198,6 +202,7 @@ function body(form: Form): SessionCreate {
       warmup_s: Number(form.warmup_s),
       cooldown_s: Number(form.cooldown_s),
       passive_speed_mm_s: Number(form.passive_speed_mm_s),
+      approach_speed_mm_s: Number(form.approach_speed_mm_s),
     },
     duration_s: parseNumber(form.duration_s),
     cycle_target: parseNumber(form.cycle_target),
@@ -208,6 +213,14 @@ function body(form: Form): SessionCreate {
     } as SessionCreate["safety"],
     synthetic: form.synthetic,
   };
+}
+
+/** The pedal's position in the robot's latest status, [x, y, z] mm (null without one). */
+function pedalOf(link: RobotLink | undefined): [number, number, number] | null {
+  if (!link?.online) return null;
+  const pedal = (link.status as { pedal_mm?: unknown } | null | undefined)?.pedal_mm;
+  if (!Array.isArray(pedal) || pedal.length !== 3 || !pedal.every((c) => typeof c === "number" && Number.isFinite(c))) return null;
+  return pedal as [number, number, number];
 }
 
 function onlineText(link: RobotLink | undefined): string {
@@ -250,6 +263,11 @@ export function SessionSetupPage() {
   const trajectoryValid = !problems.some((p) =>
     ["radius_mm", "center_y", "center_z", "inclination_deg", "length_mm", "start_y", "start_z"].includes(p.key));
   const geometry = robotGeometry(robot);
+  // Where the chosen robot's pedal stands now (its latest status over the link): the session
+  // begins with the approach from there to the path's start.
+  const pedalNow = pedalOf(links.find((l) => String(l.robot_id) === form.robot_id));
+  const approachSpeed = Number(form.approach_speed_mm_s);
+  const approach = pedalNow && trajectoryValid && approachSpeed > 0 ? approachOf(pedalNow, trajectory, approachSpeed) : null;
 
   const targetCadence = form.cycle_target && form.duration_s
     ? (Number(form.cycle_target) * 60) / Number(form.duration_s)
@@ -389,9 +407,15 @@ export function SessionSetupPage() {
               {trajectoryValid ? (
                 <SagittalView trajectory={trajectory} direction={form.mode === "motomed" ? form.direction : null}
                   thighMm={geometry.l1} calfMm={geometry.l2} height={330}
+                  approachFrom={pedalNow ? [pedalNow[1], pedalNow[2]] : null}
                   label={`To-scale preview of the ${form.mode === "motomed" ? "circle" : "line"} in the sagittal plane`} />
               ) : <p class="empty">Correct the path's values to see the preview.</p>}
-              <figcaption>To scale, seen from +X (Y right, Z up); grid 100 mm; leg from O at the path's start.</figcaption>
+              <figcaption>To scale, seen from +X (Y right, Z up); grid 100 mm; {pedalNow
+                ? "leg from O at the pedal's position now (the robot's latest status)."
+                : "leg from O at the path's start (the robot has not said where its pedal stands)."}</figcaption>
+              <p class="muted" data-testid="approach-summary">{approach
+                ? `The session begins with the approach: ${num(approach.lengthMm, 0)} mm straight to the path's start, ≈ ${num(approach.durationS, 1)} s at ${num(approachSpeed, 0)} mm/s, under position control.`
+                : "The session begins with the approach to the path's start from wherever the pedal stands; the robot plans it when the session starts."}</p>
             </figure>
           </div>
         </div>
@@ -462,6 +486,10 @@ export function SessionSetupPage() {
             <NumberField label="Passive speed" unit="mm/s" name="passive_speed_mm_s" schema={field("ProgramSpec", "passive_speed_mm_s")}
               value={form.passive_speed_mm_s} onInput={(v) => set("passive_speed_mm_s", v)} required
               serverError={problemOf("passive_speed_mm_s") ?? server["program.passive_speed_mm_s"]} />
+            <NumberField label="Approach speed" unit="mm/s" name="approach_speed_mm_s" schema={field("ProgramSpec", "approach_speed_mm_s")}
+              value={form.approach_speed_mm_s} onInput={(v) => set("approach_speed_mm_s", v)} required
+              hint="to the path's start, first"
+              serverError={problemOf("approach_speed_mm_s") ?? server["program.approach_speed_mm_s"]} />
             <NumberField label="Active duration" unit="s" name="duration_s" schema={field("SessionCreate", "duration_s")}
               value={form.duration_s} onInput={(v) => set("duration_s", v)} hint={form.duration_s ? clock(Number(form.duration_s)) : "empty: cycles only"}
               serverError={problemOf("duration_s") ?? server.duration_s} />
