@@ -97,8 +97,8 @@ class ViewSnapshot:
         tick: control tick k.
         t_s: time since session start, s.
         state: controller state name (``controller.states.State`` value).
-        phase: program phase name (a key of ``controller.states.PHASE_CODES``: "warmup",
-            "active", "cooldown"), or "" outside a session.
+        phase: program phase name (a key of ``controller.states.PHASE_CODES``: "approach",
+            "warmup", "active", "cooldown"), or "" outside a session.
         mode: training mode.
         direction: MOTomed direction seen from +X ("ccw" turns +Y toward +Z).
         lengths_mm: measured actuator lengths l01, l02, l03 pin to pin, mm.

@@ -239,6 +239,16 @@ class Api:
         wait_for(lambda: self.robot_link()["online"] and self.robot_link()["state"] == state,
                  timeout_s, f"the robot is online and {state}")  # fmt: skip
 
+    def wait_phase(self, phase: str, timeout_s: float = 60.0) -> None:
+        """Wait until the robot's status reports the session in ``phase`` (e.g. "active" once
+        the approach to the path's start is over)."""
+
+        def reached() -> bool:
+            status = self.robot_link().get("status") or {}
+            return status.get("phase") == phase
+
+        wait_for(reached, timeout_s, f"the session's phase {phase}")
+
     def plan_session(self, code: str, **spec: Any) -> int:
         subject = self.call("POST", "/subjects", json={"code": code})
         body = {

@@ -108,13 +108,16 @@ def test_a_short_session_is_stored_whole_and_its_summary_matches_the_telemetry(
         started = api.command(session_id, "start")
         assert started["robot_state"] == "running"
         assert started["session"]["status"] == "running"
+        # The approach from the rest position to the circle's top first (~5 s at 30 mm/s),
+        # with the patient at rest; then it pedals.
+        api.wait_phase("active")
         time.sleep(3.0)
         stopped = api.command(session_id, "stop")
         assert stopped["robot_state"] == "stopped"
         report, columns = check_stored_whole(api, session_id)
         check_features(report, columns)
         assert report["final_state"] == "stopped" and report["reason"] == "stopped by request"
-        assert report["n_samples"] * PERIOD_S >= 2.5
+        assert report["n_samples"] * PERIOD_S >= 2.5 + report["approach_s"]
         assert report["mav_n"] > 5.0  # the virtual patient pedalled
         assert api.session(session_id)["status"] == "completed"
         states = api.call("GET", f"/sessions/{session_id}/safety-events")
