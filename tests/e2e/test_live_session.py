@@ -137,6 +137,7 @@ def test_killing_and_restarting_the_backend_mid_session_loses_no_sample(
         api = system.api
         session_id = api.plan_session("E2E-002")
         api.command(session_id, "start")
+        api.wait_phase("active")  # past the approach, so the features have samples
         time.sleep(2.0)
         system.backend.kill()
         time.sleep(1.5)  # the controller runs on alone: controlled stop, hold, journal
