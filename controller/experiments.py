@@ -742,7 +742,10 @@ async def run_case_async(case: ExperimentCase, config: RunConfig) -> CaseRun:
     )
     robot.place(case.start_mm)
     # Virtual time is never late: arm at the first healthy tick, as these figures always did.
-    loop = ControlLoop(robot, device, clock, period_s=config.period_s, arm_after_ticks=1)
+    # No approach: the case's start is the experiment (the paper's convergence from it).
+    loop = ControlLoop(
+        robot, device, clock, period_s=config.period_s, arm_after_ticks=1, approach=False
+    )
     # Arm first, so that the patient starts pushing when the session starts, not before.
     await loop.run(until=lambda: loop.state is State.READY, max_ticks=_ARM_TICKS)
     if loop.state is not State.READY:

@@ -73,6 +73,7 @@ const PHASE_NAMES: Record<string, string> = {
   warmup: "warm-up (passive)",
   active: "active (FPVC)",
   cooldown: "cool-down (passive)",
+  approach: "approach to the path's start",
 };
 
 /**

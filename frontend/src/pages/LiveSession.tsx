@@ -34,7 +34,7 @@ const WINDOW_S = 30;
 /** Whether the 3-D view is shown (a per-browser choice, remembered). */
 const VIEW_PREF = "helrr.pref.view3d";
 /** Telemetry phase codes (controller/states.py Phase) by name. */
-const PHASES = ["warmup", "active", "cooldown"];
+const PHASES = ["warmup", "active", "cooldown", "approach"];
 
 interface SafetyItem extends SafetyEventView {
   key: string;
