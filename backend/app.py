@@ -16,16 +16,18 @@ from typing import Any, Final
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.openapi.utils import get_openapi
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend import viser_proxy
 from backend.api.main import api_router
+from backend.api_docs import mount_docs
 from backend.db import check_migrations_current, engine_from_settings, make_session_factory
 from backend.errors import install_error_handlers
 from backend.frontend_static import DEFAULT_DIST_DIR, mount_frontend
 from backend.link.hub import LinkHub
+from backend.method_not_allowed import install_method_not_allowed
+from backend.openapi import build_openapi
 from backend.security import (
     CSRF_HEADER,
     Clock,
@@ -149,40 +151,6 @@ class SecurityHeadersMiddleware:
         await self.app(scope, receive, send_with_headers)
 
 
-def _openapi_with_error_bodies(app: FastAPI) -> dict[str, Any]:
-    """FastAPI's schema, with the 422 body as this API sends it (a string ``detail``)."""
-    if app.openapi_schema is not None:
-        return app.openapi_schema
-    schema = get_openapi(
-        title=app.title,
-        version=app.version,
-        description=app.description,
-        routes=app.routes,
-    )
-    components = schema.setdefault("components", {}).setdefault("schemas", {})
-    components["ValidationError"] = {
-        "title": "ValidationError",
-        "type": "object",
-        "required": ["loc", "msg", "type"],
-        "properties": {
-            "loc": {"type": "array", "items": {"anyOf": [{"type": "string"}, {"type": "integer"}]}},
-            "msg": {"type": "string"},
-            "type": {"type": "string"},
-        },
-    }
-    components["HTTPValidationError"] = {
-        "title": "HTTPValidationError",
-        "type": "object",
-        "required": ["detail", "errors"],
-        "properties": {
-            "detail": {"type": "string", "description": "every field error, in one line"},
-            "errors": {"type": "array", "items": {"$ref": "#/components/schemas/ValidationError"}},
-        },
-    }
-    app.openapi_schema = schema
-    return schema
-
-
 def create_app(
     settings: Settings | None = None,
     *,
@@ -222,7 +190,8 @@ def create_app(
             f"in {CSRF_HEADER}) or with 'Authorization: Bearer <personal API token>'."
         ),
         lifespan=lifespan,
-        docs_url="/docs",
+        # /docs is served by backend.api_docs, from local files instead of a CDN.
+        docs_url=None,
         redoc_url=None,
         openapi_url=f"{API_PREFIX}/openapi.json",
     )
@@ -243,8 +212,10 @@ def create_app(
     )
 
     install_error_handlers(app)
+    install_method_not_allowed(app)
     app.include_router(api_router, prefix=API_PREFIX)
     app.include_router(viser_proxy.router)
+    mount_docs(app, openapi_url=f"{API_PREFIX}/openapi.json", title=app.title)
     if frontend_dist is not None:
         mount_frontend(app, frontend_dist)
 
@@ -260,7 +231,7 @@ def create_app(
     app.add_middleware(SecurityHeadersMiddleware)
 
     def openapi() -> dict[str, Any]:
-        return _openapi_with_error_bodies(app)
+        return build_openapi(app, settings)
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app

@@ -123,6 +123,11 @@ class User(Base):
     failed_logins: Mapped[int] = mapped_column(default=0)
     locked_until: Mapped[dt.datetime | None]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    # TOTP second factor (backend.totp): the base32 secret once enrolment began, whether a code
+    # confirmed it, and the last 30-s time step whose code signed in (a code works only once).
+    totp_secret: Mapped[str | None] = mapped_column(sa.String(64))
+    totp_enabled: Mapped[bool] = mapped_column(default=False, server_default=sa.false())
+    totp_last_step: Mapped[int | None] = mapped_column(sa.BigInteger)
 
 
 class ApiToken(Base):

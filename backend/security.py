@@ -19,12 +19,14 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import hmac
+import importlib.resources
 import logging
 import secrets
 import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cache
 from typing import Final, Literal
 from urllib.parse import urlsplit
 
@@ -99,14 +101,49 @@ def generate_password() -> str:
     return secrets.token_urlsafe(18)
 
 
+@cache
+def common_passwords() -> frozenset[str]:
+    """The common passwords shipped in ``backend/data/common-passwords.txt``, lower case.
+
+    Generated from the zxcvbn package's list (scripts/common_passwords.py); read from the
+    installed package, never from the network.
+    """
+    text = (importlib.resources.files("backend") / "data" / "common-passwords.txt").read_text(
+        encoding="utf-8"
+    )
+    return frozenset(
+        line.strip() for line in text.splitlines() if line.strip() and not line.startswith("#")
+    )
+
+
+# Stripped from both ends before the list is consulted: "Password2024!" is "password".
+_DECORATION: Final = "0123456789 !\"#$%&'()*+,-./:;<=>?@[\\]^_`{|}~"
+
+
 def password_problem(password: str, *, username: str | None = None) -> str | None:
-    """Why ``password`` is refused, or None when acceptable."""
+    """Why ``password`` is refused, or None when acceptable.
+
+    Refused: fewer than :data:`MIN_PASSWORD_CHARS` or more than :data:`MAX_PASSWORD_CHARS`
+    characters; the username (in any case, with digits or punctuation around it); a common
+    password (:func:`common_passwords`), also when only digits and punctuation are added
+    before or after it, or when it is the same word repeated.
+    """
     if len(password) < MIN_PASSWORD_CHARS:
         return f"must have at least {MIN_PASSWORD_CHARS} characters"
     if len(password) > MAX_PASSWORD_CHARS:
         return f"must have at most {MAX_PASSWORD_CHARS} characters"
-    if username and password.lower() == username.lower():
+    lowered = password.lower()
+    core = lowered.strip(_DECORATION)
+    if username and username.lower() in {lowered, core}:
         return "must differ from the username"
+    common = common_passwords()
+    candidates = {lowered, core}
+    for size in range(1, len(core) // 2 + 1):
+        if len(core) % size == 0 and core[:size] * (len(core) // size) == core:
+            candidates.add(core[:size])
+            break
+    if any(candidate in common for candidate in candidates):
+        return "is too common (it is on a list of leaked passwords): choose a passphrase"
     return None
 
 

@@ -19,6 +19,7 @@ from backend.api.routes import (
     sessions,
     subjects,
     telemetry,
+    totp,
     users,
 )
 from backend.errors import ErrorBody, InternalErrorBody
@@ -38,6 +39,7 @@ COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
 api_router = APIRouter()
 api_router.include_router(health.router)
 api_router.include_router(auth.router, responses=COMMON_ERRORS)
+api_router.include_router(totp.router, responses=COMMON_ERRORS)
 api_router.include_router(users.router, responses=COMMON_ERRORS)
 api_router.include_router(subjects.router, responses=COMMON_ERRORS)
 api_router.include_router(robots.router, responses=COMMON_ERRORS)

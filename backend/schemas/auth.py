@@ -9,6 +9,9 @@ from pydantic import Field, StringConstraints
 
 from backend.schemas.common import RequestModel, ResponseModel
 from backend.schemas.users import Password
+from backend.totp import CODE_PATTERN
+
+TotpCode = Annotated[str, StringConstraints(pattern=CODE_PATTERN)]
 
 MAX_TOKEN_DAYS = 366
 
@@ -19,6 +22,10 @@ class LoginRequest(RequestModel):
     password: Annotated[
         str, StringConstraints(strip_whitespace=False, min_length=1, max_length=256)
     ]
+    totp_code: TotpCode | None = Field(
+        default=None,
+        description="the 6-digit one-time code, for an account with a second factor",
+    )
 
 
 class PasswordChange(RequestModel):

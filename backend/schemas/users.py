@@ -9,7 +9,7 @@ from pydantic import Field, StringConstraints
 
 from backend.models import Role
 from backend.schemas.common import RequestModel, ResponseModel
-from backend.security import MAX_PASSWORD_CHARS
+from backend.security import MAX_PASSWORD_CHARS, MIN_PASSWORD_CHARS
 
 Username = Annotated[
     str,
@@ -22,10 +22,15 @@ Username = Annotated[
     ),
 ]
 DisplayName = Annotated[str, StringConstraints(strip_whitespace=True, max_length=128)]
-# Length is checked by backend.security.password_problem to name the rule in the message;
-# the bound here keeps an absurd input from reaching the hasher at all.
+# The length bounds are stated here so that the OpenAPI document shows them (and an absurd
+# input never reaches the hasher); backend.security.password_problem checks the rest (common
+# passwords, the username).
 Password = Annotated[
-    str, StringConstraints(strip_whitespace=False, min_length=1, max_length=MAX_PASSWORD_CHARS)
+    str,
+    StringConstraints(
+        strip_whitespace=False, min_length=MIN_PASSWORD_CHARS, max_length=MAX_PASSWORD_CHARS
+    ),
+    Field(description=f"{MIN_PASSWORD_CHARS} to {MAX_PASSWORD_CHARS} characters, not a common one"),
 ]
 
 
@@ -58,6 +63,7 @@ class UserPublic(ResponseModel):
     active: bool
     locked_until: dt.datetime | None
     created_at: dt.datetime
+    totp_enabled: bool = Field(description="signs in with a one-time code as well")
 
 
 class UserCreated(UserPublic):

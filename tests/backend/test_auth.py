@@ -243,7 +243,7 @@ def test_password_change_needs_the_current_password_and_ends_other_sessions(
     url = "/api/v1/auth/me/password"
     wrong = {"current_password": "nope", "new_password": "a new long passphrase"}
     response = therapist_client.put(url, json=wrong)
-    assert response.status_code == 422 and response.json()["detail"].startswith("current_password")
+    assert response.status_code == 403 and response.json()["detail"].startswith("current_password")
     weak = {"current_password": DEFAULT_PASSWORD, "new_password": "short"}
     response = therapist_client.put(url, json=weak)
     assert response.status_code == 422 and "new_password" in response.json()["detail"]

@@ -21,8 +21,8 @@ PUBLIC_HTTP = {
     ("POST", "/api/v1/auth/login"),
     ("GET", "/api/v1/health"),
     ("GET", "/api/v1/openapi.json"),
+    ("GET", "/openapi.json"),
     ("GET", "/docs"),
-    ("GET", "/docs/oauth2-redirect"),
 }
 # The single-page web UI: static HTML/JS that holds no data; the data comes from the API.
 PUBLIC_ENDPOINT_NAMES = {"client_route"}
@@ -40,7 +40,7 @@ def _routes(app: FastAPI) -> Iterator[tuple[str, str, bool]]:
     for context in iter_route_contexts(app.routes):
         route = context.original_route
         if isinstance(route, Mount):
-            continue  # /assets: static files of the web UI
+            continue  # /assets, /docs/assets: static files of the web UI and of the API docs
         path = context.path
         assert path is not None
         if isinstance(route, APIWebSocketRoute):
@@ -102,7 +102,9 @@ def test_every_non_public_route_answers_401_without_credentials(
 def test_public_routes_answer_without_credentials(client: TestClient) -> None:
     assert client.get("/api/v1/health").status_code == 200
     assert client.get("/api/v1/openapi.json").status_code == 200
+    assert client.get("/openapi.json").status_code == 200
     assert client.get("/docs").status_code == 200
+    assert client.get("/docs/assets/swagger-ui-bundle.js").status_code == 200
     response = client.post("/api/v1/auth/login", json={"username": "x", "password": "y"})
     assert response.status_code == 401
 

@@ -50,10 +50,16 @@ from backend.security import (
     verify_password,
 )
 from backend.settings import Settings
+from backend.totp import matching_step
 
 logger = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/auth", tags=["auth"])
+
+
+def needs_totp(user: User) -> bool:
+    """Whether ``user`` signs in with a one-time code as well as the password."""
+    return user.totp_enabled and user.totp_secret is not None
 
 
 def _wait_text(seconds: float) -> str:
@@ -143,7 +149,16 @@ def login(
 
     # An unknown user costs one hash too, so timing does not reveal which usernames exist.
     stored_hash = user.password_hash if user is not None else request.app.state.dummy_password_hash
-    if user is None or not verify_password(hasher, stored_hash, body.password):
+    password_ok = verify_password(hasher, stored_hash, body.password) and user is not None
+    # A wrong one-time code counts as a failed sign-in, like a wrong password.
+    totp_step = None
+    totp_wrong = False
+    if password_ok and user is not None and needs_totp(user) and body.totp_code is not None:
+        totp_step = matching_step(
+            str(user.totp_secret), body.totp_code, now=now, last_step=user.totp_last_step
+        )
+        totp_wrong = totp_step is None
+    if user is None or not password_ok or totp_wrong:
         address_wait_s = throttle.fail(
             address_key, now_s, max_failures=settings.login_ip_max_failures
         )
@@ -166,7 +181,11 @@ def login(
             object_type="user",
             object_id=user.id if user is not None else None,
             outcome="denied",
-            detail={"reason": "unknown user" if user is None else "wrong password"},
+            detail={
+                "reason": "unknown user"
+                if user is None
+                else ("wrong one-time code" if totp_wrong else "wrong password")
+            },
         )
         db.commit()
         if account_wait_s > 0:
@@ -181,6 +200,8 @@ def login(
                 f"try again {_wait_text(address_wait_s)}",
                 retry_after_s=address_wait_s,
             )
+        if totp_wrong:
+            raise Unauthorized("wrong or already used one-time code")
         raise Unauthorized("wrong username or password")
 
     if not user.active:
@@ -195,6 +216,21 @@ def login(
         )
         db.commit()
         raise Forbidden("this account is deactivated: ask an administrator")
+
+    if needs_totp(user) and totp_step is None:
+        record_audit(
+            db,
+            actor=user,
+            action="auth.login",
+            object_type="user",
+            object_id=user.id,
+            outcome="denied",
+            detail={"reason": "one-time code missing"},
+        )
+        db.commit()
+        raise InvalidInput("totp_code", "required: this account signs in with a one-time code")
+    if totp_step is not None:
+        user.totp_last_step = totp_step
 
     throttle.succeed(name_key)
     user.failed_logins = 0
@@ -247,7 +283,9 @@ def change_password(
     """Change one's own password (the current one is required); other browser sessions end."""
     user = principal.user
     if not verify_password(hasher, user.password_hash, body.current_password):
-        raise InvalidInput("current_password", "is wrong")
+        # 403, not 422: the request is well formed, the caller just cannot prove who they are
+        # (and not 401, which would sign the browser out).
+        raise Forbidden("current_password is wrong: the password was not changed")
     problem = password_problem(body.new_password, username=user.username)
     if problem:
         raise InvalidInput("new_password", problem)

@@ -2,7 +2,8 @@
 deactivate, reset the password, delete.
 
 A user who has run training sessions cannot be deleted (their records name them): deactivate
-instead. The last active admin cannot be demoted, deactivated or deleted. Deactivating a user
+instead. The last active admin cannot be demoted, deactivated or deleted, and no admin can do
+that to their own account (another admin can). Deactivating a user
 or resetting their password ends their browser sessions at once (their API tokens stop working
 while they are deactivated).
 """
@@ -18,6 +19,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.api.deps import AdminUser, IdPath, Pagination, PasswordHasherDep, SessionDep
+from backend.api.routes.totp import clear_totp
 from backend.audit import record_audit
 from backend.errors import Conflict, InvalidInput, NotFound
 from backend.models import Role, TrainingSession, User
@@ -97,6 +99,12 @@ def _other_active_admins(db: Session, user: User) -> int:
     return int(count or 0)
 
 
+def _guard_self(admin: User, user: User, what: str) -> None:
+    # An admin who locks themselves out may leave the clinic without one; another admin can.
+    if admin.id == user.id:
+        raise Conflict(f"you cannot {what} your own account: ask another admin")
+
+
 def _guard_last_admin(db: Session, user: User, what: str) -> None:
     if user.role == "admin" and user.active and _other_active_admins(db, user) == 0:
         raise Conflict(f"cannot {what} the last active admin: make another admin first")
@@ -168,8 +176,10 @@ def update_user(user_id: IdPath, body: UserUpdate, admin: AdminUser, db: Session
     if changes.get("display_name") is None:
         changes.pop("display_name", None)
     if "role" in changes and changes["role"] != "admin":
+        _guard_self(admin, user, "demote")
         _guard_last_admin(db, user, "demote")
     if changes.get("active") is False:
+        _guard_self(admin, user, "deactivate")
         _guard_last_admin(db, user, "deactivate")
     changed = sorted(key for key, value in changes.items() if getattr(user, key) != value)
     for key in changed:
@@ -221,10 +231,24 @@ def reset_password(
     return PasswordResetDone(password=generated)
 
 
+@router.delete("/{user_id}/totp", status_code=status.HTTP_204_NO_CONTENT)
+def remove_totp(user_id: IdPath, admin: AdminUser, db: SessionDep) -> None:
+    """Take another user's second factor off (they lost their phone); they enrol again."""
+    user = get_user(db=db, user_id=user_id)
+    _guard_self(admin, user, "remove the second factor of")
+    if user.totp_secret is None and not user.totp_enabled:
+        return
+    clear_totp(user)
+    end_user_sessions(db, user_id=user.id)
+    record_audit(db, actor=admin, action="user.totp_remove", object_type="user", object_id=user.id)
+    db.commit()
+
+
 @router.delete("/{user_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_user(user_id: IdPath, admin: AdminUser, db: SessionDep) -> None:
     """Delete a user who never ran a session (else 409: deactivate them instead)."""
     user = get_user(db=db, user_id=user_id)
+    _guard_self(admin, user, "delete")
     _guard_last_admin(db, user, "delete")
     sessions = db.scalar(
         select(func.count())

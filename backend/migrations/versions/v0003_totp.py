@@ -1,0 +1,34 @@
+"""TOTP second factor on users: secret, enabled flag, last used time step.
+
+Revision ID: accounts_docs_totp (alembic refuses "-" in revision ids)
+Revises: 0002
+Create Date: 2026-12-19 21:00:00
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import sqlalchemy as sa
+from alembic import op
+
+revision: str = "accounts_docs_totp"
+down_revision: str | None = "0002"
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
+
+
+def upgrade() -> None:
+    with op.batch_alter_table("users") as batch:
+        batch.add_column(sa.Column("totp_secret", sa.String(length=64), nullable=True))
+        batch.add_column(
+            sa.Column("totp_enabled", sa.Boolean(), server_default=sa.false(), nullable=False)
+        )
+        batch.add_column(sa.Column("totp_last_step", sa.BigInteger(), nullable=True))
+
+
+def downgrade() -> None:
+    with op.batch_alter_table("users") as batch:
+        batch.drop_column("totp_last_step")
+        batch.drop_column("totp_enabled")
+        batch.drop_column("totp_secret")
