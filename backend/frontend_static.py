@@ -26,7 +26,7 @@ logger = logging.getLogger(__name__)
 DEFAULT_DIST_DIR: Final = Path(__file__).resolve().parent.parent / "frontend" / "dist"
 """Where ``npm run build`` in ``frontend/`` puts the UI."""
 
-CLIENT_ROUTES: Final = frozenset({"", "login", "subjects", "sessions", "admin"})
+CLIENT_ROUTES: Final = frozenset({"", "login", "subjects", "sessions", "admin", "account"})
 """First path segments the UI routes itself (frontend/src/App.tsx)."""
 
 ASSET_CACHE: Final = "public, max-age=31536000, immutable"

@@ -14,6 +14,7 @@ import {
 } from "./lib/auth";
 import { isActive, useRobotLinks } from "./lib/robots";
 import { linkClick, match, navigate, useLocation } from "./lib/router";
+import { AccountPage } from "./pages/Account";
 import { AdminPage } from "./pages/Admin";
 import { LiveSessionPage } from "./pages/LiveSession";
 import { LoginPage } from "./pages/Login";
@@ -44,6 +45,7 @@ function Route({ path }: { path: string }) {
     return <QuestionnairePage sessionId={Number(params.id)} />;
   if ((params = match("/sessions/:id/report", path))) return <ReportPage sessionId={Number(params.id)} />;
   if (path === "/admin") return <AdminPage />;
+  if (path === "/account") return <AccountPage />;
   return (
     <main class="page">
       <h1>Page not found</h1>
@@ -87,6 +89,7 @@ function Header({ path }: { path: string }) {
     { href: "/participation", label: "Models" },
     ...(canRunSessions(user) ? [{ href: "/sessions/new", label: "Plan a session" }] : []),
     ...(user?.role === "admin" ? [{ href: "/admin", label: "Admin" }] : []),
+    { href: "/account", label: "Account" },
   ];
   return (
     <header class="app-header">
@@ -130,7 +133,10 @@ export function App() {
       navigate(`/login?next=${encodeURIComponent(next)}`, true);
     } else if (user && path === "/login") {
       const next = new URLSearchParams(location.search).get("next");
-      navigate(next && next.startsWith("/") && !next.startsWith("//") ? next : "/subjects", true);
+      // A sign-out's own navigation to /login can race this effect and leave ?next=/login:
+      // going "next" there would keep a signed-in user on the login page.
+      const usable = next && next.startsWith("/") && !next.startsWith("//") && !next.startsWith("/login");
+      navigate(usable ? next : "/subjects", true);
     }
   }, [user, checked, path]);
 

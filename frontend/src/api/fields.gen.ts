@@ -99,6 +99,13 @@ export const FIELDS = {
         "maxLength": 256,
         "title": "Password"
       },
+      "totp_code": {
+        "nullable": true,
+        "type": "string",
+        "pattern": "^[0-9]{6}$",
+        "description": "the 6-digit one-time code, for an account with a second factor",
+        "title": "Totp Code"
+      },
       "username": {
         "nullable": false,
         "type": "string",
@@ -195,8 +202,9 @@ export const FIELDS = {
       "new_password": {
         "nullable": false,
         "type": "string",
-        "minLength": 1,
+        "minLength": 12,
         "maxLength": 256,
+        "description": "12 to 256 characters, not a common one",
         "title": "New Password"
       }
     }
@@ -207,7 +215,7 @@ export const FIELDS = {
       "password": {
         "nullable": true,
         "type": "string",
-        "minLength": 1,
+        "minLength": 12,
         "maxLength": 256,
         "description": "omit to have a strong password generated and returned once",
         "title": "Password"
@@ -1101,6 +1109,55 @@ export const FIELDS = {
       }
     }
   },
+  "TotpDisable": {
+    "required": [
+      "code",
+      "current_password"
+    ],
+    "properties": {
+      "code": {
+        "nullable": false,
+        "type": "string",
+        "pattern": "^[0-9]{6}$",
+        "title": "Code"
+      },
+      "current_password": {
+        "nullable": false,
+        "type": "string",
+        "minLength": 1,
+        "maxLength": 256,
+        "title": "Current Password"
+      }
+    }
+  },
+  "TotpEnable": {
+    "required": [
+      "code"
+    ],
+    "properties": {
+      "code": {
+        "nullable": false,
+        "type": "string",
+        "pattern": "^[0-9]{6}$",
+        "description": "a code the authenticator app shows now",
+        "title": "Code"
+      }
+    }
+  },
+  "TotpSetupRequest": {
+    "required": [
+      "current_password"
+    ],
+    "properties": {
+      "current_password": {
+        "nullable": false,
+        "type": "string",
+        "minLength": 1,
+        "maxLength": 256,
+        "title": "Current Password"
+      }
+    }
+  },
   "TrajectorySpec": {
     "required": [
       "kind"
@@ -1192,7 +1249,7 @@ export const FIELDS = {
       "password": {
         "nullable": true,
         "type": "string",
-        "minLength": 1,
+        "minLength": 12,
         "maxLength": 256,
         "description": "omit to have a strong password generated and returned once",
         "title": "Password"

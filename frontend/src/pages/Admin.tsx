@@ -7,6 +7,7 @@ import { useState } from "preact/hooks";
 import { api } from "../api/client";
 import type { Role } from "../api/types";
 import { ErrorNotice } from "../components/ErrorNotice";
+import { Secret } from "../components/Secret";
 import { useAuth } from "../lib/auth";
 import { field, textProblem } from "../lib/fields";
 import { dateTime } from "../lib/format";
@@ -14,19 +15,6 @@ import { useRobotLinks } from "../lib/robots";
 import { useAction, useApi } from "../lib/useApi";
 
 const ROLES = (field("UserCreate", "role").enum ?? ["admin", "therapist", "researcher"]) as Role[];
-
-function Secret({ label, value, onDone }: { label: string; value: string; onDone: () => void }) {
-  return (
-    <div class="secret" role="status" data-testid="secret">
-      <p><strong>{label}</strong> — shown this once: copy it now.</p>
-      <code class="secret-value">{value}</code>
-      <div>
-        <button type="button" onClick={() => void navigator.clipboard?.writeText(value)}>Copy</button>{" "}
-        <button type="button" onClick={onDone}>Done</button>
-      </div>
-    </div>
-  );
-}
 
 function Users() {
   const { user: me } = useAuth();

@@ -1,6 +1,10 @@
-/** Sign-in: username and password; the API's refusal (wrong password, lockout) shown as it is. */
+/**
+ * Sign-in: username and password; the API's refusal (wrong password, lockout) shown as it is.
+ * An account with a second factor is asked for its one-time code when the API names
+ * `totp_code` as missing; the code field then stays until the sign-in succeeds.
+ */
 import { useState } from "preact/hooks";
-import { api } from "../api/client";
+import { ApiError, api } from "../api/client";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { setUser, takeSignOutReason } from "../lib/auth";
 import { useAction } from "../lib/useApi";
@@ -8,15 +12,28 @@ import { useAction } from "../lib/useApi";
 export function LoginPage() {
   const [username, setUsername] = useState("");
   const [password, setPassword] = useState("");
+  const [code, setCode] = useState("");
+  const [needsCode, setNeedsCode] = useState(false);
   const [reason] = useState(takeSignOutReason);
   const action = useAction();
 
   const submit = (event: Event) => {
     event.preventDefault();
     void action.run(async () => {
-      const user = await api.post("/api/v1/auth/login", { body: { username, password } });
-      setPassword("");
-      setUser(user);
+      try {
+        const body = needsCode ? { username, password, totp_code: code } : { username, password };
+        const user = await api.post("/api/v1/auth/login", { body });
+        setPassword("");
+        setCode("");
+        setUser(user);
+      } catch (exc) {
+        if (exc instanceof ApiError && "totp_code" in exc.fieldMessages()) {
+          setNeedsCode(true);
+          if (!needsCode) return; // first ask: show the field rather than an error
+        }
+        if (needsCode) setCode("");
+        throw exc;
+      }
     });
   };
 
@@ -50,6 +67,24 @@ export function LoginPage() {
             onInput={(e) => setPassword((e.currentTarget as HTMLInputElement).value)}
           />
         </div>
+        {needsCode ? (
+          <div class="field">
+            <label for="login-code">One-time code</label>
+            <input
+              id="login-code"
+              name="totp_code"
+              inputMode="numeric"
+              autocomplete="one-time-code"
+              pattern="[0-9]{6}"
+              maxLength={6}
+              required
+              autoFocus
+              value={code}
+              onInput={(e) => setCode((e.currentTarget as HTMLInputElement).value.trim())}
+            />
+            <div class="help">The 6-digit code your authenticator app shows now.</div>
+          </div>
+        ) : null}
         <ErrorNotice error={action.error} action="sign in" />
         <button type="submit" class="primary big" disabled={action.busy}>
           {action.busy ? "Signing in…" : "Sign in"}
