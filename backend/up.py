@@ -339,7 +339,9 @@ def _banner(options: UpOptions, setup: Bootstrap) -> str:
     lines = [f"HE-LRR Studio is running at {url}"]
     if setup.admin_password is not None:
         lines.append(f"  demo admin: {setup.admin_username} / {setup.admin_password}")
-        lines.append("  (the password is shown this once: change it after signing in)")
+        lines.append(
+            f"  (the password is shown this once: change it after signing in, at {url}account)"
+        )
     else:
         lines.append(f"  sign in with your account (the demo admin {DEMO_ADMIN!r} was made on the "
                      "first run)")  # fmt: skip

@@ -17,7 +17,11 @@ MAX_TOKEN_DAYS = 366
 
 
 class LoginRequest(RequestModel):
-    username: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=64)]
+    # Stripped before the length check: the pattern states that blanks alone are no username.
+    username: Annotated[
+        str,
+        StringConstraints(strip_whitespace=True, min_length=1, max_length=64, pattern=r"\S"),
+    ]
     # Not stripped: a password is taken exactly as typed.
     password: Annotated[
         str, StringConstraints(strip_whitespace=False, min_length=1, max_length=256)

@@ -1,7 +1,9 @@
-"""Property test of the whole HTTP API against its own OpenAPI document (schemathesis).
+"""Property test of the whole HTTP API against its own OpenAPI document (schemathesis), in
+process on PostgreSQL, for what only it refuses (out-of-range integers, NUL characters).
 
-Every operation gets 50 generated requests on SQLite (10 on PostgreSQL, for what only it
-refuses), authenticated as an admin with a personal API token. No response may be a 5xx and
+The full run — every check, 50 cases per operation, the stateful phase — goes against a live
+``helrr serve`` on SQLite in ``test_openapi_live.py``; this one keeps 10 cases per operation,
+authenticated as an admin with a personal API token. No response may be a 5xx and
 every response must match the documented schema (status code, content type, body). Before each
 request the admin is made an active admin again, with a working token, because the generated
 requests themselves may revoke the token, demote, deactivate or delete the account (once they
@@ -58,13 +60,6 @@ def _fuzz_app(
 
 
 @pytest.fixture
-def sqlite_app(
-    _sqlite_database: str, _cleaning_engines: dict[str, Engine], tmp_path: Path, clock: FakeClock
-) -> Iterator[FastAPI]:
-    yield from _fuzz_app(_sqlite_database, _cleaning_engines, tmp_path / "data", clock)
-
-
-@pytest.fixture
 def postgres_app(
     _postgres_database: str,
     _cleaning_engines: dict[str, Engine],
@@ -115,18 +110,8 @@ class AdminCredentials:
 
 
 @pytest.fixture
-def sqlite_admin(sqlite_app: FastAPI) -> AdminCredentials:
-    return AdminCredentials(sqlite_app)
-
-
-@pytest.fixture
 def postgres_admin(postgres_app: FastAPI) -> AdminCredentials:
     return AdminCredentials(postgres_app)
-
-
-@pytest.fixture
-def sqlite_schema(sqlite_app: FastAPI) -> schemathesis.BaseSchema:
-    return schemathesis.openapi.from_asgi("/api/v1/openapi.json", sqlite_app)
 
 
 @pytest.fixture
@@ -140,14 +125,6 @@ HEALTH_CHECKS = [
     HealthCheck.filter_too_much,
     HealthCheck.data_too_large,
 ]
-
-
-@schemathesis.pytest.from_fixture("sqlite_schema").parametrize()
-@settings(max_examples=50, deadline=None, suppress_health_check=HEALTH_CHECKS)
-def test_api_conforms_to_its_schema_on_sqlite(
-    case: schemathesis.Case, sqlite_admin: AdminCredentials
-) -> None:
-    case.call_and_validate(headers=sqlite_admin.fresh_headers(), checks=CHECKS)
 
 
 @pytest.mark.postgres

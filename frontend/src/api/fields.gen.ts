@@ -111,6 +111,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 64,
+        "pattern": "\\S",
         "title": "Username"
       }
     }
