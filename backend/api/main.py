@@ -23,6 +23,7 @@ from backend.api.routes import (
     sessions,
     subjects,
     telemetry,
+    totp,
     users,
 )
 from backend.errors import ErrorBody, InternalErrorBody
@@ -42,6 +43,7 @@ COMMON_ERRORS: dict[int | str, dict[str, Any]] = {
 api_router = APIRouter(dependencies=[Depends(check_query_text)])
 api_router.include_router(health.router)
 api_router.include_router(auth.router, responses=COMMON_ERRORS)
+api_router.include_router(totp.router, responses=COMMON_ERRORS)
 api_router.include_router(users.router, responses=COMMON_ERRORS)
 api_router.include_router(subjects.router, responses=COMMON_ERRORS)
 api_router.include_router(care_team.router, responses=COMMON_ERRORS)

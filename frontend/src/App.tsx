@@ -16,6 +16,7 @@ import {
 import { LatchNotice } from "./components/RobotState";
 import { isActive, isLatched, useLiveState } from "./lib/robots";
 import { linkClick, match, navigate, useLocation } from "./lib/router";
+import { AccountPage } from "./pages/Account";
 import { ROUTES, type RoutePattern } from "./routes";
 import { AdminPage } from "./pages/Admin";
 import { AuditLogPage } from "./pages/AuditLog";
@@ -50,6 +51,7 @@ const PAGES: Record<Exclude<RoutePattern, "/login">, (params: Params) => VNode> 
   "/sessions/:id/report": (p) => <ReportPage sessionId={Number(p.id)} />,
   "/admin": () => <AdminPage />,
   "/audit": () => <AuditLogPage />,
+  "/account": () => <AccountPage />,
 };
 
 function Route({ path }: { path: string }) {
@@ -103,6 +105,7 @@ function Header({ path }: { path: string }) {
     { href: "/participation", label: "Models" },
     ...(canRunSessions(user) ? [{ href: "/sessions/new", label: "Plan a session" }] : []),
     ...(user?.role === "admin" ? [{ href: "/admin", label: "Admin" }, { href: "/audit", label: "Audit log" }] : []),
+    { href: "/account", label: "Account" },
   ];
   return (
     <header class="app-header">
@@ -147,7 +150,10 @@ export function App() {
       navigate(`/login?next=${encodeURIComponent(next)}`, true);
     } else if (user && path === "/login") {
       const next = new URLSearchParams(location.search).get("next");
-      navigate(next && next.startsWith("/") && !next.startsWith("//") ? next : "/subjects", true);
+      // A sign-out's own navigation to /login can race this effect and leave ?next=/login:
+      // going "next" there would keep a signed-in user on the login page.
+      const usable = next && next.startsWith("/") && !next.startsWith("//") && !next.startsWith("/login");
+      navigate(usable ? next : "/subjects", true);
     }
   }, [user, checked, path]);
 

@@ -20,6 +20,7 @@ export const ROUTES = [
   "/sessions/:id/report",
   "/admin",
   "/audit",
+  "/account",
 ] as const;
 
 export type RoutePattern = (typeof ROUTES)[number];

@@ -62,7 +62,8 @@ class Rig:
         self.events: list[object] = []
 
     async def ready(self) -> None:
-        await self.loop.run(until=lambda: self.loop.state is State.READY, max_ticks=500)  # arming waits for on-time ticks
+        # Arming waits for on-time ticks (controller.arming).
+        await self.loop.run(until=lambda: self.loop.state is State.READY, max_ticks=500)
         assert self.loop.state is State.READY
 
     def drain(self) -> list[object]:

@@ -53,10 +53,16 @@ from backend.security import (
 )
 from backend.settings import Settings
 from backend.throttle import Wait
+from backend.totp import matching_step
 
 logger = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/auth", tags=["auth"])
+
+
+def needs_totp(user: User) -> bool:
+    """Whether ``user`` signs in with a one-time code as well as the password."""
+    return user.totp_enabled and user.totp_secret is not None
 
 
 def _wait_text(seconds: float) -> str:
@@ -147,7 +153,16 @@ def login(
 
     # An unknown user costs one hash too, so timing does not reveal which usernames exist.
     stored_hash = user.password_hash if user is not None else request.app.state.dummy_password_hash
-    if user is None or not verify_password(hasher, stored_hash, body.password):
+    password_ok = user is not None and verify_password(hasher, stored_hash, body.password)
+    # A wrong one-time code counts as a failed sign-in, like a wrong password.
+    totp_step = None
+    totp_wrong = False
+    if password_ok and user is not None and needs_totp(user) and body.totp_code is not None:
+        totp_step = matching_step(
+            str(user.totp_secret), body.totp_code, now=now, last_step=user.totp_last_step
+        )
+        totp_wrong = totp_step is None
+    if user is None or not password_ok or totp_wrong:
         wait, failures = throttle.fail(account=account, address=address, now_s=now_s)
         record_audit(
             db,
@@ -156,7 +171,11 @@ def login(
             object_type="user",
             object_id=user.id if user is not None else None,
             outcome="denied",
-            detail={"reason": "unknown user" if user is None else "wrong password"},
+            detail={
+                "reason": "unknown user"
+                if user is None
+                else ("wrong one-time code" if totp_wrong else "wrong password")
+            },
         )
         if user is not None:
             user.failed_logins = failures
@@ -175,6 +194,8 @@ def login(
         db.commit()
         if wait is not None:
             raise TooManyRequests(_wait_message(wait), retry_after_s=wait.seconds)
+        if totp_wrong:
+            raise Unauthorized("wrong or already used one-time code")
         raise Unauthorized("wrong username or password")
 
     if not user.active:
@@ -189,6 +210,21 @@ def login(
         )
         db.commit()
         raise Forbidden("this account is deactivated: ask an administrator")
+
+    if needs_totp(user) and totp_step is None:
+        record_audit(
+            db,
+            actor=user,
+            action="auth.login",
+            object_type="user",
+            object_id=user.id,
+            outcome="denied",
+            detail={"reason": "one-time code missing"},
+        )
+        db.commit()
+        raise InvalidInput("totp_code", "required: this account signs in with a one-time code")
+    if totp_step is not None:
+        user.totp_last_step = totp_step
 
     throttle.succeed(account=account, address=address)
     user.failed_logins = 0
@@ -241,7 +277,9 @@ def change_password(
     """Change one's own password (the current one is required); other browser sessions end."""
     user = principal.user
     if not verify_password(hasher, user.password_hash, body.current_password):
-        raise InvalidInput("current_password", "is wrong")
+        # 403, not 422: the request is well formed, the caller just cannot prove who they are
+        # (and not 401, which would sign the browser out).
+        raise Forbidden("current_password is wrong: the password was not changed")
     problem = password_problem(body.new_password, username=user.username)
     if problem:
         raise InvalidInput("new_password", problem)

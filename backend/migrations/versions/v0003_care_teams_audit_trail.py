@@ -13,7 +13,7 @@
   the head and any update that moves the head's count backwards, for every role that is not
   a superuser disabling triggers on purpose.
 
-Revision ID: care_audit_care_teams
+Revision ID: 0003
 Revises: 0002
 """
 
@@ -26,7 +26,7 @@ from alembic import op
 
 from backend.audit_chain import GENESIS_HASH, ChainRow, row_hash
 
-revision: str = "care_audit_care_teams"
+revision: str = "0003"
 down_revision: str | None = "0002"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None

@@ -189,6 +189,66 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/auth/totp/disable": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Disable Totp
+         * @description Remove one's own second factor (the password and a current code are required).
+         */
+        post: operations["disable_totp_api_v1_auth_totp_disable_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/auth/totp/enable": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Enable Totp
+         * @description Confirm the secret of ``setup`` with a current code; sign-in asks for codes from now.
+         */
+        post: operations["enable_totp_api_v1_auth_totp_enable_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/auth/totp/setup": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Setup Totp
+         * @description Start enrolment: a new secret and its QR code (shown once; in force after ``enable``).
+         */
+        post: operations["setup_totp_api_v1_auth_totp_setup_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/fhir/Questionnaire/helrr-participation": {
         parameters: {
             query?: never;
@@ -1198,6 +1258,26 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/users/{user_id}/totp": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        post?: never;
+        /**
+         * Remove Totp
+         * @description Take another user's second factor off (they lost their phone); they enrol again.
+         */
+        delete: operations["remove_totp_api_v1_users__user_id__totp_delete"];
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/users/{user_id}/unlock": {
         parameters: {
             query?: never;
@@ -1520,6 +1600,11 @@ export interface components {
         LoginRequest: {
             /** Password */
             password: string;
+            /**
+             * Totp Code
+             * @description the 6-digit one-time code, for an account with a second factor
+             */
+            totp_code?: string | null;
             /** Username */
             username: string;
         };
@@ -1710,7 +1795,10 @@ export interface components {
         PasswordChange: {
             /** Current Password */
             current_password: string;
-            /** New Password */
+            /**
+             * New Password
+             * @description 12 to 256 characters, not a common one
+             */
             new_password: string;
         };
         /** PasswordReset */
@@ -2916,6 +3004,47 @@ export interface components {
             /** Items */
             items: components["schemas"]["TokenPublic"][];
         };
+        /** TotpDisable */
+        TotpDisable: {
+            /** Code */
+            code: string;
+            /** Current Password */
+            current_password: string;
+        };
+        /** TotpEnable */
+        TotpEnable: {
+            /**
+             * Code
+             * @description a code the authenticator app shows now
+             */
+            code: string;
+        };
+        /**
+         * TotpSetup
+         * @description A new secret, not in force until a code confirms it (POST /auth/totp/enable).
+         */
+        TotpSetup: {
+            /**
+             * Otpauth Uri
+             * @description the otpauth://totp/… URI the QR code holds
+             */
+            otpauth_uri: string;
+            /**
+             * Qr Svg
+             * @description the QR code, an SVG data: URI for an <img>
+             */
+            qr_svg: string;
+            /**
+             * Secret
+             * @description base32, for typing into an authenticator app by hand
+             */
+            secret: string;
+        };
+        /** TotpSetupRequest */
+        TotpSetupRequest: {
+            /** Current Password */
+            current_password: string;
+        };
         /**
          * TrajectorySpec
          * @description The reference path in the sagittal plane, {O-XYZ} mm (DESIGN.md §5).
@@ -3035,6 +3164,11 @@ export interface components {
              * @enum {string}
              */
             role: "admin" | "therapist" | "researcher";
+            /**
+             * Totp Enabled
+             * @description signs in with a one-time code as well
+             */
+            totp_enabled: boolean;
             /** Username */
             username: string;
         };
@@ -3066,6 +3200,11 @@ export interface components {
              * @enum {string}
              */
             role: "admin" | "therapist" | "researcher";
+            /**
+             * Totp Enabled
+             * @description signs in with a one-time code as well
+             */
+            totp_enabled: boolean;
             /** Username */
             username: string;
         };
@@ -3115,7 +3254,7 @@ export interface operations {
                 actor?: string | null;
                 /** @description at or after; a time without zone is UTC */
                 from?: string | null;
-                /** @description rows per page; default and maximum from settings */
+                /** @description rows per page: at most 200, 50 when omitted */
                 limit?: number | null;
                 /** @description rows to skip */
                 offset?: number;
@@ -3958,6 +4097,290 @@ export interface operations {
                     [name: string]: unknown;
                 };
                 content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    disable_totp_api_v1_auth_totp_disable_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["TotpDisable"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            204: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    enable_totp_api_v1_auth_totp_enable_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["TotpEnable"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            204: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    setup_totp_api_v1_auth_totp_setup_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["TotpSetupRequest"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["TotpSetup"];
+                };
             };
             /** @description malformed request (e.g. a body that is not JSON) */
             400: {
@@ -4892,7 +5315,7 @@ export interface operations {
     list_robots_api_v1_robots_get: {
         parameters: {
             query?: {
-                /** @description rows per page; default and maximum from settings */
+                /** @description rows per page: at most 200, 50 when omitted */
                 limit?: number | null;
                 /** @description rows to skip */
                 offset?: number;
@@ -5649,7 +6072,7 @@ export interface operations {
             query?: {
                 /** @description sessions started (or planned) at or after; a date means its start, a time without zone is UTC */
                 from?: string | null;
-                /** @description rows per page; default and maximum from settings */
+                /** @description rows per page: at most 200, 50 when omitted */
                 limit?: number | null;
                 mode?: ("motomed" | "cpm") | null;
                 /** @description rows to skip */
@@ -6514,7 +6937,7 @@ export interface operations {
     list_parameter_changes_api_v1_sessions__session_id__parameter_changes_get: {
         parameters: {
             query?: {
-                /** @description rows per page; default and maximum from settings */
+                /** @description rows per page: at most 200, 50 when omitted */
                 limit?: number | null;
                 /** @description rows to skip */
                 offset?: number;
@@ -7194,7 +7617,7 @@ export interface operations {
     list_safety_events_api_v1_sessions__session_id__safety_events_get: {
         parameters: {
             query?: {
-                /** @description rows per page; default and maximum from settings */
+                /** @description rows per page: at most 200, 50 when omitted */
                 limit?: number | null;
                 /** @description rows to skip */
                 offset?: number;
@@ -7775,7 +8198,7 @@ export interface operations {
             query?: {
                 /** @description list erased subjects too */
                 include_erased?: boolean;
-                /** @description rows per page; default and maximum from settings */
+                /** @description rows per page: at most 200, 50 when omitted */
                 limit?: number | null;
                 /** @description rows to skip */
                 offset?: number;
@@ -9214,7 +9637,7 @@ export interface operations {
     list_users_api_v1_users_get: {
         parameters: {
             query?: {
-                /** @description rows per page; default and maximum from settings */
+                /** @description rows per page: at most 200, 50 when omitted */
                 limit?: number | null;
                 /** @description rows to skip */
                 offset?: number;
@@ -9713,6 +10136,98 @@ export interface operations {
                 content: {
                     "application/json": components["schemas"]["PasswordResetDone"];
                 };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    remove_totp_api_v1_users__user_id__totp_delete: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                user_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            204: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
             };
             /** @description malformed request (e.g. a body that is not JSON) */
             400: {
