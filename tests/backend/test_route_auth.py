@@ -193,6 +193,7 @@ SUBJECT_ROUTES: dict[tuple[str, str], str] = {
     ("GET", "/api/v1/sessions/{session_id}/export.csv"): OPEN,
     ("GET", "/api/v1/sessions/{session_id}/export.json"): OPEN,
     ("GET", "/api/v1/sessions/{session_id}/fhir"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/export.parquet"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/start"): TEAM,
     ("POST", "/api/v1/sessions/{session_id}/pause"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/resume"): TEAM,

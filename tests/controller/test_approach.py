@@ -168,7 +168,8 @@ def test_the_reference_runs_on_the_segment_from_the_pedal_to_the_start(
     )
     # Moving along it, toward the start of the path.
     speed = math.hypot(*velocity)
-    if speed > 0:
+    # Below a nanometre per second the direction is rounding noise (t near 0 is denormal).
+    if speed > 1e-9:
         cos = sum(v * u for v, u in zip(velocity, plan.unit, strict=True)) / speed
         assert cos == pytest.approx(1.0)
     assert plan.reference(0.0)[0] == pytest.approx(start)

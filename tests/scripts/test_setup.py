@@ -148,9 +148,10 @@ def test_setup_for_up_installs_no_test_tools_and_says_little(sandbox: Path) -> N
     # The machine's pip-config noise is gone; a real warning still shows.
     assert "is ignored" not in result.stderr
     assert "WARNING: a real warning" in result.stderr
-    # A second run has nothing to do and prints nothing.
+    # A second run has nothing to do and prints nothing (the compiled core's own stamp check
+    # runs every time and builds nothing when its sources did not change).
     again, calls = _run(sandbox)
-    assert again.returncode == 0 and again.stdout == "" and calls == []
+    assert again.returncode == 0 and again.stdout == "" and _installs(calls) == []
 
 
 def test_setup_for_the_tests_adds_the_dev_extras_and_chromium_after_the_lock(
@@ -172,7 +173,11 @@ def test_setup_for_the_tests_adds_the_dev_extras_and_chromium_after_the_lock(
     assert len(result.stdout.splitlines()) <= 3, result.stdout
     # Installed for the tests, the packages also serve ./scripts/up: no reinstall.
     _, calls = _run(sandbox)
-    assert calls == []
+    assert _installs(calls) == []
+
+
+def _installs(calls: list[str]) -> list[str]:
+    return [call for call in calls if "scripts/build_core.py" not in call]
 
 
 def test_setup_refuses_an_unknown_option(sandbox: Path) -> None:
