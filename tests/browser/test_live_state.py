@@ -210,7 +210,8 @@ def test_an_injected_fault_shows_everywhere_and_resets_without_a_reload(
     assert answer["ok"], answer
     banner = page.get_by_test_id("banner-latched")
     expect(banner).to_contain_text("FAULT", timeout=PUSH_MS)
-    expect(banner).to_contain_text("drive reports a fault")
+    # The cause in plain words (controller/safety_texts.py), not the technical code.
+    expect(banner).to_contain_text("Drive fault — A motor drive reported a fault")
     expect(start_button(page)).to_be_disabled()
     shot(page, "live-state-01-idle-fault")
 
@@ -222,7 +223,7 @@ def test_an_injected_fault_shows_everywhere_and_resets_without_a_reload(
     expect(badge).not_to_have_class(re.compile(r"\brobot-online\b"))
     expect(page.get_by_test_id("setup-problems")).to_contain_text("reset it first")
     latch = page.get_by_role("main").get_by_test_id(f"latch-{ROBOT_NAME}")
-    expect(latch).to_contain_text("drive reports a fault")
+    expect(latch).to_contain_text("Drive fault — A motor drive reported a fault")
     shot(page, "live-state-02-plan-fault")
     latch.get_by_role("button", name="Reset the robot").click()
     expect(badge).to_contain_text("ready", timeout=30_000)

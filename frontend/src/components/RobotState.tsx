@@ -33,7 +33,8 @@ export function latchCause(robot: RobotPresence | undefined): string {
   if (!cause) return robot?.state === "estop" ? "the emergency stop was pressed" : "the cause was not reported";
   // The backend's plain words first (controller/safety_texts.py); the code stays in the record.
   const text = (cause as { text?: { title?: string; happened?: string } }).text;
-  if (text?.title) return text.happened ? `${text.title} — ${text.happened}` : text.title;
+  // The sentence's own full stop goes: the notice adds its own after the cause.
+  if (text?.title) return text.happened ? `${text.title} — ${text.happened.replace(/\.\s*$/, "")}` : text.title;
   return cause.message || cause.kind;
 }
 
