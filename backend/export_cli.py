@@ -15,8 +15,14 @@ import json
 import os
 import sys
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session
+
+    from backend.settings import Settings
 
 
 def add_commands(subparsers: Any) -> None:
@@ -44,30 +50,43 @@ def _fail(message: str) -> int:
     return 1
 
 
+@contextmanager
+def _database() -> Iterator[tuple[Session, Settings]]:
+    """A session on the settings' database, refused while it is behind the migrations
+    (``DatabaseError``, reported by the caller in one line)."""
+    from backend.db import check_migrations_current, make_engine, make_session_factory  # noqa: PLC0415
+    from backend.settings import Settings  # noqa: PLC0415
+
+    settings = Settings()
+    engine = make_engine(settings.database_url)
+    try:
+        check_migrations_current(engine)
+        with make_session_factory(engine)() as db:
+            yield db, settings
+    finally:
+        engine.dispose()
+
+
+def _checked_out(path: str) -> Path:
+    out = Path(path)
+    if out.is_dir():
+        raise ValueError(f"--out: {out} is a folder; name the file to write")
+    return out
+
+
 def _export_fhir(args: argparse.Namespace) -> int:
     import datetime as dt  # noqa: PLC0415
 
     import sqlalchemy as sa  # noqa: PLC0415
 
     from backend.audit import SYSTEM_ACTOR, record_audit  # noqa: PLC0415
-    from backend.db import (  # noqa: PLC0415
-        DatabaseError,
-        check_migrations_current,
-        make_engine,
-        make_session_factory,
-    )
+    from backend.db import DatabaseError  # noqa: PLC0415
     from backend.fhir_records import subject_fhir  # noqa: PLC0415
     from backend.models import Subject  # noqa: PLC0415
-    from backend.settings import Settings  # noqa: PLC0415
 
-    out = Path(args.out)
-    if out.is_dir():
-        raise ValueError(f"--out: {out} is a folder; name the file to write")
-    settings = Settings()
-    engine = make_engine(settings.database_url)
+    out = _checked_out(args.out)
     try:
-        check_migrations_current(engine)
-        with make_session_factory(engine)() as db:
+        with _database() as (db, settings):
             subject = db.scalar(sa.select(Subject).where(Subject.code == args.subject))
             if subject is None:
                 raise ValueError(f"--subject: no subject with code {args.subject!r}")
@@ -76,10 +95,7 @@ def _export_fhir(args: argparse.Namespace) -> int:
                                   now=dt.datetime.now(dt.UTC))  # fmt: skip
             text = json.dumps(bundle, ensure_ascii=False, indent=1)
             try:
-                out.parent.mkdir(parents=True, exist_ok=True)
-                partial = out.with_name(out.name + ".part")
-                partial.write_text(text, encoding="utf-8")
-                partial.replace(out)
+                _write_atomically(out, iter([text.encode("utf-8")]))
             except OSError as exc:
                 return _fail(f"--out: cannot write {out}: {exc.strerror or exc}")
             record_audit(db, actor=SYSTEM_ACTOR, action="export.fhir", object_type="subject",
@@ -88,8 +104,6 @@ def _export_fhir(args: argparse.Namespace) -> int:
             db.commit()
     except DatabaseError as exc:
         return _fail(str(exc))
-    finally:
-        engine.dispose()
     print(f"wrote {out}: {len(bundle['entry'])} resources of subject {args.subject}")
     return 0
 
@@ -115,25 +129,14 @@ def _write_atomically(out: Path, pieces: Iterator[bytes]) -> int:
 
 def _export_parquet(args: argparse.Namespace) -> int:
     from backend.audit import SYSTEM_ACTOR, record_audit  # noqa: PLC0415
-    from backend.db import (  # noqa: PLC0415
-        DatabaseError,
-        check_migrations_current,
-        make_engine,
-        make_session_factory,
-    )
+    from backend.db import DatabaseError  # noqa: PLC0415
     from backend.models import Robot, Subject, TrainingSession  # noqa: PLC0415
     from backend.parquet_export import iter_parquet, session_metadata  # noqa: PLC0415
-    from backend.settings import Settings  # noqa: PLC0415
     from backend.telemetry_store import TelemetryCorruptError, check_intact  # noqa: PLC0415
 
-    out = Path(args.out)
-    if out.is_dir():
-        raise ValueError(f"--out: {out} is a folder; name the file to write")
-    settings = Settings()
-    engine = make_engine(settings.database_url)
+    out = _checked_out(args.out)
     try:
-        check_migrations_current(engine)
-        with make_session_factory(engine)() as db:
+        with _database() as (db, _settings):
             row = db.get(TrainingSession, args.session)
             if row is None:
                 raise ValueError(f"--session: no session with id {args.session}")
@@ -157,7 +160,5 @@ def _export_parquet(args: argparse.Namespace) -> int:
             db.commit()
     except DatabaseError as exc:
         return _fail(str(exc))
-    finally:
-        engine.dispose()
     print(f"wrote {out}: {row.n_samples} samples of session {args.session}, {size} bytes")
     return 0
