@@ -90,6 +90,7 @@ from backend.telemetry.store import (
     IngestResult,
     IngestStatus,
     ingest_chunk,
+    ingest_chunks,
 )
 
 __all__ = [
@@ -127,6 +128,7 @@ __all__ = [
     "encode_raw",
     "expected_from_summary",
     "ingest_chunk",
+    "ingest_chunks",
     "iter_chunks",
     "iter_samples",
     "read_window",

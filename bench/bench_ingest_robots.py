@@ -7,9 +7,11 @@ the link in the API process, as before). Each simulated robot is a lightweight s
 process: it dials the link port's ``/api/v1/robot/link`` with its own robot token, says hello,
 then sends one real 50-sample ``telemetry`` chunk every 100 ms (deadline-scheduled: 500
 samples/s) and a ``status`` at 2 Hz, and reads the backend's cumulative acks. For each robot
-count the run reports chunks sent, acknowledged and stored, ack latency (send → ack)
-p50/p99/max, and the verdict: zero loss means every chunk sent was acknowledged and is stored,
-and the backend kept up (p99 ack latency under ``--max-p99-s``, no backlog growing at the end).
+count the run reports chunks sent, acknowledged and stored, lost (acknowledged but not stored:
+must be 0), ack latency (send → ack) p50/p99/max, the CPU time per chunk of the link workers,
+of the API process and of the senders themselves, the load average, and the verdict: zero loss
+means every chunk sent was acknowledged and is stored, and the backend kept up (p99 ack latency
+under ``--max-p99-s``, no backlog growing at the end).
 
     .venv/bin/python bench/bench_ingest_robots.py                      # 1, 5, 10, 20, 40, 60, 80
     .venv/bin/python bench/bench_ingest_robots.py --robots 10 30 --duration 20
@@ -111,24 +113,37 @@ def hello_frame() -> str:
     )  # fmt: skip
 
 
-def telemetry_frame(session_id: int, seq: int, rng: np.random.Generator) -> str:
-    first_tick = seq * CHUNK_SAMPLES
-    ticks = np.arange(first_tick, first_tick + CHUNK_SAMPLES, dtype="<i8")
-    columns: dict[str, str] = {}
-    for column in TELEMETRY_COLUMNS:
-        if column.name == "tick":
-            values = ticks
-        elif column.name == "t_s":
-            values = (ticks * 0.002).astype("<f8")
-        elif column.dtype == "<f8":
-            values = rng.normal(0.0, 50.0, CHUNK_SAMPLES).astype("<f8")
-        else:
-            values = np.zeros(CHUNK_SAMPLES, dtype=column.dtype)
-        columns[column.name] = base64.b64encode(values.tobytes()).decode("ascii")
-    return json.dumps(
-        {"type": "telemetry", "session_id": str(session_id), "seq": seq,
-         "first_tick": first_tick, "n_samples": CHUNK_SAMPLES, "columns": columns}
-    )  # fmt: skip
+class FrameMaker:
+    """A simulated robot's telemetry frames, cheap to make so that 50 senders in one process do
+    not become the bottleneck: the random sample columns are drawn once (a few sets, rotated)
+    and kept as JSON text; only ``tick`` and ``t_s`` are computed per chunk."""
+
+    SETS = 4
+
+    def __init__(self, session_id: int, rng: np.random.Generator) -> None:
+        self.head = f'{{"type":"telemetry","session_id":"{session_id}","seq":'
+        self.fixed: list[str] = []
+        for _ in range(self.SETS):
+            parts = []
+            for column in TELEMETRY_COLUMNS:
+                if column.name in ("tick", "t_s"):
+                    continue
+                if column.dtype == "<f8":
+                    values = rng.normal(0.0, 50.0, CHUNK_SAMPLES).astype("<f8")
+                else:
+                    values = np.zeros(CHUNK_SAMPLES, dtype=column.dtype)
+                parts.append(f'"{column.name}":"{base64.b64encode(values.tobytes()).decode()}"')
+            self.fixed.append(",".join(parts))
+
+    def frame(self, seq: int) -> str:
+        first_tick = seq * CHUNK_SAMPLES
+        ticks = np.arange(first_tick, first_tick + CHUNK_SAMPLES, dtype="<i8")
+        tick_text = base64.b64encode(ticks.tobytes()).decode()
+        t_text = base64.b64encode((ticks * 0.002).astype("<f8").tobytes()).decode()
+        return (
+            f'{self.head}{seq},"first_tick":{first_tick},"n_samples":{CHUNK_SAMPLES},'
+            f'"columns":{{"tick":"{tick_text}","t_s":"{t_text}",{self.fixed[seq % self.SETS]}}}}}'
+        )
 
 
 def status_frame(session_id: int, tick: int) -> str:
@@ -190,10 +205,14 @@ async def _stream(
     rng: np.random.Generator,
 ) -> None:
     async with connect(
-        url, additional_headers={"Authorization": f"Bearer {token}"}, max_size=2**22
+        url,
+        additional_headers={"Authorization": f"Bearer {token}"},
+        max_size=2**22,
+        compression=None,  # as the controller's link client: no deflate per frame
     ) as websocket:
         await websocket.send(hello_frame())
         listening = asyncio.create_task(reader(websocket, run))
+        maker = FrameMaker(run.session_id, rng)
         start = time.perf_counter()
         seq = 0
         next_status = start
@@ -202,7 +221,7 @@ async def _stream(
             delay = deadline - time.perf_counter()
             if delay > 0:
                 await asyncio.sleep(delay)
-            frame = telemetry_frame(run.session_id, seq, rng)
+            frame = maker.frame(seq)
             run.sent_at[seq] = time.perf_counter()
             await websocket.send(frame)
             run.sent += 1
@@ -313,7 +332,7 @@ def main() -> None:
         try:
             wait_for_health(base, server)
             wait_for_health(link_base, server)
-            pids = [server.pid, *_worker_pids(base)]
+            worker_pids = _worker_pids(base) if args.link_workers else [server.pid]
             print(f"backend: helrr serve, {args.link_workers} link worker(s), "
                   f"{db_url.split(':')[0]}; "
                   f"{os.cpu_count()} CPUs shared with the senders, load average "
@@ -322,21 +341,31 @@ def main() -> None:
                 f"each robot: {CHUNK_SAMPLES}-sample chunk every {CHUNK_PERIOD_S * 1000:.0f} ms "
                 f"(500 Hz), status at {1 / STATUS_PERIOD_S:g} Hz, {args.duration:g} s per step"
             )
-            print(f"{'robots':>6} {'chunks/s':>8} {'sent':>6} {'acked':>6} {'stored':>6} "
-                  f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'cpu ms/chunk':>12} "
-                  f"{'link errors':>11}  zero loss")  # fmt: skip
+            print(
+                f"{'robots':>6} {'chunks/s':>8} {'sent':>6} {'acked':>6} {'stored':>6} "
+                f"{'lost':>4} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'link cpu':>8} "
+                f"{'api cpu':>7} {'sender':>6} {'errors':>6} {'load':>5}  zero loss"
+            )
+            print(f"{'':>57}{'(ms of CPU per chunk sent)':>32}")  # fmt: skip
             best = 0
             for count in args.robots:
-                cpu_before = sum(cpu_seconds(pid) for pid in pids)
+                sender_before = time.process_time()
+                api_before = cpu_seconds(server.pid)
+                link_before = sum(cpu_seconds(pid) for pid in worker_pids)
                 result = asyncio.run(
                     measure(link_base, db_url, count, args.duration, args.max_p99_s)
                 )
-                cpu_after = sum(cpu_seconds(pid) for pid in pids)
-                cpu_ms = 1000 * (cpu_after - cpu_before) / max(1, result.sent)
+                sent = max(1, result.sent)
+                link_ms = 1000 * (sum(cpu_seconds(pid) for pid in worker_pids) - link_before) / sent
+                api_ms = 1000 * (cpu_seconds(server.pid) - api_before) / sent
+                sender_ms = 1000 * (time.process_time() - sender_before) / sent
+                # Acks are cumulative and follow the commit: an acked chunk not stored is lost.
+                lost = max(0, result.acked - result.stored)
                 print(f"{result.robots:>6} {result.sent / args.duration:>8.0f} {result.sent:>6} "
-                      f"{result.acked:>6} {result.stored:>6} {result.p50_ms:>7.1f} "
-                      f"{result.p99_ms:>7.1f} {result.max_ms:>7.1f} {cpu_ms:>12.2f} "
-                      f"{result.errors:>11}  "
+                      f"{result.acked:>6} {result.stored:>6} {lost:>4} {result.p50_ms:>7.1f} "
+                      f"{result.p99_ms:>7.1f} {result.max_ms:>7.1f} {link_ms:>8.2f} "
+                      f"{api_ms:>7.2f} {sender_ms:>6.2f} {result.errors:>6} "
+                      f"{os.getloadavg()[0]:>5.1f}  "
                       f"{'yes' if result.zero_loss else 'NO'}", flush=True)  # fmt: skip
                 if result.zero_loss:
                     best = max(best, count)

@@ -70,7 +70,15 @@ from backend.schemas.events import SafetyTextPublic
 from backend.schemas.sessions import ENDED_STATUSES, SESSION_TRANSITIONS, TargetStatus
 from backend.security import Clock, hash_token, token_kind
 from backend.session_summary import SummaryConflict, store_summary, with_times
-from backend.telemetry_store import SENT_KEY, Expected, RawChunk, ingest_chunk, seal_session
+from backend.telemetry_store import (
+    SENT_KEY,
+    Expected,
+    IngestResult,
+    RawChunk,
+    ingest_chunk,
+    ingest_chunks,
+    seal_session,
+)
 from controller.device import DEVICE_SCHEMA, DeviceError, parse_device
 from controller.link.messages import (
     PROTOCOL_VERSION,
@@ -229,6 +237,8 @@ class LinkConnection:
         self._telemetry_seen: dict[int, int] = {}
         self._event_next: dict[int, int] = {}
         self._periods: dict[int, float] = {}
+        self._started: set[int] = set()
+        """Sessions this transaction moved from planned to running (reported once)."""
         self._last_seen_written = 0.0
 
     # --- socket -------------------------------------------------------------------------------
@@ -558,29 +568,57 @@ class LinkConnection:
     def store_chunk(
         self, db: Session, message: Telemetry, *, commit: bool = False
     ) -> _Stored | Exception:
+        """One chunk in a transaction of its own (``commit=True``) or the caller's."""
         try:
             chunk = message.to_chunk()
-            row = self._session(db, message.session_id)
-            started = False
-            if row.status == "planned":
-                # Telemetry proves the controller runs the session, even if its state event
-                # has not arrived (yet).
-                apply_status(db, row, "running", now=self.clock(), actor=self.actor,
-                             reason=f"telemetry from tick {chunk.first_tick}")  # fmt: skip
-                started = True
-            result = ingest_chunk(
-                db=db,
-                session=row,
-                chunk=RawChunk(
-                    seq=chunk.seq,
-                    first_tick=chunk.first_tick,
-                    n_samples=chunk.n_samples,
-                    columns=chunk.columns,
-                ),
-                commit=commit,
-            )
+            row = self._running_session(db, message.session_id, chunk.first_tick)
+            result = ingest_chunk(db=db, session=row, chunk=_raw(chunk), commit=commit)
         except (LinkMessageError, ApiError, LinkProtocolError) as exc:
             return exc
+        return self._stored(row, chunk, result)
+
+    def store_chunks(self, db: Session, messages: list[Telemetry]) -> list[_Stored | Exception]:
+        """Several chunks in the caller's transaction (flushed, not committed), each judged as
+        :meth:`store_chunk` judges it, with the statements batched per session."""
+        stored: list[_Stored | Exception | None] = [None] * len(messages)
+        sessions: dict[str, list[tuple[int, TelemetryChunkMessage]]] = {}
+        for index, message in enumerate(messages):
+            try:
+                sessions.setdefault(message.session_id, []).append((index, message.to_chunk()))
+            except LinkProtocolError as exc:
+                stored[index] = exc
+        for session_id, chunks in sessions.items():
+            try:
+                row = self._running_session(db, session_id, chunks[0][1].first_tick)
+            except (LinkMessageError, ApiError) as exc:
+                for index, _chunk in chunks:
+                    stored[index] = exc
+                continue
+            results = ingest_chunks(
+                db=db, session=row, chunks=[_raw(chunk) for _index, chunk in chunks]
+            )
+            for (index, chunk), result in zip(chunks, results, strict=True):
+                stored[index] = (
+                    self._stored(row, chunk, result) if isinstance(result, IngestResult)
+                    else result
+                )  # fmt: skip
+        return [item for item in stored if item is not None]
+
+    def _running_session(self, db: Session, session_id: str, first_tick: int) -> TrainingSession:
+        row = self._session(db, session_id)
+        if row.status == "planned":
+            # Telemetry proves the controller runs the session, even if its state event has
+            # not arrived (yet).
+            apply_status(db, row, "running", now=self.clock(), actor=self.actor,
+                         reason=f"telemetry from tick {first_tick}")  # fmt: skip
+            self._started.add(row.id)
+        return row
+
+    def _stored(
+        self, row: TrainingSession, chunk: TelemetryChunkMessage, result: IngestResult
+    ) -> _Stored:
+        started = row.id in self._started
+        self._started.discard(row.id)
         return _Stored(
             session_id=row.id,
             chunk=chunk,
@@ -881,6 +919,13 @@ class LinkConnection:
         return outcome
 
 
+def _raw(chunk: TelemetryChunkMessage) -> RawChunk:
+    return RawChunk(
+        seq=chunk.seq, first_tick=chunk.first_tick, n_samples=chunk.n_samples,
+        columns=chunk.columns,
+    )  # fmt: skip
+
+
 class _TelemetryJob:
     """One link's waiting telemetry frames, stored in the shared group-commit transaction."""
 
@@ -888,8 +933,19 @@ class _TelemetryJob:
         self.connection = connection
         self.messages = messages
 
+    @staticmethod
+    def prepare_batch(db: Session, jobs: list[_TelemetryJob]) -> None:
+        """Load every session the batch's chunks name in one query (each chunk then finds its
+        row in the session's identity map instead of a query of its own)."""
+        ids = {int(m.session_id) for job in jobs for m in job.messages if m.session_id.isdigit()}
+        if ids:
+            # The identity map holds rows weakly: keep them for the transaction's length.
+            db.info["prefetched_sessions"] = db.scalars(
+                sa.select(TrainingSession).where(TrainingSession.id.in_(ids))
+            ).all()
+
     def store(self, db: Session) -> list[_Stored | Exception]:
-        return [self.connection.store_chunk(db, message) for message in self.messages]
+        return self.connection.store_chunks(db, self.messages)
 
     def answer(self, db: Session, stored: list[_Stored | Exception]) -> list[_Outcome]:
         return self.connection.answers(db, self.messages, stored)

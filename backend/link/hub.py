@@ -128,6 +128,11 @@ LIVE_SESSION_STATUSES: Final = ("running", "paused")
 """Controller states that hold the robot until a reset."""
 MAX_TRACKED_SESSIONS: Final = 10_000
 """Sessions whose live progress is remembered (the oldest is forgotten first)."""
+INTEREST_CHANNEL: Final = "interest"
+INTEREST_REFRESH_S: Final = 2.0
+"""A worker with watched sessions repeats which ones this often."""
+INTEREST_TTL_S: Final = 3 * INTEREST_REFRESH_S
+"""Another worker's interest not repeated within this long is forgotten (it died)."""
 
 T = TypeVar("T")
 _Waiting = tuple[asyncio.AbstractEventLoop, asyncio.Future[CommandResult]]
@@ -154,7 +159,7 @@ class LinkHub:
         self.session_factory = session_factory
         self.clock = clock
         self.worker_id = worker_id or secrets.token_hex(4)
-        self.live = LiveFanOut()
+        self.live = LiveFanOut(on_change=self._watch_changed)
         self.broker: LocalBroker | RedisBroker | IpcBroker = make_broker(
             settings.redis_url,
             settings.redis_prefix,
@@ -169,6 +174,8 @@ class LinkHub:
         self._remote: dict[str, _Waiting] = {}
         self._grace: dict[int, asyncio.Task[None]] = {}
         self._live_ticks: dict[int, int] = {}
+        self._interest: dict[str, tuple[frozenset[int], float]] = {}
+        """Other workers' watched sessions: worker id → (session ids, when heard, monotonic s)."""
         self.ingest = GroupCommitWriter(session_factory)
         self._home: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -188,6 +195,9 @@ class LinkHub:
         self._home = asyncio.get_running_loop()
         await self.broker.start(self._dispatch)
         self._spawn(self._arm_orphaned_sessions())
+        if self.broker.distributed:
+            self._spawn(self._repeat_interest())
+            self.publish(INTEREST_CHANNEL, {"type": "interest_query", "worker": self.worker_id})
 
     async def close(self) -> None:
         with self._lock:
@@ -286,11 +296,57 @@ class LinkHub:
         """Every message published anywhere arrives here (per worker)."""
         if channel == ROBOTS_CHANNEL:
             self._on_presence(text)
+        elif channel == INTEREST_CHANNEL:
+            self._on_interest(text)
+            return
         elif channel.startswith("robot.") and channel.endswith(".command"):
             self._on_remote_command(channel, text)
         elif channel == f"reply.{self.worker_id}":
             self._on_remote_reply(text)
         self.live.deliver(channel, text)
+
+    # --- viewer interest ----------------------------------------------------------------------
+    # Building a chunk's live message (decimation, JSON) and carrying it to the API process is
+    # most of a link worker's work per chunk: it is done only for sessions someone watches. The
+    # worker holding a browser's socket tells the others which sessions its browsers watch, at
+    # once when that changes and every INTEREST_REFRESH_S; the record never depends on it.
+
+    def _watch_changed(self, channel: str) -> None:
+        if channel.startswith("session.") and self.broker.distributed:
+            self._publish_interest()
+
+    def _publish_interest(self) -> None:
+        self.publish(
+            INTEREST_CHANNEL,
+            {"type": "interest", "worker": self.worker_id,
+             "sessions": self.live.watched_sessions()},
+        )  # fmt: skip
+
+    async def _repeat_interest(self) -> None:
+        while True:
+            await asyncio.sleep(INTEREST_REFRESH_S)
+            if self.live.watched_sessions():
+                self._publish_interest()
+
+    def _on_interest(self, text: str) -> None:
+        try:
+            data = json.loads(text)
+            worker = str(data["worker"])
+            if worker == self.worker_id:
+                return
+            if data["type"] == "interest_query":
+                if self.live.watched_sessions():
+                    self._publish_interest()
+                return
+            sessions = frozenset(int(session_id) for session_id in data["sessions"])
+        except (ValueError, KeyError, TypeError) as exc:
+            logger.warning("ignoring a malformed interest message: %s", exc)
+            return
+        with self._lock:
+            if sessions:
+                self._interest[worker] = (sessions, time.monotonic())
+            else:
+                self._interest.pop(worker, None)
 
     # --- presence -----------------------------------------------------------------------------
 
@@ -453,7 +509,11 @@ class LinkHub:
         link.observe_executed(status.executed, status.state)
         link.observe_state(status.state, status.session_id)
         self._publish_presence(link, online=True)
-        if status.session_id is not None and status.session_id.isdigit():
+        if (
+            status.session_id is not None
+            and status.session_id.isdigit()
+            and self.has_viewers(int(status.session_id))
+        ):
             self.publish_session(
                 int(status.session_id),
                 {"type": "status", "robot_id": link.robot_id, "status": link.last_status},
@@ -475,9 +535,18 @@ class LinkHub:
             return True
 
     def has_viewers(self, session_id: int) -> bool:
-        """Whether anyone may watch the session's stream: a local subscriber, or, with Redis,
-        possibly one on another worker (not known here, so yes)."""
-        return self.broker.distributed or self.live.subscribers(session_channel(session_id)) > 0
+        """Whether anyone watches the session's stream: a local subscriber, or one on another
+        worker that said so within ``INTEREST_TTL_S``."""
+        if self.live.subscribers(session_channel(session_id)) > 0:
+            return True
+        if not self.broker.distributed:
+            return False
+        now = time.monotonic()
+        with self._lock:
+            return any(
+                session_id in sessions and now - heard <= INTEREST_TTL_S
+                for sessions, heard in self._interest.values()
+            )
 
     # --- commands -----------------------------------------------------------------------------
 

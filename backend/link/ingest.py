@@ -57,6 +57,11 @@ class GroupJob(Protocol[R_co]):
         ...
 
 
+# A job's class may also define ``prepare_batch(db, jobs)`` (a static method): called once per
+# shared transaction with that class's jobs before any of them stores, to read in one query
+# what each would otherwise read by itself.
+
+
 class GroupCommitWriter:
     """One thread that stores every link's telemetry, as many jobs per transaction as are
     waiting (group commit): one fsync for all of them, and no two links contending for
@@ -167,6 +172,13 @@ class GroupCommitWriter:
 
     def _shared(self, batch: list[_Item]) -> list[Any]:
         with self.session_factory() as db:
+            kinds: dict[type, list[GroupJob[Any]]] = {}
+            for job, _future, _at in batch:
+                kinds.setdefault(type(job), []).append(job)
+            for kind, jobs in kinds.items():
+                prepare = getattr(kind, "prepare_batch", None)
+                if prepare is not None:
+                    prepare(db, jobs)
             stored = [job.store(db) for job, _future, _at in batch]
             db.commit()
             return [

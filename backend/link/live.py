@@ -11,6 +11,8 @@ Channels (names are plain text; with Redis they are prefixed by ``settings.redis
   for pages that list sessions or robots.
 - ``robot.<id>.command`` and ``reply.<worker>``: session commands relayed between workers
   (``backend.link.hub``); browsers never see these.
+- ``interest``: which sessions each worker's browsers watch (``backend.link.hub``), so that the
+  worker holding a robot's link builds the live telemetry of a chunk only when someone watches.
 
 Every message is one JSON object with a ``type``; see :func:`telemetry_message` for the sample
 layout. Delivery never blocks a publisher: each browser has a :class:`ClientQueue` of bounded
@@ -55,9 +57,12 @@ Deliver = Callable[[str, str], None]
 """``deliver(channel, text)``: hand one published message to the local subscribers."""
 
 
+SESSION_PREFIX: Final = "session."
+
+
 def session_channel(session_id: int) -> str:
     """The channel of one session's live stream."""
-    return f"session.{session_id}"
+    return f"{SESSION_PREFIX}{session_id}"
 
 
 ROBOTS_CHANNEL: Final = "robots"
@@ -175,11 +180,16 @@ class ClientQueue:
 
 
 class LiveFanOut:
-    """Channel → the local subscribers' queues. Thread-safe; ``deliver`` is O(subscribers)."""
+    """Channel → the local subscribers' queues. Thread-safe; ``deliver`` is O(subscribers).
 
-    def __init__(self) -> None:
+    ``on_change(channel)`` (optional) is called, outside the lock, whenever a channel gains its
+    first subscriber or loses its last one.
+    """
+
+    def __init__(self, on_change: Callable[[str], None] | None = None) -> None:
         self._channels: dict[str, set[ClientQueue]] = {}
         self._lock = threading.Lock()
+        self._on_change = on_change
 
     def subscribe(
         self, channel: str, maxlen: int = CLIENT_QUEUE_MESSAGES, *, queue: ClientQueue | None = None
@@ -188,7 +198,11 @@ class LiveFanOut:
         ``queue`` (one browser's queue may follow several channels)."""
         queue = ClientQueue(maxlen) if queue is None else queue
         with self._lock:
-            self._channels.setdefault(channel, set()).add(queue)
+            queues = self._channels.setdefault(channel, set())
+            first = not queues
+            queues.add(queue)
+        if first and self._on_change is not None:
+            self._on_change(channel)
         return queue
 
     def unsubscribe(self, channel: str, queue: ClientQueue) -> None:
@@ -197,12 +211,24 @@ class LiveFanOut:
             if queues is None:
                 return
             queues.discard(queue)
-            if not queues:
+            last = not queues
+            if last:
                 del self._channels[channel]
+        if last and self._on_change is not None:
+            self._on_change(channel)
 
     def subscribers(self, channel: str) -> int:
         with self._lock:
             return len(self._channels.get(channel, ()))
+
+    def watched_sessions(self) -> list[int]:
+        """The sessions whose channel has a local subscriber, ascending."""
+        with self._lock:
+            channels = list(self._channels)
+        return sorted(
+            int(name[len(SESSION_PREFIX):]) for name in channels
+            if name.startswith(SESSION_PREFIX) and name[len(SESSION_PREFIX):].isdigit()
+        )  # fmt: skip
 
     def deliver(self, channel: str, text: str) -> None:
         """Offer ``text`` to every queue subscribed to ``channel``."""

@@ -4,6 +4,7 @@ payload under a stored seq or overlapping ticks a conflict."""
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final, Literal
 
@@ -16,6 +17,7 @@ from backend.models import SessionStatus, TelemetryChunk, TrainingSession, utcno
 from backend.telemetry.codec import (
     CODEC_V1,
     ChunkConflictError,
+    ChunkInvalidError,
     RawChunk,
     chunk_checksum,
     encode_raw,
@@ -83,18 +85,32 @@ def _resend_outcome(
 
 # Ingest runs ten times a second per robot: its statements are built once, with bound
 # parameters, rather than per call (building and keying a statement costs more than running it).
-_NEIGHBOUR: Final = (
-    sa.select(
-        TelemetryChunk.seq, TelemetryChunk.first_tick, TelemetryChunk.n_samples,
-        TelemetryChunk.checksum,
-    )
+_CHUNK_META: Final = (
+    TelemetryChunk.seq, TelemetryChunk.first_tick, TelemetryChunk.n_samples,
+    TelemetryChunk.checksum,
+)  # fmt: skip
+_STARTING_IN: Final = sa.select(*_CHUNK_META).where(
+    TelemetryChunk.session_id == sa.bindparam("session_id"),
+    TelemetryChunk.first_tick.between(sa.bindparam("lo"), sa.bindparam("hi")),
+)
+_BEFORE: Final = (
+    sa.select(*_CHUNK_META)
     .where(
         TelemetryChunk.session_id == sa.bindparam("session_id"),
-        TelemetryChunk.first_tick <= sa.bindparam("last_tick"),
+        TelemetryChunk.first_tick < sa.bindparam("lo"),
     )
     .order_by(TelemetryChunk.first_tick.desc())
     .limit(1)
-)  # fmt: skip
+    .subquery()
+)
+_BY_SEQ: Final = sa.select(*_CHUNK_META).where(
+    TelemetryChunk.session_id == sa.bindparam("session_id"),
+    TelemetryChunk.seq.in_(sa.bindparam("seqs", expanding=True)),
+)
+_AROUND: Final = sa.union_all(_STARTING_IN, sa.select(*_BEFORE.c), _BY_SEQ)
+"""Every stored chunk a batch spanning ticks lo..hi can meet: those starting inside the span,
+the one starting last before it (stored chunks never overlap, so the only one that can reach
+into the span from before), and those under the batch's seqs."""
 _INSERT_CHUNK: Final = sa.insert(TelemetryChunk)
 _COUNT_CHUNK: Final = (
     sa.update(TrainingSession)
@@ -123,18 +139,149 @@ _COUNT_CHUNK: Final = (
 )  # fmt: skip
 
 
-def _neighbour(db: Session, session_id: int, chunk: RawChunk) -> ChunkMeta | None:
-    """The stored chunk starting last at or before ``chunk``'s last tick.
+def _stored_around(db: Session, session_id: int, chunks: Sequence[RawChunk]) -> list[ChunkMeta]:
+    lo = min(chunk.first_tick for chunk in chunks)
+    hi = max(chunk.first_tick + chunk.n_samples - 1 for chunk in chunks)
+    rows = db.execute(
+        _AROUND,
+        {"session_id": session_id, "lo": lo, "hi": hi, "seqs": [chunk.seq for chunk in chunks]},
+    ).all()
+    unique = {row.seq: row for row in rows}  # a chunk may match two of the three parts
+    return [
+        ChunkMeta(seq=row.seq, first_tick=row.first_tick, n_samples=row.n_samples,
+                  checksum=row.checksum)
+        for row in unique.values()
+    ]  # fmt: skip
 
-    Stored chunks never overlap, so it is the only one that can overlap ``chunk``, and a resend
-    of a stored chunk finds itself.
+
+def _neighbour_in(known: Sequence[ChunkMeta], last_tick: int) -> ChunkMeta | None:
+    """Of chunks that never overlap, the one starting last at or before ``last_tick``: the only
+    one that can overlap a chunk ending there (and a resend of a known chunk finds itself)."""
+    best: ChunkMeta | None = None
+    for meta in known:
+        if meta.first_tick <= last_tick and (best is None or meta.first_tick > best.first_tick):
+            best = meta
+    return best
+
+
+def ingest_chunks(
+    *, db: Session, session: TrainingSession, chunks: Sequence[RawChunk]
+) -> list[IngestResult | ChunkInvalidError | ChunkConflictError]:
+    """Store several telemetry chunks of ``session`` in the caller's transaction (flushed, not
+    committed), each judged exactly as :func:`ingest_chunk` judges it, in order — a chunk
+    refused does not stop the others. The statements are per batch, not per chunk: one read of
+    the stored chunks the batch can meet, one multi-row insert, one count update.
+
+    Output: per chunk, its :class:`IngestResult` or the refusal (``ChunkInvalidError``,
+    ``ChunkConflictError``), as a value. A seq taken concurrently by another transaction raises
+    ``IntegrityError`` for the caller to roll back and retry (see :func:`ingest_chunk`).
     """
+    outcomes: list[IngestResult | ChunkInvalidError | ChunkConflictError | None] = [None] * len(
+        chunks
+    )
+    valid: list[tuple[int, RawChunk, bytes, str]] = []
+    for index, chunk in enumerate(chunks):
+        try:
+            raw = validate_chunk(chunk)
+        except ChunkInvalidError as exc:
+            outcomes[index] = exc
+            continue
+        valid.append((index, chunk, raw, chunk_checksum(raw)))
+    if valid:
+        _store_valid(db, session, chunks, valid, outcomes)
+    answered = [outcome for outcome in outcomes if outcome is not None]
+    if len(answered) != len(chunks):
+        raise RuntimeError("ingest_chunks left a chunk without an outcome")
+    return answered
+
+
+def _store_valid(
+    db: Session,
+    session: TrainingSession,
+    chunks: Sequence[RawChunk],
+    valid: list[tuple[int, RawChunk, bytes, str]],
+    outcomes: list[IngestResult | ChunkInvalidError | ChunkConflictError | None],
+) -> None:
+    known = _stored_around(db, session.id, [chunk for _i, chunk, _r, _c in valid])
+    by_seq = {meta.seq: meta for meta in known}
+    rows: list[dict[str, object]] = []
+    new: list[int] = []
+    for index, chunk, raw, checksum in valid:
+        try:
+            meta = _judge(session, chunk, checksum, known, by_seq)
+        except ChunkConflictError as exc:
+            outcomes[index] = exc
+            continue
+        if isinstance(meta, IngestResult):
+            outcomes[index] = meta
+            continue
+        known.append(meta)
+        by_seq[meta.seq] = meta
+        new.append(index)
+        rows.append({
+            "session_id": session.id, "seq": chunk.seq, "first_tick": chunk.first_tick,
+            "n_samples": chunk.n_samples, "codec": CODEC_V1, "data": encode_raw(raw),
+            "checksum": checksum, "received_at": utcnow(),
+        })  # fmt: skip
+    if not rows:
+        return
+    db.execute(_INSERT_CHUNK, rows)
+    stored = [chunks[index] for index in new]
+    counters = db.execute(
+        _COUNT_CHUNK,
+        {
+            "b_session_id": session.id,
+            "b_n_samples": sum(chunk.n_samples for chunk in stored),
+            "b_first_tick": min(chunk.first_tick for chunk in stored),
+            "b_last_tick": max(chunk.first_tick + chunk.n_samples - 1 for chunk in stored),
+        },
+    ).one()
+    for name in ("n_samples", "first_tick", "last_tick", "summary"):
+        set_committed_value(session, name, getattr(counters, name))
+    if counters.summary is not None:
+        seal_session(db=db, session=session, expected=expected_from_summary(counters.summary))
+    for index in new:
+        chunk = chunks[index]
+        outcomes[index] = IngestResult(
+            status="stored", seq=chunk.seq, checksum=by_seq[chunk.seq].checksum,
+            session_n_samples=counters.n_samples,
+        )  # fmt: skip
+    logger.debug("session %s: stored %s chunk(s)", session.id, len(rows))
+
+
+def _judge(
+    session: TrainingSession,
+    chunk: RawChunk,
+    checksum: str,
+    known: Sequence[ChunkMeta],
+    by_seq: dict[int, ChunkMeta],
+) -> IngestResult | ChunkMeta:
+    """A resend's outcome, or the new chunk's metadata when it may be stored; raises
+    ``ChunkConflictError``."""
     last_tick = chunk.first_tick + chunk.n_samples - 1
-    row = db.execute(_NEIGHBOUR, {"session_id": session_id, "last_tick": last_tick}).one_or_none()
-    if row is None:
-        return None
+    neighbour = _neighbour_in(known, last_tick)
+    if neighbour is not None and neighbour.seq == chunk.seq:
+        return _resend_outcome(session, chunk, checksum, neighbour)
+    if session.status not in INGESTABLE_STATUSES:
+        raise ChunkConflictError(
+            f"session {session.id} is {session.status}: it takes telemetry once it has started"
+        )
+    if session.telemetry_complete:
+        raise ChunkConflictError(
+            f"seq: the telemetry of session {session.id} is complete and sealed (checksum "
+            f"{session.checksum}); chunk {chunk.seq} is not part of it"
+        )
+    stored = by_seq.get(chunk.seq)
+    if stored is not None:
+        return _resend_outcome(session, chunk, checksum, stored)
+    if neighbour is not None and neighbour.last_tick >= chunk.first_tick:
+        raise ChunkConflictError(
+            f"first_tick: chunk {chunk.seq} (ticks {chunk.first_tick}..{last_tick}) overlaps "
+            f"stored chunk {neighbour.seq} (ticks {neighbour.first_tick}..{neighbour.last_tick})"
+            f" of session {session.id}"
+        )
     return ChunkMeta(
-        seq=row.seq, first_tick=row.first_tick, n_samples=row.n_samples, checksum=row.checksum
+        seq=chunk.seq, first_tick=chunk.first_tick, n_samples=chunk.n_samples, checksum=checksum
     )
 
 
@@ -156,73 +303,19 @@ def ingest_chunk(
         ChunkConflictError: other data under the same seq, ticks overlapping a stored chunk,
             a session still planned, or telemetry already sealed complete.
     """
-    raw = validate_chunk(chunk)
-    checksum = chunk_checksum(raw)
-    last_tick = chunk.first_tick + chunk.n_samples - 1
-    # Three statements and a commit per new chunk: this runs ten times a second per robot.
-    neighbour = _neighbour(db, session.id, chunk)
-    if neighbour is not None and neighbour.seq == chunk.seq:
-        return _resend_outcome(session, chunk, checksum, neighbour)
-    if session.status not in INGESTABLE_STATUSES:
-        raise ChunkConflictError(
-            f"session {session.id} is {session.status}: it takes telemetry once it has started"
-        )
-    if session.telemetry_complete:
-        raise ChunkConflictError(
-            f"seq: the telemetry of session {session.id} is complete and sealed (checksum "
-            f"{session.checksum}); chunk {chunk.seq} is not part of it"
-        )
-    if neighbour is not None and neighbour.last_tick >= chunk.first_tick:
-        # Only if overlapping chunks were ever stored (two requests racing) can a resend miss
-        # itself above; look it up by seq before calling it a conflict.
-        stored = _stored_meta(db, session.id, chunk.seq)
-        if stored is not None:
-            return _resend_outcome(session, chunk, checksum, stored)
-        raise ChunkConflictError(
-            f"first_tick: chunk {chunk.seq} (ticks {chunk.first_tick}..{last_tick}) overlaps "
-            f"stored chunk {neighbour.seq} (ticks {neighbour.first_tick}..{neighbour.last_tick})"
-            f" of session {session.id}"
-        )
     try:
-        db.execute(
-            _INSERT_CHUNK,
-            {
-                "session_id": session.id,
-                "seq": chunk.seq,
-                "first_tick": chunk.first_tick,
-                "n_samples": chunk.n_samples,
-                "codec": CODEC_V1,
-                "data": encode_raw(raw),
-                "checksum": checksum,
-                "received_at": utcnow(),
-            },
-        )
+        (outcome,) = ingest_chunks(db=db, session=session, chunks=[chunk])
     except IntegrityError:
         if not commit:
             raise
-        # The seq is taken, by a chunk elsewhere in the session or by a concurrent request:
-        # answer as a resend of what is stored.
+        # The seq was taken by a concurrent request: answer as a resend of what is stored.
         db.rollback()
         stored = _stored_meta(db, session.id, chunk.seq)
         if stored is None:
             raise
-        return _resend_outcome(session, chunk, checksum, stored)
-    counters = db.execute(
-        _COUNT_CHUNK,
-        {
-            "b_session_id": session.id,
-            "b_n_samples": chunk.n_samples,
-            "b_first_tick": chunk.first_tick,
-            "b_last_tick": last_tick,
-        },
-    ).one()
-    for name in ("n_samples", "first_tick", "last_tick", "summary"):
-        set_committed_value(session, name, getattr(counters, name))
-    if counters.summary is not None:
-        seal_session(db=db, session=session, expected=expected_from_summary(counters.summary))
+        return _resend_outcome(session, chunk, chunk_checksum(validate_chunk(chunk)), stored)
+    if not isinstance(outcome, IngestResult):
+        raise outcome
     if commit:
         db.commit()
-    logger.debug("session %s: stored chunk %s (%s samples)", session.id, chunk.seq, chunk.n_samples)
-    return IngestResult(
-        status="stored", seq=chunk.seq, checksum=checksum, session_n_samples=counters.n_samples
-    )
+    return outcome

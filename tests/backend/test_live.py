@@ -19,10 +19,12 @@ from sqlalchemy.orm import Session
 from starlette.websockets import WebSocketDisconnect
 
 from backend.app import create_app
+from backend.link.hub import INTEREST_CHANNEL, INTEREST_TTL_S, LinkHub
 from backend.link.live import (
     ClientQueue,
     LiveFanOut,
     live_every,
+    session_channel,
     telemetry_message,
 )
 from backend.models import Robot
@@ -357,3 +359,56 @@ def test_two_workers_share_live_streams_and_commands_through_redis(
         assert streamed["columns"]["tick"] == [0, 9, 18, 27, 36, 45]
         links = therapist.get("/api/v1/link/robots").json()["items"]
         assert [(item["name"], item["online"]) for item in links] == [(robot_name, True)]
+
+
+# --- Viewer interest: a link worker builds live telemetry only for watched sessions ----------
+
+
+class _RecordingBroker:
+    """A distributed broker that keeps what is published (nothing crosses processes)."""
+
+    distributed = True
+
+    def __init__(self) -> None:
+        self.published: list[tuple[str, dict[str, Any]]] = []
+
+    def publish_nowait(self, channel: str, text: str) -> None:
+        self.published.append((channel, json.loads(text)))
+
+
+def test_a_link_worker_builds_live_telemetry_only_while_another_worker_watches(
+    app: FastAPI,
+) -> None:
+    def hub_named(worker_id: str) -> tuple[LinkHub, _RecordingBroker]:
+        hub = LinkHub(settings=app.state.settings, session_factory=app.state.session_factory,
+                      clock=app.state.clock, worker_id=worker_id)  # fmt: skip
+        broker = _RecordingBroker()
+        hub.broker = broker  # type: ignore[assignment]
+        return hub, broker
+
+    link_worker, _ = hub_named("link-0")
+    api, api_broker = hub_named("api")
+    assert not link_worker.has_viewers(7)
+    queue = api.live.subscribe(session_channel(7))
+    channel, said = api_broker.published[-1]
+    assert (channel, said["sessions"]) == (INTEREST_CHANNEL, [7])
+    link_worker._dispatch(channel, json.dumps(said))
+    assert link_worker.has_viewers(7)
+    assert not link_worker.has_viewers(8)
+    # Said long ago and not repeated (the API process died): forgotten.
+    sessions, heard = link_worker._interest["api"]
+    link_worker._interest["api"] = (sessions, heard - INTEREST_TTL_S - 1)
+    assert not link_worker.has_viewers(7)
+    link_worker._dispatch(channel, json.dumps(said))
+    api.live.unsubscribe(session_channel(7), queue)
+    channel, said = api_broker.published[-1]
+    assert said["sessions"] == []
+    link_worker._dispatch(channel, json.dumps(said))
+    assert not link_worker.has_viewers(7)
+    # A worker that starts asks; a worker with viewers answers.
+    api.live.subscribe(session_channel(9))
+    before = len(api_broker.published)
+    api._dispatch(INTEREST_CHANNEL, json.dumps({"type": "interest_query", "worker": "link-1"}))
+    assert api_broker.published[before:] == [
+        (INTEREST_CHANNEL, {"type": "interest", "worker": "api", "sessions": [9]})
+    ]

@@ -356,6 +356,53 @@ def test_overlapping_ticks_under_a_new_seq_conflict(db: Session) -> None:
     assert ts.verify_session(db=db, session_id=row.id).n_overlaps == 1  # seq 3 before seq 0
 
 
+def test_a_batch_is_judged_chunk_by_chunk_as_single_ingests_would_be(db: Session) -> None:
+    row = make_session(db, status="running")
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 100))
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(2, 200))
+    bad_ticks = make_chunk(9, 900)
+    bad_ticks = ts.RawChunk(seq=9, first_tick=901, n_samples=50, columns=bad_ticks.columns)
+    batch = [
+        make_chunk(0, 100),  # a resend: duplicate
+        make_chunk(1, 149),  # overlaps stored chunk 0
+        make_chunk(1, 150),  # fills the gap
+        make_chunk(2, 200, seed=7),  # other data under a stored seq
+        make_chunk(3, 250),
+        make_chunk(4, 280),  # overlaps chunk 3 of this same batch
+        make_chunk(3, 250),  # a resend within the batch
+        bad_ticks,  # ticks do not start at first_tick
+        make_chunk(5, 300),
+    ]
+    outcomes = ts.ingest_chunks(db=db, session=row, chunks=batch)
+    db.commit()
+    kinds = [o.status if isinstance(o, ts.IngestResult) else type(o).__name__ for o in outcomes]
+    assert kinds == [
+        "duplicate", "ChunkConflictError", "stored", "ChunkConflictError", "stored",
+        "ChunkConflictError", "duplicate", "ChunkInvalidError", "stored",
+    ]  # fmt: skip
+    assert "overlaps stored chunk 0" in str(outcomes[1])
+    assert "overlaps stored chunk 3" in str(outcomes[5])
+    assert "already stored with other data" in str(outcomes[3])
+    assert [c.seq for c in _chunk_rows(db, row.id)] == [0, 1, 2, 3, 5]
+    db.refresh(row)
+    assert (row.n_samples, row.first_tick, row.last_tick) == (250, 100, 349)
+    check = ts.verify_session(db=db, session_id=row.id)
+    assert (check.gaps, check.n_overlaps, check.problems) == ((), 0, ("1 chunk seq(s) missing: 4",))
+
+
+def test_a_batch_of_a_sealed_session_re_seals_it(db: Session) -> None:
+    row = make_session(db, status="running")
+    ts.ingest_chunk(db=db, session=row, chunk=make_chunk(0, 0))
+    row.summary = {ts.SENT_KEY: {"first_tick": 0, "last_tick": 149, "n_samples": 150}}
+    db.commit()
+    outcomes = ts.ingest_chunks(db=db, session=row, chunks=[make_chunk(1, 50), make_chunk(2, 100)])
+    db.commit()
+    assert [o.status for o in outcomes if isinstance(o, ts.IngestResult)] == ["stored"] * 2
+    db.refresh(row)
+    assert row.telemetry_complete is True
+    assert row.checksum == ts.session_checksum([c.checksum for c in _chunk_rows(db, row.id)])
+
+
 def test_planned_session_takes_no_telemetry(db: Session) -> None:
     row = make_session(db)
     with pytest.raises(ts.ChunkConflictError, match="planned"):
