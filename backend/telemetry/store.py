@@ -225,7 +225,8 @@ def _store_valid(
         })  # fmt: skip
     if not rows:
         return
-    db.execute(_INSERT_CHUNK, rows)
+    # One row as a plain statement: a one-row executemany costs a pipeline round of its own.
+    db.execute(_INSERT_CHUNK, rows[0] if len(rows) == 1 else rows)
     stored = [chunks[index] for index in new]
     counters = db.execute(
         _COUNT_CHUNK,

@@ -3,6 +3,7 @@ refused before the first byte, pseudonymity for every role, and the audit trail.
 
 from __future__ import annotations
 
+import asyncio
 import csv
 import io
 import json
@@ -32,6 +33,7 @@ from backend.models import (
 )
 from backend.telemetry_store import (
     RawChunk,
+    TelemetryCorruptError,
     arrays_to_columns,
     ingest_chunk,
     seal_session,
@@ -352,3 +354,78 @@ def test_csv_fast_path_matches_the_definition_on_random_blocks() -> None:
             for i in range(500)
         )
         assert text == expected, scale
+
+
+def _asgi_get(client: TestClient, path: str) -> tuple[list[dict[str, Any]], BaseException | None]:
+    """Run one GET through the application itself, as the HTTP server would, and return the
+    ASGI messages it sent and what it raised (the server turns a raise after the start into a
+    connection closed without the final chunk)."""
+    cookie = "; ".join(f"{name}={value}" for name, value in client.cookies.items())
+    scope = {
+        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET",
+        "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"",
+        "root_path": "", "headers": [(b"host", b"testserver"), (b"cookie", cookie.encode())],
+        "client": ("127.0.0.1", 50000), "server": ("testserver", 80),
+    }  # fmt: skip
+    sent: list[dict[str, Any]] = []
+    requested = False
+
+    async def receive() -> dict[str, Any]:
+        nonlocal requested
+        if requested:  # the client stays connected: nothing more arrives
+            await asyncio.Event().wait()
+        requested = True
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    async def run() -> BaseException | None:
+        try:
+            await client.app(scope, receive, send)
+        except Exception as exc:  # what the server would see
+            return exc
+        return None
+
+    return sent, asyncio.run(run())
+
+
+def test_a_corrupt_chunk_mid_csv_cuts_the_transfer_off_and_is_audited(
+    therapist_client: UserClient, db: Session
+) -> None:
+    subject = make_subject(db)
+    n_chunks = exports.CSV_BLOCK_ROWS // 50 + 20  # the corrupt chunk is past the first block
+    row, _ = _record(db, subject, None, n_chunks)
+    _flip(db, row.id, n_chunks - 5)
+    sent, raised = _asgi_get(therapist_client, f"/api/v1/sessions/{row.id}/export.csv")
+    assert sent[0]["type"] == "http.response.start" and sent[0]["status"] == 200
+    bodies = [message for message in sent if message["type"] == "http.response.body"]
+    text = b"".join(message.get("body", b"") for message in bodies).decode()
+    # Rows went out, then the stream was cut: the application never said the body was
+    # complete, and raised, so the server closes the connection without the final chunk.
+    assert len(_parse_csv(text)) > exports.CSV_BLOCK_ROWS
+    assert all(message.get("more_body", False) for message in bodies)
+    corrupt = _cause(raised, TelemetryCorruptError)
+    assert corrupt.seq == n_chunks - 5
+    db.expire_all()
+    audited = db.execute(
+        sa.select(AuditEvent.action, AuditEvent.outcome, AuditEvent.detail)
+        .where(AuditEvent.action == "export.csv")
+        .order_by(AuditEvent.id)
+    ).all()
+    assert [(action, outcome) for action, outcome, _detail in audited] == [
+        ("export.csv", "ok"), ("export.csv", "error"),
+    ]  # fmt: skip
+    assert audited[1].detail == {"session_id": row.id, "seq": n_chunks - 5}
+    # Through the test client too, no response can be had as if it were complete.
+    with pytest.raises(Exception) as info:  # the chain is checked below
+        therapist_client.get(f"/api/v1/sessions/{row.id}/export.csv")
+    assert _cause(info.value, TelemetryCorruptError).seq == n_chunks - 5
+
+
+def _cause(exc: BaseException | None, kind: type[TelemetryCorruptError]) -> TelemetryCorruptError:
+    """``exc`` or the exception in its chain of causes that is a ``kind``."""
+    while exc is not None and not isinstance(exc, kind):
+        exc = exc.__cause__ or exc.__context__
+    assert exc is not None, f"no {kind.__name__} in the chain"
+    return exc

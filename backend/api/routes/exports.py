@@ -1,11 +1,14 @@
 """Exports (formats in ``backend.exports``): a session's telemetry CSV and record JSON, and a
 subject's zip bundle, for every signed-in role (exports are pseudonymous by construction).
 
-Before the first byte, every stored chunk involved is re-verified against its checksum; corrupt
-telemetry answers **500** with a ``detail`` naming the session and chunk (and is audited as an
-error), never a silently damaged file. CSV and zip stream from the database one chunk at a
-time; if storage changes under a running download and a chunk fails then, the stream is cut
-off (the client sees an incomplete transfer) rather than finished short.
+Every stored chunk sent is verified against its checksum; corrupt telemetry is never sent as a
+silently damaged file. JSON, Parquet and zip re-verify every chunk involved before the first
+byte: corrupt telemetry answers **500** with a ``detail`` naming the session and chunk (audited
+as an error). The CSV verifies each chunk as it reads it for formatting (one pass, not two):
+corruption in the first block of rows (``CSV_BLOCK_ROWS``) still answers 500 before anything is
+sent; later, the stream is cut off — the chunked response ends without its final chunk, which
+every HTTP client reports as an incomplete transfer — and the failure is logged and audited as
+an error naming the chunk. A CSV download is complete only if the transfer completed.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from backend.exports import (
 )
 from backend.fhir import subject_bundle
 from backend.fhir_records import load_parts
-from backend.models import Robot, Subject, TrainingSession, User
+from backend.models import Robot, Subject, TelemetryChunk, TrainingSession, User
 from backend.parquet_export import iter_parquet, parquet_filename, session_metadata
 from backend.telemetry_store import TelemetryCorruptError, check_intact
 
@@ -64,21 +67,56 @@ def _verified(
         for session_id in session_ids:
             n_chunks += check_intact(db=db, session_id=session_id)
     except TelemetryCorruptError as exc:
-        db.rollback()
-        record_audit(db, actor=user, action=action, object_type=object_type,
-                     object_id=object_id, outcome="error",
-                     detail={"session_id": exc.session_id, "seq": exc.seq})  # fmt: skip
-        db.commit()
+        _audit_corrupt(db, user=user, action=action, object_type=object_type,
+                       object_id=object_id, exc=exc)  # fmt: skip
         raise
     return n_chunks
+
+
+def _audit_corrupt(
+    db: Session, *, user: User, action: str, object_type: str, object_id: int,
+    exc: TelemetryCorruptError,
+) -> None:  # fmt: skip
+    db.rollback()
+    detail = {"session_id": exc.session_id, "seq": exc.seq}
+    record_audit(db, actor=user, action=action, object_type=object_type, object_id=object_id,
+                 outcome="error", detail=detail)  # fmt: skip
+    db.commit()
 
 
 def _streamed(chunks: Iterator[bytes], session_id: int) -> Iterator[bytes]:
     try:
         yield from chunks
     except TelemetryCorruptError:
-        logger.exception("CSV export of session %s cut off: corrupt chunk", session_id)
+        logger.exception("export of session %s cut off: corrupt chunk", session_id)
         raise
+
+
+def _checked_csv(
+    first: list[bytes], rest: Iterator[bytes], *, db: Session, user: User, session_id: int
+) -> Iterator[bytes]:
+    """The CSV's pieces; a chunk failing its checksum mid-stream is logged and audited, then
+    raised so that the server cuts the response off (no final chunk: an incomplete transfer)."""
+    yield from first
+    try:
+        yield from rest
+    except TelemetryCorruptError as exc:
+        logger.error("CSV export of session %s cut off, the client gets an incomplete transfer: "
+                     "%s", session_id, exc)  # fmt: skip
+        _audit_corrupt(db, user=user, action="export.csv", object_type="session",
+                       object_id=session_id, exc=exc)  # fmt: skip
+        raise
+
+
+def _chunk_count(db: Session, session_id: int) -> int:
+    return int(
+        db.scalar(
+            sa.select(sa.func.count())
+            .select_from(TelemetryChunk)
+            .where(TelemetryChunk.session_id == session_id)
+        )
+        or 0
+    )
 
 
 @router.get(
@@ -87,17 +125,23 @@ def _streamed(chunks: Iterator[bytes], session_id: int) -> Iterator[bytes]:
     responses={200: {"content": {"text/csv": {}}, "description": "the telemetry"}, **_CORRUPT},
 )
 def export_csv(session_id: IdPath, user: CurrentUser, db: SessionDep) -> StreamingResponse:
-    """The session's telemetry, one row per sample (format: ``backend.exports``)."""
+    """The session's telemetry, one row per sample (format: ``backend.exports``). Each chunk is
+    verified as it is formatted: a corrupt one answers 500 if it is in the first block of rows,
+    else cuts the transfer off (see the module text)."""
     row = get_session_or_404(db, session_id)
-    n_chunks = _verified(
-        db, user=user, action="export.csv", object_type="session", object_id=row.id,
-        session_ids=[row.id],
-    )  # fmt: skip
+    detail = {"n_chunks": _chunk_count(db, row.id), "n_samples": row.n_samples}
     record_audit(db, actor=user, action="export.csv", object_type="session", object_id=row.id,
-                 detail={"n_chunks": n_chunks, "n_samples": row.n_samples})  # fmt: skip
+                 detail=detail)  # fmt: skip
     db.commit()
+    pieces = iter_csv(db=db, session_id=row.id)
+    try:
+        first = [next(pieces), next(pieces, b"")]  # the header and the first block of rows
+    except TelemetryCorruptError as exc:  # the generator that raised is finished
+        _audit_corrupt(db, user=user, action="export.csv", object_type="session",
+                       object_id=row.id, exc=exc)  # fmt: skip
+        raise
     return StreamingResponse(
-        _streamed(iter_csv(db=db, session_id=row.id), row.id),
+        _checked_csv(first, pieces, db=db, user=user, session_id=row.id),
         media_type="text/csv; charset=utf-8",
         headers=_attachment(csv_filename(row.id)),
     )
