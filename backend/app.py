@@ -19,7 +19,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from backend import viser_proxy
+from backend import totp, viser_proxy
 from backend.api.main import api_router
 from backend.api_docs import mount_docs
 from backend.db import check_migrations_current, engine_from_settings, make_session_factory
@@ -203,6 +203,7 @@ def create_app(
     app.state.clock = clock if clock is not None else system_clock
     app.state.password_hasher = hasher
     app.state.dummy_password_hash = hash_password(hasher, generate_password())
+    app.state.totp_keys = totp.secret_keys(settings)
     app.state.login_throttle = LoginThrottle(
         window_s=settings.login_failure_window_s,
         account=DelayPolicy(

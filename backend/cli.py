@@ -191,10 +191,11 @@ def uvicorn_options(args: argparse.Namespace) -> dict[str, Any]:
 def _db_upgrade(args: argparse.Namespace) -> int:
     from backend.db import current_revision, make_engine, upgrade_database  # noqa: PLC0415
     from backend.settings import Settings  # noqa: PLC0415
+    from backend.totp import secret_keys  # noqa: PLC0415
 
     _quiet_alembic(args)
     settings = Settings()
-    upgrade_database(settings.database_url, args.revision)
+    upgrade_database(settings.database_url, args.revision, secret_keys=secret_keys(settings))
     engine = make_engine(settings.database_url)
     try:
         print(f"database is at revision {current_revision(engine)}")

@@ -21,6 +21,7 @@ from alembic.util import CommandError
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
+from backend.secret_box import SecretKeys
 from backend.settings import Settings
 
 logger = logging.getLogger(__name__)
@@ -81,9 +82,14 @@ def make_session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
 
 
-def alembic_config(url: str) -> Config:
-    """An Alembic configuration for the packaged migration scripts and the given database."""
+def alembic_config(url: str, *, secret_keys: SecretKeys | None = None) -> Config:
+    """An Alembic configuration for the packaged migration scripts and the given database.
+
+    ``secret_keys`` (``backend.totp.secret_keys``) are the keys the migrations that seal or open
+    TOTP secrets use; without them such a migration reads the settings from the environment.
+    """
     config = Config()
+    config.attributes["totp_secret_keys"] = secret_keys
     config.set_main_option("script_location", str(MIGRATIONS_DIR))
     # ConfigParser interpolation: a literal "%" (e.g. URL-encoded options) must be doubled.
     config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
@@ -137,12 +143,15 @@ def _is_known_revision(revision: str) -> bool:
         return False
 
 
-def upgrade_database(url: str, revision: str = "head") -> None:
-    """Apply the migration scripts to the database at ``url`` up to ``revision``."""
+def upgrade_database(
+    url: str, revision: str = "head", *, secret_keys: SecretKeys | None = None
+) -> None:
+    """Apply the migration scripts to the database at ``url`` up to ``revision``
+    (``secret_keys``: see :func:`alembic_config`)."""
     logger.info("upgrading the database to %s", revision)
-    command.upgrade(alembic_config(url), revision)
+    command.upgrade(alembic_config(url, secret_keys=secret_keys), revision)
 
 
-def downgrade_database(url: str, revision: str) -> None:
+def downgrade_database(url: str, revision: str, *, secret_keys: SecretKeys | None = None) -> None:
     """Revert the database at ``url`` to ``revision`` ("base" empties it)."""
-    command.downgrade(alembic_config(url), revision)
+    command.downgrade(alembic_config(url, secret_keys=secret_keys), revision)

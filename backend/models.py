@@ -124,9 +124,10 @@ class User(Base):
     failed_logins: Mapped[int] = mapped_column(default=0)
     locked_until: Mapped[dt.datetime | None]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
-    # TOTP second factor (backend.totp): the base32 secret once enrolment began, whether a code
-    # confirmed it, and the last 30-s time step whose code signed in (a code works only once).
-    totp_secret: Mapped[str | None] = mapped_column(sa.String(64))
+    # TOTP second factor (backend.totp): the secret once enrolment began, sealed under a key
+    # derived from the server's secret key (backend.secret_box), whether a code confirmed it,
+    # and the last 30-s time step whose code signed in (a code works only once).
+    totp_secret: Mapped[str | None] = mapped_column(sa.String(128))
     totp_enabled: Mapped[bool] = mapped_column(default=False, server_default=sa.false())
     totp_last_step: Mapped[int | None] = mapped_column(sa.BigInteger)
 

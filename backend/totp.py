@@ -8,6 +8,9 @@ accepted code is stored on the user, and a code of that step or an earlier one i
 Enrolment: :func:`new_secret` makes a secret, :func:`provisioning_uri` and :func:`qr_svg` show
 it to the authenticator app; a first correct code confirms it (the user proves that the app
 has it before sign-in starts asking for codes).
+
+Storage: the secret is kept sealed (AES-GCM, ``backend.secret_box``) under a key derived from
+the server's ``secret_key``, bound to the user's id: :func:`seal_secret`, :func:`open_secret`.
 """
 
 from __future__ import annotations
@@ -19,12 +22,41 @@ from typing import Final
 import pyotp
 import segno
 
+from backend.secret_box import SecretKeys, open_sealed, seal
+from backend.settings import Settings
+
 ISSUER: Final = "HE-LRR Studio"
 STEP_S: Final = 30
 DIGITS: Final = 6
 #: Steps before and after the current one whose codes are accepted.
 DRIFT_STEPS: Final = 1
 CODE_PATTERN: Final = r"^[0-9]{6}$"
+#: The purpose the sealing key is derived for (also the column it protects).
+KEY_PURPOSE: Final = "users.totp_secret"
+
+
+def secret_keys(settings: Settings) -> SecretKeys:
+    """The keys that seal and open TOTP secrets, from the server's secret key settings."""
+    return SecretKeys.derive(
+        settings.secret_key.get_secret_value(),
+        purpose=KEY_PURPOSE,
+        previous_secret_keys=[key.get_secret_value() for key in settings.previous_secret_keys],
+    )
+
+
+def _context(user_id: int) -> str:
+    return f"{KEY_PURPOSE}:{user_id}"
+
+
+def seal_secret(secret: str, *, user_id: int, keys: SecretKeys) -> str:
+    """What ``users.totp_secret`` stores for ``secret`` of user ``user_id``."""
+    return seal(secret, keys=keys, context=_context(user_id))
+
+
+def open_secret(stored: str, *, user_id: int, keys: SecretKeys) -> tuple[str, bool]:
+    """The secret in ``users.totp_secret`` of user ``user_id``, and whether it was sealed
+    under a previous key (re-seal it). Raises ``SecretUnreadableError`` when no key opens it."""
+    return open_sealed(stored, keys=keys, context=_context(user_id))
 
 
 def new_secret() -> str:

@@ -33,6 +33,7 @@ from typing import Final
 
 from sqlalchemy import func, select
 
+from backend import totp
 from backend.api.routes.robots import register_robot
 from backend.api.routes.users import create_user
 from backend.audit import SYSTEM_ACTOR, record_audit
@@ -121,7 +122,7 @@ def bootstrap(settings: Settings, *, robot_name: str = SIM_ROBOT) -> Bootstrap:
     Input: settings whose ``database_url`` and ``data_dir`` are the embedded ones. Output: what
     was found or made; ``admin_password`` is set only when the admin was created now.
     """
-    upgrade_database(settings.database_url)
+    upgrade_database(settings.database_url, secret_keys=totp.secret_keys(settings))
     engine = make_engine(settings.database_url)
     path = token_path(settings.data_dir, robot_name)
     try:

@@ -27,6 +27,7 @@ from starlette.requests import HTTPConnection
 from backend.audit import record_denied
 from backend.errors import Forbidden, InvalidInput, Unauthorized
 from backend.models import ApiToken, Robot, Role, User, WebSession
+from backend.secret_box import SecretKeys
 from backend.security import (
     SAFE_METHODS,
     SESSION_COOKIE,
@@ -78,6 +79,11 @@ def get_login_throttle(connection: HTTPConnection) -> LoginThrottle:
     return throttle
 
 
+def get_totp_keys(connection: HTTPConnection) -> SecretKeys:
+    keys: SecretKeys = connection.app.state.totp_keys
+    return keys
+
+
 def check_query_text(connection: HTTPConnection) -> None:
     """Refuse (422, naming the parameter) a query parameter holding a character that cannot be
     stored or searched for (NUL, control characters): one check for every route's query, so
@@ -98,6 +104,7 @@ SessionDep = Annotated[Session, Depends(get_db)]
 ClockDep = Annotated[Clock, Depends(get_clock)]
 PasswordHasherDep = Annotated[PasswordHasher, Depends(get_password_hasher)]
 LoginThrottleDep = Annotated[LoginThrottle, Depends(get_login_throttle)]
+TotpKeysDep = Annotated[SecretKeys, Depends(get_totp_keys)]
 
 
 def _bearer_token(connection: HTTPConnection) -> str | None:

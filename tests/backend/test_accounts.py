@@ -10,12 +10,15 @@ import pytest
 import sqlalchemy as sa
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from pydantic import SecretStr
 from sqlalchemy.orm import Session
 
+from backend.app import create_app
 from backend.models import AuditEvent, User
 from backend.security import common_passwords, password_problem
+from backend.settings import Settings
 from backend.totp import STEP_S, code_at
-from tests.backend.conftest import FakeClock, UserClient
+from tests.backend.conftest import FakeClock, UserClient, make_test_settings
 from tests.factories import DEFAULT_PASSWORD, make_user
 
 LOGIN = "/api/v1/auth/login"
@@ -258,3 +261,63 @@ def test_disabling_needs_password_and_code_and_another_admin_can_remove_it(
     assert first.get("/api/v1/auth/me").status_code == 401  # their sessions ended
     assert _login(client, first.user.username).status_code == 200  # type: ignore[attr-defined]
     assert ("user.totp_remove", "ok") in _actions(db, first.user.id)
+
+
+def test_the_totp_secret_is_stored_sealed_and_survives_a_key_rotation(
+    admin_client: UserClient,
+    user_client_factory: Callable[..., UserClient],
+    settings: Settings,
+    clock: FakeClock,
+    db: Session,
+) -> None:
+    other_admin = user_client_factory("admin")
+    db_url = settings.database_url
+    secret = _enrol(admin_client, clock)
+    user_id = admin_client.user.id
+
+    def stored() -> str:
+        db.expire_all()
+        value = db.get(User, user_id).totp_secret  # type: ignore[union-attr]
+        assert value is not None
+        return value
+
+    sealed = stored()
+    assert sealed.startswith("v1:") and secret not in sealed
+    old_key = settings.secret_key.get_secret_value()
+    new_key = "a new secret key for the rotation test, long and random"
+
+    rotated = create_app(
+        make_test_settings(
+            settings.data_dir, db_url, secret_key=SecretStr(new_key),
+            previous_secret_keys=[SecretStr(old_key)],
+        ),
+        clock=clock,
+    )  # fmt: skip
+    try:
+        with TestClient(rotated) as client:
+            clock.advance(STEP_S)
+            signed_in = _login(client, admin_client.user.username, code_at(secret, clock()))
+            assert signed_in.status_code == 200  # type: ignore[attr-defined]
+    finally:
+        rotated.state.engine.dispose()
+    resealed = stored()
+    assert resealed != sealed and resealed.startswith("v1:")  # now under the new key
+
+    # The key changed and nobody named the old one: the second factor cannot be checked.
+    changed = create_app(
+        make_test_settings(settings.data_dir, db_url, secret_key=SecretStr("yet another key " * 3)),
+        clock=clock,
+    )
+    try:
+        with TestClient(changed) as client:
+            clock.advance(STEP_S)
+            refused = _login(client, admin_client.user.username, code_at(secret, clock()))
+            assert refused.status_code == 409  # type: ignore[attr-defined]
+            detail = refused.json()["detail"]  # type: ignore[attr-defined]
+            assert "secret key" in detail and f"/users/{user_id}/totp" in detail
+    finally:
+        changed.state.engine.dispose()
+    assert stored() == resealed  # nothing was lost
+    assert ("auth.login", "denied") in _actions(db, user_id)
+    # Another admin removes the factor, which needs no key.
+    assert other_admin.delete(f"/api/v1/users/{user_id}/totp").status_code == 204

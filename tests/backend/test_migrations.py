@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import datetime as dt
+
 import pytest
 import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
@@ -17,6 +19,8 @@ from backend.db import (
     upgrade_database,
 )
 from backend.models import Base
+from backend.secret_box import SecretKeys
+from backend.totp import KEY_PURPOSE, open_secret
 from helrr.cli import main
 from tests.backend.conftest import make_test_settings
 
@@ -108,3 +112,47 @@ def test_cli_db_upgrade_current_and_serve_refusal(
     assert f"database is at revision {head_revision()}" in capsys.readouterr().out
     assert main(["db", "current"]) == 0
     assert "up to date" in capsys.readouterr().out
+
+
+def test_revision_0005_seals_existing_totp_secrets_and_its_downgrade_opens_them(
+    empty_db_url: str,
+) -> None:
+    keys = SecretKeys.derive("the server's secret key, long enough", purpose=KEY_PURPOSE)
+    plain = "JBSWY3DPEHPK3PXPJBSWY3DPEHPK3PXP"
+    upgrade_database(empty_db_url, "0004")
+    engine = make_engine(empty_db_url)
+    users = sa.table("users", sa.column("id"), sa.column("totp_secret"))
+
+    def secrets_by_id() -> dict[int, str | None]:
+        with engine.connect() as connection:
+            return dict(connection.execute(sa.select(users.c.id, users.c.totp_secret)).all())
+
+    try:
+        with engine.begin() as connection:
+            for user_id, secret in ((1, plain), (2, None)):
+                connection.execute(
+                    sa.text(
+                        "INSERT INTO users (id, username, display_name, password_hash, role, "
+                        "active, failed_logins, created_at, totp_secret, totp_enabled) VALUES "
+                        "(:id, :name, '', 'x', 'admin', true, 0, :now, :secret, true)"
+                    ),
+                    {"id": user_id, "name": f"admin{user_id}", "now": dt.datetime.now(dt.UTC),
+                     "secret": secret},
+                )  # fmt: skip
+        upgrade_database(empty_db_url, "0005", secret_keys=keys)
+        stored = secrets_by_id()
+        assert stored[2] is None
+        assert stored[1] is not None and stored[1].startswith("v1:") and plain not in stored[1]
+        assert open_secret(stored[1], user_id=1, keys=keys) == (plain, False)
+        assert _differences(empty_db_url) == []
+
+        with pytest.raises(RuntimeError, match="cannot open the TOTP secret of user 1"):
+            downgrade_database(
+                empty_db_url, "0004",
+                secret_keys=SecretKeys.derive("another key entirely", purpose=KEY_PURPOSE),
+            )  # fmt: skip
+        assert secrets_by_id()[1] == stored[1]  # nothing half-converted
+        downgrade_database(empty_db_url, "0004", secret_keys=keys)
+        assert secrets_by_id() == {1: plain, 2: None}
+    finally:
+        engine.dispose()

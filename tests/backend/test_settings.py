@@ -97,3 +97,15 @@ def test_inconsistent_limits_name_the_field(tmp_path: Path) -> None:
         Settings(data_dir=tmp_path, session_idle_timeout_s=100, session_absolute_timeout_s=10)
     with pytest.raises(ValidationError, match="max_body_bytes"):
         Settings(data_dir=tmp_path, max_body_bytes=0)
+
+
+def test_previous_secret_keys_come_comma_separated_from_the_environment(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("HELRR_PREVIOUS_SECRET_KEYS", " first old key , second old key,")
+    settings = Settings(data_dir=tmp_path, secret_key=SecretStr("k" * 40))
+    assert [key.get_secret_value() for key in settings.previous_secret_keys] == [
+        "first old key",
+        "second old key",
+    ]
+    assert "first old key" not in repr(settings)

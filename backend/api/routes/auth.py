@@ -26,7 +26,9 @@ from backend.api.deps import (
     PasswordHasherDep,
     SessionDep,
     SettingsDep,
+    TotpKeysDep,
 )
+from backend.api.routes.totp import TotpSecretUnreadableError, stored_secret
 from backend.audit import SYSTEM_ACTOR, record_audit
 from backend.errors import Forbidden, InvalidInput, NotFound, TooManyRequests, Unauthorized
 from backend.models import ApiToken, User, WebSession
@@ -132,6 +134,7 @@ def login(
     clock: ClockDep,
     hasher: PasswordHasherDep,
     throttle: LoginThrottleDep,
+    keys: TotpKeysDep,
 ) -> User:
     """Check a username and password; on success start a browser session (cookies) and
     return the user. Failures make further attempts wait, progressively, per account and per
@@ -158,9 +161,15 @@ def login(
     totp_step = None
     totp_wrong = False
     if password_ok and user is not None and needs_totp(user) and body.totp_code is not None:
-        totp_step = matching_step(
-            str(user.totp_secret), body.totp_code, now=now, last_step=user.totp_last_step
-        )
+        try:
+            secret = stored_secret(user, keys)
+        except TotpSecretUnreadableError:
+            record_audit(db, actor=user, action="auth.login", object_type="user",
+                         object_id=user.id, outcome="denied",
+                         detail={"reason": "one-time-code key unreadable"})  # fmt: skip
+            db.commit()
+            raise
+        totp_step = matching_step(secret, body.totp_code, now=now, last_step=user.totp_last_step)
         totp_wrong = totp_step is None
     if user is None or not password_ok or totp_wrong:
         wait, failures = throttle.fail(account=account, address=address, now_s=now_s)
