@@ -155,6 +155,8 @@ class StateChanged:
     trigger: Trigger
     reason: str
     request_id: str | None = None
+    #: The authenticated user whose request caused the change (None: the controller itself).
+    by: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -424,6 +426,7 @@ class ControlLoop:
         self._started_once = False
         self._needs_enable = True
         self._estop_requested = False
+        self._estop_by: str | None = None
         self._estop_robot = False
         self._link_ok = True
         self._reports: deque[tuple[Kind, str, float, float]] = deque()
@@ -496,29 +499,31 @@ class ControlLoop:
         spec.validate_for(self.device)
         self._pending_spec = spec
 
-    def pause(self, *, request_id: str | None = None) -> None:
-        """Pause the running session (controlled stop, then hold)."""
+    def pause(self, *, request_id: str | None = None, by: str | None = None) -> None:
+        """Pause the running session (controlled stop, then hold). ``by``: the user who asked,
+        named on the resulting :class:`StateChanged` (also for resume, stop and estop)."""
         if self.state is not State.PAUSED:
             self._require(Trigger.PAUSE, "pause")
-        self._requests.append(_Request("pause", request_id))
+        self._requests.append(_Request("pause", request_id, by=by))
 
-    def resume(self, *, request_id: str | None = None) -> None:
+    def resume(self, *, request_id: str | None = None, by: str | None = None) -> None:
         """Resume a paused session (refused while the backend link is down)."""
         self._require(Trigger.RESUME, "resume")
         if not self._link_ok:
             raise TransitionError("cannot resume while the backend link is lost")
         if self._storage_error is not None:
             raise TransitionError(f"cannot resume: the journal failed ({self._storage_error})")
-        self._requests.append(_Request("resume", request_id))
+        self._requests.append(_Request("resume", request_id, by=by))
 
-    def stop(self, *, request_id: str | None = None) -> None:
+    def stop(self, *, request_id: str | None = None, by: str | None = None) -> None:
         """End the session now with a controlled stop (no cool-down)."""
         self._require(Trigger.STOP, "stop")
-        self._requests.append(_Request("stop", request_id))
+        self._requests.append(_Request("stop", request_id, by=by))
 
-    def estop(self, *, request_id: str | None = None) -> None:
+    def estop(self, *, request_id: str | None = None, by: str | None = None) -> None:
         """Emergency stop: judged as a safety trigger in the very next tick (any state)."""
         self._estop_requested = True
+        self._estop_by = by
         logger.warning("emergency stop requested%s", f" ({request_id})" if request_id else "")
 
     def reset(self, *, by: str = "controller", request_id: str | None = None) -> None:
@@ -1023,7 +1028,14 @@ class ControlLoop:
     def _publish(self, event: LoopEvent) -> None:
         self.events.put(event)
 
-    def _fire(self, trigger: Trigger, k: int, reason: str, request_id: str | None = None) -> bool:
+    def _fire(
+        self,
+        trigger: Trigger,
+        k: int,
+        reason: str,
+        request_id: str | None = None,
+        by: str | None = None,
+    ) -> bool:
         transition = self.machine.fire(trigger, tick=k, reason=reason)
         if transition is None:
             return False
@@ -1031,7 +1043,7 @@ class ControlLoop:
         self._publish(
             StateChanged(
                 tick, time_s, self.session_id, transition.from_state, transition.to_state,
-                trigger, reason, request_id,
+                trigger, reason, request_id, by,
             )
         )  # fmt: skip
         return True
@@ -1051,7 +1063,8 @@ class ControlLoop:
         if action is Action.ESTOP:
             # The robot's own e-stop input is already latched; a request must reach it.
             requested = any(e.kind == Kind.ESTOP_REQUEST for e in verdict.events)
-            if self._fire(Trigger.ESTOP, k, reason) or requested:
+            by, self._estop_by = (self._estop_by if requested else None), None
+            if self._fire(Trigger.ESTOP, k, reason, by=by) or requested:
                 self._estop_robot = True
             self._end_session(k, f"estop: {kinds}")
         elif action is Action.FAULT:
@@ -1113,7 +1126,7 @@ class ControlLoop:
                 session.pause_cause = PauseCause.USER
                 return
             machine.target(Trigger.PAUSE)
-            self._fire(Trigger.PAUSE, k, "paused by request", request.request_id)
+            self._fire(Trigger.PAUSE, k, "paused by request", request.request_id, request.by)
             if session is not None:
                 session.pause_cause = PauseCause.USER
         elif kind == "resume":
@@ -1126,18 +1139,18 @@ class ControlLoop:
                     f"cannot resume while |MCF| {abs(self._mcf_filtered_n):.1f} N is above the "
                     f"spasm threshold {threshold:g} N"
                 )
-            self._fire(Trigger.RESUME, k, "resumed by request", request.request_id)
+            self._fire(Trigger.RESUME, k, "resumed by request", request.request_id, request.by)
             if session is not None:
                 session.pause_cause = None
         elif kind == "stop":
             machine.target(Trigger.STOP)
-            self._fire(Trigger.STOP, k, "stopped by request", request.request_id)
+            self._fire(Trigger.STOP, k, "stopped by request", request.request_id, request.by)
             self._end_session(k, "stopped by request")
         elif kind == "reset":
             machine.target(Trigger.RESET)
             if session is not None:
                 self._close_session(k)
-            self._fire(Trigger.RESET, k, f"reset by {request.by}", request.request_id)
+            self._fire(Trigger.RESET, k, f"reset by {request.by}", request.request_id, request.by)
             self.supervisor.configure(self._default_safety)
             self.supervisor.reset()
             self._kalman = self._new_kalman(self.period_s)

@@ -53,7 +53,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
 from backend.api.routes.sessions import apply_status
-from backend.audit import record_audit
+from backend.audit import Actor, record_audit
 from backend.errors import ApiError
 from backend.link.hub import LinkHub, RobotLink, get_hub
 from backend.link.live import live_every, telemetry_message
@@ -525,10 +525,17 @@ class LinkConnection:
         return row
 
     def _move(
-        self, db: Session, row: TrainingSession, status: TargetStatus, reason: str
+        self,
+        db: Session,
+        row: TrainingSession,
+        status: TargetStatus,
+        reason: str,
+        actor: Actor | None = None,
     ) -> TargetStatus | None:
-        """Move the session toward ``status`` (via running when it never started); returns the
-        new status, or None when nothing changed or the table forbids it (logged)."""
+        """Move the session toward ``status`` (via running when it never started), audited as
+        ``actor`` (default: this robot); returns the new status, or None when nothing changed
+        or the table forbids it (logged)."""
+        actor = self.actor if actor is None else actor
         if row.status == status:
             return None
         if row.status in ENDED_STATUSES:
@@ -536,13 +543,26 @@ class LinkConnection:
                         row.id, row.status, status, reason)  # fmt: skip
             return None
         if row.status == "planned" and status not in SESSION_TRANSITIONS["planned"]:
-            apply_status(db, row, "running", now=self.clock(), actor=self.actor, reason=reason)
+            apply_status(db, row, "running", now=self.clock(), actor=actor, reason=reason)
         if status not in SESSION_TRANSITIONS[row.status]:
             logger.warning("session %s: the controller reports %s while it is %s; kept",
                            row.id, status, row.status)  # fmt: skip
             return None
-        apply_status(db, row, status, now=self.clock(), actor=self.actor, reason=reason)
+        apply_status(db, row, status, now=self.clock(), actor=actor, reason=reason)
         return status
+
+    def _requester(self, db: Session, by: str | None) -> tuple[Actor | None, str]:
+        """Whom a state change is audited as, and what its reason adds: the user the controller
+        names (``by``: who pressed pause, stop or e-stop, in the web UI or the 3-D view) acting
+        through this robot; None (the robot itself) when nobody asked or the name is unknown."""
+        if not by:
+            return None, ""
+        user = db.scalar(sa.select(User).where(User.username == by))
+        if user is None:
+            logger.warning("robot %r names an unknown user %r as the cause of a state change",
+                           self.robot_name, by)  # fmt: skip
+            return None, f", asked by {by!r} (no such user)"
+        return user, f", asked by {by} through robot {self.robot_name!r}"
 
     # --- telemetry ----------------------------------------------------------------------------
 
@@ -712,9 +732,10 @@ class LinkConnection:
                     if moved is not None:
                         outcome.status = (row.id, moved, reason)
                 elif target is not None:
+                    actor, asked = self._requester(db, event.by)
                     reason = f"controller: {event.previous_state} -> {event.state} at tick " \
-                             f"{event.tick}"  # fmt: skip
-                    moved = self._move(db, row, target, reason)
+                             f"{event.tick}{asked}"  # fmt: skip
+                    moved = self._move(db, row, target, reason, actor)
                     if moved is not None:
                         outcome.status = (row.id, moved, reason)
             elif event.kind == "parameter_change":

@@ -397,6 +397,7 @@ class LinkClient:
             return Event(
                 session_id=session_id, seq=seq, tick=event.tick, time_s=event.time_s,
                 kind="state", state=event.to_state.value, previous_state=event.from_state.value,
+                by=event.by,
             )  # fmt: skip
         if isinstance(event, ParamsChanged):
             return Event(
@@ -695,7 +696,7 @@ class LinkClient:
     def _command(self, message: BackendMessage) -> None:
         loop = self.loop
         if isinstance(message, EStop):
-            loop.estop(request_id=message.request_id)
+            loop.estop(request_id=message.request_id, by=message.by)
             if message.request_id is not None:
                 # Confirmed by the next status once a tick has carried it out (see Status).
                 self._estops.append((message.request_id, loop.tick))
@@ -715,13 +716,13 @@ class LinkClient:
                             request_id=message.request_id)  # fmt: skip
         elif isinstance(message, Pause):
             self._require_session(message.session_id)
-            loop.pause(request_id=message.request_id)
+            loop.pause(request_id=message.request_id, by=message.by)
         elif isinstance(message, Resume):
             self._require_session(message.session_id)
-            loop.resume(request_id=message.request_id)
+            loop.resume(request_id=message.request_id, by=message.by)
         elif isinstance(message, Stop):
             self._require_session(message.session_id)
-            loop.stop(request_id=message.request_id)
+            loop.stop(request_id=message.request_id, by=message.by)
         elif isinstance(message, Reset):
             loop.reset(by=message.by, request_id=message.request_id)
         else:  # Ack and Error are handled before; the union has nothing else

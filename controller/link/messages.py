@@ -190,6 +190,11 @@ class Event(_Message):
     previous_state: str | None = Field(default=None, max_length=32)
     parameter_change: ParameterChange | None = None
     safety: SafetyEventReport | None = None
+    by: str | None = Field(
+        default=None, max_length=100,
+        description="state: the authenticated user whose pause, resume, stop, e-stop or reset "
+        "caused it (None: the controller's own decision)",
+    )  # fmt: skip
 
 
 class SummaryReport(_Message):
@@ -267,6 +272,9 @@ class SetParams(_Message):
 class _SessionCommand(_Message):
     request_id: RequestId
     session_id: SessionId | None = None
+    by: str | None = Field(
+        default=None, max_length=100, description="The authenticated user who asked."
+    )
 
 
 class Pause(_SessionCommand):

@@ -429,13 +429,13 @@ class ControllerApp:
                 loop.set_params(request.params, source="viser", by=request.by,
                                 request_id=request_id)  # fmt: skip
             elif isinstance(request, Pause):
-                loop.pause(request_id=request_id)
+                loop.pause(request_id=request_id, by=request.by)
             elif isinstance(request, Resume):
-                loop.resume(request_id=request_id)
+                loop.resume(request_id=request_id, by=request.by)
             elif isinstance(request, Stop):
-                loop.stop(request_id=request_id)
+                loop.stop(request_id=request_id, by=request.by)
             elif isinstance(request, EStop):
-                loop.estop(request_id=request_id)
+                loop.estop(request_id=request_id, by=request.by)
             elif isinstance(request, SetMode | SetDirection):
                 if loop.session_id is not None:
                     raise ValueError("mode and direction belong to the planned session; they "

@@ -77,7 +77,12 @@ def telemetry(
 
 
 def state_event(
-    session_id: int | str | None, seq: int, tick: int, state: str, previous: str
+    session_id: int | str | None,
+    seq: int,
+    tick: int,
+    state: str,
+    previous: str,
+    by: str | None = None,
 ) -> Event:
     return Event(
         session_id=None if session_id is None else str(session_id),
@@ -87,6 +92,7 @@ def state_event(
         kind="state",
         state=state,
         previous_state=previous,
+        by=by,
     )
 
 

@@ -341,6 +341,37 @@ def test_a_session_lifecycle_through_events_and_summary(
     assert changes[0].after["f_i_n"] == 12.0
 
 
+def test_halts_pressed_by_a_user_are_attributed_to_them_in_the_audit_trail(
+    client: TestClient, db: Session, robot: Robot, robot_token: str
+) -> None:
+    therapist = make_user(db, role="therapist")
+    session = make_session(db, robot=robot, therapist=therapist)
+    sid = session.id
+    with linked_robot(client, robot_token) as controller:
+        controller.send(state_event(sid, 0, 0, "running", "ready"))
+        expect_ack(controller, "event", 0)
+        controller.send(state_event(sid, 1, 50, "paused", "running", by=therapist.username))
+        expect_ack(controller, "event", 1)
+        controller.send(state_event(sid, 2, 90, "running", "paused", by="nobody-we-know"))
+        expect_ack(controller, "event", 2)
+        controller.send(state_event(sid, 3, 120, "estop", "running", by=therapist.username))
+        expect_ack(controller, "event", 3)
+    db.expire_all()
+    rows = db.scalars(
+        sa.select(AuditEvent)
+        .where(AuditEvent.action == "session.status", AuditEvent.object_id == str(sid))
+        .order_by(AuditEvent.id)
+    ).all()
+    moves = [(row.detail["to"], row.actor, row.detail["reason"]) for row in rows]
+    robot_actor = f"robot:{robot.name}"
+    assert moves[0][:2] == ("running", robot_actor)  # the controller's own start
+    assert moves[1][:2] == ("paused", therapist.username)
+    assert f"asked by {therapist.username} through robot {robot.name!r}" in moves[1][2]
+    assert moves[2][:2] == ("running", robot_actor)  # a name the backend does not know
+    assert "'nobody-we-know' (no such user)" in moves[2][2]
+    assert moves[3][:2] == ("aborted", therapist.username)
+
+
 def test_a_controller_shutdown_is_stored_as_such_never_as_completed(
     client: TestClient, db: Session, robot: Robot, robot_token: str
 ) -> None:

@@ -295,11 +295,13 @@ async def test_pause_ramps_to_rest_holds_and_does_not_count_toward_the_program()
     session = spec(duration_s=2.0)
     rig.begin(session)
     t_pause = rig.clock.now() + 1.0
-    await rig.play(t_pause + 1.0, {t_pause: lambda: rig.loop.pause(request_id="r-1")})
+    await rig.play(
+        t_pause + 1.0, {t_pause: lambda: rig.loop.pause(request_id="r-1", by="therapist1")}
+    )
     assert rig.loop.state is State.PAUSED
     assert rig.loop.status().pause_cause is PauseCause.USER
     paused = next(e for e in rig.of(StateChanged) if e.to_state is State.PAUSED)
-    assert paused.request_id == "r-1"
+    assert (paused.request_id, paused.by) == ("r-1", "therapist1")
     # Ramped down at the acceleration cap (never faster), then held at zero.
     step = LIMITS.max_actuator_accel_mm_s2 * 0.002
     before = np.array(rig.robot.command_at(t_pause))

@@ -235,7 +235,7 @@ def _plan_session_command(
         kinds: dict[str, type[Pause | Resume | Stop | EStop]] = {
             "pause": Pause, "resume": Resume, "stop": Stop, "estop": EStop,
         }  # fmt: skip
-        message = kinds[command](request_id=request_id, session_id=sid)
+        message = kinds[command](request_id=request_id, session_id=sid, by=user.username)
     return _Plan(robot.id, label, message, Expectation(_CONFIRMS[command]))
 
 
@@ -394,7 +394,7 @@ def _plan_robot_command(
     request_id = new_request_id()
     message: BaseModel
     if command == "estop":
-        message = EStop(request_id=request_id)
+        message = EStop(request_id=request_id, by=user.username)
     else:
         if presence.state not in RESETTABLE_STATES:
             raise Conflict(f"{label} is {presence.state}: there is nothing to reset")

@@ -259,13 +259,20 @@ async def test_a_lost_link_stops_and_holds_and_reconnecting_does_not_resume(
         await until(lambda: any(e.kind == "safety" for e in backend.events["45"].values()))
         await asyncio.sleep(0.3)
         assert rig.loop.state is State.PAUSED  # never resumes by itself
-        await backend.send(Resume(request_id="r2", session_id="45"))
+        await backend.send(Resume(request_id="r2", session_id="45", by="alice"))
         await until(lambda: rig.loop.state is State.RUNNING)
-        await backend.send(EStop(request_id="r3"))
+        await backend.send(EStop(request_id="r3", by="bob"))
         await until(lambda: "45" in backend.summaries, 20.0)
     safety = [e.safety for e in backend.events["45"].values() if e.safety is not None]
     assert safety[0].kind == "link_lost"
     assert backend.states("45") == ["running", "paused", "running", "estop"]
+    # Each state change names whose command caused it; the link loss was nobody's.
+    states = sorted(
+        (e.seq, e.state, e.by) for e in backend.events["45"].values() if e.kind == "state"
+    )
+    assert [(state, by) for _, state, by in states] == [
+        ("running", None), ("paused", None), ("running", "alice"), ("estop", "bob"),
+    ]  # fmt: skip
     assert backend.summaries["45"].summary.final_state == "estop"
     assert sorted(backend.chunks["45"]) == list(
         range(backend.summaries["45"].summary.telemetry_chunks)

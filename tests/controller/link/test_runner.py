@@ -23,6 +23,7 @@ from controller.states import State
 from controller.trajectory import DEFAULT_LINE
 from controller.view.snapshot import (
     EStop,
+    Pause,
     SetDirection,
     SetMode,
     SetParams,
@@ -227,7 +228,9 @@ async def test_view_requests_take_the_loops_command_path(
         app.apply_view_request(SetParams(params=faster, by="therapist1"))
         await until(lambda: any(e.kind == "parameter_change"
                                 for e in backend.events.get("64", {}).values()))  # fmt: skip
-        app.apply_view_request(EStop())
+        app.apply_view_request(Pause(by="therapist1"))
+        await until(lambda: app.loop.state is State.PAUSED)
+        app.apply_view_request(EStop(by="therapist2"))
         await until(lambda: "64" in backend.summaries, 20.0)
     change = next(e for e in backend.events["64"].values() if e.kind == "parameter_change")
     assert change.parameter_change is not None
@@ -235,6 +238,10 @@ async def test_view_requests_take_the_loops_command_path(
     # The signed-in user the proxy named reaches the record (the backend stores changed_by_id).
     assert change.parameter_change.changed_by == "therapist1"
     assert change.parameter_change.after == faster
+    # So do the halts: each state change names who pressed the control.
+    states = {e.state: e.by for e in backend.events["64"].values() if e.kind == "state"}
+    assert states["paused"] == "therapist1" and states["estop"] == "therapist2"
+    assert states["running"] is None  # the backend's start named nobody
     assert backend.summaries["64"].summary.final_state == "estop"
     assert isinstance(backend.summaries["64"], Summary)
 
