@@ -8,6 +8,8 @@ cannot know by itself.
   token or the session cookie, the cookie with the CSRF header on state-changing methods
   (see ``backend.api.deps``). The schemathesis run checks these claims (``ignored_auth``).
 - Limits that come from settings: a page's ``limit`` is at most ``page_size_max``.
+- Query text: every query value is refused when it holds a control character
+  (``backend.api.deps.check_query_text``), so each text parameter carries that pattern.
 - Links: a created object's id leads to the operations on it (read, update, delete, …), so
   that a client generator or schemathesis' stateful phase can chain create → read → update →
   delete.
@@ -24,6 +26,7 @@ from fastapi.openapi.utils import get_openapi
 from backend.api.deps import ROBOT_ROUTE_PREFIX
 from backend.security import CSRF_HEADER, SAFE_METHODS, SESSION_COOKIE
 from backend.settings import Settings
+from backend.text import text_pattern
 
 SESSION_SCHEME: Final = "sessionCookie"
 CSRF_SCHEME: Final = "csrfHeader"
@@ -221,6 +224,22 @@ def _page_limits(schema: dict[str, Any], settings: Settings) -> None:
                 )
 
 
+def _query_text_rule(parameter_schema: dict[str, Any]) -> None:
+    for arm in parameter_schema.get("anyOf", [parameter_schema]):
+        if arm.get("type") == "array" and isinstance(arm.get("items"), dict):
+            _query_text_rule(arm["items"])
+        elif arm.get("type") == "string" and not {"pattern", "enum", "const", "format"} & set(arm):
+            arm["pattern"] = text_pattern(multiline=False, stripped=False)
+
+
+def _query_texts(schema: dict[str, Any]) -> None:
+    for operations in schema.get("paths", {}).values():
+        for operation in operations.values():
+            for parameter in operation.get("parameters", []):
+                if parameter.get("in") == "query":
+                    _query_text_rule(parameter.get("schema", {}))
+
+
 def _links(schema: dict[str, Any]) -> None:
     paths = schema.get("paths", {})
     for link in LINKS:
@@ -250,6 +269,7 @@ def build_openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
     _error_bodies(schema)
     _security(schema)
     _page_limits(schema, settings)
+    _query_texts(schema)
     _links(schema)
     app.openapi_schema = schema
     return schema

@@ -15,9 +15,43 @@ from typing import Final
 
 MULTILINE_ALLOWED: Final = "\t\n\r"
 
-# C0 controls, DEL, C1 controls, and surrogates (which only a "\udXXX" JSON escape can make).
-_FORBIDDEN: Final = re.compile(r"[\x00-\x1f\x7f-\x9f\ud800-\udfff]")
-_FORBIDDEN_MULTILINE: Final = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f\ud800-\udfff]")
+# C0 controls, DEL and C1 controls, as the inside of a character class in the syntax Python,
+# ECMAScript and Rust's regex (the validator schemathesis and pydantic use) share.
+_SINGLE_LINE_FORBIDDEN: Final = r"\u0000-\u001f\u007f-\u009f"
+_MULTILINE_FORBIDDEN: Final = r"\u0000-\u0008\u000b\u000c\u000e-\u001f\u007f-\u009f"
+# What stripping removes (Unicode White_Space, as pydantic's strip does), spelled out because
+# the engines' ``\s`` differ (Python's also takes U+001C-U+001F).
+_WHITE_SPACE: Final = (
+    r"\t\n\u000b\u000c\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000"
+)
+_SURROGATES: Final = r"\ud800-\udfff"
+_FORBIDDEN: Final = re.compile(f"[{_SINGLE_LINE_FORBIDDEN}{_SURROGATES}]")
+_FORBIDDEN_MULTILINE: Final = re.compile(f"[{_MULTILINE_FORBIDDEN}{_SURROGATES}]")
+
+
+def text_pattern(*, multiline: bool, non_blank: bool = False, stripped: bool = True) -> str:
+    """The JSON Schema ``pattern`` of the texts :func:`text_problem` accepts.
+
+    Lone surrogates are refused too but are not in the pattern: Rust's regex (the validator of
+    schemathesis) cannot name them, and no valid UTF-8 request holds one.
+
+    Args:
+        multiline: tab and line breaks allowed.
+        non_blank: at least one character that is not white space (a required text whose
+            surrounding white space is stripped before its length counts).
+        stripped: the value is stripped of surrounding white space before it is judged (request
+            bodies), so white space of any kind may surround it; query values are not.
+    Returns:
+        The pattern (a ``(?!\\n)`` after a query's ``$`` keeps Python's ``$`` from also matching
+        before a final line break).
+    """
+    forbidden = _MULTILINE_FORBIDDEN if multiline else _SINGLE_LINE_FORBIDDEN
+    core = f"[^{forbidden}]*"
+    if non_blank:
+        core = f"{core}[^{_WHITE_SPACE}{forbidden}]{core}"
+    if stripped:
+        return f"^[{_WHITE_SPACE}]*{core}[{_WHITE_SPACE}]*$"
+    return f"^{core}$(?!\\n)"
 
 
 def _describe(char: str) -> str:

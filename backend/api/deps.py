@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Annotated, Final, Literal
@@ -20,6 +21,7 @@ from typing import Annotated, Final, Literal
 from argon2 import PasswordHasher
 from fastapi import Depends, Path, Query
 from fastapi.exceptions import RequestValidationError
+from pydantic import BeforeValidator
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.requests import HTTPConnection
@@ -98,6 +100,26 @@ def check_query_text(connection: HTTPConnection) -> None:
     if errors:
         raise RequestValidationError(errors)
 
+
+_ISO_DATE_START: Final = re.compile(r"^[0-9]{4}-[0-9]{2}-[0-9]{2}")
+
+
+def _query_flag(value: object) -> object:
+    if isinstance(value, str) and value not in {"true", "false"}:
+        raise ValueError("must be true or false")  # not 0/1, yes/no, on/off
+    return value
+
+
+def _query_time(value: object) -> object:
+    if isinstance(value, str) and not _ISO_DATE_START.match(value):
+        raise ValueError("must be an ISO 8601 date or date and time (2026-12-01, 2026-12-01T08:00)")
+    return value  # a number would otherwise be taken as seconds since 1970
+
+
+#: A flag in a query: exactly ``true`` or ``false``, as the document's boolean says.
+QueryFlag = Annotated[bool, BeforeValidator(_query_flag)]
+#: A date or a date and time in a query, ISO 8601 only.
+QueryTime = Annotated[dt.date | dt.datetime, BeforeValidator(_query_time)]
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_db)]

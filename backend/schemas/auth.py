@@ -17,11 +17,9 @@ MAX_TOKEN_DAYS = 366
 
 
 class LoginRequest(RequestModel):
-    # Stripped before the length check: the pattern states that blanks alone are no username.
-    username: Annotated[
-        str,
-        StringConstraints(strip_whitespace=True, min_length=1, max_length=64, pattern=r"\S"),
-    ]
+    # Stripped before the length check, so blanks alone are no username; the document's
+    # pattern (added for every text, ``backend.schemas.common``) says so too.
+    username: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=64)]
     # Not stripped: a password is taken exactly as typed.
     password: Annotated[
         str, StringConstraints(strip_whitespace=False, min_length=1, max_length=256)

@@ -4,7 +4,9 @@ Every text a request body carries goes through :func:`backend.text.text_problem`
 models check each of their string fields (also strings inside lists and dicts), so a new field
 cannot forget it. A field whose type carries :data:`MULTILINE` also allows tab and line breaks
 (:data:`MultiLineText`); all others are a single line. Numbers and flags are strict: ``true``
-is not 1, ``"12"`` is not 12 and ``0`` is not false (a float field still takes an integer).
+is not 1, ``"12"`` is not 12 and ``0`` is not false (a float field still takes an integer, and
+an integer field a number without fraction, ``2.0``, as JSON Schema's ``integer`` does). The
+JSON schema of every request model states these text rules as patterns.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from backend.text import text_problem
+from backend.text import text_pattern, text_problem
 
 
 class _Multiline:
@@ -37,7 +39,52 @@ class _Multiline:
 MULTILINE: Final = _Multiline()
 MultiLineText = Annotated[str, MULTILINE]
 
-REQUEST_CONFIG: Final = ConfigDict(extra="forbid", str_strip_whitespace=True)
+
+def _state_text_rules(schema: dict[str, Any], *, multiline: bool, stripped: bool = True) -> None:
+    """Add the text pattern (``backend.text.text_pattern``) to every string schema in
+    ``schema`` (a field's, with its ``anyOf`` arms, list items and object values) that has no
+    pattern, enum or format of its own: the document states the rule the validator applies."""
+    if not isinstance(schema, dict) or "$ref" in schema:
+        return
+    for arm in schema.get("anyOf", ()):
+        _state_text_rules(arm, multiline=multiline, stripped=stripped)
+    if isinstance(schema.get("items"), dict):
+        _state_text_rules(schema["items"], multiline=multiline, stripped=stripped)
+    if isinstance(schema.get("additionalProperties"), dict):
+        _state_text_rules(schema["additionalProperties"], multiline=multiline, stripped=stripped)
+        schema.setdefault("propertyNames", {"pattern": text_pattern(multiline=False)})
+    if schema.get("type") == "string" and not {"pattern", "enum", "const", "format"} & set(schema):
+        # Stripped text must keep a character once stripped; an unstripped one (a password)
+        # counts its spaces.
+        non_blank = stripped and int(schema.get("minLength", 0)) >= 1
+        schema["pattern"] = text_pattern(multiline=multiline, non_blank=non_blank,
+                                         stripped=stripped)  # fmt: skip
+
+
+def request_json_schema(schema: dict[str, Any], model: type[BaseModel]) -> None:
+    """``json_schema_extra`` of request models: the document states the text rule of each
+    field and, for a :class:`ChangeModel`, what a change needs."""
+    for name, field_schema in schema.get("properties", {}).items():
+        if name in model.model_fields:
+            _state_text_rules(field_schema, multiline=_multiline_field(model, name),
+                              stripped=_stripped_field(model, name))  # fmt: skip
+    if issubclass(model, RequestModel):
+        model.complete_json_schema(schema)
+
+
+def _stripped_field(model: type[BaseModel], name: str) -> bool:
+    """Whether the field's text is stripped (the request default) rather than kept as typed."""
+    metadata = [*model.model_fields[name].metadata]
+    annotation = model.model_fields[name].annotation
+    for arm in (annotation, *get_args(annotation)):
+        if get_origin(arm) is Annotated:
+            metadata.extend(get_args(arm)[1:])
+    return all(getattr(meta, "strip_whitespace", None) is not False for meta in metadata)
+
+
+REQUEST_CONFIG: Final = ConfigDict(
+    extra="forbid", str_strip_whitespace=True, json_schema_extra=request_json_schema
+)
 
 Loc = tuple[str | int, ...]
 
@@ -78,7 +125,9 @@ def json_type_problems(value: object, annotation: Any, loc: Loc = ()) -> Iterato
         if not isinstance(value, bool):
             yield loc, f"must be true or false, not {_json_name(value)}"
     elif annotation is int:
-        if isinstance(value, bool) or not isinstance(value, int):
+        # JSON Schema's integer is a number without fraction: 2.0 is one, 2.5 is not.
+        integral = isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+        if isinstance(value, bool) or not integral:
             yield loc, f"must be an integer, not {_json_name(value)}"
     elif annotation is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -181,6 +230,11 @@ class RequestModel(BaseModel):
     def _strict_numbers(cls, data: object) -> object:
         return refuse_loose_json_types(cls, data)
 
+    @classmethod
+    def complete_json_schema(cls, schema: dict[str, Any]) -> None:
+        """Add to the model's JSON schema what its validators enforce beyond the fields'
+        own constraints (cross-field rules); called once the text patterns are in."""
+
     @field_validator("*", mode="after")
     @classmethod
     def _storable_text(cls, value: Any, info: ValidationInfo) -> Any:
@@ -192,29 +246,73 @@ class RequestModel(BaseModel):
 
 class ChangeModel(RequestModel):
     """Base of a partial change (PATCH): absent fields stay, and a change that changes nothing
-    (``{}``, or only nulls where null does not clear anything) is refused rather than stored.
+    is refused rather than stored.
 
-    ``clearable`` names the fields whose ``null`` clears the stored value (a change);
-    ``qualifiers`` those that only qualify a change (a reason) and are no change alone.
+    ``clearable`` names the fields whose ``null`` clears the stored value (a change); any other
+    field is left out to keep its value, and its ``null`` is 422 (it would mean nothing).
+    ``qualifiers`` name the fields that only qualify a change (a reason) and are no change
+    alone. So ``{}`` or a qualifier alone is 422 ``nothing to change``. The document states all
+    of it (:meth:`complete_json_schema`): non-nullable fields, and at least one change present.
     """
-
-    # Documents what can be expressed of the rule: an empty object is refused.
-    model_config = ConfigDict(**REQUEST_CONFIG, json_schema_extra={"minProperties": 1})
 
     clearable: ClassVar[frozenset[str]] = frozenset()
     qualifiers: ClassVar[frozenset[str]] = frozenset()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _null_only_clears(cls, data: object) -> object:
+        if not isinstance(data, dict):
+            return data
+        nulls = [
+            key
+            for key, value in data.items()
+            if value is None and key in cls.model_fields and key not in cls.clearable
+        ]
+        if nulls:
+            raise ValidationError.from_exception_data(
+                cls.__name__,
+                [
+                    InitErrorDetails(
+                        type=PydanticCustomError(
+                            "null_change", "must not be null: leave it out to keep it"
+                        ),
+                        loc=(key,),
+                        input=None,
+                    )
+                    for key in nulls
+                ],
+            )
+        return data
+
     @model_validator(mode="after")
     def _changes_something(self) -> Self:
-        changes = [
-            name
-            for name in self.model_fields_set - self.qualifiers
-            if getattr(self, name) is not None or name in self.clearable
-        ]
-        if not changes:
-            fields = ", ".join(sorted(set(type(self).model_fields) - self.qualifiers))
-            raise ValueError(f"nothing to change: give at least one of {fields}")
+        if not self.model_fields_set - self.qualifiers:
+            raise ValueError(
+                f"nothing to change: give at least one of {', '.join(self._changes())}"
+            )
         return self
+
+    @classmethod
+    def _changes(cls) -> list[str]:
+        return sorted(set(cls.model_fields) - cls.qualifiers)
+
+    @classmethod
+    def complete_json_schema(cls, schema: dict[str, Any]) -> None:
+        """The change rules (see the class text): non-nullable fields, a change present."""
+        for name, field_schema in schema.get("properties", {}).items():
+            if name in cls.clearable or "anyOf" not in field_schema:
+                continue
+            arms = [arm for arm in field_schema["anyOf"] if arm != {"type": "null"}]
+            if field_schema.get("default", 0) is None:
+                del field_schema["default"]
+            if len(arms) == 1:
+                del field_schema["anyOf"]
+                field_schema.update(arms[0])
+            else:
+                field_schema["anyOf"] = arms
+        schema["minProperties"] = 1
+        if cls.qualifiers:  # a qualifier alone is no change either
+            schema["anyOf"] = [{"required": [name]} for name in cls._changes()]
 
 
 class ResponseModel(BaseModel):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Final
+from typing import Any, Final
 
 from pydantic import Field, ValidationInfo, field_validator
 
@@ -28,6 +28,23 @@ class QuestionnaireIn(RequestModel):
     feeling: Feeling | None = None
     score: int | None = Field(default=None, ge=1, le=5, validate_default=True)
     comment: MultiLineText | None = Field(default=None, max_length=MAX_COMMENT_CHARS)
+
+    @classmethod
+    def complete_json_schema(cls, schema: dict[str, Any]) -> None:
+        """One agreeing pair per feeling: its name, its score or both (never neither)."""
+        schema["anyOf"] = [
+            {
+                "properties": {
+                    "feeling": {"enum": [feeling, None]},
+                    "score": {"enum": [score, None]},
+                },
+                "anyOf": [
+                    {"required": ["feeling"], "properties": {"feeling": {"const": feeling}}},
+                    {"required": ["score"], "properties": {"score": {"const": score}}},
+                ],
+            }
+            for feeling, score in FEELING_SCORES.items()
+        ]
 
     @field_validator("score")
     @classmethod

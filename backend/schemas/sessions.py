@@ -177,11 +177,21 @@ class SessionUpdate(ChangeModel):
     robot_id: DbId | None = None
 
 
+def _presets_enum(schema: dict[str, Any]) -> None:
+    for arm in schema.get("anyOf", [schema]):
+        if arm.get("type") == "string":
+            arm["enum"] = list(PRESETS)
+
+
 class ParameterChangeIn(RequestModel):
     """A live FPVC parameter change: ``preset`` (a named parameter set) and/or ``params`` (the
     fields to change, e.g. ``{"f_i_n": 12}``), applied over the session's current values."""
 
-    preset: str | None = Field(default=None, description=f"one of {', '.join(PRESETS)}")
+    preset: str | None = Field(
+        default=None,
+        description=f"one of {', '.join(PRESETS)}",
+        json_schema_extra=_presets_enum,
+    )
     params: dict[str, Any] = Field(
         default_factory=dict, max_length=32, description="FPVCParams fields to change"
     )
@@ -192,6 +202,14 @@ class ParameterChangeIn(RequestModel):
         if preset is not None and preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
         return preset
+
+    @classmethod
+    def complete_json_schema(cls, schema: dict[str, Any]) -> None:
+        """A change names a preset or at least one parameter."""
+        schema["anyOf"] = [
+            {"required": ["preset"], "properties": {"preset": {"enum": list(PRESETS)}}},
+            {"required": ["params"], "properties": {"params": {"minProperties": 1}}},
+        ]
 
     @model_validator(mode="after")
     def _changes_something(self) -> ParameterChangeIn:

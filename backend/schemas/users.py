@@ -44,7 +44,7 @@ class UserCreate(RequestModel):
 
 
 class UserUpdate(ChangeModel):
-    """Fields to change (absent or null: unchanged); ``{}`` is 422."""
+    """Fields to change (absent: unchanged; null is 422); ``{}`` is 422."""
 
     display_name: DisplayName | None = None
     role: Role | None = None

@@ -82,6 +82,7 @@ def state_event(
     tick: int,
     state: str,
     previous: str,
+    *,
     by: str | None = None,
 ) -> Event:
     return Event(

@@ -6,10 +6,20 @@ token's id in ``DELETE /api/v1/auth/tokens/{token_id}``: revoking it would turn 
 request into a 401 and test nothing. Such a request is sent for an id that cannot exist
 instead (still a real request, answered 404). The admin itself is safe without a hook: the
 server refuses an admin's deactivating, demoting or deleting their own account (409).
+
+The document states every input rule it can (``backend.schemas.common``, ``backend.openapi``);
+a few rules depend on the date, so no fixed schema can state them and they stay in the server
+only. The hook moves such values, which the schema admits and the server rightly refuses, into
+what today allows — only values of the schema's own type and range, so a negative case stays
+negative for the reason it was made:
+
+- a ``birth_year`` after this year, a ``date_of_birth`` before 1900 or after today;
+- a ``to`` not after ``from`` in the session and audit filters (a cross-field rule).
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import os
 from typing import Any, Final
 
@@ -21,8 +31,66 @@ UNUSED_ID: Final = 2**31 - 1
 _REVOKE_PATH: Final = "/api/v1/auth/tokens/{token_id}"
 
 
+_BIRTH_PATHS: Final = frozenset({"/api/v1/subjects", "/api/v1/subjects/{subject_id}"})
+_IDENTITY_PATH: Final = "/api/v1/subjects/{subject_id}/identity"
+_RANGE_PATHS: Final = frozenset({"/api/v1/sessions", "/api/v1/audit", "/api/v1/audit/export.csv"})
+_SCHEMA_MAX_BIRTH_YEAR: Final = 2100
+
+
+def _today() -> dt.date:
+    return dt.datetime.now(dt.UTC).date()
+
+
+def _within_today(body: dict[str, Any]) -> None:
+    year = body.get("birth_year")
+    if type(year) is int and _today().year < year <= _SCHEMA_MAX_BIRTH_YEAR:
+        body["birth_year"] = _today().year
+    born = body.get("date_of_birth")
+    if isinstance(born, str):
+        try:
+            day = dt.date.fromisoformat(born)
+        except ValueError:
+            return  # not a date: whatever the case tests, not this rule
+        if not dt.date(1900, 1, 1) <= day <= _today():
+            body["date_of_birth"] = _today().isoformat()
+
+
+def _bound(text: str, *, end: bool) -> dt.datetime | None:
+    """A query bound as the server reads it (``backend.api.routes.sessions._start_of``)."""
+    try:
+        if len(text) == 10:
+            day = dt.datetime.combine(dt.date.fromisoformat(text), dt.time(), tzinfo=dt.UTC)
+            return day + dt.timedelta(days=1) if end else day
+        moment = dt.datetime.fromisoformat(text)
+    except ValueError:
+        return None
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=dt.UTC)
+
+
+def _forward_range(query: dict[str, Any]) -> None:
+    start, stop = query.get("from"), query.get("to")
+    if not (isinstance(start, str) and isinstance(stop, str)):
+        return
+    lower, upper = _bound(start, end=False), _bound(stop, end=True)
+    if lower is not None and upper is not None and upper <= lower:
+        del query["to"]
+
+
+def _today_only_rules(case: Any) -> None:
+    body = case.body if isinstance(case.body, dict) else None
+    if body is not None and case.path in _BIRTH_PATHS:
+        _within_today(body)
+        if case.path == "/api/v1/subjects" and isinstance(body.get("identity"), dict):
+            _within_today(body["identity"])
+    if body is not None and case.path == _IDENTITY_PATH:
+        _within_today(body)
+    if case.path in _RANGE_PATHS and isinstance(case.query, dict):
+        _forward_range(case.query)
+
+
 @schemathesis.hook
 def before_call(context: Any, case: Any, kwargs: dict[str, Any]) -> None:
+    _today_only_rules(case)
     own = os.environ.get(TOKEN_ID_ENV)
     if own is None or case.method.upper() != "DELETE" or case.path != _REVOKE_PATH:
         return

@@ -176,7 +176,7 @@ def test_admins_filter_page_and_export_who_looked_at_a_subject(
     assert future.json() == {"items": [], "count": 0}
 
     unknown = admin_client.get(AUDIT, params={"subject_code": "S-999"})
-    assert unknown.status_code == 422 and "subject_code" in unknown.text
+    assert unknown.status_code == 404 and "subject_code" in unknown.text
     backwards = admin_client.get(AUDIT, params={"from": "2026-12-02", "to": "2026-11-01"})
     assert backwards.status_code == 422
 

@@ -150,7 +150,8 @@ def test_admins_and_members_manage_the_team_outsiders_cannot(
     assert newcomer.get(f"{SUBJECTS}/{subject.id}").json()["access"] == "full"
 
     refused = admin_client.put(f"{team_url}/{researcher.id}")
-    assert refused.status_code == 422 and "not an active therapist" in refused.text
+    assert refused.status_code == 409 and "not an active therapist" in refused.text
+    assert admin_client.put(f"{team_url}/{2**31 - 1}").status_code == 404
     assert admin_client.delete(f"{team_url}/{member.user.id}").status_code == 200
     assert _team(db, subject.id) == {newcomer.user.id}
     assert member.get(f"{SUBJECTS}/{subject.id}").json()["access"] == "pseudonymous"

@@ -4,17 +4,23 @@ SQLite and on PostgreSQL (where a NUL used to be a 500 from psycopg's DataError)
 
 from __future__ import annotations
 
-from typing import Any
+import json
+import re
+from collections.abc import Iterator
+from typing import Annotated, Any
 
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pydantic import StringConstraints, TypeAdapter
 from sqlalchemy.orm import Session
 
 from backend.models import Robot
 from backend.schemas.common import RequestModel
 from backend.schemas.sessions import SessionCreate
-from backend.text import text_problem
+from backend.text import text_pattern, text_problem
 from tests.backend.conftest import UserClient
 from tests.factories import make_session, make_subject, make_user
 
@@ -183,7 +189,6 @@ def test_an_empty_change_is_422_and_stores_nothing(admin_client: UserClient, db:
     for url, body in (
         (f"{API}/subjects/{subject.id}", {}),
         (f"{API}/users/{other.id}", {}),
-        (f"{API}/users/{other.id}", {"role": None}),
         (f"{API}/sessions/{session.id}", {}),
         (f"{API}/sessions/{session.id}", {"reason": "only a reason"}),
     ):
@@ -196,6 +201,34 @@ def test_an_empty_change_is_422_and_stores_nothing(admin_client: UserClient, db:
     assert subject.updated_at == before
     cleared = admin_client.patch(f"{API}/subjects/{subject.id}", json={"notes": None})
     assert cleared.status_code == 200, cleared.text
+
+
+def test_a_null_that_would_clear_nothing_is_422_naming_the_field(
+    admin_client: UserClient, db: Session
+) -> None:
+    other = make_user(db, role="therapist")
+    session = make_session(db)
+    for url, body, field in (
+        (f"{API}/users/{other.id}", {"role": None}, "role"),
+        (f"{API}/users/{other.id}", {"active": None, "display_name": "X"}, "active"),
+        (f"{API}/sessions/{session.id}", {"status": None, "robot_id": None}, "status"),
+    ):
+        response = admin_client.patch(url, json=body)
+        assert response.status_code == 422, (url, body, response.text)
+        assert _fields(response) == [field]
+        assert "leave it out to keep it" in response.json()["detail"]
+
+
+def test_an_integer_field_takes_a_number_without_fraction_as_json_schema_does(
+    therapist_client: UserClient, admin_client: UserClient
+) -> None:
+    # 1950.0 is an integer in JSON Schema; 1950.5 is not.
+    made = therapist_client.post(f"{API}/subjects", json={"code": "S-INT", "birth_year": 1950.0})
+    assert made.status_code == 201 and made.json()["birth_year"] == 1950
+    half = therapist_client.post(f"{API}/subjects", json={"code": "S-HALF", "birth_year": 1950.5})
+    assert _fields(half) == ["birth_year"]
+    token = admin_client.post(f"{API}/auth/tokens", json={"name": "t", "expires_in_days": 2.0})
+    assert token.status_code == 201, token.text
 
 
 def test_a_robots_report_keeps_line_breaks_but_not_nul(
@@ -215,3 +248,114 @@ def test_the_schema_says_an_empty_change_is_refused(app: FastAPI) -> None:
     schemas = app.openapi()["components"]["schemas"]
     for name in ("SubjectUpdate", "UserUpdate", "SessionUpdate"):
         assert schemas[name]["minProperties"] == 1, name
+
+
+# --- the document states the rules ------------------------------------------------------------
+
+_STRIP: TypeAdapter[str] = TypeAdapter(Annotated[str, StringConstraints(strip_whitespace=True)])
+_SPECIAL = [
+    "a\nb",
+    "a\n",
+    " a ",
+    "\ta",
+    "\x85a",
+    "a\x00",
+    "\x1ca",
+    "\u3000",
+    "\U0001f600",
+    "   ",
+    "",
+]
+# No lone surrogates: the pattern leaves them to the server (see ``text_pattern``).
+_TEXTS = st.text(st.characters(exclude_categories=["Cs"]), max_size=12) | st.sampled_from(_SPECIAL)
+
+
+@settings(max_examples=400, deadline=None)
+@given(text=_TEXTS, multiline=st.booleans(), non_blank=st.booleans())
+def test_the_documented_text_pattern_admits_exactly_what_the_server_stores(
+    text: str, multiline: bool, non_blank: bool
+) -> None:
+    # Query values are judged as sent; body texts once stripped (REQUEST_CONFIG).
+    raw = re.search(text_pattern(multiline=multiline, stripped=False), text) is not None
+    assert raw == (text_problem(text, multiline=multiline) is None)
+    stripped = _STRIP.validate_python(text)  # as request models strip (Unicode White_Space)
+    pattern = text_pattern(multiline=multiline, non_blank=non_blank)
+    body_ok = text_problem(stripped, multiline=multiline) is None and (stripped or not non_blank)
+    assert (re.search(pattern, text) is not None) == bool(body_ok)
+
+
+def _string_schemas(schema: Any) -> Iterator[dict[str, Any]]:
+    if isinstance(schema, dict):
+        if schema.get("type") == "string" and not {"enum", "const", "format"} & set(schema):
+            yield schema
+        for value in schema.values():
+            yield from _string_schemas(value)
+    elif isinstance(schema, list):
+        for value in schema:
+            yield from _string_schemas(value)
+
+
+def test_every_text_the_api_takes_states_the_text_rule(client: TestClient) -> None:
+    document = client.get("/openapi.json").json()
+    components = document["components"]["schemas"]
+    bodies = [
+        operation["requestBody"]["content"]
+        for operations in document["paths"].values()
+        for operation in operations.values()
+        if "requestBody" in operation
+    ]
+    request_models: dict[str, Any] = {}
+    pending = re.findall(r'"#/components/schemas/([^"]+)"', json.dumps(bodies))
+    while pending:  # every model a request body reaches
+        name = pending.pop()
+        if name not in request_models:
+            request_models[name] = components[name]
+            pending += re.findall(r'"#/components/schemas/([^"]+)"', json.dumps(components[name]))
+    queries = [
+        parameter["schema"]
+        for operations in document["paths"].values()
+        for operation in operations.values()
+        for parameter in operation.get("parameters", [])
+        if parameter["in"] == "query"
+    ]
+    texts = list(_string_schemas([*request_models.values(), *queries]))
+    assert len(texts) > 30
+    for schema in texts:
+        assert "pattern" in schema, schema
+        assert re.search(schema["pattern"], "a\x00b") is None, schema
+    user_update = document["components"]["schemas"]["UserUpdate"]
+    assert user_update["minProperties"] == 1
+    assert "anyOf" not in user_update["properties"]["role"]  # null is no change: not admitted
+    session_update = document["components"]["schemas"]["SessionUpdate"]
+    assert {"required": ["status"]} in session_update["anyOf"]  # a reason alone changes nothing
+
+
+def test_query_flags_and_times_are_strict(admin_client: UserClient) -> None:
+    for url, name in (
+        (f"{API}/subjects?include_erased=0", "include_erased"),
+        (f"{API}/subjects?include_erased=yes", "include_erased"),
+        (f"{API}/sessions?synthetic=1", "synthetic"),
+        (f"{API}/sessions?from=0.5", "from"),
+        (f"{API}/audit?to=1700000000", "to"),
+    ):
+        assert _fields(admin_client.get(url)) == [name], url
+    for url in (
+        f"{API}/subjects?include_erased=true",
+        f"{API}/sessions?synthetic=false&from=2026-12-01&to=2026-12-02T08:00:00Z",
+        f"{API}/audit?from=2026-12-01",
+    ):
+        assert admin_client.get(url).status_code == 200, url
+
+
+def test_audit_filters_combine_and_an_unknown_subject_code_is_404(
+    admin_client: UserClient, db: Session
+) -> None:
+    subject = make_subject(db)
+    other = make_subject(db)
+    assert admin_client.get(f"{API}/subjects/{subject.id}").status_code == 200
+    both = admin_client.get(f"{API}/audit?subject_id={other.id}&subject_code={subject.code}")
+    assert both.status_code == 200 and both.json()["count"] == 0
+    same = admin_client.get(f"{API}/audit?subject_id={subject.id}&subject_code={subject.code}")
+    assert same.json()["count"] >= 1
+    unknown = admin_client.get(f"{API}/audit?subject_code=NO-SUCH-CODE")
+    assert unknown.status_code == 404 and "NO-SUCH-CODE" in unknown.json()["detail"]

@@ -110,11 +110,11 @@ def test_bad_plan_is_422_naming_the_field(therapist_client: UserClient, db: Sess
 
 def test_unknown_subject_or_robot_is_named(therapist_client: UserClient, db: Session) -> None:
     response = therapist_client.post(SESSIONS, json=_plan(999_999))
-    assert response.status_code == 422
+    assert response.status_code == 404
     assert response.json()["detail"].startswith("subject_id:")
     subject = make_subject(db)
     response = therapist_client.post(SESSIONS, json=_plan(subject.id, robot_id=999_999))
-    assert response.status_code == 422
+    assert response.status_code == 404
     assert response.json()["detail"].startswith("robot_id:")
 
 

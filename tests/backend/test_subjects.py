@@ -150,8 +150,11 @@ def test_update_changes_given_fields_and_audits_their_names(
 ) -> None:
     subject = make_subject(db, code="P-004", notes="old note")
     url = f"{SUBJECTS}/{subject.id}"
+    # A null code would clear nothing: 422 naming it, and nothing changes.
+    refused = therapist_client.patch(url, json={"weight_kg": 70.5, "code": None})
+    assert refused.status_code == 422 and refused.json()["errors"][0]["loc"] == ["body", "code"]
     response = therapist_client.patch(
-        url, json={"weight_kg": 70.5, "notes": None, "code": None, "affected_side": "both"}
+        url, json={"weight_kg": 70.5, "notes": None, "affected_side": "both"}
     )
     assert response.status_code == 200, response.text
     body = response.json()

@@ -23,9 +23,15 @@ from fastapi import APIRouter, Depends, Query
 from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 
-from backend.api.deps import MAX_ID, AdminUser, Pagination, SessionDep
+from backend.api.deps import (
+    MAX_ID,
+    AdminUser,
+    Pagination,
+    QueryTime,
+    SessionDep,
+)
 from backend.audit import record_audit, verify_audit_chain
-from backend.errors import InvalidInput
+from backend.errors import InvalidInput, NotFound
 from backend.models import AuditEvent, AuditOutcome, Subject
 from backend.schemas.audit import AuditEventPublic, AuditEventsPublic, AuditVerifyPublic
 
@@ -69,28 +75,29 @@ def get_audit_filter(  # noqa: PLR0917 - FastAPI passes query parameters by keyw
     ] = None,
     outcome: AuditOutcome | None = None,
     date_from: Annotated[
-        dt.date | dt.datetime | None,
+        QueryTime | None,
         Query(alias="from", description="at or after; a time without zone is UTC"),
     ] = None,
     date_to: Annotated[
-        dt.date | dt.datetime | None,
+        QueryTime | None,
         Query(alias="to", description="before; a date includes that whole day"),
     ] = None,
 ) -> AuditFilter:
     """The filters of the list and export routes.
 
+    Filters combine with AND: a ``subject_id`` and a ``subject_code`` of different subjects
+    select nothing.
+
     Raises:
-        InvalidInput: an unknown ``subject_code``, ``subject_id`` and ``subject_code`` naming
-            different subjects, or ``to`` not after ``from``.
+        NotFound: an unknown ``subject_code`` (a typo must not read as "nobody looked").
+        InvalidInput: ``to`` not after ``from``.
     """
     conditions: list[sa.ColumnElement[bool]] = []
     if subject_code is not None:
         found = db.scalar(sa.select(Subject.id).where(Subject.code == subject_code.strip()))
         if found is None:
-            raise InvalidInput("subject_code", f"no subject with code {subject_code!r}")
-        if subject_id is not None and subject_id != found:
-            raise InvalidInput("subject_code", f"names subject {found}, not {subject_id}")
-        subject_id = found
+            raise NotFound(f"subject_code: no subject with code {subject_code!r}")
+        conditions.append(AuditEvent.subject_id == found)
     if subject_id is not None:
         conditions.append(AuditEvent.subject_id == subject_id)
     if actor:
@@ -114,7 +121,8 @@ def get_audit_filter(  # noqa: PLR0917 - FastAPI passes query parameters by keyw
     if stop is not None:
         conditions.append(AuditEvent.at < stop)
     described = {
-        "actor": actor, "user_id": user_id, "subject_id": subject_id, "action": action,
+        "actor": actor, "user_id": user_id, "subject_id": subject_id,
+        "subject_code": subject_code, "action": action,
         "outcome": outcome, "from": None if start is None else start.isoformat(),
         "to": None if stop is None else stop.isoformat(),
     }  # fmt: skip

@@ -11,7 +11,7 @@ from backend.api.deps import ClinicalUser, IdPath, SessionDep
 from backend.api.routes.subjects import get_subject
 from backend.audit import record_audit
 from backend.care_team import access_of, add_member, require_care_team
-from backend.errors import Conflict, InvalidInput, NotFound
+from backend.errors import Conflict, NotFound
 from backend.models import CareTeamMember, Subject, User
 from backend.schemas.care_team import CareTeamMemberPublic, CareTeamPublic, CareTeamUser
 
@@ -76,10 +76,11 @@ def add_care_team_member(
         raise Conflict(f"subject {subject.id} was erased: it has no care team any more")
     member = db.get(User, user_id)
     if member is None:
-        raise InvalidInput("user_id", f"no user {user_id}")
+        raise NotFound(f"no user {user_id}")
     if member.role != "therapist" or not member.active:
-        raise InvalidInput(
-            "user_id", f"{member.username} is not an active therapist (admins see every subject)"
+        # The request is well formed; the user's role or state is what stands in the way.
+        raise Conflict(
+            f"user_id: {member.username} is not an active therapist (admins see every subject)"
         )
     if add_member(db, subject_id=subject.id, user_id=member.id, added_by=user):
         record_audit(db, actor=user, action="care_team.add", object_type="subject",

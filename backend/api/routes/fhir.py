@@ -15,7 +15,14 @@ from fastapi import APIRouter, Query
 from fastapi.responses import Response
 from sqlalchemy.orm import Session
 
-from backend.api.deps import ClockDep, CurrentUser, IdPath, SessionDep, SettingsDep
+from backend.api.deps import (
+    ClockDep,
+    CurrentUser,
+    IdPath,
+    QueryFlag,
+    SessionDep,
+    SettingsDep,
+)
 from backend.api.routes.sessions import get_session_or_404
 from backend.api.routes.subjects import get_subject
 from backend.audit import record_audit
@@ -28,7 +35,7 @@ router = APIRouter(tags=["fhir"])
 
 FHIR_JSON = "application/fhir+json"
 IdentityQuery = Annotated[
-    bool,
+    QueryFlag,
     Query(description="include the subject's name and date of birth (admins and therapists only)"),
 ]
 

@@ -30,7 +30,16 @@ from fastapi import APIRouter, Depends, Query, status
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
-from backend.api.deps import ClinicalUser, ClockDep, CurrentUser, IdPath, Pagination, SessionDep
+from backend.api.deps import (
+    ClinicalUser,
+    ClockDep,
+    CurrentUser,
+    IdPath,
+    Pagination,
+    QueryFlag,
+    QueryTime,
+    SessionDep,
+)
 from backend.audit import Actor, record_audit
 from backend.care_team import require_care_team, require_session_care_team
 from backend.errors import Conflict, Forbidden, InvalidInput, NotFound
@@ -235,7 +244,7 @@ def _assignable_robot(db: Session, robot_id: int | None) -> Robot | None:
         return None
     robot = db.get(Robot, robot_id)
     if robot is None:
-        raise InvalidInput("robot_id", f"no robot with id {robot_id}")
+        raise NotFound(f"robot_id: no robot with id {robot_id}")
     return robot
 
 
@@ -248,7 +257,7 @@ def create_session(
     cannot reach safely from where the robot's latest status says it stands."""
     subject = db.get(Subject, body.subject_id)
     if subject is None:
-        raise InvalidInput("subject_id", f"no subject with id {body.subject_id}")
+        raise NotFound(f"subject_id: no subject with id {body.subject_id}")
     require_care_team(db, user=user, subject=subject, action="session.create",
                       doing="plan a session for")  # fmt: skip
     if subject.erased_at is not None:
@@ -304,9 +313,9 @@ def list_sessions(
     robot_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
     mode: SessionMode | None = None,
     status_: Annotated[SessionStatus | None, Query(alias="status")] = None,
-    synthetic: bool | None = None,
+    synthetic: QueryFlag | None = None,
     date_from: Annotated[
-        dt.date | dt.datetime | None,
+        QueryTime | None,
         Query(
             alias="from",
             description="sessions started (or planned) at or after; a date "
@@ -314,7 +323,7 @@ def list_sessions(
         ),
     ] = None,
     date_to: Annotated[
-        dt.date | dt.datetime | None,
+        QueryTime | None,
         Query(
             alias="to",
             description="sessions started (or planned) before; a date includes that whole day",

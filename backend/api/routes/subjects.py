@@ -38,6 +38,7 @@ from backend.api.deps import (
     CurrentUser,
     IdPath,
     Pagination,
+    QueryFlag,
     SessionDep,
 )
 from backend.api.routes.users import like_pattern
@@ -130,7 +131,7 @@ def list_subjects(
     search: Annotated[
         str | None, Query(max_length=100, description="part of the code or the diagnosis")
     ] = None,
-    include_erased: Annotated[bool, Query(description="list erased subjects too")] = False,
+    include_erased: Annotated[QueryFlag, Query(description="list erased subjects too")] = False,
 ) -> SubjectsPublic:
     """Subjects by code; ``search`` matches code or diagnosis, case-insensitively."""
     query = select(Subject)

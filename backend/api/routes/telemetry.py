@@ -23,7 +23,13 @@ from typing import Annotated, Any, Final
 
 from fastapi import APIRouter, Query, Response, status
 
-from backend.api.deps import CurrentRobot, CurrentUser, IdPath, SessionDep
+from backend.api.deps import (
+    CurrentRobot,
+    CurrentUser,
+    IdPath,
+    QueryFlag,
+    SessionDep,
+)
 from backend.api.routes.sessions import get_robot_session, get_session_or_404
 from backend.audit import record_audit
 from backend.errors import Conflict, ErrorBody
@@ -203,7 +209,7 @@ def verify_telemetry(
     user: CurrentUser,
     db: SessionDep,
     deep: Annotated[
-        bool, Query(description="re-read every chunk and re-verify its checksum")
+        QueryFlag, Query(description="re-read every chunk and re-verify its checksum")
     ] = True,
 ) -> TelemetryVerificationPublic:
     """Check a session's stored telemetry: completeness (against what the controller's summary

@@ -97,6 +97,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 256,
+        "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$(?!\\n)",
         "title": "Password"
       },
       "totp_code": {
@@ -111,7 +112,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 64,
-        "pattern": "\\S",
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Username"
       }
     }
@@ -128,6 +129,10 @@ export const FIELDS = {
       "preset": {
         "nullable": true,
         "type": "string",
+        "enum": [
+          "default",
+          "paper-literal"
+        ],
         "description": "one of default, paper-literal",
         "title": "Preset"
       }
@@ -198,6 +203,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 256,
+        "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$(?!\\n)",
         "title": "Current Password"
       },
       "new_password": {
@@ -205,6 +211,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 12,
         "maxLength": 256,
+        "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$(?!\\n)",
         "description": "12 to 256 characters, not a common one",
         "title": "New Password"
       }
@@ -218,6 +225,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 12,
         "maxLength": 256,
+        "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$(?!\\n)",
         "description": "omit to have a strong password generated and returned once",
         "title": "Password"
       }
@@ -271,6 +279,7 @@ export const FIELDS = {
         "nullable": true,
         "type": "string",
         "maxLength": 2000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Comment"
       },
       "feeling": {
@@ -339,6 +348,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 64,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Software Version"
       }
     }
@@ -507,6 +517,7 @@ export const FIELDS = {
         "nullable": false,
         "type": "string",
         "maxLength": 1000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "default": "",
         "title": "Message"
       },
@@ -788,9 +799,10 @@ export const FIELDS = {
     "required": [],
     "properties": {
       "reason": {
-        "nullable": true,
+        "nullable": false,
         "type": "string",
         "maxLength": 500,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Reason"
       },
       "robot_id": {
@@ -801,7 +813,7 @@ export const FIELDS = {
         "title": "Robot Id"
       },
       "status": {
-        "nullable": true,
+        "nullable": false,
         "type": "string",
         "enum": [
           "running",
@@ -826,6 +838,7 @@ export const FIELDS = {
         "nullable": true,
         "type": "string",
         "maxLength": 1000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Reason"
       },
       "status": {
@@ -910,6 +923,7 @@ export const FIELDS = {
         "nullable": true,
         "type": "string",
         "maxLength": 500,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Diagnosis"
       },
       "height_mm": {
@@ -929,6 +943,7 @@ export const FIELDS = {
         "nullable": true,
         "type": "string",
         "maxLength": 5000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Notes"
       },
       "sex": {
@@ -969,6 +984,7 @@ export const FIELDS = {
         "nullable": true,
         "type": "string",
         "maxLength": 500,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Contact"
       },
       "date_of_birth": {
@@ -981,6 +997,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 200,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Full Name"
       }
     }
@@ -989,7 +1006,7 @@ export const FIELDS = {
     "required": [],
     "properties": {
       "affected_side": {
-        "nullable": true,
+        "nullable": false,
         "type": "string",
         "enum": [
           "left",
@@ -1015,7 +1032,7 @@ export const FIELDS = {
         "title": "Calf Length Mm"
       },
       "code": {
-        "nullable": true,
+        "nullable": false,
         "type": "string",
         "minLength": 1,
         "maxLength": 64,
@@ -1026,6 +1043,7 @@ export const FIELDS = {
         "nullable": true,
         "type": "string",
         "maxLength": 500,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Diagnosis"
       },
       "height_mm": {
@@ -1040,6 +1058,7 @@ export const FIELDS = {
         "nullable": true,
         "type": "string",
         "maxLength": 5000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Notes"
       },
       "sex": {
@@ -1130,6 +1149,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 100,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Name"
       }
     }
@@ -1151,6 +1171,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 256,
+        "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$(?!\\n)",
         "title": "Current Password"
       }
     }
@@ -1179,6 +1200,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 1,
         "maxLength": 256,
+        "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$(?!\\n)",
         "title": "Current Password"
       }
     }
@@ -1268,6 +1290,7 @@ export const FIELDS = {
         "nullable": false,
         "type": "string",
         "maxLength": 128,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "default": "",
         "title": "Display Name"
       },
@@ -1276,6 +1299,7 @@ export const FIELDS = {
         "type": "string",
         "minLength": 12,
         "maxLength": 256,
+        "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$(?!\\n)",
         "description": "omit to have a strong password generated and returned once",
         "title": "Password"
       },
@@ -1304,19 +1328,20 @@ export const FIELDS = {
     "required": [],
     "properties": {
       "active": {
-        "nullable": true,
+        "nullable": false,
         "type": "boolean",
         "description": "false deactivates the account",
         "title": "Active"
       },
       "display_name": {
-        "nullable": true,
+        "nullable": false,
         "type": "string",
         "maxLength": 128,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
         "title": "Display Name"
       },
       "role": {
-        "nullable": true,
+        "nullable": false,
         "type": "string",
         "enum": [
           "admin",

@@ -1625,7 +1625,12 @@ export interface components {
              * Preset
              * @description one of default, paper-literal
              */
-            preset?: string | null;
+            preset?: ("default" | "paper-literal") | null;
+        } | {
+            /** @enum {unknown} */
+            preset: "default" | "paper-literal";
+        } | {
+            params: unknown;
         };
         /** ParameterChangePublic */
         ParameterChangePublic: {
@@ -1867,7 +1872,62 @@ export interface components {
             feeling?: ("boredom" | "relaxation" | "excitement" | "stress" | "frustration") | null;
             /** Score */
             score?: number | null;
-        };
+        } | ({
+            /** @enum {unknown} */
+            feeling?: "boredom" | null;
+            /** @enum {unknown} */
+            score?: 1 | null;
+        } | {
+            /** @constant */
+            feeling: "boredom";
+        } | {
+            /** @constant */
+            score: 1;
+        }) | ({
+            /** @enum {unknown} */
+            feeling?: "relaxation" | null;
+            /** @enum {unknown} */
+            score?: 2 | null;
+        } | {
+            /** @constant */
+            feeling: "relaxation";
+        } | {
+            /** @constant */
+            score: 2;
+        }) | ({
+            /** @enum {unknown} */
+            feeling?: "excitement" | null;
+            /** @enum {unknown} */
+            score?: 3 | null;
+        } | {
+            /** @constant */
+            feeling: "excitement";
+        } | {
+            /** @constant */
+            score: 3;
+        }) | ({
+            /** @enum {unknown} */
+            feeling?: "stress" | null;
+            /** @enum {unknown} */
+            score?: 4 | null;
+        } | {
+            /** @constant */
+            feeling: "stress";
+        } | {
+            /** @constant */
+            score: 4;
+        }) | ({
+            /** @enum {unknown} */
+            feeling?: "frustration" | null;
+            /** @enum {unknown} */
+            score?: 5 | null;
+        } | {
+            /** @constant */
+            feeling: "frustration";
+        } | {
+            /** @constant */
+            score: 5;
+        });
         /** QuestionnairePublic */
         QuestionnairePublic: {
             /**
@@ -2617,12 +2677,15 @@ export interface components {
          */
         SessionUpdate: {
             /** Reason */
-            reason?: string | null;
+            reason?: string;
             /** Robot Id */
             robot_id?: number | null;
-            /** Status */
-            status?: ("running" | "paused" | "completed" | "aborted" | "fault") | null;
-        };
+            /**
+             * Status
+             * @enum {string}
+             */
+            status?: "running" | "paused" | "completed" | "aborted" | "fault";
+        } | unknown | unknown;
         /**
          * StateEventIn
          * @description The controller's session state changed (e.g. it started running, paused or faulted).
@@ -2772,14 +2835,17 @@ export interface components {
          * @description Fields to change; absent fields stay, ``null`` clears an optional one; ``{}`` is 422.
          */
         SubjectUpdate: {
-            /** Affected Side */
-            affected_side?: ("left" | "right" | "both" | "none") | null;
+            /**
+             * Affected Side
+             * @enum {string}
+             */
+            affected_side?: "left" | "right" | "both" | "none";
             /** Birth Year */
             birth_year?: number | null;
             /** Calf Length Mm */
             calf_length_mm?: number | null;
             /** Code */
-            code?: string | null;
+            code?: string;
             /** Diagnosis */
             diagnosis?: string | null;
             /** Height Mm */
@@ -3217,18 +3283,21 @@ export interface components {
         };
         /**
          * UserUpdate
-         * @description Fields to change (absent or null: unchanged); ``{}`` is 422.
+         * @description Fields to change (absent: unchanged; null is 422); ``{}`` is 422.
          */
         UserUpdate: {
             /**
              * Active
              * @description false deactivates the account
              */
-            active?: boolean | null;
+            active?: boolean;
             /** Display Name */
-            display_name?: string | null;
-            /** Role */
-            role?: ("admin" | "therapist" | "researcher") | null;
+            display_name?: string;
+            /**
+             * Role
+             * @enum {string}
+             */
+            role?: "admin" | "therapist" | "researcher";
         };
         /** ValidationError */
         ValidationError: {

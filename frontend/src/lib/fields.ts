@@ -59,7 +59,12 @@ export function textProblem(schema: FieldSchema, text: string, required: boolean
     return `at least ${schema.minLength} characters`;
   if (schema.maxLength !== undefined && trimmed.length > schema.maxLength)
     return `at most ${schema.maxLength} characters`;
-  if (schema.pattern !== undefined && !new RegExp(schema.pattern).test(trimmed)) {
+  // "u": the schema's patterns name code points (a lone surrogate, not half of an emoji).
+  if (schema.pattern !== undefined && !new RegExp(schema.pattern, "u").test(trimmed)) {
+    // eslint-disable-next-line no-control-regex -- control characters are what it looks for
+    if (/[\u0000-\u001f\u007f-\u009f]/u.test(trimmed)) {
+      return "must not contain control characters (tab or line breaks only where a field allows them)";
+    }
     return "use letters, digits, '.', '_' or '-' (starting with a letter or digit)";
   }
   return null;
