@@ -1,7 +1,7 @@
 """The per-tick pure core and its compiled build (docs/realtime.md).
 
-The modules in ``CORE_MODULES`` (kinematics, trajectory, FPVC, command limiter, supervisor,
-Kalman filter) are plain, strictly typed Python. ``scripts/build_core.py`` (run by
+The modules in ``CORE_MODULES`` (kinematics, trajectory, FPVC, command limiter, leg model,
+supervisor, Kalman filter) are plain, strictly typed Python. ``scripts/build_core.py`` (run by
 ``./scripts/setup`` and the Dockerfile) compiles them ahead of time with mypyc into extension
 modules beside their sources (``controller/kinematics.cpython-311-….so`` next to
 ``kinematics.py``); Python's import system prefers an extension module to a source file of the
@@ -32,6 +32,7 @@ CORE_MODULES: Final = (
     "controller.trajectory",
     "controller.fpvc",
     "controller.limiter",
+    "controller.leg",
     "controller.safety",
     "controller.kalman",
 )

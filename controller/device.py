@@ -17,6 +17,8 @@ silently ignored)::
     [geometry]                 # controller.kinematics.Geometry fields, mm
     [limits]                   # HardLimits fields
     [driver_options]           # driver-specific scalars (may be empty)
+    [seat]                     # optional: the patient's seat (Seat fields, mm), from which
+                               # controller.leg places a seated patient's hip by default
 """
 
 from __future__ import annotations
@@ -89,6 +91,32 @@ class HardLimits:
 
 
 @dataclass(frozen=True)
+class Seat:
+    """Where the robot's seat puts a seated patient, {O-XYZ} mm (sagittal plane).
+
+    Fields:
+        hip_y_mm: the hip joints' line along Y with the patient sitting back against the
+            backrest, mm.
+        surface_z_mm: height of the seat surface, mm (``controller.leg.default_hip_mm`` adds
+            the hip's height above it from the patient's body height).
+
+    Raises:
+        DeviceError: a field that is not a finite number.
+    """
+
+    hip_y_mm: float
+    surface_z_mm: float
+
+    def __post_init__(self) -> None:
+        for field in fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise DeviceError(f"seat {field.name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise DeviceError(f"seat {field.name} must be finite, got {value}")
+
+
+@dataclass(frozen=True)
 class DeviceConfig:
     """One robot: its identity, geometry, hard limits and the driver that talks to it.
 
@@ -108,6 +136,8 @@ class DeviceConfig:
     driver_options: Mapping[str, DriverOption]
     enforce_deadlines: bool | None = None
     """Real-time enforcement asked by the device file; None: the driver's default."""
+    seat: Seat | None = None
+    """The patient's seat, if the device file describes one (the default hip position)."""
 
     @property
     def deadlines_enforced(self) -> bool:
@@ -152,6 +182,7 @@ class DeviceConfig:
             "geometry": asdict(self.geometry),
             "limits": asdict(self.limits),
             "driver_options": dict(self.driver_options),
+            **({} if self.seat is None else {"seat": asdict(self.seat)}),
         }
 
 
@@ -200,7 +231,7 @@ def _driver_name(value: str) -> DriverName:
 
 _TOP_LEVEL: Final = frozenset(
     {"schema", "name", "version", "driver", "enforce_deadlines", "geometry", "limits"}
-    | {"driver_options"}
+    | {"driver_options", "seat"}
 )
 
 
@@ -238,6 +269,10 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
     enforce = data.get("enforce_deadlines")
     if enforce is not None and not isinstance(enforce, bool):
         raise DeviceError(f"{source}: enforce_deadlines must be true or false, got {enforce!r}")
+    seat_values = None
+    if "seat" in data:
+        seat_names = tuple(field.name for field in fields(Seat))
+        seat_values = _numbers(_section(data, "seat", source), seat_names, "seat", source)
     try:
         geometry = Geometry(**geometry_values)
         limits = HardLimits(**limit_values)
@@ -249,6 +284,7 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
             driver=_driver_name(driver),
             driver_options=options,
             enforce_deadlines=enforce,
+            seat=None if seat_values is None else Seat(**seat_values),
         )
     except KinematicsError as exc:
         raise DeviceError(f"{source}: {exc}") from exc

@@ -1178,6 +1178,7 @@ class ControlLoop:
             self._kalman = self._new_kalman(spec.period_s)
             self._limits = CommandLimits.for_device(self.device, spec.period_s)
         self.supervisor.configure(spec.safety, spec.period_s)
+        self.supervisor.set_leg(spec.leg)  # rom_limit: the patient's joint angles every tick
         session = _Session(spec, k, self._zc_threshold_n, approach)
         session.dropped_at_start = self.telemetry.dropped_samples
         self._session = session

@@ -18,9 +18,9 @@ action             triggers (event kinds)                              loop outc
                    stall, deadline_streak, drive_fault, loop_stall
 ``SAFE_STOP``      spasm_limit (more than ``max_spasms`` spasms in     desired velocity zero
                    ``spasm_window_s``), shutdown (the controller       now, ramp to rest at
-                   process is exiting)                                 the acceleration cap,
-                                                                       session ends
-                                                                       (``stopped``)
+                   process is exiting), rom_limit (the patient's hip   the acceleration cap,
+                   or knee past its range of motion plus the margin,   session ends
+                   see ``set_leg``)                                    (``stopped``)
 ``HOLD``           link_lost (backend link lost during a session),     controlled stop, then
                    journal_failed (the local journal cannot be         ``paused`` until an
                    written)                                            explicit resume
@@ -64,8 +64,9 @@ from typing import Final
 
 from controller.device import HardLimits
 from controller.kinematics import Geometry, Vec3
+from controller.leg import LegModel, RomLimits, estimate_angles, rom_violation
 from controller.robot.base import RobotFlags
-from controller.session import SafetyConfig
+from controller.session import LegSpec, SafetyConfig
 
 
 class Action(IntEnum):
@@ -104,6 +105,7 @@ class Kind(StrEnum):
     DEADLINE_WARNING = "deadline_warning"
     JOURNAL_FAILED = "journal_failed"
     SHUTDOWN = "shutdown"
+    ROM_LIMIT = "rom_limit"
 
 
 ACTIONS: Final[dict[Kind, Action]] = {
@@ -129,6 +131,7 @@ ACTIONS: Final[dict[Kind, Action]] = {
     Kind.DEADLINE_WARNING: Action.NONE,
     Kind.JOURNAL_FAILED: Action.HOLD,
     Kind.SHUTDOWN: Action.SAFE_STOP,
+    Kind.ROM_LIMIT: Action.SAFE_STOP,
 }
 """Which action each trigger leads to (the table of the module docstring)."""
 
@@ -291,8 +294,23 @@ class SafetySupervisor:
         self._active = 0
         self._n = 0
         self._events: list[SafetyEvent] = []
+        self.leg: LegModel | None = None
+        self.rom: RomLimits | None = None
+        self.hip_deg = math.nan
+        self.knee_deg = math.nan
         self.configure(config, period_s)
         self.reset()
+
+    def set_leg(self, leg: LegSpec | None) -> None:
+        """Adopt the session's leg model and range-of-motion limits (None: no ROM checks).
+
+        While a session is active and the pedal is located, every ``check`` estimates the hip
+        and knee angles (``hip_deg``, ``knee_deg``, degrees; NaN when not estimated) and fires
+        ``rom_limit`` past a limit by more than the limits' margin.
+        """
+        self.leg = None if leg is None else leg.model()
+        self.rom = None if leg is None else leg.rom.limits()
+        self.hip_deg = self.knee_deg = math.nan
 
     def configure(self, config: SafetyConfig, period_s: float | None = None) -> None:
         """Adopt new session thresholds (and period, s); counters keep running."""
@@ -447,6 +465,10 @@ class SafetySupervisor:
                 f"at a {self.period_s * 1e3:g} ms period",
             )  # fmt: skip
 
+        leg = self.leg
+        if leg is not None and s.session_active and s.kinematics_error is None:
+            now_mask = self._check_rom(s, leg, now_mask)
+
         now_mask = self._check_motion(s, now_mask)
         self._check_spasm(s)
 
@@ -550,6 +572,24 @@ class SafetySupervisor:
                 s, Kind.STALL, abs(measured[i] - model[i]), tol,
                 f"actuator {i + 1} moves at {measured[i]:.1f} mm/s, expected {model[i]:.1f} "
                 f"mm/s (command {commanded[i]:.1f} mm/s) for {self.config.stall_s:g} s",
+            )  # fmt: skip
+        return now_mask
+
+    def _check_rom(self, s: SafetyInputs, leg: LegModel, now_mask: int) -> int:
+        pedal = s.pedal_mm
+        hip_deg, knee_deg = estimate_angles(pedal[1], pedal[2], leg)
+        self.hip_deg = hip_deg
+        self.knee_deg = knee_deg
+        rom = self.rom
+        if rom is None:
+            return now_mask
+        violation = rom_violation(hip_deg, knee_deg, rom, rom.margin_deg)
+        if violation is not None:
+            now_mask |= _BIT[Kind.ROM_LIMIT]
+            margin = rom.margin_deg if violation.limit.endswith("flexion_deg") else -rom.margin_deg
+            self._fire(
+                s, Kind.ROM_LIMIT, violation.angle_deg, violation.limit_deg + margin,
+                f"{violation.describe()} (margin {rom.margin_deg:g}°)",
             )  # fmt: skip
         return now_mask
 

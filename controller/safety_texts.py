@@ -147,6 +147,13 @@ SAFETY_TEXTS: Final[dict[str, SafetyText]] = {
         "There were too many spasms within a minute, so the session ended with a gentle stop.",
         "Let the patient rest. Plan a new session when they are ready.",
     ),
+    "rom_limit": SafetyText(
+        "Joint beyond its range",
+        "The patient's hip or knee went further than the range of motion set for them, so the "
+        "session ended with a gentle stop.",
+        "Check the patient's leg and how they sit (the hip's position). Check the range of "
+        "motion and the path before planning a new session.",
+    ),
     "shutdown": SafetyText(
         "Controller shut down",
         "The robot's control program was closed during the session (for example Ctrl-C), so "

@@ -17,6 +17,7 @@ counts toward no phase.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Final, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -33,6 +34,18 @@ from controller.approach import (
 from controller.device import DeviceConfig, HardLimits
 from controller.fpvc import DEFAULT_PARAMS, Direction, FPVCParams
 from controller.kinematics import KinematicsError, Vec3, inverse
+from controller.leg import (
+    DEFAULT_HIP_EXTENSION_DEG,
+    DEFAULT_HIP_FLEXION_DEG,
+    DEFAULT_KNEE_EXTENSION_DEG,
+    DEFAULT_KNEE_FLEXION_DEG,
+    DEFAULT_MARGIN_DEG,
+    LegError,
+    LegModel,
+    RomLimits,
+    rom_violation,
+    solve,
+)
 from controller.trajectory import Circle, Line, Trajectory
 
 Mode = Literal["motomed", "cpm"]
@@ -42,6 +55,12 @@ ALLOWED_PERIODS_S: Final = (0.002, 0.005, 0.01)
 
 REACH_SAMPLES: Final = 72
 """Path points checked for reach by ``SessionSpec.validate_for``."""
+
+ROM_SAMPLES: Final = 360
+"""Path points checked against the leg's range of motion (1° of the circle)."""
+
+ROM_APPROACH_STEP_MM: Final = 5.0
+"""Spacing of the approach's points checked against the range of motion, mm."""
 
 _FROZEN: Final = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
@@ -265,6 +284,107 @@ class SafetyConfig(BaseModel):
 DEFAULT_SAFETY: Final = SafetyConfig()
 
 
+class RomSpec(BaseModel):
+    """The range-of-motion limits a session keeps the patient within, degrees (the clinical
+    convention of ``controller.leg``: 0° hip = thigh hanging down, 0° knee = straight). The
+    defaults are the AAOS normal ranges (``controller.leg``); a therapist sets the patient's."""
+
+    model_config = _FROZEN
+
+    hip_flexion_deg: float = Field(
+        default=DEFAULT_HIP_FLEXION_DEG, ge=0.0, le=150.0, description="Most hip flexion, °."
+    )
+    hip_extension_deg: float = Field(
+        default=DEFAULT_HIP_EXTENSION_DEG,
+        ge=-90.0,
+        le=60.0,
+        description="Most hip extension beyond neutral, ° (negative: the hip must stay flexed "
+        "by at least that much).",
+    )
+    knee_flexion_deg: float = Field(
+        default=DEFAULT_KNEE_FLEXION_DEG, ge=0.0, le=160.0, description="Most knee flexion, °."
+    )
+    knee_extension_deg: float = Field(
+        default=DEFAULT_KNEE_EXTENSION_DEG,
+        ge=0.0,
+        le=120.0,
+        description="Least knee flexion, ° (0: full extension allowed).",
+    )
+    margin_deg: float = Field(
+        default=DEFAULT_MARGIN_DEG,
+        ge=0.0,
+        le=20.0,
+        description="How far past a limit the running session may go before rom_limit stops it, °.",
+    )
+
+    @model_validator(mode="after")
+    def _ranges(self) -> Self:
+        try:
+            self.limits()
+        except LegError as exc:
+            raise ValueError(str(exc)) from exc
+        return self
+
+    def limits(self) -> RomLimits:
+        """The limits as ``controller.leg`` takes them."""
+        return RomLimits(
+            self.hip_flexion_deg, self.hip_extension_deg, self.knee_flexion_deg,
+            self.knee_extension_deg, self.margin_deg,
+        )  # fmt: skip
+
+
+class LegSpec(BaseModel):
+    """The patient's leg for this session (``controller.leg``): link lengths from the subject,
+    the hip's position in {O-XYZ} measured at set-up (or its default from the seat), the ankle's
+    offset from the pedal centre, and the range-of-motion limits. mm and degrees."""
+
+    model_config = _FROZEN
+
+    thigh_mm: float = Field(ge=150.0, le=800.0, description="Hip to knee, mm.")
+    calf_mm: float = Field(ge=150.0, le=800.0, description="Knee to ankle, mm.")
+    hip_mm: tuple[float, float] = Field(
+        description="The hip joint (Y, Z), mm in {O-XYZ}, in the sagittal plane x = 0."
+    )
+    ankle_offset_mm: tuple[float, float] = Field(
+        default=(0.0, 0.0), description="The ankle relative to the pedal centre (Y, Z), mm."
+    )
+    rom: RomSpec = RomSpec()
+
+    def model(self) -> LegModel:
+        """The leg as ``controller.leg`` takes it."""
+        return LegModel(
+            self.thigh_mm, self.calf_mm, self.hip_mm[0], self.hip_mm[1],
+            self.ankle_offset_mm[0], self.ankle_offset_mm[1],
+        )  # fmt: skip
+
+
+def _at(point: Vec3) -> str:
+    return f"({point[0]:.1f}, {point[1]:.1f}, {point[2]:.1f}) mm"
+
+
+def check_rom(leg: LegSpec, points: tuple[Vec3, ...], place_of: Callable[[int], str]) -> None:
+    """Refuse points the leg cannot take within its limits (no margin); ``place_of(i)`` says
+    where point ``i`` lies ("at 25 % of the path").
+
+    Raises:
+        SessionLimitError: naming ``trajectory``, the joint, the angle, the limit and the
+            point.
+    """
+    model = leg.model()
+    limits = leg.rom.limits()
+    for i, point in enumerate(points):
+        place = place_of(i)
+        try:
+            hip_deg, knee_deg = solve(point[1], point[2], model)
+        except LegError as exc:
+            raise SessionLimitError("trajectory", f"{place}, pedal at {_at(point)}: {exc}") from exc
+        violation = rom_violation(hip_deg, knee_deg, limits)
+        if violation is not None:
+            raise SessionLimitError(
+                "trajectory", f"{violation.describe()} {place}, pedal at {_at(point)}"
+            )
+
+
 def _default_trajectory(mode: object) -> dict[str, str]:
     return {"kind": "line" if mode == "cpm" else "circle"}
 
@@ -291,6 +411,11 @@ class SessionSpec(BaseModel):
     cycle_target: int | None = Field(default=None, ge=1, le=100_000)
     safety: SafetyConfig = DEFAULT_SAFETY
     period_s: float = 0.002
+    leg: LegSpec | None = Field(
+        default=None,
+        description="The patient's leg and range-of-motion limits (None: no leg model, no ROM "
+        "checks — the simulated experiments have no subject).",
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -369,18 +494,36 @@ class SessionSpec(BaseModel):
                         f"{i + 1} needs {length:.1f} mm, outside {low:g}–{high:g} mm "
                         f"(stroke less the {margin:g} mm margin)",
                     )
+        if self.leg is not None:
+            check_rom(self.leg, self.trajectory.build().sample(ROM_SAMPLES),
+                      lambda i: f"at {100.0 * i / ROM_SAMPLES:.0f} % of the path")  # fmt: skip
 
     def plan_approach(self, device: DeviceConfig, pedal_mm: Vec3) -> ApproachPlan:
         """The approach from the pedal at ``pedal_mm`` ({O-XYZ}, mm) to the path's start, at
         ``program.approach_speed_mm_s``, proved runnable on ``device`` (``controller.approach``).
 
         Raises ``SessionLimitError`` naming ``trajectory`` (its start cannot be reached safely
-        from where the pedal stands) with the point and the actuator at fault.
+        from where the pedal stands) with the point and the actuator at fault, or the joint
+        that the approach would take beyond the leg's range of motion.
         """
         try:
-            return plan_approach(
+            plan = plan_approach(
                 pedal_mm, start_point(self.trajectory.build()), self.program.approach_speed_mm_s,
                 device.geometry, stroke_margin_mm=device.limits.stroke_margin_mm,
             )  # fmt: skip
         except ApproachError as exc:
             raise SessionLimitError("trajectory", f"start cannot be reached: {exc}") from exc
+        if self.leg is not None:
+            steps = max(1, math.ceil(plan.length_mm / ROM_APPROACH_STEP_MM))
+            (ax, ay, az), (bx, by, bz) = plan.from_mm, plan.to_mm
+            points = tuple(
+                (ax + (bx - ax) * j / steps, ay + (by - ay) * j / steps, az + (bz - az) * j / steps)
+                for j in range(steps + 1)
+            )
+            length = plan.length_mm
+            check_rom(
+                self.leg, points,
+                lambda j: f"on the approach to the path's start, {length * j / steps:.0f} mm "
+                f"of its {length:.0f} mm",
+            )  # fmt: skip
+        return plan

@@ -277,7 +277,27 @@ def test_device_error_is_a_value_error() -> None:
         "driver",
         "driver_options",
         "enforce_deadlines",
+        "seat",
     }
+
+
+def test_the_seat_is_optional_and_checked(tmp_path: Path) -> None:
+    device = load_default_device()
+    assert device.seat is not None and device.to_dict()["seat"] == {
+        "hip_y_mm": device.seat.hip_y_mm,
+        "surface_z_mm": device.seat.surface_z_mm,
+    }
+    data = sim_data()
+    del data["seat"]
+    bare = load_device(write(tmp_path, dump(data)))
+    assert bare.seat is None and "seat" not in bare.to_dict()
+    data = sim_data()
+    data["seat"] = {"hip_y_mm": -1000.0}
+    with pytest.raises(DeviceError, match="missing key seat.surface_z_mm"):
+        load_device(write(tmp_path, dump(data)))
+    data["seat"] = {"hip_y_mm": -1000.0, "surface_z_mm": 800.0, "height": 1.0}
+    with pytest.raises(DeviceError, match="unknown key seat.height"):
+        load_device(write(tmp_path, dump(data)))
 
 
 # --- the shipped limits let the paper's experiments run -----------------------------------
