@@ -293,10 +293,10 @@ def test_the_seat_is_optional_and_checked(tmp_path: Path) -> None:
     assert bare.seat is None and "seat" not in bare.to_dict()
     data = sim_data()
     data["seat"] = {"hip_y_mm": -1000.0}
-    with pytest.raises(DeviceError, match="missing key seat.surface_z_mm"):
+    with pytest.raises(DeviceError, match=r"missing key seat\.surface_z_mm"):
         load_device(write(tmp_path, dump(data)))
     data["seat"] = {"hip_y_mm": -1000.0, "surface_z_mm": 800.0, "height": 1.0}
-    with pytest.raises(DeviceError, match="unknown key seat.height"):
+    with pytest.raises(DeviceError, match=r"unknown key seat\.height"):
         load_device(write(tmp_path, dump(data)))
 
 
