@@ -167,6 +167,12 @@ class Subject(Base):
     weight_kg: Mapped[float | None]
     thigh_length_mm: Mapped[float | None]
     calf_length_mm: Mapped[float | None]
+    # Range-of-motion limits set by the therapist, degrees (controller.leg conventions);
+    # null: the clinical norm (controller.leg's AAOS defaults).
+    rom_hip_flexion_deg: Mapped[float | None]
+    rom_hip_extension_deg: Mapped[float | None]
+    rom_knee_flexion_deg: Mapped[float | None]
+    rom_knee_extension_deg: Mapped[float | None]
     affected_side: Mapped[AffectedSide] = mapped_column(
         _choice(AFFECTED_SIDES, "subject_affected_side"), default="none"
     )

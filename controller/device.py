@@ -270,7 +270,7 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
     if enforce is not None and not isinstance(enforce, bool):
         raise DeviceError(f"{source}: enforce_deadlines must be true or false, got {enforce!r}")
     seat_values = None
-    if "seat" in data:
+    if data.get("seat") is not None:  # a JSON report may carry null
         seat_names = tuple(field.name for field in fields(Seat))
         seat_values = _numbers(_section(data, "seat", source), seat_names, "seat", source)
     try:

@@ -349,6 +349,11 @@ class LegSpec(BaseModel):
         default=(0.0, 0.0), description="The ankle relative to the pedal centre (Y, Z), mm."
     )
     rom: RomSpec = RomSpec()
+    hip_source: Literal["measured", "seat"] = Field(
+        default="measured",
+        description="Where hip_mm comes from: measured at set-up, or the default from the "
+        "subject's height and the robot's seat.",
+    )
 
     def model(self) -> LegModel:
         """The leg as ``controller.leg`` takes it."""
@@ -494,6 +499,14 @@ class SessionSpec(BaseModel):
                         f"{i + 1} needs {length:.1f} mm, outside {low:g}–{high:g} mm "
                         f"(stroke less the {margin:g} mm margin)",
                     )
+        self.validate_rom()
+
+    def validate_rom(self) -> None:
+        """Check the path against the patient's range of motion (nothing without a ``leg``).
+
+        Raises ``SessionLimitError`` naming ``trajectory``, the joint, its angle and the
+        place on the path (percent of the path from its start, and the pedal point).
+        """
         if self.leg is not None:
             check_rom(self.leg, self.trajectory.build().sample(ROM_SAMPLES),
                       lambda i: f"at {100.0 * i / ROM_SAMPLES:.0f} % of the path")  # fmt: skip

@@ -18,6 +18,7 @@ the controller's spec.
 from __future__ import annotations
 
 import datetime as dt
+import math
 from typing import Annotated, Any, Final, Literal
 
 from pydantic import ConfigDict, Field, field_validator, model_validator
@@ -37,7 +38,9 @@ from controller.fpvc import PRESETS
 from controller.session import (
     CIRCLE_FIELDS,
     LINE_FIELDS,
+    LegSpec,
     ProgramSpec,
+    RomSpec,
     SafetyConfig,
     SessionSpec,
     TrajectorySpec,
@@ -62,13 +65,48 @@ LIVE_STATUSES: Final[frozenset[SessionStatus]] = frozenset({"planned", "running"
 TargetStatus = Literal["running", "paused", "completed", "aborted", "fault"]
 
 
+class LegSetup(RequestModel):
+    """The patient's leg as set up for this session; what is left out comes from the subject
+    (thigh and calf lengths, range-of-motion limits) and the robot (its seat), see
+    ``backend.session_leg``."""
+
+    hip_mm: tuple[float, float] | None = Field(
+        default=None,
+        description="The hip joint (Y, Z), mm in the robot frame, measured at set-up (null: "
+        "the default from the subject's height and the robot's seat).",
+    )
+    ankle_offset_mm: tuple[float, float] | None = Field(
+        default=None,
+        description="The ankle relative to the pedal centre (Y, Z), mm (null: straight above "
+        "it at 0.039 × the subject's height).",
+    )
+    rom: RomSpec | None = Field(
+        default=None,
+        description="Range-of-motion limits for this session, ° (null: the subject's, or the "
+        "clinical norms where the subject has none).",
+    )
+
+    @field_validator("hip_mm", "ankle_offset_mm")
+    @classmethod
+    def _finite_pair(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
+        if value is not None and not all(math.isfinite(c) and abs(c) <= 5000.0 for c in value):
+            raise ValueError("must be two finite coordinates within ±5000 mm")
+        return value
+
+
 class SessionCreate(SessionSpec):
     """A session to plan: the controller's session spec plus subject, robot and flags.
 
     ``session_id`` of the spec is assigned by the backend (the new row's id) and cannot be sent.
+    ``leg`` is the set-up of the patient's leg (``LegSetup``); the backend completes it into
+    the controller's ``LegSpec`` from the subject and the robot.
     """
 
     session_id: SkipJsonSchema[None] = Field(default=None, exclude=True)  # type: ignore[assignment]
+    leg: LegSetup | None = Field(  # type: ignore[assignment]
+        default=None,
+        description="The leg's set-up (null: everything from the subject and the robot's seat).",
+    )
     subject_id: DbId
     robot_id: DbId | None = Field(
         default=None, description="the robot to run it on; None to assign later"
@@ -95,9 +133,11 @@ def program_json(
     safety: SafetyConfig,
     period_s: float,
     approach: dict[str, Any] | None = None,
+    leg: LegSpec | None = None,
 ) -> dict[str, Any]:
-    """What the ``program`` column holds: the phases, ``safety``, ``period_s`` and the planned
-    ``approach`` (:func:`approach_json`) when there is one."""
+    """What the ``program`` column holds: the phases, ``safety``, ``period_s``, the planned
+    ``approach`` (:func:`approach_json`) when there is one and the patient's ``leg`` (the
+    controller's ``LegSpec``) when there is one."""
     data = {
         **program.model_dump(mode="json"),
         "safety": safety.model_dump(mode="json"),
@@ -105,6 +145,8 @@ def program_json(
     }
     if approach is not None:
         data["approach"] = approach
+    if leg is not None:
+        data["leg"] = leg.model_dump(mode="json")
     return data
 
 
@@ -145,6 +187,7 @@ def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) 
     """
     program = dict(row.program)
     program.pop("approach", None)
+    leg = program.pop("leg", None)
     safety = program.pop("safety", {})
     period_s = program.pop("period_s", 0.002)
     data: dict[str, Any] = {
@@ -160,6 +203,8 @@ def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) 
     }
     if row.direction is not None:
         data["direction"] = row.direction
+    if leg is not None:
+        data["leg"] = leg
     return SessionSpec.model_validate(data)
 
 
@@ -211,6 +256,12 @@ class SessionPublic(ResponseModel):
     trajectory: dict[str, Any]
     direction: SessionDirection | None
     program: dict[str, Any]
+    leg: LegSpec | None = Field(
+        default=None,
+        description="The patient's leg model and range-of-motion limits the plan was checked "
+        "against (None: no leg model — the subject has no leg measurements or the hip's "
+        "position is unknown).",
+    )
     approach: ApproachPublic | None = Field(
         default=None,
         description="The approach planned from the pedal's position at planning time (None: "
@@ -254,6 +305,7 @@ class SessionPublic(ResponseModel):
             trajectory=row.trajectory,
             direction=row.direction,
             program=row.program,
+            leg=row.program.get("leg"),
             approach=row.program.get("approach"),
             params_at_start=row.params_at_start,
             params_current=row.params_current,

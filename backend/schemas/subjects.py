@@ -22,6 +22,24 @@ BirthYear = Annotated[int, Field(ge=1900, le=2100)]
 HeightMm = Annotated[float, Field(ge=500, le=2500, description="body height, mm")]
 WeightKg = Annotated[float, Field(ge=10, le=400, description="body mass, kg")]
 SegmentMm = Annotated[float, Field(ge=150, le=800, description="segment length, mm")]
+HipFlexionDeg = Annotated[
+    float, Field(ge=0, le=150, description="most hip flexion, ° (null: the norm, 120°)")
+]
+HipExtensionDeg = Annotated[
+    float,
+    Field(ge=-90, le=60, description="most hip extension beyond neutral, ° (null: the norm, 30°)"),
+]
+KneeFlexionDeg = Annotated[
+    float, Field(ge=0, le=160, description="most knee flexion, ° (null: the norm, 135°)")
+]
+KneeExtensionDeg = Annotated[
+    float,
+    Field(ge=0, le=120, description="least knee flexion, ° (0: full extension; null: 0°)"),
+]
+ROM_FIELDS = (
+    "rom_hip_flexion_deg", "rom_hip_extension_deg", "rom_knee_flexion_deg",
+    "rom_knee_extension_deg",
+)  # fmt: skip
 
 
 def _not_future(value: int | None) -> int | None:
@@ -62,6 +80,10 @@ class SubjectCreate(RequestModel):
     weight_kg: WeightKg | None = None
     thigh_length_mm: SegmentMm | None = None
     calf_length_mm: SegmentMm | None = None
+    rom_hip_flexion_deg: HipFlexionDeg | None = None
+    rom_hip_extension_deg: HipExtensionDeg | None = None
+    rom_knee_flexion_deg: KneeFlexionDeg | None = None
+    rom_knee_extension_deg: KneeExtensionDeg | None = None
     affected_side: AffectedSide = "none"
     diagnosis: ShortText | None = None
     notes: LongText | None = None
@@ -77,7 +99,7 @@ class SubjectUpdate(ChangeModel):
 
     clearable = frozenset(
         {"sex", "birth_year", "height_mm", "weight_kg", "thigh_length_mm", "calf_length_mm",
-         "diagnosis", "notes"}
+         "diagnosis", "notes", *ROM_FIELDS}
     )  # fmt: skip
 
     code: SubjectCode | None = None
@@ -87,6 +109,10 @@ class SubjectUpdate(ChangeModel):
     weight_kg: WeightKg | None = None
     thigh_length_mm: SegmentMm | None = None
     calf_length_mm: SegmentMm | None = None
+    rom_hip_flexion_deg: HipFlexionDeg | None = None
+    rom_hip_extension_deg: HipExtensionDeg | None = None
+    rom_knee_flexion_deg: KneeFlexionDeg | None = None
+    rom_knee_extension_deg: KneeExtensionDeg | None = None
     affected_side: AffectedSide | None = None
     diagnosis: ShortText | None = None
     notes: LongText | None = None
@@ -107,6 +133,10 @@ class SubjectPublic(ResponseModel):
     weight_kg: float | None
     thigh_length_mm: float | None
     calf_length_mm: float | None
+    rom_hip_flexion_deg: float | None
+    rom_hip_extension_deg: float | None
+    rom_knee_flexion_deg: float | None
+    rom_knee_extension_deg: float | None
     affected_side: AffectedSide
     diagnosis: str | None
     notes: str | None

@@ -70,6 +70,9 @@ class DeviceReport(_Message):
     driver: Literal["sim", "modbus"]
     geometry: dict[str, float] = Field(description="Geometry fields in mm (DESIGN.md §5).")
     limits: dict[str, float] = Field(description="HardLimits fields, units in their names.")
+    seat: dict[str, float] | None = Field(
+        default=None, description="Seat fields in mm (the default hip position), if described."
+    )
 
 
 class Hello(_Message):

@@ -46,6 +46,7 @@ def device_report() -> DeviceReport:
         driver="sim",
         geometry=dict(data["geometry"]),  # type: ignore[call-overload]
         limits=dict(data["limits"]),  # type: ignore[call-overload]
+        seat=dict(data["seat"]),  # type: ignore[call-overload]
     )
 
 

@@ -84,7 +84,10 @@ def test_a_default_plan_stores_its_approach_from_the_robots_rest(  # noqa: PLR09
 def test_a_start_the_pedal_cannot_reach_safely_is_refused_naming_the_trajectory(
     client: TestClient, therapist_client: UserClient, db: Session, robot: Robot, robot_token: str
 ) -> None:
-    subject = make_subject(db)
+    # A line 1.3 m below a seated patient's hip: no leg reaches it (the leg model refuses it,
+    # tests/backend/test_session_rom.py); this test is about the robot's strokes, so its
+    # subject has no leg measurements.
+    subject = make_subject(db, height_mm=None, thigh_length_mm=None, calf_length_mm=None)
     body = form_defaults(
         subject.id, robot.id, "cpm", trajectory={"kind": "line", "start_mm": LOW_LINE_START_MM}
     )

@@ -3,7 +3,8 @@
 The Python sources are loaded a second time, as a world of their own (every ``controller.*``
 module imported afresh with ``PureSourceFinder`` ahead of the compiled build), and the same
 randomised inputs go through both worlds: kinematics, the path, the FPVC planner, the command
-limiter, the supervisor over a sequence of ticks and the Kalman filter. Floats are compared by
+limiter, the leg model, the supervisor over a sequence of ticks (with and without a leg's
+range-of-motion check) and the Kalman filter. Floats are compared by
 their bits (``float.hex``), exceptions by type and message. Without a compiled build the
 comparison tests skip (``scripts/build_core.py`` makes one); the fallback tests run always.
 """
@@ -27,7 +28,8 @@ from hypothesis import strategies as st
 from controller import core
 
 WORLD_MODULES = (
-    "kinematics", "trajectory", "fpvc", "limiter", "safety", "kalman", "device", "session",
+    "kinematics", "trajectory", "fpvc", "limiter", "leg", "safety", "kalman", "device",
+    "session",
 )  # fmt: skip
 
 
@@ -210,13 +212,23 @@ tick_inputs = st.fixed_dictionaries(
 
 @needs_build
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(ticks=st.lists(tick_inputs, min_size=1, max_size=80), session=st.booleans())
-def test_supervisor_sequence_identical(ticks: list[dict[str, Any]], session: bool) -> None:
+@given(
+    ticks=st.lists(tick_inputs, min_size=1, max_size=80), session=st.booleans(),
+    knee_limit=st.none() | st.floats(60.0, 135.0),
+)  # fmt: skip
+def test_supervisor_sequence_identical(
+    ticks: list[dict[str, Any]], session: bool, knee_limit: float | None
+) -> None:
     def supervise(w: SimpleNamespace) -> Any:
         device = w.device.load_default_device()
         supervisor = w.safety.SafetySupervisor(
             device.limits, device.geometry, w.session.SafetyConfig(), 0.002
         )
+        if knee_limit is not None:
+            supervisor.set_leg(w.session.LegSpec(
+                thigh_mm=430.0, calf_mm=400.0, hip_mm=(-1050.0, 936.0),
+                ankle_offset_mm=(0.0, 67.0), rom=w.session.RomSpec(knee_flexion_deg=knee_limit),
+            ))  # fmt: skip
         s = w.safety.SafetyInputs(session_active=session, running=session)
         verdicts = []
         for k, t in enumerate(ticks):
@@ -232,9 +244,33 @@ def test_supervisor_sequence_identical(ticks: list[dict[str, Any]], session: boo
             s.link_ok, s.estop_requested = t["link_ok"], t["estop"]
             verdicts.append(supervisor.check(s))
             verdicts.append(supervisor.check_command(t["commanded"], k, now))
+            verdicts.append((supervisor.hip_deg, supervisor.knee_deg))
         return (verdicts, supervisor.spasm_count)
 
     both(supervise)
+
+
+@needs_build
+@SETTINGS
+@given(
+    theta=angle, dr=offset, dx=offset, thigh=st.floats(300.0, 500.0),
+    calf=st.floats(300.0, 500.0), hip=st.floats(-60.0, 150.0), knee=st.floats(0.0, 170.0),
+)  # fmt: skip
+def test_leg_identical(  # noqa: PLR0917 - hypothesis passes what it draws by name
+    theta: float, dr: float, dx: float, thigh: float, calf: float, hip: float, knee: float
+) -> None:
+    def angles(w: SimpleNamespace) -> Any:
+        leg = w.leg.LegModel(thigh, calf, -1050.0, 935.0, 0.0, 67.0)
+        _, y, z = pedal_point(w, theta, dr, dx)
+        estimated = w.leg.estimate_angles(y, z, leg)
+        return (
+            estimated,
+            w.leg.pedal_of(hip, knee, leg),
+            w.leg.rom_violation(*estimated, w.leg.RomLimits(knee_flexion_deg=100.0), 5.0),
+            run(lambda: w.leg.solve(y, z, leg)),
+        )
+
+    both(angles)
 
 
 @needs_build
@@ -252,7 +288,7 @@ def test_kalman_identical(zs: list[float]) -> None:
 def test_the_worlds_really_differ() -> None:
     # The comparison means something only if one side is the build and the other the sources.
     assert PURE is not None
-    for short in ("kinematics", "fpvc", "safety", "limiter"):
+    for short in ("kinematics", "fpvc", "safety", "limiter", "leg"):
         native: ModuleType = getattr(NATIVE, short)
         pure: ModuleType = getattr(PURE, short)
         assert str(native.__file__).endswith(".so"), native.__file__
@@ -272,9 +308,7 @@ def test_pure_env_forces_the_sources() -> None:
     assert _describe(env) == f"pure-Python core ({core.PURE_ENV}=1)"
 
 
-def test_a_stale_build_is_not_used(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Any
-) -> None:
+def test_a_stale_build_is_not_used(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
     # A stamp that does not match the sources (a source edited after the build) makes the
     # package fall back to the sources, whether or not a build is present.
     monkeypatch.setattr(core, "STAMP_PATH", tmp_path / "stamp.json")

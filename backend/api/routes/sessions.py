@@ -56,9 +56,10 @@ from backend.schemas.sessions import (
     session_spec,
     trajectory_json,
 )
+from backend.session_leg import plan_leg
 from controller.device import DeviceConfig, DeviceError, parse_device
 from controller.kinematics import Vec3
-from controller.session import SessionLimitError, SessionSpec
+from controller.session import LegSpec, SessionLimitError, SessionSpec
 
 if TYPE_CHECKING:
     from backend.link.hub import LinkHub
@@ -230,6 +231,23 @@ def session_public(db: Session, row: TrainingSession) -> SessionPublic:
 # --- Routes ------------------------------------------------------------------------------------
 
 
+def planned_spec(body: SessionCreate, leg: LegSpec | None) -> SessionSpec:
+    """The controller's spec of a plan with the patient's completed ``leg``, its path checked
+    against the leg's range of motion here (with a robot, ``check_against_robot`` checks the
+    approach too).
+
+    Raises:
+        InvalidInput: naming ``trajectory``, the joint, the angle and where on the path.
+    """
+    data = body.model_dump(exclude={"session_id", "subject_id", "robot_id", "synthetic", "leg"})
+    spec = SessionSpec.model_validate({**data, "session_id": "plan", "leg": leg})
+    try:
+        spec.validate_rom()
+    except SessionLimitError as exc:
+        raise InvalidInput(exc.field, str(exc).removeprefix(exc.field + ": ")) from exc
+    return spec
+
+
 def _assignable_robot(db: Session, robot_id: int | None) -> Robot | None:
     if robot_id is None:
         return None
@@ -254,8 +272,11 @@ def create_session(
     if subject.erased_at is not None:
         raise Conflict(f"subject_id: subject {subject.code} has been erased")
     robot = _assignable_robot(db, body.robot_id)
+    device = None if robot is None else robot_device(robot)
+    leg = plan_leg(subject, body.leg, device)
+    spec = planned_spec(body, leg)
     pedal = None if robot is None else pedal_of(robot)
-    approach = check_against_robot(body, robot, pedal, now=clock())
+    approach = check_against_robot(spec, robot, pedal, now=clock())
     params = body.params.model_dump(mode="json")
     row = TrainingSession(
         subject_id=subject.id,
@@ -264,7 +285,7 @@ def create_session(
         mode=body.mode,
         trajectory=trajectory_json(body.trajectory),
         direction=body.direction if body.mode == "motomed" else None,
-        program=program_json(body.program, body.safety, body.period_s, approach),
+        program=program_json(body.program, body.safety, body.period_s, approach, leg),
         params_at_start=params,
         params_current=dict(params),
         duration_target_s=body.duration_s,

@@ -86,6 +86,107 @@ export const FIELDS = {
       }
     }
   },
+  "LegSetup": {
+    "required": [],
+    "properties": {
+      "ankle_offset_mm": {
+        "nullable": true,
+        "type": "array",
+        "description": "The ankle relative to the pedal centre (Y, Z), mm (null: straight above it at 0.039 × the subject's height).",
+        "title": "Ankle Offset Mm",
+        "items": [
+          "number",
+          "number"
+        ]
+      },
+      "hip_mm": {
+        "nullable": true,
+        "type": "array",
+        "description": "The hip joint (Y, Z), mm in the robot frame, measured at set-up (null: the default from the subject's height and the robot's seat).",
+        "title": "Hip Mm",
+        "items": [
+          "number",
+          "number"
+        ]
+      },
+      "rom": {
+        "nullable": true,
+        "ref": "RomSpec",
+        "description": "Range-of-motion limits for this session, ° (null: the subject's, or the clinical norms where the subject has none)."
+      }
+    }
+  },
+  "LegSpec": {
+    "required": [
+      "calf_mm",
+      "hip_mm",
+      "thigh_mm"
+    ],
+    "properties": {
+      "ankle_offset_mm": {
+        "nullable": false,
+        "type": "array",
+        "default": [
+          0,
+          0
+        ],
+        "description": "The ankle relative to the pedal centre (Y, Z), mm.",
+        "title": "Ankle Offset Mm",
+        "items": [
+          "number",
+          "number"
+        ]
+      },
+      "calf_mm": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 150,
+        "maximum": 800,
+        "description": "Knee to ankle, mm.",
+        "title": "Calf Mm"
+      },
+      "hip_mm": {
+        "nullable": false,
+        "type": "array",
+        "description": "The hip joint (Y, Z), mm in {O-XYZ}, in the sagittal plane x = 0.",
+        "title": "Hip Mm",
+        "items": [
+          "number",
+          "number"
+        ]
+      },
+      "hip_source": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "measured",
+          "seat"
+        ],
+        "default": "measured",
+        "description": "Where hip_mm comes from: measured at set-up, or the default from the subject's height and the robot's seat.",
+        "title": "Hip Source"
+      },
+      "rom": {
+        "nullable": false,
+        "ref": "RomSpec",
+        "default": {
+          "hip_extension_deg": 30,
+          "hip_flexion_deg": 120,
+          "knee_extension_deg": 0,
+          "knee_flexion_deg": 135,
+          "margin_deg": 5
+        }
+      },
+      "thigh_mm": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 150,
+        "maximum": 800,
+        "description": "Hip to knee, mm.",
+        "title": "Thigh Mm"
+      }
+    }
+  },
   "LoginRequest": {
     "required": [
       "password",
@@ -343,6 +444,56 @@ export const FIELDS = {
       }
     }
   },
+  "RomSpec": {
+    "required": [],
+    "properties": {
+      "hip_extension_deg": {
+        "nullable": false,
+        "type": "number",
+        "minimum": -90,
+        "maximum": 60,
+        "default": 30,
+        "description": "Most hip extension beyond neutral, ° (negative: the hip must stay flexed by at least that much).",
+        "title": "Hip Extension Deg"
+      },
+      "hip_flexion_deg": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 150,
+        "default": 120,
+        "description": "Most hip flexion, °.",
+        "title": "Hip Flexion Deg"
+      },
+      "knee_extension_deg": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 120,
+        "default": 0,
+        "description": "Least knee flexion, ° (0: full extension allowed).",
+        "title": "Knee Extension Deg"
+      },
+      "knee_flexion_deg": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 160,
+        "default": 135,
+        "description": "Most knee flexion, °.",
+        "title": "Knee Flexion Deg"
+      },
+      "margin_deg": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 20,
+        "default": 5,
+        "description": "How far past a limit the running session may go before rom_limit stops it, °.",
+        "title": "Margin Deg"
+      }
+    }
+  },
   "SafetyConfig": {
     "required": [],
     "properties": {
@@ -575,6 +726,11 @@ export const FIELDS = {
         "maximum": 14400,
         "exclusiveMinimum": 0,
         "title": "Duration S"
+      },
+      "leg": {
+        "nullable": true,
+        "ref": "LegSetup",
+        "description": "The leg's set-up (null: everything from the subject and the robot's seat)."
       },
       "mode": {
         "nullable": false,
@@ -931,6 +1087,38 @@ export const FIELDS = {
         "maxLength": 5000,
         "title": "Notes"
       },
+      "rom_hip_extension_deg": {
+        "nullable": true,
+        "type": "number",
+        "minimum": -90,
+        "maximum": 60,
+        "description": "most hip extension beyond neutral, ° (null: the norm, 30°)",
+        "title": "Rom Hip Extension Deg"
+      },
+      "rom_hip_flexion_deg": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 150,
+        "description": "most hip flexion, ° (null: the norm, 120°)",
+        "title": "Rom Hip Flexion Deg"
+      },
+      "rom_knee_extension_deg": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 120,
+        "description": "least knee flexion, ° (0: full extension; null: 0°)",
+        "title": "Rom Knee Extension Deg"
+      },
+      "rom_knee_flexion_deg": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 160,
+        "description": "most knee flexion, ° (null: the norm, 135°)",
+        "title": "Rom Knee Flexion Deg"
+      },
       "sex": {
         "nullable": true,
         "type": "string",
@@ -1041,6 +1229,38 @@ export const FIELDS = {
         "type": "string",
         "maxLength": 5000,
         "title": "Notes"
+      },
+      "rom_hip_extension_deg": {
+        "nullable": true,
+        "type": "number",
+        "minimum": -90,
+        "maximum": 60,
+        "description": "most hip extension beyond neutral, ° (null: the norm, 30°)",
+        "title": "Rom Hip Extension Deg"
+      },
+      "rom_hip_flexion_deg": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 150,
+        "description": "most hip flexion, ° (null: the norm, 120°)",
+        "title": "Rom Hip Flexion Deg"
+      },
+      "rom_knee_extension_deg": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 120,
+        "description": "least knee flexion, ° (0: full extension; null: 0°)",
+        "title": "Rom Knee Extension Deg"
+      },
+      "rom_knee_flexion_deg": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 160,
+        "description": "most knee flexion, ° (null: the norm, 135°)",
+        "title": "Rom Knee Flexion Deg"
       },
       "sex": {
         "nullable": true,

@@ -1581,6 +1581,87 @@ export interface components {
             error_id: string;
         };
         /**
+         * LegSetup
+         * @description The patient's leg as set up for this session; what is left out comes from the subject
+         *     (thigh and calf lengths, range-of-motion limits) and the robot (its seat), see
+         *     ``backend.session_leg``.
+         */
+        LegSetup: {
+            /**
+             * Ankle Offset Mm
+             * @description The ankle relative to the pedal centre (Y, Z), mm (null: straight above it at 0.039 × the subject's height).
+             */
+            ankle_offset_mm?: [
+                number,
+                number
+            ] | null;
+            /**
+             * Hip Mm
+             * @description The hip joint (Y, Z), mm in the robot frame, measured at set-up (null: the default from the subject's height and the robot's seat).
+             */
+            hip_mm?: [
+                number,
+                number
+            ] | null;
+            /** @description Range-of-motion limits for this session, ° (null: the subject's, or the clinical norms where the subject has none). */
+            rom?: components["schemas"]["RomSpec"] | null;
+        };
+        /**
+         * LegSpec
+         * @description The patient's leg for this session (``controller.leg``): link lengths from the subject,
+         *     the hip's position in {O-XYZ} measured at set-up (or its default from the seat), the ankle's
+         *     offset from the pedal centre, and the range-of-motion limits. mm and degrees.
+         */
+        LegSpec: {
+            /**
+             * Ankle Offset Mm
+             * @description The ankle relative to the pedal centre (Y, Z), mm.
+             * @default [
+             *       0,
+             *       0
+             *     ]
+             */
+            ankle_offset_mm?: [
+                number,
+                number
+            ];
+            /**
+             * Calf Mm
+             * @description Knee to ankle, mm.
+             */
+            calf_mm: number;
+            /**
+             * Hip Mm
+             * @description The hip joint (Y, Z), mm in {O-XYZ}, in the sagittal plane x = 0.
+             */
+            hip_mm: [
+                number,
+                number
+            ];
+            /**
+             * Hip Source
+             * @description Where hip_mm comes from: measured at set-up, or the default from the subject's height and the robot's seat.
+             * @default measured
+             * @enum {string}
+             */
+            hip_source?: "measured" | "seat";
+            /**
+             * @default {
+             *       "hip_extension_deg": 30,
+             *       "hip_flexion_deg": 120,
+             *       "knee_extension_deg": 0,
+             *       "knee_flexion_deg": 135,
+             *       "margin_deg": 5
+             *     }
+             */
+            rom?: components["schemas"]["RomSpec"];
+            /**
+             * Thigh Mm
+             * @description Hip to knee, mm.
+             */
+            thigh_mm: number;
+        };
+        /**
          * LinkWorkerHealth
          * @description One link worker process (``helrr serve`` supervises them).
          */
@@ -2106,6 +2187,44 @@ export interface components {
             items: components["schemas"]["RobotPublic"][];
         };
         /**
+         * RomSpec
+         * @description The range-of-motion limits a session keeps the patient within, degrees (the clinical
+         *     convention of ``controller.leg``: 0° hip = thigh hanging down, 0° knee = straight). The
+         *     defaults are the AAOS normal ranges (``controller.leg``); a therapist sets the patient's.
+         */
+        RomSpec: {
+            /**
+             * Hip Extension Deg
+             * @description Most hip extension beyond neutral, ° (negative: the hip must stay flexed by at least that much).
+             * @default 30
+             */
+            hip_extension_deg?: number;
+            /**
+             * Hip Flexion Deg
+             * @description Most hip flexion, °.
+             * @default 120
+             */
+            hip_flexion_deg?: number;
+            /**
+             * Knee Extension Deg
+             * @description Least knee flexion, ° (0: full extension allowed).
+             * @default 0
+             */
+            knee_extension_deg?: number;
+            /**
+             * Knee Flexion Deg
+             * @description Most knee flexion, °.
+             * @default 135
+             */
+            knee_flexion_deg?: number;
+            /**
+             * Margin Deg
+             * @description How far past a limit the running session may go before rom_limit stops it, °.
+             * @default 5
+             */
+            margin_deg?: number;
+        };
+        /**
          * SafetyConfig
          * @description Thresholds of the safety supervisor (``controller.safety``), each with its unit.
          *
@@ -2324,6 +2443,8 @@ export interface components {
          * @description A session to plan: the controller's session spec plus subject, robot and flags.
          *
          *     ``session_id`` of the spec is assigned by the backend (the new row's id) and cannot be sent.
+         *     ``leg`` is the set-up of the patient's leg (``LegSetup``); the backend completes it into
+         *     the controller's ``LegSpec`` from the subject and the robot.
          */
         SessionCreate: {
             /** Cycle Target */
@@ -2336,6 +2457,8 @@ export interface components {
             direction?: "ccw" | "cw";
             /** Duration S */
             duration_s?: number | null;
+            /** @description The leg's set-up (null: everything from the subject and the robot's seat). */
+            leg?: components["schemas"]["LegSetup"] | null;
             /**
              * Mode
              * @enum {string}
@@ -2432,6 +2555,8 @@ export interface components {
             id: number;
             /** Last Tick */
             last_tick: number | null;
+            /** @description The patient's leg model and range-of-motion limits the plan was checked against (None: no leg model — the subject has no leg measurements or the hip's position is unknown). */
+            leg?: components["schemas"]["LegSpec"] | null;
             /**
              * Mode
              * @enum {string}
@@ -2676,6 +2801,14 @@ export interface components {
             identity?: components["schemas"]["SubjectIdentityIn"] | null;
             /** Notes */
             notes?: string | null;
+            /** Rom Hip Extension Deg */
+            rom_hip_extension_deg?: number | null;
+            /** Rom Hip Flexion Deg */
+            rom_hip_flexion_deg?: number | null;
+            /** Rom Knee Extension Deg */
+            rom_knee_extension_deg?: number | null;
+            /** Rom Knee Flexion Deg */
+            rom_knee_flexion_deg?: number | null;
             /** Sex */
             sex?: ("female" | "male" | "other" | "unknown") | null;
             /** Thigh Length Mm */
@@ -2745,6 +2878,14 @@ export interface components {
             id: number;
             /** Notes */
             notes: string | null;
+            /** Rom Hip Extension Deg */
+            rom_hip_extension_deg: number | null;
+            /** Rom Hip Flexion Deg */
+            rom_hip_flexion_deg: number | null;
+            /** Rom Knee Extension Deg */
+            rom_knee_extension_deg: number | null;
+            /** Rom Knee Flexion Deg */
+            rom_knee_flexion_deg: number | null;
             /** Sex */
             sex: ("female" | "male" | "other" | "unknown") | null;
             /** Thigh Length Mm */
@@ -2786,6 +2927,14 @@ export interface components {
             height_mm?: number | null;
             /** Notes */
             notes?: string | null;
+            /** Rom Hip Extension Deg */
+            rom_hip_extension_deg?: number | null;
+            /** Rom Hip Flexion Deg */
+            rom_hip_flexion_deg?: number | null;
+            /** Rom Knee Extension Deg */
+            rom_knee_extension_deg?: number | null;
+            /** Rom Knee Flexion Deg */
+            rom_knee_flexion_deg?: number | null;
             /** Sex */
             sex?: ("female" | "male" | "other" | "unknown") | null;
             /** Thigh Length Mm */
