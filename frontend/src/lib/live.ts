@@ -230,6 +230,11 @@ export class LiveBuffer {
     return this.columns.t_s.length;
   }
 
+  /** The newest pedal position [t, x, y, z] (s, mm), null before one arrived. */
+  get latestPedal(): [number, number, number, number] | null {
+    return this.lastPedal ? [...this.lastPedal] : null;
+  }
+
   latest(name: LiveColumn): number | null {
     const column = this.columns[name];
     return column.length ? (column[column.length - 1] ?? null) : null;

@@ -20,6 +20,7 @@ import { NumberField } from "../components/NumberField";
 import { canRunSessions, holdIdle, useAuth } from "../lib/auth";
 import { field, numberProblem } from "../lib/fields";
 import { DIRECTION_LABEL, MODE_LABEL, clock, num } from "../lib/format";
+import { JointAngles } from "../components/JointAngles";
 import { LatchNotice } from "../components/RobotState";
 import { SafetyBanner, SafetyLine, type SafetyEventView } from "../components/SafetyNotice";
 import type { SafetyText } from "../lib/safety";
@@ -72,7 +73,8 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const [dropped, setDropped] = useState(0);
   const [endReason, setEndReason] = useState<string | null>(null);
   const [figures, setFigures] = useState({ t: null as number | null, cycles: null as number | null, cadence: null as number | null,
-    phase: null as number | null, mcf: null as number | null, speed: null as number | null, error: null as number | null });
+    phase: null as number | null, mcf: null as number | null, speed: null as number | null, error: null as number | null,
+    pedal: null as [number, number, number, number] | null });
 
   const buffer = useRef(new LiveBuffer(WINDOW_S));
   /** Whether this page's stream was ever open: only then is a reconnect a lost connection. */
@@ -412,6 +414,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         <div class="readout"><span class="label">MCF</span><span class="value">{num(figures.mcf ?? (ours ? status.mcf_n : null), 0, "N")}</span></div>
         <div class="readout"><span class="label">Speed</span><span class="value">{num(figures.speed ?? (ours ? status.speed_mm_s : null), 0, "mm/s")}</span></div>
         <div class="readout"><span class="label">Error</span><span class="value">{num(figures.error ?? (ours ? status.error_mm : null), 1, "mm")}</span></div>
+        <JointAngles leg={session.leg ?? null} pedal={figures.pedal ? [figures.pedal[2], figures.pedal[3]] : null} />
       </section>
 
 
@@ -587,6 +590,7 @@ function currentFigures(buffer: LiveBuffer) {
     mcf: buffer.latest("mcf_filtered_n"),
     speed: buffer.latest("speed_mm_s"),
     error: buffer.latest("error_mm"),
+    pedal: buffer.latestPedal,
   };
 }
 

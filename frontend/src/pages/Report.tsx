@@ -10,6 +10,7 @@ import { api, apiUrl } from "../api/client";
 import type { ParameterChange, SafetyEvent, Session, TrajectorySpec } from "../api/types";
 import { Chart, type Marker } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
+import { JointCurves } from "../components/JointCurves";
 import { SagittalView } from "../components/SagittalView";
 import { canRunSessions, useAuth } from "../lib/auth";
 import { DIRECTION_LABEL, MODE_LABEL, clock, dateTime, num } from "../lib/format";
@@ -162,6 +163,7 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
             series={[{ label: "raw (N)", stroke: "#9ca3af", width: 1 }, { label: "filtered (N)", stroke: "#dc2626" }]} height={230} testId="report-force" />
           <Chart title={`Velocity (cf. Fig. ${s.mode === "motomed" ? "7" : "8"})`} xLabel="time (s)" yLabel="mm/s" data={plots.speed} markers={markers}
             series={[{ label: "desired |V_t| (mm/s)", stroke: "#2563eb" }, { label: "actual (mm/s)", stroke: "#059669" }]} height={230} testId="report-speed" />
+          <JointCurves session={s} />
           {d.every > 1 ? <p class="muted">Plots show every {d.every}th sample; the CSV has all of them.</p> : null}
         </div>
       ) : <p class="empty">No telemetry is stored for this session.</p>}

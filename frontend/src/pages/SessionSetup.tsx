@@ -10,12 +10,13 @@
 import { useEffect, useMemo, useState } from "preact/hooks";
 import type uPlot from "uplot";
 import { api } from "../api/client";
-import type { FPVCParams, Robot, SessionCreate, TrajectorySpec } from "../api/types";
+import type { FPVCParams, Robot, SessionCreate, Subject, TrajectorySpec } from "../api/types";
 import { Chart } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { NumberField, parseNumber } from "../components/NumberField";
 import { RecommendationPanel } from "../components/RecommendationPanel";
 import { SagittalView } from "../components/SagittalView";
+import { EMPTY_LEG_FORM, legChecks, LegSetupFields, legSetupBody, type LegForm } from "../components/LegSetup";
 import { clearDraft, loadDraft, saveDraft } from "../lib/drafts";
 import { defaultOf, field, numberProblem, type ModelName } from "../lib/fields";
 import { clock, num } from "../lib/format";
@@ -54,6 +55,7 @@ interface Form {
   spasm_threshold_n: string;
   max_missed_deadlines: string;
   synthetic: boolean;
+  leg: LegForm;
 }
 
 function text(value: unknown): string {
@@ -90,6 +92,7 @@ function defaultForm(subjectId: string): Form {
     spasm_threshold_n: text(defaultOf("SafetyConfig", "spasm_threshold_n")),
     max_missed_deadlines: text(defaultOf("SafetyConfig", "max_missed_deadlines")),
     synthetic: true,
+    leg: EMPTY_LEG_FORM,
   };
 }
 
@@ -173,6 +176,7 @@ function checks(form: Form, robot: Robot | undefined): Check[] {
   }
   need("spasm_threshold_n", "Spasm threshold", "SafetyConfig", "spasm_threshold_n", form.spasm_threshold_n);
   need("max_missed_deadlines", "Missed deadlines", "SafetyConfig", "max_missed_deadlines", form.max_missed_deadlines);
+  out.push(...legChecks(form.leg));
   const limits = robotLimits(robot);
   const cap = (key: string, label: string, value: string, limit: number | undefined, capName: string) => {
     if (limit !== undefined && Number(value) > limit) {
@@ -188,7 +192,7 @@ function checks(form: Form, robot: Robot | undefined): Check[] {
   return out;
 }
 
-function body(form: Form): SessionCreate {
+function body(form: Form, subject: Subject | undefined): SessionCreate {
   const params: Record<string, number | boolean> = {};
   for (const f of [...PARAM_FIELDS, ...ADVANCED_PARAMS]) params[f.name] = Number(form.params[f.name]);
   params.feedforward = form.feedforward;
@@ -214,6 +218,7 @@ function body(form: Form): SessionCreate {
       max_missed_deadlines: Number(form.max_missed_deadlines),
     } as SessionCreate["safety"],
     synthetic: form.synthetic,
+    leg: legSetupBody(form.leg, subject),
   };
 }
 
@@ -236,7 +241,8 @@ export function SessionSetupPage() {
     const draft = loadDraft<Form>(draftName);
     const base = defaultForm(preselect);
     if (!draft) return base;
-    return { ...base, ...draft, params: { ...base.params, ...draft.params }, subject_id: preselect || draft.subject_id };
+    return { ...base, ...draft, params: { ...base.params, ...draft.params }, leg: { ...base.leg, ...draft.leg },
+      subject_id: preselect || draft.subject_id };
   });
   const action = useAction();
 
@@ -251,6 +257,7 @@ export function SessionSetupPage() {
   }, [robots.data, live.robots]);
 
   const robot = robots.data?.items.find((r) => String(r.id) === form.robot_id);
+  const subject = subjects.data?.items.find((s) => String(s.id) === form.subject_id);
   const chosen = robot ? live.robots.get(robot.id) : undefined;
   const chosenLatched = isLatched(chosen);
   const problems = useMemo(() => {
@@ -313,7 +320,7 @@ export function SessionSetupPage() {
     event.preventDefault();
     if (problems.length > 0) return;
     void action.run(async () => {
-      const session = await api.post("/api/v1/sessions", { body: body(form) });
+      const session = await api.post("/api/v1/sessions", { body: body(form, subject) });
       clearDraft(draftName);
       navigate(`/sessions/${session.id}/live`);
     });
@@ -426,6 +433,9 @@ export function SessionSetupPage() {
             </figure>
           </div>
         </div>
+
+        <LegSetupFields form={form.leg} onChange={(leg) => set("leg", leg)} subject={subject} robot={robot}
+          trajectory={trajectoryValid ? trajectory : null} serverError={server.trajectory ?? server.leg} />
 
         <fieldset>
           <legend>FPVC parameters</legend>

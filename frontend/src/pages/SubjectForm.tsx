@@ -23,6 +23,10 @@ interface Form {
   weight_kg: string;
   thigh_length_mm: string;
   calf_length_mm: string;
+  rom_hip_flexion_deg: string;
+  rom_hip_extension_deg: string;
+  rom_knee_flexion_deg: string;
+  rom_knee_extension_deg: string;
   affected_side: string;
   diagnosis: string;
   notes: string;
@@ -34,7 +38,11 @@ interface Identity {
   contact: string;
 }
 
-const NUMBERS = ["birth_year", "height_mm", "weight_kg", "thigh_length_mm", "calf_length_mm"] as const;
+const ROM = [
+  ["rom_hip_flexion_deg", "Hip flexion, most", "120"], ["rom_hip_extension_deg", "Hip extension, most", "30"],
+  ["rom_knee_flexion_deg", "Knee flexion, most", "135"], ["rom_knee_extension_deg", "Knee extension (least flexion)", "0"],
+] as const;
+const NUMBERS = ["birth_year", "height_mm", "weight_kg", "thigh_length_mm", "calf_length_mm", ...ROM.map(([name]) => name)] as const;
 const TEXTS = ["diagnosis", "notes"] as const;
 
 function formOf(subject: Subject | null): Form {
@@ -46,6 +54,10 @@ function formOf(subject: Subject | null): Form {
     weight_kg: numberText(subject?.weight_kg),
     thigh_length_mm: numberText(subject?.thigh_length_mm),
     calf_length_mm: numberText(subject?.calf_length_mm),
+    rom_hip_flexion_deg: numberText(subject?.rom_hip_flexion_deg),
+    rom_hip_extension_deg: numberText(subject?.rom_hip_extension_deg),
+    rom_knee_flexion_deg: numberText(subject?.rom_knee_flexion_deg),
+    rom_knee_extension_deg: numberText(subject?.rom_knee_extension_deg),
     affected_side: subject?.affected_side ?? "none",
     diagnosis: subject?.diagnosis ?? "",
     notes: subject?.notes ?? "",
@@ -77,6 +89,10 @@ function payload(form: Form): Omit<SubjectCreate, "identity"> {
     weight_kg: parseNumber(form.weight_kg),
     thigh_length_mm: parseNumber(form.thigh_length_mm),
     calf_length_mm: parseNumber(form.calf_length_mm),
+    rom_hip_flexion_deg: parseNumber(form.rom_hip_flexion_deg),
+    rom_hip_extension_deg: parseNumber(form.rom_hip_extension_deg),
+    rom_knee_flexion_deg: parseNumber(form.rom_knee_flexion_deg),
+    rom_knee_extension_deg: parseNumber(form.rom_knee_extension_deg),
     affected_side: form.affected_side as SubjectCreate["affected_side"],
     diagnosis: form.diagnosis.trim() || null,
     notes: form.notes.trim() || null,
@@ -206,6 +222,17 @@ export function SubjectFormPage({ subjectId }: { subjectId: number | null }) {
             <NumberField label="Calf length" unit="mm" name="calf_length_mm" schema={field("SubjectCreate", "calf_length_mm")}
               value={form.calf_length_mm} onInput={set("calf_length_mm")} serverError={server.calf_length_mm} />
           </div>
+        </fieldset>
+        <fieldset>
+          <legend>Range of motion (set by the therapist)</legend>
+          <div class="row wrap">
+            {ROM.map(([name, label, norm]) => (
+              <NumberField label={label} unit="°" name={name} schema={field("SubjectCreate", name)}
+                value={form[name]} onInput={set(name)} serverError={server[name]} hint={`empty: the norm, ${norm}°`} />
+            ))}
+          </div>
+          <p class="muted">Hip 0° with the thigh hanging straight down; knee 0° straight. Planning refuses a path beyond these
+            limits, and a running session stops a few degrees past them. Norms: AAOS.</p>
         </fieldset>
         <fieldset>
           <legend>Clinical</legend>
