@@ -43,6 +43,7 @@ from controller.leg import (
     LegError,
     LegModel,
     RomLimits,
+    RomViolation,
     rom_violation,
     solve,
 )
@@ -369,7 +370,8 @@ def _at(point: Vec3) -> str:
 
 def check_rom(leg: LegSpec, points: tuple[Vec3, ...], place_of: Callable[[int], str]) -> None:
     """Refuse points the leg cannot take within its limits (no margin); ``place_of(i)`` says
-    where point ``i`` lies ("at 25 % of the path").
+    where point ``i`` lies ("at 25 % of the path"). The refusal names the worst point: the
+    first the leg cannot reach, else the one furthest past a limit.
 
     Raises:
         SessionLimitError: naming ``trajectory``, the joint, the angle, the limit and the
@@ -377,17 +379,24 @@ def check_rom(leg: LegSpec, points: tuple[Vec3, ...], place_of: Callable[[int], 
     """
     model = leg.model()
     limits = leg.rom.limits()
+    worst: tuple[float, int, RomViolation] | None = None
     for i, point in enumerate(points):
-        place = place_of(i)
         try:
             hip_deg, knee_deg = solve(point[1], point[2], model)
         except LegError as exc:
-            raise SessionLimitError("trajectory", f"{place}, pedal at {_at(point)}: {exc}") from exc
+            raise SessionLimitError(
+                "trajectory", f"{place_of(i)}, pedal at {_at(point)}: {exc}"
+            ) from exc
         violation = rom_violation(hip_deg, knee_deg, limits)
         if violation is not None:
-            raise SessionLimitError(
-                "trajectory", f"{violation.describe()} {place}, pedal at {_at(point)}"
-            )
+            excess = abs(violation.angle_deg - violation.limit_deg)
+            if worst is None or excess > worst[0]:
+                worst = (excess, i, violation)
+    if worst is not None:
+        _, i, violation = worst
+        raise SessionLimitError(
+            "trajectory", f"{violation.describe()} {place_of(i)}, pedal at {_at(points[i])}"
+        )
 
 
 def _default_trajectory(mode: object) -> dict[str, str]:

@@ -208,6 +208,7 @@ def test_a_path_beyond_the_range_is_refused_with_joint_angle_and_place() -> None
     _, y, z = (float(c) for c in at.split(", "))
     angle = float(message.split("knee flexion ")[1].split("°", maxsplit=1)[0])
     assert solve(y, z, leg_spec().model())[1] == pytest.approx(angle, abs=0.05)
+    assert angle == pytest.approx(114.3, abs=0.1)  # the worst point: the path's most flexion
     with pytest.raises(SessionLimitError, match="hip extension"):
         motomed(leg=leg_spec(hip_extension_deg=-85.0)).validate_for(DEVICE)
 
