@@ -516,7 +516,7 @@ class LinkClient:
             software_version=self.software_version,
             device=DeviceReport(
                 name=self.device.name, version=self.device.version, driver=self.device.driver,
-                geometry=geometry, limits=limits, seat=data.get("seat"),  # type: ignore[arg-type]
+                geometry=geometry, limits=limits, seat=data.get("seat"),
             ),
             state=self.loop.state.value,
             session_id=self.loop.session_id,

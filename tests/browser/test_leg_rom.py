@@ -23,6 +23,9 @@ def test_plan_page_draws_the_leg_and_checks_the_range_of_motion(
 ) -> None:
     sign_in(page)
     subject_id = create_subject(page, unique("ROM"))  # Table 2's subject 1: 1720, 430, 400 mm
+    expect(page.get_by_test_id("subject-rom")).to_have_text(
+        re.compile(r"hip -30…120°,\s*knee 0…135° \(the norm\)")
+    )
     page.goto(f"/sessions/new?subject={subject_id}")
     expect(page.get_by_role("heading", name="Plan a session")).to_be_visible()
     leg = page.get_by_test_id("leg-setup")

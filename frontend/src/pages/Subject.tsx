@@ -120,6 +120,9 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
           <div><dt>Weight</dt><dd>{num(s.weight_kg, 1, "kg")}</dd></div>
           <div><dt>Thigh length</dt><dd>{num(s.thigh_length_mm, 0, "mm")}</dd></div>
           <div><dt>Calf length</dt><dd>{num(s.calf_length_mm, 0, "mm")}</dd></div>
+          <div><dt>Range of motion</dt><dd data-testid="subject-rom">hip {num(-(s.rom_hip_extension_deg ?? 30), 0)}…{num(s.rom_hip_flexion_deg ?? 120, 0)}°,
+            knee {num(s.rom_knee_extension_deg ?? 0, 0)}…{num(s.rom_knee_flexion_deg ?? 135, 0)}°{[s.rom_hip_flexion_deg, s.rom_hip_extension_deg,
+              s.rom_knee_flexion_deg, s.rom_knee_extension_deg].every((v) => v == null) ? " (the norm)" : ""}</dd></div>
         </dl>
         {s.notes ? <p class="notes"><strong>Notes:</strong> {s.notes}</p> : null}
         {treats ? (
