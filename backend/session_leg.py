@@ -95,3 +95,28 @@ def plan_leg(
         error = exc.errors()[0]
         field = ".".join(str(part) for part in error["loc"])
         raise InvalidInput(f"leg.{field}", error["msg"]) from exc
+
+
+def replan_leg(
+    subject: Subject, stored: dict[str, object] | None, device: DeviceConfig | None
+) -> LegSpec | None:
+    """The leg of a planned session moved to another robot (``device``, None while it reported
+    none): a measured hip stays; a hip from the previous robot's seat is placed again on this
+    one's, with the limits and ankle offset chosen at planning kept.
+
+    Raises:
+        InvalidInput: the new robot describes no seat for a hip that came from a seat
+            (``leg.hip_mm``: measure it and plan again), or the limits of :func:`plan_leg`.
+    """
+    if stored is None:
+        return plan_leg(subject, None, device)
+    leg = LegSpec.model_validate(stored)
+    if leg.hip_source == "measured":
+        return leg
+    if device is None or device.seat is None:
+        raise InvalidInput(
+            "leg.hip_mm",
+            "the hip came from the previous robot's seat and this robot describes none: "
+            "measure the hip and plan the session again",
+        )
+    return plan_leg(subject, LegSetup(ankle_offset_mm=leg.ankle_offset_mm, rom=leg.rom), device)

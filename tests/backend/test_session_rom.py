@@ -19,7 +19,7 @@ from controller.session import LegSpec
 from tests.backend.conftest import UserClient
 from tests.backend.link_support import linked_robot
 from tests.backend.test_session_approach import REST_MM, SESSIONS, form_defaults, report_pedal
-from tests.factories import make_subject
+from tests.factories import make_robot, make_subject
 
 SEAT = load_default_device().seat
 
@@ -157,3 +157,32 @@ def test_subject_rom_limits_are_stored_and_an_empty_range_refuses_the_plan(
     assert response.status_code == 422
     assert response.json()["detail"].startswith("leg.rom: subject ")
     assert "knee_flexion_deg must be above knee_extension_deg" in response.json()["detail"]
+
+
+def test_a_new_robot_places_a_seat_hip_on_its_own_seat(
+    client: TestClient, therapist_client: UserClient, db: Session, robot: Robot, robot_token: str
+) -> None:
+    subject = make_subject(db)  # 1680 mm: the hip 84 mm above the seat
+    created = plan(client, therapist_client, robot, robot_token,
+                   form_defaults(subject.id, robot.id, "motomed")).json()  # fmt: skip
+    assert created["leg"]["hip_source"] == "seat"
+    document = load_default_device().to_dict()
+    lower = make_robot(
+        db, device={**document, "seat": {"hip_y_mm": -1000.0, "surface_z_mm": 800.0}}
+    )
+    url = f"{SESSIONS}/{created['id']}"
+    moved = therapist_client.patch(url, json={"robot_id": lower.id})
+    assert moved.status_code == 200, moved.text
+    assert moved.json()["leg"]["hip_mm"] == pytest.approx([-1000.0, 884.0])
+    assert moved.json()["leg"]["rom"] == created["leg"]["rom"]
+    # A robot without a seat cannot place it: the hip must be measured.
+    seatless = make_robot(db, device={k: v for k, v in document.items() if k != "seat"})
+    refused = therapist_client.patch(url, json={"robot_id": seatless.id})
+    assert refused.status_code == 422
+    assert refused.json()["detail"].startswith("leg.hip_mm: the hip came from the previous robot's")
+    # A measured hip stays what was measured, whatever the robot.
+    body = form_defaults(subject.id, robot.id, "motomed", leg={"hip_mm": [-1040.0, 930.0]})
+    measured = plan(client, therapist_client, robot, robot_token, body).json()
+    moved = therapist_client.patch(f"{SESSIONS}/{measured['id']}", json={"robot_id": seatless.id})
+    assert moved.status_code == 200, moved.text
+    assert moved.json()["leg"]["hip_mm"] == [-1040.0, 930.0]

@@ -56,7 +56,7 @@ from backend.schemas.sessions import (
     session_spec,
     trajectory_json,
 )
-from backend.session_leg import plan_leg
+from backend.session_leg import plan_leg, replan_leg
 from controller.device import DeviceConfig, DeviceError, parse_device
 from controller.kinematics import Vec3
 from controller.session import LegSpec, SessionLimitError, SessionSpec
@@ -453,10 +453,24 @@ def _reassign_robot(
         )
     robot = _assignable_robot(db, robot_id)
     approach = None
+    program = dict(row.program)
     if robot is not None:
-        approach = check_against_robot(session_spec(row), robot, pedal_of(robot), now=now)
+        subject = db.get(Subject, row.subject_id)
+        if subject is None:  # pragma: no cover - a foreign key keeps it
+            raise NotFound(f"no subject with id {row.subject_id}")
+        # A hip placed by the previous robot's seat is placed again on this one's.
+        leg = replan_leg(subject, program.get("leg"), robot_device(robot))
+        spec = session_spec(row).model_copy(update={"leg": leg})
+        try:
+            spec.validate_rom()
+        except SessionLimitError as exc:
+            raise InvalidInput(exc.field, str(exc).removeprefix(exc.field + ": ")) from exc
+        approach = check_against_robot(spec, robot, pedal_of(robot), now=now)
+        program.pop("leg", None)
+        if leg is not None:
+            program["leg"] = leg.model_dump(mode="json")
     # The approach planned for the previous robot's pedal does not apply to the new one.
-    program = {k: v for k, v in row.program.items() if k != "approach"}
+    program.pop("approach", None)
     row.program = program if approach is None else {**program, "approach": approach}
     before = row.robot_id
     row.robot_id = None if robot is None else robot.id
