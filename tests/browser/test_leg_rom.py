@@ -12,7 +12,7 @@ from pathlib import Path
 from playwright.sync_api import Page, expect
 
 from tests.browser.conftest import ConsoleWatch
-from tests.browser.stack import Stack
+from tests.browser.stack import MISSED_DEADLINES, Stack
 from tests.browser.test_ui import HTTP_ERROR_LOG, create_subject, sign_in, unique
 
 Shot = Callable[[Page, str], Path]
@@ -64,8 +64,36 @@ def test_plan_page_draws_the_leg_and_checks_the_range_of_motion(
     leg.get_by_label("Hip Y (measured) (mm)").fill("-1040")
     leg.get_by_label("Hip Z (measured) (mm)").fill("930")
     expect(leg).to_contain_text("hip at (-1040, 930) mm as measured")
+    page.get_by_text("Safety and timing").click()
+    page.get_by_label("Control period").select_option("10")
+    page.get_by_label("Missed deadlines before a fault (ticks in a row)").fill(
+        str(MISSED_DEADLINES)
+    )
     page.get_by_role("button", name=re.compile("Plan session")).click()
     expect(page.get_by_test_id("session-status")).to_have_text("planned")
+    session_id = int(re.search(r"/sessions/(\d+)/live", page.url).group(1))  # type: ignore[union-attr]
     expect(page.get_by_test_id("hip-angle")).to_contain_text("Hip flexion")
     expect(page.get_by_test_id("knee-angle")).to_contain_text("range 0…135°")
+
+    # Running: the angles follow the pedal, within the seated range.
+    if page.get_by_test_id("banner-latched").count():
+        page.get_by_role("button", name="Reset the robot").click()
+        expect(page.get_by_test_id("banner-latched")).to_have_count(0)
+    page.get_by_role("button", name="▶ Start").click()
+    expect(page.get_by_test_id("session-status")).to_have_text("running")
+    for joint, low, high in (("hip", 45, 120), ("knee", 20, 130)):
+        value = page.get_by_test_id(f"{joint}-value")
+        expect(value).to_have_text(re.compile(r"^-?\d+ °$"))
+        assert low <= int(value.inner_text().removesuffix(" °")) <= high
+    page.wait_for_timeout(4000)
     shot(page, "leg-rom-03-live")
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.get_by_role("button", name="■ Stop").click()
+    expect(page.get_by_test_id("session-status")).to_have_text("completed", timeout=15_000)
+
+    # The report: hip and knee over the cycle, with the range reached.
+    page.goto(f"/sessions/{session_id}/report")
+    expect(page.get_by_test_id("report-hip").locator("canvas")).to_have_count(1)
+    expect(page.get_by_test_id("report-knee").locator("canvas")).to_have_count(1)
+    expect(page.get_by_test_id("rom-reached")).to_contain_text("leg model with the hip as measured")
+    shot(page, "leg-rom-04-report")

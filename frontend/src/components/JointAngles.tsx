@@ -33,11 +33,11 @@ export function JointAngles(props: JointAnglesProps) {
     <>
       <div class={`readout ${angles ? (hipOk ? "ok" : "off") : ""}`} data-testid="hip-angle">
         <span class="label">Hip flexion</span>
-        <span class="value">{num(angles?.hip ?? null, 0, "°")} <small>range {num(-rom.hip_extension_deg, 0)}…{num(rom.hip_flexion_deg, 0)}°</small></span>
+        <span class="value"><span data-testid="hip-value">{num(angles?.hip ?? null, 0, "°")}</span> <small>range {num(-rom.hip_extension_deg, 0)}…{num(rom.hip_flexion_deg, 0)}°</small></span>
       </div>
       <div class={`readout ${angles ? (kneeOk ? "ok" : "off") : ""}`} data-testid="knee-angle">
         <span class="label">Knee flexion</span>
-        <span class="value">{num(angles?.knee ?? null, 0, "°")} <small>range {num(rom.knee_extension_deg, 0)}…{num(rom.knee_flexion_deg, 0)}°</small></span>
+        <span class="value"><span data-testid="knee-value">{num(angles?.knee ?? null, 0, "°")}</span> <small>range {num(rom.knee_extension_deg, 0)}…{num(rom.knee_flexion_deg, 0)}°</small></span>
       </div>
     </>
   );
