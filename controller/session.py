@@ -12,6 +12,10 @@ Program: approach (position control from where the pedal stands to the path's st
 stopped. The active phase lasts ``duration_s`` of running time or
 until ``cycle_target`` cycles are completed in it, whichever comes first; time spent paused
 counts toward no phase.
+
+Leg: a session with a ``leg`` (``LegSpec``: the patient's segment lengths, hip position and
+range-of-motion limits; docs/leg-model.md) refuses a path or an approach whose hip or knee
+angles leave the limits, and the supervisor's ``rom_limit`` guards them while it runs.
 """
 
 from __future__ import annotations
