@@ -65,9 +65,10 @@ from backend.schemas.sessions import (
     session_spec,
     trajectory_json,
 )
+from backend.session_leg import plan_leg, replan_leg
 from controller.device import DeviceConfig, DeviceError, parse_device
 from controller.kinematics import Vec3
-from controller.session import SessionLimitError, SessionSpec
+from controller.session import LegSpec, SessionLimitError, SessionSpec
 
 if TYPE_CHECKING:
     from backend.link.hub import LinkHub
@@ -239,6 +240,23 @@ def session_public(db: Session, row: TrainingSession) -> SessionPublic:
 # --- Routes ------------------------------------------------------------------------------------
 
 
+def planned_spec(body: SessionCreate, leg: LegSpec | None) -> SessionSpec:
+    """The controller's spec of a plan with the patient's completed ``leg``, its path checked
+    against the leg's range of motion here (with a robot, ``check_against_robot`` checks the
+    approach too).
+
+    Raises:
+        InvalidInput: naming ``trajectory``, the joint, the angle and where on the path.
+    """
+    data = body.model_dump(exclude={"session_id", "subject_id", "robot_id", "synthetic", "leg"})
+    spec = SessionSpec.model_validate({**data, "session_id": "plan", "leg": leg})
+    try:
+        spec.validate_rom()
+    except SessionLimitError as exc:
+        raise InvalidInput(exc.field, str(exc).removeprefix(exc.field + ": ")) from exc
+    return spec
+
+
 def _assignable_robot(db: Session, robot_id: int | None) -> Robot | None:
     if robot_id is None:
         return None
@@ -263,8 +281,11 @@ def create_session(
     if subject.erased_at is not None:
         raise Conflict(f"subject_id: subject {subject.code} has been erased")
     robot = _assignable_robot(db, body.robot_id)
+    device = None if robot is None else robot_device(robot)
+    leg = plan_leg(subject, body.leg, device)
+    spec = planned_spec(body, leg)
     pedal = None if robot is None else pedal_of(robot)
-    approach = check_against_robot(body, robot, pedal, now=clock())
+    approach = check_against_robot(spec, robot, pedal, now=clock())
     params = body.params.model_dump(mode="json")
     row = TrainingSession(
         subject_id=subject.id,
@@ -273,7 +294,7 @@ def create_session(
         mode=body.mode,
         trajectory=trajectory_json(body.trajectory),
         direction=body.direction if body.mode == "motomed" else None,
-        program=program_json(body.program, body.safety, body.period_s, approach),
+        program=program_json(body.program, body.safety, body.period_s, approach, leg),
         params_at_start=params,
         params_current=dict(params),
         duration_target_s=body.duration_s,
@@ -441,10 +462,24 @@ def _reassign_robot(
         )
     robot = _assignable_robot(db, robot_id)
     approach = None
+    program = dict(row.program)
     if robot is not None:
-        approach = check_against_robot(session_spec(row), robot, pedal_of(robot), now=now)
+        subject = db.get(Subject, row.subject_id)
+        if subject is None:  # pragma: no cover - a foreign key keeps it
+            raise NotFound(f"no subject with id {row.subject_id}")
+        # A hip placed by the previous robot's seat is placed again on this one's.
+        leg = replan_leg(subject, program.get("leg"), robot_device(robot))
+        spec = session_spec(row).model_copy(update={"leg": leg})
+        try:
+            spec.validate_rom()
+        except SessionLimitError as exc:
+            raise InvalidInput(exc.field, str(exc).removeprefix(exc.field + ": ")) from exc
+        approach = check_against_robot(spec, robot, pedal_of(robot), now=now)
+        program.pop("leg", None)
+        if leg is not None:
+            program["leg"] = leg.model_dump(mode="json")
     # The approach planned for the previous robot's pedal does not apply to the new one.
-    program = {k: v for k, v in row.program.items() if k != "approach"}
+    program.pop("approach", None)
     row.program = program if approach is None else {**program, "approach": approach}
     before = row.robot_id
     row.robot_id = None if robot is None else robot.id
