@@ -15,7 +15,8 @@ CSV (``session-<id>.csv``)
 
 JSON (``session-<id>.json``), format ``helrr-session-export-v1``
     ``session`` (plan, status, times), ``subject`` (pseudonymous fields only), the
-    ``parameter_changes`` and ``safety_events`` in tick order, the ``questionnaire``, the
+    ``parameter_changes`` and ``safety_events`` in tick order, the ``questionnaire`` (feeling,
+    score, Borg CR10 exertion ``borg_cr10`` and pain ``pain_nrs``, each null when not asked), the
     controller's ``summary`` (features), and ``telemetry``: completeness, gaps, the session
     checksum as computed at export and as stored at the summary, and the column table.
 
@@ -168,6 +169,8 @@ def session_record(
         questionnaire = {
             "feeling": answer.feeling,
             "score": answer.score,
+            "borg_cr10": answer.borg_cr10,
+            "pain_nrs": answer.pain_nrs,
             "answered_by_id": answer.answered_by_id,
             "answered_at": _iso(answer.answered_at),
         }

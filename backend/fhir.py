@@ -18,6 +18,10 @@ is the table in ``docs/api.md``:
 - ``Observation`` — cycles, cadence, active time, mean pedal speed, path tracking error (RMS),
   and the features of the filtered contact force (MAV, RMS, VAR, ZC as components), in UCUM
   units; mean power when the session's summary has it.
+- ``Observation`` (category ``survey``) — the Borg CR10 exertion, LOINC 82289-0 "Rating of
+  perceived exertion [Score]" (the 0-10 rating of perceived exertion; LOINC has no term
+  naming the CR10 itself, so the text says it), and the pain rating, LOINC 72514-3 "Pain
+  severity - 0-10 verbal numeric rating [Score] - Reported"; no SNOMED CT codes are asserted.
 - ``QuestionnaireResponse`` — the five-feeling answer (and the comment, where free text may be
   read), against the ``Questionnaire`` of :func:`participation_questionnaire`.
 
@@ -53,6 +57,15 @@ UCUM: Final = "http://unitsofmeasure.org"
 OBSERVATION_CATEGORY: Final = "http://terminology.hl7.org/CodeSystem/observation-category"
 ACTIVITY: Final = {"system": OBSERVATION_CATEGORY, "code": "activity", "display": "Activity"}
 QUESTIONNAIRE_ID: Final = "helrr-participation"
+LOINC: Final = "http://loinc.org"
+SURVEY: Final = {"system": OBSERVATION_CATEGORY, "code": "survey", "display": "Survey"}
+# Answer field → (LOINC code, LOINC display, text).
+_RATINGS: Final[tuple[tuple[str, str, str, str], ...]] = (
+    ("borg_cr10", "82289-0", "Rating of perceived exertion [Score]",
+     "Exertion, Borg CR10 (0-10)"),
+    ("pain_nrs", "72514-3", "Pain severity - 0-10 verbal numeric rating [Score] - Reported",
+     "Pain during the session (0-10)"),
+)  # fmt: skip
 PROCEDURE_CODE: Final = "robot-assisted-lower-limb-training"
 
 _PROCEDURE_STATUS: Final[Mapping[str, str]] = {
@@ -212,6 +225,31 @@ def _observations(system: str, parts: SessionParts, patient_ref: dict[str, Any])
     return out
 
 
+def _ratings(parts: SessionParts, patient_ref: dict[str, Any]) -> list[dict[str, Any]]:
+    """The end-of-session exertion and pain ratings as LOINC-coded Observations."""
+    answer, row = parts.answer, parts.session
+    if answer is None:
+        return []
+    out = []
+    for field, code, display, text in _RATINGS:
+        value = getattr(answer, field)
+        if value is None:
+            continue
+        out.append({
+            "resourceType": "Observation",
+            "id": f"session-{row.id}-{field.replace('_', '-')}",
+            "status": "final",
+            "category": [{"coding": [SURVEY]}],
+            "code": {"coding": [{"system": LOINC, "code": code, "display": display}],
+                     "text": text},
+            "subject": patient_ref,
+            "partOf": [_ref("Procedure", f"session-{row.id}")],
+            "effectiveDateTime": _instant(answer.answered_at),
+            "valueQuantity": _quantity(float(value), "score", "{score}"),
+        })  # fmt: skip
+    return out
+
+
 def _procedure(system: str, parts: SessionParts, patient_ref: dict[str, Any]) -> dict[str, Any]:
     row = parts.session
     mode = "MOTOmed (circle)" if row.mode == "motomed" else "CPM (line)"
@@ -313,6 +351,7 @@ def _session_resources(
         resources.append(_practitioner(system, parts.therapist))
     resources.append(_procedure(system, parts, patient_ref))
     resources.extend(_observations(system, parts, patient_ref))
+    resources.extend(_ratings(parts, patient_ref))
     response = _response(system, parts, patient_ref, free_text=free_text)
     if response is not None:
         resources.append(response)

@@ -27,7 +27,7 @@ DEFAULT_DIST_DIR: Final = Path(__file__).resolve().parent.parent / "frontend" / 
 """Where ``npm run build`` in ``frontend/`` puts the UI."""
 
 CLIENT_ROUTES: Final = frozenset(
-    {"", "login", "subjects", "sessions", "participation", "admin", "audit", "account"}
+    {"", "login", "subjects", "sessions", "participation", "admin", "audit", "account", "patient"}
 )
 """First path segments the UI routes itself (``ROUTES`` in frontend/src/routes.ts; a test checks
 that every route there is served)."""

@@ -296,8 +296,16 @@ class TelemetryChunk(Base):
 
 
 class Questionnaire(Base):
+    """The end-of-session answers: the paper's feeling (1-5), and beside it the Borg CR10
+    exertion (0-10, in half steps) and the 0-10 pain rating (numeric rating scale), both NULL
+    in answers stored before they were asked."""
+
     __tablename__ = "questionnaires"
-    __table_args__ = (sa.CheckConstraint("score >= 1 AND score <= 5", name="score_range"),)
+    __table_args__ = (
+        sa.CheckConstraint("score >= 1 AND score <= 5", name="score_range"),
+        sa.CheckConstraint("borg_cr10 >= 0 AND borg_cr10 <= 10", name="borg_cr10_range"),
+        sa.CheckConstraint("pain_nrs >= 0 AND pain_nrs <= 10", name="pain_nrs_range"),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     session_id: Mapped[int] = mapped_column(
@@ -305,11 +313,34 @@ class Questionnaire(Base):
     )
     feeling: Mapped[Feeling] = mapped_column(_choice(FEELINGS, "questionnaire_feeling"))
     score: Mapped[int]
+    borg_cr10: Mapped[float | None]
+    pain_nrs: Mapped[int | None]
     comment: Mapped[str | None] = mapped_column(sa.Text)
     answered_by_id: Mapped[int | None] = mapped_column(
         sa.ForeignKey("users.id", ondelete="SET NULL")
     )
     answered_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class PatientViewToken(Base):
+    """A view-only token for the patient's screen of one session (``backend.patient_view``):
+    only its SHA-256 is kept. It expires, is revoked by the therapist or when the session ends,
+    and cascades with the session."""
+
+    __tablename__ = "patient_view_tokens"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("training_sessions.id", ondelete="CASCADE"), index=True
+    )
+    issued_by_id: Mapped[int | None] = mapped_column(sa.ForeignKey("users.id", ondelete="SET NULL"))
+    token_hash: Mapped[str] = mapped_column(sa.String(64), unique=True)
+    prefix: Mapped[str] = mapped_column(sa.String(8))
+    allow_stop: Mapped[bool] = mapped_column(default=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[dt.datetime]
+    revoked_at: Mapped[dt.datetime | None]
+    revoked_reason: Mapped[str | None] = mapped_column(sa.String(120))
 
 
 class CareTeamMember(Base):

@@ -52,9 +52,10 @@ SAFE_METHODS: Final = frozenset({"GET", "HEAD", "OPTIONS"})
 
 PERSONAL_TOKEN_PREFIX: Final = "hlu_"
 ROBOT_TOKEN_PREFIX: Final = "hlr_"
+PATIENT_VIEW_TOKEN_PREFIX: Final = "hlp_"
 TOKEN_DISPLAY_CHARS: Final = 8
 TOKEN_RANDOM_BYTES: Final = 32
-TokenKind = Literal["personal", "robot"]
+TokenKind = Literal["personal", "robot", "patient_view"]
 
 MIN_PASSWORD_CHARS: Final = 12
 # Argon2 hashes whatever it is given; an unbounded input is a cheap way to burn CPU.
@@ -152,8 +153,13 @@ def password_problem(password: str, *, username: str | None = None) -> str | Non
 
 
 def new_token(kind: TokenKind) -> str:
-    """A fresh token: ``hlu_`` (personal) or ``hlr_`` (robot) + 43 URL-safe characters."""
-    prefix = PERSONAL_TOKEN_PREFIX if kind == "personal" else ROBOT_TOKEN_PREFIX
+    """A fresh token: ``hlu_`` (personal), ``hlr_`` (robot) or ``hlp_`` (a patient screen's
+    view-only token, ``backend.patient_view``) + 43 URL-safe characters."""
+    prefix = {
+        "personal": PERSONAL_TOKEN_PREFIX,
+        "robot": ROBOT_TOKEN_PREFIX,
+        "patient_view": PATIENT_VIEW_TOKEN_PREFIX,
+    }[kind]
     return prefix + secrets.token_urlsafe(TOKEN_RANDOM_BYTES)
 
 
@@ -163,6 +169,8 @@ def token_kind(token: str) -> TokenKind | None:
         return "personal"
     if token.startswith(ROBOT_TOKEN_PREFIX):
         return "robot"
+    if token.startswith(PATIENT_VIEW_TOKEN_PREFIX):
+        return "patient_view"
     return None
 
 

@@ -124,6 +124,11 @@ def _principal_from_token(db: Session, token: str, now: dt.datetime) -> Principa
     kind = token_kind(token)
     if kind == "robot":
         raise Forbidden("a robot token can only use the robot routes (/api/v1/robot/...)")
+    if kind == "patient_view":
+        raise Forbidden(
+            "a patient-screen token can only read its session's patient view "
+            "(/api/v1/patient-view/...)"
+        )
     if kind != "personal":
         raise Unauthorized("unknown API token")
     row = db.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(token)))

@@ -17,6 +17,7 @@ from backend.api.routes import (
     health,
     live,
     participation,
+    patient_view,
     questionnaires,
     robots,
     session_control,
@@ -58,5 +59,6 @@ api_router.include_router(exports.router, responses=COMMON_ERRORS)
 api_router.include_router(fhir.router, responses=COMMON_ERRORS)
 api_router.include_router(session_control.router, responses=COMMON_ERRORS)
 api_router.include_router(participation.router, responses=COMMON_ERRORS)
+api_router.include_router(patient_view.router, responses=COMMON_ERRORS)
 api_router.include_router(live.router)
 api_router.include_router(robot_link.router)

@@ -22,6 +22,7 @@ import { AdminPage } from "./pages/Admin";
 import { AuditLogPage } from "./pages/AuditLog";
 import { LiveSessionPage } from "./pages/LiveSession";
 import { LoginPage } from "./pages/Login";
+import { PatientScreenPage } from "./pages/PatientScreen";
 import { ParticipationPage } from "./pages/Participation";
 import { QuestionnairePage } from "./pages/Questionnaire";
 import { ReportPage } from "./pages/Report";
@@ -33,10 +34,12 @@ import { SubjectsPage } from "./pages/Subjects";
 
 onUnauthorized((error) => setUser(null, error.message));
 
+const PATIENT_PATH: RoutePattern = "/patient";
+
 type Params = Record<string, string>;
 
 /** The page of each route (the sign-in page is the shell's, below). */
-const PAGES: Record<Exclude<RoutePattern, "/login">, (params: Params) => VNode> = {
+const PAGES: Record<Exclude<RoutePattern, "/login" | "/patient">, (params: Params) => VNode> = {
   "/": () => <SubjectsPage />,
   "/subjects": () => <SubjectsPage />,
   "/subjects/new": () => <SubjectFormPage subjectId={null} />,
@@ -56,7 +59,7 @@ const PAGES: Record<Exclude<RoutePattern, "/login">, (params: Params) => VNode> 
 
 function Route({ path }: { path: string }) {
   for (const pattern of ROUTES) {
-    if (pattern === "/login") continue;
+    if (pattern === "/login" || pattern === "/patient") continue;
     const params = pattern === "/" ? (path === "/" ? {} : null) : match(pattern, path);
     if (params) return PAGES[pattern](params);
   }
@@ -137,14 +140,17 @@ export function App() {
   const { user, checked } = useAuth();
   const { path } = useLocation();
 
+  // The patient's screen signs nobody in: its token is its only credential.
+  const patientScreen = path === PATIENT_PATH;
   useEffect(() => {
+    if (patientScreen) return undefined;
     void checkSession();
     document.addEventListener("click", linkClick);
     return () => document.removeEventListener("click", linkClick);
   }, []);
 
   useEffect(() => {
-    if (!checked) return;
+    if (!checked || patientScreen) return;
     if (!user && path !== "/login") {
       const next = location.pathname + location.search;
       navigate(`/login?next=${encodeURIComponent(next)}`, true);
@@ -157,6 +163,7 @@ export function App() {
     }
   }, [user, checked, path]);
 
+  if (patientScreen) return <PatientScreenPage />;
   if (!checked) return <main class="page"><p aria-busy="true">Loading…</p></main>;
   if (!user || path === "/login") return <LoginPage />;
   return (

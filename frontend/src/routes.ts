@@ -21,6 +21,7 @@ export const ROUTES = [
   "/admin",
   "/audit",
   "/account",
+  "/patient",
 ] as const;
 
 export type RoutePattern = (typeof ROUTES)[number];

@@ -200,6 +200,8 @@ SUBJECT_ROUTES: dict[tuple[str, str], str] = {
     ("POST", "/api/v1/sessions/{session_id}/stop"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/estop"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/reset"): OPEN,
+    ("POST", "/api/v1/sessions/{session_id}/patient-view"): TEAM,
+    ("DELETE", "/api/v1/sessions/{session_id}/patient-view"): OPEN,
 }
 
 
@@ -220,6 +222,7 @@ def _bodies(subject_id: int) -> dict[tuple[str, str], object]:
             "score": 1,
         },
         ("POST", "/api/v1/sessions/{session_id}/parameters"): {"params": {"f_i_n": 11.0}},
+        ("POST", "/api/v1/sessions/{session_id}/patient-view"): {},
     }
 
 

@@ -3,8 +3,10 @@
 One answer per session, given once the session has ended as completed or aborted (a session
 that faulted is not rated: the fault, not the training, would be scored). Answering again
 replaces the answer; the feeling and the score must agree (boredom 1, relaxation 2,
-excitement 3, stress 4, frustration 5). Admins and the subject's care team answer (with or for
-the subject); every role reads, the free-text comment only admins and the care team.
+excitement 3, stress 4, frustration 5). Beside them, optional: the Borg CR10 exertion
+(``borg_cr10``, 0–10 in half steps) and the pain rating (``pain_nrs``, 0–10). Admins and the
+subject's care team answer (with or for the subject); every role reads, the free-text comment
+only admins and the care team.
 """
 
 from __future__ import annotations
@@ -62,6 +64,8 @@ def answer_questionnaire(
         db.add(answer)
     answer.feeling = feeling
     answer.score = score
+    answer.borg_cr10 = body.borg_cr10
+    answer.pain_nrs = body.pain_nrs
     answer.comment = body.comment
     answer.answered_by_id = user.id
     answer.answered_at = clock()
@@ -72,7 +76,7 @@ def answer_questionnaire(
         action="questionnaire.answer" if created else "questionnaire.replace",
         object_type="session",
         object_id=row.id,
-        detail={"score": score},
+        detail={"score": score, "borg_cr10": body.borg_cr10, "pain_nrs": body.pain_nrs},
     )
     db.commit()
     if created:

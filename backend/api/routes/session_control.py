@@ -538,3 +538,14 @@ def relay_parameter_change(
     )  # fmt: skip
     db.commit()
     return ParameterChangePublic.model_validate(change)
+
+
+async def stop_on_behalf(
+    *, session_id: int, user: User, db: Session, hub: LinkHub, clock: ClockDep
+) -> SessionCommandPublic:
+    """A controlled stop asked for by someone acting under ``user``'s authority (the patient's
+    screen, ``backend.api.routes.patient_view``): the same command, checks and audit as
+    ``POST /sessions/{id}/stop`` by ``user``."""
+    return await _session_command(
+        "stop", session_id=session_id, user=user, db=db, hub=hub, clock=clock
+    )

@@ -42,6 +42,7 @@ from backend.models import (
     Subject,
     TrainingSession,
 )
+from backend.patient_view import revoke_session_tokens
 from backend.schemas.sessions import (
     ENDED_STATUSES,
     SESSION_TRANSITIONS,
@@ -201,6 +202,8 @@ def apply_status(
         row.started_at = now
     if new_status in ENDED_STATUSES:
         row.ended_at = now
+        # The patient's screen shows a live session only: its tokens end with it.
+        revoke_session_tokens(db, row.id, now=now, reason=f"session {new_status}")
     record_audit(
         db,
         actor=actor,

@@ -223,6 +223,27 @@ export const FIELDS = {
       }
     }
   },
+  "PatientViewCreate": {
+    "required": [],
+    "properties": {
+      "allow_stop": {
+        "nullable": false,
+        "type": "boolean",
+        "default": true,
+        "description": "show the patient a stop request (a controlled stop, audited); off for a screen nobody can touch, e.g. a wall TV",
+        "title": "Allow Stop"
+      },
+      "minutes": {
+        "nullable": false,
+        "type": "integer",
+        "minimum": 5,
+        "maximum": 240,
+        "default": 60,
+        "description": "how long the link works, min (it also ends with the session)",
+        "title": "Minutes"
+      }
+    }
+  },
   "ProgramSpec": {
     "required": [],
     "properties": {
@@ -267,6 +288,14 @@ export const FIELDS = {
   "QuestionnaireIn": {
     "required": [],
     "properties": {
+      "borg_cr10": {
+        "nullable": true,
+        "type": "number",
+        "minimum": 0,
+        "maximum": 10,
+        "description": "Borg CR10 exertion, 0 (nothing at all) to 10 (extremely strong), in steps of 0.5",
+        "title": "Borg Cr10"
+      },
       "comment": {
         "nullable": true,
         "type": "string",
@@ -284,6 +313,14 @@ export const FIELDS = {
           "frustration"
         ],
         "title": "Feeling"
+      },
+      "pain_nrs": {
+        "nullable": true,
+        "type": "integer",
+        "minimum": 0,
+        "maximum": 10,
+        "description": "pain during the session, 0 (none) to 10 (worst imaginable)",
+        "title": "Pain Nrs"
       },
       "score": {
         "nullable": true,

@@ -335,6 +335,26 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/patient-view/stop": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Patient Stop
+         * @description The patient asks to stop: a controlled stop of the token's session, audited.
+         */
+        post: operations["patient_stop_api_v1_patient_view_stop_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/robot/me": {
         parameters: {
             query?: never;
@@ -768,6 +788,30 @@ export interface paths {
          */
         post: operations["change_parameters_api_v1_sessions__session_id__parameters_post"];
         delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/sessions/{session_id}/patient-view": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Issue Patient View
+         * @description A view-only link (and QR code) for the patient's screen of a planned or live session.
+         */
+        post: operations["issue_patient_view_api_v1_sessions__session_id__patient_view_post"];
+        /**
+         * Revoke Patient Views
+         * @description Close every patient screen of the session (their tokens stop working at once).
+         */
+        delete: operations["revoke_patient_views_api_v1_sessions__session_id__patient_view_delete"];
         options?: never;
         head?: never;
         patch?: never;
@@ -1818,6 +1862,76 @@ export interface components {
             password?: string | null;
         };
         /**
+         * PatientStopPublic
+         * @description The patient's stop request, carried out as a controlled stop.
+         */
+        PatientStopPublic: {
+            /** Session Id */
+            session_id: number;
+            /** Status */
+            status: string;
+        };
+        /**
+         * PatientViewCreate
+         * @description A new patient screen for the session.
+         */
+        PatientViewCreate: {
+            /**
+             * Allow Stop
+             * @description show the patient a stop request (a controlled stop, audited); off for a screen nobody can touch, e.g. a wall TV
+             * @default true
+             */
+            allow_stop?: boolean;
+            /**
+             * Minutes
+             * @description how long the link works, min (it also ends with the session)
+             * @default 60
+             */
+            minutes?: number;
+        };
+        /**
+         * PatientViewPublic
+         * @description An issued patient screen: the token is shown once, here.
+         */
+        PatientViewPublic: {
+            /** Allow Stop */
+            allow_stop: boolean;
+            /**
+             * Expires At
+             * Format: date-time
+             */
+            expires_at: string;
+            /**
+             * Qr Svg
+             * @description the address as a QR code, an SVG data: URI
+             */
+            qr_svg: string;
+            /** Session Id */
+            session_id: number;
+            /**
+             * Token
+             * @description view-only token (hlp_...); shown once
+             */
+            token: string;
+            /** Token Id */
+            token_id: number;
+            /**
+             * Url
+             * @description the patient screen's address, the token in its fragment
+             */
+            url: string;
+        };
+        /** PatientViewsRevoked */
+        PatientViewsRevoked: {
+            /**
+             * Revoked
+             * @description how many live patient-screen tokens were revoked
+             */
+            revoked: number;
+            /** Session Id */
+            session_id: number;
+        };
+        /**
          * ProgramSpec
          * @description The passive phases around the active training.
          *
@@ -1861,10 +1975,20 @@ export interface components {
          *     relaxation 2, excitement 3, stress 4, frustration 5).
          */
         QuestionnaireIn: {
+            /**
+             * Borg Cr10
+             * @description Borg CR10 exertion, 0 (nothing at all) to 10 (extremely strong), in steps of 0.5
+             */
+            borg_cr10?: number | null;
             /** Comment */
             comment?: string | null;
             /** Feeling */
             feeling?: ("boredom" | "relaxation" | "excitement" | "stress" | "frustration") | null;
+            /**
+             * Pain Nrs
+             * @description pain during the session, 0 (none) to 10 (worst imaginable)
+             */
+            pain_nrs?: number | null;
             /** Score */
             score?: number | null;
         };
@@ -1877,6 +2001,11 @@ export interface components {
             answered_at: string;
             /** Answered By Id */
             answered_by_id: number | null;
+            /**
+             * Borg Cr10
+             * @description Borg CR10 exertion, 0-10 (null: not asked)
+             */
+            borg_cr10: number | null;
             /** Comment */
             comment: string | null;
             /**
@@ -1884,6 +2013,11 @@ export interface components {
              * @enum {string}
              */
             feeling: "boredom" | "relaxation" | "excitement" | "stress" | "frustration";
+            /**
+             * Pain Nrs
+             * @description pain, 0-10 numeric rating (null: not asked)
+             */
+            pain_nrs: number | null;
             /** Score */
             score: number;
             /** Session Id */
@@ -4830,6 +4964,89 @@ export interface operations {
             };
         };
     };
+    patient_stop_api_v1_patient_view_stop_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["PatientStopPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
     robot_me_api_v1_robot_me_get: {
         parameters: {
             query?: never;
@@ -7055,6 +7272,198 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["ParameterChangePublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    issue_patient_view_api_v1_sessions__session_id__patient_view_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["PatientViewCreate"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            201: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["PatientViewPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    revoke_patient_views_api_v1_sessions__session_id__patient_view_delete: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["PatientViewsRevoked"];
                 };
             };
             /** @description malformed request (e.g. a body that is not JSON) */

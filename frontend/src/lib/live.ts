@@ -88,14 +88,15 @@ export class LiveStream {
   private retryTimer: number | null = null;
   private pingTimer: number | null = null;
 
-  constructor(private readonly url: string, private readonly handlers: StreamHandlers) {
+  /** `protocols`: WebSocket subprotocols to offer (the patient screen's token travels so). */
+  constructor(private readonly url: string, private readonly handlers: StreamHandlers, private readonly protocols?: string[]) {
     this.connect();
   }
 
   private connect(): void {
     if (this.closed) return;
     this.handlers.onLink("connecting", null);
-    const socket = new WebSocket(this.url);
+    const socket = this.protocols ? new WebSocket(this.url, this.protocols) : new WebSocket(this.url);
     this.socket = socket;
     socket.onopen = () => {
       this.backoffMs = 250;
