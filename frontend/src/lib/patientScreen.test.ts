@@ -1,6 +1,6 @@
 import { describe, expect, it } from "vitest";
 import { linearThresholdN } from "./fpvc";
-import { bandsOf, cadenceRpm, cadenceVerdict, effortZone, scalePosition } from "./patientScreen";
+import { BAR, bandsOf, cadenceRpm, cadenceVerdict, effortZone, scalePosition } from "./patientScreen";
 
 const P = { f_i_n: 10, k_l_mm_per_n_s: 7.5, v_lm_mm_s: 70, v_max_mm_s: 150 };
 
@@ -17,10 +17,15 @@ describe("effort bands (Eq. 20)", () => {
     expect(effortZone(null, bands)).toBeNull();
     expect(effortZone(Number.NaN, bands)).toBeNull();
   });
-  it("scale the marker with the spasm threshold on it, clamped", () => {
-    expect(bands.topN).toBeCloseTo(88, 12);
-    expect(scalePosition(44, bands)).toBeCloseTo(0.5, 12);
-    expect(scalePosition(-1000, bands)).toBe(1);
+  it("map the bands onto fixed parts of the bar, continuously and clamped", () => {
+    expect(bands.topN).toBeCloseTo(92, 12);
+    expect(scalePosition(0, bands)).toBe(0);
+    expect(scalePosition(5, bands)).toBeCloseTo(0.1, 12);
+    expect(scalePosition(10, bands)).toBeCloseTo(BAR.start, 12);
+    expect(scalePosition(-bands.greenEndN, bands)).toBeCloseTo(BAR.greenEnd, 12);
+    expect(scalePosition(80, bands)).toBeCloseTo(BAR.spasm, 12);
+    expect(scalePosition(1000, bands)).toBe(1);
+    for (let f = 0; f < 100; f += 0.5) expect(scalePosition(f + 0.5, bands)).toBeGreaterThanOrEqual(scalePosition(f, bands));
   });
   it("ignore a spasm threshold below the green band", () => {
     const b = bandsOf(P, 5);

@@ -19,14 +19,21 @@ export interface Bands {
   greenEndN: number;
   /** The spasm threshold, N (null: not known). */
   spasmN: number | null;
-  /** The scale's top, N: room above the green band, and the spasm threshold when known. */
+  /** The scale's top, N. */
   topN: number;
 }
+
+/**
+ * Where each band boundary sits on the bar, 0–1. The bar is a piecewise-linear scale, not a
+ * force axis: the green band gets the middle 40 % so that the target is large whatever the
+ * parameters (a spasm threshold of 80 N beside F_b = 19 N would leave it a sliver).
+ */
+export const BAR = { start: 0.2, greenEnd: 0.6, spasm: 0.9 } as const;
 
 export function bandsOf(params: MapParams, spasmThresholdN: number | null): Bands {
   const greenEndN = linearThresholdN(params);
   const spasmN = spasmThresholdN !== null && Number.isFinite(spasmThresholdN) && spasmThresholdN > greenEndN ? spasmThresholdN : null;
-  const topN = spasmN !== null ? Math.max(spasmN * 1.1, greenEndN * 1.5) : greenEndN * 2;
+  const topN = spasmN !== null ? spasmN * 1.15 : greenEndN * 2;
   return { startN: params.f_i_n, greenEndN, spasmN, topN };
 }
 
@@ -40,9 +47,18 @@ export function effortZone(forceN: number | null, bands: Bands): EffortZone | nu
   return "strong";
 }
 
-/** Where `forceN` sits on the scale, 0–1 (clamped). */
+/** Where `forceN` (either sign) sits on the bar, 0–1 (clamped), on the scale of :data:`BAR`. */
 export function scalePosition(forceN: number, bands: Bands): number {
-  return Math.min(1, Math.max(0, Math.abs(forceN) / bands.topN));
+  const f = Math.abs(forceN);
+  const strongEndN = bands.spasmN ?? bands.topN;
+  const strongEnd = bands.spasmN !== null ? BAR.spasm : 1;
+  const knots: [number, number][] = [[0, 0], [bands.startN, BAR.start], [bands.greenEndN, BAR.greenEnd], [strongEndN, strongEnd], [bands.topN, 1]];
+  for (let i = 1; i < knots.length; i++) {
+    const [f0, x0] = knots[i - 1] as [number, number];
+    const [f1, x1] = knots[i] as [number, number];
+    if (f <= f1) return f1 > f0 ? x0 + ((f - f0) / (f1 - f0)) * (x1 - x0) : x1;
+  }
+  return 1;
 }
 
 /** The encouragement for each band, in the patient's words. */

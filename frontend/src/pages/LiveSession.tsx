@@ -17,6 +17,7 @@ import { Chart, type Marker } from "../components/Chart";
 import { EStopButton } from "../components/EStop";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { NumberField } from "../components/NumberField";
+import { PatientScreenLink } from "../components/PatientScreenLink";
 import { canRunSessions, holdIdle, useAuth } from "../lib/auth";
 import { field, numberProblem } from "../lib/fields";
 import { DIRECTION_LABEL, MODE_LABEL, clock, num } from "../lib/format";
@@ -446,6 +447,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
               }}
               onFailed={(key) => setChanges((items) => items.filter((c) => c.key !== key))} />
           ) : null}
+          {clinical && isLiveSession ? <PatientScreenLink sessionId={session.id} /> : null}
           <section class="card" aria-label="Parameter changes">
             <h2>Parameter changes</h2>
             {changes.length === 0 ? <p class="empty">None yet.</p> : (

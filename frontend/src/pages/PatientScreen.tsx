@@ -10,7 +10,7 @@ import { useEffect, useRef, useState } from "preact/hooks";
 import type { MapParams } from "../lib/fpvc";
 import { clock, num } from "../lib/format";
 import { LiveStream, wsUrl, type LinkState, type LiveMessage } from "../lib/live";
-import { ZONE_TEXT, bandsOf, cadenceRpm, cadenceVerdict, effortZone, scalePosition, type Bands } from "../lib/patientScreen";
+import { BAR, ZONE_TEXT, bandsOf, cadenceRpm, cadenceVerdict, effortZone, scalePosition, type Bands } from "../lib/patientScreen";
 import { targetCadencePerMin, targetDurationS } from "../lib/sessions";
 
 const SUBPROTOCOL = "helrr.patient-view";
@@ -239,24 +239,24 @@ export function PatientScreenPage() {
 }
 
 function EffortBar({ bands, force, zone }: { bands: Bands; force: number | null; zone: string | null }) {
-  const pct = (n: number) => `${(100 * Math.min(n, bands.topN)) / bands.topN}%`;
-  const spasm = bands.spasmN ?? bands.topN;
+  const pct = (x: number) => `${100 * x}%`;
+  const strongEnd = bands.spasmN !== null ? BAR.spasm : 1;
   const at = force === null || !Number.isFinite(force) ? null : scalePosition(force, bands);
   return (
     <section class="effort" aria-label="Your effort">
       <div class="effort-bar" data-testid="effort-bar">
-        <span class="band band-rest" style={{ left: "0%", width: pct(bands.startN) }} />
-        <span class="band band-green" style={{ left: pct(bands.startN), width: `calc(${pct(bands.greenEndN)} - ${pct(bands.startN)})` }} />
-        <span class="band band-strong" style={{ left: pct(bands.greenEndN), width: `calc(${pct(spasm)} - ${pct(bands.greenEndN)})` }} />
-        {bands.spasmN !== null ? <span class="band band-spasm" style={{ left: pct(spasm), right: "0" }} /> : null}
+        <span class="band band-rest" style={{ left: "0%", width: pct(BAR.start) }} />
+        <span class="band band-green" style={{ left: pct(BAR.start), width: pct(BAR.greenEnd - BAR.start) }} />
+        <span class="band band-strong" style={{ left: pct(BAR.greenEnd), width: pct(strongEnd - BAR.greenEnd) }} />
+        {bands.spasmN !== null ? <span class="band band-spasm" style={{ left: pct(BAR.spasm), right: "0" }} /> : null}
         {at !== null ? (
-          <span class="effort-marker" data-testid="effort-marker" data-zone={zone ?? ""} style={{ left: `${100 * at}%` }} />
+          <span class="effort-marker" data-testid="effort-marker" data-zone={zone ?? ""} style={{ left: pct(at) }} />
         ) : null}
       </div>
       <div class="effort-legend" aria-hidden="true">
-        <span style={{ left: "0%" }}>rest</span>
-        <span style={{ left: pct((bands.startN + bands.greenEndN) / 2) }} class="legend-green">green band</span>
-        <span style={{ left: pct((bands.greenEndN + spasm) / 2) }}>strong</span>
+        <span style={{ left: pct(BAR.start / 2) }}>rest</span>
+        <span style={{ left: pct((BAR.start + BAR.greenEnd) / 2) }} class="legend-green">green band</span>
+        <span style={{ left: pct((BAR.greenEnd + strongEnd) / 2) }}>too strong</span>
       </div>
     </section>
   );
