@@ -171,3 +171,21 @@ def test_the_patient_screen_follows_the_session_at_tablet_and_tv_sizes(
         screen.reload()
         expect(screen.get_by_test_id("patient-closed")).to_contain_text("closed")
     expect(page.get_by_test_id("patient-link")).to_have_count(0)
+
+    # The session's end asks the exertion and the pain beside the feeling; the subject's page
+    # charts them.
+    page.get_by_role("button", name="Answer the questionnaire").click()
+    page.get_by_test_id("feeling-excitement").click()
+    page.get_by_test_id("scale-borg_cr10").get_by_text("moderate").click()
+    page.get_by_test_id("scale-pain_nrs").locator("label").nth(2).click()
+    page.get_by_role("button", name="Store the answer").click()
+    expect(page).to_have_url(re.compile(rf"/sessions/{session_id}/report$"))
+    with stack.client() as client:
+        answer = client.get(f"/api/v1/sessions/{session_id}/questionnaire").json()
+        subject_id = client.get(f"/api/v1/sessions/{session_id}").json()["subject_id"]
+    assert (answer["score"], answer["borg_cr10"], answer["pain_nrs"]) == (3, 3.0, 2)
+    page.goto(f"/subjects/{subject_id}")
+    expect(page.get_by_test_id("chart-ratings")).to_be_visible()
+    row = page.get_by_test_id("history-table").locator("tbody tr").first
+    expect(row).to_contain_text("3 (excitement)")
+    shot(page, "patient-05-subject-ratings")

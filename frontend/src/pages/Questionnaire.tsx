@@ -1,13 +1,15 @@
 /**
  * The questionnaire after a session (paper §3.3): the subject's feeling, one of five, each
  * with its participation score (boredom 1, relaxation 2, excitement 3, stress 4,
- * frustration 5), and a comment. The answer is kept as a draft in localStorage on every change,
+ * frustration 5), the Borg CR10 exertion and a 0–10 pain rating (both optional), and a
+ * comment. The answer is kept as a draft in localStorage on every change,
  * so a reload or a lost connection loses nothing; the draft is cleared once it is stored.
  */
 import { useEffect, useState } from "preact/hooks";
 import { api } from "../api/client";
 import type { Feeling } from "../api/types";
 import { ErrorNotice } from "../components/ErrorNotice";
+import { ExertionPainFields } from "../components/ExertionPainFields";
 import { clearDraft, loadDraft, saveDraft } from "../lib/drafts";
 import { field } from "../lib/fields";
 import { dateTime } from "../lib/format";
@@ -25,6 +27,8 @@ export const FEELINGS: { feeling: Feeling; score: number; hint: string }[] = [
 interface Draft {
   feeling: Feeling | null;
   comment: string;
+  borg_cr10?: number | null;
+  pain_nrs?: number | null;
 }
 
 export function QuestionnairePage({ sessionId }: { sessionId: number }) {
@@ -50,7 +54,7 @@ export function QuestionnairePage({ sessionId }: { sessionId: number }) {
   // An answer given before (and no draft): start from it, to change it.
   useEffect(() => {
     if (existing.data && !restored && draft.feeling === null) {
-      setDraft({ feeling: existing.data.feeling, comment: existing.data.comment ?? "" });
+      setDraft({ feeling: existing.data.feeling, comment: existing.data.comment ?? "", borg_cr10: existing.data.borg_cr10 ?? null, pain_nrs: existing.data.pain_nrs ?? null });
     }
   }, [existing.data]);
 
@@ -61,7 +65,8 @@ export function QuestionnairePage({ sessionId }: { sessionId: number }) {
     void action.run(async () => {
       await api.put("/api/v1/sessions/{session_id}/questionnaire", {
         path: { session_id: sessionId },
-        body: { feeling: draft.feeling, score: chosen?.score ?? null, comment: draft.comment.trim() || null },
+        body: { feeling: draft.feeling, score: chosen?.score ?? null, borg_cr10: draft.borg_cr10 ?? null, pain_nrs: draft.pain_nrs ?? null,
+          comment: draft.comment.trim() || null },
       });
       clearDraft(draftName);
       navigate(`/sessions/${sessionId}/report`);
@@ -95,6 +100,8 @@ export function QuestionnairePage({ sessionId }: { sessionId: number }) {
             </label>
           ))}
         </fieldset>
+        <ExertionPainFields borg={draft.borg_cr10 ?? null} pain={draft.pain_nrs ?? null}
+          onBorg={(value) => setDraft({ ...draft, borg_cr10: value })} onPain={(value) => setDraft({ ...draft, pain_nrs: value })} />
         <div class={`field${tooLong ? " invalid" : ""}`}>
           <label for="q-comment">Comment (optional)</label>
           <textarea id="q-comment" rows={4} value={draft.comment}

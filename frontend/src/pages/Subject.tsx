@@ -1,7 +1,8 @@
 /**
  * One subject: the record, the identifying details on request (audited), and the history —
  * every session over time with the trends of the MCF features (MAV, RMS, VAR, ZC), the
- * questionnaire scores, the cadence and the tracking error.
+ * questionnaire scores, the Borg CR10 exertion and pain ratings, the cadence and the tracking
+ * error.
  */
 import { useMemo, useState } from "preact/hooks";
 import type uPlot from "uplot";
@@ -70,6 +71,8 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
       features: [x, pick((r) => r.figures.mav_n), pick((r) => r.figures.rms_n)] as uPlot.AlignedData,
       variance: [x, pick((r) => r.figures.var_n2), pick((r) => r.figures.zc)] as uPlot.AlignedData,
       score: [x, pick((r) => r.questionnaire?.score ?? null)] as uPlot.AlignedData,
+      ratings: [x, pick((r) => r.questionnaire?.borg_cr10 ?? null), pick((r) => r.questionnaire?.pain_nrs ?? null)] as uPlot.AlignedData,
+      rated: rows.some((r) => r.questionnaire?.borg_cr10 != null || r.questionnaire?.pain_nrs != null),
       cadence: [x, pick((r) => r.figures.cadence_per_min), pick((r) => r.figures.rms_error_mm)] as uPlot.AlignedData,
     };
   }, [history.data]);
@@ -151,6 +154,11 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
             series={[{ label: "VAR (N²)", stroke: "#7c3aed", points: true }, { label: "ZC", stroke: "#059669", points: true, scale: "y2" }]} height={200} />
           <Chart title="Questionnaire score" xLabel="session date" yLabel="score (1–5)" xTime data={trend.score} yRange={[0.5, 5.5]}
             series={[{ label: "score", stroke: "#ea580c", points: true }]} height={200} />
+          {trend.rated ? (
+            <Chart title="Exertion (Borg CR10) and pain (0–10)" xLabel="session date" yLabel="rating (0–10)" xTime data={trend.ratings} yRange={[-0.5, 10.5]}
+              series={[{ label: "exertion (CR10)", stroke: "#b45309", points: true }, { label: "pain (0–10)", stroke: "#be123c", points: true, dash: [6, 4] }]}
+              height={200} testId="chart-ratings" />
+          ) : null}
           <Chart title="Cadence and tracking error" xLabel="session date" yLabel="cycles/min" y2Label="RMS error (mm)" xTime data={trend.cadence}
             series={[{ label: "cadence (cycles/min)", stroke: "#0891b2", points: true }, { label: "RMS error (mm)", stroke: "#be123c", points: true, scale: "y2" }]} height={200} />
         </div>
@@ -164,7 +172,8 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
                 <th scope="col">Date</th><th scope="col">Mode</th><th scope="col">Status</th>
                 <th scope="col">Duration</th><th scope="col">Cycles</th><th scope="col">Cadence (/min)</th>
                 <th scope="col">RMS error (mm)</th><th scope="col">MAV (N)</th><th scope="col">RMS (N)</th>
-                <th scope="col">VAR (N²)</th><th scope="col">ZC</th><th scope="col">Score</th><th scope="col">Open</th>
+                <th scope="col">VAR (N²)</th><th scope="col">ZC</th><th scope="col">Score</th><th scope="col">Exertion (CR10)</th>
+                <th scope="col">Pain (0–10)</th><th scope="col">Open</th>
               </tr>
             </thead>
             <tbody>
@@ -182,6 +191,8 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
                   <td>{num(figures.var_n2, 0)}</td>
                   <td>{figures.zc ?? "—"}</td>
                   <td>{questionnaire ? `${questionnaire.score} (${questionnaire.feeling})` : "—"}</td>
+                  <td>{questionnaire?.borg_cr10 ?? "—"}</td>
+                  <td>{questionnaire?.pain_nrs ?? "—"}</td>
                   <td class="actions">
                     {isLive(session.status) ? <a href={`/sessions/${session.id}/live`}>Live</a> : null}
                     {!isLive(session.status) ? <a href={`/sessions/${session.id}/report`}>Report</a> : null}
