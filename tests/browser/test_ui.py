@@ -89,10 +89,10 @@ def test_therapist_runs_a_session_end_to_end(page: Page, stack: Stack, shot: Sho
     expect(page.get_by_test_id("eq20-plot").locator("canvas")).to_have_count(1)
     expect(page.get_by_role("img", name=re.compile("To-scale preview"))).to_be_visible()
     # Out of range: k_n above 10 s⁻¹ is refused with the reason, then corrected.
-    page.get_by_label("Normal coefficient k_n (1/s)").fill("20")
+    page.get_by_label("Pull back onto the path").fill("20")
     expect(page.get_by_test_id("setup-problems")).to_contain_text("must be at most 10")
     expect(page.get_by_role("button", name=re.compile("Plan session"))).to_be_disabled()
-    page.get_by_label("Normal coefficient k_n (1/s)").fill("1")
+    page.get_by_label("Pull back onto the path").fill("1")
     page.get_by_label("Active duration (s)").fill("40")
     page.get_by_text("Safety and timing").click()
     page.get_by_label("Control period").select_option("10")
@@ -129,7 +129,7 @@ def test_therapist_runs_a_session_end_to_end(page: Page, stack: Stack, shot: Sho
 
     # A live parameter change, confirmed and put on the timeline.
     tuning = page.get_by_role("form", name="Live parameter tuning")
-    tuning.get_by_label("Initial threshold F_i (N)").fill("12")
+    tuning.get_by_label("Effort needed to start moving").fill("12")
     tuning.get_by_role("button", name="Apply 1 change").click()
     entry = page.get_by_test_id("param-timeline").locator("li").last
     expect(entry).to_contain_text("F_i 10 → 12")

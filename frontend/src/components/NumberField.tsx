@@ -1,7 +1,9 @@
 /**
  * A labelled number input checked against the backend's constraint for the field (from the
  * OpenAPI schema): the allowed range is shown beside the unit, and a refused value is marked
- * with the reason before the form can be submitted.
+ * with the reason before the form can be submitted. With a `symbol`, the label is the plain
+ * name and the symbol and unit its subtitle ("Effort needed to start moving — F_i, N"); an
+ * `explain` text shows on hover or focus and is read with the field.
  */
 import { useMemo } from "preact/hooks";
 import type { FieldSchema } from "../api/fieldTypes";
@@ -21,6 +23,10 @@ export interface NumberFieldProps {
   serverError?: string | undefined;
   hint?: string;
   disabled?: boolean;
+  /** The paper's symbol, shown with the unit under the plain-name label. */
+  symbol?: string;
+  /** A sentence on what the value does, shown on hover or focus. */
+  explain?: string;
 }
 
 export function NumberField(props: NumberFieldProps) {
@@ -29,11 +35,14 @@ export function NumberField(props: NumberFieldProps) {
   const message = problem ?? props.serverError ?? null;
   const range = rangeText(props.schema);
   return (
-    <div class={`field${message ? " invalid" : ""}`}>
+    <div class={`field${message ? " invalid" : ""}${props.explain ? " explained" : ""}`}>
       <label for={id}>
         {props.label}
-        {props.unit ? <span class="unit"> ({props.unit})</span> : null}
+        {props.symbol ? (
+          <span class="field-symbol"> — {props.symbol}{props.unit ? `, ${props.unit}` : ""}</span>
+        ) : props.unit ? <span class="unit"> ({props.unit})</span> : null}
       </label>
+      {props.explain ? <span id={`${id}-explain`} class="field-explain" role="tooltip">{props.explain}</span> : null}
       <input
         id={id}
         name={props.name}
@@ -45,7 +54,8 @@ export function NumberField(props: NumberFieldProps) {
         value={props.value}
         disabled={props.disabled}
         aria-invalid={message ? "true" : "false"}
-        aria-describedby={`${id}-help`}
+        aria-describedby={props.explain ? `${id}-explain ${id}-help` : `${id}-help`}
+        title={props.explain}
         onInput={(event) => props.onInput((event.currentTarget as HTMLInputElement).value)}
       />
       <div id={`${id}-help`} class="help">

@@ -1,17 +1,38 @@
-/** The FPVC parameters as the forms show them: labels, units, and the controller's presets. */
+/**
+ * The FPVC parameters as the forms show them: a plain name for the therapist, the paper's
+ * symbol and the unit as a subtitle, and a short explanation shown on hover or focus.
+ */
+
+export interface ParamField {
+  name: string;
+  /** The plain name, the field's label. */
+  label: string;
+  /** The paper's symbol (Eqs. 12–20), shown under the label with the unit. */
+  symbol: string;
+  unit: string;
+  /** What the value does, in a sentence. */
+  explain: string;
+}
 
 export const PARAM_FIELDS = [
-  { name: "f_i_n", label: "Initial threshold F_i", unit: "N" },
-  { name: "k_l_mm_per_n_s", label: "Linear slope k_l", unit: "mm/(N·s)" },
-  { name: "v_lm_mm_s", label: "Max. linear velocity V_lm", unit: "mm/s" },
-  { name: "k_n_per_s", label: "Normal coefficient k_n", unit: "1/s" },
-  { name: "v_max_mm_s", label: "Speed cap", unit: "mm/s" },
-] as const;
+  { name: "f_i_n", label: "Effort needed to start moving", symbol: "F_i", unit: "N",
+    explain: "Below this push or pull the pedal stays still (the dead zone). Raise it to ask for more effort before the robot follows." },
+  { name: "k_l_mm_per_n_s", label: "Speed gained per newton", symbol: "k_l", unit: "mm/(N·s)",
+    explain: "How fast the pedal speeds up as the patient pushes harder, in the linear (green) band. Lower asks for more effort for the same speed." },
+  { name: "v_lm_mm_s", label: "Top of the linear band", symbol: "V_lm", unit: "mm/s",
+    explain: "Up to this pedal speed the speed grows in proportion to the effort; beyond it, more effort gains less and less speed." },
+  { name: "k_n_per_s", label: "Pull back onto the path", symbol: "k_n", unit: "1/s",
+    explain: "How firmly the robot steers the pedal back when it drifts off the planned path: higher corrects faster, but feels stiffer." },
+  { name: "v_max_mm_s", label: "Highest pedal speed", symbol: "v_max", unit: "mm/s",
+    explain: "The pedal never moves faster than this, however hard the patient pushes." },
+] as const satisfies readonly ParamField[];
 
 export const ADVANCED_PARAMS = [
-  { name: "end_approach_s", label: "CPM end approach time", unit: "s" },
-  { name: "actuator_lag_s", label: "Feed-forward lead time τ", unit: "s" },
-] as const;
+  { name: "end_approach_s", label: "Slow-down before a CPM end", symbol: "t_end", unit: "s",
+    explain: "In CPM, how long before the line's end the pedal starts slowing down, so that it arrives gently." },
+  { name: "actuator_lag_s", label: "Drive lead time", symbol: "τ", unit: "s",
+    explain: "How far ahead the feed-forward commands the drives, to make up for their lag (beyond the paper)." },
+] as const satisfies readonly ParamField[];
 
 export type ParamName = (typeof PARAM_FIELDS)[number]["name"] | (typeof ADVANCED_PARAMS)[number]["name"];
 

@@ -406,12 +406,12 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         </div>
         <div class="readout"><span class="label">Cycles</span><span class="value" data-testid="cycles">{cycles ?? "—"}{session.cycle_target ? <small> / {session.cycle_target}</small> : null}</span></div>
         <div class={`readout ${figures.cadence === null ? "" : cadenceOk ? "ok" : "off"}`}>
-          <span class="label">Cadence (cycles/min)</span>
+          <span class="label" title="rpm: pedal cycles per minute">Cadence (rpm)</span>
           <span class="value">{num(figures.cadence, 1)} <small>target {num(target, 1)}</small></span>
         </div>
         <div class="readout"><span class="label">Phase</span><span class="value small" data-testid="phase">{phase}</span></div>
         <div class="readout"><span class="label">MCF</span><span class="value">{num(figures.mcf ?? (ours ? status.mcf_n : null), 0, "N")}</span></div>
-        <div class="readout"><span class="label">Speed</span><span class="value">{num(figures.speed ?? (ours ? status.speed_mm_s : null), 0, "mm/s")}</span></div>
+        <div class="readout secondary"><span class="label">Pedal speed</span><span class="value">{num(figures.speed ?? (ours ? status.speed_mm_s : null), 0, "mm/s")}</span></div>
         <div class="readout"><span class="label">Error</span><span class="value">{num(figures.error ?? (ours ? status.error_mm : null), 1, "mm")}</span></div>
       </section>
 
@@ -542,7 +542,7 @@ function Tuning(props: {
       <h2>Tune parameters</h2>
       <div class="row wrap">
         {PARAM_FIELDS.map((f) => (
-          <NumberField label={f.label} unit={f.unit} name={`live.${f.name}`} schema={field("FPVCParams", f.name)} required
+          <NumberField label={f.label} symbol={f.symbol} unit={f.unit} explain={f.explain} name={`live.${f.name}`} schema={field("FPVCParams", f.name)} required
             value={values[f.name] ?? ""} onInput={(v) => setValues((vs) => ({ ...vs, [f.name]: v }))} serverError={server[`params.${f.name}`]} />
         ))}
       </div>

@@ -130,7 +130,7 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
           <div><dt>Robot</dt><dd>{s.robot_name ?? "—"}</dd></div>
           <div><dt>Started</dt><dd>{dateTime(s.started_at)}</dd></div>
           <div><dt>Ended</dt><dd>{dateTime(s.ended_at)}</dd></div>
-          <div><dt>Target</dt><dd>{s.duration_target_s ? clock(s.duration_target_s) : "—"}{s.cycle_target ? ` · ${s.cycle_target} cycles` : ""} · {num(targetCadencePerMin(s), 1)} cycles/min</dd></div>
+          <div><dt>Target</dt><dd>{s.duration_target_s ? clock(s.duration_target_s) : "—"}{s.cycle_target ? ` · ${s.cycle_target} cycles` : ""} · {num(targetCadencePerMin(s), 1)} rpm (cycles per minute)</dd></div>
           <div><dt>Parameters at start</dt><dd>{PARAM_FIELDS.map((p) => `${PARAM_SHORT[p.name] ?? p.name} ${String(params[p.name])} ${p.unit}`).join(" · ")}{params.feedforward ? " · feed-forward on" : ""}</dd></div>
           <div><dt>Telemetry</dt><dd>{s.n_samples} samples{d.complete === true ? " · complete" : d.complete === false ? " · INCOMPLETE" : ""}{d.checksum ? ` · checksum ${d.checksum.slice(0, 12)}…` : ""}</dd></div>
         </dl>
@@ -143,7 +143,7 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
           <th scope="col">Duration</th><th scope="col">Cycles</th><th scope="col">Cadence</th><th scope="col">Mean speed</th><th scope="col">RMS error</th><th scope="col">Distance</th></tr></thead>
         <tbody><tr>
           <td>{num(f.mav_n, 2, "N")}</td><td>{num(f.rms_n, 2, "N")}</td><td>{num(f.var_n2, 1, "N²")}</td><td>{num(f.var_mean_removed_n2, 1, "N²")}</td>
-          <td>{f.zc ?? "—"}</td><td>{num(f.duration_s, 1, "s")}</td><td>{f.cycles ?? "—"}</td><td>{num(f.cadence_per_min, 2, "/min")}</td>
+          <td>{f.zc ?? "—"}</td><td>{num(f.duration_s, 1, "s")}</td><td>{f.cycles ?? "—"}</td><td>{num(f.cadence_per_min, 2, "rpm")}</td>
           <td>{num(f.mean_speed_mm_s, 1, "mm/s")}</td><td>{num(f.rms_error_mm, 2, "mm")}</td><td>{num(f.distance_mm !== null ? f.distance_mm / 1000 : null, 2, "m")}</td>
         </tr></tbody>
       </table>

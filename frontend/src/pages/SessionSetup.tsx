@@ -444,7 +444,7 @@ export function SessionSetupPage() {
             <div>
               <div class="row wrap">
                 {PARAM_FIELDS.map((f) => (
-                  <NumberField label={f.label} unit={f.unit} name={`params.${f.name}`} schema={field("FPVCParams", f.name)}
+                  <NumberField label={f.label} symbol={f.symbol} unit={f.unit} explain={f.explain} name={`params.${f.name}`} schema={field("FPVCParams", f.name)}
                     value={form.params[f.name]} onInput={setParam(f.name)} required
                     serverError={problemOf(`params.${f.name}`) ?? serverOf(f.name)} />
                 ))}
@@ -457,7 +457,7 @@ export function SessionSetupPage() {
                 <summary>Advanced</summary>
                 <div class="row wrap">
                   {ADVANCED_PARAMS.map((f) => (
-                    <NumberField label={f.label} unit={f.unit} name={`params.${f.name}`} schema={field("FPVCParams", f.name)}
+                    <NumberField label={f.label} symbol={f.symbol} unit={f.unit} explain={f.explain} name={`params.${f.name}`} schema={field("FPVCParams", f.name)}
                       value={form.params[f.name]} onInput={setParam(f.name)} required serverError={serverOf(f.name)} />
                   ))}
                 </div>
