@@ -16,6 +16,7 @@ from backend.api.routes import (
     fhir,
     health,
     live,
+    mechanics,
     participation,
     patient_view,
     questionnaires,
@@ -55,6 +56,7 @@ api_router.include_router(sessions.router, responses=COMMON_ERRORS)
 api_router.include_router(questionnaires.router, responses=COMMON_ERRORS)
 api_router.include_router(events.router, responses=COMMON_ERRORS)
 api_router.include_router(telemetry.router, responses=COMMON_ERRORS)
+api_router.include_router(mechanics.router, responses=COMMON_ERRORS)
 api_router.include_router(exports.router, responses=COMMON_ERRORS)
 api_router.include_router(fhir.router, responses=COMMON_ERRORS)
 api_router.include_router(session_control.router, responses=COMMON_ERRORS)

@@ -201,6 +201,7 @@ SUBJECT_ROUTES: dict[tuple[str, str], str] = {
     ("POST", "/api/v1/sessions/{session_id}/estop"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/reset"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/patient-view"): TEAM,
+    ("GET", "/api/v1/sessions/{session_id}/mechanics"): OPEN,
     ("DELETE", "/api/v1/sessions/{session_id}/patient-view"): OPEN,
 }
 

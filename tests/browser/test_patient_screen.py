@@ -180,6 +180,9 @@ def test_the_patient_screen_follows_the_session_at_tablet_and_tv_sizes(
     page.get_by_test_id("scale-pain_nrs").locator("label").nth(2).click()
     page.get_by_role("button", name="Store the answer").click()
     expect(page).to_have_url(re.compile(rf"/sessions/{session_id}/report$"))
+    # The report's mechanical output, from every stored sample of the active phase.
+    expect(page.get_by_test_id("mean-power")).to_have_text(re.compile(r"^\d+\.\d\d W$"))
+    expect(page.get_by_test_id("work")).to_have_text(re.compile(r"^\d+ J$"))
     with stack.client() as client:
         answer = client.get(f"/api/v1/sessions/{session_id}/questionnaire").json()
         subject_id = client.get(f"/api/v1/sessions/{session_id}").json()["subject_id"]

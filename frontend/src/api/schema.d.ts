@@ -748,6 +748,26 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/sessions/{session_id}/mechanics": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Read Mechanics
+         * @description Work (J) and mean power (W) of the session's active phase, from all stored samples.
+         */
+        get: operations["read_mechanics_api_v1_sessions__session_id__mechanics_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/sessions/{session_id}/parameter-changes": {
         parameters: {
             query?: never;
@@ -2536,6 +2556,34 @@ export interface components {
              */
             synthetic?: boolean;
             trajectory: components["schemas"]["TrajectorySpec"];
+        };
+        /**
+         * SessionMechanicsPublic
+         * @description The patient's mechanical output over the active phase, from the stored telemetry.
+         */
+        SessionMechanicsPublic: {
+            /**
+             * Active S
+             * @description the active time the work covers, s
+             */
+            active_s: number;
+            /**
+             * Mean Power W
+             * @description mean mechanical power, W (work over the active time; null without one)
+             */
+            mean_power_w: number | null;
+            /**
+             * N Samples
+             * @description stored samples read
+             */
+            n_samples: number;
+            /** Session Id */
+            session_id: number;
+            /**
+             * Work J
+             * @description work: Σ |F|·|ΔP| over the active phase, J
+             */
+            work_j: number;
         };
         /** SessionPublic */
         SessionPublic: {
@@ -7075,6 +7123,100 @@ export interface operations {
                 };
                 content: {
                     "application/fhir+json": unknown;
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    read_mechanics_api_v1_sessions__session_id__mechanics_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["SessionMechanicsPublic"];
                 };
             };
             /** @description malformed request (e.g. a body that is not JSON) */

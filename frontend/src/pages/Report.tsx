@@ -8,6 +8,7 @@ import { useMemo, useRef } from "preact/hooks";
 import type uPlot from "uplot";
 import { api, apiUrl } from "../api/client";
 import type { ParameterChange, SafetyEvent, Session, TrajectorySpec } from "../api/types";
+import { SessionMechanics } from "../components/SessionMechanics";
 import { Chart, type Marker } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { SagittalView } from "../components/SagittalView";
@@ -137,6 +138,7 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
         {f.reason ? <p>Ended: {f.reason}</p> : null}
       </section>
 
+      <SessionMechanics sessionId={s.id} />
       <h2>Features (filtered MCF, active phase)</h2>
       <table class="list features" data-testid="features">
         <thead><tr><th scope="col">MAV</th><th scope="col">RMS</th><th scope="col">VAR</th><th scope="col">VAR (mean removed)</th><th scope="col">ZC</th>
