@@ -16,7 +16,9 @@ from backend.api.routes import (
     fhir,
     health,
     live,
+    mechanics,
     participation,
+    patient_view,
     questionnaires,
     robots,
     session_control,
@@ -54,9 +56,11 @@ api_router.include_router(sessions.router, responses=COMMON_ERRORS)
 api_router.include_router(questionnaires.router, responses=COMMON_ERRORS)
 api_router.include_router(events.router, responses=COMMON_ERRORS)
 api_router.include_router(telemetry.router, responses=COMMON_ERRORS)
+api_router.include_router(mechanics.router, responses=COMMON_ERRORS)
 api_router.include_router(exports.router, responses=COMMON_ERRORS)
 api_router.include_router(fhir.router, responses=COMMON_ERRORS)
 api_router.include_router(session_control.router, responses=COMMON_ERRORS)
 api_router.include_router(participation.router, responses=COMMON_ERRORS)
+api_router.include_router(patient_view.router, responses=COMMON_ERRORS)
 api_router.include_router(live.router)
 api_router.include_router(robot_link.router)
