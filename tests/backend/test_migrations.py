@@ -144,7 +144,11 @@ def test_revision_0005_seals_existing_totp_secrets_and_its_downgrade_opens_them(
         assert stored[2] is None
         assert stored[1] is not None and stored[1].startswith("v1:") and plain not in stored[1]
         assert open_secret(stored[1], user_id=1, keys=keys) == (plain, False)
+        # The later revisions build on it: at the head the schema is the models' exactly.
+        upgrade_database(empty_db_url, "head", secret_keys=keys)
         assert _differences(empty_db_url) == []
+        downgrade_database(empty_db_url, "0005", secret_keys=keys)
+        assert secrets_by_id() == stored
 
         with pytest.raises(RuntimeError, match="cannot open the TOTP secret of user 1"):
             downgrade_database(
