@@ -304,9 +304,9 @@ class SafetySupervisor:
     def set_leg(self, leg: LegSpec | None) -> None:
         """Adopt the session's leg model and range-of-motion limits (None: no ROM checks).
 
-        While a session is active and the pedal is located, every ``check`` estimates the hip
-        and knee angles (``hip_deg``, ``knee_deg``, degrees; NaN when not estimated) and fires
-        ``rom_limit`` past a limit by more than the limits' margin.
+        While a session is active and forward kinematics gave the pedal, every ``check``
+        estimates the hip and knee angles (``hip_deg``, ``knee_deg``, degrees; NaN when not
+        estimated) and fires ``rom_limit`` past a limit by more than the limits' margin.
         """
         self.leg = None if leg is None else leg.model()
         self.rom = None if leg is None else leg.rom.limits()
