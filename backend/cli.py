@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from controller.robot.cli import add_robot_commands
+
 logger = logging.getLogger(__name__)
 
 #: backend.models.ROLES, spelled out so that `helrr --help` does not import SQLAlchemy.
@@ -89,13 +91,14 @@ def add_commands(subparsers: Any) -> None:
     up.add_argument("--no-controller", action="store_true", help="run the backend alone")
     up.set_defaults(handler=_up)
 
-    robot = subparsers.add_parser("robot", help="robot registrations")
+    robot = subparsers.add_parser("robot", help="robot registrations and fieldbus tools")
     robot_commands = robot.add_subparsers(
         dest="robot_command", metavar="ROBOT_COMMAND", required=True
     )
     register = robot_commands.add_parser("register", help="register a robot; prints its token once")
     register.add_argument("name")
     register.set_defaults(handler=_robot_register)
+    add_robot_commands(robot_commands)  # drive-sim: controller/robot/cli.py
 
 
 def _quiet_alembic(args: argparse.Namespace) -> None:

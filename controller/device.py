@@ -10,13 +10,15 @@ silently ignored)::
     schema = 1                 # device-file format
     name = "..."               # robot name
     version = "..."            # revision of this robot's configuration
-    driver = "sim" | "modbus"
+    driver = "sim" | "modbus" | "canopen"
     enforce_deadlines = true   # optional: a missed-deadline streak faults (default: modbus
                                # robots fault, the simulator records a timing warning)
 
     [geometry]                 # controller.kinematics.Geometry fields, mm
     [limits]                   # HardLimits fields
     [driver_options]           # driver-specific scalars (may be empty)
+    [canopen]                  # driver = "canopen" only: bus, nodes, EDS files, scaling
+                               # (controller.robot.canopen_config)
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from types import MappingProxyType
 from typing import Final, Literal, get_args
 
 from controller.kinematics import Geometry, KinematicsError
+from controller.robot.canopen_config import CanopenConfig, CanopenConfigError, parse_canopen
 
 logger = logging.getLogger(__name__)
 
@@ -40,7 +43,7 @@ DEVICE_SCHEMA: Final = 1
 DEVICES_DIR: Final = Path(__file__).resolve().parent / "devices"
 DEFAULT_DEVICE_PATH: Final = DEVICES_DIR / "helrr-sim.toml"
 
-DriverName = Literal["sim", "modbus"]
+DriverName = Literal["sim", "modbus", "canopen"]
 DriverOption = str | int | float | bool
 """A driver option value: a TOML scalar (nested tables and arrays are not accepted)."""
 
@@ -108,6 +111,8 @@ class DeviceConfig:
     driver_options: Mapping[str, DriverOption]
     enforce_deadlines: bool | None = None
     """Real-time enforcement asked by the device file; None: the driver's default."""
+    canopen: CanopenConfig | None = None
+    """The ``[canopen]`` section: required for driver "canopen", refused for the others."""
 
     @property
     def deadlines_enforced(self) -> bool:
@@ -135,6 +140,12 @@ class DeviceConfig:
                 )
             options[str(key)] = value
         object.__setattr__(self, "driver_options", MappingProxyType(options))
+        if (self.driver == "canopen") != (self.canopen is not None):
+            raise DeviceError(
+                "a [canopen] section is required for driver canopen"
+                if self.canopen is None
+                else f"a [canopen] section is only for driver canopen, not {self.driver}"
+            )
         usable_mm = self.geometry.stroke_max_mm - self.geometry.stroke_min_mm
         if 2.0 * self.limits.stroke_margin_mm >= usable_mm:
             raise DeviceError(
@@ -195,21 +206,27 @@ def _driver_name(value: str) -> DriverName:
         return "sim"
     if value == "modbus":
         return "modbus"
+    if value == "canopen":
+        return "canopen"
     raise DeviceError(f"driver must be one of {', '.join(get_args(DriverName))}, got {value!r}")
 
 
 _TOP_LEVEL: Final = frozenset(
     {"schema", "name", "version", "driver", "enforce_deadlines", "geometry", "limits"}
-    | {"driver_options"}
+    | {"driver_options", "canopen"}
 )
 
 
-def parse_device(data: Mapping[str, object], source: str = "device file") -> DeviceConfig:
+def parse_device(
+    data: Mapping[str, object], source: str = "device file", directory: Path | None = None
+) -> DeviceConfig:
     """Build a DeviceConfig from parsed TOML data.
 
     Args:
         data: the document as ``tomllib`` returns it.
         source: how to name the document in error messages (usually its path).
+        directory: the device file's folder (a ``[canopen]`` section's EDS files are looked
+            up there first).
 
     Returns:
         the validated, frozen configuration.
@@ -238,6 +255,13 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
     enforce = data.get("enforce_deadlines")
     if enforce is not None and not isinstance(enforce, bool):
         raise DeviceError(f"{source}: enforce_deadlines must be true or false, got {enforce!r}")
+    canopen_table = data.get("canopen")
+    if canopen_table is not None and not isinstance(canopen_table, dict):
+        raise DeviceError(f"{source}: canopen must be a table, got {canopen_table!r}")
+    try:
+        canopen = None if canopen_table is None else parse_canopen(canopen_table, directory)
+    except CanopenConfigError as exc:
+        raise DeviceError(f"{source}: {exc}") from exc
     try:
         geometry = Geometry(**geometry_values)
         limits = HardLimits(**limit_values)
@@ -249,6 +273,7 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
             driver=_driver_name(driver),
             driver_options=options,
             enforce_deadlines=enforce,
+            canopen=canopen,
         )
     except KinematicsError as exc:
         raise DeviceError(f"{source}: {exc}") from exc
@@ -279,7 +304,7 @@ def load_device(path: str | Path) -> DeviceConfig:
         raise DeviceError(f"device file {file} cannot be read: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise DeviceError(f"device file {file} is not valid TOML: {exc}") from exc
-    device = parse_device(data, str(file))
+    device = parse_device(data, str(file), file.resolve().parent)
     logger.debug("loaded device %s version %s from %s", device.name, device.version, file)
     return device
 

@@ -67,7 +67,7 @@ class DeviceReport(_Message):
 
     name: str = Field(max_length=200)
     version: str = Field(max_length=100)
-    driver: Literal["sim", "modbus"]
+    driver: Literal["sim", "modbus", "canopen"]
     geometry: dict[str, float] = Field(description="Geometry fields in mm (DESIGN.md §5).")
     limits: dict[str, float] = Field(description="HardLimits fields, units in their names.")
 

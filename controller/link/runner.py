@@ -163,7 +163,7 @@ class ControllerApp:
         self.patient = VirtualPatient(seed=options.seed) if simulated else None
         self._phase: Phase | None = None
         self.robot = make_robot(self.device, self.clock.now, patient=self.patient,
-                                seed=options.seed)  # fmt: skip
+                                seed=options.seed, period_s=options.period_s)  # fmt: skip
         if isinstance(self.robot, SimRobot):
             # The patient needs the pedal on a path; the simulator starts at the circle's centre.
             self.robot.place(DEFAULT_CIRCLE.point_at(0.0))
@@ -179,6 +179,12 @@ class ControllerApp:
                                 safety=options.idle_safety,
                                 watchdog_timeout_s=options.watchdog_s,
                                 arm_after_ticks=options.arm_after_ticks)  # fmt: skip
+        report_to = getattr(self.robot, "report_to", None)
+        if report_to is not None:
+            # A fieldbus driver's own detections (EMCY, heartbeat loss) become safety events.
+            loop = self.loop
+            report_to(lambda kind, message, value, threshold: loop.report(
+                kind, message, value=value, threshold=threshold))  # fmt: skip
         self.journal = Journal(options.data_dir / "journal")
         self.view: ViewProcess | None = None
         self.client: LinkClient | None = None

@@ -2,8 +2,9 @@
 
 ``device.driver`` chooses the implementation: ``"sim"`` builds a ``SimRobot`` (with an optional
 virtual patient), ``"modbus"`` the fieldbus driver ``controller.robot.modbus.ModbusRobot``,
-imported only when asked for so the simulator runs without the fieldbus stack. No other module
-decides between simulation and hardware.
+``"canopen"`` the CiA 402 driver ``controller.robot.canopen.CanopenRobot``; both are imported
+only when asked for so the simulator runs without the fieldbus stacks. No other module decides
+between simulation and hardware.
 
 For the simulator, ``[driver_options]`` of the device file may set any scalar ``SimConfig``
 field (for example ``force_noise_n = 0.8``); ``sim_config`` passed in code takes precedence.
@@ -26,7 +27,7 @@ __all__ = ["make_robot", "sim_config_from_options"]
 
 logger = logging.getLogger(__name__)
 
-_MODBUS_MODULE = "controller.robot.modbus"
+_DRIVER_MODULES = {"modbus": "controller.robot.modbus", "canopen": "controller.robot.canopen"}
 
 
 def sim_config_from_options(device: DeviceConfig) -> SimConfig:
@@ -57,6 +58,7 @@ def make_robot(
     patient: VirtualPatient | None = None,
     seed: int = 0,
     sim_config: SimConfig | None = None,
+    period_s: float | None = None,
 ) -> Robot:
     """Build the robot a device configuration describes.
 
@@ -66,9 +68,11 @@ def make_robot(
         patient: the virtual patient on a simulated pedal (simulator only).
         seed: seeds the simulator's sensor noise (simulator only).
         sim_config: simulator parameters; None = from the device's ``driver_options``.
+        period_s: the control loop's period, s (the CANopen driver's SYNC period; None: the
+            default 2 ms).
 
     Returns:
-        a ``SimRobot`` or a ``ModbusRobot``, behind the ``Robot`` protocol.
+        a ``SimRobot``, ``ModbusRobot`` or ``CanopenRobot``, behind the ``Robot`` protocol.
 
     Raises:
         DeviceError: the driver is not available in this installation, its options are wrong,
@@ -78,19 +82,22 @@ def make_robot(
         config = sim_config if sim_config is not None else sim_config_from_options(device)
         logger.info("robot %r: simulated (seed %d, patient: %s)", device.name, seed, bool(patient))
         return SimRobot(device, now, patient=patient, config=config, seed=seed)
-    if device.driver == "modbus":
+    if device.driver in _DRIVER_MODULES:
         if patient is not None or sim_config is not None:
             raise DeviceError(
-                f"device {device.name!r} is a real robot (driver 'modbus'): a virtual patient "
-                "or a simulator configuration needs driver 'sim'"
+                f"device {device.name!r} is a real robot (driver {device.driver!r}): a virtual "
+                "patient or a simulator configuration needs driver 'sim'"
             )
         try:
-            module = importlib.import_module(_MODBUS_MODULE)
+            module = importlib.import_module(_DRIVER_MODULES[device.driver])
         except ModuleNotFoundError as exc:
             raise DeviceError(
-                f"device {device.name!r}: the modbus driver is not available in this "
+                f"device {device.name!r}: the {device.driver} driver is not available in this "
                 f"installation (missing module {exc.name})"
             ) from exc
-        logger.info("robot %r: modbus driver", device.name)
+        logger.info("robot %r: %s driver", device.name, device.driver)
+        if device.driver == "canopen":
+            options = {} if period_s is None else {"period_s": period_s}
+            return cast("Robot", module.CanopenRobot.from_device(device, now, **options))
         return cast("Robot", module.ModbusRobot.from_device(device, now))
     raise DeviceError(f"device {device.name!r}: unknown driver {device.driver!r}")

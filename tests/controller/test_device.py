@@ -240,8 +240,13 @@ def test_stroke_margin_must_leave_a_usable_stroke(tmp_path: Path) -> None:
 
 def test_unknown_driver(tmp_path: Path) -> None:
     data = sim_data()
-    data["driver"] = "canopen"
-    with pytest.raises(DeviceError, match="driver must be one of sim, modbus, got 'canopen'"):
+    data["driver"] = "ethercat"
+    with pytest.raises(
+        DeviceError, match="driver must be one of sim, modbus, canopen, got 'ethercat'"
+    ):
+        load_device(write(tmp_path, dump(data)))
+    data["driver"] = "canopen"  # a known driver without its [canopen] section
+    with pytest.raises(DeviceError, match=r"a \[canopen\] section is required"):
         load_device(write(tmp_path, dump(data)))
 
 
@@ -277,6 +282,7 @@ def test_device_error_is_a_value_error() -> None:
         "driver",
         "driver_options",
         "enforce_deadlines",
+        "canopen",
     }
 
 
