@@ -26,9 +26,10 @@ Behaviour per drive (CiA 402-2 and CiA 301 as far as the controller and commissi
 - Modes (0x6060 → 0x6061): 9 cyclic synchronous velocity and 3 profile velocity follow 0x60FF
   (counts/s, clipped to 0x607F, stopped at the software position limits 0x607D, which raise
   statusword bit 11); 6 homing: bit 4 of the controlword starts the method of 0x6098 —
-  35/37 (current position), 17 (negative stroke end as the limit switch), 18 (positive) — at
-  the speed 0x6099:01; at home the position reads the home offset 0x607C, statusword bit 12
-  (homing attained) and bit 10 (target reached) rise; another method sets bit 13 (error).
+  35/37 (current position), 17 (the negative stroke end's stop as the limit switch), 18 (the
+  positive one) — at the speed 0x6099:01; at home the position reads the home offset 0x607C,
+  statusword bit 12 (homing attained) and bit 10 (target reached) rise; another method sets
+  bit 13 (homing error).
 - Identity 0x1018: the EDS's vendor, product and revision; serial = 0x4C52_0000 + node id.
 - RPDO loss: in operation with a SYNC period known (0x1006) and no RPDO for
   ``sync_loss_periods`` periods, the drive faults with EMCY 0x8250 (RPDO timeout).
@@ -37,11 +38,12 @@ Behaviour per drive (CiA 402-2 and CiA 301 as far as the controller and commissi
   (statusword bit 4 falls, EMCY 0x5441); ``silence`` stops a node's heartbeat and PDOs;
   ``stop_tpdo`` stops only its PDOs.
 
-The three drives share one SimRobot, whose drives are enabled together: it runs when all three
-drives are in OPERATION ENABLED, makes a quick stop (its e-stop brake) while any of them is in
-QUICK STOP ACTIVE or FAULT REACTION ACTIVE or the STO is open, and otherwise a controlled stop.
-The controller treats a fault of one drive as a fault of all, so nothing it does depends on the
-others running on.
+The three drives share one SimRobot, whose drives are enabled together: it runs while any drive
+is in OPERATION ENABLED (a drive that is not holds its actuator at rest, so one drive can home
+alone), makes a quick stop (its e-stop brake) of all three while any of them is in QUICK STOP
+ACTIVE or FAULT REACTION ACTIVE or the STO is open, and otherwise a controlled stop. The
+controller treats a fault of one drive as a fault of all, so nothing it does depends on the
+others running on. The patient pedals only while all three are enabled.
 """
 
 from __future__ import annotations
@@ -87,8 +89,9 @@ logger = logging.getLogger(__name__)
 SERIAL_BASE: Final = 0x4C52_0000
 DEFAULT_TICK_S: Final = 0.002
 """Physics, homing and RPDO-timeout period between SYNCs, s."""
-HOME_WINDOW_MM: Final = 0.5
-"""A homing run toward a stroke end finds its "switch" this close to the end, mm."""
+HOME_WINDOW_MM: Final = 0.01
+"""A homing run toward a stroke end finds its "switch" at the end stop (within the encoder's
+resolution), where the actuator stands still, mm."""
 ON_PATH_MM: Final = 5.0
 """The virtual patient starts pedalling once the pedal is this close to its path, mm."""
 
@@ -242,6 +245,7 @@ class DriveSimulator:
         self._lock = threading.RLock()
         self._state: RobotState = _now(self.robot.read())
         self._robot_mode = "off"
+        self._all_enabled = False
         self._sync_period_s: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -554,6 +558,7 @@ class DriveSimulator:
         length = self.robot.true_lengths_mm[drive.actuator - 1]
         raw = drive.config.position_counts(length)
         drive.encoder_offset_counts = drive._i32(0x607C) - raw
+        drive.position_counts = raw + drive.encoder_offset_counts
         drive.homing_active = False
         drive.homing_attained = True
 
@@ -590,7 +595,10 @@ class DriveSimulator:
         braking = any(
             s in (PowerState.QUICK_STOP_ACTIVE, PowerState.FAULT_REACTION_ACTIVE) for s in states
         ) or not all(drive.voltage for drive in self.drives)
-        running = all(s is PowerState.OPERATION_ENABLED for s in states)
+        # A drive that is not enabled holds its actuator at rest (its command is zero), so one
+        # drive can move alone (homing, the direction check) while the others hold.
+        running = any(s is PowerState.OPERATION_ENABLED for s in states)
+        self._all_enabled = all(s is PowerState.OPERATION_ENABLED for s in states)
         robot = self.robot
         if braking:
             if self._robot_mode != "braking":
@@ -638,7 +646,7 @@ class DriveSimulator:
         patient = self.patient
         if patient is None or self.task is None:
             return
-        running = self._robot_mode == "running"
+        running = self._robot_mode == "running" and self._all_enabled
         if patient.in_task and not running:
             patient.end_task()
         elif (
