@@ -253,6 +253,8 @@ class CanopenRobot:
         """
         if self.ready:
             return
+        # The library logs every SDO, PDO and NMT step at INFO: dozens of lines per node.
+        logging.getLogger("canopen").setLevel(max(logging.WARNING, logger.getEffectiveLevel()))
         if self.network is None:
             self.network = self._open_network()
         network = self.network

@@ -87,8 +87,8 @@ __all__ = ["DriveSimulator", "SimDrive", "build_parser", "main", "open_bus", "ru
 logger = logging.getLogger(__name__)
 
 SERIAL_BASE: Final = 0x4C52_0000
-DEFAULT_TICK_S: Final = 0.002
-"""Physics, homing and RPDO-timeout period between SYNCs, s."""
+DEFAULT_TICK_S: Final = 0.005
+"""Physics, homing and RPDO-timeout period between SYNCs, s (each SYNC also advances it)."""
 HOME_WINDOW_MM: Final = 0.01
 """A homing run toward a stroke end finds its "switch" at the end stop (within the encoder's
 resolution), where the actuator stands still, mm."""

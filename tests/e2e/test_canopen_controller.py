@@ -1,0 +1,152 @@
+"""End to end on CANopen: ``helrr controller`` driving three CiA 402 drives and a force node
+simulated by ``helrr robot drive-sim`` in a process of its own, at 500 Hz with the default
+safety thresholds, run from the backend like a therapist's session.
+
+The bus between the processes is python-can's ``udp_multicast`` interface (this kernel has no
+``vcan``): each CAN frame is one UDP datagram to a multicast group on this host, so SYNC, PDO,
+SDO, NMT, heartbeat and EMCY traffic really crosses processes. Each run takes a group and port
+of its own so that parallel runs do not share a bus. Driving hardware is a change of the
+device file's ``[canopen]`` bus keys (socketcan, can0), not of code.
+
+Timing: by default this run widens the timing thresholds, as the Modbus end-to-end test does
+(``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5, and on the bus a
+heartbeat budget of 25 × 20 ms and an RPDO timeout of 250 periods): on this 2-core machine
+shared by several engineers' test runs (load average 8–14 when this was written) a process is
+held back for tens of milliseconds often enough to trip the default 4 ms staleness bound and
+the 60 ms heartbeat budget. The test asserts the exchange's semantics, not the machine's
+latency, which ``bench/bench_canopen.py`` measures. ``HELRR_CANOPEN_E2E_STRICT=1`` runs it
+with the shipped device file's bus settings and every default threshold, as on a quiet machine.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from backend.link.worker import die_with_parent
+from controller.device import DEVICES_DIR, load_device
+from tests.e2e.processes import (
+    HELRR,
+    Api,
+    BackendProcess,
+    ControllerProcess,
+    _stop,
+    check_features,
+    check_stored_whole,
+    wait_for,
+)
+
+pytestmark = pytest.mark.slow
+
+PERIOD_S = 0.002
+ACTIVE_S = 10.0
+STRICT = os.environ.get("HELRR_CANOPEN_E2E_STRICT") == "1"
+TIMING: dict[str, float] = (
+    {} if STRICT else {"stale_periods": 50.0, "max_missed_deadlines": 1000, "frozen_force_s": 0.5}
+)
+TIMING_ARGS: tuple[str, ...] = () if STRICT else (
+    "--stale-periods", "50", "--max-missed-deadlines", "1000")  # fmt: skip
+
+
+def canopen_device_file(directory: Path) -> Path:
+    """The shipped CANopen device file on a udp_multicast bus of this run's own."""
+    group = f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}"
+    port = random.randint(20000, 60000)
+    text = (DEVICES_DIR / "helrr-canopen.toml").read_text(encoding="utf-8")
+    text = text.replace('interface = "socketcan"', 'interface = "udp_multicast"', 1)
+    text = text.replace('channel = "can0"', f'channel = "{group}"', 1)
+    if not STRICT:
+        text = text.replace("heartbeat_misses = 3 ", "heartbeat_misses = 25 ", 1)
+        text = text.replace("sync_loss_periods = 25 ", "sync_loss_periods = 250 ", 1)
+    text += f"\n[canopen.bus]\nport = {port}\nfd = false\n"
+    path = directory / "helrr-canopen-udp.toml"
+    path.write_text(text, encoding="utf-8")
+    device = load_device(path)
+    assert device.canopen is not None and device.canopen.interface == "udp_multicast"
+    assert STRICT or (device.canopen.heartbeat_misses, device.canopen.sync_loss_periods) == (
+        25,
+        250,
+    )
+    return path
+
+
+class DriveSimProcess:
+    """``helrr robot drive-sim``: dies with the test process (parent-death signal)."""
+
+    def __init__(self, directory: Path, device: Path) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        self.ready_file = directory / "ready"
+        self.log_path = directory / "drive_sim.log"
+        log = self.log_path.open("ab")
+        self.process = subprocess.Popen(
+            [HELRR, "robot", "drive-sim", "--device", str(device), "--task", "motomed",
+             "--ready-file", str(self.ready_file)],
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            preexec_fn=die_with_parent,  # noqa: PLW1509 - one prctl call before exec
+        )  # fmt: skip
+        log.close()
+
+        def ready() -> bool:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"drive-sim exited: {self.log_path.read_text()[-2000:]}")
+            return self.ready_file.exists()
+
+        wait_for(ready, 30.0, "the drive simulator is on the bus")
+
+    def stop(self) -> None:
+        _stop(self.process)
+
+
+def test_a_default_session_runs_on_the_simulated_canopen_bus_at_500_hz(tmp_path: Path) -> None:
+    device = canopen_device_file(tmp_path)
+    drive_sim = DriveSimProcess(tmp_path / "drive_sim", device)
+    backend = BackendProcess(tmp_path / "backend", f"sqlite:///{tmp_path / 'helrr.db'}")
+    controller: ControllerProcess | None = None
+    api: Api | None = None
+    try:
+        backend.prepare()
+        backend.start()
+        controller = ControllerProcess(
+            tmp_path / "controller", backend, device=device,
+            extra=("--period", str(PERIOD_S), *TIMING_ARGS),
+        )  # fmt: skip
+        controller.start()
+        api = Api(backend)
+        api.wait_robot("ready")
+        robot = api.call("GET", f"/robots/{backend.robot_id}")
+        assert robot["device"]["driver"] == "canopen"
+        # The form's defaults but a shorter active time: MOTomed on the circle, from the rest
+        # position (the circle's centre) through the approach, the default safety thresholds
+        # (but the two timing ones, see the module text).
+        session_id = api.plan_session("E2E-CO1", period_s=PERIOD_S, duration_s=ACTIVE_S,
+                                      safety=dict(TIMING))  # fmt: skip
+        assert api.command(session_id, "start")["robot_state"] == "running"
+        wait_for(lambda: api.session(session_id)["status"] != "running", 90.0,  # type: ignore[union-attr]
+                 "the session ends by itself")  # fmt: skip
+        summary = api.summary(session_id)
+        assert summary["status"] == "completed", summary
+        events = api.call("GET", f"/sessions/{session_id}/safety-events")
+        assert events["count"] == 0, events
+        report, columns = check_stored_whole(api, session_id)
+        check_features(report, columns)
+        assert report["final_state"] == "stopped"
+        assert report["n_samples"] * PERIOD_S >= ACTIVE_S + report["approach_s"] - 0.1
+        assert report["mav_n"] > 5.0  # the simulator's patient pedalled, the loop followed
+        assert report["cycles"] >= 1
+    except BaseException:
+        if controller is not None:
+            print(controller.log()[-8000:])
+        print(drive_sim.log_path.read_text(errors="replace")[-3000:])
+        raise
+    finally:
+        if api is not None:
+            api.close()
+        if controller is not None:
+            controller.stop()
+        backend.stop()
+        drive_sim.stop()
