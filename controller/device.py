@@ -112,7 +112,8 @@ class DeviceConfig:
     enforce_deadlines: bool | None = None
     """Real-time enforcement asked by the device file; None: the driver's default."""
     canopen: CanopenConfig | None = None
-    """The ``[canopen]`` section: required for driver "canopen", refused for the others."""
+    """The ``[canopen]`` section: required in a device file for driver "canopen" (not in a
+    robot's device report, which carries geometry and limits only), refused for the others."""
 
     @property
     def deadlines_enforced(self) -> bool:
@@ -140,12 +141,8 @@ class DeviceConfig:
                 )
             options[str(key)] = value
         object.__setattr__(self, "driver_options", MappingProxyType(options))
-        if (self.driver == "canopen") != (self.canopen is not None):
-            raise DeviceError(
-                "a [canopen] section is required for driver canopen"
-                if self.canopen is None
-                else f"a [canopen] section is only for driver canopen, not {self.driver}"
-            )
+        if self.canopen is not None and self.driver != "canopen":
+            raise DeviceError(f"a [canopen] section is only for driver canopen, not {self.driver}")
         usable_mm = self.geometry.stroke_max_mm - self.geometry.stroke_min_mm
         if 2.0 * self.limits.stroke_margin_mm >= usable_mm:
             raise DeviceError(
@@ -218,7 +215,11 @@ _TOP_LEVEL: Final = frozenset(
 
 
 def parse_device(
-    data: Mapping[str, object], source: str = "device file", directory: Path | None = None
+    data: Mapping[str, object],
+    source: str = "device file",
+    directory: Path | None = None,
+    *,
+    report: bool = False,
 ) -> DeviceConfig:
     """Build a DeviceConfig from parsed TOML data.
 
@@ -227,6 +228,8 @@ def parse_device(
         source: how to name the document in error messages (usually its path).
         directory: the device file's folder (a ``[canopen]`` section's EDS files are looked
             up there first).
+        report: the document is a robot's device report (the link's ``hello``), which has no
+            driver sections: a CANopen robot's is accepted without its ``[canopen]``.
 
     Returns:
         the validated, frozen configuration.
@@ -262,6 +265,8 @@ def parse_device(
         canopen = None if canopen_table is None else parse_canopen(canopen_table, directory)
     except CanopenConfigError as exc:
         raise DeviceError(f"{source}: {exc}") from exc
+    if driver == "canopen" and canopen is None and not report:
+        raise DeviceError(f"{source}: a [canopen] section is required for driver canopen")
     try:
         geometry = Geometry(**geometry_values)
         limits = HardLimits(**limit_values)

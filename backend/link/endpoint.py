@@ -438,7 +438,7 @@ class LinkConnection:
             )
         document = _device_document(hello)
         try:
-            parse_device(document, source="hello.device")
+            parse_device(document, source="hello.device", report=True)
         except DeviceError as exc:
             raise LinkRefused(CLOSE_BAD_DATA, str(exc)) from exc
         if hello.session_id is None and not self.hub.ingest.admits_new_links():

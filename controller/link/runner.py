@@ -51,6 +51,7 @@ from controller.link.client import Backoff, LinkClient, link_url
 from controller.link.journal import Journal
 from controller.loop import ControlLoop, LoopEvent, PhaseChanged, SessionSummary, StateChanged
 from controller.realtime import TickGc, prepare_realtime
+from controller.robot.base import RobotError
 from controller.robot.factory import make_robot
 from controller.robot.fault_socket import FaultSocket
 from controller.robot.patient import VirtualPatient
@@ -197,6 +198,18 @@ class ControllerApp:
 
     # --- lifecycle ----------------------------------------------------------------------------
 
+    async def _connect_robot(self) -> None:
+        """A fieldbus driver's start-up (CANopen's SDO configuration) before the first tick, so
+        that the loop does not take it for a robot that does not answer; a failure is logged and
+        left to the loop, whose reads retry it."""
+        connect = getattr(self.robot, "connect", None)
+        if connect is None:
+            return
+        try:
+            await connect()
+        except RobotError as exc:
+            logger.error("robot start-up failed (the loop retries): %s", exc)
+
     def request_stop(self, reason: str = "stop requested") -> None:
         """Ask ``run`` to shut down (safe from a signal handler on the event loop)."""
         self._stop_reason = reason
@@ -244,6 +257,7 @@ class ControllerApp:
 
         if self.fault_socket is not None:
             await self.fault_socket.start()
+        await self._connect_robot()
         tasks = [
             asyncio.create_task(self.loop.run(), name="helrr-control-loop"),
             asyncio.create_task(self.client.run(), name="helrr-link"),

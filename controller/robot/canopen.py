@@ -96,12 +96,15 @@ __all__ = ["CanopenRobot", "ErrorFrame", "classify_error_frame"]
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_ENABLE_TIMEOUT_S: Final = 0.5
+DEFAULT_ENABLE_TIMEOUT_S: Final = 0.2
+"""Enabling takes a few SYNC round trips; the loop's watchdog (250 ms) must not fire meanwhile."""
 BUS_OFF_SEND_FAILURES: Final = 3
 """Sends failing in a row that count as bus-off (SocketCAN answers ENOBUFS when bus-off)."""
 BUS_OFF_PROBE_S: Final = 0.1
 """While sends fail, one SYNC is tried this often, s, to notice the bus back."""
 RECONNECT_INTERVAL_S: Final = 1.0
+FIRST_DATA_TIMEOUT_S: Final = 1.0
+"""How long ``connect()`` drives SYNCs waiting for every node's first TPDOs, s."""
 
 # SocketCAN error-frame classes (linux/can/error.h).
 CAN_ERR_CRTL: Final = 0x004
@@ -286,6 +289,14 @@ class CanopenRobot:
         for node_id in config.node_ids:
             self._heartbeat_s.setdefault(node_id, now_s)
         self.ready = True
+        # SYNC until every TPDO has arrived once, so the first read has a whole state.
+        slots = [*self._position, *self._velocity]
+        if config.force.source == "node":
+            slots.append(self._force)
+        deadline_s = time.monotonic() + FIRST_DATA_TIMEOUT_S
+        while any(slot.data is None for slot in slots) and time.monotonic() < deadline_s:
+            self._exchange()
+            await asyncio.sleep(self.period_s)
         logger.info("CANopen nodes %s configured and started", config.node_ids)
 
     def _open_network(self) -> canopen.Network:

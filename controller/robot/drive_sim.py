@@ -22,7 +22,9 @@ Behaviour per drive (CiA 402-2 and CiA 301 as far as the controller and commissi
 - Power state machine of ``controller.robot.cia402`` (controlword 0x6040 → statusword 0x6041);
   quick stop brakes at the actuator's acceleration limit and ends in SWITCH_ON_DISABLED.
 - SYNC (0x080): synchronous RPDOs received since the previous SYNC take effect, then every
-  synchronous TPDO is sampled and sent. SDO writes of 0x6040/0x60FF act at once.
+  synchronous TPDO is sampled and sent — unless the SYNC waited in this process's receive queue
+  for more than two periods (an overloaded host), when it is answered by no TPDO, as by a drive
+  that missed it (the controller sees a late PDO). SDO writes of 0x6040/0x60FF act at once.
 - Modes (0x6060 → 0x6061): 9 cyclic synchronous velocity and 3 profile velocity follow 0x60FF
   (counts/s, clipped to 0x607F, stopped at the software position limits 0x607D, which raise
   statusword bit 11); 6 homing: bit 4 of the controlword starts the method of 0x6098 —
@@ -80,7 +82,7 @@ from controller.robot.cia402 import (
 from controller.robot.cli import add_drive_sim_arguments
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimConfig, SimRobot
-from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Trajectory
+from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Trajectory, TrajectoryError
 
 __all__ = ["DriveSimulator", "SimDrive", "build_parser", "main", "open_bus", "run_from_args"]
 
@@ -250,6 +252,8 @@ class DriveSimulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.syncs = 0
+        self.skipped_syncs = 0
+        """SYNCs not answered because they arrived too late to be worth answering."""
         rng = random.Random(seed)
         self.drives: list[SimDrive] = []
         for actuator, drive_config in enumerate(self.config.drives, start=1):
@@ -444,6 +448,13 @@ class DriveSimulator:
                 for cob_id, payload in drive.pending.items():
                     self._apply_rpdo(drive, cob_id, payload)
                 drive.pending.clear()
+            # python-can stamps a frame on arrival (wall clock). A SYNC that waited in this
+            # process's receive queue for more than two periods is answered by no TPDO, as a
+            # real drive that missed it: answering every queued one would only grow the queue.
+            period_s = self._sync_period_s or DEFAULT_TICK_S
+            if timestamp and time.time() - timestamp > 2.0 * period_s:
+                self.skipped_syncs += 1
+                return
             self._refresh(now_s)
             for drive in self.drives:
                 if drive.silent or drive.tpdo_stopped or drive.node.nmt.state != "OPERATIONAL":
@@ -649,13 +660,13 @@ class DriveSimulator:
         running = self._robot_mode == "running" and self._all_enabled
         if patient.in_task and not running:
             patient.end_task()
-        elif (
-            not patient.in_task
-            and running
-            and not state.flags & RobotFlags.ESTOP_INPUT
-            and abs(self.task.signed_error(self.robot.pedal_mm)) <= ON_PATH_MM
-        ):
-            patient.start_task(self.task, self._task_mode, self._direction)  # type: ignore[arg-type]
+        elif not patient.in_task and running and not state.flags & RobotFlags.ESTOP_INPUT:
+            try:
+                on_path = abs(self.task.signed_error(self.robot.pedal_mm)) <= ON_PATH_MM
+            except TrajectoryError:  # the circle's centre: on its axis, far from the path
+                on_path = False
+            if on_path:
+                patient.start_task(self.task, self._task_mode, self._direction)  # type: ignore[arg-type]
 
 
 def open_bus(interface: str, channel: str, bitrate: int, **options: Any) -> can.BusABC:

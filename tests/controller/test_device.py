@@ -359,3 +359,13 @@ def test_braking_fits_between_the_paths_and_the_stroke_margin() -> None:
 
 def test_force_cap_is_below_sensor_saturation() -> None:
     assert load_default_device().limits.max_mcf_n < 300.0
+
+
+def test_a_canopen_robots_device_report_needs_no_canopen_section() -> None:
+    # What the backend rebuilds from the link's hello: geometry and limits, no driver sections.
+    report = load_device(DEVICES_DIR / "helrr-canopen.toml").to_dict()
+    assert report["driver"] == "canopen" and "canopen" not in report
+    device = parse_device(report, source="hello.device", report=True)
+    assert device.driver == "canopen" and device.canopen is None
+    with pytest.raises(DeviceError, match=r"hello.device: a \[canopen\] section is required"):
+        parse_device(report, source="hello.device")

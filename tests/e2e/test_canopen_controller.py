@@ -9,7 +9,8 @@ of its own so that parallel runs do not share a bus. Driving hardware is a chang
 device file's ``[canopen]`` bus keys (socketcan, can0), not of code.
 
 Timing: by default this run widens the timing thresholds, as the Modbus end-to-end test does
-(``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5, and on the bus a
+(``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5, and with readings
+that old the motion checks' ``runaway_s`` and ``stall_s`` 0.5; on the bus a
 heartbeat budget of 25 × 20 ms and an RPDO timeout of 250 periods): on this 2-core machine
 shared by several engineers' test runs (load average 8–14 when this was written) a process is
 held back for tens of milliseconds often enough to trip the default 4 ms staleness bound and
@@ -45,9 +46,14 @@ pytestmark = pytest.mark.slow
 PERIOD_S = 0.002
 ACTIVE_S = 10.0
 STRICT = os.environ.get("HELRR_CANOPEN_E2E_STRICT") == "1"
-TIMING: dict[str, float] = (
-    {} if STRICT else {"stale_periods": 50.0, "max_missed_deadlines": 1000, "frozen_force_s": 0.5}
-)
+RELAXED: dict[str, float] = {
+    "stale_periods": 50.0,
+    "max_missed_deadlines": 1000,
+    "frozen_force_s": 0.5,
+    "runaway_s": 0.5,
+    "stall_s": 0.5,
+}
+TIMING: dict[str, float] = {} if STRICT else RELAXED
 TIMING_ARGS: tuple[str, ...] = () if STRICT else (
     "--stale-periods", "50", "--max-missed-deadlines", "1000")  # fmt: skip
 

@@ -103,7 +103,7 @@ def robot_device(robot: Robot) -> DeviceConfig | None:
     if robot.device is None:
         return None
     try:
-        return parse_device(robot.device, source=f"robot {robot.name!r} device report")
+        return parse_device(robot.device, source=f"robot {robot.name!r} device report", report=True)
     except DeviceError as exc:
         raise Conflict(f"robot {robot.name!r} reported an unusable device: {exc}") from exc
 

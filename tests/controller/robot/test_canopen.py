@@ -29,7 +29,9 @@ from controller.robot.canopen_od import pdo_maps, sdo_entry
 from controller.robot.cia402 import PowerState, decode_rpdo
 from controller.robot.drive_sim import DriveSimulator
 from controller.robot.factory import make_robot
+from controller.robot.patient import VirtualPatient
 from controller.safety import Kind
+from controller.trajectory import DEFAULT_CIRCLE
 
 PERIOD_S = 0.002
 DEVICE_PATH = DEVICES_DIR / "helrr-canopen.toml"
@@ -38,11 +40,12 @@ DEVICE_PATH = DEVICES_DIR / "helrr-canopen.toml"
 class Rig:
     """The drive simulator, the driver and a frame recorder on one virtual channel."""
 
-    def __init__(self, device: DeviceConfig) -> None:
+    def __init__(self, device: DeviceConfig, patient: VirtualPatient | None = None) -> None:
         channel = f"helrr-test-{uuid.uuid4().hex}"
         self.sim_network = canopen.Network(can.Bus(interface="virtual", channel=channel))
         self.sim_network.connect()
-        self.sim = DriveSimulator(device, self.sim_network)
+        task = "none" if patient is None else "motomed"
+        self.sim = DriveSimulator(device, self.sim_network, patient=patient, task=task)
         self.sim.start()
         self.robot_network = canopen.Network(can.Bus(interface="virtual", channel=channel))
         self.robot_network.connect()
@@ -389,3 +392,23 @@ def test_the_canopen_section_is_validated(tmp_path: Path) -> None:
     path.write_text(text.replace('driver = "canopen"', 'driver = "sim"'), encoding="utf-8")
     with pytest.raises(DeviceError, match=r"\[canopen\] section is only for driver canopen"):
         load_device(path)
+
+
+async def test_the_patient_pedals_once_the_drives_run_and_the_pedal_is_on_its_path(
+    device: DeviceConfig,
+) -> None:
+    patient = VirtualPatient(seed=1)
+    rig = Rig(device, patient)
+    try:
+        await rig.robot.connect()
+        await rig.robot.enable()
+        # At the circle's centre (the rest position, on the circle's axis) it waits.
+        await rig.tick(20)
+        assert not patient.in_task
+        with rig.sim._lock:
+            rig.sim.robot.place(DEFAULT_CIRCLE.point_at(0.25))
+        await rig.until(lambda s: patient.in_task)
+        await rig.robot.disable()
+        await rig.until(lambda s: not patient.in_task)
+    finally:
+        rig.close()
