@@ -98,6 +98,9 @@ ON_PATH_MM: Final = 5.0
 """The virtual patient starts pedalling once the pedal is this close to its path, mm."""
 
 _T = TypeVar("_T")
+_U16: Final = struct.Struct("<H")
+_I16: Final = struct.Struct("<h")
+_I32: Final = struct.Struct("<i")
 
 
 def _now(coroutine: Coroutine[Any, Any, _T]) -> _T:
@@ -253,6 +256,7 @@ class DriveSimulator:
         self._thread: threading.Thread | None = None
         self.syncs = 0
         self.skipped_syncs = 0
+        self._layouts: dict[int, list[tuple[int, tuple[tuple[int, int], ...]]]] = {}
         """SYNCs not answered because they arrived too late to be worth answering."""
         rng = random.Random(seed)
         self.drives: list[SimDrive] = []
@@ -390,6 +394,7 @@ class DriveSimulator:
                 for drive in self.drives:
                     if drive.node is node:
                         self._nmt_changed(drive)
+                self._layouts.pop(int(node.id or 0), None)
                 if node.nmt.state == "OPERATIONAL":
                     read_pdos(node.tpdo)
                     if node is not self.force_node:
@@ -465,13 +470,41 @@ class DriveSimulator:
                 self._transmit(node)
 
     def _transmit(self, node: canopen.LocalNode) -> None:
+        layout = self._layouts.get(int(node.id or 0))
+        if layout is None:
+            layout = self._layouts[int(node.id or 0)] = self._tpdo_layout(node)
+        drive = next((d for d in self.drives if d.node is node), None)
+        for cob_id, entries in layout:
+            payload = b"".join(self._value(node, drive, index, sub) for index, sub in entries)
+            self.network.send_message(cob_id, payload)
+
+    @staticmethod
+    def _tpdo_layout(node: canopen.LocalNode) -> list[tuple[int, tuple[tuple[int, int], ...]]]:
+        """The synchronous TPDOs as the master configured them: (COB-ID, mapped objects)."""
+        layout = []
         for pdo in pdo_maps(node.tpdo).values():
             if not pdo.enabled or pdo.cob_id is None or pdo.trans_type is None:
                 continue
-            if not 1 <= pdo.trans_type <= 240:
-                continue
-            payload = b"".join(node.get_data(v.index, v.subindex) for v in pdo.map)
-            self.network.send_message(pdo.cob_id, payload)
+            if 1 <= pdo.trans_type <= 240:
+                layout.append((pdo.cob_id, tuple((v.index, v.subindex) for v in pdo.map)))
+        return layout
+
+    def _value(self, node: canopen.LocalNode, drive: SimDrive | None, index: int,
+               subindex: int) -> bytes:  # fmt: skip
+        """A mapped object's bytes: the process values packed directly (this runs 500 times a
+        second per PDO), anything else through the object dictionary."""
+        if drive is not None:
+            if index == 0x6041:
+                return _U16.pack(drive.statusword())
+            if index == 0x6064:
+                return _I32.pack(drive.position_counts)
+            if index == 0x606C:
+                return _I32.pack(drive.velocity_counts_s)
+            if index == 0x2400 and subindex == 1:
+                return _I16.pack(drive.analogue)
+        elif index == 0x7130 and subindex == 1:
+            return _I16.pack(self._analogue_counts())
+        return node.get_data(index, subindex)
 
     # -- object dictionary callbacks -----------------------------------------------------------
 

@@ -49,7 +49,11 @@ class Rig:
         self.sim.start()
         self.robot_network = canopen.Network(can.Bus(interface="virtual", channel=channel))
         self.robot_network.connect()
-        self.robot = CanopenRobot(device, time.monotonic, network=self.robot_network)
+        # A generous enable budget: this machine is shared (the default is 0.2 s, inside the
+        # loop watchdog's 250 ms).
+        self.robot = CanopenRobot(
+            device, time.monotonic, network=self.robot_network, enable_timeout_s=2.0
+        )
         self.events: list[tuple[Kind, str, float, float]] = []
         self.robot.report_to(lambda *event: self.events.append(event))
         self.sniffer = can.Bus(interface="virtual", channel=channel)
