@@ -10,7 +10,7 @@ silently ignored)::
     schema = 1                 # device-file format
     name = "..."               # robot name
     version = "..."            # revision of this robot's configuration
-    driver = "sim" | "modbus"
+    driver = "sim" | "modbus" | "canopen"
     enforce_deadlines = true   # optional: a missed-deadline streak faults (default: modbus
                                # robots fault, the simulator records a timing warning)
 
@@ -19,6 +19,8 @@ silently ignored)::
     [driver_options]           # driver-specific scalars (may be empty)
     [seat]                     # optional: the patient's seat (Seat fields, mm), from which
                                # controller.leg places a seated patient's hip by default
+    [canopen]                  # driver = "canopen" only: bus, nodes, EDS files, scaling
+                               # (controller.robot.canopen_config)
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from types import MappingProxyType
 from typing import Final, Literal, get_args
 
 from controller.kinematics import Geometry, KinematicsError
+from controller.robot.canopen_config import CanopenConfig, CanopenConfigError, parse_canopen
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +45,7 @@ DEVICE_SCHEMA: Final = 1
 DEVICES_DIR: Final = Path(__file__).resolve().parent / "devices"
 DEFAULT_DEVICE_PATH: Final = DEVICES_DIR / "helrr-sim.toml"
 
-DriverName = Literal["sim", "modbus"]
+DriverName = Literal["sim", "modbus", "canopen"]
 DriverOption = str | int | float | bool
 """A driver option value: a TOML scalar (nested tables and arrays are not accepted)."""
 
@@ -138,6 +141,9 @@ class DeviceConfig:
     """Real-time enforcement asked by the device file; None: the driver's default."""
     seat: Seat | None = None
     """The patient's seat, if the device file describes one (the default hip position)."""
+    canopen: CanopenConfig | None = None
+    """The ``[canopen]`` section: required in a device file for driver "canopen" (not in a
+    robot's device report, which carries geometry and limits only), refused for the others."""
 
     @property
     def deadlines_enforced(self) -> bool:
@@ -165,6 +171,8 @@ class DeviceConfig:
                 )
             options[str(key)] = value
         object.__setattr__(self, "driver_options", MappingProxyType(options))
+        if self.canopen is not None and self.driver != "canopen":
+            raise DeviceError(f"a [canopen] section is only for driver canopen, not {self.driver}")
         usable_mm = self.geometry.stroke_max_mm - self.geometry.stroke_min_mm
         if 2.0 * self.limits.stroke_margin_mm >= usable_mm:
             raise DeviceError(
@@ -226,21 +234,33 @@ def _driver_name(value: str) -> DriverName:
         return "sim"
     if value == "modbus":
         return "modbus"
+    if value == "canopen":
+        return "canopen"
     raise DeviceError(f"driver must be one of {', '.join(get_args(DriverName))}, got {value!r}")
 
 
 _TOP_LEVEL: Final = frozenset(
     {"schema", "name", "version", "driver", "enforce_deadlines", "geometry", "limits"}
-    | {"driver_options", "seat"}
+    | {"driver_options", "seat", "canopen"}
 )
 
 
-def parse_device(data: Mapping[str, object], source: str = "device file") -> DeviceConfig:
+def parse_device(
+    data: Mapping[str, object],
+    source: str = "device file",
+    directory: Path | None = None,
+    *,
+    report: bool = False,
+) -> DeviceConfig:
     """Build a DeviceConfig from parsed TOML data.
 
     Args:
         data: the document as ``tomllib`` returns it.
         source: how to name the document in error messages (usually its path).
+        directory: the device file's folder (a ``[canopen]`` section's EDS files are looked
+            up there first).
+        report: the document is a robot's device report (the link's ``hello``), which has no
+            driver sections: a CANopen robot's is accepted without its ``[canopen]``.
 
     Returns:
         the validated, frozen configuration.
@@ -273,6 +293,15 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
     if data.get("seat") is not None:  # a JSON report may carry null
         seat_names = tuple(field.name for field in fields(Seat))
         seat_values = _numbers(_section(data, "seat", source), seat_names, "seat", source)
+    canopen_table = data.get("canopen")
+    if canopen_table is not None and not isinstance(canopen_table, dict):
+        raise DeviceError(f"{source}: canopen must be a table, got {canopen_table!r}")
+    try:
+        canopen = None if canopen_table is None else parse_canopen(canopen_table, directory)
+    except CanopenConfigError as exc:
+        raise DeviceError(f"{source}: {exc}") from exc
+    if driver == "canopen" and canopen is None and not report:
+        raise DeviceError(f"{source}: a [canopen] section is required for driver canopen")
     try:
         geometry = Geometry(**geometry_values)
         limits = HardLimits(**limit_values)
@@ -285,6 +314,7 @@ def parse_device(data: Mapping[str, object], source: str = "device file") -> Dev
             driver_options=options,
             enforce_deadlines=enforce,
             seat=None if seat_values is None else Seat(**seat_values),
+            canopen=canopen,
         )
     except KinematicsError as exc:
         raise DeviceError(f"{source}: {exc}") from exc
@@ -315,7 +345,7 @@ def load_device(path: str | Path) -> DeviceConfig:
         raise DeviceError(f"device file {file} cannot be read: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise DeviceError(f"device file {file} is not valid TOML: {exc}") from exc
-    device = parse_device(data, str(file))
+    device = parse_device(data, str(file), file.resolve().parent)
     logger.debug("loaded device %s version %s from %s", device.name, device.version, file)
     return device
 

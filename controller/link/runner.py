@@ -51,6 +51,7 @@ from controller.link.client import Backoff, LinkClient, link_url
 from controller.link.journal import Journal
 from controller.loop import ControlLoop, LoopEvent, PhaseChanged, SessionSummary, StateChanged
 from controller.realtime import TickGc, prepare_realtime
+from controller.robot.base import RobotError
 from controller.robot.factory import make_robot
 from controller.robot.fault_socket import FaultSocket
 from controller.robot.patient import VirtualPatient
@@ -163,7 +164,7 @@ class ControllerApp:
         self.patient = VirtualPatient(seed=options.seed) if simulated else None
         self._phase: Phase | None = None
         self.robot = make_robot(self.device, self.clock.now, patient=self.patient,
-                                seed=options.seed)  # fmt: skip
+                                seed=options.seed, period_s=options.period_s)  # fmt: skip
         if isinstance(self.robot, SimRobot):
             # The patient needs the pedal on a path; the simulator starts at the circle's centre.
             self.robot.place(DEFAULT_CIRCLE.point_at(0.0))
@@ -179,6 +180,12 @@ class ControllerApp:
                                 safety=options.idle_safety,
                                 watchdog_timeout_s=options.watchdog_s,
                                 arm_after_ticks=options.arm_after_ticks)  # fmt: skip
+        report_to = getattr(self.robot, "report_to", None)
+        if report_to is not None:
+            # A fieldbus driver's own detections (EMCY, heartbeat loss) become safety events.
+            loop = self.loop
+            report_to(lambda kind, message, value, threshold: loop.report(
+                kind, message, value=value, threshold=threshold))  # fmt: skip
         self.journal = Journal(options.data_dir / "journal")
         self.view: ViewProcess | None = None
         self.client: LinkClient | None = None
@@ -190,6 +197,18 @@ class ControllerApp:
         self._stop_reason = "stop requested"
 
     # --- lifecycle ----------------------------------------------------------------------------
+
+    async def _connect_robot(self) -> None:
+        """A fieldbus driver's start-up (CANopen's SDO configuration) before the first tick, so
+        that the loop does not take it for a robot that does not answer; a failure is logged and
+        left to the loop, whose reads retry it."""
+        connect = getattr(self.robot, "connect", None)
+        if connect is None:
+            return
+        try:
+            await connect()
+        except RobotError as exc:
+            logger.error("robot start-up failed (the loop retries): %s", exc)
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Ask ``run`` to shut down (safe from a signal handler on the event loop)."""
@@ -238,6 +257,7 @@ class ControllerApp:
 
         if self.fault_socket is not None:
             await self.fault_socket.start()
+        await self._connect_robot()
         tasks = [
             asyncio.create_task(self.loop.run(), name="helrr-control-loop"),
             asyncio.create_task(self.client.run(), name="helrr-link"),

@@ -240,8 +240,13 @@ def test_stroke_margin_must_leave_a_usable_stroke(tmp_path: Path) -> None:
 
 def test_unknown_driver(tmp_path: Path) -> None:
     data = sim_data()
-    data["driver"] = "canopen"
-    with pytest.raises(DeviceError, match="driver must be one of sim, modbus, got 'canopen'"):
+    data["driver"] = "ethercat"
+    with pytest.raises(
+        DeviceError, match="driver must be one of sim, modbus, canopen, got 'ethercat'"
+    ):
+        load_device(write(tmp_path, dump(data)))
+    data["driver"] = "canopen"  # a known driver without its [canopen] section
+    with pytest.raises(DeviceError, match=r"a \[canopen\] section is required"):
         load_device(write(tmp_path, dump(data)))
 
 
@@ -278,6 +283,7 @@ def test_device_error_is_a_value_error() -> None:
         "driver_options",
         "enforce_deadlines",
         "seat",
+        "canopen",
     }
 
 
@@ -373,3 +379,13 @@ def test_braking_fits_between_the_paths_and_the_stroke_margin() -> None:
 
 def test_force_cap_is_below_sensor_saturation() -> None:
     assert load_default_device().limits.max_mcf_n < 300.0
+
+
+def test_a_canopen_robots_device_report_needs_no_canopen_section() -> None:
+    # What the backend rebuilds from the link's hello: geometry and limits, no driver sections.
+    report = load_device(DEVICES_DIR / "helrr-canopen.toml").to_dict()
+    assert report["driver"] == "canopen" and "canopen" not in report
+    device = parse_device(report, source="hello.device", report=True)
+    assert device.driver == "canopen" and device.canopen is None
+    with pytest.raises(DeviceError, match=r"hello.device: a \[canopen\] section is required"):
+        parse_device(report, source="hello.device")
