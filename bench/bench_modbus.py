@@ -1,4 +1,10 @@
-"""Round-trip latency of one control cycle over Modbus TCP: ``read()`` then ``command()``.
+"""Modbus TCP: the cost of one control cycle (``read()`` then ``command()``), and a whole
+session through the driver at the control rate with the default safety thresholds.
+
+The driver is pipelined (``controller.robot.modbus``): ``read()`` takes the answer to the read
+the previous call sent and ``command()`` does not wait for its answer, so a cycle costs CPU
+time, not a round trip; back to back, each ``read()`` waits for the answer of the read sent by
+the cycle before (one round trip per cycle, overlapped with the command's).
 
 Starts the device simulator (``python -m controller.robot.device_sim``) in its own process on a
 free loopback port, unless ``--port`` names a device that is already running, then times N
@@ -8,7 +14,13 @@ go, and again paced at the control period. Prints percentiles in µs, and the CP
 processes spend per cycle (a figure that, unlike the latencies, does not depend much on what
 else the machine is doing).
 
+``--session S`` instead runs a MOTomed session of S seconds through ``ControlLoop`` on the
+controller's clock (``RealClock``, real-time set-up where granted) at ``--period-ms`` with the
+default safety thresholds, against the simulator's patient, and prints how it ended, tick
+lateness and state age percentiles, overruns, reads that had to wait, late answers.
+
     .venv/bin/python bench/bench_modbus.py [--cycles N] [--period-ms T] [--host H --port P]
+    .venv/bin/python bench/bench_modbus.py --session 20 [--period-ms 2] [--no-realtime]
 """
 
 from __future__ import annotations
@@ -21,17 +33,24 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+from controller.clock import RealClock
 from controller.device import load_default_device
+from controller.kinematics import Vec3
+from controller.loop import ControlLoop, run_session
+from controller.realtime import TickGc, prepare_realtime
+from controller.robot.base import RobotState
 from controller.robot.modbus import ModbusRobot
+from controller.session import SessionSpec
 
 
-def start_simulator(directory: Path) -> tuple[subprocess.Popen[bytes], int]:
+def start_simulator(directory: Path, *extra: str) -> tuple[subprocess.Popen[bytes], int]:
     port_file = directory / "port"
     process = subprocess.Popen(
         [sys.executable, "-m", "controller.robot.device_sim", "--port", "0",
-         "--port-file", str(port_file)],
+         "--port-file", str(port_file), *extra],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -125,13 +144,108 @@ async def measure(
     await robot.close()
 
 
+class StampedRobot:
+    """The driver, noting for each tick how late it started on the loop's grid and how old the
+    state it read was (s)."""
+
+    def __init__(self, robot: ModbusRobot, now: Callable[[], float]) -> None:
+        self.robot = robot
+        self.now = now
+        self.loop: ControlLoop | None = None
+        self.late_s: list[float] = []
+        self.age_s: list[float] = []
+
+    async def read(self) -> RobotState:
+        start_s = self.now()
+        loop = self.loop
+        if loop is not None:
+            self.late_s.append(start_s - loop.deadline_s(loop.tick))
+        state = await self.robot.read()
+        self.age_s.append(self.now() - state.timestamp_s)
+        return state
+
+    async def command(self, velocities_mm_s: Vec3) -> None:
+        await self.robot.command(velocities_mm_s)
+
+    async def enable(self) -> None:
+        await self.robot.enable()
+
+    async def disable(self) -> None:
+        await self.robot.disable()
+
+    async def estop(self) -> None:
+        await self.robot.estop()
+
+    def emergency_halt(self) -> None:
+        self.robot.emergency_halt()
+
+
+async def run_session_bench(port: int, period_s: float, duration_s: float, realtime: bool) -> None:
+    """A MOTomed session of ``duration_s`` through the driver at ``period_s`` with the default
+    safety thresholds, on the controller's clock and real-time set-up."""
+    device = load_default_device()
+    tick_gc = TickGc() if realtime else None
+    clock = RealClock(between_ticks=tick_gc)
+    report = prepare_realtime(fifo=realtime, lock=realtime, tick_gc=tick_gc)
+    print(f"real-time set-up: {report}")
+    driver = ModbusRobot(device, "127.0.0.1", port, timeout_s=0.02, now=clock.now)
+    robot = StampedRobot(driver, clock.now)
+    loop = ControlLoop(robot, device, clock, period_s=period_s, watchdog_timeout_s=0.5)
+    robot.loop = loop
+    spec = SessionSpec.model_validate(
+        {"session_id": "bench-modbus", "mode": "motomed", "duration_s": duration_s,
+         "period_s": period_s}
+    )  # fmt: skip
+    print(f"load average before: {Path('/proc/loadavg').read_text(encoding='utf-8').strip()}")
+    try:
+        summary = await run_session(loop, spec, max_s=duration_s + 30.0)
+    except TimeoutError as exc:
+        print(f"session did not finish: {exc}; state {loop.state}")
+        for event in loop.events.drain():
+            print(f"  {event}")
+        return
+    finally:
+        await driver.close()
+    print(f"load average after:  {Path('/proc/loadavg').read_text(encoding='utf-8').strip()}")
+    ticks = len(robot.late_s)
+    print(f"session at {1 / period_s:g} Hz, default thresholds, {ticks} ticks:")
+    print(
+        f"  ended: {summary.final_state} ({summary.reason}); safety events {summary.safety_events}"
+    )
+    print(f"  tick lateness    {percentiles(robot.late_s)}")
+    print(f"  state age        {percentiles(robot.age_s)}")
+    print(
+        f"  overruns (ticks a whole period late): {loop.overruns}; comm errors {loop.comm_errors}"
+    )
+    waited = driver.reads_waited
+    print(f"  reads that waited for their answer: {waited} ({100 * waited / max(ticks, 1):.2f} %)")
+    print(
+        f"  mean speed {summary.mean_speed_mm_s:.1f} mm/s, RMS error {summary.rms_error_mm:.2f} mm"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=2000)
     parser.add_argument("--period-ms", type=float, default=2.0)
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, help="an already running device (default: start one)")
+    parser.add_argument("--session", type=float, metavar="S", help="run an S-second session")
+    parser.add_argument("--no-realtime", action="store_true", help="session: no real-time set-up")
     args = parser.parse_args()
+    if args.session is not None:
+        with tempfile.TemporaryDirectory() as directory:
+            process, port = start_simulator(Path(directory), "--task", "motomed")
+            try:
+                asyncio.run(
+                    run_session_bench(
+                        port, args.period_ms / 1e3, args.session, not args.no_realtime
+                    )
+                )
+            finally:
+                process.terminate()
+                process.wait(timeout=10.0)
+        return
     if args.port is not None:
         asyncio.run(measure(args.host, args.port, args.cycles, args.period_ms / 1e3))
         return

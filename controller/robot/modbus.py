@@ -1,12 +1,12 @@
 """The real robot over Modbus TCP: a ``Robot`` that speaks the register map of ``registers``.
 
-``ModbusRobot`` implements the Robot protocol (``controller.robot.base``) with pymodbus's async
-TCP client. Every command is built by a pure ``encode_*`` function of
-``controller.robot.registers`` and sent by a thin coroutine here; the device simulator
-(``python -m controller.robot.device_sim``) serves the same map, so the driver is tested
-against it exactly as it would run against the robot. The factory picks this driver when the
-device file says ``driver = "modbus"``; its ``[driver_options]`` are read by
-:meth:`ModbusRobot.from_device`::
+``ModbusRobot`` implements the Robot protocol (``controller.robot.base``) over a pipelined
+Modbus TCP connection of its own (``controller.robot.modbus_link``, frames built by the pure
+``controller.robot.mbap``). Every command is built by a pure ``encode_*`` function of
+``controller.robot.registers``; the device simulator (``python -m controller.robot.device_sim``)
+serves the same map, so the driver is tested against it exactly as it would run against the
+robot. The factory picks this driver when the device file says ``driver = "modbus"``; its
+``[driver_options]`` are read by :meth:`ModbusRobot.from_device`::
 
     host = "192.168.10.20"   # the drive controller's address (required)
     port = 502               # TCP port
@@ -14,10 +14,16 @@ device file says ``driver = "modbus"``; its ``[driver_options]`` are read by
     timeout_s = 0.02         # per request, s; also the connect timeout
     watchdog_ms = 50         # heartbeat watchdog the device enforces, ms (5..1000)
 
-Per tick the control loop calls ``read()`` (one read of the 30-word input block, code 04) and
-``command(v)`` (one write of the 7-word command block with a fresh heartbeat, code 16). The
-loop's watchdog thread may call ``emergency_halt()``, which latches an e-stop over a blocking
-socket of its own, without the event loop.
+Per tick the control loop calls ``read()`` and ``command(v)``, and neither waits a round trip:
+``read()`` returns the newest answer to the state reads (function 04, 30 words) that earlier
+ticks left in flight, which arrived while the loop slept, and sends the read for the next tick;
+``command(v)`` sends the 7-word command block with a fresh heartbeat (function 16) and returns.
+Answers are matched to their requests by MBAP transaction id and checked as they arrive; a
+command answered with an error, or not answered within ``timeout_s``, is raised by the next
+``read()``/``command()`` and shows as ``COMM_FAULT`` in the next state. Each state read records
+the heartbeat of the last command sent before it, which the device (answering in order) must
+echo. The loop's watchdog thread may call ``emergency_halt()``, which latches an e-stop over a
+blocking socket of its own, without the event loop.
 
 Errors::
 
@@ -28,12 +34,11 @@ Errors::
     ├── DriveFault       enable() while a drive fault is active or the e-stop circuit is open
     └── CommandRejected  a non-finite or unencodable velocity (the driver brakes instead)
 
-pymodbus's own exceptions never leave this module; they are re-raised ``from`` the original.
-
 Reconnect behaviour: the connection is opened lazily by the first call (or by ``connect()``).
-The driver never retries a request: a request that fails raises at once, so the safety
-supervisor decides what happens, and the connection is dropped (a late answer could otherwise be
-taken for the answer to the next request). The next call reconnects, at most once every
+The driver never retries a request: a request that fails raises, so the safety supervisor
+decides what happens. A missing answer drops the connection (the device may have restarted);
+an answer that comes after its request was given up is recognised by its transaction id and
+discarded, never taken for another. The next call reconnects, at most once every
 ``reconnect_interval_s``; calls in between fail fast with ``CommTimeout`` instead of blocking the
 loop. Each (re)connection writes the watchdog timeout and checks the register-map version. The
 device zeroes its outputs and disables the drives when the heartbeat stops for more than
@@ -54,16 +59,21 @@ import math
 import socket
 import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections import deque
+from collections.abc import Callable
 from typing import Final
-
-from pymodbus.client import AsyncModbusTcpClient
-from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
-from pymodbus.pdu import ModbusPDU
 
 from controller.device import DeviceConfig, DeviceError
 from controller.kinematics import Vec3
 from controller.robot.base import CommandRejected, CommTimeout, DriveFault, RobotFlags, RobotState
+from controller.robot.mbap import (
+    Expected,
+    Reply,
+    encode_read_input_registers,
+    encode_write_register,
+    encode_write_registers,
+)
+from controller.robot.modbus_link import Exchange, ModbusLink
 from controller.robot.registers import (
     COMMAND_ADDRESS,
     DRIVE_FAULT_BITS,
@@ -95,18 +105,13 @@ DEFAULT_TIMEOUT_S: Final = 0.02
 DEFAULT_RECONNECT_INTERVAL_S: Final = 0.5
 DEFAULT_ENABLE_TIMEOUT_S: Final = 0.5
 ENABLE_POLL_S: Final = 0.005
+READS_IN_FLIGHT: Final = 2
+"""State reads ``read()`` keeps in flight: one per tick while answers come within a period,
+two when one takes up to two periods."""
 MAX_CLOCK_DRIFT: Final = 1e-3
 """Largest rate (s/s) at which the device clock may lag the controller clock (1000 ppm)."""
 
 _OPTION_KEYS: Final = frozenset({"host", "port", "unit_id", "timeout_s", "watchdog_ms"})
-
-_MODBUS_EXCEPTIONS: Final = {
-    1: "illegal function",
-    2: "illegal data address",
-    3: "illegal data value",
-    4: "device failure",
-    6: "device busy",
-}
 
 
 def _receive(sock: socket.socket, count: int) -> bytes:
@@ -227,7 +232,9 @@ class ModbusRobot:
         self._now = now
         self._reconnect_interval_s = reconnect_interval_s
         self._enable_timeout_s = enable_timeout_s
-        self._client: AsyncModbusTcpClient | None = None
+        self._link: ModbusLink | None = None
+        self._reads: deque[Exchange] = deque()
+        self._latest: RobotState | None = None
         self._next_connect_s = -math.inf
         self._heartbeat = 0
         self._expected_echo: int | None = None
@@ -237,6 +244,8 @@ class ModbusRobot:
         self._last_force_counter: int | None = None
         self._last_force_timestamp_s = -math.inf
         self.last_device_state: DeviceState | None = None
+        self.reads_waited = 0
+        """Calls of ``read()`` whose pipelined answer had not arrived yet (so they waited)."""
         """The last state block read, in device units (for diagnostics and tests)."""
         self._halt_lock = threading.Lock()
         self._halt_transaction = 0
@@ -284,7 +293,12 @@ class ModbusRobot:
 
     @property
     def connected(self) -> bool:
-        return self._client is not None and self._client.connected
+        return self._link is not None and self._link.connected
+
+    @property
+    def late_answers(self) -> int:
+        """Answers that came after their request was given up, on the current connection."""
+        return 0 if self._link is None else self._link.late_answers
 
     @property
     def heartbeat(self) -> int:
@@ -311,21 +325,76 @@ class ModbusRobot:
         await self.close()
 
     async def read(self) -> RobotState:
-        """Read the state block (one request). Output: the state in mm, mm/s, N and seconds on
-        ``now``. Raises ``CommTimeout`` or ``DriverError``."""
-        state, _ = await self._read()
+        """The newest state the device has answered with; never waits a round trip.
+
+        Each call collects the state reads that have been answered since the previous call
+        (they arrived while the caller slept or planned; each is checked, and the newest one is
+        returned), then sends the read for the next call, keeping at most
+        ``READS_IN_FLIGHT`` in flight. When no new answer has arrived, the previous state is
+        returned again with its own timestamps, so the supervisor sees its age grow. The
+        first call after connecting, or after ``disable``/``estop``, waits for its answer.
+        Output: the state in mm, mm/s, N and seconds on ``now``, stamped with the time the
+        device sampled it. Raises ``CommTimeout`` (a read unanswered for ``timeout_s``) or
+        ``DriverError``, also for a velocity command whose answer failed or did not come in time.
+        """
+        link = await self._ensure_connected()
+        self._collect_failures(link)
+        reads = self._reads
+        if self._latest is None and not reads:
+            reads.append(self._send_read(link))
+        newest: RobotState | None = None
+        while reads and reads[0].done.is_set():
+            newest, _ = await self._state_of(link, reads.popleft())
+        if newest is None and reads and (self._latest is None or link.overdue(reads[0])):
+            if not reads[0].done.is_set():
+                self.reads_waited += 1
+            newest, _ = await self._state_of(link, reads.popleft())
+        if newest is not None:
+            self._latest = newest
+        if len(reads) < READS_IN_FLIGHT and link.connected:
+            reads.append(self._send_read(link))
+        assert self._latest is not None
+        return self._latest
+
+    async def read_fresh(self) -> RobotState:
+        """The state as of this call: sends a read and waits for its answer (one round trip).
+
+        For commissioning and diagnostics, not for the control loop's ticks. Raises
+        ``CommTimeout`` or ``DriverError``.
+        """
+        state, _ = await self._fresh_read()
         return state
 
-    async def _read(self) -> tuple[RobotState, DeviceState]:
-        response = await self._request(
+    def _send_read(self, link: ModbusLink) -> Exchange:
+        unit = self.unit_id
+        return link.send(
             "read state",
-            lambda client: client.read_input_registers(
-                STATE_ADDRESS, count=STATE_COUNT, device_id=self.unit_id
-            ),
+            lambda tid: encode_read_input_registers(tid, unit, STATE_ADDRESS, STATE_COUNT),
+            echo=self._expected_echo,
         )
-        received_s = self._now()
+
+    async def _fresh_read(self) -> tuple[RobotState, DeviceState]:
+        link = await self._ensure_connected()
+        self._collect_failures(link)
+        self._reads.clear()
+        state, device_state = await self._state_of(link, self._send_read(link))
+        self._latest = state
+        return state, device_state
+
+    async def _state_of(
+        self, link: ModbusLink, exchange: Exchange
+    ) -> tuple[RobotState, DeviceState]:
         try:
-            device_state = decode_state(response.registers)
+            reply = await link.wait(exchange)
+        except CommTimeout:
+            self._fail()
+            raise
+        except DriverError:
+            self._failed_since_read = True
+            raise
+        received_s = exchange.received_s
+        try:
+            device_state = decode_state(reply.registers)
         except DriverError:
             self._failed_since_read = True
             raise
@@ -343,10 +412,10 @@ class ModbusRobot:
             flags |= RobotFlags.COMM_FAULT
             self._failed_since_read = False
         echo = device_state.heartbeat_echo
-        if self._expected_echo is not None and echo != self._expected_echo:
-            # Another master writes to the device, or it lost our last command.
+        if exchange.echo is not None and echo != exchange.echo:
+            # Another master writes to the device, or it lost a command sent before this read.
             logger.warning(
-                "%s echoes heartbeat %d, %d was sent", self.endpoint, echo, self._expected_echo
+                "%s echoes heartbeat %d, %d was sent", self.endpoint, echo, exchange.echo
             )
             flags |= RobotFlags.COMM_FAULT
         if self._clock.restarts != self._clock_restarts:
@@ -363,23 +432,42 @@ class ModbusRobot:
         )
         return state, device_state
 
-    async def command(self, velocities_mm_s: Vec3) -> None:
-        """Send actuator velocity set-points (mm/s) with the next heartbeat (one request).
+    def _collect_failures(self, link: ModbusLink) -> None:
+        """Raise what went wrong with the commands sent without waiting: a missing answer is a
+        ``CommTimeout`` (and the connection is dropped), an error answer a ``DriverError``."""
+        failures = link.take_failures()
+        if not failures:
+            return
+        self._failed_since_read = True
+        for failure in failures:
+            logger.error("%s", failure)
+        timeouts = [failure for failure in failures if isinstance(failure, CommTimeout)]
+        if timeouts:
+            self._fail()
+            raise timeouts[0]
+        raise failures[0]
 
-        Raises ``CommandRejected`` for a non-finite or unencodable velocity, after commanding
-        zero; ``CommTimeout`` or ``DriverError`` when the write fails.
+    async def command(self, velocities_mm_s: Vec3) -> None:
+        """Send actuator velocity set-points (mm/s) with the next heartbeat, without waiting.
+
+        The write's answer is checked when it arrives; a failure is raised by the next call of
+        ``read`` or ``command``. Raises ``CommandRejected`` for a non-finite or unencodable
+        velocity, after sending zero; ``CommTimeout`` when not connected or an earlier write's
+        answer is missing; ``DriverError`` when an earlier write was answered with an error.
         """
+        link = await self._ensure_connected()
+        self._collect_failures(link)
         self._heartbeat = next_heartbeat(self._heartbeat)
         try:
             words = encode_velocity_command(velocities_mm_s, self._heartbeat)
         except DriverError as exc:
             logger.error("velocity command %s rejected, braking: %s", velocities_mm_s, exc)
             try:
-                await self._send_command(encode_velocity_command((0.0, 0.0, 0.0), self._heartbeat))
+                self._send_command(link, encode_velocity_command((0.0, 0.0, 0.0), self._heartbeat))
             except (CommTimeout, DriverError) as brake_exc:
                 logger.error("zero command after a rejected one failed: %s", brake_exc)
             raise CommandRejected(f"velocity command rejected: {exc}") from exc
-        await self._send_command(words)
+        self._send_command(link, words)
 
     async def enable(self) -> None:
         """Reset latched faults and power the drives at zero velocity; wait until enabled.
@@ -390,7 +478,7 @@ class ModbusRobot:
         await self._write_control(ControlBits.FAULT_RESET | ControlBits.ENABLE, "enable")
         deadline_s = time.monotonic() + self._enable_timeout_s
         while True:
-            _, state = await self._read()
+            _, state = await self._fresh_read()
             faulted = [
                 str(number)
                 for number, bit in enumerate(DRIVE_FAULT_BITS, start=1)
@@ -423,13 +511,8 @@ class ModbusRobot:
         not be confirmed, and then the device's heartbeat watchdog still stops the drives
         within ``watchdog_ms`` (the hardwired stop circuit does not depend on this link).
         """
-        word = encode_control(ControlBits.ESTOP)
-        client = await self._ensure_connected(urgent=True)
-        await self._transact(
-            client,
-            "estop",
-            lambda c: c.write_register(HoldingRegister.CONTROL, word, device_id=self.unit_id),
-        )
+        link = await self._ensure_connected(urgent=True)
+        await self._control_on(link, ControlBits.ESTOP, "estop")
         logger.warning("%s e-stop sent", self.endpoint)
 
     def emergency_halt(self) -> None:
@@ -464,65 +547,48 @@ class ModbusRobot:
         check_write_register_reply(frame, reply)
         logger.warning("%s emergency halt: e-stop latched", self.endpoint)
 
-    async def _send_command(self, words: list[int]) -> None:
-        await self._request(
+    def _send_command(self, link: ModbusLink, words: list[int]) -> None:
+        unit = self.unit_id
+        link.send(
             "velocity command",
-            lambda client: client.write_registers(COMMAND_ADDRESS, words, device_id=self.unit_id),
+            lambda tid: encode_write_registers(tid, unit, COMMAND_ADDRESS, words),
+            watched=False,
         )
         self._expected_echo = words[0]
 
     async def _write_control(self, bits: ControlBits, what: str) -> None:
+        link = await self._ensure_connected()
+        await self._control_on(link, bits, what)
+
+    async def _control_on(self, link: ModbusLink, bits: ControlBits, what: str) -> None:
+        # The reads in flight predate this change of state: the next read() waits for a new one.
+        self._reads.clear()
+        self._latest = None
         word = encode_control(bits)
-        await self._request(
+        await self._transact(
+            link,
             what,
-            lambda client: client.write_register(
-                HoldingRegister.CONTROL, word, device_id=self.unit_id
-            ),
+            lambda tid: encode_write_register(tid, self.unit_id, HoldingRegister.CONTROL, word),
         )
 
-    async def _request(
-        self, what: str, call: Callable[[AsyncModbusTcpClient], Awaitable[ModbusPDU]]
-    ) -> ModbusPDU:
-        client = await self._ensure_connected()
-        return await self._transact(client, what, call)
-
     async def _transact(
-        self,
-        client: AsyncModbusTcpClient,
-        what: str,
-        call: Callable[[AsyncModbusTcpClient], Awaitable[ModbusPDU]],
-    ) -> ModbusPDU:
+        self, link: ModbusLink, what: str, build: Callable[[int], tuple[bytes, Expected]]
+    ) -> Reply:
         try:
-            async with asyncio.timeout(self.timeout_s):
-                response = await call(client)
-        except asyncio.CancelledError:
-            # The answer may still arrive and would be taken for the next request's.
+            return await link.wait(link.send(what, build))
+        except CommTimeout:
             self._fail()
             raise
-        except TimeoutError as exc:
-            self._fail()
-            raise CommTimeout(
-                f"{what}: no answer from {self.endpoint} within {self.timeout_s * 1e3:g} ms"
-            ) from exc
-        except (ConnectionException, ModbusIOException) as exc:
-            self._fail()
-            raise CommTimeout(f"{what}: connection to {self.endpoint} failed: {exc}") from exc
-        except ModbusException as exc:
-            self._fail()
-            raise DriverError(f"{what}: {self.endpoint}: {exc}") from exc
-        if response.isError():
+        except DriverError:
             self._failed_since_read = True
-            code = int(getattr(response, "exception_code", 0))
-            raise DriverError(
-                f"{what}: {self.endpoint} answered Modbus exception {code} "
-                f"({_MODBUS_EXCEPTIONS.get(code, 'unknown')})"
-            )
-        return response
+            raise
 
-    async def _ensure_connected(self, *, urgent: bool = False) -> AsyncModbusTcpClient:
-        if self._client is not None and self._client.connected:
-            return self._client
-        self._drop()
+    async def _ensure_connected(self, *, urgent: bool = False) -> ModbusLink:
+        if self._link is not None and self._link.connected:
+            return self._link
+        if self._link is not None:
+            logger.error("%s: %s", self.endpoint, self._link.closed_by)
+            self._fail()
         now_s = time.monotonic()
         if now_s < self._next_connect_s and not urgent:
             raise CommTimeout(
@@ -530,50 +596,37 @@ class ModbusRobot:
                 f"{(self._next_connect_s - now_s) * 1e3:.0f} ms"
             )
         self._next_connect_s = now_s + self._reconnect_interval_s
-        client = AsyncModbusTcpClient(
-            self.host,
-            port=self.port,
-            timeout=self.timeout_s,
-            retries=0,
-            reconnect_delay=0,
-            name=f"helrr-{self.host}:{self.port}",
-        )
+        link = ModbusLink(self.endpoint, self.unit_id, self.timeout_s, self._now)
+        await link.open(self.host, self.port)
         try:
-            async with asyncio.timeout(self.timeout_s):
-                connected = await client.connect()
-        except (TimeoutError, OSError, ModbusException) as exc:
-            client.close()
-            raise CommTimeout(f"cannot connect to {self.endpoint}: {exc!r}") from exc
-        if not connected:
-            client.close()
-            raise CommTimeout(f"cannot connect to {self.endpoint}")
-        try:
-            await self._handshake(client)
+            await self._handshake(link)
         except BaseException:
-            client.close()
+            link.close()
             raise
-        self._client = client
+        self._link = link
         self._expected_echo = None
+        self._reads.clear()
+        self._latest = None
         self._next_connect_s = -math.inf
         logger.info("connected to %s", self.endpoint)
-        return client
+        return link
 
-    async def _handshake(self, client: AsyncModbusTcpClient) -> None:
-        await self._transact(
-            client,
-            "set watchdog",
-            lambda c: c.write_register(
-                HoldingRegister.WATCHDOG_MS, self._watchdog_word, device_id=self.unit_id
-            ),
+    async def _handshake(self, link: ModbusLink) -> None:
+        unit = self.unit_id
+        watchdog = self._watchdog_word
+        await link.wait(
+            link.send(
+                "set watchdog",
+                lambda tid: encode_write_register(tid, unit, HoldingRegister.WATCHDOG_MS, watchdog),
+            )
         )
-        response = await self._transact(
-            client,
-            "check register map",
-            lambda c: c.read_input_registers(
-                STATE_ADDRESS, count=STATE_COUNT, device_id=self.unit_id
-            ),
+        reply = await link.wait(
+            link.send(
+                "check register map",
+                lambda tid: encode_read_input_registers(tid, unit, STATE_ADDRESS, STATE_COUNT),
+            )
         )
-        state = decode_state(response.registers)
+        state = decode_state(reply.registers)
         if state.watchdog_ms != self._watchdog_word:
             raise DriverError(
                 f"{self.endpoint} runs a {state.watchdog_ms} ms watchdog, "
@@ -585,6 +638,8 @@ class ModbusRobot:
         self._drop()
 
     def _drop(self) -> None:
-        if self._client is not None:
-            self._client.close()
-            self._client = None
+        self._reads.clear()
+        self._latest = None
+        if self._link is not None:
+            self._link.close()
+            self._link = None

@@ -173,6 +173,16 @@ async def drive(robot: ModbusRobot, velocities_mm_s: Vec3, duration_s: float) ->
     return state
 
 
+async def read_until_it_fails(robot: ModbusRobot) -> None:
+    """Read every 5 ms, as a loop would, until ``read()`` raises (it returns the last state it
+    has while answers are missing, and raises once one is overdue)."""
+    deadline_s = time.monotonic() + 10 * TIMEOUT_S
+    while time.monotonic() < deadline_s:
+        await robot.read()
+        await asyncio.sleep(0.005)
+    raise AssertionError("read() kept answering")
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -418,7 +428,8 @@ async def test_enable_and_command_move_the_actuators_as_commanded(robot: ModbusR
     device_state = robot.last_device_state
     assert device_state is not None
     assert device_state.applied_mm_s == (20.0, 0.0, -10.0)
-    assert device_state.heartbeat_echo == robot.heartbeat
+    # The last read was sent one tick ago, before the last command: it echoes the one before.
+    assert device_state.heartbeat_echo == robot.heartbeat - 1
     assert state.timestamp_s > start.timestamp_s + 0.25
 
 
@@ -426,7 +437,7 @@ async def test_heartbeat_loss_zeroes_the_outputs(robot: ModbusRobot) -> None:
     await robot.enable()
     await drive(robot, (0.0, 0.0, 20.0), 0.1)
     await asyncio.sleep(3 * WATCHDOG_MS * 1e-3)  # no heartbeat for three watchdog periods
-    state = await robot.read()
+    state = await robot.read_fresh()
     assert state.flags & RobotFlags.COMM_FAULT
     assert not state.flags & RobotFlags.ENABLED
     device_state = robot.last_device_state
@@ -484,9 +495,9 @@ async def test_a_force_dropout_freezes_the_force_timestamp(
     robot: ModbusRobot, control: SimControl
 ) -> None:
     await control.inject(Injection(FaultKind.FORCE_DROPOUT))
-    first = await robot.read()
+    first = await robot.read_fresh()
     await asyncio.sleep(0.05)
-    later = await robot.read()
+    later = await robot.read_fresh()
     assert later.timestamp_s - first.timestamp_s > 0.04
     assert later.force_timestamp_s == first.force_timestamp_s
     assert later.mcf_n == first.mcf_n
@@ -512,7 +523,7 @@ async def test_a_non_finite_command_is_rejected_and_brakes(robot: ModbusRobot) -
     await drive(robot, (0.0, 0.0, 15.0), 0.05)
     with pytest.raises(CommandRejected, match="not a finite number"):
         await robot.command((0.0, 0.0, math.nan))
-    await robot.read()
+    await robot.read_fresh()
     device_state = robot.last_device_state
     assert device_state is not None and device_state.applied_mm_s == (0.0, 0.0, 0.0)
 
@@ -525,7 +536,7 @@ async def test_a_silent_device_times_out_and_the_driver_reconnects(
     await control.inject(Injection(FaultKind.COMM_TIMEOUT, duration_s=0.6))
     start = time.monotonic()
     with pytest.raises(CommTimeout, match="no answer"):
-        await robot.read()
+        await read_until_it_fails(robot)
     elapsed_s = time.monotonic() - start
     assert TIMEOUT_S * 0.9 < elapsed_s < TIMEOUT_S + 0.15
     assert not robot.connected
@@ -583,7 +594,7 @@ async def test_a_killed_simulator_is_a_comm_timeout_within_the_timeout(
     own_sim.process.wait(timeout=5.0)
     start = time.monotonic()
     with pytest.raises(CommTimeout):
-        await robot.read()
+        await read_until_it_fails(robot)  # as soon as the event loop sees the connection close
     assert time.monotonic() - start <= TIMEOUT_S + 0.05
     start = time.monotonic()
     with pytest.raises(CommTimeout):
@@ -596,12 +607,14 @@ async def test_a_frozen_simulator_is_a_comm_timeout_after_the_timeout(
     own_sim: SimProcess,
 ) -> None:
     robot = make_driver(own_sim.port)
-    await robot.read()
+    await robot.read_fresh()
     os.kill(own_sim.process.pid, signal.SIGSTOP)
     try:
         start = time.monotonic()
+        await robot.command((0.0, 0.0, 0.0))  # sent, not awaited: returns at once
+        assert time.monotonic() - start < TIMEOUT_S / 2
         with pytest.raises(CommTimeout, match="no answer"):
-            await robot.command((0.0, 0.0, 0.0))
+            await read_until_it_fails(robot)
         elapsed_s = time.monotonic() - start
     finally:
         os.kill(own_sim.process.pid, signal.SIGCONT)
