@@ -63,6 +63,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Final
 
+from controller.clock import TimerFd
 from controller.device import DeviceConfig, DeviceError
 from controller.kinematics import Vec3
 from controller.robot.base import CommandRejected, CommTimeout, DriveFault, RobotFlags, RobotState
@@ -108,6 +109,12 @@ ENABLE_POLL_S: Final = 0.005
 READS_IN_FLIGHT: Final = 2
 """State reads ``read()`` keeps in flight: one per tick while answers come within a period,
 two when one takes up to two periods."""
+PREFETCH_FRACTION: Final = 0.5
+"""Where in the interval between two ``read()`` calls the next state read is sent: half way,
+so its answer has half an interval to arrive and the state is about half an interval old."""
+MAX_PREFETCH_INTERVAL_S: Final = 0.05
+"""Calls further apart than this (not a control loop) send their next read at once."""
+_INTERVAL_SMOOTHING: Final = 0.1
 MAX_CLOCK_DRIFT: Final = 1e-3
 """Largest rate (s/s) at which the device clock may lag the controller clock (1000 ppm)."""
 
@@ -185,6 +192,63 @@ class DeviceClock:
         return (self._extended_us - age_us) * 1e-6 + self._offset_s
 
 
+class _PrefetchTimer:
+    """Calls ``send`` once, ``delay_s`` after :meth:`arm`, on the running event loop.
+
+    A timerfd where Linux has one (asyncio's own timers wake in whole milliseconds, too late
+    for half of a 2 ms period), else ``loop.call_later``.
+    """
+
+    def __init__(self, send: Callable[[], None]) -> None:
+        self._send = send
+        self._loop = asyncio.get_running_loop()
+        self._handle: asyncio.TimerHandle | None = None
+        self._armed = False
+        try:
+            self._timer: TimerFd | None = TimerFd()
+        except OSError:
+            self._timer = None
+        else:
+            self._loop.add_reader(self._timer.fd, self._fire)
+
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        return self._loop
+
+    def arm(self, delay_s: float) -> None:
+        self._armed = True
+        if self._timer is not None:
+            self._timer.arm(time.monotonic() + delay_s)
+        else:
+            self._handle = self._loop.call_later(delay_s, self._fire)
+
+    def cancel(self) -> bool:
+        """Disarm; True if it was armed and had not fired yet."""
+        was_armed, self._armed = self._armed, False
+        if self._timer is not None:
+            self._timer.disarm()
+            self._timer.consume()
+        elif self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+        return was_armed
+
+    def _fire(self) -> None:
+        if self._timer is not None and not self._timer.consume():
+            return
+        if self._armed:
+            self._armed = False
+            self._send()
+
+    def close(self) -> None:
+        self.cancel()
+        if self._timer is not None:
+            if not self._loop.is_closed():
+                self._loop.remove_reader(self._timer.fd)
+            self._timer.close()
+            self._timer = None
+
+
 class ModbusRobot:
     """The HE-LRR robot over Modbus TCP (see the module docstring for behaviour and errors).
 
@@ -234,6 +298,9 @@ class ModbusRobot:
         self._enable_timeout_s = enable_timeout_s
         self._link: ModbusLink | None = None
         self._reads: deque[Exchange] = deque()
+        self._last_read_call_s: float | None = None
+        self._call_interval_s: float | None = None
+        self._prefetch: _PrefetchTimer | None = None
         self._latest: RobotState | None = None
         self._next_connect_s = -math.inf
         self._heartbeat = 0
@@ -316,6 +383,9 @@ class ModbusRobot:
     async def close(self) -> None:
         """Close the connection. The drives are left to the device's heartbeat watchdog."""
         self._drop()
+        if self._prefetch is not None:
+            self._prefetch.close()
+            self._prefetch = None
 
     async def __aenter__(self) -> ModbusRobot:
         await self.connect()
@@ -329,9 +399,13 @@ class ModbusRobot:
 
         Each call collects the state reads that have been answered since the previous call
         (they arrived while the caller slept or planned; each is checked, and the newest one is
-        returned), then sends the read for the next call, keeping at most
-        ``READS_IN_FLIGHT`` in flight. When no new answer has arrived, the previous state is
-        returned again with its own timestamps, so the supervisor sees its age grow. The
+        returned), then sends the read for the next call half way to it (``PREFETCH_FRACTION``
+        of the interval between calls; at once for calls more than 50 ms apart, or when a call
+        comes before the read was sent), keeping at most ``READS_IN_FLIGHT`` in flight. When
+        no new answer has arrived, the previous state is returned again with its own
+        timestamps, unless it is older than the interval between calls: then the oldest read
+        in flight is awaited (until its deadline), so a late answer makes the caller late
+        rather than its state stale. The
         first call after connecting, or after ``disable``/``estop``, waits for its answer.
         Output: the state in mm, mm/s, N and seconds on ``now``, stamped with the time the
         device sampled it. Raises ``CommTimeout`` (a read unanswered for ``timeout_s``) or
@@ -340,21 +414,78 @@ class ModbusRobot:
         link = await self._ensure_connected()
         self._collect_failures(link)
         reads = self._reads
+        prefetch = self._prefetch
+        if prefetch is not None and prefetch.loop is not asyncio.get_running_loop():
+            prefetch.close()
+            prefetch = self._prefetch = None
+        came_early = prefetch is not None and prefetch.cancel()
         if self._latest is None and not reads:
             reads.append(self._send_read(link))
+        elif reads and not reads[0].done.is_set():
+            # An answer may sit unread in the socket (the clock's spin does not run the event
+            # loop): the first yield lets the loop poll it, the second runs its callback.
+            await asyncio.sleep(0)
+            await asyncio.sleep(0)
         newest: RobotState | None = None
         while reads and reads[0].done.is_set():
             newest, _ = await self._state_of(link, reads.popleft())
-        if newest is None and reads and (self._latest is None or link.overdue(reads[0])):
+        if newest is None and reads and (self._latest is None or self._must_wait(link, reads[0])):
             if not reads[0].done.is_set():
                 self.reads_waited += 1
             newest, _ = await self._state_of(link, reads.popleft())
         if newest is not None:
             self._latest = newest
         if len(reads) < READS_IN_FLIGHT and link.connected:
-            reads.append(self._send_read(link))
+            delay_s = self._prefetch_delay_s()
+            if delay_s is None or came_early:
+                reads.append(self._send_read(link))
+            else:
+                if self._prefetch is None:
+                    self._prefetch = _PrefetchTimer(self._send_prefetched_read)
+                self._prefetch.arm(delay_s)
         assert self._latest is not None
         return self._latest
+
+    def _must_wait(self, link: ModbusLink, oldest: Exchange) -> bool:
+        """Whether to wait for ``oldest`` rather than return the previous state again: it is
+        overdue (so it fails now), or the previous state is already older than the interval
+        between calls (a late answer then costs the caller lateness instead of staleness)."""
+        if link.overdue(oldest):
+            return True
+        interval_s = self._call_interval_s
+        latest = self._latest
+        return (
+            interval_s is not None
+            and latest is not None
+            and self._now() - latest.timestamp_s > interval_s
+        )
+
+    def _prefetch_delay_s(self) -> float | None:
+        """How long after this call to send the next state read (None: now)."""
+        now_s = time.monotonic()
+        last_s, self._last_read_call_s = self._last_read_call_s, now_s
+        if last_s is None:
+            return None
+        step_s = now_s - last_s
+        interval_s = self._call_interval_s
+        if interval_s is None or step_s > MAX_PREFETCH_INTERVAL_S:
+            interval_s = step_s
+        else:
+            interval_s += _INTERVAL_SMOOTHING * (step_s - interval_s)
+        self._call_interval_s = interval_s
+        if interval_s > MAX_PREFETCH_INTERVAL_S:
+            return None
+        return PREFETCH_FRACTION * interval_s
+
+    def _send_prefetched_read(self) -> None:
+        link = self._link
+        if link is None or not link.connected or len(self._reads) >= READS_IN_FLIGHT:
+            return
+        try:
+            self._reads.append(self._send_read(link))
+        except CommTimeout as exc:
+            logger.error("%s", exc)
+            self._failed_since_read = True
 
     async def read_fresh(self) -> RobotState:
         """The state as of this call: sends a read and waits for its answer (one round trip).
@@ -638,6 +769,9 @@ class ModbusRobot:
         self._drop()
 
     def _drop(self) -> None:
+        if self._prefetch is not None:
+            self._prefetch.cancel()
+        self._last_read_call_s = None
         self._reads.clear()
         self._latest = None
         if self._link is not None:

@@ -428,8 +428,10 @@ async def test_enable_and_command_move_the_actuators_as_commanded(robot: ModbusR
     device_state = robot.last_device_state
     assert device_state is not None
     assert device_state.applied_mm_s == (20.0, 0.0, -10.0)
-    # The last read was sent one tick ago, before the last command: it echoes the one before.
-    assert device_state.heartbeat_echo == robot.heartbeat - 1
+    # The state read in flight was sent before or after the last command (half way between
+    # two calls): the device echoes whichever was the last it received, and the driver checks
+    # it against the heartbeat recorded with the read (no COMM_FAULT above).
+    assert device_state.heartbeat_echo in {robot.heartbeat - 1, robot.heartbeat}
     assert state.timestamp_s > start.timestamp_s + 0.25
 
 
@@ -654,7 +656,7 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
     register map: only the device file differs from a simulated run."""
     from controller.clock import RealClock
     from controller.loop import ControlLoop, run_session
-    from controller.session import SessionSpec
+    from controller.session import SafetyConfig, SessionSpec
 
     sim = SimProcess(tmp_path, "--task", "motomed", "--seed", "5")
     try:
@@ -664,7 +666,13 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
         clock = RealClock()
         robot = make_robot(device, clock.now)
         # 100 Hz: the machine running the tests is shared, 500 Hz is for bench/ to measure.
-        loop = ControlLoop(robot, device, clock, period_s=0.01, watchdog_timeout_s=0.5)
+        # Deadlines and staleness belong to bench/ too: a loaded machine starves the simulator
+        # process for tens of ms, before the session (idle) as during it.
+        relaxed = {"max_missed_deadlines": 100, "stale_periods": 10.0, "frozen_force_s": 1.0}
+        loop = ControlLoop(
+            robot, device, clock, period_s=0.01, watchdog_timeout_s=0.5,
+            safety=SafetyConfig(**relaxed),
+        )  # fmt: skip
         spec = SessionSpec.model_validate(
             {
                 "session_id": "modbus-1",
@@ -672,7 +680,7 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
                 "duration_s": 2.0,
                 "period_s": 0.01,
                 # Deadlines belong to bench/: a shared test machine may miss a few in a row.
-                "safety": {"max_missed_deadlines": 100, "stale_periods": 10.0},
+                "safety": relaxed,
             }
         )
         try:
