@@ -174,6 +174,12 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
         help="DEBUG, simulator only: accept fault injections on this Unix socket "
         "(controller/robot/fault_socket.py); refused for a real robot",
     )
+    controller.add_argument(
+        "--uncalibrated",
+        action="store_true",
+        help="drive a hardware robot (modbus, canopen) without the calibration file "
+        "commissioning writes beside the device file (docs/commissioning.md)",
+    )
     controller.set_defaults(handler=_cmd_controller)
 
 
@@ -229,6 +235,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
 
         arm_after_ticks=args.arm_after_ticks,
         journal_reserve_s=args.journal_reserve,
+        uncalibrated=args.uncalibrated,
     )
     app = ControllerApp(options)
     try:

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Final
 
 from controller import core, defaults
+from controller.calibration import load_for_controller
 from controller.clock import DEFAULT_SPIN_S, RealClock
 from controller.device import DeviceConfig, load_device
 from controller.fpvc import DEFAULT_PARAMS, Direction
@@ -51,6 +52,7 @@ from controller.link.client import Backoff, LinkClient, link_url
 from controller.link.journal import Journal
 from controller.loop import ControlLoop, LoopEvent, PhaseChanged, SessionSummary, StateChanged
 from controller.realtime import TickGc, prepare_realtime
+from controller.robot.calibrated import CalibratedRobot
 from controller.robot.factory import make_robot
 from controller.robot.fault_socket import FaultSocket
 from controller.robot.patient import VirtualPatient
@@ -125,6 +127,8 @@ class ControllerOptions:
     """Consecutive on-time ticks before the robot is armed (``controller.arming``)."""
     journal_reserve_s: float = defaults.JOURNAL_RESERVE_S
     """A session starts only with this many seconds of journal free in the data directory."""
+    uncalibrated: bool = False
+    """Run a hardware driver without its calibration file (``controller.calibration``)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 0.0 < self.period_s <= 0.1):
@@ -162,8 +166,12 @@ class ControllerApp:
         simulated = self.device.driver == "sim"
         self.patient = VirtualPatient(seed=options.seed) if simulated else None
         self._phase: Phase | None = None
+        self.calibration = load_for_controller(self.device, options.device_path,
+                                               uncalibrated=options.uncalibrated)  # fmt: skip
         self.robot = make_robot(self.device, self.clock.now, patient=self.patient,
                                 seed=options.seed)  # fmt: skip
+        if self.calibration is not None:
+            self.robot = CalibratedRobot(self.robot, self.calibration)
         if isinstance(self.robot, SimRobot):
             # The patient needs the pedal on a path; the simulator starts at the circle's centre.
             self.robot.place(DEFAULT_CIRCLE.point_at(0.0))

@@ -9,23 +9,25 @@ file, and were confirmed by commissioning). A non-finite reading stays non-finit
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
 
 from controller.calibration import Calibration
 from controller.kinematics import Vec3
 from controller.robot.base import Robot, RobotState
 
 
-class HaltableRobot(Robot, Protocol):
-    """A robot whose e-stop can be latched from any thread (what the loop's watchdog needs)."""
-
-    def emergency_halt(self) -> None: ...
-
-
 class CalibratedRobot:
-    """``robot`` with ``calibration``'s home offsets (mm) and force offset (N) applied."""
+    """``robot`` with ``calibration``'s home offsets (mm) and force offset (N) applied.
 
-    def __init__(self, robot: HaltableRobot, calibration: Calibration) -> None:
+    ``robot`` must have ``emergency_halt()`` (both hardware drivers do; the loop's watchdog
+    calls it); TypeError otherwise.
+    """
+
+    def __init__(self, robot: Robot, calibration: Calibration) -> None:
+        halt = getattr(robot, "emergency_halt", None)
+        if not callable(halt):
+            raise TypeError(f"{type(robot).__name__} has no emergency_halt()")
+        self._halt: Callable[[], None] = halt
         self.robot = robot
         self.calibration = calibration
         offsets = [actuator.home_offset_mm for actuator in calibration.actuators]
@@ -61,4 +63,4 @@ class CalibratedRobot:
         await self.robot.estop()
 
     def emergency_halt(self) -> None:
-        self.robot.emergency_halt()
+        self._halt()

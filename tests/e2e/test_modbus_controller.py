@@ -54,7 +54,8 @@ def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: 
         # Deadlines and staleness at this load belong to bench/, not to this test.
         controller = ControllerProcess(
             tmp_path / "controller", backend, device=modbus_device_file(tmp_path, device_sim.port),
-            extra=("--max-missed-deadlines", "200", "--stale-periods", "10"),
+            # Commissioning is tested on its own (tests/controller/test_commission.py).
+            extra=("--max-missed-deadlines", "200", "--stale-periods", "10", "--uncalibrated"),
         )  # fmt: skip
         controller.start()
         api = Api(backend)

@@ -367,6 +367,7 @@ def test_the_fault_socket_is_refused_for_a_real_robot(tmp_path: Path) -> None:
     real = ControllerOptions(
         device_path=modbus, backend_url="http://127.0.0.1:1", token=TOKEN,
         data_dir=tmp_path, view_port=None, sim_fault_socket=tmp_path / "f.sock",
+        uncalibrated=True,
     )  # fmt: skip
     with pytest.raises(ValueError, match="--sim-fault-socket is for the simulator only"):
         ControllerApp(real)
