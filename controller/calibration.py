@@ -232,10 +232,8 @@ def expected_scaling(device: DeviceConfig) -> tuple[tuple[int, float], ...]:
     ``[canopen]`` drives' own for CANopen, the register map's fixed 0.001 mm for Modbus."""
     from controller.robot.registers import POSITION_COUNTS_PER_MM  # noqa: PLC0415
 
-    drives = getattr(device, "canopen", None)
-    rows = getattr(drives, "drives", None)
-    if rows is not None:
-        return tuple((int(row.sign), float(row.counts_per_mm)) for row in rows)
+    if device.canopen is not None:
+        return tuple((drive.sign, drive.counts_per_mm) for drive in device.canopen.drives)
     return tuple((1, float(POSITION_COUNTS_PER_MM)) for _ in range(3))
 
 

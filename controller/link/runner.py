@@ -169,7 +169,7 @@ class ControllerApp:
         self.calibration = load_for_controller(self.device, options.device_path,
                                                uncalibrated=options.uncalibrated)  # fmt: skip
         self.robot = make_robot(self.device, self.clock.now, patient=self.patient,
-                                seed=options.seed)  # fmt: skip
+                                seed=options.seed, period_s=options.period_s)  # fmt: skip
         if self.calibration is not None:
             self.robot = CalibratedRobot(self.robot, self.calibration)
         if isinstance(self.robot, SimRobot):
@@ -187,6 +187,12 @@ class ControllerApp:
                                 safety=options.idle_safety,
                                 watchdog_timeout_s=options.watchdog_s,
                                 arm_after_ticks=options.arm_after_ticks)  # fmt: skip
+        report_to = getattr(self.robot, "report_to", None)
+        if report_to is not None:
+            # A fieldbus driver's own detections (EMCY, heartbeat loss) become safety events.
+            loop = self.loop
+            report_to(lambda kind, message, value, threshold: loop.report(
+                kind, message, value=value, threshold=threshold))  # fmt: skip
         self.journal = Journal(options.data_dir / "journal")
         self.view: ViewProcess | None = None
         self.client: LinkClient | None = None

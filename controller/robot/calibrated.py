@@ -10,6 +10,7 @@ file, and were confirmed by commissioning). A non-finite reading stays non-finit
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 from controller.calibration import Calibration
 from controller.kinematics import Vec3
@@ -64,3 +65,9 @@ class CalibratedRobot:
 
     def emergency_halt(self) -> None:
         self._halt()
+
+    def __getattr__(self, name: str) -> Any:
+        # The driver's own extras (CanopenRobot.report_to, ModbusRobot.endpoint...) pass through.
+        if name == "robot":  # not set yet (during construction or unpickling)
+            raise AttributeError(name)
+        return getattr(self.robot, name)
