@@ -32,6 +32,12 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Final, Literal, get_args
 
+from controller.commission.config import (
+    DEFAULT_COMMISSIONING,
+    CommissioningConfig,
+    CommissioningConfigError,
+    parse_commissioning,
+)
 from controller.kinematics import Geometry, KinematicsError
 from controller.robot.canopen_config import CanopenConfig, CanopenConfigError, parse_canopen
 
@@ -113,6 +119,8 @@ class DeviceConfig:
     """Real-time enforcement asked by the device file; None: the driver's default."""
     canopen: CanopenConfig | None = None
     """The ``[canopen]`` section: required for driver "canopen", refused for the others."""
+    commissioning: CommissioningConfig = DEFAULT_COMMISSIONING
+    """The ``[commissioning]`` section (``controller.commission.config``), all optional."""
 
     @property
     def deadlines_enforced(self) -> bool:
@@ -213,7 +221,7 @@ def _driver_name(value: str) -> DriverName:
 
 _TOP_LEVEL: Final = frozenset(
     {"schema", "name", "version", "driver", "enforce_deadlines", "geometry", "limits"}
-    | {"driver_options", "canopen"}
+    | {"driver_options", "canopen", "commissioning"}
 )
 
 
@@ -262,6 +270,13 @@ def parse_device(
         canopen = None if canopen_table is None else parse_canopen(canopen_table, directory)
     except CanopenConfigError as exc:
         raise DeviceError(f"{source}: {exc}") from exc
+    commissioning_table = data.get("commissioning", {})
+    if not isinstance(commissioning_table, dict):
+        raise DeviceError(f"{source}: commissioning must be a table, got {commissioning_table!r}")
+    try:
+        commissioning = parse_commissioning(commissioning_table)
+    except CommissioningConfigError as exc:
+        raise DeviceError(f"{source}: {exc}") from exc
     try:
         geometry = Geometry(**geometry_values)
         limits = HardLimits(**limit_values)
@@ -274,6 +289,7 @@ def parse_device(
             driver_options=options,
             enforce_deadlines=enforce,
             canopen=canopen,
+            commissioning=commissioning,
         )
     except KinematicsError as exc:
         raise DeviceError(f"{source}: {exc}") from exc

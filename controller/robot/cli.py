@@ -4,8 +4,10 @@
   (``controller.robot.drive_sim``) on the bus the device file's ``[canopen]`` section names
   (``--interface``/``--channel``/``--port`` override it), until SIGINT/SIGTERM.
 
-Further robot commands (commissioning) add their sub-parsers to the ``robot`` group here. This
-module imports only argparse: the handlers import the CAN stack.
+- ``helrr robot commission --device FILE [--yes]``: commissioning
+  (``controller.commission.run``), for a Modbus or a CANopen robot.
+
+This module imports only argparse: the handlers import the fieldbus stacks.
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ def _drive_sim(args: argparse.Namespace) -> int:
     return run_from_args(args)
 
 
+def _commission(args: argparse.Namespace) -> int:
+    from controller.commission.run import run_from_args  # noqa: PLC0415 (keeps --help fast)
+
+    return run_from_args(args.device, yes=args.yes)
+
+
 def add_robot_commands(
     commands: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> None:
@@ -55,3 +63,17 @@ def add_robot_commands(
     )
     add_drive_sim_arguments(drive_sim)
     drive_sim.set_defaults(handler=_drive_sim)
+    commission = commands.add_parser(
+        "commission",
+        help="bring up a robot step by step and write its calibration file",
+        description="Walk through commissioning a hardware robot (docs/commissioning.md): bus "
+        "scan and identity, configuration read back, homing, force tare, a small slow "
+        "direction and scale check of each actuator; stops at the first failure. Writes the "
+        "report and, when every step passed, the calibration file helrr controller loads, "
+        "both beside the device file.",
+    )
+    commission.add_argument("--device", type=Path, required=True, metavar="FILE",
+                            help="device file of the robot (driver modbus or canopen)")  # fmt: skip
+    commission.add_argument("--yes", action="store_true",
+                            help="move the actuators without asking first")  # fmt: skip
+    commission.set_defaults(handler=_commission)

@@ -1,0 +1,1 @@
+"""Commissioning a robot: ``helrr robot commission --device FILE`` (docs/commissioning.md)."""
