@@ -283,6 +283,7 @@ def test_device_error_is_a_value_error() -> None:
         "driver_options",
         "enforce_deadlines",
         "canopen",
+        "commissioning",
     }
 
 
