@@ -63,7 +63,6 @@ from collections import deque
 from collections.abc import Callable
 from typing import Final
 
-from controller.clock import TimerFd
 from controller.device import DeviceConfig, DeviceError
 from controller.kinematics import Vec3
 from controller.robot.base import CommandRejected, CommTimeout, DriveFault, RobotFlags, RobotState
@@ -74,7 +73,7 @@ from controller.robot.mbap import (
     encode_write_register,
     encode_write_registers,
 )
-from controller.robot.modbus_link import Exchange, ModbusLink
+from controller.robot.modbus_link import Exchange, ModbusLink, PrefetchTimer
 from controller.robot.registers import (
     COMMAND_ADDRESS,
     DRIVE_FAULT_BITS,
@@ -192,63 +191,6 @@ class DeviceClock:
         return (self._extended_us - age_us) * 1e-6 + self._offset_s
 
 
-class _PrefetchTimer:
-    """Calls ``send`` once, ``delay_s`` after :meth:`arm`, on the running event loop.
-
-    A timerfd where Linux has one (asyncio's own timers wake in whole milliseconds, too late
-    for half of a 2 ms period), else ``loop.call_later``.
-    """
-
-    def __init__(self, send: Callable[[], None]) -> None:
-        self._send = send
-        self._loop = asyncio.get_running_loop()
-        self._handle: asyncio.TimerHandle | None = None
-        self._armed = False
-        try:
-            self._timer: TimerFd | None = TimerFd()
-        except OSError:
-            self._timer = None
-        else:
-            self._loop.add_reader(self._timer.fd, self._fire)
-
-    @property
-    def loop(self) -> asyncio.AbstractEventLoop:
-        return self._loop
-
-    def arm(self, delay_s: float) -> None:
-        self._armed = True
-        if self._timer is not None:
-            self._timer.arm(time.monotonic() + delay_s)
-        else:
-            self._handle = self._loop.call_later(delay_s, self._fire)
-
-    def cancel(self) -> bool:
-        """Disarm; True if it was armed and had not fired yet."""
-        was_armed, self._armed = self._armed, False
-        if self._timer is not None:
-            self._timer.disarm()
-            self._timer.consume()
-        elif self._handle is not None:
-            self._handle.cancel()
-            self._handle = None
-        return was_armed
-
-    def _fire(self) -> None:
-        if self._timer is not None and not self._timer.consume():
-            return
-        if self._armed:
-            self._armed = False
-            self._send()
-
-    def close(self) -> None:
-        self.cancel()
-        if self._timer is not None:
-            if not self._loop.is_closed():
-                self._loop.remove_reader(self._timer.fd)
-            self._timer.close()
-            self._timer = None
-
-
 class ModbusRobot:
     """The HE-LRR robot over Modbus TCP (see the module docstring for behaviour and errors).
 
@@ -300,7 +242,7 @@ class ModbusRobot:
         self._reads: deque[Exchange] = deque()
         self._last_read_call_s: float | None = None
         self._call_interval_s: float | None = None
-        self._prefetch: _PrefetchTimer | None = None
+        self._prefetch: PrefetchTimer | None = None
         self._latest: RobotState | None = None
         self._next_connect_s = -math.inf
         self._heartbeat = 0
@@ -441,7 +383,7 @@ class ModbusRobot:
                 reads.append(self._send_read(link))
             else:
                 if self._prefetch is None:
-                    self._prefetch = _PrefetchTimer(self._send_prefetched_read)
+                    self._prefetch = PrefetchTimer(self._send_prefetched_read)
                 self._prefetch.arm(delay_s)
         assert self._latest is not None
         return self._latest

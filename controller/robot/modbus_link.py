@@ -8,15 +8,20 @@ an exchange only when it needs its answer (:meth:`ModbusLink.wait`); a command n
 still checked, and a failed or missing answer is kept for the driver to collect
 (:meth:`ModbusLink.take_failures`). An answer whose transaction id is not pending (it came after
 its request was given up) is counted and dropped, never taken for another request's.
+
+:class:`PrefetchTimer` is the one-shot timer the driver sends its next state read with, half way
+between two control ticks.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections.abc import Callable
 from typing import Final
 
+from controller.clock import TimerFd
 from controller.robot.base import CommTimeout, RobotError
 from controller.robot.mbap import Expected, Reply, check_reply, decode_reply, split_frames
 from controller.robot.registers import WORD_MAX, DriverError
@@ -239,3 +244,60 @@ class ModbusLink:
         for exchange in pending.values():
             exchange.error = CommTimeout(f"{exchange.what}: {self.endpoint}: {reason}")
             exchange.done.set()
+
+
+class PrefetchTimer:
+    """Calls ``send`` once, ``delay_s`` after :meth:`arm`, on the running event loop.
+
+    A timerfd where Linux has one (asyncio's own timers wake in whole milliseconds, too late
+    for half of a 2 ms period), else ``loop.call_later``.
+    """
+
+    def __init__(self, send: Callable[[], None]) -> None:
+        self._send = send
+        self._loop = asyncio.get_running_loop()
+        self._handle: asyncio.TimerHandle | None = None
+        self._armed = False
+        try:
+            self._timer: TimerFd | None = TimerFd()
+        except OSError:
+            self._timer = None
+        else:
+            self._loop.add_reader(self._timer.fd, self._fire)
+
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        return self._loop
+
+    def arm(self, delay_s: float) -> None:
+        self._armed = True
+        if self._timer is not None:
+            self._timer.arm(time.monotonic() + delay_s)
+        else:
+            self._handle = self._loop.call_later(delay_s, self._fire)
+
+    def cancel(self) -> bool:
+        """Disarm; True if it was armed and had not fired yet."""
+        was_armed, self._armed = self._armed, False
+        if self._timer is not None:
+            self._timer.disarm()
+            self._timer.consume()
+        elif self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+        return was_armed
+
+    def _fire(self) -> None:
+        if self._timer is not None and not self._timer.consume():
+            return
+        if self._armed:
+            self._armed = False
+            self._send()
+
+    def close(self) -> None:
+        self.cancel()
+        if self._timer is not None:
+            if not self._loop.is_closed():
+                self._loop.remove_reader(self._timer.fd)
+            self._timer.close()
+            self._timer = None

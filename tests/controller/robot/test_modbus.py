@@ -634,7 +634,8 @@ async def test_timestamps_stay_monotonic_across_the_device_counter_wrap(tmp_path
         stamps: list[float] = []
         end_s = time.monotonic() + 0.6
         while time.monotonic() < end_s:
-            state = await robot.read()
+            # A fresh read each time: read() may repeat its last state when no answer came.
+            state = await robot.read_fresh()
             arrived_s = time.monotonic()
             assert state.timestamp_s <= arrived_s
             assert arrived_s - state.timestamp_s < 0.1
