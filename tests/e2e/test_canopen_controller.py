@@ -113,7 +113,8 @@ def test_a_default_session_runs_on_the_simulated_canopen_bus_at_500_hz(tmp_path:
         backend.start()
         controller = ControllerProcess(
             tmp_path / "controller", backend, device=device,
-            extra=("--period", str(PERIOD_S), *TIMING_ARGS),
+            # Commissioning is tested on its own (tests/controller/test_commission.py).
+            extra=("--period", str(PERIOD_S), *TIMING_ARGS, "--uncalibrated"),
         )  # fmt: skip
         controller.start()
         api = Api(backend)
