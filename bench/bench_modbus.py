@@ -14,6 +14,9 @@ go, and again paced at the control period. Prints percentiles in µs, and the CP
 processes spend per cycle (a figure that, unlike the latencies, does not depend much on what
 else the machine is doing).
 
+The paced loop uses ``read()`` as the control loop does (pipelined) and also prints the age of
+the state it returns.
+
 ``--session S`` instead runs a MOTomed session of S seconds through ``ControlLoop`` on the
 controller's clock (``RealClock``, real-time set-up where granted) at ``--period-ms`` with the
 default safety thresholds, against the simulator's patient, and prints how it ended, tick
@@ -92,7 +95,7 @@ async def measure(
     await robot.enable()
     command = (1.0, 0.0, -1.0)
     for _ in range(200):  # warm up the connection and both processes
-        await robot.read()
+        await robot.read_fresh()
         await robot.command(command)
 
     reads: list[float] = []
@@ -102,8 +105,9 @@ async def measure(
     cpu_device_s = process_cpu_s(device_pid) if device_pid is not None else 0.0
     wall_s = time.perf_counter()
     for _ in range(cycles):
+        # The round trip itself: a read awaited (read_fresh), then a command (not awaited).
         t0 = time.perf_counter()
-        await robot.read()
+        await robot.read_fresh()
         t1 = time.perf_counter()
         await robot.command(command)
         t2 = time.perf_counter()
@@ -114,9 +118,9 @@ async def measure(
     wall_s = time.perf_counter() - wall_s
     cpu_client_s = process_cpu_s(None) - cpu_client_s
     print(f"back to back, {cycles} cycles")
-    print(f"  read()            {percentiles(reads)}")
-    print(f"  command()         {percentiles(writes)}")
-    print(f"  read + command    {percentiles(pairs)}")
+    print(f"  read_fresh()      {percentiles(reads)}  (one round trip)")
+    print(f"  command()         {percentiles(writes)}  (sent, not awaited)")
+    print(f"  both              {percentiles(pairs)}")
     print(f"  CPU per cycle: driver {cpu_client_s / cycles * 1e6:.0f} µs", end="")
     if device_pid is not None:
         cpu_device_s = process_cpu_s(device_pid) - cpu_device_s
@@ -125,21 +129,25 @@ async def measure(
     print(f" (over {wall_s:.2f} s of wall time)")
 
     paced: list[float] = []
+    ages: list[float] = []
     overruns = 0
     deadline = time.perf_counter()
     for _ in range(cycles):
         deadline += period_s
         t0 = time.perf_counter()
-        await robot.read()
+        state = await robot.read()
         await robot.command(command)
         elapsed = time.perf_counter() - t0
         paced.append(elapsed)
+        ages.append(time.monotonic() - state.timestamp_s)
         if elapsed > period_s:
             overruns += 1
         await asyncio.sleep(max(0.0, deadline - time.perf_counter()))
     print(f"paced at {period_s * 1e3:g} ms (asyncio.sleep), {cycles} cycles")
-    print(f"  read + command    {percentiles(paced)}")
+    print(f"  read + command    {percentiles(paced)}  (pipelined: the calls' own time)")
+    print(f"  state age         {percentiles(ages)}")
     print(f"  cycles longer than the period: {overruns} ({100 * overruns / cycles:.2f} %)")
+    print(f"  reads that waited for their answer: {robot.reads_waited}")
     await robot.disable()
     await robot.close()
 

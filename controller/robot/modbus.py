@@ -240,6 +240,10 @@ class ModbusRobot:
         self._enable_timeout_s = enable_timeout_s
         self._link: ModbusLink | None = None
         self._reads: deque[Exchange] = deque()
+        self._command_in_flight: Exchange | None = None
+        self._waiting_command: list[int] | None = None
+        self.commands_replaced = 0
+        """Commands replaced by a newer one before the device had answered the one before."""
         self._last_read_call_s: float | None = None
         self._call_interval_s: float | None = None
         self._prefetch: PrefetchTimer | None = None
@@ -621,13 +625,36 @@ class ModbusRobot:
         logger.warning("%s emergency halt: e-stop latched", self.endpoint)
 
     def _send_command(self, link: ModbusLink, words: list[int]) -> None:
+        # One command in flight at most: a newer one waits for its answer and replaces any
+        # older one waiting (only the newest set-point matters), so a device slower than the
+        # loop receives commands at its own pace instead of a growing queue that would delay
+        # the state reads behind it.
+        in_flight = self._command_in_flight
+        if in_flight is not None and not in_flight.done.is_set():
+            if self._waiting_command is not None:
+                self.commands_replaced += 1
+            self._waiting_command = words
+            return
         unit = self.unit_id
-        link.send(
+        exchange = link.send(
             "velocity command",
             lambda tid: encode_write_registers(tid, unit, COMMAND_ADDRESS, words),
             watched=False,
         )
+        exchange.on_done = self._send_waiting_command
+        self._command_in_flight = exchange
         self._expected_echo = words[0]
+
+    def _send_waiting_command(self) -> None:
+        words, self._waiting_command = self._waiting_command, None
+        link = self._link
+        if words is None or link is None or not link.connected:
+            return
+        try:
+            self._send_command(link, words)
+        except CommTimeout as exc:
+            logger.error("%s", exc)
+            self._failed_since_read = True
 
     async def _write_control(self, bits: ControlBits, what: str) -> None:
         link = await self._ensure_connected()
@@ -711,6 +738,8 @@ class ModbusRobot:
         self._drop()
 
     def _drop(self) -> None:
+        self._command_in_flight = None
+        self._waiting_command = None
         if self._prefetch is not None:
             self._prefetch.cancel()
         self._last_read_call_s = None

@@ -41,7 +41,9 @@ class Exchange:
     sender wants to remember with the request (the heartbeat a state read must echo).
     """
 
-    __slots__ = ("deadline", "done", "echo", "error", "expected", "received_s", "reply", "what")
+    __slots__ = (
+        "deadline", "done", "echo", "error", "expected", "on_done", "received_s", "reply", "what",
+    )  # fmt: skip
 
     def __init__(self, what: str, expected: Expected, deadline: float, echo: int | None) -> None:
         self.what = what
@@ -52,6 +54,14 @@ class Exchange:
         self.reply: Reply | None = None
         self.error: RobotError | None = None
         self.received_s = 0.0
+        self.on_done: Callable[[], None] | None = None
+        """Called once the exchange is done (answered, failed or given up)."""
+
+    def finish(self) -> None:
+        self.done.set()
+        callback, self.on_done = self.on_done, None
+        if callback is not None:
+            callback()
 
 
 class _Protocol(asyncio.Protocol):
@@ -210,7 +220,7 @@ class ModbusLink:
         exchange.error = CommTimeout(
             f"{exchange.what}: no answer from {self.endpoint} within {self.timeout_s * 1e3:g} ms"
         )
-        exchange.done.set()
+        exchange.finish()
 
     def answer(self, frame: bytes) -> None:
         """Match an answer frame to its request and check it (called by the protocol)."""
@@ -232,7 +242,7 @@ class ModbusLink:
         else:
             exchange.reply = reply
         exchange.received_s = received_s
-        exchange.done.set()
+        exchange.finish()
 
     def lose(self, reason: RobotError) -> None:
         """End the connection: every pending request fails with ``reason``."""
@@ -243,7 +253,7 @@ class ModbusLink:
         pending, self._pending = self._pending, {}
         for exchange in pending.values():
             exchange.error = CommTimeout(f"{exchange.what}: {self.endpoint}: {reason}")
-            exchange.done.set()
+            exchange.finish()
 
 
 class PrefetchTimer:
