@@ -228,6 +228,9 @@ async def run_session_bench(port: int, period_s: float, duration_s: float, realt
     waited = driver.reads_waited
     print(f"  reads that waited for their answer: {waited} ({100 * waited / max(ticks, 1):.2f} %)")
     print(
+        f"  commands replaced before the device answered the one before: {driver.commands_replaced}"
+    )
+    print(
         f"  mean speed {summary.mean_speed_mm_s:.1f} mm/s, RMS error {summary.rms_error_mm:.2f} mm"
     )
 
