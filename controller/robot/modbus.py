@@ -453,6 +453,9 @@ class ModbusRobot:
     async def _fresh_read(self) -> tuple[RobotState, DeviceState]:
         link = await self._ensure_connected()
         self._collect_failures(link)
+        waiting = self._waiting_command
+        if waiting is not None:  # the state as of now includes the last command given
+            self._send_command(link, waiting, urgent=True)
         self._reads.clear()
         state, device_state = await self._state_of(link, self._send_read(link))
         self._latest = state
@@ -540,7 +543,9 @@ class ModbusRobot:
         except DriverError as exc:
             logger.error("velocity command %s rejected, braking: %s", velocities_mm_s, exc)
             try:
-                self._send_command(link, encode_velocity_command((0.0, 0.0, 0.0), self._heartbeat))
+                self._send_command(
+                    link, encode_velocity_command((0.0, 0.0, 0.0), self._heartbeat), urgent=True
+                )
             except (CommTimeout, DriverError) as brake_exc:
                 logger.error("zero command after a rejected one failed: %s", brake_exc)
             raise CommandRejected(f"velocity command rejected: {exc}") from exc
@@ -624,13 +629,15 @@ class ModbusRobot:
         check_write_register_reply(frame, reply)
         logger.warning("%s emergency halt: e-stop latched", self.endpoint)
 
-    def _send_command(self, link: ModbusLink, words: list[int]) -> None:
+    def _send_command(self, link: ModbusLink, words: list[int], *, urgent: bool = False) -> None:
         # One command in flight at most: a newer one waits for its answer and replaces any
         # older one waiting (only the newest set-point matters), so a device slower than the
         # loop receives commands at its own pace instead of a growing queue that would delay
         # the state reads behind it.
         in_flight = self._command_in_flight
-        if in_flight is not None and not in_flight.done.is_set():
+        if urgent:
+            self._waiting_command = None  # superseded; the urgent one goes out now, in order
+        elif in_flight is not None and not in_flight.done.is_set():
             if self._waiting_command is not None:
                 self.commands_replaced += 1
             self._waiting_command = words
@@ -662,6 +669,8 @@ class ModbusRobot:
 
     async def _control_on(self, link: ModbusLink, bits: ControlBits, what: str) -> None:
         # The reads in flight predate this change of state: the next read() waits for a new one.
+        # A command still waiting to be sent is dropped: it must never follow an enable.
+        self._waiting_command = None
         self._reads.clear()
         self._latest = None
         word = encode_control(bits)
