@@ -34,6 +34,12 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Final, Literal, get_args
 
+from controller.commission.config import (
+    DEFAULT_COMMISSIONING,
+    CommissioningConfig,
+    CommissioningConfigError,
+    parse_commissioning,
+)
 from controller.kinematics import Geometry, KinematicsError
 from controller.robot.canopen_config import CanopenConfig, CanopenConfigError, parse_canopen
 
@@ -144,6 +150,8 @@ class DeviceConfig:
     canopen: CanopenConfig | None = None
     """The ``[canopen]`` section: required in a device file for driver "canopen" (not in a
     robot's device report, which carries geometry and limits only), refused for the others."""
+    commissioning: CommissioningConfig = DEFAULT_COMMISSIONING
+    """The ``[commissioning]`` section (``controller.commission.config``), all optional."""
 
     @property
     def deadlines_enforced(self) -> bool:
@@ -241,7 +249,7 @@ def _driver_name(value: str) -> DriverName:
 
 _TOP_LEVEL: Final = frozenset(
     {"schema", "name", "version", "driver", "enforce_deadlines", "geometry", "limits"}
-    | {"driver_options", "seat", "canopen"}
+    | {"driver_options", "seat", "canopen", "commissioning"}
 )
 
 
@@ -302,6 +310,13 @@ def parse_device(
         raise DeviceError(f"{source}: {exc}") from exc
     if driver == "canopen" and canopen is None and not report:
         raise DeviceError(f"{source}: a [canopen] section is required for driver canopen")
+    commissioning_table = data.get("commissioning", {})
+    if not isinstance(commissioning_table, dict):
+        raise DeviceError(f"{source}: commissioning must be a table, got {commissioning_table!r}")
+    try:
+        commissioning = parse_commissioning(commissioning_table)
+    except CommissioningConfigError as exc:
+        raise DeviceError(f"{source}: {exc}") from exc
     try:
         geometry = Geometry(**geometry_values)
         limits = HardLimits(**limit_values)
@@ -315,6 +330,7 @@ def parse_device(
             enforce_deadlines=enforce,
             seat=None if seat_values is None else Seat(**seat_values),
             canopen=canopen,
+            commissioning=commissioning,
         )
     except KinematicsError as exc:
         raise DeviceError(f"{source}: {exc}") from exc

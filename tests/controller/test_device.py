@@ -284,6 +284,7 @@ def test_device_error_is_a_value_error() -> None:
         "enforce_deadlines",
         "seat",
         "canopen",
+        "commissioning",
     }
 
 

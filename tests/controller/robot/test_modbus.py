@@ -173,6 +173,16 @@ async def drive(robot: ModbusRobot, velocities_mm_s: Vec3, duration_s: float) ->
     return state
 
 
+async def read_until_it_fails(robot: ModbusRobot) -> None:
+    """Read every 5 ms, as a loop would, until ``read()`` raises (it returns the last state it
+    has while answers are missing, and raises once one is overdue)."""
+    deadline_s = time.monotonic() + 10 * TIMEOUT_S
+    while time.monotonic() < deadline_s:
+        await robot.read()
+        await asyncio.sleep(0.005)
+    raise AssertionError("read() kept answering")
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -418,7 +428,10 @@ async def test_enable_and_command_move_the_actuators_as_commanded(robot: ModbusR
     device_state = robot.last_device_state
     assert device_state is not None
     assert device_state.applied_mm_s == (20.0, 0.0, -10.0)
-    assert device_state.heartbeat_echo == robot.heartbeat
+    # A read echoes the last command the device had received when it was read (sent half way
+    # between two calls, and one command in flight at most): the driver checks it against the
+    # heartbeat it recorded with the read (no COMM_FAULT above); never a heartbeat not sent.
+    assert 0 < device_state.heartbeat_echo <= robot.heartbeat
     assert state.timestamp_s > start.timestamp_s + 0.25
 
 
@@ -426,7 +439,7 @@ async def test_heartbeat_loss_zeroes_the_outputs(robot: ModbusRobot) -> None:
     await robot.enable()
     await drive(robot, (0.0, 0.0, 20.0), 0.1)
     await asyncio.sleep(3 * WATCHDOG_MS * 1e-3)  # no heartbeat for three watchdog periods
-    state = await robot.read()
+    state = await robot.read_fresh()
     assert state.flags & RobotFlags.COMM_FAULT
     assert not state.flags & RobotFlags.ENABLED
     device_state = robot.last_device_state
@@ -484,9 +497,9 @@ async def test_a_force_dropout_freezes_the_force_timestamp(
     robot: ModbusRobot, control: SimControl
 ) -> None:
     await control.inject(Injection(FaultKind.FORCE_DROPOUT))
-    first = await robot.read()
+    first = await robot.read_fresh()
     await asyncio.sleep(0.05)
-    later = await robot.read()
+    later = await robot.read_fresh()
     assert later.timestamp_s - first.timestamp_s > 0.04
     assert later.force_timestamp_s == first.force_timestamp_s
     assert later.mcf_n == first.mcf_n
@@ -512,7 +525,7 @@ async def test_a_non_finite_command_is_rejected_and_brakes(robot: ModbusRobot) -
     await drive(robot, (0.0, 0.0, 15.0), 0.05)
     with pytest.raises(CommandRejected, match="not a finite number"):
         await robot.command((0.0, 0.0, math.nan))
-    await robot.read()
+    await robot.read_fresh()
     device_state = robot.last_device_state
     assert device_state is not None and device_state.applied_mm_s == (0.0, 0.0, 0.0)
 
@@ -525,7 +538,7 @@ async def test_a_silent_device_times_out_and_the_driver_reconnects(
     await control.inject(Injection(FaultKind.COMM_TIMEOUT, duration_s=0.6))
     start = time.monotonic()
     with pytest.raises(CommTimeout, match="no answer"):
-        await robot.read()
+        await read_until_it_fails(robot)
     elapsed_s = time.monotonic() - start
     assert TIMEOUT_S * 0.9 < elapsed_s < TIMEOUT_S + 0.15
     assert not robot.connected
@@ -583,7 +596,7 @@ async def test_a_killed_simulator_is_a_comm_timeout_within_the_timeout(
     own_sim.process.wait(timeout=5.0)
     start = time.monotonic()
     with pytest.raises(CommTimeout):
-        await robot.read()
+        await read_until_it_fails(robot)  # as soon as the event loop sees the connection close
     assert time.monotonic() - start <= TIMEOUT_S + 0.05
     start = time.monotonic()
     with pytest.raises(CommTimeout):
@@ -596,12 +609,14 @@ async def test_a_frozen_simulator_is_a_comm_timeout_after_the_timeout(
     own_sim: SimProcess,
 ) -> None:
     robot = make_driver(own_sim.port)
-    await robot.read()
+    await robot.read_fresh()
     os.kill(own_sim.process.pid, signal.SIGSTOP)
     try:
         start = time.monotonic()
+        await robot.command((0.0, 0.0, 0.0))  # sent, not awaited: returns at once
+        assert time.monotonic() - start < TIMEOUT_S / 2
         with pytest.raises(CommTimeout, match="no answer"):
-            await robot.command((0.0, 0.0, 0.0))
+            await read_until_it_fails(robot)
         elapsed_s = time.monotonic() - start
     finally:
         os.kill(own_sim.process.pid, signal.SIGCONT)
@@ -619,7 +634,8 @@ async def test_timestamps_stay_monotonic_across_the_device_counter_wrap(tmp_path
         stamps: list[float] = []
         end_s = time.monotonic() + 0.6
         while time.monotonic() < end_s:
-            state = await robot.read()
+            # A fresh read each time: read() may repeat its last state when no answer came.
+            state = await robot.read_fresh()
             arrived_s = time.monotonic()
             assert state.timestamp_s <= arrived_s
             assert arrived_s - state.timestamp_s < 0.1
@@ -641,7 +657,7 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
     register map: only the device file differs from a simulated run."""
     from controller.clock import RealClock
     from controller.loop import ControlLoop, run_session
-    from controller.session import SessionSpec
+    from controller.session import SafetyConfig, SessionSpec
 
     sim = SimProcess(tmp_path, "--task", "motomed", "--seed", "5")
     try:
@@ -651,7 +667,13 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
         clock = RealClock()
         robot = make_robot(device, clock.now)
         # 100 Hz: the machine running the tests is shared, 500 Hz is for bench/ to measure.
-        loop = ControlLoop(robot, device, clock, period_s=0.01, watchdog_timeout_s=0.5)
+        # Deadlines and staleness belong to bench/ too: a loaded machine starves the simulator
+        # process for tens of ms, before the session (idle) as during it.
+        relaxed = {"max_missed_deadlines": 100, "stale_periods": 10.0, "frozen_force_s": 1.0}
+        loop = ControlLoop(
+            robot, device, clock, period_s=0.01, watchdog_timeout_s=0.5,
+            safety=SafetyConfig(**relaxed),
+        )  # fmt: skip
         spec = SessionSpec.model_validate(
             {
                 "session_id": "modbus-1",
@@ -659,7 +681,7 @@ async def test_an_fpvc_session_runs_through_the_driver(tmp_path: Path) -> None:
                 "duration_s": 2.0,
                 "period_s": 0.01,
                 # Deadlines belong to bench/: a shared test machine may miss a few in a row.
-                "safety": {"max_missed_deadlines": 100, "stale_periods": 10.0},
+                "safety": relaxed,
             }
         )
         try:
