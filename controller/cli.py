@@ -150,6 +150,12 @@ def _add_controller(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
         f"seconds of journal at the session's rate ({defaults.JOURNAL_RESERVE_S:g} s)",
     )
     controller.add_argument(
+        "--one-process",
+        action="store_true",
+        help="run the control loop in this process, beside the link and the view, instead of "
+        "in a real-time process of its own (docs/realtime.md)",
+    )
+    controller.add_argument(
         "--no-realtime",
         action="store_true",
         help="do not ask for SCHED_FIFO, mlockall and the between-ticks garbage collector for "
@@ -229,6 +235,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
 
         arm_after_ticks=args.arm_after_ticks,
         journal_reserve_s=args.journal_reserve,
+        loop_process=not args.one_process,
     )
     app = ControllerApp(options)
     try:

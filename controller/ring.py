@@ -67,6 +67,11 @@ class SpscRing:
             raise RingError(f"shared memory {shm.name!r} is not a ring")
         self._data = buf[_HEADER_BYTES : _HEADER_BYTES + self.capacity]
         self._len_buf = bytearray(_LEN.size)
+        self._closed = False
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
 
     @classmethod
     def create(cls, capacity_bytes: int, name: str | None = None) -> SpscRing:
@@ -192,7 +197,11 @@ class SpscRing:
     # --- both -------------------------------------------------------------------------------
 
     def close(self, *, unlink: bool | None = None) -> None:
-        """Release this side's mapping; the creator (or ``unlink=True``) removes the segment."""
+        """Release this side's mapping; the creator (or ``unlink=True``) removes the segment.
+        Idempotent; a ring dropped without it is closed when collected."""
+        if self._closed:
+            return
+        self._closed = True
         self._words.release()
         self._data.release()
         self._shm.close()
@@ -209,6 +218,11 @@ class SharedCounters:
         self._owner = owner
         assert shm.buf is not None
         self.words = shm.buf[: (len(shm.buf) // 8) * 8].cast("Q")
+        self._closed = False
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
 
     @classmethod
     def create(cls, n: int, name: str | None = None) -> SharedCounters:
@@ -231,7 +245,10 @@ class SharedCounters:
         return self._shm.name
 
     def close(self) -> None:
-        """Release the mapping; the creator removes the segment."""
+        """Release the mapping; the creator removes the segment (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
         self.words.release()
         self._shm.close()
         if self._owner:

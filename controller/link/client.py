@@ -46,12 +46,13 @@ import urllib.parse
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Final
+from typing import Final, Protocol
 
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from controller.device import DeviceConfig
+from controller.fpvc import FPVCParams
 from controller.link.journal import Entry, Journal, JournalFailure
 from controller.link.messages import (
     MAX_MESSAGE_BYTES,
@@ -81,18 +82,19 @@ from controller.link.messages import (
 from controller.link.messages import Error as ErrorMessage
 from controller.link.storage import check_room, reserve_bytes
 from controller.loop import (
-    ControlLoop,
     LoopEvent,
+    LoopStatus,
     ParamsChanged,
     PhaseChanged,
     RequestRejected,
     SessionSummary,
+    Source,
     StateChanged,
 )
 from controller.safety import Kind, SafetyEvent
 from controller.session import SessionSpec
 from controller.states import State
-from controller.telemetry import TelemetryChunk
+from controller.telemetry import BoundedQueue, TelemetryChunk
 
 __all__ = [
     "LINK_PATH",
@@ -100,11 +102,56 @@ __all__ = [
     "Backoff",
     "LinkClient",
     "LinkStats",
+    "LoopHandle",
     "link_url",
     "summary_message",
 ]
 
 logger = logging.getLogger(__name__)
+
+
+class _TelemetryHandle(Protocol):
+    @property
+    def record(self) -> BoundedQueue[TelemetryChunk]: ...
+
+    def last_sample(self) -> dict[str, float | int] | None: ...
+
+
+class LoopHandle(Protocol):
+    """What the link (and the runner's view feed) needs of a control loop: ``ControlLoop``
+    in one process, ``controller.remote_loop.RemoteLoop`` across the two processes."""
+
+    @property
+    def state(self) -> State: ...
+    @property
+    def session_id(self) -> str | None: ...
+    @property
+    def pending_session_id(self) -> str | None: ...
+    @property
+    def tick(self) -> int: ...
+    @property
+    def period_s(self) -> float: ...
+    @property
+    def events(self) -> BoundedQueue[LoopEvent]: ...
+    @property
+    def telemetry(self) -> _TelemetryHandle: ...
+
+    def status(self) -> LoopStatus: ...
+    def start(self, spec: SessionSpec, *, request_id: str | None = None) -> None: ...
+    def pause(self, *, request_id: str | None = None) -> None: ...
+    def resume(self, *, request_id: str | None = None) -> None: ...
+    def stop(self, *, request_id: str | None = None) -> None: ...
+    def estop(self, *, request_id: str | None = None) -> None: ...
+    def reset(self, *, by: str = "controller", request_id: str | None = None) -> None: ...
+    def set_params(self, params: FPVCParams, *, by: str | None = None,
+                   source: Source = "controller",
+                   request_id: str | None = None) -> None: ...  # fmt: skip
+    def report(self, kind: Kind, message: str, *, value: float = 1.0,
+               threshold: float = 0.0) -> None: ...  # fmt: skip
+    def link_lost(self) -> None: ...
+    def link_restored(self) -> None: ...
+    def request_exit(self) -> None: ...
+
 
 LINK_PATH: Final = "/api/v1/robot/link"
 """The backend's robot-link endpoint."""
@@ -261,7 +308,7 @@ class LinkClient:
 
     def __init__(
         self,
-        loop: ControlLoop,
+        loop: LoopHandle,
         journal: Journal,
         device: DeviceConfig,
         *,

@@ -38,26 +38,32 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
 from controller import core, defaults
+from controller.channels import LoopChannels
 from controller.clock import DEFAULT_SPIN_S, RealClock
 from controller.device import DeviceConfig, load_device
 from controller.fpvc import DEFAULT_PARAMS, Direction
 from controller.kinematics import KinematicsError, Vec3, inverse
-from controller.link.client import Backoff, LinkClient, link_url
+from controller.link.client import Backoff, LinkClient, LoopHandle, link_url
 from controller.link.journal import Journal
-from controller.loop import ControlLoop, LoopEvent, PhaseChanged, SessionSummary, StateChanged
+from controller.loop import ControlLoop, LoopEvent, StateChanged
+from controller.loop_process import LoopProcessConfig
 from controller.realtime import TickGc, prepare_realtime
+from controller.remote_loop import LoopProcess, RemoteLoop
+from controller.robot.base import Robot
+from controller.robot.coach import PatientCoach
 from controller.robot.factory import make_robot
 from controller.robot.fault_socket import FaultSocket
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
 from controller.safety import Kind
 from controller.session import DEFAULT_SAFETY, Mode, SafetyConfig, SessionSpec
-from controller.states import Phase, State
+from controller.states import State
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Circle, Line
 from controller.view.process import DEFAULT_RATE_HZ, ViewProcess
 from controller.view.snapshot import (
@@ -82,6 +88,8 @@ logger = logging.getLogger(__name__)
 SOFTWARE_VERSION: Final = "0.1.0"
 SHUTDOWN_SETTLE_S: Final = 5.0
 """How long a stopped session is given at exit to be journaled and reach the backend, s."""
+WATCH_S: Final = 0.005
+"""How often the companion moves the rings into the link's queues and beats its heartbeat, s."""
 SWITCH_INTERVAL_S: Final = 0.001
 """The GIL hand-over interval: the journal's writer thread can hold the loop's thread back by
 at most this much (Python's default, 5 ms, is over two periods at 500 Hz)."""
@@ -125,6 +133,9 @@ class ControllerOptions:
     """Consecutive on-time ticks before the robot is armed (``controller.arming``)."""
     journal_reserve_s: float = defaults.JOURNAL_RESERVE_S
     """A session starts only with this many seconds of journal free in the data directory."""
+    loop_process: bool = False
+    """Run the control loop in a real-time process of its own (``controller.loop_process``),
+    this process being its companion; ``helrr controller`` does unless ``--one-process``."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and 0.0 < self.period_s <= 0.1):
@@ -146,6 +157,50 @@ class ControllerOptions:
         link_url(self.backend_url)  # raises ValueError naming --backend
 
 
+class LocalParts:
+    """The loop and what it drives when they run in this process (``loop_process`` off)."""
+
+    def __init__(self, options: ControllerOptions, device: DeviceConfig,
+                 spec_of: Callable[[str | None], SessionSpec | None]) -> None:  # fmt: skip
+        self.tick_gc = TickGc() if options.realtime else None
+        self.clock = RealClock(spin_s=options.spin_s, between_ticks=self.tick_gc)
+        simulated = device.driver == "sim"
+        self.patient = VirtualPatient(seed=options.seed) if simulated else None
+        self.robot = make_robot(device, self.clock.now, patient=self.patient,
+                                seed=options.seed)  # fmt: skip
+        if isinstance(self.robot, SimRobot):
+            # The patient needs the pedal on a path; the simulator starts at the circle's centre.
+            self.robot.place(DEFAULT_CIRCLE.point_at(0.0))
+        self.fault_socket: FaultSocket | None = None
+        if options.sim_fault_socket is not None:
+            if not isinstance(self.robot, SimRobot):
+                raise ValueError(
+                    f"--sim-fault-socket is for the simulator only; {options.device_path} "
+                    f"drives a real robot ({device.driver})"
+                )
+            self.fault_socket = FaultSocket(self.robot, options.sim_fault_socket)
+        self.loop = ControlLoop(self.robot, device, self.clock, period_s=options.period_s,
+                                safety=options.idle_safety,
+                                watchdog_timeout_s=options.watchdog_s,
+                                arm_after_ticks=options.arm_after_ticks)  # fmt: skip
+        loop = self.loop
+        self.coach = (
+            None if self.patient is None
+            else PatientCoach(self.patient, lambda: loop.state, spec_of)
+        )  # fmt: skip
+
+    async def close(self) -> None:
+        if self.fault_socket is not None:
+            await self.fault_socket.close()
+        close = getattr(self.robot, "close", None)
+        if close is not None:
+            with contextlib.suppress(Exception):
+                await close()
+        self.clock.close()
+        if self.tick_gc is not None:
+            self.tick_gc.stop()
+
+
 class ControllerApp:
     """The controller process of one robot (see the module text).
 
@@ -157,29 +212,6 @@ class ControllerApp:
     def __init__(self, options: ControllerOptions) -> None:
         self.options = options
         self.device: DeviceConfig = load_device(options.device_path)
-        self.tick_gc = TickGc() if options.realtime else None
-        self.clock = RealClock(spin_s=options.spin_s, between_ticks=self.tick_gc)
-        simulated = self.device.driver == "sim"
-        self.patient = VirtualPatient(seed=options.seed) if simulated else None
-        self._phase: Phase | None = None
-        self.robot = make_robot(self.device, self.clock.now, patient=self.patient,
-                                seed=options.seed)  # fmt: skip
-        if isinstance(self.robot, SimRobot):
-            # The patient needs the pedal on a path; the simulator starts at the circle's centre.
-            self.robot.place(DEFAULT_CIRCLE.point_at(0.0))
-        self.fault_socket: FaultSocket | None = None
-        if options.sim_fault_socket is not None:
-            if not isinstance(self.robot, SimRobot):
-                raise ValueError(
-                    f"--sim-fault-socket is for the simulator only; {options.device_path} "
-                    f"drives a real robot ({self.device.driver})"
-                )
-            self.fault_socket = FaultSocket(self.robot, options.sim_fault_socket)
-        self.loop = ControlLoop(self.robot, self.device, self.clock, period_s=options.period_s,
-                                safety=options.idle_safety,
-                                watchdog_timeout_s=options.watchdog_s,
-                                arm_after_ticks=options.arm_after_ticks)  # fmt: skip
-        self.journal = Journal(options.data_dir / "journal")
         self.view: ViewProcess | None = None
         self.client: LinkClient | None = None
         self.view_mode: Mode = "motomed"
@@ -188,6 +220,56 @@ class ControllerApp:
         self._last_pedal: tuple[float, Vec3] | None = None
         self._stop = asyncio.Event()
         self._stop_reason = "stop requested"
+        self.journal = Journal(options.data_dir / "journal")
+        self.loop: LoopHandle
+        self.local: LocalParts | None = None
+        self.channels: LoopChannels | None = None
+        self.loop_process: LoopProcess | None = None
+        if options.loop_process:
+            if options.sim_fault_socket is not None and self.device.driver != "sim":
+                raise ValueError(
+                    f"--sim-fault-socket is for the simulator only; {options.device_path} "
+                    f"drives a real robot ({self.device.driver})"
+                )
+            self.channels = LoopChannels.create()
+            self.remote = RemoteLoop(self.channels, self.device, options.period_s)
+            self.loop = self.remote
+            self.loop_process = LoopProcess(self._loop_process_config(), self.channels)
+        else:
+            self.local = LocalParts(options, self.device, self._spec_of)
+            self.loop = self.local.loop
+        self._exit_sent = False
+
+    def _spec_of(self, session_id: str | None) -> SessionSpec | None:
+        return None if self.client is None else self.client.specs.get(session_id or "")
+
+    def _loop_process_config(self) -> LoopProcessConfig:
+        options = self.options
+        return LoopProcessConfig(
+            device_path=options.device_path, period_s=options.period_s, seed=options.seed,
+            watchdog_s=options.watchdog_s, idle_safety=options.idle_safety,
+            realtime=options.realtime, spin_s=options.spin_s, cpu=options.cpu,
+            arm_after_ticks=options.arm_after_ticks, sim_fault_socket=options.sim_fault_socket,
+            log_level=logging.getLogger().getEffectiveLevel(),
+        )  # fmt: skip
+
+    # Parts that exist only when the loop runs in this process (tests reach them directly).
+
+    @property
+    def patient(self) -> VirtualPatient | None:
+        return None if self.local is None else self.local.patient
+
+    @property
+    def robot(self) -> Robot | None:
+        return None if self.local is None else self.local.robot
+
+    @property
+    def clock(self) -> RealClock | None:
+        return None if self.local is None else self.local.clock
+
+    @property
+    def tick_gc(self) -> TickGc | None:
+        return None if self.local is None else self.local.tick_gc
 
     # --- lifecycle ----------------------------------------------------------------------------
 
@@ -198,10 +280,28 @@ class ControllerApp:
 
     async def run(self) -> int:
         """Run until ``request_stop`` (or SIGINT/SIGTERM); returns the exit status."""
+        try:
+            return await self._run()
+        finally:
+            if self.loop_process is not None:
+                if self.loop_process.alive and not self._exit_sent:
+                    self._exit_sent = True
+                    self.loop.request_exit()  # e.g. the view failed to start
+                await self.loop_process.stop(2.0)
+            if self.channels is not None:
+                self.channels.close()
+
+    async def _run(self) -> int:
         options = self.options
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._install_signals()
         recovered = self.journal.recover()
+        if self.loop_process is not None:
+            # Started before the journal's writer thread and the view: a spawned process
+            # inherits neither, and its start-up (imports) overlaps theirs.
+            pid = self.loop_process.start()
+            logger.info("control loop in process %d (real-time set-up there)", pid)
+        else:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.journal.start()
         for session_id in recovered:
             if not self.journal.sessions[session_id].has_summary:
@@ -214,12 +314,14 @@ class ControllerApp:
         if options.view_port is not None:
             self.view = self._make_view(options.view_port)
             view_port = self.view.start()
-        # Only now: the view process and the journal's writer thread were started at normal
-        # priority on any CPU and keep it (a SCHED_FIFO policy and an affinity are inherited by
-        # threads and processes started after it; a view or writer at the loop's priority could
-        # starve it).
-        prepare_realtime(fifo=options.realtime, lock=options.realtime, cpu=options.cpu,
-                         tick_gc=self.tick_gc)  # fmt: skip
+        local = self.local
+        if local is not None:
+            # Only now: the view process and the journal's writer thread were started at
+            # normal priority on any CPU and keep it (a SCHED_FIFO policy and an affinity are
+            # inherited by threads and processes started after it; a view or writer at the
+            # loop's priority could starve it).
+            prepare_realtime(fifo=options.realtime, lock=options.realtime, cpu=options.cpu,
+                             tick_gc=local.tick_gc)  # fmt: skip
         self.client = LinkClient(
             self.loop, self.journal, self.device, url=link_url(options.backend_url),
             token=options.token, software_version=SOFTWARE_VERSION, view_port=view_port,
@@ -234,14 +336,16 @@ class ControllerApp:
         logger.info("controller for %r (%s driver) at %.0f Hz, backend %s, view %s",
                     self.device.name, self.device.driver, 1.0 / options.period_s,
                     self.client.url, f"port {view_port}" if view_port else "off")  # fmt: skip
-        logger.info("per-tick pure core: %s", core.describe())
-
-        if self.fault_socket is not None:
-            await self.fault_socket.start()
-        tasks = [
-            asyncio.create_task(self.loop.run(), name="helrr-control-loop"),
-            asyncio.create_task(self.client.run(), name="helrr-link"),
-        ]
+        if local is not None:
+            logger.info("per-tick pure core: %s", core.describe())
+            if local.fault_socket is not None:
+                await local.fault_socket.start()
+            loop_task = asyncio.create_task(local.loop.run(), name="helrr-control-loop")
+        else:
+            assert self.loop_process is not None
+            loop_task = asyncio.create_task(self._watch_loop_process(self.loop_process),
+                                            name="helrr-loop-watch")  # fmt: skip
+        tasks = [loop_task, asyncio.create_task(self.client.run(), name="helrr-link")]
         if self.view is not None:
             tasks.append(asyncio.create_task(self._view_loop(self.view), name="helrr-view"))
         stop = asyncio.create_task(self._stop.wait())
@@ -252,24 +356,21 @@ class ControllerApp:
                 if task is not stop and task.exception() is not None:
                     logger.error("%s failed", task.get_name(), exc_info=task.exception())
                     status = 1
-            await self._shutdown(tasks)
+            if loop_task in done and self.loop_process is not None and not self._exit_sent:
+                await self._report_loop_death(self.loop_process)
+                status = 1
+            else:
+                await self._shutdown(tasks)
         finally:
             stop.cancel()
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, stop, return_exceptions=True)
             await self.journal.close()
-            if self.fault_socket is not None:
-                await self.fault_socket.close()
             if self.view is not None:
                 self.view.stop()
-            close = getattr(self.robot, "close", None)
-            if close is not None:
-                with contextlib.suppress(Exception):
-                    await close()
-            self.clock.close()
-            if self.tick_gc is not None:
-                self.tick_gc.stop()
+            if local is not None:
+                await local.close()
         return status
 
     async def _shutdown(self, tasks: list[asyncio.Task[None]]) -> None:
@@ -285,11 +386,51 @@ class ControllerApp:
             if self.client is not None and not await self.client.settle(SHUTDOWN_SETTLE_S):
                 logger.warning("the session's last items did not all reach the backend; the "
                                "journal keeps them for the next start")  # fmt: skip
+        self._exit_sent = True
         self.loop.request_exit()
-        with contextlib.suppress(asyncio.CancelledError):
+        with contextlib.suppress(asyncio.CancelledError, TimeoutError):
             await asyncio.wait_for(loop_task, 2.0)
         if self.client is not None:
             self.client.pump_once()
+
+    async def _watch_loop_process(self, process: LoopProcess) -> None:
+        """Carry the rings into the link's queues and beat the heartbeat; returns when the
+        loop process has ended (asked to, or not)."""
+        remote = self.remote
+        while True:
+            remote.poll()
+            process.beat()
+            if not process.alive:
+                remote.poll()
+                return
+            await asyncio.sleep(WATCH_S)
+
+    async def _report_loop_death(self, process: LoopProcess) -> None:
+        """The loop process ended unasked: say so in the log and to the backend (a fault
+        status and a ``loop_stall`` safety event; an open session is closed as interrupted,
+        with what the journal holds), then give it a few seconds to get there."""
+        how = process.describe_exit()
+        remote = self.remote
+        session_id = remote.session_id or remote.pending_session_id
+        reason = f"the control loop process (pid {process.pid}) died ({how})"
+        logger.error("%s; the robot's drives are no longer commanded by this controller", reason)
+        remote.mark_ended(reason)
+        client = self.client
+        if client is None:
+            return
+        client.pump_once()
+        journal = self.journal
+        if session_id is not None:
+            log = journal.sessions.get(session_id)
+            if log is not None and not log.has_summary:
+                journal.close_interrupted(session_id, f"{reason} during the session")
+        client.pump_once()
+        deadline = time.monotonic() + SHUTDOWN_SETTLE_S
+        while time.monotonic() < deadline and client.connected and journal.sessions:
+            client.pump_once()
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(2.0 / self.options.status_hz)  # the fault status goes out
+        client.pump_once()
 
     def _install_signals(self) -> None:
         loop = asyncio.get_running_loop()
@@ -300,49 +441,25 @@ class ControllerApp:
     # --- simulation ---------------------------------------------------------------------------
 
     def _observe(self, event: LoopEvent) -> None:
-        """Loop events (from the link's pump, off the tick): the virtual patient's task.
-
-        The patient pedals while the session runs and rests while it is paused: the virtual
-        patient keeps trying to hold its cadence, and against a held pedal its effort would
-        wind up to its full strength, far above the spasm threshold a resume must be under.
-        """
+        """Loop events (from the link's pump, off the tick): the view names the session's mode
+        and direction; in one process, the virtual patient's task (``PatientCoach``; with a
+        loop process the coach runs there, beside the patient)."""
         if isinstance(event, StateChanged) and event.to_state is State.RUNNING:
             spec = None if self.client is None else self.client.specs.get(event.session_id or "")
             if spec is not None:
                 # Between sessions the view names the last session's mode, not a default the
                 # therapist never chose (until the view's own Mode control changes it).
                 self.view_mode, self.view_direction = spec.mode, spec.direction
-        patient = self.patient
-        if patient is None or self.client is None:
-            return
-        if isinstance(event, PhaseChanged):
-            # The patient rests while the robot brings the pedal to the path's start (a person
-            # is asked to relax then) and starts pedalling when the program begins.
-            self._phase = event.phase
-            if event.phase is Phase.APPROACH:
-                if patient.in_task:
-                    patient.end_task()
-            elif not patient.in_task and self.loop.state is State.RUNNING:
-                self._start_task(patient, event.session_id)
-        elif isinstance(event, StateChanged):
-            if event.to_state is State.RUNNING:
-                if event.from_state is State.PAUSED and self._phase is not Phase.APPROACH:
-                    self._start_task(patient, event.session_id)
-            elif patient.in_task:
-                patient.end_task()
-        elif isinstance(event, SessionSummary) and patient.in_task:
-            patient.end_task()
-
-    def _start_task(self, patient: VirtualPatient, session_id: str | None) -> None:
-        assert self.client is not None
-        spec = self.client.specs.get(session_id or "")
-        if spec is not None:
-            patient.start_task(spec.trajectory.build(), spec.mode, spec.direction)
+        if self.local is not None and self.local.coach is not None:
+            self.local.coach.observe(event)
 
     # --- the view -----------------------------------------------------------------------------
 
     def _make_view(self, port: int) -> ViewProcess:
         patient = self.patient
+        if patient is None and self.local is None and self.device.driver == "sim":
+            # The patient lives in the loop process; the same seed gives the same profile.
+            patient = VirtualPatient(seed=self.options.seed)
         setup = ViewSetup.from_device(
             self.device,
             hip_mm=None if patient is None else patient.profile.hip_mm,
@@ -444,6 +561,10 @@ class ControllerApp:
                     self.view_mode = request.mode
                 else:
                     self.view_direction = request.direction
+            elif isinstance(request, SimPatientStrength) and self.local is None:
+                self.remote.set_patient_strength(request.strength_n)
+            elif isinstance(request, SimManualForce) and self.local is None:
+                self.remote.set_manual_force(request.force_n)
             elif isinstance(request, SimPatientStrength):
                 if self.patient is None:
                     raise ValueError("no virtual patient: this robot is not simulated")
