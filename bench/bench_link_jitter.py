@@ -1,7 +1,8 @@
-"""Control-loop jitter of the whole controller process, with and without the view and browsers.
+"""Control-loop jitter of the whole controller, with and without the view and browsers.
 
     .venv/bin/python bench/bench_link_jitter.py [--seconds 15] [--period-ms 2] [--realtime]
                                                 [--cases loop link view browsers]
+                                                [--processes 2]
 
 Each case runs a MOTomed session with the virtual patient pedalling at T = ``--period-ms`` for
 ``--seconds`` and records when every tick reads the robot:
@@ -12,6 +13,13 @@ Each case runs a MOTomed session with the virtual patient pedalling at T = ``--p
 - ``view``: the same plus the viser view in its own process, fed snapshots at 60 Hz;
 - ``browsers``: the same plus a browser on the view (a viser client reading every frame, in its
   own process) and one on the backend's live session stream (in its own process).
+
+``--processes 2`` (the default, as ``helrr controller`` runs) puts the loop in its real-time
+process of its own (``controller.loop_process``) and measures there: the loop counts every
+tick's lateness into a shared-memory histogram (10 µs bins, ``controller.channels``), read
+here before and after the measured interval, so lateness p50 / p99 / max are given to the bin's
+upper edge and the period error is not measured (``-``). ``--processes 1`` runs the loop in
+this process beside the link and the view, as ``helrr controller --one-process``.
 
 It prints per case the lateness of each tick start after its deadline on the loop's grid
 (t0 + k·T) and the deviation of each period from T, p50 / p99 / max in ms, the ticks that began
@@ -33,10 +41,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_link_latency import Rig, StampedRobot, machine_line, until
+from bench_link_latency import Backend, Rig, StampedRobot, machine_line, until
 
+from controller.channels import lateness_figures
 from controller.clock import RealClock
-from controller.device import load_default_device
+from controller.device import DEFAULT_DEVICE_PATH, load_default_device
+from controller.link.client import Backoff
+from controller.link.runner import ControllerApp, ControllerOptions
 from controller.loop import ControlLoop
 from controller.realtime import TickGc, prepare_realtime
 from controller.robot.patient import VirtualPatient
@@ -62,7 +73,8 @@ def figures(robot: StampedRobot, period_s: float) -> dict[str, float]:
         "err_max": float(error_ms.max()),
         "overruns": float(np.count_nonzero(late_ms >= period_s * 1e3)),
         "late_15_per_10k": float(np.count_nonzero(late_ms > 1.5 * period_s * 1e3))
-        * 10_000 / len(late_ms),
+        * 10_000
+        / len(late_ms),
     }
 
 
@@ -125,12 +137,69 @@ async def controller(
     return {**figures(rig.robot, period_s), "cpu": cpu}
 
 
+class SplitRig(Rig):
+    """``Rig`` with the loop in its own process: the lateness comes from its histogram."""
+
+    def __init__(self, directory: Path, *, period_s: float, view: bool, realtime: bool) -> None:
+        self.directory = directory
+        self.period_s = period_s
+        self.backend = Backend(directory)
+        relaxed = SafetyConfig(max_missed_deadlines=1000)
+        self.app = ControllerApp(ControllerOptions(
+            device_path=DEFAULT_DEVICE_PATH, backend_url=self.backend.url,
+            token=self.backend.robot_token, data_dir=directory / "controller",
+            view_port=0 if view else None, period_s=period_s, idle_safety=relaxed,
+            backoff=Backoff(initial_s=0.1, max_s=1.0), realtime=realtime, loop_process=True,
+        ))  # fmt: skip
+        self.browsers = []
+        self.session_id = 0
+        self.task = None
+
+
+async def split_controller(
+    case: str, seconds: float, period_s: float, realtime: bool
+) -> dict[str, float]:
+    with tempfile.TemporaryDirectory(prefix="helrr-jitter-") as tmp:
+        rig = SplitRig(Path(tmp), period_s=period_s, view=case != "link", realtime=realtime)
+        try:
+            await rig.start()
+            await asyncio.to_thread(rig.start_session, seconds)
+            await until(lambda: rig.app.loop.state is State.RUNNING, 10.0)
+            if case == "browsers":
+                await asyncio.to_thread(rig.open_live_browser, Path(tmp) / "live.json")
+                await asyncio.to_thread(rig.open_view_browser)
+            await asyncio.sleep(2.0)  # settle (browsers connect, the view draws)
+            assert rig.app.channels is not None
+            histogram = rig.app.channels.lateness
+            before = histogram.snapshot()
+            cpu0, wall0 = time.process_time(), time.perf_counter()
+            await asyncio.sleep(seconds)
+            after = histogram.snapshot()
+            cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+            state = rig.app.loop.state
+        finally:
+            await rig.stop()
+    if state is not State.RUNNING:
+        print(f"  note: the session ended up {state.value} during the run")
+    counts = [b - a for a, b in zip(before, after, strict=True)]
+    nan = float("nan")
+    return {**lateness_figures(counts, period_s), "err_p50": nan, "err_p99": nan,
+            "err_max": nan, "cpu": cpu}  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=15.0, help="measured time per case")
     parser.add_argument("--period-ms", type=float, default=2.0, help="control period (2)")
     parser.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO")
     parser.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
+    parser.add_argument(
+        "--processes",
+        type=int,
+        choices=(1, 2),
+        default=2,
+        help="2: the loop in its own process (the default); 1: beside the link",
+    )
     args = parser.parse_args()
     logging.basicConfig(
         level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -138,13 +207,17 @@ def main() -> None:
     period_s = args.period_ms / 1000.0
     print(machine_line())
     print(f"T = {args.period_ms:g} ms, {args.seconds:g} s per case, SCHED_FIFO "
-          f"{'asked for' if args.realtime else 'not asked for'}")  # fmt: skip
+          f"{'asked for' if args.realtime else 'not asked for'}, controller cases with the "
+          f"loop {'in its own process' if args.processes == 2 else 'beside the link'} "
+          "(CPU: this process)")  # fmt: skip
     print(f"{'case':9s} {'ticks':>6s} | {'late p50':>8s} {'p99':>6s} {'max':>6s} | "
           f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'>1.5T/10k':>9s} {'overruns':>8s} "
           f"{'CPU':>5s}")  # fmt: skip
     for case in args.cases:
         if case == "loop":
             result = asyncio.run(bare_loop(args.seconds, period_s, args.realtime))
+        elif args.processes == 2:
+            result = asyncio.run(split_controller(case, args.seconds, period_s, args.realtime))
         else:
             result = asyncio.run(controller(case, args.seconds, period_s, args.realtime))
         print(f"{case:9s} {result['ticks']:6.0f} | {result['late_p50']:8.3f} "

@@ -6,7 +6,9 @@ Loop → companion (each an ``SpscRing`` the loop pushes into and never waits on
 - ``events``: every ``LoopEvent`` (state and phase changes, parameter changes, rejections,
   safety events, summaries), then the answers to commands: ``CommandAck`` (the tick that took
   it) and ``CommandRefused`` (the loop's method refused it at once);
-- ``status``: a ``LoopReport`` every few ticks (the companion keeps the newest).
+- ``status``: a ``LoopReport`` every few ticks (the companion keeps the newest);
+- ``lateness``: a histogram of every tick's start after its deadline (10 µs bins), counted by
+  the loop in shared memory, for the benches and for anyone watching the loop's timing.
 
 Companion → loop: ``commands``, a bounded ring of ``LoopCommand`` the loop takes between ticks
 (what it takes is applied at the next tick), and in ``counters`` the e-stop count, which no full
@@ -50,6 +52,67 @@ ESTOPS_DONE: Final = 3
 """loop → companion: e-stop requests carried out by a tick that has run."""
 LOOP_PID: Final = 4
 _N_COUNTERS: Final = 8
+
+LATENESS_BIN_S: Final = 10e-6
+"""Width of a bin of the loop's lateness histogram, s."""
+LATENESS_BINS: Final = 2000
+"""Bins of 10 µs up to 20 ms; the last one counts everything later."""
+
+
+class LatenessHistogram:
+    """How late each tick started after its deadline, counted in shared memory by the loop
+    (``ControlLoop(lateness=…)``, one increment per tick) and read by anyone who attaches."""
+
+    def __init__(self, counters: SharedCounters) -> None:
+        self.counters = counters
+        self._words = counters.words
+        self._last = len(self._words) - 1
+
+    @classmethod
+    def create(cls) -> LatenessHistogram:
+        return cls(SharedCounters.create(LATENESS_BINS))
+
+    def add(self, late_s: float) -> None:
+        """Count one tick that started ``late_s`` after its deadline (s)."""
+        i = int(late_s * 1e5)  # 1 / LATENESS_BIN_S
+        if i < 0:
+            i = 0
+        elif i > self._last:
+            i = self._last
+        self._words[i] += 1
+
+    def snapshot(self) -> list[int]:
+        """The counts now, bin by bin."""
+        return list(self._words)
+
+
+def lateness_figures(counts: list[int], period_s: float) -> dict[str, float]:
+    """Ticks, lateness p50 / p99 / max (ms, to the upper edge of the bin) and ticks later than
+    1.5 T per 10,000 from histogram counts (a difference of two snapshots)."""
+    total = sum(counts)
+    if total == 0:
+        return {"ticks": 0.0, "late_p50": 0.0, "late_p99": 0.0, "late_max": 0.0,
+                "late_15_per_10k": 0.0, "overruns": 0.0}  # fmt: skip
+    edges_ms = [(i + 1) * LATENESS_BIN_S * 1e3 for i in range(len(counts))]
+
+    def percentile(q: float) -> float:
+        need = q * total
+        running = 0
+        for i, n in enumerate(counts):
+            running += n
+            if running >= need:
+                return edges_ms[i]
+        return edges_ms[-1]
+
+    top = max(i for i, n in enumerate(counts) if n)
+    late_15 = sum(n for i, n in enumerate(counts) if i * LATENESS_BIN_S >= 1.5 * period_s)
+    overruns = sum(n for i, n in enumerate(counts) if i * LATENESS_BIN_S >= period_s)
+    return {
+        "ticks": float(total), "late_p50": percentile(0.5), "late_p99": percentile(0.99),
+        "late_max": edges_ms[top], "late_15_per_10k": late_15 * 10_000 / total,
+        "overruns": float(overruns),
+    }  # fmt: skip
+
 
 CommandKind = Literal[
     "start", "start_when_ready", "pause", "resume", "stop", "reset", "set_params", "report",
@@ -150,24 +213,28 @@ class ChannelNames:
     status: str
     commands: str
     counters: str
+    lateness: str
 
 
 class LoopChannels:
-    """The four rings and the counters; ``create`` in the companion, ``attach`` in the loop."""
+    """The four rings, the counters and the lateness histogram; ``create`` in the companion,
+    ``attach`` in the loop."""
 
-    def __init__(
+    def __init__(  # noqa: PLR0917 - one per ring, built only by create and attach
         self,
         telemetry: SpscRing,
         events: SpscRing,
         status: SpscRing,
         commands: SpscRing,
         counters: SharedCounters,
+        lateness: LatenessHistogram,
     ) -> None:
         self.telemetry = telemetry
         self.events = events
         self.status = status
         self.commands = commands
         self.counters = counters
+        self.lateness = lateness
 
     @classmethod
     def create(
@@ -181,7 +248,7 @@ class LoopChannels:
         return cls(
             SpscRing.create(telemetry_bytes), SpscRing.create(events_bytes),
             SpscRing.create(status_bytes), SpscRing.create(commands_bytes),
-            SharedCounters.create(_N_COUNTERS),
+            SharedCounters.create(_N_COUNTERS), LatenessHistogram.create(),
         )  # fmt: skip
 
     @classmethod
@@ -190,28 +257,35 @@ class LoopChannels:
             SpscRing.attach(names.telemetry), SpscRing.attach(names.events),
             SpscRing.attach(names.status), SpscRing.attach(names.commands),
             SharedCounters.attach(names.counters),
+            LatenessHistogram(SharedCounters.attach(names.lateness)),
         )  # fmt: skip
 
     def names(self) -> ChannelNames:
         return ChannelNames(self.telemetry.name, self.events.name, self.status.name,
-                            self.commands.name, self.counters.name)  # fmt: skip
+                            self.commands.name, self.counters.name,
+                            self.lateness.counters.name)  # fmt: skip
 
     def close(self) -> None:
         """Release the mappings (the creating side also removes the segments)."""
         for ring in (self.telemetry, self.events, self.status, self.commands):
             ring.close()
         self.counters.close()
+        self.lateness.counters.close()
 
 
 __all__ = [
+    "LATENESS_BINS",
+    "LATENESS_BIN_S",
     "ChannelNames",
     "CommandAck",
     "CommandKind",
     "CommandRefused",
+    "LatenessHistogram",
     "LoopChannels",
     "LoopCommand",
     "LoopReport",
     "RingCounts",
     "decode",
     "encode",
+    "lateness_figures",
 ]

@@ -353,6 +353,8 @@ class ControlLoop:
         approach: begin every session with the approach to its path's start (the default);
             False starts the program where the pedal stands, for the paper's experiments,
             whose convergence from a printed initial point is what they measure.
+        lateness: called at the start of every tick with how late it started after its
+            deadline, s (the loop process's shared histogram, ``controller.channels``).
 
     Raises:
         ValueError: a bad period, or a watchdog for a robot without ``emergency_halt()``.
@@ -373,6 +375,7 @@ class ControlLoop:
         zc_threshold_n: float | None = None,
         arm_after_ticks: int = DEFAULT_ARM_AFTER_TICKS,
         approach: bool = True,
+        lateness: Callable[[float], object] | None = None,
     ) -> None:
         if not (math.isfinite(period_s) and 0.0 < period_s <= 0.1):
             raise ValueError(f"period_s must be in (0, 0.1] s, got {period_s!r}")
@@ -386,6 +389,7 @@ class ControlLoop:
         self._zc_threshold_n = zc_threshold_n
         enforce = device.deadlines_enforced
         self._approach = approach
+        self._lateness = lateness
         self.supervisor = SafetySupervisor(
             self.limits, self.geometry, safety, period_s, enforce_deadlines=enforce
         )
@@ -666,6 +670,8 @@ class ControlLoop:
         period = self.period_s
         clock_now = self.clock.now()
         late_s = clock_now - (self._base_s + (k - self._base_k) * period)
+        if self._lateness is not None:
+            self._lateness(late_s)
         flags_extra = 0
         if late_s >= period:
             self._missed_streak += 1

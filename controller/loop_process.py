@@ -81,7 +81,7 @@ from controller.trajectory import DEFAULT_CIRCLE
 logger = logging.getLogger(__name__)
 
 DEFAULT_COMPANION_TIMEOUT_S: Final = 1.0
-"""The companion's heartbeat (every 50 ms) must move within this long, s."""
+"""The companion's heartbeat (every 5 ms) must move within this long, s."""
 EXIT_GRACE_S: Final = 5.0
 """After the companion died, exit at the latest this long later even if a session is open, s."""
 MAX_COMMANDS_PER_BOUNDARY: Final = 32
@@ -445,7 +445,8 @@ async def _run(config: LoopProcessConfig, channels: LoopChannels, parent_pid: in
             fault_socket = FaultSocket(robot, config.sim_fault_socket)
     loop = ControlLoop(robot, device, clock, period_s=config.period_s,
                        safety=config.idle_safety, watchdog_timeout_s=config.watchdog_s,
-                       arm_after_ticks=config.arm_after_ticks)  # fmt: skip
+                       arm_after_ticks=config.arm_after_ticks,
+                       lateness=channels.lateness.add)  # fmt: skip
     bridge = LoopBridge(loop, channels, now=clock.now,
                         companion_timeout_s=config.companion_timeout_s,
                         parent_pid=parent_pid, sim=sim, after=tick_gc)  # fmt: skip

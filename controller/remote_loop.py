@@ -65,8 +65,6 @@ from controller.telemetry import BoundedQueue, TelemetryChunk
 
 logger = logging.getLogger(__name__)
 
-BEAT_S: Final = 0.05
-"""The companion's heartbeat period, s (the loop gives up on it after a second)."""
 _ACKS_KEPT: Final = 256
 
 
@@ -96,6 +94,7 @@ class RemoteLoop:
         self.acks: deque[CommandAck] = deque(maxlen=_ACKS_KEPT)
         """The newest acknowledgements (request id, kind, the loop tick that applied it)."""
         self.report_received: LoopReport | None = None
+        self.rings_reported = RingCounts()
         self.loop_ended: str | None = None
         """Why the loop process is gone (None while it runs)."""
         self._estops_sent = int(self._counters[ESTOP_REQUESTS])
@@ -122,6 +121,13 @@ class RemoteLoop:
         if reports:
             report = decode(reports[-1])
             if isinstance(report, LoopReport):
+                if report.rings != self.rings_reported:
+                    # Counted by the loop, said here: a full ring delays, the queues behind it
+                    # keep everything until their own bound (the summary's dropped samples).
+                    logger.warning("rings found full by the loop so far: telemetry %d, events "
+                                   "%d, status %d", report.rings.telemetry_full,
+                                   report.rings.events_full, report.rings.status_full)  # fmt: skip
+                    self.rings_reported = report.rings
                 self.report_received = report
                 self._period_s = report.period_s
                 self.telemetry.sample = report.last_sample
@@ -340,7 +346,7 @@ class LoopProcess:
         return self._process is not None and self._process.is_alive()
 
     def beat(self) -> None:
-        """The companion's heartbeat (every ``BEAT_S``)."""
+        """The companion's heartbeat (the runner beats with every poll, every 5 ms)."""
         self.channels.counters.words[COMPANION_BEAT] += 1
 
     def describe_exit(self) -> str:
@@ -372,4 +378,4 @@ class LoopProcess:
         process.join(0.1)
 
 
-__all__ = ["BEAT_S", "CommandKind", "LoopProcess", "RemoteLoop", "RemoteTelemetry"]
+__all__ = ["CommandKind", "LoopProcess", "RemoteLoop", "RemoteTelemetry"]

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import struct
-from multiprocessing import resource_tracker, shared_memory
+from multiprocessing import shared_memory
 from typing import Final
 
 _HEAD: Final = 0
@@ -38,11 +38,11 @@ _MIN_CAPACITY: Final = 16
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
-    shm = shared_memory.SharedMemory(name=name)
-    # Python < 3.13 registers an attached segment with the resource tracker, which would
-    # unlink it when this process ends while the creator still uses it (no ``track=False``).
-    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-    return shm
+    # Python < 3.13 registers an attached segment with the resource tracker (no
+    # ``track=False``). The other side is a process the creator started through
+    # ``multiprocessing``, which shares the creator's tracker: the registration is the one the
+    # creator made, and the creator's ``unlink`` ends it (unregistering here would end it early).
+    return shared_memory.SharedMemory(name=name)
 
 
 class RingError(ValueError):

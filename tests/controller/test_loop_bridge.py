@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from controller.channels import ESTOPS_DONE, CommandAck, LoopChannels
+from controller.channels import ESTOPS_DONE, CommandAck, LoopChannels, lateness_figures
 from controller.clock import SimClock
 from controller.device import DEFAULT_DEVICE_PATH, load_device
 from controller.fpvc import DEFAULT_PARAMS
@@ -178,3 +178,22 @@ async def test_a_full_telemetry_ring_is_counted_and_loses_nothing() -> None:
         assert order[-1] == "summary"  # after every chunk of its session
     finally:
         rig.close()
+
+
+async def test_the_loop_counts_every_ticks_lateness_into_the_shared_histogram(
+    pair: Pair,
+) -> None:
+    histogram = pair.channels.lateness
+    loop = ControlLoop(SimRobot(DEVICE, pair.clock.now, seed=1), DEVICE, pair.clock,
+                       lateness=histogram.add)  # fmt: skip
+    await loop.run_for(50)
+    counts = histogram.snapshot()
+    assert sum(counts) == 50 and counts[0] == 50  # virtual time: every tick on its deadline
+    histogram.add(0.00355)  # 3.55 ms: beyond 1.5 T at T = 2 ms
+    figures = lateness_figures(
+        [b - a for a, b in zip(counts, histogram.snapshot(), strict=True)], 0.002
+    )
+    assert figures["ticks"] == 1
+    assert figures["late_15_per_10k"] == 10_000
+    assert figures["late_max"] == pytest.approx(3.56)
+    assert figures["overruns"] == 1
