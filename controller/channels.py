@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Final, Literal
 
 from controller.fpvc import FPVCParams
-from controller.loop import LoopEvent, LoopStatus, Source
+from controller.loop_events import LoopEvent, LoopStatus, Source
 from controller.ring import SharedCounters, SpscRing
 from controller.safety import Kind, SafetyEvent
 from controller.session import SessionSpec

@@ -44,16 +44,13 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from enum import StrEnum
-from typing import Final, Literal
+from typing import Final
 
 from controller.approach import GAIN_PER_S, REACHED_MM, SETTLE_S, ApproachTracker
 from controller.arming import DEFAULT_ARM_AFTER_TICKS, ArmingGate
 from controller.clock import Clock
 from controller.device import DeviceConfig
-from controller.features import FeatureAccumulator, MCFFeatures
 from controller.fpvc import (
-    CPMShuttle,
     FPVCParams,
     PlannerError,
     plan_passive_velocity,
@@ -68,24 +65,34 @@ from controller.kinematics import (
     forward_angles,
 )
 from controller.limiter import CommandLimits, limit_command
+from controller.loop_events import (
+    LoopEvent,
+    LoopStatus,
+    ParamsChanged,
+    PauseCause,
+    PhaseChanged,
+    RequestRejected,
+    SessionSummary,
+    Source,
+    StateChanged,
+)
 from controller.robot.base import CommandRejected, Robot, RobotError, RobotFlags, RobotState
 from controller.safety import (
     OK,
     Action,
     Kind,
-    SafetyEvent,
     SafetyInputs,
     SafetySupervisor,
     SupervisorFlags,
     Verdict,
 )
 from controller.session import DEFAULT_SAFETY, SafetyConfig, SessionLimitError, SessionSpec
+from controller.session_run import SessionRun
 from controller.states import (
     LATCHED_STATES,
     SESSION_STATES,
     STATE_CODES,
     Phase,
-    ProgramPhases,
     State,
     StateMachine,
     Transition,
@@ -93,7 +100,7 @@ from controller.states import (
     Trigger,
 )
 from controller.telemetry import BoundedQueue, TelemetryBuffer
-from controller.trajectory import CycleCounter, PathPoint, Trajectory, TrajectoryError
+from controller.trajectory import PathPoint, TrajectoryError
 from controller.watchdog import EmergencyHalt, Watchdog
 
 logger = logging.getLogger(__name__)
@@ -127,152 +134,6 @@ _APPROACH: Final = Phase.APPROACH
 _NOWHERE: Final = PathPoint(_ZERO, _ZERO, 0.0, 0.0, 0.0, 0.0)
 """``where`` of a tick whose pedal was not located on the path (the approach plans without)."""
 
-Source = Literal["web", "viser", "api", "controller"]
-
-
-class PauseCause(StrEnum):
-    """Why a session is paused: only a spasm pause ends by itself."""
-
-    USER = "user"
-    SPASM = "spasm"
-    LINK = "link"
-    JOURNAL = "journal"
-
-
-# --- events ------------------------------------------------------------------------------------
-#
-# ``tick``/``time_s`` are the session's (tick 0 = session start) while a session is open, else
-# the loop's own tick; ``session_id`` says which.
-
-
-@dataclass(frozen=True, slots=True)
-class StateChanged:
-    tick: int
-    time_s: float
-    session_id: str | None
-    from_state: State
-    to_state: State
-    trigger: Trigger
-    reason: str
-    request_id: str | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class PhaseChanged:
-    tick: int
-    time_s: float
-    session_id: str
-    phase: Phase
-
-
-@dataclass(frozen=True, slots=True)
-class ParamsChanged:
-    """An FPVC parameter change applied at this tick: before and after, and who asked."""
-
-    tick: int
-    time_s: float
-    session_id: str
-    before: FPVCParams
-    after: FPVCParams
-    source: Source
-    by: str | None = None
-    request_id: str | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class RequestRejected:
-    """A queued request that was no longer valid when its tick came."""
-
-    tick: int
-    time_s: float
-    session_id: str | None
-    request: str
-    reason: str
-    request_id: str | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class SessionSummary:
-    """End-of-session figures.
-
-    Attributes:
-        session_id, mode: the session.
-        final_state: the state it ended in (stopped, fault or estop).
-        reason: why it ended ("program complete", "stopped by request", "fault: <kind>", ...).
-        duration_s: session time from start to close, s (pauses included).
-        active_s: running time in the active phase, s.
-        cycles: cycles completed over the whole session; active_cycles: in the active phase.
-        distance_mm: pedal path length over the session; active_distance_mm: in the active
-            phase, mm.
-        mean_speed_mm_s: active_distance_mm / active_s (0 without an active phase), mm/s.
-        rms_error_mm: RMS of the signed trajectory error over the active phase, mm.
-        features: Eq. 21 features of the Kalman-filtered MCF over the active phase (None with
-            fewer than two samples).
-        first_tick, last_tick, samples: the telemetry recorded (session ticks).
-        telemetry_chunks: chunks published (seq 0 … n − 1).
-        dropped_samples: samples lost because the record queue overflowed in this session.
-        spasms: spasms detected; safety_events: safety events in the session.
-        overruns: ticks that started a whole period late during the session.
-        final_params: the FPVC parameters in force at the end.
-        approach_s: running time of the approach, s (None: the session had none).
-        approach_from_mm, approach_to_mm: where the approach started (the pedal, at the first
-            plan) and ended (the path's start), {O-XYZ} mm (None without an approach).
-    """
-
-    session_id: str
-    mode: str
-    final_state: State
-    reason: str
-    duration_s: float
-    active_s: float
-    cycles: int
-    active_cycles: int
-    distance_mm: float
-    active_distance_mm: float
-    mean_speed_mm_s: float
-    rms_error_mm: float
-    features: MCFFeatures | None
-    first_tick: int
-    last_tick: int
-    samples: int
-    telemetry_chunks: int
-    dropped_samples: int
-    spasms: int
-    safety_events: int
-    overruns: int
-    final_params: FPVCParams
-    approach_s: float | None = None
-    approach_from_mm: Vec3 | None = None
-    approach_to_mm: Vec3 | None = None
-
-
-LoopEvent = (
-    StateChanged | PhaseChanged | ParamsChanged | RequestRejected | SafetyEvent | SessionSummary
-)
-
-
-@dataclass(frozen=True, slots=True)
-class LoopStatus:
-    """A snapshot for status messages and the view (built on request, never per tick)."""
-
-    state: State
-    phase: Phase | None
-    session_id: str | None
-    tick: int
-    time_s: float
-    pedal_mm: Vec3
-    error_mm: float
-    speed_mm_s: float
-    mcf_n: float
-    mcf_filtered_n: float
-    cycles: int
-    overruns: int
-    missed_deadline_streak: int
-    dropped_samples: int
-    link_ok: bool
-    pause_cause: PauseCause | None
-    params: FPVCParams | None
-
 
 @dataclass(frozen=True, slots=True)
 class _Request:
@@ -282,55 +143,6 @@ class _Request:
     params: FPVCParams | None = None
     source: Source = "controller"
     by: str | None = None
-
-
-class _Session:
-    """Everything one session accumulates; lives from start until its summary."""
-
-    def __init__(
-        self,
-        spec: SessionSpec,
-        k0: int,
-        zc_threshold_n: float | None,
-        approach: ApproachTracker | None = None,
-    ) -> None:
-        self.spec = spec
-        self.session_id = spec.session_id
-        self.trajectory: Trajectory = spec.trajectory.build()
-        self.is_line = self.trajectory.kind == "line"
-        self.params = spec.params
-        self.k0 = k0
-        self.program = ProgramPhases(
-            warmup_ticks=spec.ticks(spec.program.warmup_s),
-            active_ticks=None if spec.duration_s is None else max(1, spec.ticks(spec.duration_s)),
-            cycle_target=spec.cycle_target,
-            cooldown_ticks=spec.ticks(spec.program.cooldown_s),
-            approach=approach is not None,
-        )
-        self.approach = approach
-        self.counter = CycleCounter.for_trajectory(self.trajectory)
-        self.shuttle = CPMShuttle(self.trajectory.length_mm) if self.is_line else None
-        self.features = (
-            FeatureAccumulator() if zc_threshold_n is None else FeatureAccumulator(zc_threshold_n)
-        )
-        self.pause_cause: PauseCause | None = None
-        self.resume_at_k = 0
-        self.reduced_ticks_left = 0
-        self.cycles_at_active_start: int | None = None
-        self.active_ticks = 0
-        self.distance_mm = 0.0
-        self.active_distance_mm = 0.0
-        self.error_sq_sum = 0.0
-        self.error_count = 0
-        self.spasms = 0
-        self.safety_events = 0
-        self.overruns = 0
-        self.samples = 0
-        self.last_tick = 0
-        self.dropped_at_start = 0
-        self.ended_at_k: int | None = None
-        self.end_reason = ""
-        self.prev_pedal: Vec3 | None = None
 
 
 class ControlLoop:
@@ -404,7 +216,7 @@ class ControlLoop:
         self._kalman = self._new_kalman(period_s)
         self._requests: deque[_Request] = deque()
         self._inputs = SafetyInputs()
-        self._session: _Session | None = None
+        self._session: SessionRun | None = None
         self._pending_spec = spec
 
         self.watchdog: Watchdog | None = None
@@ -666,17 +478,78 @@ class ControlLoop:
     # --- the tick ------------------------------------------------------------------------------
 
     async def _tick(self) -> None:
+        # The stages in DESIGN.md §2's order, each a method named for it; what one stage hands
+        # the next stays in locals and arguments (attribute traffic would cost the hot path).
         k = self._k
+        now_s, late_s, flags = self._keep_time(k)
+        reading = await self._read()  # 1. read the robot state
+        if reading is None:
+            await self._tick_without_state(k)
+            return
+        lengths = reading.lengths_mm
+        pedal, angles, kinematics_error = self._kinematics(lengths)  # 2. forward kinematics
+        session = self._session
+        where = _NOWHERE
+        if session is not None and kinematics_error is None:  # 3. trajectory
+            found, kinematics_error = self._locate(session, pedal)
+            if found is not None:
+                where = found
+        mcf = reading.mcf_n
+        # A non-finite reading must not poison the filter; the supervisor faults on it.
+        filtered = self._kalman.update(mcf) if mcf - mcf == 0.0 else self._kalman.value
+        robot_flags = int(reading.flags)
+        verdict = self._supervise(  # 4. safety checks
+            k, session, reading, robot_flags, pedal, filtered, where, kinematics_error, now_s,
+            late_s,
+        )  # fmt: skip
+        flags |= await self._transitions(k, verdict, robot_flags)  # 5. state transitions
+        if self._session is not session and kinematics_error is None:
+            # A session began at this tick: locate the pedal on its path before planning.
+            session = self._session
+            if session is not None:
+                found, kinematics_error = self._locate(session, pedal)
+                if found is not None:
+                    where = found
+        session = self._session
+        state = self._state_now
+        v_n = v_t = 0.0
+        planned = _ZERO
+        if (
+            state is _RUNNING
+            and session is not None
+            and (
+                where is not _NOWHERE
+                or (session.program.phase is _APPROACH and kinematics_error is None)
+            )
+        ):
+            # 6.–7. planning and the inverse Jacobian
+            planned, v_n, v_t, plan_flags = self._plan_stage(k, session, pedal, angles,
+                                                             filtered, where)  # fmt: skip
+            flags |= plan_flags
+            state = self._state_now
+        command, limited = self._limit(state, planned, lengths)  # 8. command limiting
+        command = await self._write(k, command)  # 9. write the command
+        self._record(  # 10. telemetry and session figures
+            k, session, state, reading, robot_flags, pedal, command, v_n, v_t, filtered, where,
+            kinematics_error, flags | limited,
+        )  # fmt: skip
+        self.machine.tick()
+
+    # --- the stages ----------------------------------------------------------------------------
+
+    def _keep_time(self, k: int) -> tuple[float, float, int]:
+        """The tick's start (clock s), its lateness after its deadline (s) and the deadline
+        flag; counts overruns, feeds the arming gate, beats the watchdog."""
         period = self.period_s
-        clock_now = self.clock.now()
-        late_s = clock_now - (self._base_s + (k - self._base_k) * period)
+        now_s = self.clock.now()
+        late_s = now_s - (self._base_s + (k - self._base_k) * period)
         if self._lateness is not None:
             self._lateness(late_s)
-        flags_extra = 0
+        flags = 0
         if late_s >= period:
             self._missed_streak += 1
             self.overruns += 1
-            flags_extra |= _F_LATE
+            flags = _F_LATE
             if self._session is not None:
                 self._session.overruns += 1
         else:
@@ -689,81 +562,75 @@ class ControlLoop:
             watchdog.beat()
             if watchdog.stall_count != self._stalls_seen:
                 self._report_stalls(watchdog, k)
+        return now_s, late_s, flags
 
-        # 1. read the robot state
-        robot = self.robot
+    async def _read(self) -> RobotState | None:
+        """1. The robot's state; on a failed exchange the last one (None: never any)."""
         try:
-            reading = await robot.read()
+            reading = await self.robot.read()
         except RobotError as exc:
             self.comm_errors += 1
             if not self._comm_failing:
                 logger.error("robot read failed: %s", exc)
                 self._comm_failing = True
-            reading_or_none = self._reading
-            if reading_or_none is None:
-                await self._tick_without_state(k)
-                return
-            reading = reading_or_none
-        else:
-            if self._comm_failing:
-                logger.info("robot answers again after %d failed exchanges", self.comm_errors)
-                self._comm_failing = False
-            self._reading = reading
-        lengths = reading.lengths_mm
+            return self._reading
+        if self._comm_failing:
+            logger.info("robot answers again after %d failed exchanges", self.comm_errors)
+            self._comm_failing = False
+        self._reading = reading
+        return reading
 
-        # 2. forward kinematics
-        kinematics_error: str | None = None
-        angles: JointAngles | None = None
+    def _kinematics(self, lengths: Vec3) -> tuple[Vec3, JointAngles | None, str | None]:
+        """2. Forward kinematics: the pedal (the last one on an error), its joint angles and
+        the error, if any."""
         try:
             pedal, angles = forward_angles(lengths, self.geometry)
         except KinematicsError as exc:
-            kinematics_error = f"forward kinematics: {exc}"
-            pedal = self._pedal
-        else:
-            self._pedal = pedal  # a session begun at this tick plans its approach from here
+            return self._pedal, None, f"forward kinematics: {exc}"
+        self._pedal = pedal  # a session begun at this tick plans its approach from here
+        return pedal, angles, None
 
-        # 3. trajectory
-        session = self._session
-        error_mm = 0.0
-        along_mm = 0.0
-        path_phase = 0.0
-        located = False
-        where = _NOWHERE
-        if session is not None and kinematics_error is None:
-            try:
-                where = session.trajectory.locate(pedal)
-            except TrajectoryError as exc:
-                # Off the path (say, on the circle's axis) is where an approach may begin.
-                if session.program.phase is not _APPROACH:
-                    kinematics_error = f"trajectory: {exc}"
-            else:
-                error_mm = where.signed_error_mm
-                along_mm = where.along_mm
-                path_phase = where.phase
-                located = True
+    @staticmethod
+    def _locate(session: SessionRun, pedal: Vec3) -> tuple[PathPoint | None, str | None]:
+        """3. Trajectory: the pedal on the session's path (closest point, tangent, signed
+        error, phase), or None and the error (none in the approach, which may begin off it)."""
+        try:
+            return session.trajectory.locate(pedal), None
+        except TrajectoryError as exc:
+            # Off the path (say, on the circle's axis) is where an approach may begin.
+            if session.program.phase is not _APPROACH:
+                return None, f"trajectory: {exc}"
+            return None, None
 
-        mcf = reading.mcf_n
-        # A non-finite reading must not poison the filter; the supervisor faults on it.
-        filtered = self._kalman.update(mcf) if mcf - mcf == 0.0 else self._kalman.value
-
-        # 4. safety checks
-        machine = self.machine
+    def _supervise(  # noqa: PLR0917 - the tick's own locals, handed on positionally
+        self,
+        k: int,
+        session: SessionRun | None,
+        reading: RobotState,
+        robot_flags: int,
+        pedal: Vec3,
+        filtered: float,
+        where: PathPoint,
+        kinematics_error: str | None,
+        now_s: float,
+        late_s: float,
+    ) -> Verdict:
+        """4. Safety checks: the supervisor's verdict on this tick's inputs."""
         s = self._inputs
         if session is not None:
             stick = k - session.k0
             s.tick = stick
-            s.time_s = stick * period
+            s.time_s = stick * self.period_s
         else:
             s.tick = k
-            s.time_s = k * period
-        s.now_s = clock_now
-        s.lengths_mm = lengths
+            s.time_s = k * self.period_s
+        s.now_s = now_s
+        s.lengths_mm = reading.lengths_mm
         s.velocities_mm_s = reading.velocities_mm_s
-        s.mcf_n = mcf
+        s.mcf_n = reading.mcf_n
         s.mcf_filtered_n = filtered
         s.timestamp_s = reading.timestamp_s
         s.force_timestamp_s = reading.force_timestamp_s
-        robot_flags = int(reading.flags)
         s.flags = robot_flags
         s.commanded_mm_s = self._command
         s.pedal_mm = pedal
@@ -772,25 +639,28 @@ class ControlLoop:
             s.error_mm = session.approach.tracking_error_mm(pedal)
             s.approaching = True
         else:
-            s.error_mm = error_mm
+            s.error_mm = where.signed_error_mm
             s.approaching = False
         s.kinematics_error = kinematics_error
-        s.missed_deadlines = 0 if self._state_now is _IDLE else self._missed_streak
+        state = self._state_now
+        s.missed_deadlines = 0 if state is _IDLE else self._missed_streak
         s.late_s = late_s
         s.link_ok = self._link_ok
         s.estop_requested = self._estop_requested
         self._estop_requested = False
-        state = self._state_now
         s.session_active = state in SESSION_STATES
         s.running = state is _RUNNING
-        verdict = self.supervisor.check(s)
+        return self.supervisor.check(s)
 
-        # 5. transitions
+    async def _transitions(self, k: int, verdict: Verdict, robot_flags: int) -> int:
+        """5. State transitions: the supervisor's verdict, the reports of other tasks, the
+        queued requests, then the program's own; returns the telemetry flags they set."""
+        flags = 0
         if verdict is not OK:
-            flags_extra |= _F_TRIGGERED
+            flags = _F_TRIGGERED
             self._on_verdict(verdict, k)
         while self._reports:
-            flags_extra |= _F_TRIGGERED
+            flags |= _F_TRIGGERED
             kind, message, value, threshold = self._reports.popleft()
             tick, time_s = self._labels(k)
             self._on_verdict(self.supervisor.trigger(kind, value=value, threshold=threshold,
@@ -802,66 +672,56 @@ class ControlLoop:
             await self._enable(k)
         else:
             self._program(k, robot_flags, verdict is OK)
-        if self._session is not session and kinematics_error is None:
-            # A session began at this tick: locate the pedal on its path before planning.
-            session = self._session
-            if session is not None:
-                try:
-                    where = session.trajectory.locate(pedal)
-                except TrajectoryError as exc:
-                    if session.program.phase is not _APPROACH:
-                        kinematics_error = f"trajectory: {exc}"
-                else:
-                    error_mm = where.signed_error_mm
-                    along_mm = where.along_mm
-                    path_phase = where.phase
-                    located = True
-        session = self._session
-        state = self._state_now
+        return flags
 
-        # 6.–7. planning and the inverse Jacobian
-        v_n = 0.0
-        v_t = 0.0
-        planned = _ZERO
-        if (
-            state is _RUNNING
-            and session is not None
-            and (located or (session.program.phase is _APPROACH and kinematics_error is None))
-        ):
-            try:
-                planned, v_n, v_t = self._plan(session, pedal, angles, filtered, where)
-            except (KinematicsError, PlannerError, TrajectoryError) as exc:
-                planned = _ZERO
-                v_n = v_t = 0.0
-                flags_extra |= _F_TRIGGERED
-                tick, time_s = self._labels(k)
-                self._on_verdict(
-                    self.supervisor.trigger(
-                        Kind.KINEMATICS, value=1.0, threshold=0.0, tick=tick, time_s=time_s,
-                        message=f"planning: {exc}",
-                    ),
-                    k,
-                )  # fmt: skip
-            else:
-                total = planned[0] + planned[1] + planned[2]
-                if total - total != 0.0:  # a NaN or infinity in the plan (never sent)
-                    tick, time_s = self._labels(k)
-                    verdict = self.supervisor.check_command(planned, tick, time_s)
-                    planned = _ZERO
-                    flags_extra |= _F_TRIGGERED
-                    self._on_verdict(verdict, k)
-            if session.reduced_ticks_left:
-                flags_extra |= _F_REDUCED
-            state = self._state_now
-
-        # 8. command limiting
-        if state in LATCHED_STATES:
-            command = _ZERO
+    def _plan_stage(  # noqa: PLR0917 - the tick's own locals, handed on positionally
+        self,
+        k: int,
+        session: SessionRun,
+        pedal: Vec3,
+        angles: JointAngles | None,
+        filtered: float,
+        where: PathPoint,
+    ) -> tuple[Vec3, float, float, int]:
+        """6.–7. Planning and the inverse Jacobian: actuator velocities, V_n, V_t and the
+        telemetry flags (a planning failure or a non-finite plan is a safety trigger and plans
+        nothing)."""
+        flags = 0
+        try:
+            planned, v_n, v_t = self._plan(session, pedal, angles, filtered, where)
+        except (KinematicsError, PlannerError, TrajectoryError) as exc:
+            planned = _ZERO
+            v_n = v_t = 0.0
+            flags = _F_TRIGGERED
+            tick, time_s = self._labels(k)
+            self._on_verdict(
+                self.supervisor.trigger(
+                    Kind.KINEMATICS, value=1.0, threshold=0.0, tick=tick, time_s=time_s,
+                    message=f"planning: {exc}",
+                ),
+                k,
+            )  # fmt: skip
         else:
-            command, limited = limit_command(planned, self._command, lengths, self._limits)
-            flags_extra |= limited
+            total = planned[0] + planned[1] + planned[2]
+            if total - total != 0.0:  # a NaN or infinity in the plan (never sent)
+                tick, time_s = self._labels(k)
+                verdict = self.supervisor.check_command(planned, tick, time_s)
+                planned = _ZERO
+                flags = _F_TRIGGERED
+                self._on_verdict(verdict, k)
+        if session.reduced_ticks_left:
+            flags |= _F_REDUCED
+        return planned, v_n, v_t, flags
 
-        # 9. write the command
+    def _limit(self, state: State, planned: Vec3, lengths: Vec3) -> tuple[Vec3, int]:
+        """8. Command limiting (speed, acceleration, stroke); zero at once when latched."""
+        if state in LATCHED_STATES:
+            return _ZERO, 0
+        return limit_command(planned, self._command, lengths, self._limits)
+
+    async def _write(self, k: int, command: Vec3) -> Vec3:
+        """9. Write the command (an e-stop first when one is due); returns what was sent."""
+        robot = self.robot
         if self._estop_robot:
             self._estop_robot = False
             try:
@@ -886,52 +746,58 @@ class ControlLoop:
                 logger.error("robot command failed: %s", exc)
                 self._comm_failing = True
         self._command = command
+        return command
 
-        # 10. telemetry and session figures
+    def _record(  # noqa: PLR0917 - the tick's own locals, handed on positionally
+        self,
+        k: int,
+        session: SessionRun | None,
+        state: State,
+        reading: RobotState,
+        robot_flags: int,
+        pedal: Vec3,
+        command: Vec3,
+        v_n: float,
+        v_t: float,
+        filtered: float,
+        where: PathPoint,
+        kinematics_error: str | None,
+        flags: int,
+    ) -> None:
+        """10. Telemetry: the status figures, the session's figures and its sample."""
+        mcf = reading.mcf_n
+        error_mm = where.signed_error_mm
         self._pedal = pedal
         self._error_mm = error_mm
         self._mcf_n = mcf
         self._mcf_filtered_n = filtered
         self._v_t_mm_s = v_t
-        if session is not None:
-            if session.pause_cause is PauseCause.SPASM:
-                flags_extra |= _F_SPASM
-            if not self._link_ok:
-                flags_extra |= _F_LINK
-            counting = located and session.program.phase is not _APPROACH
-            cycles = session.counter.update(along_mm) if counting else session.counter.count
-            px, py, pz = pedal
-            if kinematics_error is None:
-                previous = session.prev_pedal
-                if previous is not None:
-                    dx = px - previous[0]
-                    dy = py - previous[1]
-                    dz = pz - previous[2]
-                    step_mm = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    session.distance_mm += step_mm
-                else:
-                    step_mm = 0.0
-                session.prev_pedal = pedal
-                if state is _RUNNING and session.program.phase is _ACTIVE:
-                    session.active_ticks += 1
-                    session.active_distance_mm += step_mm
-                    session.features.add(filtered)
-                    session.error_sq_sum += error_mm * error_mm
-                    session.error_count += 1
-            stick = k - session.k0
-            l1, l2, l3 = lengths
-            c1, c2, c3 = command
-            m1, m2, m3 = reading.velocities_mm_s
-            self.telemetry.append(
-                stick, stick * period, _STATE_CODE[state], session.program.phase_code,
-                robot_flags | flags_extra, px, py, pz, l1, l2, l3, c1, c2, c3, m1, m2, m3,
-                v_n, v_t, mcf, filtered, error_mm, path_phase, cycles,
-            )  # fmt: skip
-            session.samples += 1
-            session.last_tick = stick
-            if session.ended_at_k is not None and self._at_rest(reading, command, k, session):
-                self._close_session(k)
-        machine.tick()
+        if session is None:
+            return
+        if session.pause_cause is PauseCause.SPASM:
+            flags |= _F_SPASM
+        if not self._link_ok:
+            flags |= _F_LINK
+        phase = session.program.phase
+        counting = where is not _NOWHERE and phase is not _APPROACH
+        cycles = session.add_tick(
+            pedal, where.along_mm if counting else None, kinematics_error is None,
+            state is _RUNNING and phase is _ACTIVE, filtered, error_mm,
+        )  # fmt: skip
+        stick = k - session.k0
+        px, py, pz = pedal
+        l1, l2, l3 = reading.lengths_mm
+        c1, c2, c3 = command
+        m1, m2, m3 = reading.velocities_mm_s
+        self.telemetry.append(
+            stick, stick * self.period_s, _STATE_CODE[state], session.program.phase_code,
+            robot_flags | flags, px, py, pz, l1, l2, l3, c1, c2, c3, m1, m2, m3,
+            v_n, v_t, mcf, filtered, error_mm, where.phase, cycles,
+        )  # fmt: skip
+        session.samples += 1
+        session.last_tick = stick
+        if session.ended_at_k is not None and self._at_rest(reading, command, k, session):
+            self._close_session(k)
 
     async def _tick_without_state(self, k: int) -> None:
         """No reading has ever arrived: keep the command at zero and fault once it is stale."""
@@ -959,7 +825,7 @@ class ControlLoop:
 
     def _plan(
         self,
-        session: _Session,
+        session: SessionRun,
         pedal: Vec3,
         angles: JointAngles | None,
         filtered_n: float,
@@ -1184,7 +1050,7 @@ class ControlLoop:
             self._kalman = self._new_kalman(spec.period_s)
             self._limits = CommandLimits.for_device(self.device, spec.period_s)
         self.supervisor.configure(spec.safety, spec.period_s)
-        session = _Session(spec, k, self._zc_threshold_n, approach)
+        session = SessionRun(spec, k, self._zc_threshold_n, approach)
         session.dropped_at_start = self.telemetry.dropped_samples
         self._session = session
         self.telemetry.begin(spec.session_id)
@@ -1261,7 +1127,7 @@ class ControlLoop:
             session.pause_cause = None
             session.reduced_ticks_left = session.spec.ticks(session.spec.safety.reduced_speed_s)
 
-    def _approach_progress(self, k: int, session: _Session) -> None:
+    def _approach_progress(self, k: int, session: SessionRun) -> None:
         """End the approach once the pedal is at the path's start; fault when it is overdue."""
         tracker = session.approach
         pedal = self._pedal
@@ -1287,7 +1153,7 @@ class ControlLoop:
                 k,
             )  # fmt: skip
 
-    def _at_rest(self, reading: RobotState, command: Vec3, k: int, session: _Session) -> bool:
+    def _at_rest(self, reading: RobotState, command: Vec3, k: int, session: SessionRun) -> bool:
         assert session.ended_at_k is not None
         if (k - session.ended_at_k) * self.period_s >= FINISH_TIMEOUT_S:
             return True
@@ -1305,46 +1171,9 @@ class ControlLoop:
             return
         self.telemetry.end()
         self._session = None
-        period = self.period_s
-        features = session.features.features() if session.features.n_samples >= 2 else None
-        approach = session.approach
-        active_s = session.active_ticks * period
-        active_cycles = (
-            session.counter.count - session.cycles_at_active_start
-            if session.cycles_at_active_start is not None
-            else 0
-        )
-        summary = SessionSummary(
-            session_id=session.session_id,
-            mode=session.spec.mode,
-            final_state=self.machine.state,
-            reason=session.end_reason or f"closed in state {self.machine.state.value}",
-            duration_s=(session.last_tick + 1) * period if session.samples else 0.0,
-            active_s=active_s,
-            cycles=session.counter.count,
-            active_cycles=active_cycles,
-            distance_mm=session.distance_mm,
-            active_distance_mm=session.active_distance_mm,
-            mean_speed_mm_s=session.active_distance_mm / active_s if active_s > 0.0 else 0.0,
-            rms_error_mm=(
-                math.sqrt(session.error_sq_sum / session.error_count)
-                if session.error_count
-                else 0.0
-            ),
-            features=features,
-            first_tick=0,
-            last_tick=session.last_tick,
-            samples=session.samples,
-            telemetry_chunks=self.telemetry.session_chunks,
-            dropped_samples=self.telemetry.dropped_samples - session.dropped_at_start,
-            spasms=session.spasms,
-            safety_events=session.safety_events,
-            overruns=session.overruns,
-            final_params=session.params,
-            approach_s=None if approach is None else approach.running_s,
-            approach_from_mm=None if approach is None else approach.first_plan.from_mm,
-            approach_to_mm=None if approach is None else approach.first_plan.to_mm,
-        )
+        summary = session.summary(self.machine.state, self.period_s,
+                                  self.telemetry.session_chunks,
+                                  self.telemetry.dropped_samples)  # fmt: skip
         logger.info(
             "session %s closed (%s): %.1f s, %d cycles, %.0f mm",
             summary.session_id,
@@ -1428,6 +1257,7 @@ __all__ = [
     "PhaseChanged",
     "RequestRejected",
     "SessionSummary",
+    "Source",
     "StateChanged",
     "limit_command",
     "run_session",

@@ -50,13 +50,8 @@ from controller.channels import (
 )
 from controller.device import DeviceConfig
 from controller.fpvc import FPVCParams
-from controller.loop import (
-    DEFAULT_EVENTS_MAXLEN,
-    LoopEvent,
-    LoopStatus,
-    RequestRejected,
-    Source,
-)
+from controller.loop import DEFAULT_EVENTS_MAXLEN
+from controller.loop_events import LoopEvent, LoopStatus, RequestRejected, Source
 from controller.loop_process import LoopProcessConfig, run_loop_process
 from controller.safety import Action, Kind, SafetyEvent
 from controller.session import SessionLimitError, SessionSpec
