@@ -21,6 +21,13 @@ order (DESIGN.md §2):
 9. write the command;
 10. telemetry sample, Kalman-filtered MCF, features of the active phase, cycles, distance.
 
+Where each stage lives: ``ControlLoop._tick`` calls one method per stage, named for it
+(``_read``, ``_kinematics``, ``_locate``, ``_supervise``, ``_transitions``, ``_plan_stage``,
+``_limit``, ``_write``, ``_record``); the transitions themselves (verdicts, requests, the
+program, a session's start and close) are ``controller.loop_transitions``; what a session
+accumulates and its summary, ``controller.session_run``; the events and the status,
+``controller.loop_events``; the maths, the pure core modules each stage calls.
+
 The hot path uses plain floats, allocates little beyond floats and tuples, logs nothing and
 does no I/O beyond the robot. Other tasks talk to the loop only through its methods, which
 validate what they can at once (raising ``ValueError``/``TransitionError``) and queue the
@@ -43,10 +50,9 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
 from typing import Final
 
-from controller.approach import GAIN_PER_S, REACHED_MM, SETTLE_S, ApproachTracker
+from controller.approach import GAIN_PER_S
 from controller.arming import DEFAULT_ARM_AFTER_TICKS, ArmingGate
 from controller.clock import Clock
 from controller.device import DeviceConfig
@@ -56,7 +62,6 @@ from controller.fpvc import (
     plan_passive_velocity,
     plan_velocity,
 )
-from controller.kalman import DEFAULT_MEASUREMENT_VAR_N2, DEFAULT_PROCESS_VAR_N2, ScalarKalman
 from controller.kinematics import (
     JointAngles,
     KinematicsError,
@@ -76,10 +81,15 @@ from controller.loop_events import (
     Source,
     StateChanged,
 )
+from controller.loop_transitions import (
+    FINISH_TIMEOUT_S,
+    REST_SPEED_MM_S,
+    LoopTransitions,
+    QueuedRequest,
+)
 from controller.robot.base import CommandRejected, Robot, RobotError, RobotFlags, RobotState
 from controller.safety import (
     OK,
-    Action,
     Kind,
     SafetyInputs,
     SafetySupervisor,
@@ -107,12 +117,6 @@ logger = logging.getLogger(__name__)
 
 _ZERO: Final[Vec3] = (0.0, 0.0, 0.0)
 
-REST_SPEED_MM_S: Final = 0.5
-"""Every actuator slower than this (measured) counts as at rest, mm/s."""
-
-FINISH_TIMEOUT_S: Final = 2.0
-"""A session that ended is closed after this long even if the actuators never came to rest."""
-
 DEFAULT_EVENTS_MAXLEN: Final = 10_000
 
 _STATE_CODE: Final[dict[State, int]] = {state: STATE_CODES[state.value] for state in State}
@@ -135,17 +139,7 @@ _NOWHERE: Final = PathPoint(_ZERO, _ZERO, 0.0, 0.0, 0.0, 0.0)
 """``where`` of a tick whose pedal was not located on the path (the approach plans without)."""
 
 
-@dataclass(frozen=True, slots=True)
-class _Request:
-    kind: str
-    request_id: str | None = None
-    spec: SessionSpec | None = None
-    params: FPVCParams | None = None
-    source: Source = "controller"
-    by: str | None = None
-
-
-class ControlLoop:
+class ControlLoop(LoopTransitions):
     """The FPVC control loop for one robot.
 
     Args:
@@ -214,7 +208,7 @@ class ControlLoop:
         self.telemetry = telemetry if telemetry is not None else TelemetryBuffer()
         self.events: BoundedQueue[LoopEvent] = BoundedQueue(events_maxlen)
         self._kalman = self._new_kalman(period_s)
-        self._requests: deque[_Request] = deque()
+        self._requests: deque[QueuedRequest] = deque()
         self._inputs = SafetyInputs()
         self._session: SessionRun | None = None
         self._pending_spec = spec
@@ -273,10 +267,6 @@ class ControlLoop:
         return self._base_s + (tick - self._base_k) * self.period_s
 
     @property
-    def session_id(self) -> str | None:
-        return None if self._session is None else self._session.session_id
-
-    @property
     def link_ok(self) -> bool:
         return self._link_ok
 
@@ -302,7 +292,7 @@ class ControlLoop:
             raise TransitionError("a session start is already pending")
         if self._approach:
             spec.plan_approach(self.device, self._pedal)  # refused now, not at the next tick
-        self._requests.append(_Request("start", request_id, spec=spec))
+        self._requests.append(QueuedRequest("start", request_id, spec=spec))
 
     def start_when_ready(self, spec: SessionSpec) -> None:
         """Start ``spec`` as soon as the loop is ready (e.g. right after start-up).
@@ -316,7 +306,7 @@ class ControlLoop:
         """Pause the running session (controlled stop, then hold)."""
         if self.state is not State.PAUSED:
             self._require(Trigger.PAUSE, "pause")
-        self._requests.append(_Request("pause", request_id))
+        self._requests.append(QueuedRequest("pause", request_id))
 
     def resume(self, *, request_id: str | None = None) -> None:
         """Resume a paused session (refused while the backend link is down)."""
@@ -325,12 +315,12 @@ class ControlLoop:
             raise TransitionError("cannot resume while the backend link is lost")
         if self._storage_error is not None:
             raise TransitionError(f"cannot resume: the journal failed ({self._storage_error})")
-        self._requests.append(_Request("resume", request_id))
+        self._requests.append(QueuedRequest("resume", request_id))
 
     def stop(self, *, request_id: str | None = None) -> None:
         """End the session now with a controlled stop (no cool-down)."""
         self._require(Trigger.STOP, "stop")
-        self._requests.append(_Request("stop", request_id))
+        self._requests.append(QueuedRequest("stop", request_id))
 
     def estop(self, *, request_id: str | None = None) -> None:
         """Emergency stop: judged as a safety trigger in the very next tick (any state)."""
@@ -341,7 +331,7 @@ class ControlLoop:
         """Leave fault, estop or stopped for idle; never moves the robot (re-arms once it is
         healthy)."""
         self._require(Trigger.RESET, "reset")
-        self._requests.append(_Request("reset", request_id, by=by))
+        self._requests.append(QueuedRequest("reset", request_id, by=by))
 
     def set_params(
         self,
@@ -366,7 +356,7 @@ class ControlLoop:
                 f"{self._max_pedal_speed:g}",
             )
         self._requests.append(
-            _Request("set_params", request_id, params=params, source=source, by=by)
+            QueuedRequest("set_params", request_id, params=params, source=source, by=by)
         )
 
     def report(self, kind: Kind, message: str, *, value: float = 1.0,
@@ -885,318 +875,6 @@ class ControlLoop:
             vx, vy, vz = vx * scale, vy * scale, vz * scale
         return actuator_velocities(pedal, (vx, vy, vz), self.geometry, angles)
 
-    # --- transitions ---------------------------------------------------------------------------
-
-    def _labels(self, k: int) -> tuple[int, float]:
-        session = self._session
-        tick = k - session.k0 if session is not None else k
-        return tick, tick * self.period_s
-
-    def _publish(self, event: LoopEvent) -> None:
-        self.events.put(event)
-
-    def _fire(self, trigger: Trigger, k: int, reason: str, request_id: str | None = None) -> bool:
-        transition = self.machine.fire(trigger, tick=k, reason=reason)
-        if transition is None:
-            return False
-        tick, time_s = self._labels(k)
-        self._publish(
-            StateChanged(
-                tick, time_s, self.session_id, transition.from_state, transition.to_state,
-                trigger, reason, request_id,
-            )
-        )  # fmt: skip
-        return True
-
-    def _on_verdict(self, verdict: Verdict, k: int) -> None:
-        session = self._session
-        for event in verdict.events:
-            stamped = replace(event, session_id=self.session_id)
-            if session is not None:
-                session.safety_events += 1
-            logger.warning("safety %s: %s", event.kind, event.message)
-            self._publish(stamped)
-        action = verdict.action
-        kinds = ", ".join(e.kind for e in verdict.events)
-        reason = "; ".join(e.message for e in verdict.events)
-        state = self.machine.state
-        if action is Action.ESTOP:
-            # The robot's own e-stop input is already latched; a request must reach it.
-            requested = any(e.kind == Kind.ESTOP_REQUEST for e in verdict.events)
-            if self._fire(Trigger.ESTOP, k, reason) or requested:
-                self._estop_robot = True
-            self._end_session(k, f"estop: {kinds}")
-        elif action is Action.FAULT:
-            if self._fire(Trigger.FAULT, k, reason):
-                self._end_session(k, f"fault: {kinds}")
-        elif action is Action.SAFE_STOP:
-            if state in SESSION_STATES:
-                self._fire(Trigger.STOP, k, reason)
-                self._end_session(k, f"safe stop: {kinds}")
-        elif action is Action.HOLD and session is not None:
-            if state is State.RUNNING:
-                self._fire(Trigger.PAUSE, k, reason)
-            if self.machine.state is State.PAUSED:
-                journal = any(e.kind == Kind.JOURNAL_FAILED for e in verdict.events)
-                session.pause_cause = PauseCause.JOURNAL if journal else PauseCause.LINK
-        elif action is Action.SPASM_PAUSE and session is not None:
-            session.spasms += 1
-            if state is State.RUNNING:
-                self._fire(Trigger.PAUSE, k, reason)
-                session.pause_cause = PauseCause.SPASM
-                session.resume_at_k = k + session.spec.ticks(session.spec.safety.spasm_pause_s)
-
-    def _end_session(self, k: int, reason: str) -> None:
-        session = self._session
-        if session is not None and session.ended_at_k is None:
-            session.ended_at_k = k
-            session.end_reason = reason
-            session.pause_cause = None
-
-    def _reject(self, request: _Request, k: int, reason: str) -> None:
-        tick, time_s = self._labels(k)
-        logger.info("request %s rejected: %s", request.kind, reason)
-        self._publish(
-            RequestRejected(tick, time_s, self.session_id, request.kind, reason, request.request_id)
-        )
-
-    def _apply_requests(self, k: int) -> None:
-        while self._requests:
-            request = self._requests.popleft()
-            try:
-                self._apply(request, k)
-            except TransitionError as exc:
-                self._reject(request, k, str(exc))
-
-    def _apply(self, request: _Request, k: int) -> None:
-        machine = self.machine
-        session = self._session
-        kind = request.kind
-        if kind == "start":
-            assert request.spec is not None
-            machine.target(Trigger.START)
-            try:
-                self._begin_session(request.spec, k, request.request_id)
-            except ValueError as exc:
-                # A session the planner cannot run is refused, never a crash of the loop.
-                raise TransitionError(f"session {request.spec.session_id}: {exc}") from exc
-        elif kind == "pause":
-            if machine.state is State.PAUSED and session is not None:
-                session.pause_cause = PauseCause.USER
-                return
-            machine.target(Trigger.PAUSE)
-            self._fire(Trigger.PAUSE, k, "paused by request", request.request_id)
-            if session is not None:
-                session.pause_cause = PauseCause.USER
-        elif kind == "resume":
-            machine.target(Trigger.RESUME)
-            if not self._link_ok:
-                raise TransitionError("cannot resume while the backend link is lost")
-            threshold = self.supervisor.config.spasm_threshold_n
-            if abs(self._mcf_filtered_n) > threshold:
-                raise TransitionError(
-                    f"cannot resume while |MCF| {abs(self._mcf_filtered_n):.1f} N is above the "
-                    f"spasm threshold {threshold:g} N"
-                )
-            self._fire(Trigger.RESUME, k, "resumed by request", request.request_id)
-            if session is not None:
-                session.pause_cause = None
-        elif kind == "stop":
-            machine.target(Trigger.STOP)
-            self._fire(Trigger.STOP, k, "stopped by request", request.request_id)
-            self._end_session(k, "stopped by request")
-        elif kind == "reset":
-            machine.target(Trigger.RESET)
-            if session is not None:
-                self._close_session(k)
-            self._fire(Trigger.RESET, k, f"reset by {request.by}", request.request_id)
-            self.supervisor.configure(self._default_safety)
-            self.supervisor.reset()
-            self._kalman = self._new_kalman(self.period_s)
-            self._needs_enable = True
-        elif kind == "set_params":
-            assert request.params is not None
-            if session is None or machine.state not in SESSION_STATES:
-                raise TransitionError("set_params needs a running or paused session")
-            before = session.params
-            session.params = request.params
-            tick, time_s = self._labels(k)
-            logger.info("session %s: parameters changed by %s", session.session_id, request.by)
-            self._publish(
-                ParamsChanged(
-                    tick, time_s, session.session_id, before, request.params, request.source,
-                    request.by, request.request_id,
-                )
-            )  # fmt: skip
-
-    def _begin_session(self, spec: SessionSpec, k: int, request_id: str | None) -> None:
-        approach = None
-        if self._approach:
-            # From where the pedal stands now; a start it cannot reach is refused (ValueError).
-            approach = ApproachTracker(
-                spec.plan_approach(self.device, self._pedal), spec.period_s, self.geometry,
-                self.limits.stroke_margin_mm,
-            )  # fmt: skip
-        if self._session is not None:
-            self._close_session(k)
-        if not math.isclose(spec.period_s, self.period_s, rel_tol=1e-9):
-            # Re-base the deadline grid at this tick so the next deadline is one new period on.
-            self._base_s += (k - self._base_k) * self.period_s
-            self._base_k = k
-            logger.info(
-                "control period %.1f ms → %.1f ms", self.period_s * 1e3, spec.period_s * 1e3
-            )
-            self.period_s = spec.period_s
-            self._kalman = self._new_kalman(spec.period_s)
-            self._limits = CommandLimits.for_device(self.device, spec.period_s)
-        self.supervisor.configure(spec.safety, spec.period_s)
-        session = SessionRun(spec, k, self._zc_threshold_n, approach)
-        session.dropped_at_start = self.telemetry.dropped_samples
-        self._session = session
-        self.telemetry.begin(spec.session_id)
-        self._fire(Trigger.START, k, f"session {spec.session_id} ({spec.mode})", request_id)
-        if session.program.phase is Phase.ACTIVE:
-            session.cycles_at_active_start = 0
-        self._publish(PhaseChanged(0, 0.0, spec.session_id, session.program.phase))
-        logger.info("session %s started: %s", spec.session_id, spec.mode)
-
-    async def _enable(self, k: int) -> None:
-        """Power the drives (idle after start-up or a reset); a failure is a drive fault."""
-        self._needs_enable = False
-        try:
-            await self.robot.enable()
-        except RobotError as exc:
-            tick, time_s = self._labels(k)
-            self._on_verdict(
-                self.supervisor.trigger(
-                    Kind.DRIVE_FAULT, value=1.0, threshold=0.0, tick=tick, time_s=time_s,
-                    message=f"robot enable failed: {exc}",
-                ),
-                k,
-            )  # fmt: skip
-
-    def _program(self, k: int, robot_flags: int, healthy: bool) -> None:
-        """The loop's own transitions: arming, a pending start, phases, the spasm pause."""
-        state = self._state_now
-        session = self._session
-        if state is _IDLE:
-            if healthy and robot_flags & _ENABLED and not robot_flags & _NOT_READY \
-                    and self._arming.ready:  # fmt: skip
-                self._fire(Trigger.ARM, k, "robot enabled and healthy")
-            return
-        if state is _READY:
-            spec = self._pending_spec
-            if spec is None:
-                return
-            self._pending_spec = None
-            try:
-                spec.validate_for(self.device)
-                self._begin_session(spec, k, None)
-            except ValueError as exc:  # SessionLimitError, TransitionError, a planner refusal
-                self._reject(_Request("start", spec=spec), k, str(exc))
-                return
-            state = self._state_now
-            session = self._session
-        if state is _RUNNING:
-            if session is None:
-                return
-            program = session.program
-            if program.phase is _APPROACH:
-                self._approach_progress(k, session)
-                if self._state_now is not _RUNNING or program.phase is _APPROACH:
-                    return
-            start = session.cycles_at_active_start
-            new_phase = program.step(0 if start is None else session.counter.count - start)
-            if new_phase is not None:
-                if new_phase is _ACTIVE:
-                    session.cycles_at_active_start = session.counter.count
-                tick, time_s = self._labels(k)
-                self._publish(PhaseChanged(tick, time_s, session.session_id, new_phase))
-                logger.info("session %s: phase %s", session.session_id, new_phase.name.lower())
-            if program.done:
-                self._fire(Trigger.STOP, k, "program complete")
-                self._end_session(k, "program complete")
-        elif (
-            state is _PAUSED
-            and session is not None
-            and session.pause_cause is PauseCause.SPASM
-            and k >= session.resume_at_k
-            and abs(self._kalman.value) <= session.spec.safety.spasm_threshold_n
-        ):
-            self._fire(Trigger.RESUME, k, "spasm pause over: resuming at reduced speed")
-            session.pause_cause = None
-            session.reduced_ticks_left = session.spec.ticks(session.spec.safety.reduced_speed_s)
-
-    def _approach_progress(self, k: int, session: SessionRun) -> None:
-        """End the approach once the pedal is at the path's start; fault when it is overdue."""
-        tracker = session.approach
-        pedal = self._pedal
-        if tracker is None or tracker.reached(pedal):
-            phase = session.program.end_approach()
-            if phase is _ACTIVE:
-                session.cycles_at_active_start = session.counter.count
-            tick, time_s = self._labels(k)
-            self._publish(PhaseChanged(tick, time_s, session.session_id, phase))
-            logger.info(
-                "session %s: start reached, phase %s", session.session_id, phase.name.lower()
-            )
-        elif tracker.overdue():
-            tick, time_s = self._labels(k)
-            off_mm = math.dist(pedal, tracker.plan.to_mm)
-            self._on_verdict(
-                self.supervisor.trigger(
-                    Kind.POSITION_ERROR, value=off_mm, threshold=REACHED_MM, tick=tick,
-                    time_s=time_s,
-                    message=f"approach did not reach the path's start: {off_mm:.1f} mm away "
-                    f"{SETTLE_S:g} s after its planned end",
-                ),
-                k,
-            )  # fmt: skip
-
-    def _at_rest(self, reading: RobotState, command: Vec3, k: int, session: SessionRun) -> bool:
-        assert session.ended_at_k is not None
-        if (k - session.ended_at_k) * self.period_s >= FINISH_TIMEOUT_S:
-            return True
-        v1, v2, v3 = reading.velocities_mm_s
-        return (
-            command == _ZERO
-            and abs(v1) <= REST_SPEED_MM_S
-            and abs(v2) <= REST_SPEED_MM_S
-            and abs(v3) <= REST_SPEED_MM_S
-        )
-
-    def _close_session(self, k: int) -> None:
-        session = self._session
-        if session is None:
-            return
-        self.telemetry.end()
-        self._session = None
-        summary = session.summary(self.machine.state, self.period_s,
-                                  self.telemetry.session_chunks,
-                                  self.telemetry.dropped_samples)  # fmt: skip
-        logger.info(
-            "session %s closed (%s): %.1f s, %d cycles, %.0f mm",
-            summary.session_id,
-            summary.reason,
-            summary.duration_s,
-            summary.cycles,
-            summary.distance_mm,
-        )
-        self._publish(summary)
-
-    def _report_stalls(self, watchdog: Watchdog, k: int) -> None:
-        self._stalls_seen = watchdog.stall_count
-        tick, time_s = self._labels(k)
-        for stall in watchdog.take_stalls():
-            verdict = self.supervisor.trigger(
-                Kind.LOOP_STALL, value=stall.silent_s, threshold=stall.timeout_s, tick=tick,
-                time_s=time_s,
-                message=f"control loop stalled for {stall.silent_s * 1e3:.1f} ms "
-                f"(watchdog timeout {stall.timeout_s * 1e3:.1f} ms); actuators "
-                + ("halted" if stall.halted else "halt FAILED"),
-            )  # fmt: skip
-            self._on_verdict(verdict, k)
-
     # --- helpers -------------------------------------------------------------------------------
 
     def _follow_state(self, transition: Transition) -> None:
@@ -1206,12 +884,6 @@ class ControlLoop:
         # ``target`` raises a TransitionError naming the state and what it allows.
         if self.machine.target(trigger) is None:
             raise TransitionError(f"cannot {what} in state {self.state.value}")
-
-    @staticmethod
-    def _new_kalman(period_s: float) -> ScalarKalman:
-        # The default process variance is per 2 ms sample; a random walk's variance grows with
-        # time, so it scales with the period.
-        return ScalarKalman(DEFAULT_PROCESS_VAR_N2 * period_s / 0.002, DEFAULT_MEASUREMENT_VAR_N2)
 
 
 async def run_session(loop: ControlLoop, spec: SessionSpec, *, max_s: float) -> SessionSummary:
@@ -1248,6 +920,8 @@ async def run_session(loop: ControlLoop, spec: SessionSpec, *, max_s: float) -> 
 
 
 __all__ = [
+    "FINISH_TIMEOUT_S",
+    "REST_SPEED_MM_S",
     "CommandLimits",
     "ControlLoop",
     "LoopEvent",
