@@ -158,3 +158,23 @@ async def test_a_killed_companion_makes_the_loop_stop_the_session_and_exit(
         deadline = time.monotonic() + 5.0
         while loop_pid is not None and not _gone(loop_pid) and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
+
+
+async def test_a_stop_request_ends_the_session_as_a_shutdown_and_then_the_loop_process(
+    tmp_path: Path, backend: FakeBackend
+) -> None:
+    app = ControllerApp(options(backend, tmp_path))
+    task = asyncio.create_task(app.run())
+    try:
+        await until(lambda: app.client is not None and app.client.connected
+                    and app.loop.state is State.READY, 60.0)  # fmt: skip
+        await backend.send(Start(request_id="r1", spec=spec("74", duration_s=60.0)))
+        await until(lambda: "running" in backend.states("74"), 20.0)
+    finally:
+        app.request_stop("SIGTERM")
+        status = await asyncio.wait_for(task, 30.0)
+    assert status == 0
+    summary = backend.summaries["74"].summary
+    assert summary.reason == "safe stop: shutdown"
+    assert backend.states("74")[-1] == "stopped"
+    assert app.loop_process is not None and _gone(app.loop_process.pid or 0)
