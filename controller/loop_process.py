@@ -18,10 +18,11 @@ the status messages. Everything between the two crosses the rings of ``controlle
    tick k, where they are applied;
 4. every ``status_every_ticks`` ticks, and at every boundary that published events or
    acknowledgements, a ``LoopReport``;
-5. watch the companion: its heartbeat must move within ``companion_timeout_s`` and this
-   process's parent must still be the companion. When it died (or hangs), a running session is
-   brought to a controlled stop (a ``shutdown`` safety trigger: the limiter's deceleration ramp,
-   then the summary) and the loop then exits: no orphan is left driving a robot nobody watches.
+5. watch the companion: once it has begun, its heartbeat must move within
+   ``companion_timeout_s``, and this process's parent must still be the companion. When it
+   died (or hangs), a running session is brought to a controlled stop (a ``shutdown`` safety
+   trigger: the limiter's deceleration ramp, then the summary) and the loop then exits: no
+   orphan is left driving a robot nobody watches.
 
 The process dies with its parent too (``PR_SET_PDEATHSIG``: SIGTERM, which here only makes the
 bridge check its parent at once) and ignores SIGINT (Ctrl-C reaches the whole process group;
@@ -80,8 +81,10 @@ from controller.trajectory import DEFAULT_CIRCLE
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_COMPANION_TIMEOUT_S: Final = 1.0
-"""The companion's heartbeat (every 5 ms) must move within this long, s."""
+DEFAULT_COMPANION_TIMEOUT_S: Final = 3.0
+"""The companion's heartbeat (every 5 ms) must move within this long once it has begun, s
+(generous: a companion descheduled for a moment on a loaded machine is not a hung one; its
+death is seen at once through its pid)."""
 EXIT_GRACE_S: Final = 5.0
 """After the companion died, exit at the latest this long later even if a session is open, s."""
 MAX_COMMANDS_PER_BOUNDARY: Final = 32
@@ -143,7 +146,9 @@ class LoopBridge:
         self._estops_seen = int(self._counters[ESTOP_REQUESTS])
         self._estop_tick: tuple[int, int] | None = None
         self._beat_seen = int(self._counters[COMPANION_BEAT])
-        self._beat_at = now()
+        self._beat_at: float | None = None
+        """When the heartbeat last moved; None until its first beat (the companion may block
+        while it starts the view), when only its pid is watched."""
         self._next_status = 0
         self._next_watch = 0
         self._check_now = False
@@ -355,11 +360,12 @@ class LoopBridge:
                 self._beat_seen = beat
                 self._beat_at = now
             reason = None
+            beat_at = self._beat_at
             if self.parent_pid is not None and os.getppid() != self.parent_pid:
                 reason = f"the companion process (pid {self.parent_pid}) has ended"
-            elif now - self._beat_at > self.companion_timeout_s:
+            elif beat_at is not None and now - beat_at > self.companion_timeout_s:
                 reason = (f"the companion process sent no heartbeat for "
-                          f"{now - self._beat_at:.1f} s")  # fmt: skip
+                          f"{now - beat_at:.1f} s")  # fmt: skip
             if reason is not None:
                 self._lose_companion(reason, now)
         if self._exit_at is not None:

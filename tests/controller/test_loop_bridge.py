@@ -6,7 +6,13 @@ from __future__ import annotations
 
 import pytest
 
-from controller.channels import ESTOPS_DONE, CommandAck, LoopChannels, lateness_figures
+from controller.channels import (
+    COMPANION_BEAT,
+    ESTOPS_DONE,
+    CommandAck,
+    LoopChannels,
+    lateness_figures,
+)
 from controller.clock import SimClock
 from controller.device import DEFAULT_DEVICE_PATH, load_device
 from controller.fpvc import DEFAULT_PARAMS
@@ -197,3 +203,18 @@ async def test_the_loop_counts_every_ticks_lateness_into_the_shared_histogram(
     assert figures["late_15_per_10k"] == 10_000
     assert figures["late_max"] == pytest.approx(3.56)
     assert figures["overruns"] == 1
+
+
+async def test_the_companions_heartbeat_is_watched_from_its_first_beat() -> None:
+    rig = Pair()
+    rig.bridge.companion_timeout_s = 0.5
+    try:
+        await rig.ticks(400, poll=False)  # 0.8 s of ticks: the companion has not begun yet
+        assert rig.bridge.companion_lost is None
+        rig.channels.counters.words[COMPANION_BEAT] += 1
+        await rig.ticks(400, poll=False)  # then silent for 0.8 s
+        assert rig.bridge.companion_lost is not None
+        assert "no heartbeat" in rig.bridge.companion_lost
+        assert not rig.loop.link_ok  # as on link loss; idle, so the loop is asked to exit
+    finally:
+        rig.close()
