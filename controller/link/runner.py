@@ -1,10 +1,15 @@
-"""``ControllerApp``: one robot's controller process, wired from its device file to the backend.
+"""``ControllerApp``: one robot's controller, wired from its device file to the backend.
 
 device file → ``make_robot`` (the simulator with a virtual patient, or the fieldbus driver) →
 ``RealClock`` → ``ControlLoop`` (with its watchdog thread) → journal → ``LinkClient`` → the
-optional viser view in its own process (``ViewProcess``). All of it runs on one asyncio event
-loop; the control loop's ticks never wait for anything but the robot: the link, the journal's
-disk writes (a thread) and the view (a process) sit behind bounded queues.
+optional viser view in its own process (``ViewProcess``). With ``loop_process`` (the
+``helrr controller`` default) the first four run in a real-time process of their own
+(``controller.loop_process``) and this process is its companion: journal, link, view feed and
+status, seeing the loop through ``RemoteLoop`` and the shared-memory rings of
+``controller.channels`` (docs/realtime.md). Without it, all of it runs on one asyncio event
+loop (``LocalParts``). Either way the control loop's ticks never wait for anything but the
+robot: the link, the journal's disk writes (a thread) and the view (a process) sit behind
+bounded queues.
 
 GUI requests from the view take the same command path as the web UI's, applied here rather
 than relayed through the backend: the view has no authentication and no network reach of its
