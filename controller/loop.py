@@ -21,6 +21,13 @@ order (DESIGN.md §2):
 9. write the command;
 10. telemetry sample, Kalman-filtered MCF, features of the active phase, cycles, distance.
 
+Where each stage lives: ``ControlLoop._tick`` calls one method per stage, named for it
+(``_read``, ``_kinematics``, ``_locate``, ``_supervise``, ``_transitions``, ``_plan_stage``,
+``_limit``, ``_write``, ``_record``); the transitions themselves (verdicts, requests, the
+program, a session's start and close) are ``controller.loop_transitions``; what a session
+accumulates and its summary, ``controller.session_run``; the events and the status,
+``controller.loop_events``; the maths, the pure core modules each stage calls.
+
 The hot path uses plain floats, allocates little beyond floats and tuples, logs nothing and
 does no I/O beyond the robot. Other tasks talk to the loop only through its methods, which
 validate what they can at once (raising ``ValueError``/``TransitionError``) and queue the
@@ -43,23 +50,18 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
-from enum import StrEnum
-from typing import Final, Literal
+from typing import Final
 
-from controller.approach import GAIN_PER_S, REACHED_MM, SETTLE_S, ApproachTracker
+from controller.approach import GAIN_PER_S
 from controller.arming import DEFAULT_ARM_AFTER_TICKS, ArmingGate
 from controller.clock import Clock
 from controller.device import DeviceConfig
-from controller.features import FeatureAccumulator, MCFFeatures
 from controller.fpvc import (
-    CPMShuttle,
     FPVCParams,
     PlannerError,
     plan_passive_velocity,
     plan_velocity,
 )
-from controller.kalman import DEFAULT_MEASUREMENT_VAR_N2, DEFAULT_PROCESS_VAR_N2, ScalarKalman
 from controller.kinematics import (
     JointAngles,
     KinematicsError,
@@ -68,24 +70,39 @@ from controller.kinematics import (
     forward_angles,
 )
 from controller.limiter import CommandLimits, limit_command
+from controller.loop_events import (
+    LoopEvent,
+    LoopStatus,
+    ParamsChanged,
+    PauseCause,
+    PhaseChanged,
+    RequestRejected,
+    SessionSummary,
+    Source,
+    StateChanged,
+)
+from controller.loop_transitions import (
+    FINISH_TIMEOUT_S,
+    REST_SPEED_MM_S,
+    LoopTransitions,
+    QueuedRequest,
+)
 from controller.robot.base import CommandRejected, Robot, RobotError, RobotFlags, RobotState
 from controller.safety import (
     OK,
-    Action,
     Kind,
-    SafetyEvent,
     SafetyInputs,
     SafetySupervisor,
     SupervisorFlags,
     Verdict,
 )
 from controller.session import DEFAULT_SAFETY, SafetyConfig, SessionLimitError, SessionSpec
+from controller.session_run import SessionRun
 from controller.states import (
     LATCHED_STATES,
     SESSION_STATES,
     STATE_CODES,
     Phase,
-    ProgramPhases,
     State,
     StateMachine,
     Transition,
@@ -93,18 +110,12 @@ from controller.states import (
     Trigger,
 )
 from controller.telemetry import BoundedQueue, TelemetryBuffer
-from controller.trajectory import CycleCounter, PathPoint, Trajectory, TrajectoryError
+from controller.trajectory import PathPoint, TrajectoryError
 from controller.watchdog import EmergencyHalt, Watchdog
 
 logger = logging.getLogger(__name__)
 
 _ZERO: Final[Vec3] = (0.0, 0.0, 0.0)
-
-REST_SPEED_MM_S: Final = 0.5
-"""Every actuator slower than this (measured) counts as at rest, mm/s."""
-
-FINISH_TIMEOUT_S: Final = 2.0
-"""A session that ended is closed after this long even if the actuators never came to rest."""
 
 DEFAULT_EVENTS_MAXLEN: Final = 10_000
 
@@ -127,215 +138,8 @@ _APPROACH: Final = Phase.APPROACH
 _NOWHERE: Final = PathPoint(_ZERO, _ZERO, 0.0, 0.0, 0.0, 0.0)
 """``where`` of a tick whose pedal was not located on the path (the approach plans without)."""
 
-Source = Literal["web", "viser", "api", "controller"]
 
-
-class PauseCause(StrEnum):
-    """Why a session is paused: only a spasm pause ends by itself."""
-
-    USER = "user"
-    SPASM = "spasm"
-    LINK = "link"
-    JOURNAL = "journal"
-
-
-# --- events ------------------------------------------------------------------------------------
-#
-# ``tick``/``time_s`` are the session's (tick 0 = session start) while a session is open, else
-# the loop's own tick; ``session_id`` says which.
-
-
-@dataclass(frozen=True, slots=True)
-class StateChanged:
-    tick: int
-    time_s: float
-    session_id: str | None
-    from_state: State
-    to_state: State
-    trigger: Trigger
-    reason: str
-    request_id: str | None = None
-    #: The authenticated user whose request caused the change (None: the controller itself).
-    by: str | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class PhaseChanged:
-    tick: int
-    time_s: float
-    session_id: str
-    phase: Phase
-
-
-@dataclass(frozen=True, slots=True)
-class ParamsChanged:
-    """An FPVC parameter change applied at this tick: before and after, and who asked."""
-
-    tick: int
-    time_s: float
-    session_id: str
-    before: FPVCParams
-    after: FPVCParams
-    source: Source
-    by: str | None = None
-    request_id: str | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class RequestRejected:
-    """A queued request that was no longer valid when its tick came."""
-
-    tick: int
-    time_s: float
-    session_id: str | None
-    request: str
-    reason: str
-    request_id: str | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class SessionSummary:
-    """End-of-session figures.
-
-    Attributes:
-        session_id, mode: the session.
-        final_state: the state it ended in (stopped, fault or estop).
-        reason: why it ended ("program complete", "stopped by request", "fault: <kind>", ...).
-        duration_s: session time from start to close, s (pauses included).
-        active_s: running time in the active phase, s.
-        cycles: cycles completed over the whole session; active_cycles: in the active phase.
-        distance_mm: pedal path length over the session; active_distance_mm: in the active
-            phase, mm.
-        mean_speed_mm_s: active_distance_mm / active_s (0 without an active phase), mm/s.
-        rms_error_mm: RMS of the signed trajectory error over the active phase, mm.
-        features: Eq. 21 features of the Kalman-filtered MCF over the active phase (None with
-            fewer than two samples).
-        first_tick, last_tick, samples: the telemetry recorded (session ticks).
-        telemetry_chunks: chunks published (seq 0 … n − 1).
-        dropped_samples: samples lost because the record queue overflowed in this session.
-        spasms: spasms detected; safety_events: safety events in the session.
-        overruns: ticks that started a whole period late during the session.
-        final_params: the FPVC parameters in force at the end.
-        approach_s: running time of the approach, s (None: the session had none).
-        approach_from_mm, approach_to_mm: where the approach started (the pedal, at the first
-            plan) and ended (the path's start), {O-XYZ} mm (None without an approach).
-    """
-
-    session_id: str
-    mode: str
-    final_state: State
-    reason: str
-    duration_s: float
-    active_s: float
-    cycles: int
-    active_cycles: int
-    distance_mm: float
-    active_distance_mm: float
-    mean_speed_mm_s: float
-    rms_error_mm: float
-    features: MCFFeatures | None
-    first_tick: int
-    last_tick: int
-    samples: int
-    telemetry_chunks: int
-    dropped_samples: int
-    spasms: int
-    safety_events: int
-    overruns: int
-    final_params: FPVCParams
-    approach_s: float | None = None
-    approach_from_mm: Vec3 | None = None
-    approach_to_mm: Vec3 | None = None
-
-
-LoopEvent = (
-    StateChanged | PhaseChanged | ParamsChanged | RequestRejected | SafetyEvent | SessionSummary
-)
-
-
-@dataclass(frozen=True, slots=True)
-class LoopStatus:
-    """A snapshot for status messages and the view (built on request, never per tick)."""
-
-    state: State
-    phase: Phase | None
-    session_id: str | None
-    tick: int
-    time_s: float
-    pedal_mm: Vec3
-    error_mm: float
-    speed_mm_s: float
-    mcf_n: float
-    mcf_filtered_n: float
-    cycles: int
-    overruns: int
-    missed_deadline_streak: int
-    dropped_samples: int
-    link_ok: bool
-    pause_cause: PauseCause | None
-    params: FPVCParams | None
-
-
-@dataclass(frozen=True, slots=True)
-class _Request:
-    kind: str
-    request_id: str | None = None
-    spec: SessionSpec | None = None
-    params: FPVCParams | None = None
-    source: Source = "controller"
-    by: str | None = None
-
-
-class _Session:
-    """Everything one session accumulates; lives from start until its summary."""
-
-    def __init__(
-        self,
-        spec: SessionSpec,
-        k0: int,
-        zc_threshold_n: float | None,
-        approach: ApproachTracker | None = None,
-    ) -> None:
-        self.spec = spec
-        self.session_id = spec.session_id
-        self.trajectory: Trajectory = spec.trajectory.build()
-        self.is_line = self.trajectory.kind == "line"
-        self.params = spec.params
-        self.k0 = k0
-        self.program = ProgramPhases(
-            warmup_ticks=spec.ticks(spec.program.warmup_s),
-            active_ticks=None if spec.duration_s is None else max(1, spec.ticks(spec.duration_s)),
-            cycle_target=spec.cycle_target,
-            cooldown_ticks=spec.ticks(spec.program.cooldown_s),
-            approach=approach is not None,
-        )
-        self.approach = approach
-        self.counter = CycleCounter.for_trajectory(self.trajectory)
-        self.shuttle = CPMShuttle(self.trajectory.length_mm) if self.is_line else None
-        self.features = (
-            FeatureAccumulator() if zc_threshold_n is None else FeatureAccumulator(zc_threshold_n)
-        )
-        self.pause_cause: PauseCause | None = None
-        self.resume_at_k = 0
-        self.reduced_ticks_left = 0
-        self.cycles_at_active_start: int | None = None
-        self.active_ticks = 0
-        self.distance_mm = 0.0
-        self.active_distance_mm = 0.0
-        self.error_sq_sum = 0.0
-        self.error_count = 0
-        self.spasms = 0
-        self.safety_events = 0
-        self.overruns = 0
-        self.samples = 0
-        self.last_tick = 0
-        self.dropped_at_start = 0
-        self.ended_at_k: int | None = None
-        self.end_reason = ""
-        self.prev_pedal: Vec3 | None = None
-
-
-class ControlLoop:
+class ControlLoop(LoopTransitions):
     """The FPVC control loop for one robot.
 
     Args:
@@ -355,6 +159,8 @@ class ControlLoop:
         approach: begin every session with the approach to its path's start (the default);
             False starts the program where the pedal stands, for the paper's experiments,
             whose convergence from a printed initial point is what they measure.
+        lateness: called at the start of every tick with how late it started after its
+            deadline, s (the loop process's shared histogram, ``controller.channels``).
 
     Raises:
         ValueError: a bad period, or a watchdog for a robot without ``emergency_halt()``.
@@ -375,6 +181,7 @@ class ControlLoop:
         zc_threshold_n: float | None = None,
         arm_after_ticks: int = DEFAULT_ARM_AFTER_TICKS,
         approach: bool = True,
+        lateness: Callable[[float], object] | None = None,
     ) -> None:
         if not (math.isfinite(period_s) and 0.0 < period_s <= 0.1):
             raise ValueError(f"period_s must be in (0, 0.1] s, got {period_s!r}")
@@ -388,6 +195,7 @@ class ControlLoop:
         self._zc_threshold_n = zc_threshold_n
         enforce = device.deadlines_enforced
         self._approach = approach
+        self._lateness = lateness
         self.supervisor = SafetySupervisor(
             self.limits, self.geometry, safety, period_s, enforce_deadlines=enforce
         )
@@ -400,9 +208,9 @@ class ControlLoop:
         self.telemetry = telemetry if telemetry is not None else TelemetryBuffer()
         self.events: BoundedQueue[LoopEvent] = BoundedQueue(events_maxlen)
         self._kalman = self._new_kalman(period_s)
-        self._requests: deque[_Request] = deque()
+        self._requests: deque[QueuedRequest] = deque()
         self._inputs = SafetyInputs()
-        self._session: _Session | None = None
+        self._session: SessionRun | None = None
         self._pending_spec = spec
 
         self.watchdog: Watchdog | None = None
@@ -425,8 +233,8 @@ class ControlLoop:
         self._exit_requested = False
         self._started_once = False
         self._needs_enable = True
-        self._estop_requested = False
         self._estop_by: str | None = None
+        self._estop_requested = False
         self._estop_robot = False
         self._link_ok = True
         self._reports: deque[tuple[Kind, str, float, float]] = deque()
@@ -460,10 +268,6 @@ class ControlLoop:
         return self._base_s + (tick - self._base_k) * self.period_s
 
     @property
-    def session_id(self) -> str | None:
-        return None if self._session is None else self._session.session_id
-
-    @property
     def link_ok(self) -> bool:
         return self._link_ok
 
@@ -489,7 +293,7 @@ class ControlLoop:
             raise TransitionError("a session start is already pending")
         if self._approach:
             spec.plan_approach(self.device, self._pedal)  # refused now, not at the next tick
-        self._requests.append(_Request("start", request_id, spec=spec))
+        self._requests.append(QueuedRequest("start", request_id, spec=spec))
 
     def start_when_ready(self, spec: SessionSpec) -> None:
         """Start ``spec`` as soon as the loop is ready (e.g. right after start-up).
@@ -504,7 +308,7 @@ class ControlLoop:
         named on the resulting :class:`StateChanged` (also for resume, stop and estop)."""
         if self.state is not State.PAUSED:
             self._require(Trigger.PAUSE, "pause")
-        self._requests.append(_Request("pause", request_id, by=by))
+        self._requests.append(QueuedRequest("pause", request_id, by=by))
 
     def resume(self, *, request_id: str | None = None, by: str | None = None) -> None:
         """Resume a paused session (refused while the backend link is down)."""
@@ -513,12 +317,12 @@ class ControlLoop:
             raise TransitionError("cannot resume while the backend link is lost")
         if self._storage_error is not None:
             raise TransitionError(f"cannot resume: the journal failed ({self._storage_error})")
-        self._requests.append(_Request("resume", request_id, by=by))
+        self._requests.append(QueuedRequest("resume", request_id, by=by))
 
     def stop(self, *, request_id: str | None = None, by: str | None = None) -> None:
         """End the session now with a controlled stop (no cool-down)."""
         self._require(Trigger.STOP, "stop")
-        self._requests.append(_Request("stop", request_id, by=by))
+        self._requests.append(QueuedRequest("stop", request_id, by=by))
 
     def estop(self, *, request_id: str | None = None, by: str | None = None) -> None:
         """Emergency stop: judged as a safety trigger in the very next tick (any state)."""
@@ -530,7 +334,7 @@ class ControlLoop:
         """Leave fault, estop or stopped for idle; never moves the robot (re-arms once it is
         healthy)."""
         self._require(Trigger.RESET, "reset")
-        self._requests.append(_Request("reset", request_id, by=by))
+        self._requests.append(QueuedRequest("reset", request_id, by=by))
 
     def set_params(
         self,
@@ -555,7 +359,7 @@ class ControlLoop:
                 f"{self._max_pedal_speed:g}",
             )
         self._requests.append(
-            _Request("set_params", request_id, params=params, source=source, by=by)
+            QueuedRequest("set_params", request_id, params=params, source=source, by=by)
         )
 
     def report(self, kind: Kind, message: str, *, value: float = 1.0,
@@ -667,15 +471,78 @@ class ControlLoop:
     # --- the tick ------------------------------------------------------------------------------
 
     async def _tick(self) -> None:
+        # The stages in DESIGN.md §2's order, each a method named for it; what one stage hands
+        # the next stays in locals and arguments (attribute traffic would cost the hot path).
         k = self._k
+        now_s, late_s, flags = self._keep_time(k)
+        reading = await self._read()  # 1. read the robot state
+        if reading is None:
+            await self._tick_without_state(k)
+            return
+        lengths = reading.lengths_mm
+        pedal, angles, kinematics_error = self._kinematics(lengths)  # 2. forward kinematics
+        session = self._session
+        where = _NOWHERE
+        if session is not None and kinematics_error is None:  # 3. trajectory
+            found, kinematics_error = self._locate(session, pedal)
+            if found is not None:
+                where = found
+        mcf = reading.mcf_n
+        # A non-finite reading must not poison the filter; the supervisor faults on it.
+        filtered = self._kalman.update(mcf) if mcf - mcf == 0.0 else self._kalman.value
+        robot_flags = int(reading.flags)
+        verdict = self._supervise(  # 4. safety checks
+            k, session, reading, robot_flags, pedal, filtered, where, kinematics_error, now_s,
+            late_s,
+        )  # fmt: skip
+        flags |= await self._transitions(k, verdict, robot_flags)  # 5. state transitions
+        if self._session is not session and kinematics_error is None:
+            # A session began at this tick: locate the pedal on its path before planning.
+            session = self._session
+            if session is not None:
+                found, kinematics_error = self._locate(session, pedal)
+                if found is not None:
+                    where = found
+        session = self._session
+        state = self._state_now
+        v_n = v_t = 0.0
+        planned = _ZERO
+        if (
+            state is _RUNNING
+            and session is not None
+            and (
+                where is not _NOWHERE
+                or (session.program.phase is _APPROACH and kinematics_error is None)
+            )
+        ):
+            # 6.–7. planning and the inverse Jacobian
+            planned, v_n, v_t, plan_flags = self._plan_stage(k, session, pedal, angles,
+                                                             filtered, where)  # fmt: skip
+            flags |= plan_flags
+            state = self._state_now
+        command, limited = self._limit(state, planned, lengths)  # 8. command limiting
+        command = await self._write(k, command)  # 9. write the command
+        self._record(  # 10. telemetry and session figures
+            k, session, state, reading, robot_flags, pedal, command, v_n, v_t, filtered, where,
+            kinematics_error, flags | limited,
+        )  # fmt: skip
+        self.machine.tick()
+
+    # --- the stages ----------------------------------------------------------------------------
+
+    def _keep_time(self, k: int) -> tuple[float, float, int]:
+        """The tick's start (clock s), its lateness after its deadline (s) and the deadline
+        flag; counts overruns, feeds the arming gate, beats the watchdog."""
         period = self.period_s
-        clock_now = self.clock.now()
-        late_s = clock_now - (self._base_s + (k - self._base_k) * period)
-        flags_extra = 0
+        now_s = self.clock.now()
+        late_s = now_s - (self._base_s + (k - self._base_k) * period)
+        if self._lateness is not None:
+            self._lateness(late_s)
+        flags = 0
         if late_s >= period:
             self._missed_streak += 1
             self.overruns += 1
-            flags_extra |= _F_LATE
+            flags = _F_LATE
             if self._session is not None:
                 self._session.overruns += 1
         else:
@@ -688,81 +555,75 @@ class ControlLoop:
             watchdog.beat()
             if watchdog.stall_count != self._stalls_seen:
                 self._report_stalls(watchdog, k)
+        return now_s, late_s, flags
 
-        # 1. read the robot state
-        robot = self.robot
+    async def _read(self) -> RobotState | None:
+        """1. The robot's state; on a failed exchange the last one (None: never any)."""
         try:
-            reading = await robot.read()
+            reading = await self.robot.read()
         except RobotError as exc:
             self.comm_errors += 1
             if not self._comm_failing:
                 logger.error("robot read failed: %s", exc)
                 self._comm_failing = True
-            reading_or_none = self._reading
-            if reading_or_none is None:
-                await self._tick_without_state(k)
-                return
-            reading = reading_or_none
-        else:
-            if self._comm_failing:
-                logger.info("robot answers again after %d failed exchanges", self.comm_errors)
-                self._comm_failing = False
-            self._reading = reading
-        lengths = reading.lengths_mm
+            return self._reading
+        if self._comm_failing:
+            logger.info("robot answers again after %d failed exchanges", self.comm_errors)
+            self._comm_failing = False
+        self._reading = reading
+        return reading
 
-        # 2. forward kinematics
-        kinematics_error: str | None = None
-        angles: JointAngles | None = None
+    def _kinematics(self, lengths: Vec3) -> tuple[Vec3, JointAngles | None, str | None]:
+        """2. Forward kinematics: the pedal (the last one on an error), its joint angles and
+        the error, if any."""
         try:
             pedal, angles = forward_angles(lengths, self.geometry)
         except KinematicsError as exc:
-            kinematics_error = f"forward kinematics: {exc}"
-            pedal = self._pedal
-        else:
-            self._pedal = pedal  # a session begun at this tick plans its approach from here
+            return self._pedal, None, f"forward kinematics: {exc}"
+        self._pedal = pedal  # a session begun at this tick plans its approach from here
+        return pedal, angles, None
 
-        # 3. trajectory
-        session = self._session
-        error_mm = 0.0
-        along_mm = 0.0
-        path_phase = 0.0
-        located = False
-        where = _NOWHERE
-        if session is not None and kinematics_error is None:
-            try:
-                where = session.trajectory.locate(pedal)
-            except TrajectoryError as exc:
-                # Off the path (say, on the circle's axis) is where an approach may begin.
-                if session.program.phase is not _APPROACH:
-                    kinematics_error = f"trajectory: {exc}"
-            else:
-                error_mm = where.signed_error_mm
-                along_mm = where.along_mm
-                path_phase = where.phase
-                located = True
+    @staticmethod
+    def _locate(session: SessionRun, pedal: Vec3) -> tuple[PathPoint | None, str | None]:
+        """3. Trajectory: the pedal on the session's path (closest point, tangent, signed
+        error, phase), or None and the error (none in the approach, which may begin off it)."""
+        try:
+            return session.trajectory.locate(pedal), None
+        except TrajectoryError as exc:
+            # Off the path (say, on the circle's axis) is where an approach may begin.
+            if session.program.phase is not _APPROACH:
+                return None, f"trajectory: {exc}"
+            return None, None
 
-        mcf = reading.mcf_n
-        # A non-finite reading must not poison the filter; the supervisor faults on it.
-        filtered = self._kalman.update(mcf) if mcf - mcf == 0.0 else self._kalman.value
-
-        # 4. safety checks
-        machine = self.machine
+    def _supervise(  # noqa: PLR0917 - the tick's own locals, handed on positionally
+        self,
+        k: int,
+        session: SessionRun | None,
+        reading: RobotState,
+        robot_flags: int,
+        pedal: Vec3,
+        filtered: float,
+        where: PathPoint,
+        kinematics_error: str | None,
+        now_s: float,
+        late_s: float,
+    ) -> Verdict:
+        """4. Safety checks: the supervisor's verdict on this tick's inputs."""
         s = self._inputs
         if session is not None:
             stick = k - session.k0
             s.tick = stick
-            s.time_s = stick * period
+            s.time_s = stick * self.period_s
         else:
             s.tick = k
-            s.time_s = k * period
-        s.now_s = clock_now
-        s.lengths_mm = lengths
+            s.time_s = k * self.period_s
+        s.now_s = now_s
+        s.lengths_mm = reading.lengths_mm
         s.velocities_mm_s = reading.velocities_mm_s
-        s.mcf_n = mcf
+        s.mcf_n = reading.mcf_n
         s.mcf_filtered_n = filtered
         s.timestamp_s = reading.timestamp_s
         s.force_timestamp_s = reading.force_timestamp_s
-        robot_flags = int(reading.flags)
         s.flags = robot_flags
         s.commanded_mm_s = self._command
         s.pedal_mm = pedal
@@ -771,25 +632,28 @@ class ControlLoop:
             s.error_mm = session.approach.tracking_error_mm(pedal)
             s.approaching = True
         else:
-            s.error_mm = error_mm
+            s.error_mm = where.signed_error_mm
             s.approaching = False
         s.kinematics_error = kinematics_error
-        s.missed_deadlines = 0 if self._state_now is _IDLE else self._missed_streak
+        state = self._state_now
+        s.missed_deadlines = 0 if state is _IDLE else self._missed_streak
         s.late_s = late_s
         s.link_ok = self._link_ok
         s.estop_requested = self._estop_requested
         self._estop_requested = False
-        state = self._state_now
         s.session_active = state in SESSION_STATES
         s.running = state is _RUNNING
-        verdict = self.supervisor.check(s)
+        return self.supervisor.check(s)
 
-        # 5. transitions
+    async def _transitions(self, k: int, verdict: Verdict, robot_flags: int) -> int:
+        """5. State transitions: the supervisor's verdict, the reports of other tasks, the
+        queued requests, then the program's own; returns the telemetry flags they set."""
+        flags = 0
         if verdict is not OK:
-            flags_extra |= _F_TRIGGERED
+            flags = _F_TRIGGERED
             self._on_verdict(verdict, k)
         while self._reports:
-            flags_extra |= _F_TRIGGERED
+            flags |= _F_TRIGGERED
             kind, message, value, threshold = self._reports.popleft()
             tick, time_s = self._labels(k)
             self._on_verdict(self.supervisor.trigger(kind, value=value, threshold=threshold,
@@ -801,66 +665,56 @@ class ControlLoop:
             await self._enable(k)
         else:
             self._program(k, robot_flags, verdict is OK)
-        if self._session is not session and kinematics_error is None:
-            # A session began at this tick: locate the pedal on its path before planning.
-            session = self._session
-            if session is not None:
-                try:
-                    where = session.trajectory.locate(pedal)
-                except TrajectoryError as exc:
-                    if session.program.phase is not _APPROACH:
-                        kinematics_error = f"trajectory: {exc}"
-                else:
-                    error_mm = where.signed_error_mm
-                    along_mm = where.along_mm
-                    path_phase = where.phase
-                    located = True
-        session = self._session
-        state = self._state_now
+        return flags
 
-        # 6.–7. planning and the inverse Jacobian
-        v_n = 0.0
-        v_t = 0.0
-        planned = _ZERO
-        if (
-            state is _RUNNING
-            and session is not None
-            and (located or (session.program.phase is _APPROACH and kinematics_error is None))
-        ):
-            try:
-                planned, v_n, v_t = self._plan(session, pedal, angles, filtered, where)
-            except (KinematicsError, PlannerError, TrajectoryError) as exc:
-                planned = _ZERO
-                v_n = v_t = 0.0
-                flags_extra |= _F_TRIGGERED
-                tick, time_s = self._labels(k)
-                self._on_verdict(
-                    self.supervisor.trigger(
-                        Kind.KINEMATICS, value=1.0, threshold=0.0, tick=tick, time_s=time_s,
-                        message=f"planning: {exc}",
-                    ),
-                    k,
-                )  # fmt: skip
-            else:
-                total = planned[0] + planned[1] + planned[2]
-                if total - total != 0.0:  # a NaN or infinity in the plan (never sent)
-                    tick, time_s = self._labels(k)
-                    verdict = self.supervisor.check_command(planned, tick, time_s)
-                    planned = _ZERO
-                    flags_extra |= _F_TRIGGERED
-                    self._on_verdict(verdict, k)
-            if session.reduced_ticks_left:
-                flags_extra |= _F_REDUCED
-            state = self._state_now
-
-        # 8. command limiting
-        if state in LATCHED_STATES:
-            command = _ZERO
+    def _plan_stage(  # noqa: PLR0917 - the tick's own locals, handed on positionally
+        self,
+        k: int,
+        session: SessionRun,
+        pedal: Vec3,
+        angles: JointAngles | None,
+        filtered: float,
+        where: PathPoint,
+    ) -> tuple[Vec3, float, float, int]:
+        """6.–7. Planning and the inverse Jacobian: actuator velocities, V_n, V_t and the
+        telemetry flags (a planning failure or a non-finite plan is a safety trigger and plans
+        nothing)."""
+        flags = 0
+        try:
+            planned, v_n, v_t = self._plan(session, pedal, angles, filtered, where)
+        except (KinematicsError, PlannerError, TrajectoryError) as exc:
+            planned = _ZERO
+            v_n = v_t = 0.0
+            flags = _F_TRIGGERED
+            tick, time_s = self._labels(k)
+            self._on_verdict(
+                self.supervisor.trigger(
+                    Kind.KINEMATICS, value=1.0, threshold=0.0, tick=tick, time_s=time_s,
+                    message=f"planning: {exc}",
+                ),
+                k,
+            )  # fmt: skip
         else:
-            command, limited = limit_command(planned, self._command, lengths, self._limits)
-            flags_extra |= limited
+            total = planned[0] + planned[1] + planned[2]
+            if total - total != 0.0:  # a NaN or infinity in the plan (never sent)
+                tick, time_s = self._labels(k)
+                verdict = self.supervisor.check_command(planned, tick, time_s)
+                planned = _ZERO
+                flags = _F_TRIGGERED
+                self._on_verdict(verdict, k)
+        if session.reduced_ticks_left:
+            flags |= _F_REDUCED
+        return planned, v_n, v_t, flags
 
-        # 9. write the command
+    def _limit(self, state: State, planned: Vec3, lengths: Vec3) -> tuple[Vec3, int]:
+        """8. Command limiting (speed, acceleration, stroke); zero at once when latched."""
+        if state in LATCHED_STATES:
+            return _ZERO, 0
+        return limit_command(planned, self._command, lengths, self._limits)
+
+    async def _write(self, k: int, command: Vec3) -> Vec3:
+        """9. Write the command (an e-stop first when one is due); returns what was sent."""
+        robot = self.robot
         if self._estop_robot:
             self._estop_robot = False
             try:
@@ -885,52 +739,58 @@ class ControlLoop:
                 logger.error("robot command failed: %s", exc)
                 self._comm_failing = True
         self._command = command
+        return command
 
-        # 10. telemetry and session figures
+    def _record(  # noqa: PLR0917 - the tick's own locals, handed on positionally
+        self,
+        k: int,
+        session: SessionRun | None,
+        state: State,
+        reading: RobotState,
+        robot_flags: int,
+        pedal: Vec3,
+        command: Vec3,
+        v_n: float,
+        v_t: float,
+        filtered: float,
+        where: PathPoint,
+        kinematics_error: str | None,
+        flags: int,
+    ) -> None:
+        """10. Telemetry: the status figures, the session's figures and its sample."""
+        mcf = reading.mcf_n
+        error_mm = where.signed_error_mm
         self._pedal = pedal
         self._error_mm = error_mm
         self._mcf_n = mcf
         self._mcf_filtered_n = filtered
         self._v_t_mm_s = v_t
-        if session is not None:
-            if session.pause_cause is PauseCause.SPASM:
-                flags_extra |= _F_SPASM
-            if not self._link_ok:
-                flags_extra |= _F_LINK
-            counting = located and session.program.phase is not _APPROACH
-            cycles = session.counter.update(along_mm) if counting else session.counter.count
-            px, py, pz = pedal
-            if kinematics_error is None:
-                previous = session.prev_pedal
-                if previous is not None:
-                    dx = px - previous[0]
-                    dy = py - previous[1]
-                    dz = pz - previous[2]
-                    step_mm = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    session.distance_mm += step_mm
-                else:
-                    step_mm = 0.0
-                session.prev_pedal = pedal
-                if state is _RUNNING and session.program.phase is _ACTIVE:
-                    session.active_ticks += 1
-                    session.active_distance_mm += step_mm
-                    session.features.add(filtered)
-                    session.error_sq_sum += error_mm * error_mm
-                    session.error_count += 1
-            stick = k - session.k0
-            l1, l2, l3 = lengths
-            c1, c2, c3 = command
-            m1, m2, m3 = reading.velocities_mm_s
-            self.telemetry.append(
-                stick, stick * period, _STATE_CODE[state], session.program.phase_code,
-                robot_flags | flags_extra, px, py, pz, l1, l2, l3, c1, c2, c3, m1, m2, m3,
-                v_n, v_t, mcf, filtered, error_mm, path_phase, cycles,
-            )  # fmt: skip
-            session.samples += 1
-            session.last_tick = stick
-            if session.ended_at_k is not None and self._at_rest(reading, command, k, session):
-                self._close_session(k)
-        machine.tick()
+        if session is None:
+            return
+        if session.pause_cause is PauseCause.SPASM:
+            flags |= _F_SPASM
+        if not self._link_ok:
+            flags |= _F_LINK
+        phase = session.program.phase
+        counting = where is not _NOWHERE and phase is not _APPROACH
+        cycles = session.add_tick(
+            pedal, where.along_mm if counting else None, kinematics_error is None,
+            state is _RUNNING and phase is _ACTIVE, filtered, error_mm,
+        )  # fmt: skip
+        stick = k - session.k0
+        px, py, pz = pedal
+        l1, l2, l3 = reading.lengths_mm
+        c1, c2, c3 = command
+        m1, m2, m3 = reading.velocities_mm_s
+        self.telemetry.append(
+            stick, stick * self.period_s, _STATE_CODE[state], session.program.phase_code,
+            robot_flags | flags, px, py, pz, l1, l2, l3, c1, c2, c3, m1, m2, m3,
+            v_n, v_t, mcf, filtered, error_mm, where.phase, cycles,
+        )  # fmt: skip
+        session.samples += 1
+        session.last_tick = stick
+        if session.ended_at_k is not None and self._at_rest(reading, command, k, session):
+            self._close_session(k)
 
     async def _tick_without_state(self, k: int) -> None:
         """No reading has ever arrived: keep the command at zero and fault once it is stale."""
@@ -958,7 +818,7 @@ class ControlLoop:
 
     def _plan(
         self,
-        session: _Session,
+        session: SessionRun,
         pedal: Vec3,
         angles: JointAngles | None,
         filtered_n: float,
@@ -1018,364 +878,6 @@ class ControlLoop:
             vx, vy, vz = vx * scale, vy * scale, vz * scale
         return actuator_velocities(pedal, (vx, vy, vz), self.geometry, angles)
 
-    # --- transitions ---------------------------------------------------------------------------
-
-    def _labels(self, k: int) -> tuple[int, float]:
-        session = self._session
-        tick = k - session.k0 if session is not None else k
-        return tick, tick * self.period_s
-
-    def _publish(self, event: LoopEvent) -> None:
-        self.events.put(event)
-
-    def _fire(
-        self,
-        trigger: Trigger,
-        k: int,
-        reason: str,
-        request_id: str | None = None,
-        by: str | None = None,
-    ) -> bool:
-        transition = self.machine.fire(trigger, tick=k, reason=reason)
-        if transition is None:
-            return False
-        tick, time_s = self._labels(k)
-        self._publish(
-            StateChanged(
-                tick, time_s, self.session_id, transition.from_state, transition.to_state,
-                trigger, reason, request_id, by,
-            )
-        )  # fmt: skip
-        return True
-
-    def _on_verdict(self, verdict: Verdict, k: int) -> None:
-        session = self._session
-        for event in verdict.events:
-            stamped = replace(event, session_id=self.session_id)
-            if session is not None:
-                session.safety_events += 1
-            logger.warning("safety %s: %s", event.kind, event.message)
-            self._publish(stamped)
-        action = verdict.action
-        kinds = ", ".join(e.kind for e in verdict.events)
-        reason = "; ".join(e.message for e in verdict.events)
-        state = self.machine.state
-        if action is Action.ESTOP:
-            # The robot's own e-stop input is already latched; a request must reach it.
-            requested = any(e.kind == Kind.ESTOP_REQUEST for e in verdict.events)
-            by, self._estop_by = (self._estop_by if requested else None), None
-            if self._fire(Trigger.ESTOP, k, reason, by=by) or requested:
-                self._estop_robot = True
-            self._end_session(k, f"estop: {kinds}")
-        elif action is Action.FAULT:
-            if self._fire(Trigger.FAULT, k, reason):
-                self._end_session(k, f"fault: {kinds}")
-        elif action is Action.SAFE_STOP:
-            if state in SESSION_STATES:
-                self._fire(Trigger.STOP, k, reason)
-                self._end_session(k, f"safe stop: {kinds}")
-        elif action is Action.HOLD and session is not None:
-            if state is State.RUNNING:
-                self._fire(Trigger.PAUSE, k, reason)
-            if self.machine.state is State.PAUSED:
-                journal = any(e.kind == Kind.JOURNAL_FAILED for e in verdict.events)
-                session.pause_cause = PauseCause.JOURNAL if journal else PauseCause.LINK
-        elif action is Action.SPASM_PAUSE and session is not None:
-            session.spasms += 1
-            if state is State.RUNNING:
-                self._fire(Trigger.PAUSE, k, reason)
-                session.pause_cause = PauseCause.SPASM
-                session.resume_at_k = k + session.spec.ticks(session.spec.safety.spasm_pause_s)
-
-    def _end_session(self, k: int, reason: str) -> None:
-        session = self._session
-        if session is not None and session.ended_at_k is None:
-            session.ended_at_k = k
-            session.end_reason = reason
-            session.pause_cause = None
-
-    def _reject(self, request: _Request, k: int, reason: str) -> None:
-        tick, time_s = self._labels(k)
-        logger.info("request %s rejected: %s", request.kind, reason)
-        self._publish(
-            RequestRejected(tick, time_s, self.session_id, request.kind, reason, request.request_id)
-        )
-
-    def _apply_requests(self, k: int) -> None:
-        while self._requests:
-            request = self._requests.popleft()
-            try:
-                self._apply(request, k)
-            except TransitionError as exc:
-                self._reject(request, k, str(exc))
-
-    def _apply(self, request: _Request, k: int) -> None:
-        machine = self.machine
-        session = self._session
-        kind = request.kind
-        if kind == "start":
-            assert request.spec is not None
-            machine.target(Trigger.START)
-            try:
-                self._begin_session(request.spec, k, request.request_id)
-            except ValueError as exc:
-                # A session the planner cannot run is refused, never a crash of the loop.
-                raise TransitionError(f"session {request.spec.session_id}: {exc}") from exc
-        elif kind == "pause":
-            if machine.state is State.PAUSED and session is not None:
-                session.pause_cause = PauseCause.USER
-                return
-            machine.target(Trigger.PAUSE)
-            self._fire(Trigger.PAUSE, k, "paused by request", request.request_id, request.by)
-            if session is not None:
-                session.pause_cause = PauseCause.USER
-        elif kind == "resume":
-            machine.target(Trigger.RESUME)
-            if not self._link_ok:
-                raise TransitionError("cannot resume while the backend link is lost")
-            threshold = self.supervisor.config.spasm_threshold_n
-            if abs(self._mcf_filtered_n) > threshold:
-                raise TransitionError(
-                    f"cannot resume while |MCF| {abs(self._mcf_filtered_n):.1f} N is above the "
-                    f"spasm threshold {threshold:g} N"
-                )
-            self._fire(Trigger.RESUME, k, "resumed by request", request.request_id, request.by)
-            if session is not None:
-                session.pause_cause = None
-        elif kind == "stop":
-            machine.target(Trigger.STOP)
-            self._fire(Trigger.STOP, k, "stopped by request", request.request_id, request.by)
-            self._end_session(k, "stopped by request")
-        elif kind == "reset":
-            machine.target(Trigger.RESET)
-            if session is not None:
-                self._close_session(k)
-            self._fire(Trigger.RESET, k, f"reset by {request.by}", request.request_id, request.by)
-            self.supervisor.configure(self._default_safety)
-            self.supervisor.reset()
-            self._kalman = self._new_kalman(self.period_s)
-            self._needs_enable = True
-        elif kind == "set_params":
-            assert request.params is not None
-            if session is None or machine.state not in SESSION_STATES:
-                raise TransitionError("set_params needs a running or paused session")
-            before = session.params
-            session.params = request.params
-            tick, time_s = self._labels(k)
-            logger.info("session %s: parameters changed by %s", session.session_id, request.by)
-            self._publish(
-                ParamsChanged(
-                    tick, time_s, session.session_id, before, request.params, request.source,
-                    request.by, request.request_id,
-                )
-            )  # fmt: skip
-
-    def _begin_session(self, spec: SessionSpec, k: int, request_id: str | None) -> None:
-        approach = None
-        if self._approach:
-            # From where the pedal stands now; a start it cannot reach is refused (ValueError).
-            approach = ApproachTracker(
-                spec.plan_approach(self.device, self._pedal), spec.period_s, self.geometry,
-                self.limits.stroke_margin_mm,
-            )  # fmt: skip
-        if self._session is not None:
-            self._close_session(k)
-        if not math.isclose(spec.period_s, self.period_s, rel_tol=1e-9):
-            # Re-base the deadline grid at this tick so the next deadline is one new period on.
-            self._base_s += (k - self._base_k) * self.period_s
-            self._base_k = k
-            logger.info(
-                "control period %.1f ms → %.1f ms", self.period_s * 1e3, spec.period_s * 1e3
-            )
-            self.period_s = spec.period_s
-            self._kalman = self._new_kalman(spec.period_s)
-            self._limits = CommandLimits.for_device(self.device, spec.period_s)
-        self.supervisor.configure(spec.safety, spec.period_s)
-        self.supervisor.set_leg(spec.leg)  # rom_limit: the patient's joint angles every tick
-        session = _Session(spec, k, self._zc_threshold_n, approach)
-        session.dropped_at_start = self.telemetry.dropped_samples
-        self._session = session
-        self.telemetry.begin(spec.session_id)
-        self._fire(Trigger.START, k, f"session {spec.session_id} ({spec.mode})", request_id)
-        if session.program.phase is Phase.ACTIVE:
-            session.cycles_at_active_start = 0
-        self._publish(PhaseChanged(0, 0.0, spec.session_id, session.program.phase))
-        logger.info("session %s started: %s", spec.session_id, spec.mode)
-
-    async def _enable(self, k: int) -> None:
-        """Power the drives (idle after start-up or a reset); a failure is a drive fault."""
-        self._needs_enable = False
-        try:
-            await self.robot.enable()
-        except RobotError as exc:
-            tick, time_s = self._labels(k)
-            self._on_verdict(
-                self.supervisor.trigger(
-                    Kind.DRIVE_FAULT, value=1.0, threshold=0.0, tick=tick, time_s=time_s,
-                    message=f"robot enable failed: {exc}",
-                ),
-                k,
-            )  # fmt: skip
-
-    def _program(self, k: int, robot_flags: int, healthy: bool) -> None:
-        """The loop's own transitions: arming, a pending start, phases, the spasm pause."""
-        state = self._state_now
-        session = self._session
-        if state is _IDLE:
-            if healthy and robot_flags & _ENABLED and not robot_flags & _NOT_READY \
-                    and self._arming.ready:  # fmt: skip
-                self._fire(Trigger.ARM, k, "robot enabled and healthy")
-            return
-        if state is _READY:
-            spec = self._pending_spec
-            if spec is None:
-                return
-            self._pending_spec = None
-            try:
-                spec.validate_for(self.device)
-                self._begin_session(spec, k, None)
-            except ValueError as exc:  # SessionLimitError, TransitionError, a planner refusal
-                self._reject(_Request("start", spec=spec), k, str(exc))
-                return
-            state = self._state_now
-            session = self._session
-        if state is _RUNNING:
-            if session is None:
-                return
-            program = session.program
-            if program.phase is _APPROACH:
-                self._approach_progress(k, session)
-                if self._state_now is not _RUNNING or program.phase is _APPROACH:
-                    return
-            start = session.cycles_at_active_start
-            new_phase = program.step(0 if start is None else session.counter.count - start)
-            if new_phase is not None:
-                if new_phase is _ACTIVE:
-                    session.cycles_at_active_start = session.counter.count
-                tick, time_s = self._labels(k)
-                self._publish(PhaseChanged(tick, time_s, session.session_id, new_phase))
-                logger.info("session %s: phase %s", session.session_id, new_phase.name.lower())
-            if program.done:
-                self._fire(Trigger.STOP, k, "program complete")
-                self._end_session(k, "program complete")
-        elif (
-            state is _PAUSED
-            and session is not None
-            and session.pause_cause is PauseCause.SPASM
-            and k >= session.resume_at_k
-            and abs(self._kalman.value) <= session.spec.safety.spasm_threshold_n
-        ):
-            self._fire(Trigger.RESUME, k, "spasm pause over: resuming at reduced speed")
-            session.pause_cause = None
-            session.reduced_ticks_left = session.spec.ticks(session.spec.safety.reduced_speed_s)
-
-    def _approach_progress(self, k: int, session: _Session) -> None:
-        """End the approach once the pedal is at the path's start; fault when it is overdue."""
-        tracker = session.approach
-        pedal = self._pedal
-        if tracker is None or tracker.reached(pedal):
-            phase = session.program.end_approach()
-            if phase is _ACTIVE:
-                session.cycles_at_active_start = session.counter.count
-            tick, time_s = self._labels(k)
-            self._publish(PhaseChanged(tick, time_s, session.session_id, phase))
-            logger.info(
-                "session %s: start reached, phase %s", session.session_id, phase.name.lower()
-            )
-        elif tracker.overdue():
-            tick, time_s = self._labels(k)
-            off_mm = math.dist(pedal, tracker.plan.to_mm)
-            self._on_verdict(
-                self.supervisor.trigger(
-                    Kind.POSITION_ERROR, value=off_mm, threshold=REACHED_MM, tick=tick,
-                    time_s=time_s,
-                    message=f"approach did not reach the path's start: {off_mm:.1f} mm away "
-                    f"{SETTLE_S:g} s after its planned end",
-                ),
-                k,
-            )  # fmt: skip
-
-    def _at_rest(self, reading: RobotState, command: Vec3, k: int, session: _Session) -> bool:
-        assert session.ended_at_k is not None
-        if (k - session.ended_at_k) * self.period_s >= FINISH_TIMEOUT_S:
-            return True
-        v1, v2, v3 = reading.velocities_mm_s
-        return (
-            command == _ZERO
-            and abs(v1) <= REST_SPEED_MM_S
-            and abs(v2) <= REST_SPEED_MM_S
-            and abs(v3) <= REST_SPEED_MM_S
-        )
-
-    def _close_session(self, k: int) -> None:
-        session = self._session
-        if session is None:
-            return
-        self.telemetry.end()
-        self._session = None
-        period = self.period_s
-        features = session.features.features() if session.features.n_samples >= 2 else None
-        approach = session.approach
-        active_s = session.active_ticks * period
-        active_cycles = (
-            session.counter.count - session.cycles_at_active_start
-            if session.cycles_at_active_start is not None
-            else 0
-        )
-        summary = SessionSummary(
-            session_id=session.session_id,
-            mode=session.spec.mode,
-            final_state=self.machine.state,
-            reason=session.end_reason or f"closed in state {self.machine.state.value}",
-            duration_s=(session.last_tick + 1) * period if session.samples else 0.0,
-            active_s=active_s,
-            cycles=session.counter.count,
-            active_cycles=active_cycles,
-            distance_mm=session.distance_mm,
-            active_distance_mm=session.active_distance_mm,
-            mean_speed_mm_s=session.active_distance_mm / active_s if active_s > 0.0 else 0.0,
-            rms_error_mm=(
-                math.sqrt(session.error_sq_sum / session.error_count)
-                if session.error_count
-                else 0.0
-            ),
-            features=features,
-            first_tick=0,
-            last_tick=session.last_tick,
-            samples=session.samples,
-            telemetry_chunks=self.telemetry.session_chunks,
-            dropped_samples=self.telemetry.dropped_samples - session.dropped_at_start,
-            spasms=session.spasms,
-            safety_events=session.safety_events,
-            overruns=session.overruns,
-            final_params=session.params,
-            approach_s=None if approach is None else approach.running_s,
-            approach_from_mm=None if approach is None else approach.first_plan.from_mm,
-            approach_to_mm=None if approach is None else approach.first_plan.to_mm,
-        )
-        logger.info(
-            "session %s closed (%s): %.1f s, %d cycles, %.0f mm",
-            summary.session_id,
-            summary.reason,
-            summary.duration_s,
-            summary.cycles,
-            summary.distance_mm,
-        )
-        self._publish(summary)
-
-    def _report_stalls(self, watchdog: Watchdog, k: int) -> None:
-        self._stalls_seen = watchdog.stall_count
-        tick, time_s = self._labels(k)
-        for stall in watchdog.take_stalls():
-            verdict = self.supervisor.trigger(
-                Kind.LOOP_STALL, value=stall.silent_s, threshold=stall.timeout_s, tick=tick,
-                time_s=time_s,
-                message=f"control loop stalled for {stall.silent_s * 1e3:.1f} ms "
-                f"(watchdog timeout {stall.timeout_s * 1e3:.1f} ms); actuators "
-                + ("halted" if stall.halted else "halt FAILED"),
-            )  # fmt: skip
-            self._on_verdict(verdict, k)
-
     # --- helpers -------------------------------------------------------------------------------
 
     def _follow_state(self, transition: Transition) -> None:
@@ -1385,12 +887,6 @@ class ControlLoop:
         # ``target`` raises a TransitionError naming the state and what it allows.
         if self.machine.target(trigger) is None:
             raise TransitionError(f"cannot {what} in state {self.state.value}")
-
-    @staticmethod
-    def _new_kalman(period_s: float) -> ScalarKalman:
-        # The default process variance is per 2 ms sample; a random walk's variance grows with
-        # time, so it scales with the period.
-        return ScalarKalman(DEFAULT_PROCESS_VAR_N2 * period_s / 0.002, DEFAULT_MEASUREMENT_VAR_N2)
 
 
 async def run_session(loop: ControlLoop, spec: SessionSpec, *, max_s: float) -> SessionSummary:
@@ -1427,6 +923,8 @@ async def run_session(loop: ControlLoop, spec: SessionSpec, *, max_s: float) -> 
 
 
 __all__ = [
+    "FINISH_TIMEOUT_S",
+    "REST_SPEED_MM_S",
     "CommandLimits",
     "ControlLoop",
     "LoopEvent",
@@ -1436,6 +934,7 @@ __all__ = [
     "PhaseChanged",
     "RequestRejected",
     "SessionSummary",
+    "Source",
     "StateChanged",
     "limit_command",
     "run_session",
