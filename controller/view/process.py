@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ipaddress
 import json
 import logging
 import math
@@ -53,6 +52,7 @@ from controller.device import load_default_device, load_device
 from controller.fpvc import DEFAULT_PARAMS
 from controller.kinematics import forward, inverse
 from controller.trajectory import DEFAULT_CIRCLE
+from controller.view.loopback import check_loopback
 from controller.view.snapshot import (
     VIEW_USER_HEADER,
     SnapshotDecoder,
@@ -129,32 +129,6 @@ class ViewStats:
     drawn: int = 0
     drawn_tick: int | None = None
     view_robot: str | None = None
-
-
-def check_loopback(host: str) -> str:
-    """Accept only a loopback bind address.
-
-    Args:
-        host: "localhost" or an IPv4/IPv6 literal.
-
-    Returns:
-        The host unchanged.
-
-    Raises:
-        ValueError: a host that is not loopback (viser has no authentication; browsers reach
-            the view through the backend's authenticated proxy).
-    """
-    if host == "localhost":
-        return host
-    try:
-        address = ipaddress.ip_address(host)
-    except ValueError as exc:
-        raise ValueError(f"host must be a loopback address, got {host!r}") from exc
-    if not address.is_loopback:
-        raise ValueError(
-            f"host must be a loopback address (viser has no authentication), got {host!r}"
-        )
-    return host
 
 
 def _child_env() -> dict[str, str]:

@@ -40,7 +40,7 @@ import viser
 
 from controller.kinematics import JointAngles, KinematicsError, Vec3, angles_from_lengths
 from controller.view.linkage import LinkagePoints, actuator_mounts, linkage_points
-from controller.view.process import check_loopback
+from controller.view.loopback import check_loopback
 from controller.view.snapshot import ViewSetup, ViewSnapshot
 
 __all__ = [

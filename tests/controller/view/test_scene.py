@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
 from collections.abc import Iterator
 from typing import Any
 
@@ -367,3 +369,14 @@ def test_only_loopback_hosts_are_accepted() -> None:
 
 def test_share_url_is_refused(server: viser.ViserServer) -> None:
     assert server.request_share_url() is None
+
+
+def test_scene_and_view_process_do_not_import_each_other() -> None:
+    # Each is imported alone in a fresh interpreter: neither may pull in the other.
+    for module, other in (
+        ("controller.view.scene", "controller.view.process"),
+        ("controller.view.process", "controller.view.scene"),
+    ):
+        code = f"import sys, {module}; sys.exit({other!r} in sys.modules)"
+        result = subprocess.run([sys.executable, "-c", code], check=False, timeout=60)
+        assert result.returncode == 0, f"{module} imports {other}"
