@@ -34,8 +34,14 @@ CORE_MODULES: Final = (
     "controller.limiter",
     "controller.safety",
     "controller.kalman",
+    "controller.features",
+    "controller.telemetry",
+    "controller.robot.sim",
 )
-"""The modules compiled by ``scripts/build_core.py``, in import order."""
+"""The modules compiled by ``scripts/build_core.py``, in import order: the per-tick pure core,
+then the per-tick work of a simulated session that lies outside the loop itself (the session
+features, telemetry packing and the simulated robot's physics; the virtual patient stays
+interpreted: compiled, its profile's checks would see a bool field as a float)."""
 
 PURE_ENV: Final = "HELRR_PURE_CORE"
 """Set to ``1`` to import the core's Python sources even where a compiled build exists."""
@@ -47,8 +53,9 @@ STAMP_PATH: Final = PACKAGE_DIR / "core-build.json"
 
 
 def source_path(module: str) -> Path:
-    """The Python source file of a core module."""
-    return PACKAGE_DIR / (module.rpartition(".")[2] + ".py")
+    """The Python source file of a core module (``controller.robot.sim`` → ``robot/sim.py``)."""
+    parts = module.split(".")[1:]
+    return PACKAGE_DIR.joinpath(*parts[:-1], parts[-1] + ".py")
 
 
 def source_digests() -> dict[str, str]:
@@ -65,12 +72,14 @@ def write_stamp() -> None:
 
 def extension_paths() -> list[Path]:
     """The compiled build's files present beside the sources (empty without a build)."""
-    names = {name.rpartition(".")[2] for name in CORE_MODULES} | {"_core__mypyc"}
+    wanted = {source_path(name).with_suffix("") for name in CORE_MODULES}
+    wanted.add(PACKAGE_DIR / "_core__mypyc")
     return sorted(
         path
         for suffix in importlib.machinery.EXTENSION_SUFFIXES
-        for path in PACKAGE_DIR.glob(f"*{suffix}")
-        if path.name[: -len(suffix)] in names
+        for folder in {stem.parent for stem in wanted}
+        for path in folder.glob(f"*{suffix}")
+        if path.parent / path.name[: -len(suffix)] in wanted
     )
 
 

@@ -47,7 +47,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Final, Literal
+from typing import Final, Literal, Protocol
 
 import numpy as np
 
@@ -60,7 +60,6 @@ from controller.robot.base import (
     RobotFlags,
     RobotState,
 )
-from controller.robot.patient import VirtualPatient
 
 __all__ = [
     "FAULT_TYPES",
@@ -73,6 +72,7 @@ __all__ = [
     "ForceNaN",
     "ForceSpike",
     "InjectedFault",
+    "PedalPatient",
     "PositionNaN",
     "SimConfig",
     "SimFault",
@@ -332,8 +332,15 @@ SimFault = (
 )
 """A fault the simulator can inject, tagged by its ``kind``."""
 
+
+
+def _kind(cls: type[SimFault]) -> str:
+    # The default of the ``kind`` field (compiled, a class has no class attribute for it).
+    return str(next(field.default for field in fields(cls) if field.name == "kind"))
+
+
 FAULT_TYPES: Final[dict[str, type[SimFault]]] = {
-    cls.kind: cls
+    _kind(cls): cls
     for cls in (
         ForceDropout,
         ForceFrozen,
@@ -367,6 +374,14 @@ class InjectedFault:
 # -- the robot ---------------------------------------------------------------------------------
 
 
+class PedalPatient(Protocol):
+    """What the simulated robot needs of the person on the pedal (``VirtualPatient`` is one)."""
+
+    def force_n(self, t_s: float, pedal_mm: Vec3, pedal_velocity_mm_s: Vec3) -> float:
+        """The force on the sensor at time ``t_s`` (s) for the pedal's position and velocity."""
+        ...
+
+
 class SimRobot:
     """A simulated HE-LRR behind the ``Robot`` protocol.
 
@@ -388,7 +403,7 @@ class SimRobot:
         self,
         device: DeviceConfig,
         now: Callable[[], float],
-        patient: VirtualPatient | None = None,
+        patient: PedalPatient | None = None,
         config: SimConfig | None = None,
         seed: int = 0,
     ) -> None:
@@ -782,7 +797,7 @@ class SimRobot:
             x[i] = xi
             v[i] = vi
 
-    def _feel(self, patient: VirtualPatient, t_s: float) -> None:
+    def _feel(self, patient: PedalPatient, t_s: float) -> None:
         x = self._x
         lengths = (x[0], x[1], x[2])
         previous_mm = self._pedal_mm

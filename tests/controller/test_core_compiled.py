@@ -285,3 +285,73 @@ def test_a_stale_build_is_not_used(
     assert core.build_state() == "current"
     monkeypatch.setattr(core, "extension_paths", list)
     assert core.build_state() == "none"
+
+
+_SESSION_SCRIPT = """
+import asyncio, hashlib, sys
+from controller import core
+from controller.clock import SimClock
+from controller.device import load_default_device
+from controller.loop import ControlLoop, run_session
+from controller.robot.patient import VirtualPatient
+from controller.robot.sim import ActuatorStall, SimRobot
+from controller.session import SessionSpec
+from controller.states import State
+
+seed, stall = int(sys.argv[1]), sys.argv[2] == "stall"
+
+
+async def main():
+    device = load_default_device()
+    clock = SimClock()
+    patient = VirtualPatient(seed=seed)
+    robot = SimRobot(device, clock.now, patient=patient, seed=seed)
+    robot.place((0.0, -670.0, 620.0))
+    loop = ControlLoop(robot, device, clock)
+    await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
+    spec = SessionSpec(session_id="same", mode="motomed", duration_s=12.0)
+    patient.start_task(spec.trajectory.build(), "motomed", "ccw")
+    if stall:
+        robot.inject(ActuatorStall(actuator=2), at_s=clock.now() + 6.0, duration_s=0.5)
+    digest = hashlib.sha256()
+    chunks = []
+
+    async def journal():
+        while True:
+            chunks.append(await loop.telemetry.record.get())
+
+    consumer = asyncio.create_task(journal())
+    summary = await run_session(loop, spec, max_s=40.0)
+    await asyncio.sleep(0)
+    consumer.cancel()
+    for chunk in chunks:
+        for name, data in chunk.columns.items():
+            digest.update(name.encode() + data)
+    print(core.describe())
+    print(sum(chunk.n_samples for chunk in chunks), digest.hexdigest())
+    print(repr(summary))
+
+
+asyncio.run(main())
+"""
+
+
+@needs_build
+@pytest.mark.parametrize(("seed", "fault"), [(1, "none"), (7, "stall")])
+def test_simulated_session_identical(seed: int, fault: str) -> None:
+    # The simulated robot's physics, the session features and the telemetry packing are
+    # compiled too: a whole session through the real loop, on each side, gives the same bytes.
+    outputs = []
+    for pure in (True, False):
+        env = {k: v for k, v in os.environ.items() if k != core.PURE_ENV}
+        if pure:
+            env[core.PURE_ENV] = "1"
+        result = subprocess.run(
+            [sys.executable, "-c", _SESSION_SCRIPT, str(seed), fault],
+            env=env, capture_output=True, text=True, check=True, timeout=300,
+        )  # fmt: skip
+        described, samples, rest = result.stdout.split("\n", 2)
+        assert described.startswith("pure" if pure else "compiled"), described
+        assert int(samples.split()[0]) > 5000
+        outputs.append(samples + "\n" + rest)
+    assert outputs[0] == outputs[1]
