@@ -333,7 +333,6 @@ SimFault = (
 """A fault the simulator can inject, tagged by its ``kind``."""
 
 
-
 def _kind(cls: type[SimFault]) -> str:
     # The default of the ``kind`` field (compiled, a class has no class attribute for it).
     return str(next(field.default for field in fields(cls) if field.name == "kind"))
