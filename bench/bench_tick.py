@@ -2,10 +2,10 @@
 
 One tick's work without the robot and the event loop, in the call forms ``ControlLoop._tick``
 uses today: forward kinematics with the joint angles (``forward_angles``), one ``locate`` of
-the pedal on the path, the Kalman-filtered MCF, the safety supervisor, FPVC planning with the
-located point handed on (``plan_velocity(..., located=where)``), the pedal-speed cap, the
-inverse Jacobian from the forward kinematics' angles (``actuator_velocities(pedal, v,
-geometry, angles)``) and the command limiter, over a full turn of the reference circle with a
+the pedal on the path, the Kalman-filtered MCF, the safety supervisor, the plan stage in one
+compiled call (``plan_command.active_command``: FPVC planning with the located point handed
+on, the pedal-speed cap and the inverse Jacobian from the forward kinematics' angles) and the
+command limiter, over a full turn of the reference circle with a
 realistic force. Each part is timed on its own and the sum as one pass; the numpy form of the
 inverse Jacobian is timed beside it to show why the hot path stays in plain floats.
 
@@ -46,6 +46,7 @@ def measure(n: int) -> dict[str, object]:
         inverse_jacobian,
     )
     from controller.limiter import CommandLimits, limit_command  # noqa: PLC0415
+    from controller.plan_command import active_command  # noqa: PLC0415
     from controller.robot.base import RobotFlags  # noqa: PLC0415
     from controller.safety import SafetyInputs, SafetySupervisor  # noqa: PLC0415
     from controller.session import SafetyConfig  # noqa: PLC0415
@@ -89,17 +90,9 @@ def measure(n: int) -> dict[str, object]:
         s.error_mm = where.signed_error_mm
         s.commanded_mm_s = s.velocities_mm_s = state["command"]
         supervisor.check(s)
-        (vx, vy, vz), _, _, _, at = plan_velocity(
-            pedal, filtered, trajectory, DEFAULT_PARAMS, "ccw", located=where
+        planned, _, _ = active_command(
+            pedal, angles, filtered, trajectory, DEFAULT_PARAMS, "ccw", where, geometry, cap, None
         )
-        speed_sq = vx * vx + vy * vy + vz * vz
-        if speed_sq > cap * cap:
-            scale = cap / math.sqrt(speed_sq)
-            vx, vy, vz = vx * scale, vy * scale, vz * scale
-        if at is pedal or at == pedal:
-            planned = actuator_velocities(pedal, (vx, vy, vz), geometry, angles)
-        else:
-            planned = actuator_velocities(at, (vx, vy, vz), geometry)
         state["command"], _ = limit_command(planned, state["command"], lengths_i, bounds)
 
     def supervise(i: int) -> object:
@@ -109,6 +102,13 @@ def measure(n: int) -> dict[str, object]:
         s.lengths_mm = lengths[i]
         return supervisor.check(s)
 
+    def plan_stage(i: int) -> object:
+        pedal, angles = fk[i]
+        return active_command(
+            pedal, angles, forces[i], trajectory, DEFAULT_PARAMS, "ccw", located[i], geometry,
+            cap, None,
+        )  # fmt: skip
+
     parts: dict[str, Callable[[int], object]] = {
         "forward kinematics + angles": lambda i: forward_angles(lengths[i], geometry),
         "trajectory locate": lambda i: trajectory.locate(points[i]),
@@ -117,6 +117,7 @@ def measure(n: int) -> dict[str, object]:
         "FPVC plan (located)": lambda i: plan_velocity(
             fk[i][0], forces[i], trajectory, DEFAULT_PARAMS, "ccw", located=located[i]
         ),
+        "plan stage (active_command)": plan_stage,
         "inverse Jacobian (angles)": lambda i: actuator_velocities(
             fk[i][0], (50.0, 30.0, 10.0), geometry, fk[i][1]
         ),

@@ -1,16 +1,18 @@
 """The per-tick pure core and its compiled build (docs/realtime.md).
 
 The modules in ``CORE_MODULES`` (kinematics, trajectory, FPVC, command limiter, supervisor,
-Kalman filter) are plain, strictly typed Python. ``scripts/build_core.py`` (run by
-``./scripts/setup`` and the Dockerfile) compiles them ahead of time with mypyc into extension
-modules beside their sources (``controller/kinematics.cpython-311-….so`` next to
-``kinematics.py``); Python's import system prefers an extension module to a source file of the
-same name, so a build, when present, is used everywhere, and the sources are the fallback when
-there is none. The sources stay the reference: ``HELRR_PURE_CORE=1`` makes a process import
-them even when a build is present (``install_pure_finder``), and the tests load both side by side
-and require the same results. A build older than its sources (``build_state() == "stale"``,
-checked against the SHA-256 stamp the build writes) is never used: ``import controller`` then
-imports the sources, and ``describe()`` says why (``helrr controller`` logs it at start).
+Kalman filter, the plan stage, the state machine, and for simulations the session features,
+telemetry packing and the simulated robot) are plain, strictly typed Python.
+``scripts/build_core.py`` (run by ``./scripts/setup`` and the Dockerfile) compiles them ahead of
+time with mypyc into extension modules beside their sources
+(``controller/kinematics.cpython-311-….so`` next to ``kinematics.py``); Python's import system
+prefers an extension module to a source file of the same name, so a build, when present, is used
+everywhere, and the sources are the fallback when there is none. The sources stay the reference:
+``HELRR_PURE_CORE=1`` makes a process import them even when a build is present
+(``install_pure_finder``), and the tests load both side by side and require the same results. A
+build older than its sources (``build_state() == "stale"``, checked against the SHA-256 stamp
+the build writes) is never used: ``import controller`` then imports the sources, and
+``describe()`` says why (``helrr controller`` logs it at start).
 """
 
 from __future__ import annotations
@@ -34,14 +36,17 @@ CORE_MODULES: Final = (
     "controller.limiter",
     "controller.safety",
     "controller.kalman",
+    "controller.plan_command",
+    "controller.states",
     "controller.features",
     "controller.telemetry",
     "controller.robot.sim",
 )
 """The modules compiled by ``scripts/build_core.py``, in import order: the per-tick pure core,
-then the per-tick work of a simulated session that lies outside the loop itself (the session
-features, telemetry packing and the simulated robot's physics; the virtual patient stays
-interpreted: compiled, its profile's checks would see a bool field as a float)."""
+the plan stage's glue between them (``plan_command``) and the state machine, then the per-tick
+work of a simulated session that lies outside the loop itself (the session features, telemetry
+packing and the simulated robot's physics; the virtual patient stays interpreted: compiled,
+its profile's checks would see a bool field as a float)."""
 
 PURE_ENV: Final = "HELRR_PURE_CORE"
 """Set to ``1`` to import the core's Python sources even where a compiled build exists."""

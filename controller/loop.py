@@ -56,18 +56,16 @@ from controller.fpvc import (
     CPMShuttle,
     FPVCParams,
     PlannerError,
-    plan_passive_velocity,
-    plan_velocity,
 )
 from controller.kalman import DEFAULT_MEASUREMENT_VAR_N2, DEFAULT_PROCESS_VAR_N2, ScalarKalman
 from controller.kinematics import (
     JointAngles,
     KinematicsError,
     Vec3,
-    actuator_velocities,
     forward_angles,
 )
 from controller.limiter import CommandLimits, limit_command
+from controller.plan_command import active_command, approach_command, passive_command
 from controller.robot.base import CommandRejected, Robot, RobotError, RobotFlags, RobotState
 from controller.safety import (
     OK,
@@ -968,50 +966,25 @@ class ControlLoop:
         if session.program.phase is _APPROACH and approach is not None:
             (vx, vy, vz), v_t, error = approach.follow(self._k, pedal)
             v_n = GAIN_PER_S * error  # the speed of the pull back to the reference point
-            return self._approach_command(pedal, angles, vx, vy, vz), v_n, v_t
+            cap = self._max_pedal_speed
+            return approach_command(pedal, angles, vx, vy, vz, self.geometry, cap), v_n, v_t
+        # The planner, the cut after a spasm, the speed cap and the inverse Jacobian run in one
+        # compiled call (controller.plan_command).
+        resume = spec.safety.resume_speed_factor if session.reduced_ticks_left else None
         if session.program.phase is _ACTIVE:
-            desired = plan_velocity(
-                pedal, filtered_n, trajectory, params, spec.direction, located=where
-            )
+            planned = active_command(
+                pedal, angles, filtered_n, trajectory, params, spec.direction, where,
+                self.geometry, self._max_pedal_speed, resume,
+            )  # fmt: skip
         else:
             heading = session.shuttle.update(where.along_mm) if session.shuttle is not None else 1
-            desired = plan_passive_velocity(
-                pedal, trajectory, spec.program.passive_speed_mm_s, spec.direction, params,
-                cpm_heading=heading, located=where,
+            planned = passive_command(
+                pedal, angles, trajectory, spec.program.passive_speed_mm_s, spec.direction,
+                params, heading, where, self.geometry, self._max_pedal_speed, resume,
             )  # fmt: skip
-        (vx, vy, vz), tangential, v_n, v_t, at = desired
         if session.reduced_ticks_left:
             session.reduced_ticks_left -= 1
-            # After a spasm only the motion along the path slows; the pull to it stays.
-            cut = 1.0 - spec.safety.resume_speed_factor
-            tx, ty, tz = tangential
-            vx -= cut * tx
-            vy -= cut * ty
-            vz -= cut * tz
-            v_t *= spec.safety.resume_speed_factor
-        cap = self._max_pedal_speed
-        speed_sq = vx * vx + vy * vy + vz * vz
-        if speed_sq > cap * cap:
-            scale = cap / math.sqrt(speed_sq)
-            vx *= scale
-            vy *= scale
-            vz *= scale
-        if at is pedal or at == pedal:
-            # At the pedal itself the forward kinematics' angles spare the inverse position.
-            planned = actuator_velocities(pedal, (vx, vy, vz), self.geometry, angles)
-        else:
-            planned = actuator_velocities(at, (vx, vy, vz), self.geometry)
-        return planned, v_n, v_t
-
-    def _approach_command(
-        self, pedal: Vec3, angles: JointAngles | None, vx: float, vy: float, vz: float
-    ) -> Vec3:
-        cap = self._max_pedal_speed
-        speed_sq = vx * vx + vy * vy + vz * vz
-        if speed_sq > cap * cap:
-            scale = cap / math.sqrt(speed_sq)
-            vx, vy, vz = vx * scale, vy * scale, vz * scale
-        return actuator_velocities(pedal, (vx, vy, vz), self.geometry, angles)
+        return planned
 
     # --- transitions ---------------------------------------------------------------------------
 

@@ -28,6 +28,7 @@ from controller import core
 
 WORLD_MODULES = (
     "kinematics", "trajectory", "fpvc", "limiter", "safety", "kalman", "device", "session",
+    "plan_command",
 )  # fmt: skip
 
 
@@ -177,6 +178,80 @@ def test_planner_identical(  # noqa: PLR0917 - hypothesis passes what it draws b
         )
 
     both(plan)
+
+
+plan_stage_inputs = {
+    "theta": angle, "dr": offset, "dx": offset, "mcf": force, "kind": path_kind,
+    "way": direction, "feedforward": st.booleans(), "cap": st.sampled_from([30.0, 150.0, 400.0]),
+    "resume": st.sampled_from([None, 0.5, 0.25]), "with_angles": st.booleans(), "v": vec,
+}  # fmt: skip
+
+
+def plan_stage(w: SimpleNamespace, draw: dict[str, Any]) -> Any:
+    geometry = w.device.load_default_device().geometry
+    trajectory = path(w, draw["kind"])
+    lengths = w.kinematics.inverse(pedal_point(w, draw["theta"], draw["dr"], draw["dx"]), geometry)
+    pedal, angles = w.kinematics.forward_angles(lengths, geometry)
+    angles = angles if draw["with_angles"] else None
+    where = trajectory.locate(pedal)
+    chosen = params(w, draw["feedforward"], 0.1)
+    pc = w.plan_command
+    cap, resume, way = draw["cap"], draw["resume"], draw["way"]
+    vx, vy, vz = draw["v"]
+    return (
+        pc.active_command(pedal, angles, draw["mcf"], trajectory, chosen, way, where, geometry,
+                          cap, resume),
+        pc.passive_command(pedal, angles, trajectory, 60.0, way, chosen, -1, where, geometry,
+                           cap, resume),
+        pc.approach_command(pedal, angles, vx, vy, vz, geometry, cap),
+    )  # fmt: skip
+
+
+@needs_build
+@SETTINGS
+@given(draw=st.fixed_dictionaries(plan_stage_inputs))
+def test_plan_stage_identical(draw: dict[str, Any]) -> None:
+    both(lambda w: plan_stage(w, draw))
+
+
+@SETTINGS
+@given(draw=st.fixed_dictionaries(plan_stage_inputs))
+def test_plan_stage_is_the_planner_then_the_cap_then_the_jacobian(draw: dict[str, Any]) -> None:
+    # The loop's former steps written out, call by call: the one call gives the same bits.
+    w = NATIVE
+    geometry = w.device.load_default_device().geometry
+    trajectory = path(w, draw["kind"])
+    lengths = w.kinematics.inverse(pedal_point(w, draw["theta"], draw["dr"], draw["dx"]), geometry)
+    pedal, angles = w.kinematics.forward_angles(lengths, geometry)
+    angles = angles if draw["with_angles"] else None
+    where = trajectory.locate(pedal)
+    chosen = params(w, draw["feedforward"], 0.1)
+    cap, resume = draw["cap"], draw["resume"]
+
+    def by_steps() -> Any:
+        (vx, vy, vz), (tx, ty, tz), v_n, v_t, at = w.fpvc.plan_velocity(
+            pedal, draw["mcf"], trajectory, chosen, draw["way"], located=where
+        )
+        if resume is not None:
+            cut = 1.0 - resume
+            vx, vy, vz = vx - cut * tx, vy - cut * ty, vz - cut * tz
+            v_t *= resume
+        speed_sq = vx * vx + vy * vy + vz * vz
+        if speed_sq > cap * cap:
+            scale = cap / math.sqrt(speed_sq)
+            vx, vy, vz = vx * scale, vy * scale, vz * scale
+        if at is pedal or at == pedal:
+            planned = w.kinematics.actuator_velocities(pedal, (vx, vy, vz), geometry, angles)
+        else:
+            planned = w.kinematics.actuator_velocities(at, (vx, vy, vz), geometry)
+        return planned, v_n, v_t
+
+    assert run(by_steps) == run(
+        lambda: w.plan_command.active_command(
+            pedal, angles, draw["mcf"], trajectory, chosen, draw["way"], where, geometry, cap,
+            resume,
+        )
+    )  # fmt: skip
 
 
 @needs_build

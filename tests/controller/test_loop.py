@@ -484,7 +484,9 @@ async def test_a_non_finite_plan_is_never_sent(monkeypatch: pytest.MonkeyPatch) 
     await rig.ready()
     rig.begin(spec())
     await rig.loop.run_for(100)
-    monkeypatch.setattr(controller.loop, "actuator_velocities", lambda *_: (math.nan, 1.0, 1.0))
+    # The plan stage's call (controller.plan_command), whichever phase the session is in.
+    for name in ("active_command", "passive_command"):
+        monkeypatch.setattr(controller.loop, name, lambda *_: ((math.nan, 1.0, 1.0), 0.0, 0.0))
     sent = len(rig.robot.commands)
     await rig.loop.run_for(2)
     (event,) = rig.of(SafetyEvent)
