@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from typing import Final
 
 __all__ = [
+    "ACCUMULATOR_STATE",
     "DEFAULT_ZC_THRESHOLD_N",
     "FeatureAccumulator",
     "FeatureError",
@@ -156,6 +157,14 @@ class MCFFeatures:
     zc: int
     n_samples: int
 
+    def __reduce__(self) -> tuple[type[MCFFeatures], tuple[float, float, float, float, int, int]]:
+        # Pickled by value (worker processes return summaries): a compiled frozen dataclass
+        # cannot be restored attribute by attribute.
+        return MCFFeatures, (
+            self.mav_n, self.rms_n, self.var_n2, self.var_mean_removed_n2, self.zc,
+            self.n_samples,
+        )  # fmt: skip
+
 
 def compute_features(
     x: Iterable[float], zc_threshold_n: float = DEFAULT_ZC_THRESHOLD_N
@@ -175,6 +184,14 @@ def compute_features(
         zc=zero_crossings(values, zc_threshold_n),
         n_samples=len(values),
     )
+
+
+ACCUMULATOR_STATE: tuple[str, ...] = (
+    "_m2", "_mean", "_n", "_side", "_sum_abs", "_sum_sq", "_threshold_n", "_zc",
+)  # fmt: skip
+"""The attributes holding a ``FeatureAccumulator``'s whole state, for checkpoints
+(``controller.link.tally``): a compiled class has no ``__slots__`` to read them from. Not
+``Final``: mypyc drops the value of a ``Final`` tuple (docs/realtime.md)."""
 
 
 class FeatureAccumulator:

@@ -114,6 +114,10 @@ class Transition:
     tick: int
     reason: str
 
+    def __reduce__(self) -> tuple[type[Transition], tuple[State, State, Trigger, int, str]]:
+        # Pickled by value: a compiled frozen dataclass cannot be restored field by field.
+        return Transition, (self.from_state, self.to_state, self.trigger, self.tick, self.reason)
+
 
 Listener = Callable[[Transition], None]
 

@@ -126,6 +126,14 @@ class TelemetryChunk:
     n_samples: int
     columns: Mapping[str, bytes]
 
+    def __reduce__(
+        self,
+    ) -> tuple[type[TelemetryChunk], tuple[str, int, int, int, dict[str, bytes]]]:
+        # Pickled by value (worker processes return telemetry): a compiled frozen dataclass
+        # cannot be restored attribute by attribute.
+        columns = dict(self.columns)
+        return TelemetryChunk, (self.session_id, self.seq, self.first_tick, self.n_samples, columns)
+
     def __post_init__(self) -> None:
         if self.n_samples < 1:
             raise TelemetryError(f"n_samples must be >= 1, got {self.n_samples}")

@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-from controller.features import FeatureAccumulator, FeatureError
+from controller.features import ACCUMULATOR_STATE, FeatureAccumulator, FeatureError
 from controller.link.messages import SummaryReport
 from controller.states import PHASE_CODES, STATE_CODES
 from controller.telemetry import TelemetryChunk
@@ -27,14 +27,14 @@ _ACTIVE: Final = PHASE_CODES["active"]
 
 
 def _accumulator_state(accumulator: FeatureAccumulator) -> dict[str, Any]:
-    # FeatureAccumulator keeps its whole state in its __slots__; a checkpoint saves them as
+    # FeatureAccumulator keeps its whole state in these attributes; a checkpoint saves them as
     # they are (tests/controller/link/test_journal.py checks a restored one runs on identically).
-    return {name: getattr(accumulator, name) for name in FeatureAccumulator.__slots__}
+    return {name: getattr(accumulator, name) for name in ACCUMULATOR_STATE}
 
 
 def _restore_accumulator(state: dict[str, Any]) -> FeatureAccumulator:
     accumulator = FeatureAccumulator()
-    if set(state) != set(FeatureAccumulator.__slots__):
+    if set(state) != set(ACCUMULATOR_STATE):
         raise ValueError(f"feature accumulator state has fields {sorted(state)}")
     for name, value in state.items():
         setattr(accumulator, name, value)

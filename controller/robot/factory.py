@@ -44,6 +44,11 @@ def sim_config_from_options(device: DeviceConfig) -> SimConfig:
             f"driver_options: unknown simulator option(s) {', '.join(unknown)} "
             f"(known: {', '.join(sorted(scalar_fields))})"
         )
+    for name, value in options.items():
+        # Checked here as SimConfig's sources check it: the compiled SimConfig would turn a
+        # bool into a float, or refuse a string without naming the option.
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise DeviceError(f"driver_options: sim config {name} must be a number, got {value!r}")
     try:
         return SimConfig(**options)
     except (TypeError, ValueError) as exc:

@@ -430,3 +430,20 @@ def test_simulated_session_identical(seed: int, fault: str) -> None:
         assert int(samples.split()[0]) > 5000
         outputs.append(samples + "\n" + rest)
     assert outputs[0] == outputs[1]
+
+
+def test_records_crossing_processes_pickle_compiled_or_not() -> None:
+    # Worker processes (helrr simulate cohort --workers) return summaries and telemetry.
+    import pickle
+
+    from controller.features import MCFFeatures
+    from controller.states import State, Transition, Trigger
+    from controller.telemetry import COLUMN_NAMES, TelemetryChunk
+
+    records = [
+        MCFFeatures(1.5, 2.5, 3.5, 4.5, 6, 70),
+        Transition(State.IDLE, State.READY, next(iter(Trigger)), 12, "why"),
+        TelemetryChunk.from_arrays("pickled", 3, 40, {name: [1, 0] for name in COLUMN_NAMES}),
+    ]
+    for record in records:
+        assert pickle.loads(pickle.dumps(record)) == record

@@ -8,6 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from controller.features import (
+    ACCUMULATOR_STATE,
     FeatureAccumulator,
     FeatureError,
     MCFFeatures,
@@ -191,3 +192,17 @@ def test_feature_invariants(x: list[float]) -> None:
         assert f.var_mean_removed_n2 <= f.var_n2 + 1e-9
     assert zero_crossings(x, 0.0) >= zero_crossings(x, 10.0)
     assert zero_crossings_eq21(x, 0.0) <= max(0, len(x) - 1)
+
+
+def test_accumulator_state_names_its_whole_state() -> None:
+    # The journal's checkpoints copy these attributes (controller.link.tally).
+    slots = getattr(FeatureAccumulator, "__slots__", None)  # the sources have them
+    if slots is not None:
+        assert set(slots) == set(ACCUMULATOR_STATE)
+    original = FeatureAccumulator()
+    original.extend([1.0, -8.0, 3.0, 9.0, -0.5])
+    copy = FeatureAccumulator(5.0)
+    for name in ACCUMULATOR_STATE:
+        setattr(copy, name, getattr(original, name))
+    assert copy.features() == original.features()
+    assert copy.zc_threshold_n == original.zc_threshold_n
