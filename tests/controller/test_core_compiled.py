@@ -29,7 +29,7 @@ from controller import core
 
 WORLD_MODULES = (
     "kinematics", "trajectory", "fpvc", "limiter", "leg", "safety", "kalman", "device",
-    "session",
+    "session", "plan_command",
 )  # fmt: skip
 
 
@@ -181,6 +181,80 @@ def test_planner_identical(  # noqa: PLR0917 - hypothesis passes what it draws b
     both(plan)
 
 
+plan_stage_inputs = {
+    "theta": angle, "dr": offset, "dx": offset, "mcf": force, "kind": path_kind,
+    "way": direction, "feedforward": st.booleans(), "cap": st.sampled_from([30.0, 150.0, 400.0]),
+    "resume": st.sampled_from([None, 0.5, 0.25]), "with_angles": st.booleans(), "v": vec,
+}  # fmt: skip
+
+
+def plan_stage(w: SimpleNamespace, draw: dict[str, Any]) -> Any:
+    geometry = w.device.load_default_device().geometry
+    trajectory = path(w, draw["kind"])
+    lengths = w.kinematics.inverse(pedal_point(w, draw["theta"], draw["dr"], draw["dx"]), geometry)
+    pedal, angles = w.kinematics.forward_angles(lengths, geometry)
+    angles = angles if draw["with_angles"] else None
+    where = trajectory.locate(pedal)
+    chosen = params(w, draw["feedforward"], 0.1)
+    pc = w.plan_command
+    cap, resume, way = draw["cap"], draw["resume"], draw["way"]
+    vx, vy, vz = draw["v"]
+    return (
+        pc.active_command(pedal, angles, draw["mcf"], trajectory, chosen, way, where, geometry,
+                          cap, resume),
+        pc.passive_command(pedal, angles, trajectory, 60.0, way, chosen, -1, where, geometry,
+                           cap, resume),
+        pc.approach_command(pedal, angles, vx, vy, vz, geometry, cap),
+    )  # fmt: skip
+
+
+@needs_build
+@SETTINGS
+@given(draw=st.fixed_dictionaries(plan_stage_inputs))
+def test_plan_stage_identical(draw: dict[str, Any]) -> None:
+    both(lambda w: plan_stage(w, draw))
+
+
+@SETTINGS
+@given(draw=st.fixed_dictionaries(plan_stage_inputs))
+def test_plan_stage_is_the_planner_then_the_cap_then_the_jacobian(draw: dict[str, Any]) -> None:
+    # The loop's former steps written out, call by call: the one call gives the same bits.
+    w = NATIVE
+    geometry = w.device.load_default_device().geometry
+    trajectory = path(w, draw["kind"])
+    lengths = w.kinematics.inverse(pedal_point(w, draw["theta"], draw["dr"], draw["dx"]), geometry)
+    pedal, angles = w.kinematics.forward_angles(lengths, geometry)
+    angles = angles if draw["with_angles"] else None
+    where = trajectory.locate(pedal)
+    chosen = params(w, draw["feedforward"], 0.1)
+    cap, resume = draw["cap"], draw["resume"]
+
+    def by_steps() -> Any:
+        (vx, vy, vz), (tx, ty, tz), v_n, v_t, at = w.fpvc.plan_velocity(
+            pedal, draw["mcf"], trajectory, chosen, draw["way"], located=where
+        )
+        if resume is not None:
+            cut = 1.0 - resume
+            vx, vy, vz = vx - cut * tx, vy - cut * ty, vz - cut * tz
+            v_t *= resume
+        speed_sq = vx * vx + vy * vy + vz * vz
+        if speed_sq > cap * cap:
+            scale = cap / math.sqrt(speed_sq)
+            vx, vy, vz = vx * scale, vy * scale, vz * scale
+        if at is pedal or at == pedal:
+            planned = w.kinematics.actuator_velocities(pedal, (vx, vy, vz), geometry, angles)
+        else:
+            planned = w.kinematics.actuator_velocities(at, (vx, vy, vz), geometry)
+        return planned, v_n, v_t
+
+    assert run(by_steps) == run(
+        lambda: w.plan_command.active_command(
+            pedal, angles, draw["mcf"], trajectory, chosen, draw["way"], where, geometry, cap,
+            resume,
+        )
+    )  # fmt: skip
+
+
 @needs_build
 @SETTINGS
 @given(
@@ -319,3 +393,90 @@ def test_a_stale_build_is_not_used(monkeypatch: pytest.MonkeyPatch, tmp_path: An
     assert core.build_state() == "current"
     monkeypatch.setattr(core, "extension_paths", list)
     assert core.build_state() == "none"
+
+
+_SESSION_SCRIPT = """
+import asyncio, hashlib, sys
+from controller import core
+from controller.clock import SimClock
+from controller.device import load_default_device
+from controller.loop import ControlLoop, run_session
+from controller.robot.patient import VirtualPatient
+from controller.robot.sim import ActuatorStall, SimRobot
+from controller.session import SessionSpec
+from controller.states import State
+
+seed, stall = int(sys.argv[1]), sys.argv[2] == "stall"
+
+
+async def main():
+    device = load_default_device()
+    clock = SimClock()
+    patient = VirtualPatient(seed=seed)
+    robot = SimRobot(device, clock.now, patient=patient, seed=seed)
+    robot.place((0.0, -670.0, 620.0))
+    loop = ControlLoop(robot, device, clock)
+    await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
+    spec = SessionSpec(session_id="same", mode="motomed", duration_s=12.0)
+    patient.start_task(spec.trajectory.build(), "motomed", "ccw")
+    if stall:
+        robot.inject(ActuatorStall(actuator=2), at_s=clock.now() + 6.0, duration_s=0.5)
+    digest = hashlib.sha256()
+    chunks = []
+
+    async def journal():
+        while True:
+            chunks.append(await loop.telemetry.record.get())
+
+    consumer = asyncio.create_task(journal())
+    summary = await run_session(loop, spec, max_s=40.0)
+    await asyncio.sleep(0)
+    consumer.cancel()
+    for chunk in chunks:
+        for name, data in chunk.columns.items():
+            digest.update(name.encode() + data)
+    print(core.describe())
+    print(sum(chunk.n_samples for chunk in chunks), digest.hexdigest())
+    print(repr(summary))
+
+
+asyncio.run(main())
+"""
+
+
+@needs_build
+@pytest.mark.parametrize(("seed", "fault"), [(1, "none"), (7, "stall")])
+def test_simulated_session_identical(seed: int, fault: str) -> None:
+    # The simulated robot's physics, the session features and the telemetry packing are
+    # compiled too: a whole session through the real loop, on each side, gives the same bytes.
+    outputs = []
+    for pure in (True, False):
+        env = {k: v for k, v in os.environ.items() if k != core.PURE_ENV}
+        if pure:
+            env[core.PURE_ENV] = "1"
+        result = subprocess.run(
+            [sys.executable, "-c", _SESSION_SCRIPT, str(seed), fault],
+            env=env, capture_output=True, text=True, check=True, timeout=300,
+        )  # fmt: skip
+        described, samples, rest = result.stdout.split("\n", 2)
+        assert described.startswith("pure" if pure else "compiled"), described
+        assert int(samples.split()[0]) > 5000
+        outputs.append(samples + "\n" + rest)
+    assert outputs[0] == outputs[1]
+
+
+def test_records_crossing_processes_pickle_compiled_or_not() -> None:
+    # Worker processes (helrr simulate cohort --workers) return summaries and telemetry.
+    import pickle
+
+    from controller.features import MCFFeatures
+    from controller.states import State, Transition, Trigger
+    from controller.telemetry import COLUMN_NAMES, TelemetryChunk
+
+    records = [
+        MCFFeatures(1.5, 2.5, 3.5, 4.5, 6, 70),
+        Transition(State.IDLE, State.READY, next(iter(Trigger)), 12, "why"),
+        TelemetryChunk.from_arrays("pickled", 3, 40, {name: [1, 0] for name in COLUMN_NAMES}),
+    ]
+    for record in records:
+        assert pickle.loads(pickle.dumps(record)) == record
