@@ -11,6 +11,7 @@ JSON schema of every request model states these text rules as patterns.
 
 from __future__ import annotations
 
+import datetime as dt
 import functools
 import types
 from collections.abc import Iterator, Mapping, Sequence
@@ -129,6 +130,10 @@ def json_type_problems(value: object, annotation: Any, loc: Loc = ()) -> Iterato
         integral = isinstance(value, int) or (isinstance(value, float) and value.is_integer())
         if isinstance(value, bool) or not integral:
             yield loc, f"must be an integer, not {_json_name(value)}"
+    elif annotation in (dt.date, dt.datetime):
+        # Pydantic would take 0 as 1970-01-01: a date is an ISO 8601 string only.
+        if not isinstance(value, str):
+            yield loc, f"must be an ISO 8601 date string, not {_json_name(value)}"
     elif annotation is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             yield loc, f"must be a number, not {_json_name(value)}"

@@ -33,7 +33,7 @@ from backend.models import (
 from backend.schemas.common import ChangeModel, RequestModel, ResponseModel, refuse_loose_json_types
 from backend.session_summary import with_times
 from controller.approach import ApproachPlan
-from controller.fpvc import PRESETS
+from controller.fpvc import PRESETS, FPVCParams
 from controller.session import (
     CIRCLE_FIELDS,
     LINE_FIELDS,
@@ -183,6 +183,14 @@ def _presets_enum(schema: dict[str, Any]) -> None:
             arm["enum"] = list(PRESETS)
 
 
+def _fpvc_fields(schema: dict[str, Any]) -> None:
+    # The names and values FPVCParams takes, as its own schema states them (the route merges
+    # them over the session's current values and validates the result).
+    fpvc = FPVCParams.model_json_schema()
+    schema["properties"] = fpvc["properties"]
+    schema["additionalProperties"] = False
+
+
 class ParameterChangeIn(RequestModel):
     """A live FPVC parameter change: ``preset`` (a named parameter set) and/or ``params`` (the
     fields to change, e.g. ``{"f_i_n": 12}``), applied over the session's current values."""
@@ -193,7 +201,10 @@ class ParameterChangeIn(RequestModel):
         json_schema_extra=_presets_enum,
     )
     params: dict[str, Any] = Field(
-        default_factory=dict, max_length=32, description="FPVCParams fields to change"
+        default_factory=dict,
+        max_length=32,
+        description="FPVCParams fields to change",
+        json_schema_extra=_fpvc_fields,
     )
 
     @field_validator("preset")

@@ -43,7 +43,9 @@ def _today() -> dt.date:
 
 def _within_today(body: dict[str, Any]) -> None:
     year = body.get("birth_year")
-    if type(year) is int and _today().year < year <= _SCHEMA_MAX_BIRTH_YEAR:
+    # 2081.0 is a JSON Schema integer too.
+    integral = type(year) is int or (type(year) is float and year.is_integer())
+    if integral and _today().year < year <= _SCHEMA_MAX_BIRTH_YEAR:
         body["birth_year"] = _today().year
     born = body.get("date_of_birth")
     if isinstance(born, str):

@@ -359,3 +359,12 @@ def test_audit_filters_combine_and_an_unknown_subject_code_is_404(
     assert same.json()["count"] >= 1
     unknown = admin_client.get(f"{API}/audit?subject_code=NO-SUCH-CODE")
     assert unknown.status_code == 404 and "NO-SUCH-CODE" in unknown.json()["detail"]
+
+
+def test_a_date_is_an_iso_string_never_a_number(therapist_client: UserClient, db: Session) -> None:
+    subject = make_subject(db)
+    url = f"{API}/subjects/{subject.id}/identity"
+    refused = therapist_client.put(url, json={"full_name": "A B", "date_of_birth": 0})
+    assert _fields(refused) == ["date_of_birth"]  # not 1970-01-01
+    taken = therapist_client.put(url, json={"full_name": "A B", "date_of_birth": "1950-03-04"})
+    assert taken.status_code == 200, taken.text

@@ -1619,7 +1619,60 @@ export interface components {
              * @description FPVCParams fields to change
              */
             params?: {
-                [key: string]: unknown;
+                /**
+                 * Actuator Lag S
+                 * @description Feed-forward lead time τ, s (0–0.2): the actuators' velocity-loop lag plus half the control period (default: 50 ms simulator lag + 1 ms at 500 Hz).
+                 * @default 0.051
+                 */
+                actuator_lag_s?: number;
+                /**
+                 * End Approach S
+                 * @description CPM end approach time constant, s (0–2): near a segment end the speed toward it is at most remaining distance / end_approach_s; 0 stops hard at the end.
+                 * @default 0.1
+                 */
+                end_approach_s?: number;
+                /**
+                 * F I N
+                 * @description Initial threshold F_i, N (0–100): |MCF| at or below it gives no tangential speed (Eq. 13).
+                 * @default 10
+                 */
+                f_i_n?: number;
+                /**
+                 * Feedforward
+                 * @description Add the lag/curvature feed-forward (beyond the paper; see controller.fpvc).
+                 * @default false
+                 */
+                feedforward?: boolean;
+                /**
+                 * Feedforward Normal
+                 * @description With feedforward on, also lead the normal loop (else only the curvature term).
+                 * @default true
+                 */
+                feedforward_normal?: boolean;
+                /**
+                 * K L Mm Per N S
+                 * @description Linear segment slope k_l, mm/(N·s) (> 0, ≤ 50): tangential speed per newton above F_i (Eq. 14).
+                 * @default 7.5
+                 */
+                k_l_mm_per_n_s?: number;
+                /**
+                 * K N Per S
+                 * @description Normal velocity coefficient k_n, 1/s (> 0, ≤ 10): normal speed per mm of distance from the path (Eq. 12); the bound keeps the lagged loop well damped.
+                 * @default 1
+                 */
+                k_n_per_s?: number;
+                /**
+                 * V Lm Mm S
+                 * @description Maximum linear velocity V_lm, mm/s (> 0, ≤ 300): where the linear segment hands over to the parabola (Eqs. 15, 19).
+                 * @default 70
+                 */
+                v_lm_mm_s?: number;
+                /**
+                 * V Max Mm S
+                 * @description Speed cap, mm/s (> 0, ≤ 300): caps |V_t| and the total desired pedal speed.
+                 * @default 150
+                 */
+                v_max_mm_s?: number;
             };
             /**
              * Preset
