@@ -8,10 +8,14 @@ admin with a personal token made through the API itself (sign in, ``POST /auth/t
 Nothing deactivates that admin: the server refuses an admin's disabling their own account,
 and ``schemathesis_hooks`` keeps the run from revoking its own token.
 
-``schemathesis-baseline.json`` beside this file lists failures already known and owned by
-other work (strict number and flag types, cross-field rules of the clinical schemas): a known
-failure does not fail the run, any other does. Regenerate it with
-``HELRR_FUZZ_BASELINE_UPDATE=1`` (and say why in the entry's ``why``).
+Every check runs, ``positive_data_acceptance`` and ``negative_data_rejection`` included: the
+document states the input rules the server enforces (text patterns, change models, strict
+query flags and times, enums, bounds), so what the schema admits is accepted and what it
+refuses is refused. The rules that depend on the date are kept inside today by the hooks
+(``schemathesis_hooks``). ``schemathesis-baseline.json`` beside this file lists failures
+already known and owned by other work (none today): a known failure does not fail the run, any
+other does. Regenerate it with ``HELRR_FUZZ_BASELINE_UPDATE=1`` (and say why in the entry's
+``why``).
 """
 
 from __future__ import annotations
@@ -117,14 +121,9 @@ def test_schemathesis_finds_nothing_new_against_a_live_server(
     url, env = live_server
     token, token_id = _admin_token(url)
     command = [
-        str(BIN / "st"), "run", f"{url}/openapi.json",
+        sys.executable, "-m", "schemathesis.cli", "run", f"{url}/openapi.json",
         "-H", f"Authorization: Bearer {token}",
         "--checks", "all",
-        # Not yet: the schemas do not state every rule the server enforces (control
-        # characters, "nothing to change", strict flags in queries), so schema-valid data is
-        # refused and schema-invalid data accepted in ways the merged input rules changed;
-        # these two checks come back when the schemas state those rules (issue 10, open).
-        "--exclude-checks", "positive_data_acceptance,negative_data_rejection",
         "--max-examples", str(MAX_EXAMPLES),
         # One worker: hypothesis' lambda introspection crashed CPython 3.11 with two threads.
         "--workers", "1",
