@@ -673,7 +673,9 @@ export interface paths {
         };
         /**
          * Export Csv
-         * @description The session's telemetry, one row per sample (format: ``backend.exports``).
+         * @description The session's telemetry, one row per sample (format: ``backend.exports``). Each chunk is
+         *     verified as it is formatted: a corrupt one answers 500 if it is in the first block of rows,
+         *     else cuts the transfer off (see the module text).
          */
         get: operations["export_csv_api_v1_sessions__session_id__export_csv_get"];
         put?: never;
