@@ -129,7 +129,7 @@ class LoopTransitions:
         self._publish(
             StateChanged(
                 tick, time_s, self.session_id, transition.from_state, transition.to_state,
-                trigger, reason, request_id,
+                trigger, reason, request_id, by,
             )
         )  # fmt: skip
         return True

@@ -37,6 +37,8 @@ class QuestionnaireIn(RequestModel):
         default=None, ge=0, le=10,
         description="Borg CR10 exertion, 0 (nothing at all) to 10 (extremely strong), in steps "
         "of 0.5",
+        # The schema states the steps; the validator below checks them with its own message.
+        json_schema_extra={"multipleOf": BORG_CR10_STEP},
     )  # fmt: skip
     pain_nrs: int | None = Field(
         default=None, ge=0, le=10,

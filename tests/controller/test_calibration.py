@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from pathlib import Path
 
@@ -108,7 +109,8 @@ def test_a_hardware_driver_is_refused_without_a_calibration(tmp_path: Path) -> N
 def test_a_calibration_for_another_version_is_refused(tmp_path: Path) -> None:
     path = modbus_copy(tmp_path, version="2025.1")
     write_calibration(calibration_path(path), calibration())
-    with pytest.raises(CalibrationError, match=r"device version '2024\.1'.*'2025\.1'"):
+    made_for = re.escape(MODBUS.version)
+    with pytest.raises(CalibrationError, match=rf"device version '{made_for}'.*'2025\.1'"):
         load_for_controller(load_device(path), path)
 
 

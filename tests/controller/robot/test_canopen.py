@@ -244,8 +244,13 @@ async def test_a_drive_fault_during_motion_is_an_emergency_and_a_fault(rig: Rig)
     await rig.robot.enable()
     await rig.until(lambda s: s.velocities_mm_s[0] > 15.0, velocities=(20.0, 0.0, 0.0))
     rig.sim.trip(2, 0x2310)
-    state = await rig.until(lambda s: s.flags & RobotFlags.DRIVE_FAULT, velocities=(20.0, 0.0, 0.0))
-    assert not state.flags & RobotFlags.ENABLED
+    # The EMCY and the statusword's fault bit come in separate frames: the fault is flagged as
+    # soon as either arrives, and the drive is shown disabled once its statusword says so.
+    await rig.until(lambda s: s.flags & RobotFlags.DRIVE_FAULT, velocities=(20.0, 0.0, 0.0))
+    await rig.until(
+        lambda s: s.flags & RobotFlags.DRIVE_FAULT and not s.flags & RobotFlags.ENABLED,
+        velocities=(20.0, 0.0, 0.0),
+    )
     kinds = [(kind, message, value) for kind, message, value, _ in rig.events]
     assert (Kind.DRIVE_FAULT, "drive 2 (node 2): EMCY 0x2310 continuous over-current (device "
             "output side) (error register 0x03)", float(0x2310)) in kinds  # fmt: skip
