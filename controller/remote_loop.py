@@ -95,6 +95,9 @@ class RemoteLoop:
         self._estops_sent = int(self._counters[ESTOP_REQUESTS])
         self._tick_at_estop = 0
         self._estop_by: str | None = None
+        # Who asked for the e-stop not yet carried out (a counter carries no name), and who
+        # asked for the one the loop has just carried out (named on its state change).
+        self._estop_named: str | None = None
         self._starts: dict[str | None, str] = {}
         self._link_ok = True
 
@@ -147,11 +150,14 @@ class RemoteLoop:
                     message.request_id,
                 )
             )
+        elif isinstance(message, SafetyEvent) and message.kind == Kind.ESTOP_REQUEST:
+            # The request's safety event comes first on the ring, then the tick's state change.
+            self._estop_named, self._estop_by = self._estop_by, None
+            self.events.put(message)
         elif isinstance(message, StateChanged):
-            if (message.trigger is Trigger.ESTOP and message.by is None
-                    and Kind.ESTOP_REQUEST.value in message.reason):  # fmt: skip
-                message = dataclasses.replace(message, by=self._estop_by)
-                self._estop_by = None
+            if message.trigger is Trigger.ESTOP and message.by is None:
+                message = dataclasses.replace(message, by=self._estop_named)
+            self._estop_named = None
             self.events.put(message)
         elif isinstance(message, LoopEvent):
             self.events.put(message)

@@ -16,7 +16,6 @@ from controller.robot.calibrated import CalibratedRobot
 from controller.robot.factory import make_robot
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
-from controller.safety import Kind
 from controller.trajectory import DEFAULT_CIRCLE
 
 logger = logging.getLogger(__name__)
@@ -45,7 +44,7 @@ def route_reports(robot: Robot, report: Report) -> None:
     report_to = getattr(robot, "report_to", None)
     if report_to is not None:
         report_to(lambda kind, message, value, threshold: report(
-            Kind(kind), message, value=value, threshold=threshold))  # fmt: skip
+            kind, message, value=value, threshold=threshold))  # fmt: skip
 
 
 async def connect_robot(robot: Robot) -> None:

@@ -145,6 +145,16 @@ async def test_an_estop_is_carried_out_by_the_next_tick_and_only_then_confirmed(
     assert pair.remote.tick > before
 
 
+async def test_the_estops_requester_is_named_on_its_state_change(pair: Pair) -> None:
+    await pair.ready()
+    pair.remote.start(spec(duration_s=5.0), request_id="r1")
+    await pair.ticks(5)
+    pair.remote.estop(request_id="e1", by="therapist1")
+    await pair.ticks(3)
+    (change,) = [e for e in pair.seen if isinstance(e, StateChanged) and e.to_state is State.ESTOP]
+    assert change.by == "therapist1"
+
+
 async def test_a_full_command_queue_refuses_at_once() -> None:
     rig = Pair(commands_bytes=4096)
     try:
