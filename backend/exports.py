@@ -42,7 +42,6 @@ import zipfile
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any, Final
 
-import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
@@ -55,11 +54,12 @@ from backend.models import (
     Subject,
     TrainingSession,
 )
+from backend.prefetch import prefetched
+from backend.telemetry.blocks import iter_blocks
+from backend.telemetry.reads import check_column_names
 from backend.telemetry_store import (
     CODEC_V1,
-    Columns,
     expected_from_summary,
-    iter_samples,
     verify_session,
 )
 from controller.telemetry import COLUMN_NAMES, TELEMETRY_COLUMNS
@@ -86,23 +86,13 @@ def iter_csv(
     fails its checksum.
     """
     yield csv_header(names).encode()
-    pending: list[Columns] = []
-    pending_rows = 0
-    for block in iter_samples(db=db, session_id=session_id, columns=names):
-        pending.append(block)
-        pending_rows += len(block[names[0]])
-        if pending_rows >= CSV_BLOCK_ROWS:
-            yield format_rows(_joined(pending, names), names)
-            pending.clear()
-            pending_rows = 0
-    if pending:
-        yield format_rows(_joined(pending, names), names)
-
-
-def _joined(blocks: Sequence[Columns], names: Sequence[str]) -> Columns:
-    if len(blocks) == 1:
-        return blocks[0]
-    return {name: np.concatenate([block[name] for block in blocks]) for name in names}
+    checked = check_column_names(names)
+    # Reading and inflating the next block overlaps formatting this one (backend.prefetch).
+    blocks = prefetched(
+        lambda: iter_blocks(db=db, session_id=session_id, names=checked, block_rows=CSV_BLOCK_ROWS)
+    )
+    for block in blocks:
+        yield format_rows(block, names)
 
 
 def _iso(value: dt.datetime | None) -> str | None:

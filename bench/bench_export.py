@@ -5,7 +5,11 @@ Prints, per database, the time to export and the memory it took:
 - ``GET /api/v1/sessions/{id}/export.csv`` streamed through the app (TestClient, body read and
   discarded piece by piece), timed; then again under tracemalloc for the peak of Python
   allocations, and with the process RSS sampled every 5 ms for its peak above the start;
-- the same for ``export.zip`` (the subject's bundle: this session's CSV deflated, plus JSON).
+- the same for ``export.zip`` (the subject's bundle: this session's CSV deflated, plus JSON);
+- ``export.csv`` and ``export.zip`` as a browser meets them: ``helrr serve`` (uvicorn) in a
+  process of its own on the same database, the body downloaded over HTTP by this process, best
+  and median of ``--runs`` downloads. TestClient runs the app and the client in one process
+  and one GIL, which a real server does not; the 2 s target is this figure.
 Memory must stay bounded by the chunk size: a few stored chunks and one ~64 KiB text piece,
 not the session (whose CSV is ~100 MB).
 
@@ -21,12 +25,18 @@ import argparse
 import datetime as dt
 import logging
 import os
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
 import tracemalloc
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+import httpx
 import sqlalchemy as sa
 from backend_bench_db import (
     add_api_token,
@@ -142,7 +152,60 @@ def _repr_rows(block: dict[str, Any]) -> str:
     return "".join(",".join(row) + "\n" for row in zip(*texts, strict=True))
 
 
-def bench(kind: str, postgres_url: str, n_samples: int, *, baseline: bool = False) -> None:
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def _served_downloads(
+    url: str, data_dir: Path, token: str, *, session_id: int, subject_id: int, runs: int
+) -> dict[str, list[float]]:
+    """Download times through ``helrr serve`` in a process of its own, per export."""
+    port = _free_port()
+    env = {**os.environ, "HELRR_DATABASE_URL": url, "HELRR_DATA_DIR": str(data_dir),
+           "HELRR_ENVIRONMENT": "development", "HELRR_LINK_GRACE_S": "86400"}  # fmt: skip
+    server = subprocess.Popen(
+        [sys.executable, "-m", "helrr", "serve", "--port", str(port), "--link-workers", "0"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"},
+                          timeout=60.0) as client:  # fmt: skip
+            deadline = time.monotonic() + 60.0
+            while True:
+                try:
+                    if client.get("/api/v1/health").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if server.poll() is not None or time.monotonic() > deadline:
+                    raise SystemExit(f"helrr serve did not start: {server.stderr.read()[-2000:]!r}"
+                                     if server.stderr else "helrr serve did not start")  # fmt: skip
+                time.sleep(0.1)
+            times: dict[str, list[float]] = {"export.csv": [], "export.zip": []}
+            for _ in range(runs):
+                for label, path in (
+                    ("export.csv", f"/api/v1/sessions/{session_id}/export.csv"),
+                    ("export.zip", f"/api/v1/subjects/{subject_id}/export.zip"),
+                ):
+                    start = time.perf_counter()
+                    with client.stream("GET", path) as response:
+                        if response.status_code != 200:
+                            raise SystemExit(f"{path}: {response.status_code}")
+                        for _piece in response.iter_raw():
+                            pass
+                    times[label].append(time.perf_counter() - start)
+            return times
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=30)
+
+
+def bench(
+    kind: str, postgres_url: str, n_samples: int, *, baseline: bool = False, runs: int = 5
+) -> None:
     if not reachable(kind, postgres_url):  # type: ignore[arg-type]
         return
     with temporary_database(kind, postgres_url) as (url, data_dir):  # type: ignore[arg-type]
@@ -197,6 +260,14 @@ def bench(kind: str, postgres_url: str, n_samples: int, *, baseline: bool = Fals
                     f"  {label:12s} {elapsed:6.2f} s  body {_mib(size)}   tracemalloc peak "
                     f"{_mib(peak)}   RSS peak above start {_mib(rss.peak - rss.start)}"
                 )
+        served = _served_downloads(
+            url, data_dir, token, session_id=session_id, subject_id=subject_id, runs=runs
+        )
+        for label, times in served.items():
+            ordered = sorted(times)
+            print(f"  served {label:12s} best {ordered[0]:5.2f} s  median "
+                  f"{ordered[len(ordered) // 2]:5.2f} s  over {len(ordered)} downloads "
+                  f"(helrr serve, HTTP on the loopback)")  # fmt: skip
         factory.kw["bind"].dispose()
 
 
@@ -206,12 +277,15 @@ def main() -> None:
     parser.add_argument(
         "--baseline", action="store_true", help="also time repr per value, the old formatter"
     )
+    parser.add_argument(
+        "--runs", type=int, default=5, help="downloads per export through helrr serve"
+    )
     add_database_arguments(parser)
     args = parser.parse_args()
     # The robot-link hub warns about robots without a link; that is not this benchmark's topic.
     logging.getLogger("backend.link").setLevel(logging.ERROR)
     for kind in kinds(args):
-        bench(kind, args.postgres_url, args.samples, baseline=args.baseline)
+        bench(kind, args.postgres_url, args.samples, baseline=args.baseline, runs=args.runs)
 
 
 if __name__ == "__main__":

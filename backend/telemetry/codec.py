@@ -167,13 +167,11 @@ def split_raw(raw: bytes, n_samples: int) -> Columns:
     return columns
 
 
-def decode_stored(
-    *, session_id: int, seq: int, codec: str, data: bytes, n_samples: int, checksum: str
-) -> Columns:
-    """Inflate a stored chunk, re-verify its checksum and split it into column arrays.
+def inflate_verified(*, session_id: int, seq: int, codec: str, data: bytes, checksum: str) -> bytes:
+    """Inflate a stored chunk and re-verify its checksum; returns its raw bytes (layout order).
 
     Raises :class:`TelemetryCorruptError` naming the session and chunk when the codec is unknown,
-    the data does not inflate, the size is wrong or the checksum differs.
+    the data does not inflate or the checksum differs.
     """
     if codec != CODEC_V1:
         raise TelemetryCorruptError(session_id, seq, f"unknown codec {codec!r}")
@@ -186,6 +184,20 @@ def decode_stored(
         raise TelemetryCorruptError(
             session_id, seq, f"checksum mismatch: stored {checksum}, computed {actual}"
         )
+    return raw
+
+
+def decode_stored(
+    *, session_id: int, seq: int, codec: str, data: bytes, n_samples: int, checksum: str
+) -> Columns:
+    """Inflate a stored chunk, re-verify its checksum and split it into column arrays.
+
+    Raises :class:`TelemetryCorruptError` naming the session and chunk when the codec is unknown,
+    the data does not inflate, the size is wrong or the checksum differs.
+    """
+    raw = inflate_verified(
+        session_id=session_id, seq=seq, codec=codec, data=data, checksum=checksum
+    )
     try:
         return split_raw(raw, n_samples)
     except ValueError as exc:

@@ -279,8 +279,9 @@ def _peak_csv_bytes(db: Session, session_id: int) -> tuple[int, int]:
 def test_csv_memory_does_not_grow_with_the_session(
     db: Session, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # Blocks of 200 rows, so that both sessions span many blocks.
-    monkeypatch.setattr(exports, "CSV_BLOCK_ROWS", 200)
+    # Blocks of 100 rows, so that both sessions span many more blocks than the export reads
+    # ahead (backend.prefetch holds a few blocks in flight, whatever the session's length).
+    monkeypatch.setattr(exports, "CSV_BLOCK_ROWS", 100)
     subject = make_subject(db)
     short, _ = _record(db, subject, None, 10)
     long, _ = _record(db, subject, None, 100)
