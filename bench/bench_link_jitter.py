@@ -14,6 +14,9 @@ Each case runs a MOTomed session with the virtual patient pedalling at T = ``--p
 - ``browsers``: the same plus a browser on the view (a viser client reading every frame, in its
   own process) and one on the backend's live session stream (in its own process).
 
+``--cpu N`` runs the loop on CPU N (``helrr controller --cpu N``) and keeps everything else
+off it: this bench, its backend, the view and the browsers (a real-time CPU of its own).
+
 ``--processes 2`` (the default, as ``helrr controller`` runs) puts the loop in its real-time
 process of its own (``controller.loop_process``) and measures there: the loop counts every
 tick's lateness into a shared-memory histogram (10 µs bins, ``controller.channels``), read
@@ -49,7 +52,7 @@ from controller.device import DEFAULT_DEVICE_PATH, load_default_device
 from controller.link.client import Backoff
 from controller.link.runner import ControllerApp, ControllerOptions
 from controller.loop import ControlLoop
-from controller.realtime import TickGc, prepare_realtime
+from controller.realtime import TickGc, keep_off_cpu, prepare_realtime
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimRobot
 from controller.session import SafetyConfig, SessionSpec, TrajectorySpec
@@ -78,7 +81,9 @@ def figures(robot: StampedRobot, period_s: float) -> dict[str, float]:
     }
 
 
-async def bare_loop(seconds: float, period_s: float, realtime: bool) -> dict[str, float]:
+async def bare_loop(
+    seconds: float, period_s: float, realtime: bool, cpu: int | None = None
+) -> dict[str, float]:
     device = load_default_device()
     tick_gc = TickGc() if realtime else None
     clock = RealClock(between_ticks=tick_gc)
@@ -89,8 +94,9 @@ async def bare_loop(seconds: float, period_s: float, realtime: bool) -> dict[str
     relaxed = SafetyConfig(max_missed_deadlines=1000)
     loop = ControlLoop(robot, device, clock, period_s=period_s, safety=relaxed)
     robot.loop = loop
-    if realtime:
-        prepare_realtime(tick_gc=tick_gc)  # as helrr controller: FIFO, mlockall, GC
+    if realtime or cpu is not None:
+        # As helrr controller: FIFO, mlockall, GC between ticks, and the CPU when asked for.
+        prepare_realtime(fifo=realtime, lock=realtime, cpu=cpu, tick_gc=tick_gc)
     try:
         await loop.run(until=lambda: loop.state is State.READY, max_ticks=1000)
         spec = SessionSpec(
@@ -140,7 +146,9 @@ async def controller(
 class SplitRig(Rig):
     """``Rig`` with the loop in its own process: the lateness comes from its histogram."""
 
-    def __init__(self, directory: Path, *, period_s: float, view: bool, realtime: bool) -> None:
+    def __init__(
+        self, directory: Path, *, period_s: float, view: bool, realtime: bool, cpu: int | None
+    ) -> None:
         self.directory = directory
         self.period_s = period_s
         self.backend = Backend(directory)
@@ -150,6 +158,7 @@ class SplitRig(Rig):
             token=self.backend.robot_token, data_dir=directory / "controller",
             view_port=0 if view else None, period_s=period_s, idle_safety=relaxed,
             backoff=Backoff(initial_s=0.1, max_s=1.0), realtime=realtime, loop_process=True,
+            cpu=cpu,
         ))  # fmt: skip
         self.browsers = []
         self.session_id = 0
@@ -157,10 +166,12 @@ class SplitRig(Rig):
 
 
 async def split_controller(
-    case: str, seconds: float, period_s: float, realtime: bool
+    case: str, seconds: float, period_s: float, realtime: bool, cpu: int | None = None
 ) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="helrr-jitter-") as tmp:
-        rig = SplitRig(Path(tmp), period_s=period_s, view=case != "link", realtime=realtime)
+        rig = SplitRig(
+            Path(tmp), period_s=period_s, view=case != "link", realtime=realtime, cpu=cpu
+        )
         try:
             await rig.start()
             await asyncio.to_thread(rig.start_session, seconds)
@@ -200,7 +211,20 @@ def main() -> None:
         default=2,
         help="2: the loop in its own process (the default); 1: beside the link",
     )
+    parser.add_argument(
+        "--cpu",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the loop on CPU N (helrr controller --cpu N) and everything else, this bench's "
+        "backend, view and browsers included, kept off it",
+    )
     args = parser.parse_args()
+    if args.cpu is not None:
+        if args.processes != 2:
+            parser.error("--cpu needs --processes 2 (the loop in a process of its own)")
+        # Before any process starts: they inherit this mask, the loop's process pins itself.
+        keep_off_cpu(args.cpu)
     logging.basicConfig(
         level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
@@ -208,16 +232,21 @@ def main() -> None:
     print(machine_line())
     print(f"T = {args.period_ms:g} ms, {args.seconds:g} s per case, SCHED_FIFO "
           f"{'asked for' if args.realtime else 'not asked for'}, controller cases with the "
-          f"loop {'in its own process' if args.processes == 2 else 'beside the link'} "
-          "(CPU: this process)")  # fmt: skip
+          f"loop {'in its own process' if args.processes == 2 else 'beside the link'}"
+          + ("" if args.cpu is None else f", on CPU {args.cpu} alone")
+          + " (CPU: this process)")  # fmt: skip
     print(f"{'case':9s} {'ticks':>6s} | {'late p50':>8s} {'p99':>6s} {'max':>6s} | "
           f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'>1.5T/10k':>9s} {'overruns':>8s} "
           f"{'CPU':>5s}")  # fmt: skip
     for case in args.cases:
+        if args.cpu is not None:
+            keep_off_cpu(args.cpu)  # again: the bare loop pinned this thread to the loop's CPU
         if case == "loop":
-            result = asyncio.run(bare_loop(args.seconds, period_s, args.realtime))
+            result = asyncio.run(bare_loop(args.seconds, period_s, args.realtime, args.cpu))
         elif args.processes == 2:
-            result = asyncio.run(split_controller(case, args.seconds, period_s, args.realtime))
+            result = asyncio.run(
+                split_controller(case, args.seconds, period_s, args.realtime, args.cpu)
+            )
         else:
             result = asyncio.run(controller(case, args.seconds, period_s, args.realtime))
         print(f"{case:9s} {result['ticks']:6.0f} | {result['late_p50']:8.3f} "

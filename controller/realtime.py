@@ -6,7 +6,9 @@
 - ``mlockall(MCL_CURRENT | MCL_FUTURE)``, so no page of the process is ever paged out or
   faulted in lazily during a tick (refused without CAP_IPC_LOCK beyond ``ulimit -l``);
 - optional CPU affinity of the calling thread (``helrr controller --cpu N``); threads and
-  processes started before it (the view, the journal's writer) keep every CPU;
+  processes started before it (the view, the journal's writer) keep every CPU, and with the
+  loop in a process of its own the companion keeps itself and what it starts off that CPU
+  (``keep_off_cpu``), so that the loop's CPU is the loop's alone;
 - the garbage collector frozen and disabled (``TickGc``): everything allocated at start-up
   moves to the permanent generation, and collections run only between ticks, in the slack
   before the next deadline, from ``RealClock``'s ``between_ticks`` hook.
@@ -81,15 +83,32 @@ def lock_memory() -> bool:
 
 
 def pin_to_cpu(cpu: int) -> None:
-    """Run the calling thread on CPU ``cpu`` only.
+    """Run the calling thread on CPU ``cpu`` only (it may lie outside the mask this process
+    inherited: a companion that keeps itself off the loop's CPU starts the loop's process).
 
-    Raises ``ValueError`` naming ``--cpu`` when the CPU is not one this process may use.
+    Raises ``ValueError`` naming ``--cpu`` when the machine (or its cgroup) has no such CPU.
     """
-    allowed = sorted(os.sched_getaffinity(0))
-    if cpu not in allowed:
-        raise ValueError(f"--cpu must be one of this process's CPUs {allowed}, got {cpu}")
-    os.sched_setaffinity(0, {cpu})
+    count = os.cpu_count() or 1
+    try:
+        if not 0 <= cpu < count:
+            raise OSError(f"no CPU {cpu}")
+        os.sched_setaffinity(0, {cpu})
+    except OSError as exc:
+        raise ValueError(f"--cpu must be one of this machine's CPUs 0–{count - 1} that this "
+                         f"process may use, got {cpu} ({exc})") from exc  # fmt: skip
     logger.info("control loop pinned to CPU %d", cpu)
+
+
+def keep_off_cpu(cpu: int) -> frozenset[int] | None:
+    """Keep this process (and the threads and processes it starts from now on) off CPU
+    ``cpu``, the control loop's; returns the CPUs it now runs on, or None when ``cpu`` is the
+    only one it may use (nothing changes then)."""
+    others = frozenset(os.sched_getaffinity(0)) - {cpu}
+    if not others:
+        return None
+    os.sched_setaffinity(0, others)
+    logger.info("CPU %d kept for the control loop; this process runs on %s", cpu, sorted(others))
+    return others
 
 
 @dataclasses.dataclass(slots=True)
@@ -228,6 +247,7 @@ __all__ = [
     "GcStats",
     "RealtimeReport",
     "TickGc",
+    "keep_off_cpu",
     "lock_memory",
     "pin_to_cpu",
     "prepare_realtime",

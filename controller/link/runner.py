@@ -59,7 +59,7 @@ from controller.link.client import Backoff, LinkClient, LoopHandle, link_url
 from controller.link.journal import Journal
 from controller.loop import ControlLoop, LoopEvent, StateChanged
 from controller.loop_process import LoopProcessConfig
-from controller.realtime import TickGc, prepare_realtime
+from controller.realtime import TickGc, keep_off_cpu, prepare_realtime
 from controller.remote_loop import LoopProcess, RemoteLoop
 from controller.robot.assembly import build_robot, connect_robot, route_reports
 from controller.robot.base import Robot
@@ -313,6 +313,10 @@ class ControllerApp:
             # inherits neither, and its start-up (imports) overlaps theirs.
             pid = self.loop_process.start()
             logger.info("control loop in process %d (real-time set-up there)", pid)
+            if options.cpu is not None:
+                # After the start: the loop process pins itself to that CPU from the mask it
+                # inherited; the journal's writer, the view and the link stay off it.
+                keep_off_cpu(options.cpu)
         else:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.journal.start()

@@ -60,6 +60,28 @@ def test_pin_to_cpu_refuses_a_cpu_outside_the_affinity(monkeypatch: pytest.Monke
     assert pinned == [{allowed[0]}]
 
 
+def test_pin_to_cpu_names_the_option_when_the_cgroup_refuses_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def refuse(pid: int, cpus: object) -> None:
+        raise OSError(22, "Invalid argument")
+
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    with pytest.raises(ValueError, match=r"--cpu .* got 0"):
+        realtime.pin_to_cpu(0)
+
+
+def test_keep_off_cpu_leaves_the_loops_cpu_to_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    masks: list[set[int]] = []
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cpus: masks.append(set(cpus)))
+    assert realtime.keep_off_cpu(2) == frozenset({0, 1, 3})
+    assert masks == [{0, 1, 3}]
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {2})
+    assert realtime.keep_off_cpu(2) is None  # the only CPU: nothing to keep off
+    assert masks == [{0, 1, 3}]
+
+
 @pytest.mark.usefixtures("collector")
 def test_prepare_realtime_falls_back_on_every_refusal(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
