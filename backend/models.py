@@ -459,6 +459,29 @@ class ParticipationPrediction(Base):
     in_training: Mapped[bool] = mapped_column(default=False)
 
 
+class SessionDigest(Base):
+    """What a subject's progress needs from an ended session's telemetry, computed once
+    (``backend.progress``) rather than per request over every sample: the mechanical work and
+    mean power of the active phase (``backend.session_summary.MechanicsTally``) and the hip and
+    knee angles reached (null without a leg model). ``n_samples`` is the count it was computed
+    from: telemetry that arrives later makes it stale and it is computed again."""
+
+    __tablename__ = "session_digests"
+
+    session_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("training_sessions.id", ondelete="CASCADE"), primary_key=True
+    )
+    n_samples: Mapped[int]
+    work_j: Mapped[float]
+    mean_power_w: Mapped[float | None]
+    mechanics_active_s: Mapped[float]
+    hip_min_deg: Mapped[float | None]
+    hip_max_deg: Mapped[float | None]
+    knee_min_deg: Mapped[float | None]
+    knee_max_deg: Mapped[float | None]
+    computed_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 #: Tables in an order in which each only references tables before it; delete in reverse.
 TABLES_IN_DEPENDENCY_ORDER: Final[tuple[str, ...]] = tuple(
     table.name for table in Base.metadata.sorted_tables

@@ -19,6 +19,7 @@ from backend.api.routes import (
     mechanics,
     participation,
     patient_view,
+    progress,
     questionnaires,
     robots,
     session_control,
@@ -61,6 +62,7 @@ api_router.include_router(exports.router, responses=COMMON_ERRORS)
 api_router.include_router(fhir.router, responses=COMMON_ERRORS)
 api_router.include_router(session_control.router, responses=COMMON_ERRORS)
 api_router.include_router(participation.router, responses=COMMON_ERRORS)
+api_router.include_router(progress.router, responses=COMMON_ERRORS)
 api_router.include_router(patient_view.router, responses=COMMON_ERRORS)
 api_router.include_router(live.router)
 api_router.include_router(robot_link.router)
