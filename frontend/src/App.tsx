@@ -24,6 +24,7 @@ import { LiveSessionPage } from "./pages/LiveSession";
 import { LoginPage } from "./pages/Login";
 import { PatientScreenPage } from "./pages/PatientScreen";
 import { ParticipationPage } from "./pages/Participation";
+import { ProgressPage } from "./pages/Progress";
 import { QuestionnairePage } from "./pages/Questionnaire";
 import { ReportPage } from "./pages/Report";
 import { SessionSetupPage } from "./pages/SessionSetup";
@@ -45,6 +46,7 @@ const PAGES: Record<Exclude<RoutePattern, "/login" | "/patient">, (params: Param
   "/subjects/new": () => <SubjectFormPage subjectId={null} />,
   "/subjects/:id/edit": (p) => <SubjectFormPage subjectId={Number(p.id)} />,
   "/subjects/:id/participation": (p) => <ParticipationPage subjectId={Number(p.id)} />,
+  "/subjects/:id/progress": (p) => <ProgressPage subjectId={Number(p.id)} />,
   "/subjects/:id": (p) => <SubjectPage subjectId={Number(p.id)} />,
   "/participation": () => <ParticipationPage subjectId={null} />,
   "/sessions": () => <SessionsPage />,

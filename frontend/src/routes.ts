@@ -11,6 +11,7 @@ export const ROUTES = [
   "/subjects/new",
   "/subjects/:id/edit",
   "/subjects/:id/participation",
+  "/subjects/:id/progress",
   "/subjects/:id",
   "/participation",
   "/sessions",

@@ -1233,6 +1233,27 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/subjects/{subject_id}/progress": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Read Progress
+         * @description Weekly active minutes, cycles, mean power and work, range of motion reached, ratings,
+         *     MCF features, cadence and tracking error of the sessions that trained.
+         */
+        get: operations["read_progress_api_v1_subjects__subject_id__progress_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/subjects/{subject_id}/recommendation": {
         parameters: {
             query?: never;
@@ -2131,6 +2152,131 @@ export interface components {
             warmup_s?: number;
         };
         /**
+         * ProgressFigures
+         * @description What a set of trained sessions adds up to (one session, a week, the whole range);
+         *     null where no session of the set has the figure.
+         */
+        ProgressFigures: {
+            /**
+             * Active Min
+             * @description active minutes: running time of the active phase, pauses excluded, min
+             */
+            active_min: number | null;
+            /**
+             * Borg Cr10
+             * @description exertion, Borg CR10 0–10 (session mean)
+             */
+            borg_cr10: number | null;
+            /**
+             * Cadence Rpm
+             * @description cadence: cycles per minute of active phase, rpm (cycles/min)
+             */
+            cadence_rpm: number | null;
+            /**
+             * Cycles
+             * @description cycles completed
+             */
+            cycles: number | null;
+            /**
+             * Hip Max Deg
+             * @description most hip flexion reached, °
+             */
+            hip_max_deg: number | null;
+            /**
+             * Hip Min Deg
+             * @description least hip flexion reached, ° (negative: extension; null without a leg model)
+             */
+            hip_min_deg: number | null;
+            /**
+             * Knee Max Deg
+             * @description most knee flexion reached, °
+             */
+            knee_max_deg: number | null;
+            /**
+             * Knee Min Deg
+             * @description least knee flexion reached, °
+             */
+            knee_min_deg: number | null;
+            /**
+             * Mav N
+             * @description MCF mean absolute value (MAV), N (session mean)
+             */
+            mav_n: number | null;
+            /**
+             * Mean Power W
+             * @description mean mechanical power (force × pedal speed): the work over the active time it was done in, W
+             */
+            mean_power_w: number | null;
+            /**
+             * Pain Nrs
+             * @description pain, 0–10 rating (session mean)
+             */
+            pain_nrs: number | null;
+            /**
+             * Rms Error Mm
+             * @description tracking error: RMS distance from the path, mm (mean over the sessions)
+             */
+            rms_error_mm: number | null;
+            /**
+             * Rms N
+             * @description MCF root mean square (RMS), N (session mean)
+             */
+            rms_n: number | null;
+            /**
+             * Score
+             * @description questionnaire score, 1–5 (session mean)
+             */
+            score: number | null;
+            /**
+             * Sessions
+             * @description sessions counted
+             */
+            sessions: number;
+            /**
+             * Var N2
+             * @description MCF variance (VAR), N² (session mean)
+             */
+            var_n2: number | null;
+            /**
+             * Work J
+             * @description mechanical work over the active phase, J
+             */
+            work_j: number | null;
+            /**
+             * Zc
+             * @description MCF zero crossings (ZC), count (session mean)
+             */
+            zc: number | null;
+        };
+        /**
+         * ProgressPublic
+         * @description The subject's ended sessions in the range, by week, oldest first.
+         */
+        ProgressPublic: {
+            rule: components["schemas"]["TrainedRule"];
+            /**
+             * Sessions
+             * @description every ended session, oldest first
+             */
+            sessions: components["schemas"]["SessionProgress"][];
+            /** Subject Code */
+            subject_code: string;
+            /** Subject Id */
+            subject_id: number;
+            /** @description every trained session of the range */
+            total: components["schemas"]["ProgressFigures"];
+            /**
+             * Untrained Sessions
+             * @description ended sessions of the range that did not train
+             */
+            untrained_sessions: number;
+            /**
+             * Weeks
+             * @description the weeks with an ended session, oldest first
+             */
+            weeks: components["schemas"]["WeekProgress"][];
+        };
+        /**
          * QuestionnaireIn
          * @description The answer: give the feeling, the score or both — they must agree (boredom 1,
          *     relaxation 2, excitement 3, stress 4, frustration 5).
@@ -2823,6 +2969,58 @@ export interface components {
              */
             work_j: number;
         };
+        /**
+         * SessionProgress
+         * @description One ended session, classified.
+         */
+        SessionProgress: {
+            /**
+             * Feeling
+             * @description the questionnaire's feeling (null: unanswered)
+             */
+            feeling: ("boredom" | "relaxation" | "excitement" | "stress" | "frustration") | null;
+            figures: components["schemas"]["ProgressFigures"];
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode: "motomed" | "cpm";
+            /**
+             * Reason
+             * @description why it does not count, in plain words (null when it trained)
+             */
+            reason: string | null;
+            /** Session Id */
+            session_id: number;
+            /**
+             * Started At
+             * Format: date-time
+             * @description when it started (planned, if it never did)
+             */
+            started_at: string;
+            /**
+             * Status
+             * @enum {string}
+             */
+            status: "planned" | "running" | "paused" | "completed" | "aborted" | "fault";
+            /** Synthetic */
+            synthetic: boolean;
+            /**
+             * Trained
+             * @description whether it counts in the weekly figures and trends
+             */
+            trained: boolean;
+            /**
+             * Wall S
+             * @description start to close, pauses included, s
+             */
+            wall_s: number | null;
+            /**
+             * Week
+             * @description its ISO 8601 week in UTC, e.g. 2026-W51
+             */
+            week: string;
+        };
         /** SessionPublic */
         SessionPublic: {
             /** @description The approach planned from the pedal's position at planning time (None: the robot had not reported where the pedal stands). */
@@ -3498,6 +3696,22 @@ export interface components {
             current_password: string;
         };
         /**
+         * TrainedRule
+         * @description Which sessions count as training (``backend.progress_rules.trained_verdict``).
+         */
+        TrainedRule: {
+            /**
+             * Min Active S
+             * @description active running time needed, s
+             */
+            min_active_s: number;
+            /**
+             * Min Cycles
+             * @description completed cycles needed
+             */
+            min_cycles: number;
+        };
+        /**
          * TrajectorySpec
          * @description The reference path in the sagittal plane, {O-XYZ} mm (DESIGN.md §5).
          *
@@ -3690,6 +3904,29 @@ export interface components {
             loc: (string | number)[];
             msg: string;
             type: string;
+        };
+        /**
+         * WeekProgress
+         * @description One ISO week's trained sessions.
+         */
+        WeekProgress: {
+            figures: components["schemas"]["ProgressFigures"];
+            /**
+             * Untrained Sessions
+             * @description sessions of the week that did not train
+             */
+            untrained_sessions: number;
+            /**
+             * Week
+             * @description ISO 8601 week, e.g. 2026-W51
+             */
+            week: string;
+            /**
+             * Week Start
+             * Format: date
+             * @description its Monday
+             */
+            week_start: string;
         };
     };
     responses: never;
@@ -10283,6 +10520,105 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["ParticipationModelPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    read_progress_api_v1_subjects__subject_id__progress_get: {
+        parameters: {
+            query?: {
+                /** @description sessions started at or after; a date means its start, a time without zone is UTC */
+                from?: string | null;
+                /** @description sessions started before; a date includes that whole day */
+                to?: string | null;
+            };
+            header?: never;
+            path: {
+                subject_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgressPublic"];
                 };
             };
             /** @description malformed request (e.g. a body that is not JSON) */

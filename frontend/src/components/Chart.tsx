@@ -86,8 +86,11 @@ export function Chart(props: ChartProps) {
         x: p.xTime
           ? {
               time: true,
-              // One session alone would get uPlot's default span of years: show a day around it.
-              range: (_u: uPlot, min: number, max: number): uPlot.Range.MinMax => {
+              // One session alone would get uPlot's default span of years (its single-point
+              // widening adds 86400 / ms, i.e. 1000 days with times in seconds): a day around it.
+              range: (u: uPlot, min: number, max: number): uPlot.Range.MinMax => {
+                const only = u.data[0].length === 1 ? u.data[0][0] : undefined;
+                if (only !== undefined) return [only - 43_200, only + 43_200];
                 const pad = max > min ? (max - min) * 0.04 : 43_200;
                 return [min - pad, max + pad];
               },

@@ -2,7 +2,8 @@
  * One subject: the record, the identifying details on request (audited), and the history —
  * every session over time with the trends of the MCF features (MAV, RMS, VAR, ZC), the
  * questionnaire scores, the Borg CR10 exertion and pain ratings, the cadence and the tracking
- * error.
+ * error. The trends are drawn from the sessions that trained only (the backend's rule, read
+ * from GET /subjects/{id}/progress); the others are listed below the charts with the reason.
  */
 import { useMemo, useState } from "preact/hooks";
 import type uPlot from "uplot";
@@ -59,11 +60,23 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
     [subjectId],
   );
   const history = useApi((signal) => loadHistory(subjectId, signal), [subjectId]);
+  const progress = useApi(
+    (signal) => api.get("/api/v1/subjects/{subject_id}/progress", { path: { subject_id: subjectId }, signal }),
+    [subjectId],
+  );
   const identity = useAction();
   const [shownIdentity, setShownIdentity] = useState<{ full_name: string; date_of_birth: string | null; contact: string | null } | null>(null);
 
+  /** Why each ended session that did not train is left out of the trends, by session id. */
+  const leftOut = useMemo(
+    () => new Map((progress.data?.sessions ?? []).filter((p) => !p.trained).map((p) => [p.session_id, p.reason ?? "did not train"])),
+    [progress.data],
+  );
   const trend = useMemo(() => {
-    const rows = (history.data ?? []).filter((row) => row.session.has_summary).slice().reverse();
+    // Until the classification is known no trend is drawn: never one pulled by a session that did not train.
+    const trained = new Set((progress.data?.sessions ?? []).filter((p) => p.trained).map((p) => p.session_id));
+    const all = (history.data ?? []).filter((row) => row.session.has_summary).slice().reverse();
+    const rows = all.filter((row) => trained.has(row.session.id));
     const x = rows.map((row) => sessionTime(row.session));
     const pick = (f: (row: HistoryRow) => number | null) => rows.map((row) => f(row) ?? null);
     return {
@@ -74,8 +87,9 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
       ratings: [x, pick((r) => r.questionnaire?.borg_cr10 ?? null), pick((r) => r.questionnaire?.pain_nrs ?? null)] as uPlot.AlignedData,
       rated: rows.some((r) => r.questionnaire?.borg_cr10 != null || r.questionnaire?.pain_nrs != null),
       cadence: [x, pick((r) => r.figures.cadence_per_min), pick((r) => r.figures.rms_error_mm)] as uPlot.AlignedData,
+      leftOut: all.filter((row) => leftOut.has(row.session.id)),
     };
-  }, [history.data]);
+  }, [history.data, progress.data, leftOut]);
 
   if (subject.error) return <main class="page"><ErrorNotice error={subject.error} action="load the subject" /></main>;
   const s = subject.data;
@@ -101,6 +115,7 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
               <a class="button" href={`/subjects/${s.id}/edit`}>Edit</a>
             </>
           ) : null}
+          <a class="button" href={`/subjects/${s.id}/progress`}>Progress by week (printable)</a>
           <a class="button" href={`/subjects/${s.id}/participation`}>Participation model</a>
           <a class="button" href={apiUrl("/api/v1/subjects/{subject_id}/export.zip", { path: { subject_id: s.id } })} download>
             Download all sessions (zip)
@@ -148,6 +163,7 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
 
       <h2>History</h2>
       <ErrorNotice error={history.error} action="load the sessions" />
+      <ErrorNotice error={progress.error} action="tell which sessions trained (the trends need it)" />
       {history.data && history.data.length === 0 ? <p class="empty">No sessions yet.</p> : null}
       {trend.count > 0 ? (
         <div class="chart-grid" data-testid="history-trends">
@@ -164,6 +180,20 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
           ) : null}
           <Chart title="Cadence and tracking error" xLabel="session date" yLabel="cycles/min" y2Label="RMS error (mm)" xTime data={trend.cadence}
             series={[{ label: "cadence (cycles/min)", stroke: "#0891b2", points: true }, { label: "RMS error (mm)", stroke: "#be123c", points: true, scale: "y2" }]} height={200} />
+        </div>
+      ) : null}
+      {trend.leftOut.length > 0 ? (
+        <div class="notice" data-testid="trends-left-out">
+          <p>Left out of the trends: sessions that did not train (at least {num(progress.data?.rule.min_active_s ?? null, 0)} s of
+            active phase and {progress.data?.rule.min_cycles ?? "—"} completed cycle).</p>
+          <ul>
+            {trend.leftOut.map((row) => (
+              <li key={row.session.id} data-testid={`left-out-${row.session.id}`}>
+                {dateTime(row.session.started_at ?? row.session.created_at)}: <span class="badge not-trained">not trained</span>{" "}
+                {leftOut.get(row.session.id)} — <a href={`/sessions/${row.session.id}/report`}>report</a>
+              </li>
+            ))}
+          </ul>
         </div>
       ) : null}
       {history.data && history.data.length > 0 ? (
@@ -184,7 +214,8 @@ export function SubjectPage({ subjectId }: { subjectId: number }) {
                 <tr key={session.id}>
                   <td>{dateTime(session.started_at ?? session.created_at)}</td>
                   <td>{MODE_LABEL[session.mode]}</td>
-                  <td><span class={`status status-${session.status}`}>{session.status}</span>{session.synthetic ? " (simulated)" : ""}</td>
+                  <td><span class={`status status-${session.status}`}>{session.status}</span>{session.synthetic ? " (simulated)" : ""}
+                    {leftOut.has(session.id) ? <> <span class="badge not-trained" title={leftOut.get(session.id)}>not trained</span></> : null}</td>
                   <td>{num(figures.duration_s, 0, "s")}</td>
                   <td>{figures.cycles ?? "—"}</td>
                   <td>{num(figures.cadence_per_min, 1)}</td>
