@@ -230,8 +230,11 @@ def test_the_range_of_dates(therapist_client: UserClient, db: Session) -> None:
 
 @pytest.mark.parametrize(
     ("params", "field"),
-    [({"from": "last week"}, "from"), ({"to": "1700000000"}, "to"),
-     ({"from": "2026-12-07", "to": "2026-12-01"}, "to")],  # fmt: skip
+    [
+        ({"from": "last week"}, "from"),
+        ({"to": "1700000000"}, "to"),
+        ({"from": "2026-12-07", "to": "2026-12-01"}, "to"),
+    ],
 )
 def test_bad_bounds_are_refused_naming_the_field(
     therapist_client: UserClient, db: Session, params: dict[str, str], field: str

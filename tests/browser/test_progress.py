@@ -81,7 +81,9 @@ def test_progress_page_marks_the_faulted_session_and_prints(
     left_out = page.get_by_test_id(f"left-out-{faulted}")
     expect(left_out).to_contain_text("faulted after 1 s with 0 cycles")
     page.get_by_role("link", name="Progress by week (printable)").click()
-    expect(page.get_by_role("heading", name=f"Progress of subject {subject_with_a_fault['code']}")).to_be_visible()
+    expect(
+        page.get_by_role("heading", name=f"Progress of subject {subject_with_a_fault['code']}")
+    ).to_be_visible()
 
     weeks = page.get_by_test_id("progress-weeks")
     expect(weeks).to_be_visible()
@@ -108,8 +110,8 @@ def test_progress_page_marks_the_faulted_session_and_prints(
     expect(marked).to_be_visible()
     # Nothing wider than the page: the tables and every chart fit A4 portrait.
     widest = page.evaluate(
-        """() => Math.max(...[...document.querySelectorAll(
-               'main table, main .chart, main .chart canvas')].map((e) => e.getBoundingClientRect().right))"""
+        """() => Math.max(...[...document.querySelectorAll('main table, main .chart, main canvas')]
+                   .map((e) => e.getBoundingClientRect().right))"""
     )
     assert widest <= A4_PORTRAIT_PRINTABLE_PX + 1, widest
     shot(page, "progress-print")
