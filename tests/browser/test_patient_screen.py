@@ -186,9 +186,16 @@ def test_the_patient_screen_follows_the_session_at_tablet_and_tv_sizes(
     with stack.client() as client:
         answer = client.get(f"/api/v1/sessions/{session_id}/questionnaire").json()
         subject_id = client.get(f"/api/v1/sessions/{session_id}").json()["subject_id"]
+        progress = client.get(f"/api/v1/subjects/{subject_id}/progress").json()
     assert (answer["score"], answer["borg_cr10"], answer["pain_nrs"]) == (3, 3.0, 2)
+    verdict = next(s for s in progress["sessions"] if s["session_id"] == session_id)
     page.goto(f"/subjects/{subject_id}")
-    expect(page.get_by_test_id("chart-ratings")).to_be_visible()
+    if verdict["trained"]:
+        expect(page.get_by_test_id("chart-ratings")).to_be_visible()
+    else:
+        # Stopped within its first minute (as it usually is here), the session did not train:
+        # its ratings stay in the history table; the trends leave it out and say why.
+        expect(page.get_by_test_id(f"left-out-{session_id}")).to_contain_text(verdict["reason"])
     row = page.get_by_test_id("history-table").locator("tbody tr").first
     expect(row).to_contain_text("3 (excitement)")
     shot(page, "patient-05-subject-ratings")
