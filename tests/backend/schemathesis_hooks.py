@@ -14,7 +14,7 @@ what today allows — only values of the schema's own type and range, so a negat
 negative for the reason it was made:
 
 - a ``birth_year`` after this year, a ``date_of_birth`` before 1900 or after today;
-- a ``to`` not after ``from`` in the session and audit filters (a cross-field rule).
+- a ``to`` not after ``from`` in the session, audit and progress filters (a cross-field rule).
 """
 
 from __future__ import annotations
@@ -33,7 +33,10 @@ _REVOKE_PATH: Final = "/api/v1/auth/tokens/{token_id}"
 
 _BIRTH_PATHS: Final = frozenset({"/api/v1/subjects", "/api/v1/subjects/{subject_id}"})
 _IDENTITY_PATH: Final = "/api/v1/subjects/{subject_id}/identity"
-_RANGE_PATHS: Final = frozenset({"/api/v1/sessions", "/api/v1/audit", "/api/v1/audit/export.csv"})
+_RANGE_PATHS: Final = frozenset({
+    "/api/v1/sessions", "/api/v1/audit", "/api/v1/audit/export.csv",
+    "/api/v1/subjects/{subject_id}/progress",
+})  # fmt: skip
 _SCHEMA_MAX_BIRTH_YEAR: Final = 2100
 
 
