@@ -3,17 +3,23 @@ CiA 402 drive simulator at 500 Hz, against the pure simulator; loop lateness and
 frames per second and the load they would put on a 1 Mbit/s bus.
 
     .venv/bin/python bench/bench_canopen.py [--duration 10] [--cases circle-outside,...]
+        [--sim-args "--sync-spin-s 0"] [--no-pin]
 
-Each case runs the real ``ControlLoop`` (supervisor, Kalman filter, limiter) on a ``RealClock``
-at 2 ms, driving a ``CanopenRobot`` whose drives are ``controller.robot.drive_sim`` nodes on
-python-can's ``virtual`` bus in this process (the drive simulator's receive thread shares the
-interpreter with the loop, as a worst case for the loop's timing; the clock does not spin,
-since a spinning loop holds the GIL those threads need), with the same physics
-parameters, patient and seeds as ``controller.experiments.run_case``, which gives the reference
-convergence times on a virtual clock. The supervisor's two timing thresholds are widened
-(``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5), and so are the
-bus's heartbeat (25 × 20 ms) and RPDO-timeout (250 periods) budgets, so that a loaded machine's
-stall does not end a case early; the reads older than the default staleness bound are counted.
+Two processes, as the end-to-end test and a robot PC run them: each case runs the real
+``ControlLoop`` (supervisor, Kalman filter, limiter) in this process on a ``RealClock`` at 2 ms
+(sleep-then-spin, SCHED_FIFO, memory locked, garbage collector frozen, as ``helrr controller``'s
+loop process does: ``controller.realtime``), driving a ``CanopenRobot`` over python-can's
+``udp_multicast`` bus (``controller.robot.can_udp``) to ``helrr robot drive-sim`` in a process
+of its own (SCHED_FIFO one below the loop, its SYNC-window receiver), pinned to CPUs 0 and 1
+where there are two (``--no-pin``: not pinned). The simulator process gets the case's start
+(``--start-mm``) and the seeds ``controller.experiments.run_case`` derives, and its patient
+begins as soon as the drives are enabled (``--task-anywhere``), as the reference's does at the
+session's start; the reference convergence times come from ``run_case`` on a virtual clock.
+A third process counts the frames on the bus (it unpacks every one, which the loop's process
+should not pay for). The supervisor's two timing thresholds are widened (``stale_periods`` 50,
+``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5), and so are the bus's heartbeat
+(25 × 20 ms) and RPDO-timeout (250 periods) budgets, so that a loaded machine's stall does not
+end a case early; the reads older than the default staleness bound are counted.
 
 Bus load: each frame is counted as a CAN 2.0A data frame of 47 + 8·n bits (n data bytes) plus
 the worst-case stuff bits (one per 4 bits of the 34 + 8·n stuffed bits), at 1 Mbit/s.
@@ -23,23 +29,25 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
-import gc
+import json
 import math
 import os
 import random
+import shlex
+import signal
+import subprocess
 import sys
+import tempfile
 import time
-import uuid
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 import can
-import canopen
 import numpy as np
 
 from controller.clock import RealClock
-from controller.device import DEVICES_DIR, load_default_device, load_device
+from controller.device import DEVICES_DIR, load_device
 from controller.experiments import (
     TRAJECTORY_CASES,
     CaseRun,
@@ -52,11 +60,9 @@ from controller.experiments import (
 )
 from controller.kinematics import Vec3
 from controller.loop import ControlLoop, run_session
+from controller.realtime import TickGc, prepare_realtime
 from controller.robot.base import RobotState
 from controller.robot.canopen import CanopenRobot
-from controller.robot.drive_sim import DriveSimulator
-from controller.robot.factory import sim_config_from_options
-from controller.robot.patient import VirtualPatient
 from controller.safety import SafetyEvent
 from controller.session import SafetyConfig, SessionSpec, TrajectorySpec
 from controller.states import State
@@ -72,16 +78,70 @@ def frame_bits(data_bytes: int) -> tuple[int, int]:
     return nominal, nominal + (stuffed - 1) // 4
 
 
-class Recorder(can.Listener):
-    """Counts every frame on the bus by payload length."""
+def sniff(channel: str, port: int, out: Path) -> None:
+    """The frame counter's process: every frame on the bus by payload length, written to
+    ``out`` as JSON (with the seconds counted) at SIGTERM."""
+    bus = can.Bus(interface="udp_multicast", channel=channel, port=port, fd=False)
+    by_length: Counter[int] = Counter()
+    stop = False
 
-    def __init__(self) -> None:
-        self.by_length: Counter[int] = Counter()
-        self.recording = False
+    def finish(*_: object) -> None:
+        nonlocal stop
+        stop = True
 
-    def on_message_received(self, msg: can.Message) -> None:
-        if self.recording and not msg.is_error_frame:
-            self.by_length[len(msg.data)] += 1
+    signal.signal(signal.SIGTERM, finish)
+    started = time.monotonic()
+    while not stop:
+        msg = bus.recv(0.1)
+        if msg is not None and not msg.is_error_frame:
+            by_length[len(msg.data)] += 1
+    elapsed = time.monotonic() - started
+    bus.shutdown()
+    out.write_text(json.dumps({"seconds": elapsed, "by_length": by_length}), encoding="utf-8")
+
+
+CPUS = frozenset(os.sched_getaffinity(0))
+"""This process's CPUs before the loop's thread is pinned (its children get them all back)."""
+
+
+def _every_cpu() -> None:
+    os.sched_setaffinity(0, CPUS)
+
+
+class Process:
+    """A child process on every CPU; ``stop()`` ends it with SIGTERM."""
+
+    def __init__(self, argv: list[str], log: Path) -> None:
+        self.log = log
+        with log.open("ab") as out:
+            self.process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL,
+                                            preexec_fn=_every_cpu)  # fmt: skip  # noqa: PLW1509
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(10.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+def bus_device_file(directory: Path) -> tuple[Path, str, int]:
+    """The shipped CANopen device file on a udp_multicast group and port of this run's own, with
+    the widened heartbeat and RPDO-timeout budgets (module docstring)."""
+    group = f"239.75.{random.randint(1, 254)}.{random.randint(1, 254)}"
+    port = random.randint(20000, 60000)
+    text = (DEVICES_DIR / "helrr-canopen.toml").read_text(encoding="utf-8")
+    text = text.replace('interface = "socketcan"', 'interface = "udp_multicast"', 1)
+    text = text.replace('channel = "can0"', f'channel = "{group}"', 1)
+    text = text.replace("heartbeat_misses = 3 ", "heartbeat_misses = 25 ", 1)
+    text = text.replace("sync_loss_periods = 25 ", "sync_loss_periods = 250 ", 1)
+    text += f"\n[canopen.bus]\nport = {port}\nfd = false\n"
+    path = directory / "helrr-canopen-bench.toml"
+    path.write_text(text, encoding="utf-8")
+    return path, group, port
 
 
 class TimedRobot:
@@ -121,32 +181,32 @@ class TimedRobot:
 
 
 async def run_canopen_case(
-    case: ExperimentCase, config: RunConfig
+    case: ExperimentCase, config: RunConfig, options: argparse.Namespace, directory: Path
 ) -> tuple[CaseRun, dict[str, Any]]:
-    shipped = load_device(DEVICES_DIR / "helrr-canopen.toml")
-    assert shipped.canopen is not None
-    # Wider heartbeat and RPDO-timeout budgets: a stall of this process must not end a case.
-    device = dataclasses.replace(shipped, canopen=dataclasses.replace(
-        shipped.canopen, heartbeat_misses=25, sync_loss_periods=250))  # fmt: skip
-    physics = sim_config_from_options(load_default_device())
+    device_path, group, port = bus_device_file(directory)
+    device = load_device(device_path)
+    assert device.canopen is not None
+    assert (device.canopen.heartbeat_misses, device.canopen.sync_loss_periods) == (25, 250)
     rng = random.Random(config.seed)  # the seeds of controller.experiments.run_case_async
     robot_seed, patient_seed = rng.getrandbits(32), rng.getrandbits(32)
-    channel = f"bench-{uuid.uuid4().hex}"
-    sim_network = canopen.Network(can.Bus(interface="virtual", channel=channel))
-    sim_network.connect()
-    patient = VirtualPatient(seed=patient_seed)
-    # No spin: a spinning loop holds the GIL that the bus's receive threads need.
-    clock = RealClock(spin_s=0.0)
-    simulator = DriveSimulator(device, sim_network, now=clock.now, patient=patient,
-                               sim_config=physics, seed=robot_seed)  # fmt: skip
-    simulator.robot.place(case.start_mm)
-    simulator.start()
-    network = canopen.Network(can.Bus(interface="virtual", channel=channel))
-    network.connect()
-    recorder = Recorder()  # a bus member of its own sees every frame, the controller's too
-    sniffer = can.Bus(interface="virtual", channel=channel)
-    sniffer_notifier = can.Notifier(sniffer, [recorder])
-    canopen_robot = CanopenRobot(device, clock.now, network=network, period_s=PERIOD_S)
+    pin = not options.no_pin and len(CPUS) >= 2
+    ready = directory / f"{case.name}.ready"
+    start = ",".join(f"{v:g}" for v in case.start_mm)
+    simulator = Process(
+        [sys.executable, "-m", "controller.robot.drive_sim", "--device", str(device_path),
+         "--task", case.mode, "--direction", case.direction, "--task-anywhere",
+         "--start-mm", start, "--seed", str(robot_seed), "--patient-seed", str(patient_seed),
+         "--ready-file", str(ready), *(["--cpu", "1"] if pin else []),
+         *shlex.split(options.sim_args)],
+        directory / f"{case.name}.drive_sim.log",
+    )  # fmt: skip
+    deadline_s = time.monotonic() + 30.0
+    while not ready.exists():
+        if simulator.process.poll() is not None or time.monotonic() > deadline_s:
+            raise RuntimeError(f"drive-sim did not start: {simulator.log.read_text()[-2000:]}")
+        await asyncio.sleep(0.05)
+    clock = RealClock()  # sleep-then-spin, as helrr controller's loop
+    canopen_robot = CanopenRobot(device, clock.now, period_s=PERIOD_S)
     robot = TimedRobot(canopen_robot)
     relaxed = SafetyConfig(stale_periods=50.0, max_missed_deadlines=1000, frozen_force_s=0.5)
     loop = ControlLoop(robot, device, clock, period_s=PERIOD_S, safety=relaxed,  # type: ignore[arg-type]
@@ -158,6 +218,10 @@ async def run_canopen_case(
         trajectory=TrajectorySpec(kind=trajectory.kind), direction=case.direction,
         params=config.params, duration_s=config.duration_s, period_s=PERIOD_S, safety=relaxed,
     )  # fmt: skip
+    counts = directory / f"{case.name}.frames.json"
+    sniffer: Process | None = None
+    tick_gc = TickGc()
+    clock.between_ticks = tick_gc
     try:
         await canopen_robot.connect()
         for _ in range(5):  # a stall before arming latches a fault: reset and try again
@@ -167,21 +231,28 @@ async def run_canopen_case(
             loop.reset(by="bench")
         if loop.state is not State.READY:
             raise RuntimeError(f"case {case.name}: the CANopen robot did not become ready")
-        patient.start_task(trajectory, case.mode, case.direction)
-        gc.collect()
-        gc.freeze()  # as the controller's real-time mode does: no full collection mid-session
-        robot.recording = recorder.recording = True
+        sniffer = Process([sys.executable, __file__, "--sniff", group, str(port), str(counts)],
+                          directory / f"{case.name}.sniffer.log")  # fmt: skip
+        tick_gc.start()  # as the controller's real-time mode does: collections between ticks
+        robot.recording = True
         started = time.monotonic()
-        summary = await run_session(loop, spec, max_s=config.duration_s + 10.0)
+        try:
+            summary = await run_session(loop, spec, max_s=config.duration_s + 10.0)
+        except TimeoutError:
+            kinds = [
+                f"{e.kind}: {e.message}" for e in loop.events.drain() if isinstance(e, SafetyEvent)
+            ][:4]
+            raise RuntimeError(f"case {case.name}: the session did not end (state "
+                               f"{loop.state.value}, safety events {kinds})") from None  # fmt: skip
         elapsed = time.monotonic() - started
-        robot.recording = recorder.recording = False
+        robot.recording = False
     finally:
+        tick_gc.stop()
+        if sniffer is not None:
+            sniffer.stop()
         await canopen_robot.close()
         simulator.stop()
-        network.disconnect()
-        sim_network.disconnect()
-        sniffer_notifier.stop()
-        sniffer.shutdown()
+    frames = json.loads(counts.read_text(encoding="utf-8"))
     events = loop.events.drain()
     run = CaseRun(
         case=case, config=config, trajectory=trajectory,
@@ -193,10 +264,12 @@ async def run_canopen_case(
         "late_ms": np.array(robot.late_s) * 1e3,
         "sync_period_ms": np.diff(np.array(robot.sync_s)) * 1e3,
         "ages_ms": np.array(robot.ages_s) * 1e3,
-        "frames": recorder.by_length,
+        "frames": Counter({int(k): v for k, v in frames["by_length"].items()}),
+        "frame_seconds": frames["seconds"],
         "elapsed_s": elapsed,
         "late_pdos": canopen_robot.late_pdos,
         "syncs": canopen_robot.syncs_sent,
+        "sim_log": simulator.log.read_text(errors="replace").strip().splitlines()[-1:],
     }
     return run, timing
 
@@ -213,21 +286,33 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=10.0, help="session length per case, s")
     parser.add_argument("--cases", help="comma-separated case names (default: all four)")
+    parser.add_argument("--sim-args", default="", help="more options for helrr robot drive-sim")
+    parser.add_argument("--no-pin", action="store_true",
+                        help="do not pin the loop and the simulator to CPUs 0 and 1")  # fmt: skip
+    parser.add_argument(
+        "--sniff", nargs=3, metavar=("GROUP", "PORT", "OUT"), help=argparse.SUPPRESS
+    )  # the frame counter's own process
     args = parser.parse_args()
+    if args.sniff:
+        sniff(args.sniff[0], int(args.sniff[1]), Path(args.sniff[2]))
+        return
     cases = TRAJECTORY_CASES
     if args.cases:
         wanted = set(args.cases.split(","))
         cases = tuple(c for c in cases if c.name in wanted)
     config = RunConfig(duration_s=args.duration, period_s=PERIOD_S)
     sys.setswitchinterval(0.001)  # as helrr controller does (controller/link/runner.py)
-    print(f"load average before: {os.getloadavg()}")
+    pin = not args.no_pin and len(CPUS) >= 2
+    report = prepare_realtime(cpu=0 if pin else None)  # after the start-up's threads, as the
+    print(f"load average before: {os.getloadavg()}; loop real-time {report}")  # loop process
+    directory = Path(tempfile.mkdtemp(prefix="bench-canopen-"))
     late_all, sync_all, ages_all = [], [], []
     frames: Counter[int] = Counter()
     seconds = 0.0
     worst = 0.0
     for case in cases:
         reference = run_case(case, config)
-        run, timing = asyncio.run(run_canopen_case(case, config))
+        run, timing = asyncio.run(run_canopen_case(case, config, args, directory))
         label, t_ref = convergence(reference)
         _, t_can = convergence(run)
         ratio = None if t_ref is None or t_can is None else t_can / t_ref
@@ -242,9 +327,10 @@ def main() -> None:
         sync_all.append(timing["sync_period_ms"])
         ages_all.append(timing["ages_ms"])
         frames += timing["frames"]
-        seconds += timing["elapsed_s"]
+        seconds += timing["frame_seconds"]
         print(f"    late PDO reads {timing['late_pdos']} of {timing['syncs']} SYNCs; "
               f"load average now {os.getloadavg()}")  # fmt: skip
+        print(f"    drive-sim: {' '.join(timing['sim_log'])}")
     late = np.concatenate(late_all)
     sync = np.concatenate(sync_all)
     ages = np.concatenate(ages_all)
@@ -265,7 +351,7 @@ def main() -> None:
     per_s = total / seconds
     print(
         f"frames: {per_s:.0f} /s ({dict(sorted(frames.items()))} by data length), "
-        f"{total / max(1, sum(len(s) for s in sync_all) + len(sync_all)):.2f} per SYNC"
+        f"{total / seconds * PERIOD_S:.2f} per SYNC period"
     )
     print(f"bus load at {BITRATE / 1e6:g} Mbit/s: {nominal / seconds / BITRATE:.1%} nominal, "
           f"{stuffed / seconds / BITRATE:.1%} with worst-case stuffing")  # fmt: skip

@@ -15,11 +15,14 @@ PDO mapping of ``controller.robot.cia402`` (transmission type 1); then NMT start
 Per tick the control loop calls ``read()`` and then ``command(v)``:
 
 - ``read()`` sends SYNC, then the RPDOs (controlword + target velocity) that ``command()``
-  queued, and returns the newest TPDO values at once. It never waits for a round trip: the
+  queued, takes the frames received so far (on a bus it opened: ``controller.robot.can_reader``)
+  and returns the newest TPDO values at once. It never waits for a round trip: the
   values answer the previous SYNC (or an older one, when a drive is late), and each part of the
   state carries the time of the SYNC it answered (``timestamp_s`` the oldest drive's,
-  ``force_timestamp_s`` the force sensor's), so the supervisor sees their age. A TPDO slower
-  than a whole period is attributed to the next SYNC: ages are exact to within one period.
+  ``force_timestamp_s`` the force sensor's), so the supervisor sees their age (one period
+  nominally: docs/hardware.md, "Timing"). The SYNC a TPDO answers is the last one sent before
+  the frame's arrival time (python-can's stamp), not before its hand-on; a TPDO slower than a
+  whole period is still attributed to the next SYNC: ages are exact to within one period.
 - ``command(v)`` converts mm/s to counts/s and queues them; nothing is sent until the next SYNC.
 
 Power (CiA 402 state machine, ``cia402``): ``enable()`` steps every drive through shutdown →
@@ -72,6 +75,8 @@ from controller.defaults import PERIOD_S
 from controller.device import DeviceConfig, DeviceError
 from controller.kinematics import Vec3
 from controller.robot.base import CommandRejected, CommTimeout, DriveFault, RobotFlags, RobotState
+from controller.robot.can_reader import BusReader, has_file_descriptor
+from controller.robot.can_udp import open_udp_multicast
 from controller.robot.canopen_config import CanopenConfig
 from controller.robot.canopen_od import pdo_maps, read_pdos, save_pdos, sdo_entry
 from controller.robot.cia402 import (
@@ -203,6 +208,12 @@ class CanopenRobot:
         self.ready = False
         self._sync_index = 0
         self._sync_s = -math.inf
+        self._previous_sync_s = -math.inf
+        self._sync_wall_s = math.inf
+        """The newest SYNC's send time on the frames' clock (``time.time()``, as python-can
+        stamps received frames): a TPDO that reached this host before it answers the SYNC
+        before, however late the receiving thread handed it on."""
+        self._reader: BusReader | None = None
         self._position = [_Slot() for _ in range(3)]
         self._velocity = [_Slot() for _ in range(3)]
         self._force = _Slot()
@@ -277,9 +288,12 @@ class CanopenRobot:
             for node_id in config.node_ids:
                 network.subscribe(0x700 + node_id, self._heartbeat_receiver(node_id))
                 network.subscribe(0x080 + node_id, self._emcy_receiver(node_id))
-            if network.notifier is None:
+            if self._reader is not None:
+                self._reader.start()
+            elif network.notifier is None:
                 raise CommTimeout("the CANopen network is not connected to a bus")
-            network.notifier.add_listener(_BusMonitor(self))
+            else:
+                network.notifier.add_listener(_BusMonitor(self))
         try:
             await asyncio.to_thread(self._configure)
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError, can.CanError) as exc:
@@ -297,14 +311,16 @@ class CanopenRobot:
         while any(slot.data is None for slot in slots) and time.monotonic() < deadline_s:
             self._exchange()
             await asyncio.sleep(self.period_s)
+            self._drain()
         logger.info("CANopen nodes %s configured and started", config.node_ids)
 
     def _open_network(self) -> canopen.Network:
         config = self.config
         options: dict[str, Any] = dict(config.bus_options)
+        bus: can.BusABC
         try:
             if config.interface == "udp_multicast":
-                bus = can.Bus(interface=config.interface, channel=config.channel, **options)
+                bus = open_udp_multicast(config.channel, **options)
             else:
                 bus = can.Bus(interface=config.interface, channel=config.channel,
                               bitrate=config.bitrate, **options)  # fmt: skip
@@ -313,8 +329,22 @@ class CanopenRobot:
                 f"cannot open CAN bus {config.interface}:{config.channel}: {exc}"
             ) from exc
         network = canopen.Network(bus)
-        network.connect()
+        if has_file_descriptor(bus):
+            self._reader = BusReader(bus, self._deliver(network), self._on_bus_failure)
+        else:
+            network.connect()  # python-can's Notifier thread (a bus with nothing to wait on)
         return network
+
+    def _deliver(self, network: canopen.Network) -> Callable[[can.Message], None]:
+        notify = network.notify
+
+        def deliver(msg: can.Message) -> None:
+            if msg.is_error_frame:
+                self._on_error_frame(classify_error_frame(msg.arbitration_id, bytes(msg.data)))
+            else:
+                notify(msg.arbitration_id, msg.data, msg.timestamp)
+
+        return deliver
 
     def _configure(self) -> None:
         """SDO configuration and NMT start (in a worker thread: SDO calls block)."""
@@ -421,8 +451,12 @@ class CanopenRobot:
     def _receiver(self, slot: _Slot) -> Callable[[int, bytearray, float], None]:
         def receive(can_id: int, data: bytearray, timestamp: float) -> None:
             slot.data = bytes(data)
-            slot.sync_s = self._sync_s
-            slot.sync_index = self._sync_index
+            if timestamp and timestamp < self._sync_wall_s:
+                slot.sync_s = self._previous_sync_s
+                slot.sync_index = self._sync_index - 1
+            else:
+                slot.sync_s = self._sync_s
+                slot.sync_index = self._sync_index
 
         return receive
 
@@ -484,10 +518,17 @@ class CanopenRobot:
             self._bus_off_reported = False
         return True
 
+    def _drain(self) -> None:
+        """Take the frames received so far on this thread (a bus the driver opened only)."""
+        if self._reader is not None:
+            self._reader.drain()
+
     def _exchange(self) -> None:
         """SYNC, then the queued RPDOs (they take effect at the following SYNC)."""
+        self._previous_sync_s = self._sync_s
         self._sync_index += 1
         self._sync_s = self._now()
+        self._sync_wall_s = time.time()
         self.syncs_sent += 1
         self._send(0x080, b"")
         for number, drive in enumerate(self.config.drives):
@@ -504,6 +545,8 @@ class CanopenRobot:
         Raises ``CommTimeout`` while the nodes are being configured, before every TPDO has
         arrived once, and while the bus is off.
         """
+        if not self.ready:
+            self._drain()  # the SDO answers of the start-up go on at the loop's rate
         self._ensure_started()
         previous_sync = self._sync_index
         if not self.bus_off:
@@ -511,6 +554,9 @@ class CanopenRobot:
         elif self._bus_off_by_sends and time.monotonic() >= self._next_probe_s:
             self._next_probe_s = time.monotonic() + BUS_OFF_PROBE_S
             self._exchange()  # a SYNC that goes through ends it
+        # After the SYNC, so that it keeps the loop's beat: what arrived before it answers
+        # the previous one, by its arrival time (``_receiver``).
+        self._drain()
         self._drain_events()
         if self.bus_off:
             if not self._bus_off_reported:
@@ -680,6 +726,7 @@ class CanopenRobot:
             previous = self._sync_index
             self._exchange()
             await asyncio.sleep(self.period_s)
+            self._drain()
             self._drain_events()
             states: list[PowerState | None] = []
             for number in range(3):
@@ -762,5 +809,8 @@ class CanopenRobot:
                     logger.warning("NMT pre-operational to node %d failed: %s", node.id, exc)
         self.ready = False
         if self._owns_network:
+            if self._reader is not None:
+                self._reader.stop()
+                self._reader = None
             network.disconnect()
             self.network = None

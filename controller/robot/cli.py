@@ -31,9 +31,26 @@ def add_drive_sim_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", choices=("none", "motomed", "cpm"), default="motomed",
                         help="what the patient does once the pedal is on its path")  # fmt: skip
     parser.add_argument("--direction", choices=("ccw", "cw"), default="ccw")
+    parser.add_argument("--task-anywhere", action="store_true",
+                        help="the patient begins as soon as the drives are enabled, wherever the "
+                        "pedal is (default: once it is on the path)")  # fmt: skip
     parser.add_argument("--unhomed", action="store_true",
                         help="start the encoders at arbitrary counts (homing needed)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="seed of the patient and the sensor")
+    parser.add_argument("--patient-seed", type=int,
+                        help="seed of the patient alone (default: --seed)")  # fmt: skip
+    parser.add_argument("--start-mm", metavar="X,Y,Z",
+                        help="put the pedal here at rest before starting (mm; default: the "
+                        "simulator's rest position)")  # fmt: skip
+    parser.add_argument("--no-realtime", action="store_true",
+                        help="normal scheduling (default: SCHED_FIFO one below the control loop, "
+                        "memory locked, where permitted)")  # fmt: skip
+    parser.add_argument("--cpu", type=int, metavar="N",
+                        help="run on CPU N only (as helrr controller --cpu)")  # fmt: skip
+    parser.add_argument("--sync-spin-s", type=float, metavar="S",
+                        help="busy-poll the bus this long before each expected SYNC (s; 0: "
+                        "block; the SYNC period or more: poll always, a whole core; default "
+                        "0.5 ms, controller.robot.sync_receiver)")  # fmt: skip
     parser.add_argument("--ready-file", type=Path, help="written once the nodes are on the bus")
 
 

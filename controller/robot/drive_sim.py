@@ -14,6 +14,11 @@ Run it as its own process (the end-to-end test and development)::
 or in-process (unit tests): ``DriveSimulator(device, network)`` on a ``canopen.Network``
 connected to python-can's ``virtual`` bus, then ``start()`` / ``stop()``.
 
+As its own process it is the real-time peer of the control loop it serves (docs/hardware.md,
+"Timing"): SCHED_FIFO one below the loop, memory locked, the start-up frozen out of the garbage
+collector, and ``controller.robot.sync_receiver.SyncReceiver`` in place of python-can's
+``Notifier``, busy-polling the bus in a window before each expected SYNC.
+
 Behaviour per drive (CiA 402-2 and CiA 301 as far as the controller and commissioning use it):
 
 - NMT: boots to PRE-OPERATIONAL (boot-up message, heartbeat from 0x1017); on OPERATIONAL it
@@ -51,6 +56,7 @@ others running on. The patient pedals only while all three are enabled.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import random
 import signal
@@ -66,7 +72,9 @@ from canopen.objectdictionary import ODVariable
 
 from controller.device import DeviceConfig, DeviceError, load_device
 from controller.fpvc import Direction
+from controller.realtime import prepare_realtime
 from controller.robot.base import RobotFlags, RobotState
+from controller.robot.can_udp import open_udp_multicast
 from controller.robot.canopen_config import DriveConfig
 from controller.robot.canopen_od import pdo_maps, read_pdos, sdo_entry
 from controller.robot.cia402 import (
@@ -82,6 +90,7 @@ from controller.robot.cia402 import (
 from controller.robot.cli import add_drive_sim_arguments
 from controller.robot.patient import VirtualPatient
 from controller.robot.sim import SimConfig, SimRobot
+from controller.robot.sync_receiver import DEFAULT_SYNC_SPIN_S, SyncReceiver
 from controller.trajectory import DEFAULT_CIRCLE, DEFAULT_LINE, Trajectory, TrajectoryError
 
 __all__ = ["DriveSimulator", "SimDrive", "build_parser", "main", "open_bus", "run_from_args"]
@@ -94,6 +103,9 @@ DEFAULT_TICK_S: Final = 0.005
 HOME_WINDOW_MM: Final = 0.01
 """A homing run toward a stroke end finds its "switch" at the end stop (within the encoder's
 resolution), where the actuator stands still, mm."""
+SIM_PRIORITY: Final = 49
+"""SCHED_FIFO priority of ``helrr robot drive-sim``: one below the control loop's (50,
+``controller.realtime.prepare_realtime``), as a drive's firmware never waits for the PC."""
 ON_PATH_MM: Final = 5.0
 """The virtual patient starts pedalling once the pedal is this close to its path, mm."""
 
@@ -217,6 +229,9 @@ class DriveSimulator:
         task: what the patient does once the drives run and the pedal is on the path:
             "none", "motomed" (the default circle) or "cpm" (the default line).
         direction: the MOTomed direction.
+        task_anywhere: the patient begins the task as soon as every drive is enabled, wherever
+            the pedal is (the trajectory experiment's convergence from its start); False: once
+            the pedal is on the path.
     """
 
     def __init__(
@@ -231,6 +246,7 @@ class DriveSimulator:
         homed: bool = True,
         task: str = "none",
         direction: Direction = "ccw",
+        task_anywhere: bool = False,
     ) -> None:
         if device.canopen is None:
             raise DeviceError(f"device {device.name!r} has no [canopen] section")
@@ -247,6 +263,7 @@ class DriveSimulator:
         )
         self._task_mode = "motomed" if task == "motomed" else "cpm"
         self._direction: Direction = direction
+        self._task_anywhere = task_anywhere
         self._lock = threading.RLock()
         self._state: RobotState = _now(self.robot.read())
         self._robot_mode = "off"
@@ -283,6 +300,11 @@ class DriveSimulator:
         for node in self._nodes():
             node.nmt.send_command(0x81)  # reset: boot-up message
             node.nmt.send_command(0x80)  # to PRE-OPERATIONAL, heartbeat from 0x1017
+
+    @property
+    def sync_period_s(self) -> float | None:
+        """The SYNC period the controller wrote to 0x1006, s (None before it did)."""
+        return self._sync_period_s
 
     def _add_node(self, node: canopen.LocalNode) -> None:
         sdo_entry(node, 0x1018, 4).raw = SERIAL_BASE + int(node.id or 0)
@@ -698,14 +720,15 @@ class DriveSimulator:
                 on_path = abs(self.task.signed_error(self.robot.pedal_mm)) <= ON_PATH_MM
             except TrajectoryError:  # the circle's centre: on its axis, far from the path
                 on_path = False
-            if on_path:
+            if on_path or self._task_anywhere:
                 patient.start_task(self.task, self._task_mode, self._direction)  # type: ignore[arg-type]
 
 
 def open_bus(interface: str, channel: str, bitrate: int, **options: Any) -> can.BusABC:
-    """A python-can bus; ``udp_multicast`` takes no bit rate (it has none)."""
+    """A python-can bus; ``udp_multicast`` takes no bit rate (it has none) and is the one
+    that drops its own frames (``controller.robot.can_udp``)."""
     if interface == "udp_multicast":
-        return can.Bus(interface=interface, channel=channel, **options)
+        return open_udp_multicast(channel, **options)
     return can.Bus(interface=interface, channel=channel, bitrate=bitrate, **options)
 
 
@@ -722,31 +745,64 @@ def run_from_args(args: argparse.Namespace) -> int:
     if device.canopen is None:
         raise ValueError(f"--device: {args.device} has no [canopen] section")
     config = device.canopen
+    spin_s = DEFAULT_SYNC_SPIN_S if args.sync_spin_s is None else args.sync_spin_s
+    if not spin_s >= 0.0:
+        raise ValueError(f"--sync-spin-s must be >= 0 s, got {spin_s}")
+    start_mm = _parse_start(args.start_mm)
     options: dict[str, Any] = dict(config.bus_options)
     if args.port is not None:
         options["port"] = args.port
+    # The real-time set-up comes first: every thread started after it (the receiver, the
+    # physics, the heartbeat producers) inherits SCHED_FIFO, one step below the control loop.
+    report = prepare_realtime(fifo=not args.no_realtime, lock=not args.no_realtime,
+                              cpu=args.cpu, priority=SIM_PRIORITY)  # fmt: skip
     bus = open_bus(args.interface or config.interface, args.channel or config.channel,
                    config.bitrate, **options)  # fmt: skip
+    # No network.connect(): the SyncReceiver below takes the Notifier's place.
     network = canopen.Network(bus)
-    network.connect()
+    patient_seed = args.seed if args.patient_seed is None else args.patient_seed
     simulator = DriveSimulator(
-        device, network, patient=VirtualPatient(seed=args.seed), seed=args.seed,
+        device, network, patient=VirtualPatient(seed=patient_seed), seed=args.seed,
         homed=not args.unhomed, task=args.task, direction=args.direction,
+        task_anywhere=args.task_anywhere,
     )  # fmt: skip
+    if start_mm is not None:
+        simulator.robot.place(start_mm)
+    receiver = SyncReceiver(bus, network, lambda: simulator.sync_period_s,
+                            spin_s=spin_s)  # fmt: skip
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
+    gc.collect()
+    gc.freeze()  # the start-up's objects are never scanned again: young collections stay short
+    receiver.start()
     simulator.start()
-    logger.info("drive simulator: nodes %s on %s %s", config.node_ids, bus.channel_info, args.task)
+    logger.info("drive simulator: nodes %s on %s %s; real-time %s; SYNC spin %.2f ms",
+                config.node_ids, bus.channel_info, args.task, report,
+                spin_s * 1e3)  # fmt: skip
     if args.ready_file is not None:
         args.ready_file.write_text("ready\n", encoding="utf-8")
     try:
         while not stop.wait(0.2):
             pass
     finally:
+        receiver.stop()
         simulator.stop()
+        logger.info("drive simulator: %d SYNCs, %d skipped (late in this process's queue); "
+                    "%.1f s spent polling for SYNC", simulator.syncs, simulator.skipped_syncs,
+                    receiver.spun_s)  # fmt: skip
         network.disconnect()
     return 0
+
+
+def _parse_start(text: str | None) -> tuple[float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        x, y, z = (float(part) for part in text.split(","))
+    except ValueError:
+        raise ValueError(f"--start-mm must be three numbers X,Y,Z in mm, got {text!r}") from None
+    return (x, y, z)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -58,9 +58,16 @@ RELAXED: dict[str, float] = {
     "runaway_s": 0.5,
     "stall_s": 0.5,
 }
-TIMING: dict[str, float] = {} if STRICT else RELAXED
-TIMING_ARGS: tuple[str, ...] = () if STRICT else (
-    "--stale-periods", "50", "--max-missed-deadlines", "1000")  # fmt: skip
+WIDEN = not STRICT and os.environ.get("HELRR_CANOPEN_E2E_WIDEN") != "0"
+TIMING: dict[str, float] = RELAXED if WIDEN else {}
+TIMING_ARGS: tuple[str, ...] = (
+    "--stale-periods", "50", "--max-missed-deadlines", "1000") if WIDEN else ()  # fmt: skip
+# The two real-time processes on CPUs of their own where there are two (a robot PC's layout:
+# docs/hardware.md, "Timing"); the backend and everything else keep every CPU.
+TWO_CPUS = len(os.sched_getaffinity(0)) >= 2
+LOOP_CPU: tuple[str, ...] = ("--cpu", "0") if STRICT and TWO_CPUS else ()
+SIM_CPU: tuple[str, ...] = ("--cpu", "1") if STRICT and TWO_CPUS else ()
+SIM_ARGS: tuple[str, ...] = (*SIM_CPU, *os.environ.get("HELRR_CANOPEN_E2E_SIM_ARGS", "").split())
 
 
 def canopen_device_file(directory: Path) -> Path:
@@ -70,7 +77,7 @@ def canopen_device_file(directory: Path) -> Path:
     text = (DEVICES_DIR / "helrr-canopen.toml").read_text(encoding="utf-8")
     text = text.replace('interface = "socketcan"', 'interface = "udp_multicast"', 1)
     text = text.replace('channel = "can0"', f'channel = "{group}"', 1)
-    if not STRICT:
+    if WIDEN:
         text = text.replace("heartbeat_misses = 3 ", "heartbeat_misses = 25 ", 1)
         text = text.replace("sync_loss_periods = 25 ", "sync_loss_periods = 250 ", 1)
     text += f"\n[canopen.bus]\nport = {port}\nfd = false\n"
@@ -78,7 +85,7 @@ def canopen_device_file(directory: Path) -> Path:
     path.write_text(text, encoding="utf-8")
     device = load_device(path)
     assert device.canopen is not None and device.canopen.interface == "udp_multicast"
-    assert STRICT or (device.canopen.heartbeat_misses, device.canopen.sync_loss_periods) == (
+    assert not WIDEN or (device.canopen.heartbeat_misses, device.canopen.sync_loss_periods) == (
         25,
         250,
     )
@@ -95,7 +102,7 @@ class DriveSimProcess:
         log = self.log_path.open("ab")
         self.process = subprocess.Popen(
             [HELRR, "robot", "drive-sim", "--device", str(device), "--task", "motomed",
-             "--ready-file", str(self.ready_file)],
+             "--ready-file", str(self.ready_file), *SIM_ARGS],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,
             preexec_fn=die_with_parent,  # noqa: PLW1509 - one prctl call before exec
@@ -125,7 +132,7 @@ def test_a_default_session_runs_on_the_simulated_canopen_bus(tmp_path: Path) -> 
         controller = ControllerProcess(
             tmp_path / "controller", backend, device=device,
             # Commissioning is tested on its own (tests/controller/test_commission.py).
-            extra=("--period", str(PERIOD_S), *TIMING_ARGS, "--uncalibrated"),
+            extra=("--period", str(PERIOD_S), *TIMING_ARGS, *LOOP_CPU, "--uncalibrated"),
         )  # fmt: skip
         controller.start()
         api = Api(backend)
