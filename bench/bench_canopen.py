@@ -79,18 +79,26 @@ def frame_bits(data_bytes: int) -> tuple[int, int]:
 
 
 def sniff(channel: str, port: int, out: Path) -> None:
-    """The frame counter's process: every frame on the bus by payload length, written to
-    ``out`` as JSON (with the seconds counted) at SIGTERM."""
+    """The frame counter's process: every frame on the bus by payload length from SIGUSR1 to
+    SIGTERM, written to ``out`` as JSON with the seconds counted; ``out`` + ".ready" once it
+    listens."""
     bus = can.Bus(interface="udp_multicast", channel=channel, port=port, fd=False)
     by_length: Counter[int] = Counter()
     stop = False
+    started = math.nan
+
+    def begin(*_: object) -> None:
+        nonlocal started
+        by_length.clear()
+        started = time.monotonic()
 
     def finish(*_: object) -> None:
         nonlocal stop
         stop = True
 
+    signal.signal(signal.SIGUSR1, begin)
     signal.signal(signal.SIGTERM, finish)
-    started = time.monotonic()
+    out.with_name(out.name + ".ready").write_text("ready\n", encoding="utf-8")
     while not stop:
         msg = bus.recv(0.1)
         if msg is not None and not msg.is_error_frame:
@@ -200,8 +208,13 @@ async def run_canopen_case(
          *shlex.split(options.sim_args)],
         directory / f"{case.name}.drive_sim.log",
     )  # fmt: skip
+    counts = directory / f"{case.name}.frames.json"
+    # Started before the loop: a fork of the loop's locked, real-time process stalls it.
+    sniffer = Process([sys.executable, __file__, "--sniff", group, str(port), str(counts)],
+                      directory / f"{case.name}.sniffer.log")  # fmt: skip
     deadline_s = time.monotonic() + 30.0
-    while not ready.exists():
+    sniffer_ready = counts.with_name(counts.name + ".ready")
+    while not (ready.exists() and sniffer_ready.exists()):
         if simulator.process.poll() is not None or time.monotonic() > deadline_s:
             raise RuntimeError(f"drive-sim did not start: {simulator.log.read_text()[-2000:]}")
         await asyncio.sleep(0.05)
@@ -218,8 +231,6 @@ async def run_canopen_case(
         trajectory=TrajectorySpec(kind=trajectory.kind), direction=case.direction,
         params=config.params, duration_s=config.duration_s, period_s=PERIOD_S, safety=relaxed,
     )  # fmt: skip
-    counts = directory / f"{case.name}.frames.json"
-    sniffer: Process | None = None
     tick_gc = TickGc()
     clock.between_ticks = tick_gc
     try:
@@ -231,8 +242,7 @@ async def run_canopen_case(
             loop.reset(by="bench")
         if loop.state is not State.READY:
             raise RuntimeError(f"case {case.name}: the CANopen robot did not become ready")
-        sniffer = Process([sys.executable, __file__, "--sniff", group, str(port), str(counts)],
-                          directory / f"{case.name}.sniffer.log")  # fmt: skip
+        sniffer.process.send_signal(signal.SIGUSR1)
         tick_gc.start()  # as the controller's real-time mode does: collections between ticks
         robot.recording = True
         started = time.monotonic()
@@ -248,8 +258,7 @@ async def run_canopen_case(
         robot.recording = False
     finally:
         tick_gc.stop()
-        if sniffer is not None:
-            sniffer.stop()
+        sniffer.stop()
         await canopen_robot.close()
         simulator.stop()
     frames = json.loads(counts.read_text(encoding="utf-8"))

@@ -188,13 +188,16 @@ class StampedRobot:
         self.robot.emergency_halt()
 
 
-async def run_session_bench(port: int, period_s: float, duration_s: float, realtime: bool) -> None:
+async def run_session_bench(
+    port: int, period_s: float, duration_s: float, realtime: bool, cpu: int | None = None
+) -> None:
     """A MOTomed session of ``duration_s`` through the driver at ``period_s`` with the default
-    safety thresholds, on the controller's clock and real-time set-up."""
+    safety thresholds, on the controller's clock and real-time set-up (on CPU ``cpu`` only,
+    if given)."""
     device = load_default_device()
     tick_gc = TickGc() if realtime else None
     clock = RealClock(between_ticks=tick_gc)
-    report = prepare_realtime(fifo=realtime, lock=realtime, tick_gc=tick_gc)
+    report = prepare_realtime(fifo=realtime, lock=realtime, cpu=cpu, tick_gc=tick_gc)
     print(f"real-time set-up: {report}")
     driver = ModbusRobot(device, "127.0.0.1", port, timeout_s=0.02, now=clock.now)
     robot = StampedRobot(driver, clock.now)
@@ -243,14 +246,25 @@ def main() -> None:
     parser.add_argument("--port", type=int, help="an already running device (default: start one)")
     parser.add_argument("--session", type=float, metavar="S", help="run an S-second session")
     parser.add_argument("--no-realtime", action="store_true", help="session: no real-time set-up")
+    parser.add_argument(
+        "--pin",
+        action="store_true",
+        help="session: the loop on CPU 0 and the device simulator (SCHED_FIFO one below the "
+        "loop, as by default) on CPU 1",
+    )
     args = parser.parse_args()
     if args.session is not None:
+        pin = args.pin and len(os.sched_getaffinity(0)) >= 2
+        realtime = not args.no_realtime
+        sim_args = ["--task", "motomed", *(["--cpu", "1"] if pin else [])]
+        if not realtime:
+            sim_args.append("--no-realtime")
         with tempfile.TemporaryDirectory() as directory:
-            process, port = start_simulator(Path(directory), "--task", "motomed")
+            process, port = start_simulator(Path(directory), *sim_args)
             try:
                 asyncio.run(
                     run_session_bench(
-                        port, args.period_ms / 1e3, args.session, not args.no_realtime
+                        port, args.period_ms / 1e3, args.session, realtime, 0 if pin else None
                     )
                 )
             finally:

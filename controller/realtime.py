@@ -43,6 +43,11 @@ DEFAULT_GC_FORCE_FACTOR: Final = 50
 """Bound on a loop that never has slack: once this many times the young generation's
 threshold of allocations waits, ``TickGc`` collects the young generation regardless."""
 
+SIMULATOR_PRIORITY: Final = 49
+"""SCHED_FIFO priority of the device and drive simulators (``helrr robot drive-sim``,
+``python -m controller.robot.device_sim``): one below the control loop's (50, the default of
+``prepare_realtime``), as a drive's firmware never waits for the PC, and never above it."""
+
 _warned: set[str] = set()
 
 
@@ -225,6 +230,7 @@ def prepare_realtime(
 __all__ = [
     "DEFAULT_GC_FORCE_FACTOR",
     "DEFAULT_GC_MIN_SLACK_S",
+    "SIMULATOR_PRIORITY",
     "GcStats",
     "RealtimeReport",
     "TickGc",

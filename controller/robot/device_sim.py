@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -49,6 +50,7 @@ from controller.approach import start_point
 from controller.device import DEFAULT_DEVICE_PATH, DeviceConfig, load_device
 from controller.fpvc import Direction
 from controller.kinematics import Vec3
+from controller.realtime import SIMULATOR_PRIORITY, prepare_realtime
 from controller.robot.base import DriveFault, RobotFlags, RobotState
 from controller.robot.factory import sim_config_from_options
 from controller.robot.patient import VirtualPatient
@@ -593,6 +595,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="initial value of the device's µs counter (to test its wrap)",
     )
     parser.add_argument("--port-file", type=Path, help="write the bound port here once serving")
+    parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="normal scheduling (default: SCHED_FIFO one below the control loop, memory "
+        "locked, where permitted: the drive controller it plays answers in time)",
+    )
+    parser.add_argument("--cpu", type=int, metavar="N", help="run on CPU N only")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     return parser
 
@@ -620,6 +629,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except (ValueError, DriverError) as exc:
         parser.exit(2, f"{parser.prog}: error: {' '.join(str(exc).split())}\n")
+
+    try:
+        # As helrr robot drive-sim (docs/hardware.md, "Timing"): the peer of a real-time loop.
+        prepare_realtime(fifo=not args.no_realtime, lock=not args.no_realtime, cpu=args.cpu,
+                         priority=SIMULATOR_PRIORITY)  # fmt: skip
+    except ValueError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    gc.collect()
+    gc.freeze()  # the start-up's objects are never scanned again: young collections stay short
 
     async def run() -> None:
         stop = asyncio.Event()

@@ -72,7 +72,7 @@ from canopen.objectdictionary import ODVariable
 
 from controller.device import DeviceConfig, DeviceError, load_device
 from controller.fpvc import Direction
-from controller.realtime import prepare_realtime
+from controller.realtime import SIMULATOR_PRIORITY, prepare_realtime
 from controller.robot.base import RobotFlags, RobotState
 from controller.robot.can_udp import open_udp_multicast
 from controller.robot.canopen_config import DriveConfig
@@ -103,9 +103,6 @@ DEFAULT_TICK_S: Final = 0.005
 HOME_WINDOW_MM: Final = 0.01
 """A homing run toward a stroke end finds its "switch" at the end stop (within the encoder's
 resolution), where the actuator stands still, mm."""
-SIM_PRIORITY: Final = 49
-"""SCHED_FIFO priority of ``helrr robot drive-sim``: one below the control loop's (50,
-``controller.realtime.prepare_realtime``), as a drive's firmware never waits for the PC."""
 ON_PATH_MM: Final = 5.0
 """The virtual patient starts pedalling once the pedal is this close to its path, mm."""
 
@@ -755,7 +752,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     # The real-time set-up comes first: every thread started after it (the receiver, the
     # physics, the heartbeat producers) inherits SCHED_FIFO, one step below the control loop.
     report = prepare_realtime(fifo=not args.no_realtime, lock=not args.no_realtime,
-                              cpu=args.cpu, priority=SIM_PRIORITY)  # fmt: skip
+                              cpu=args.cpu, priority=SIMULATOR_PRIORITY)  # fmt: skip
     bus = open_bus(args.interface or config.interface, args.channel or config.channel,
                    config.bitrate, **options)  # fmt: skip
     # No network.connect(): the SyncReceiver below takes the Notifier's place.

@@ -8,19 +8,20 @@ SDO, NMT, heartbeat and EMCY traffic really crosses processes. Each run takes a 
 of its own so that parallel runs do not share a bus. Driving hardware is a change of the
 device file's ``[canopen]`` bus keys (socketcan, can0), not of code.
 
-Timing: ``HELRR_CANOPEN_E2E_STRICT=1`` runs the session at 500 Hz with the shipped device
-file's bus settings and every default safety threshold, as on a quiet machine. By default the
-run uses the period of the other end-to-end tests (10 ms, ``tests/e2e/processes.PERIOD_S``) and
-widens the timing thresholds, as the Modbus end-to-end test does
-(``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5, and with readings
-that old the motion checks' ``runaway_s`` and ``stall_s`` 0.5; on the bus a
-heartbeat budget of 25 × 20 ms and an RPDO timeout of 250 periods): on this 2-core machine
-shared by several engineers' test runs (load average 8–14 when this was written) a process is
-held back for tens of milliseconds often enough to trip the default 4 ms staleness bound and
-the 60 ms heartbeat budget. The test asserts the exchange's semantics, not the machine's
-latency, which ``bench/bench_canopen.py`` measures. At 500 Hz on this machine the session ran
-through configuration, enabling, arming, the approach and into the active phase, and then
-faulted on a 100 ms stall of a process (stale position).
+Timing: by default the session runs at the period of the other end-to-end tests (10 ms,
+``tests/e2e/processes.PERIOD_S``) with every default safety threshold and the shipped device
+file's bus budgets (heartbeat 3 × 20 ms, RPDO timeout 25 periods): with the drive simulator as
+the loop's real-time peer and the loop taking its own frames (docs/hardware.md, "Timing") it
+passed 3 of 3 runs at load average 5–10 on the shared 2-core machine.
+``HELRR_CANOPEN_E2E_STRICT=1`` runs it at 500 Hz (the loop pinned to CPU 0, the simulator to
+CPU 1), as on a quiet machine: on the loaded machine it faults on stale samples (2–4 missed
+SYNCs) before arming — python-can's udp_multicast costs ~60 µs of Python per frame, a third of
+the period in each process. ``HELRR_CANOPEN_E2E_WIDEN=1`` widens the timing thresholds
+(``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s``, ``runaway_s`` and
+``stall_s`` 0.5; heartbeat 25 × 20 ms, RPDO timeout 250 periods) for a machine that holds the
+processes back for tens of milliseconds; ``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to
+``helrr robot drive-sim``. The test asserts the exchange's semantics; ``bench/bench_canopen.py``
+measures the latencies.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ RELAXED: dict[str, float] = {
     "runaway_s": 0.5,
     "stall_s": 0.5,
 }
-WIDEN = not STRICT and os.environ.get("HELRR_CANOPEN_E2E_WIDEN") != "0"
+WIDEN = not STRICT and os.environ.get("HELRR_CANOPEN_E2E_WIDEN") == "1"
 TIMING: dict[str, float] = RELAXED if WIDEN else {}
 TIMING_ARGS: tuple[str, ...] = (
     "--stale-periods", "50", "--max-missed-deadlines", "1000") if WIDEN else ()  # fmt: skip

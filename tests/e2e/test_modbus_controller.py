@@ -3,10 +3,18 @@ process serving the register map from SimRobot and its virtual patient), run fro
 
 Driving a physical robot is a change of the device file, not of code: the device file here is
 the shipped ``helrr-modbus.toml`` with only the address pointed at the simulator.
+
+Timing: by default the session runs at the e2e suite's 10 ms with widened timing thresholds
+(``--max-missed-deadlines 200 --stale-periods 10``, a 50 ms request timeout).
+``HELRR_MODBUS_E2E_STRICT=1`` runs it at 500 Hz with every default safety threshold and the
+device file's own request timeout, the loop pinned to CPU 0 and the device simulator (SCHED_FIFO
+one below the loop) to CPU 1, and asserts no safety event at all; ``bench/bench_modbus.py
+--session 20 --pin`` is the same set-up without the backend.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from pathlib import Path
@@ -16,7 +24,6 @@ import pytest
 from controller.device import DEVICES_DIR, load_device
 from tests.e2e.processes import (
     FEATURES,
-    PERIOD_S,
     Api,
     BackendProcess,
     ControllerProcess,
@@ -24,8 +31,18 @@ from tests.e2e.processes import (
     check_stored_whole,
     recompute_summary,
 )
+from tests.e2e.processes import PERIOD_S as E2E_PERIOD_S
 
 pytestmark = pytest.mark.slow
+
+STRICT = os.environ.get("HELRR_MODBUS_E2E_STRICT") == "1"
+PERIOD_S = 0.002 if STRICT else E2E_PERIOD_S
+PIN = STRICT and len(os.sched_getaffinity(0)) >= 2
+TIMING: dict[str, float] = {} if STRICT else {"max_missed_deadlines": 200, "stale_periods": 10.0}
+TIMING_ARGS: tuple[str, ...] = (
+    ("--period", str(PERIOD_S), *(("--cpu", "0") if PIN else ())) if STRICT
+    else ("--max-missed-deadlines", "200", "--stale-periods", "10")
+)  # fmt: skip
 
 
 def modbus_device_file(directory: Path, port: int) -> Path:
@@ -35,7 +52,8 @@ def modbus_device_file(directory: Path, port: int) -> Path:
     text = (DEVICES_DIR / "helrr-modbus.toml").read_text(encoding="utf-8")
     text = re.sub(r'(?m)^host = "[^"]*"', 'host = "127.0.0.1"', text)
     text = re.sub(r"(?m)^port = \d+", f"port = {port}", text)
-    text = re.sub(r"(?m)^timeout_s = [0-9.]+", "timeout_s = 0.05", text)
+    if not STRICT:
+        text = re.sub(r"(?m)^timeout_s = [0-9.]+", "timeout_s = 0.05", text)
     path = directory / "helrr-modbus-sim.toml"
     path.write_text(text, encoding="utf-8")
     device = load_device(path)
@@ -45,6 +63,8 @@ def modbus_device_file(directory: Path, port: int) -> Path:
 
 def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: Path) -> None:
     device_sim = DeviceSimProcess(tmp_path / "device_sim", task="motomed")
+    if PIN:  # the simulator's one thread; it runs SCHED_FIFO 49 by default
+        os.sched_setaffinity(device_sim.process.pid, {1})
     backend = BackendProcess(tmp_path / "backend", f"sqlite:///{tmp_path / 'helrr.db'}")
     controller: ControllerProcess | None = None
     api: Api | None = None
@@ -55,7 +75,7 @@ def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: 
         controller = ControllerProcess(
             tmp_path / "controller", backend, device=modbus_device_file(tmp_path, device_sim.port),
             # Commissioning is tested on its own (tests/controller/test_commission.py).
-            extra=("--max-missed-deadlines", "200", "--stale-periods", "10", "--uncalibrated"),
+            extra=(*TIMING_ARGS, "--uncalibrated"),
         )  # fmt: skip
         controller.start()
         api = Api(backend)
@@ -66,8 +86,7 @@ def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: 
         # the session begins, it pushes with its whole strength (~150 N): above the default
         # spasm threshold, so this session sets a higher one (still below the 250 N cap).
         session_id = api.plan_session(
-            "E2E-MB1",
-            safety={"max_missed_deadlines": 200, "stale_periods": 10.0, "spasm_threshold_n": 200.0},
+            "E2E-MB1", period_s=PERIOD_S, safety={**TIMING, "spasm_threshold_n": 200.0}
         )
         assert api.command(session_id, "start")["robot_state"] == "running"
         time.sleep(3.0)
@@ -82,6 +101,9 @@ def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: 
         assert report["n_samples"] * PERIOD_S >= 2.5
         assert report["distance_mm"] > 20.0  # the device's patient moved the pedal, we followed
         assert summary["status"] == "completed"
+        if STRICT:
+            events = api.call("GET", f"/sessions/{session_id}/safety-events")
+            assert events["count"] == 0, events
     except BaseException:
         if controller is not None:
             print(controller.log()[-6000:])
