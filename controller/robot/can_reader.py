@@ -101,8 +101,11 @@ class BusReader:
         with self._lock:
             try:
                 while (msg := self.bus.recv(0.0)) is not None:
-                    self._deliver(msg)
                     count += 1
+                    try:
+                        self._deliver(msg)
+                    except Exception:  # a receiver's bug must not reach the loop's tick
+                        logger.exception("CAN frame 0x%X not handled", msg.arbitration_id)
             except (can.CanError, OSError) as exc:
                 self._on_error(exc)
         return count

@@ -5,6 +5,7 @@ attribution to the SYNC it answered by its arrival time."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import random
 import threading
 import time
@@ -110,6 +111,25 @@ def test_bus_reader_delivers_on_the_draining_thread_and_in_the_background_when_i
         reader.stop()
 
 
+def test_a_receiver_that_raises_does_not_reach_the_draining_thread(
+    buses: tuple[EchoFreeUdpMulticastBus, EchoFreeUdpMulticastBus, can.BusABC],
+) -> None:
+    first, second, _ = buses
+    delivered: list[int] = []
+
+    def deliver(msg: can.Message) -> None:
+        if msg.arbitration_id == 0x181:
+            raise RuntimeError("a receiver's bug")
+        delivered.append(msg.arbitration_id)
+
+    reader = BusReader(first, deliver, lambda exc: pytest.fail(f"receive failed: {exc}"))
+    second.send(_frame(0x181))
+    second.send(_frame(0x182))
+    time.sleep(0.2)
+    assert reader.drain() == 2
+    assert delivered == [0x182]
+
+
 def test_bus_reader_refuses_a_bus_without_a_file_descriptor() -> None:
     bus = can.Bus(interface="virtual", channel=f"reader-{random.random()}")
     try:
@@ -164,12 +184,10 @@ def test_the_driver_and_the_drive_simulator_over_udp_multicast() -> None:
     receiver = SyncReceiver(sim_bus, sim_network, lambda: simulator.sync_period_s)
     receiver.start()
     simulator.start()
-    config = DEVICE.canopen
-    assert config is not None
-    options = {"channel": group, "interface": "udp_multicast", "bus_options": {"port": port,
-               "fd": False}}  # fmt: skip
-    device = DEVICE.__class__(**{**DEVICE.__dict__, "canopen": config.__class__(
-        **{**config.__dict__, **options})})  # fmt: skip
+    assert DEVICE.canopen is not None
+    bus = dataclasses.replace(DEVICE.canopen, interface="udp_multicast", channel=group,
+                              bus_options={"port": port, "fd": False})  # fmt: skip
+    device = dataclasses.replace(DEVICE, canopen=bus)
     robot = CanopenRobot(device, time.monotonic, period_s=0.002)
 
     async def run() -> None:
