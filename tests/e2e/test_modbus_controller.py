@@ -94,6 +94,8 @@ def test_the_controller_runs_a_session_on_the_modbus_device_simulator(tmp_path: 
         summary = api.summary(session_id)
         report, columns = check_stored_whole(api, session_id)
         recomputed = recompute_summary(columns)
+        # recompute_summary counts time in the suite's period; this run's is PERIOD_S.
+        recomputed["mean_speed_mm_s"] *= E2E_PERIOD_S / PERIOD_S
         for name in (*FEATURES, "distance_mm", "rms_error_mm", "mean_speed_mm_s"):
             assert report[name] == pytest.approx(recomputed[name], rel=1e-9), name
         assert (report["zc"], report["cycles"]) == (recomputed["zc"], recomputed["cycles"])
