@@ -15,12 +15,13 @@ a heartbeat budget of 25 × 20 ms and an RPDO timeout of 250 periods), for a sha
 holds processes back for tens of milliseconds. ``HELRR_CANOPEN_E2E_WIDEN=0`` runs the same
 10 ms session with every default threshold and the device file's own bus budgets: with the
 drive simulator as the loop's real-time peer and the loop taking its own frames
-(docs/hardware.md, "Timing") it passed 3 of 4 runs on the shared 2-core machine (load average
-5–10; the fourth, at 11.8, latched a stale fault of 27 ms before arming), so it is not yet the
+(docs/hardware.md, "Timing") it passed 4 of 5 runs on the shared 2-core machine (load average
+3–10; the fifth, at 11.8, latched a stale fault of 27 ms before arming), so it is not yet the
 default. ``HELRR_CANOPEN_E2E_STRICT=1`` runs it at 500 Hz with the default thresholds (the loop
 pinned to CPU 0, the simulator to CPU 1), as on a quiet machine: on the loaded machine it
 faults on stale samples (2–4 missed SYNCs) before arming — python-can's udp_multicast costs
-~60 µs of Python per frame, a third of the period in each process.
+~60 µs of Python per frame, a third of the period in each process, and its socket calls stall
+~6 ms every 100 ms here.
 ``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to ``helrr robot drive-sim``. The test asserts
 the exchange's semantics; ``bench/bench_canopen.py`` measures the latencies.
 """
