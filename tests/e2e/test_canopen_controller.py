@@ -8,19 +8,22 @@ SDO, NMT, heartbeat and EMCY traffic really crosses processes. Each run takes a 
 of its own so that parallel runs do not share a bus. Driving hardware is a change of the
 device file's ``[canopen]`` bus keys (socketcan, can0), not of code.
 
-Timing: ``HELRR_CANOPEN_E2E_STRICT=1`` runs the session at 500 Hz with the shipped device
-file's bus settings and every default safety threshold, as on a quiet machine. By default the
-run uses the period of the other end-to-end tests (10 ms, ``tests/e2e/processes.PERIOD_S``) and
-widens the timing thresholds, as the Modbus end-to-end test does
-(``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5, and with readings
-that old the motion checks' ``runaway_s`` and ``stall_s`` 0.5; on the bus a
-heartbeat budget of 25 × 20 ms and an RPDO timeout of 250 periods): on this 2-core machine
-shared by several engineers' test runs (load average 8–14 when this was written) a process is
-held back for tens of milliseconds often enough to trip the default 4 ms staleness bound and
-the 60 ms heartbeat budget. The test asserts the exchange's semantics, not the machine's
-latency, which ``bench/bench_canopen.py`` measures. At 500 Hz on this machine the session ran
-through configuration, enabling, arming, the approach and into the active phase, and then
-faulted on a 100 ms stall of a process (stale position).
+Timing: by default the session runs at the period of the other end-to-end tests (10 ms,
+``tests/e2e/processes.PERIOD_S``) with the timing thresholds widened (``stale_periods`` 50,
+``max_missed_deadlines`` 1000, ``frozen_force_s``, ``runaway_s`` and ``stall_s`` 0.5; on the bus
+a heartbeat budget of 25 × 20 ms and an RPDO timeout of 250 periods), for a shared machine that
+holds processes back for tens of milliseconds. ``HELRR_CANOPEN_E2E_WIDEN=0`` runs the same
+10 ms session with every default threshold and the device file's own bus budgets: with the
+drive simulator as the loop's real-time peer and the loop taking its own frames
+(docs/hardware.md, "Timing") it passed 4 of 5 runs on the shared 2-core machine (load average
+3–10; the fifth, at 11.8, latched a stale fault of 27 ms before arming), so it is not yet the
+default. ``HELRR_CANOPEN_E2E_STRICT=1`` runs it at 500 Hz with the default thresholds (the loop
+pinned to CPU 0, the simulator to CPU 1), as on a quiet machine: on the loaded machine it
+faults on stale samples (2–4 missed SYNCs) before arming — python-can's udp_multicast costs
+~60 µs of Python per frame, a third of the period in each process, and its socket calls stall
+~6 ms every 100 ms here.
+``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to ``helrr robot drive-sim``. The test asserts
+the exchange's semantics; ``bench/bench_canopen.py`` measures the latencies.
 """
 
 from __future__ import annotations
@@ -58,9 +61,16 @@ RELAXED: dict[str, float] = {
     "runaway_s": 0.5,
     "stall_s": 0.5,
 }
-TIMING: dict[str, float] = {} if STRICT else RELAXED
-TIMING_ARGS: tuple[str, ...] = () if STRICT else (
-    "--stale-periods", "50", "--max-missed-deadlines", "1000")  # fmt: skip
+WIDEN = not STRICT and os.environ.get("HELRR_CANOPEN_E2E_WIDEN") != "0"
+TIMING: dict[str, float] = RELAXED if WIDEN else {}
+TIMING_ARGS: tuple[str, ...] = (
+    "--stale-periods", "50", "--max-missed-deadlines", "1000") if WIDEN else ()  # fmt: skip
+# The two real-time processes on CPUs of their own where there are two (a robot PC's layout:
+# docs/hardware.md, "Timing"); the backend and everything else keep every CPU.
+TWO_CPUS = len(os.sched_getaffinity(0)) >= 2
+LOOP_CPU: tuple[str, ...] = ("--cpu", "0") if STRICT and TWO_CPUS else ()
+SIM_CPU: tuple[str, ...] = ("--cpu", "1") if STRICT and TWO_CPUS else ()
+SIM_ARGS: tuple[str, ...] = (*SIM_CPU, *os.environ.get("HELRR_CANOPEN_E2E_SIM_ARGS", "").split())
 
 
 def canopen_device_file(directory: Path) -> Path:
@@ -70,7 +80,7 @@ def canopen_device_file(directory: Path) -> Path:
     text = (DEVICES_DIR / "helrr-canopen.toml").read_text(encoding="utf-8")
     text = text.replace('interface = "socketcan"', 'interface = "udp_multicast"', 1)
     text = text.replace('channel = "can0"', f'channel = "{group}"', 1)
-    if not STRICT:
+    if WIDEN:
         text = text.replace("heartbeat_misses = 3 ", "heartbeat_misses = 25 ", 1)
         text = text.replace("sync_loss_periods = 25 ", "sync_loss_periods = 250 ", 1)
     text += f"\n[canopen.bus]\nport = {port}\nfd = false\n"
@@ -78,7 +88,7 @@ def canopen_device_file(directory: Path) -> Path:
     path.write_text(text, encoding="utf-8")
     device = load_device(path)
     assert device.canopen is not None and device.canopen.interface == "udp_multicast"
-    assert STRICT or (device.canopen.heartbeat_misses, device.canopen.sync_loss_periods) == (
+    assert not WIDEN or (device.canopen.heartbeat_misses, device.canopen.sync_loss_periods) == (
         25,
         250,
     )
@@ -95,7 +105,7 @@ class DriveSimProcess:
         log = self.log_path.open("ab")
         self.process = subprocess.Popen(
             [HELRR, "robot", "drive-sim", "--device", str(device), "--task", "motomed",
-             "--ready-file", str(self.ready_file)],
+             "--ready-file", str(self.ready_file), *SIM_ARGS],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,
             preexec_fn=die_with_parent,  # noqa: PLW1509 - one prctl call before exec
@@ -125,7 +135,7 @@ def test_a_default_session_runs_on_the_simulated_canopen_bus(tmp_path: Path) -> 
         controller = ControllerProcess(
             tmp_path / "controller", backend, device=device,
             # Commissioning is tested on its own (tests/controller/test_commission.py).
-            extra=("--period", str(PERIOD_S), *TIMING_ARGS, "--uncalibrated"),
+            extra=("--period", str(PERIOD_S), *TIMING_ARGS, *LOOP_CPU, "--uncalibrated"),
         )  # fmt: skip
         controller.start()
         api = Api(backend)
