@@ -1,8 +1,9 @@
 """The per-tick pure core and its compiled build (docs/realtime.md).
 
 The modules in ``CORE_MODULES`` (kinematics, trajectory, FPVC, command limiter, leg model,
-supervisor, Kalman filter, the plan stage, the state machine, and for simulations the session
-features, telemetry packing and the simulated robot) are plain, strictly typed Python.
+the robot's reading, supervisor, Kalman filter, the plan stage, the state machine, and for
+simulations the session features, the session's figures, telemetry packing and the simulated
+robot) are plain, strictly typed Python.
 ``scripts/build_core.py`` (run by ``./scripts/setup`` and the Dockerfile) compiles them ahead of
 time with mypyc into extension modules beside their sources
 (``controller/kinematics.cpython-311-….so`` next to ``kinematics.py``); Python's import system
@@ -35,19 +36,22 @@ CORE_MODULES: Final = (
     "controller.fpvc",
     "controller.limiter",
     "controller.leg",
+    "controller.robot.reading",
     "controller.safety",
     "controller.kalman",
     "controller.plan_command",
     "controller.states",
     "controller.features",
+    "controller.session_run",
     "controller.telemetry",
     "controller.robot.sim",
 )
-"""The modules compiled by ``scripts/build_core.py``, in import order: the per-tick pure core,
-the plan stage's glue between them (``plan_command``) and the state machine, then the per-tick
-work of a simulated session that lies outside the loop itself (the session features, telemetry
-packing and the simulated robot's physics; the virtual patient stays interpreted: compiled,
-its profile's checks would see a bool field as a float)."""
+"""The modules compiled by ``scripts/build_core.py``, in import order: the per-tick pure core
+(with the robot's reading, built every tick), the plan stage's glue between them
+(``plan_command``) and the state machine, then the per-tick work of the telemetry stage and of a
+simulated session that lies outside the loop itself (the session features, the session's
+figures in ``SessionRun``, telemetry packing and the simulated robot's physics; the virtual
+patient stays interpreted: compiled, its profile's checks would see a bool field as a float)."""
 
 PURE_ENV: Final = "HELRR_PURE_CORE"
 """Set to ``1`` to import the core's Python sources even where a compiled build exists."""

@@ -337,13 +337,9 @@ def _planned(
         nx, ny, nz, sx, sy, sz, _, _, _, vx, vy, vz, v_t, _ = _compose_parts(
             point, trajectory, located, v_t_mm_s, params
         )
-        return PlannedVelocity(
-            (vx, vy, vz),
-            (sx, sy, sz),
-            math.sqrt(nx * nx + ny * ny + nz * nz),
-            v_t,
-            _jacobian_point(point, vx, vy, vz, params),
-        )
+        v_n = math.sqrt(nx * nx + ny * ny + nz * nz)
+        at = _jacobian_point(point, vx, vy, vz, params)
+        return tuple.__new__(PlannedVelocity, ((vx, vy, vz), (sx, sy, sz), v_n, v_t, at))
     # Without the feed-forward (the default), _compose_parts written out for the hot path:
     # the same sums in the same order.
     px, py, pz = point
@@ -367,9 +363,9 @@ def _planned(
         sx, sy, sz = scale * sx, scale * sy, scale * sz
         vx, vy, vz = scale * vx, scale * vy, scale * vz
         v_t_mm_s *= scale
-    return PlannedVelocity(
-        (vx, vy, vz), (sx, sy, sz), math.sqrt(nx * nx + ny * ny + nz * nz), v_t_mm_s, point
-    )
+    # tuple.__new__, not PlannedVelocity(...): a NamedTuple's own __new__ is interpreted Python.
+    v_n = math.sqrt(nx * nx + ny * ny + nz * nz)
+    return tuple.__new__(PlannedVelocity, ((vx, vy, vz), (sx, sy, sz), v_n, v_t_mm_s, point))
 
 
 def _limit_at_ends(

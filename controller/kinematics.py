@@ -259,7 +259,11 @@ DEFAULT_GEOMETRY: Final = Geometry(
 
 
 class JointAngles(NamedTuple):
-    """Joint angles in radians: α, β of the universal joint at O, γ of the knee joint D."""
+    """Joint angles in radians: α, β of the universal joint at O, γ of the knee joint D.
+
+    The hot path builds it with ``tuple.__new__(JointAngles, (α, β, γ))``: a NamedTuple's own
+    ``__new__`` is interpreted Python, a frame the compiled core would pay for on every tick.
+    """
 
     alpha_rad: float
     beta_rad: float
@@ -315,7 +319,7 @@ def joint_angles(point: Vec3, geometry: Geometry) -> JointAngles:
     cos_phi = min(1.0, max(-1.0, cos_phi))
     alpha = math.atan2(-fy, math.sqrt(rho_sq)) - math.acos(cos_phi)
     beta = math.atan2(fx, fz)
-    return JointAngles(alpha, beta, math.acos(cos_gamma))
+    return tuple.__new__(JointAngles, (alpha, beta, math.acos(cos_gamma)))
 
 
 def pedal_position(angles: JointAngles, geometry: Geometry) -> Vec3:
@@ -477,8 +481,7 @@ def angles_from_lengths(lengths: Vec3, geometry: Geometry) -> JointAngles:
         KinematicsError: a length outside the stroke window, a length no triangle closes with,
             or a γ outside (0, π).
     """
-    alpha, beta, gamma = _angles(lengths, geometry)
-    return JointAngles(alpha, beta, gamma)
+    return tuple.__new__(JointAngles, _angles(lengths, geometry))
 
 
 def forward(lengths: Vec3, geometry: Geometry) -> Vec3:
@@ -525,7 +528,8 @@ def forward_angles(lengths: Vec3, geometry: Geometry) -> tuple[Vec3, JointAngles
     l2 = geometry.l2_mm
     rho = l1 * math.cos(alpha) + l2 * math.cos(alpha + gamma)
     fy = -(l1 * math.sin(alpha) + l2 * math.sin(alpha + gamma))
-    return (rho * math.sin(beta), fy, rho * math.cos(beta)), JointAngles(alpha, beta, gamma)
+    pedal = (rho * math.sin(beta), fy, rho * math.cos(beta))
+    return pedal, tuple.__new__(JointAngles, (alpha, beta, gamma))
 
 
 def inverse(point: Vec3, geometry: Geometry) -> Vec3:

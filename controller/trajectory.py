@@ -44,6 +44,9 @@ class PathPoint(NamedTuple):
     closest_mm: the closest path point, mm. tangent: unit positive tangent there.
     signed_error_mm: as ``signed_error``, mm. distance_mm: |P − closest|, mm.
     phase: as ``phase``, in [0, 1) (line: [0, 1]). along_mm: as ``along_mm``, mm.
+
+    ``locate`` builds it with ``tuple.__new__``: a NamedTuple's own ``__new__`` is interpreted
+    Python, a frame the compiled core would pay for on every tick.
     """
 
     closest_mm: Vec3
@@ -217,14 +220,9 @@ class Circle:
         dy = p[1] - closest[1]
         dz = p[2] - closest[2]
         phase = _wrap_phase(math.atan2(cv, cu) / TWO_PI)
-        return PathPoint(
-            closest,
-            tangent,
-            rho - radius,
-            math.sqrt(dx * dx + dy * dy + dz * dz),
-            phase,
-            phase * TWO_PI * radius,
-        )
+        distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+        along = phase * TWO_PI * radius
+        return tuple.__new__(PathPoint, (closest, tangent, rho - radius, distance, phase, along))
 
     def closest_point(self, p: Vec3) -> Vec3:
         """The circle point nearest to p (the foot of the perpendicular), mm."""
@@ -365,14 +363,10 @@ class Line:
         dy = p[1] - closest[1]
         dz = p[2] - closest[2]
         b = self._below
-        return PathPoint(
-            closest,
-            d,
-            dx * b[0] + dy * b[1] + dz * b[2],
-            math.sqrt(dx * dx + dy * dy + dz * dz),
-            min(1.0, max(0.0, along / self.length_mm)),
-            along,
-        )
+        signed = dx * b[0] + dy * b[1] + dz * b[2]
+        distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+        phase = min(1.0, max(0.0, along / self.length_mm))
+        return tuple.__new__(PathPoint, (closest, d, signed, distance, phase, along))
 
     def closest_point(self, p: Vec3) -> Vec3:
         """Foot of the perpendicular from p on the infinite line, mm."""

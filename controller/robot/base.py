@@ -28,11 +28,10 @@ safety supervisor sees it in the same tick as the measurements.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from enum import IntFlag
-from typing import Final, Protocol
+from typing import Protocol
 
 from controller.kinematics import Vec3
+from controller.robot.reading import ROBOT_FLAGS_MASK, RobotFlags, RobotState
 
 __all__ = [
     "ROBOT_FLAGS_MASK",
@@ -44,59 +43,6 @@ __all__ = [
     "RobotFlags",
     "RobotState",
 ]
-
-
-class RobotFlags(IntFlag):
-    """Status bits a robot reports with each state (the telemetry column ``flags``, u32).
-
-    The robot owns bits 0–15 (``ROBOT_FLAGS_MASK``); bits 16–31 are left to the safety
-    supervisor, which may OR its own bits into the same telemetry column.
-    """
-
-    NONE = 0
-    ENABLED = 1 << 0
-    """The drives' power stages are on and follow velocity commands."""
-    ESTOP_INPUT = 1 << 1
-    """An emergency stop is latched (``estop()`` or the hardware input); the brakes hold."""
-    DRIVE_FAULT = 1 << 2
-    """A drive reports a fault (over-current, over-temperature, encoder error...) and is off."""
-    FORCE_SATURATED = 1 << 3
-    """The force reading is at the sensor's range limit: the true force may be larger."""
-    STROKE_LIMIT = 1 << 4
-    """An actuator is at (or past) a mechanical end of its stroke."""
-    COMM_FAULT = 1 << 5
-    """At least one exchange with the robot failed since the previous successful read."""
-    BRAKE_ENGAGED = 1 << 6
-    """The holding brakes are closed (drives off and at rest, or an e-stop)."""
-    SIMULATED = 1 << 7
-    """The state comes from a simulator, not from hardware (never mix it into clinical data)."""
-
-
-ROBOT_FLAGS_MASK: Final = 0xFFFF
-"""The bits of the telemetry ``flags`` column that belong to ``RobotFlags``."""
-
-
-@dataclass(frozen=True, slots=True)
-class RobotState:
-    """One reading of the robot.
-
-    Attributes:
-        lengths_mm: actuator lengths pin to pin, mm (encoder resolution).
-        velocities_mm_s: measured actuator velocities, mm/s, positive = extending.
-        mcf_n: contact force along the sensor axis, N, positive = push.
-        timestamp_s: when the positions were sampled, s on the injected clock.
-        force_timestamp_s: when the force was sampled, s on the same clock; it stops
-            advancing when the force sensor stops delivering, so staleness of the force is
-            detectable apart from the positions.
-        flags: status bits.
-    """
-
-    lengths_mm: Vec3
-    velocities_mm_s: Vec3
-    mcf_n: float
-    timestamp_s: float
-    force_timestamp_s: float
-    flags: RobotFlags
 
 
 class Robot(Protocol):

@@ -53,13 +53,8 @@ import numpy as np
 
 from controller.device import DeviceConfig
 from controller.kinematics import KinematicsError, Vec3, forward, inverse
-from controller.robot.base import (
-    CommandRejected,
-    CommTimeout,
-    DriveFault,
-    RobotFlags,
-    RobotState,
-)
+from controller.robot.base import CommandRejected, CommTimeout, DriveFault
+from controller.robot.reading import RobotFlags, RobotState
 
 __all__ = [
     "FAULT_TYPES",

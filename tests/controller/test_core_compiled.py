@@ -29,8 +29,12 @@ from controller import core
 
 WORLD_MODULES = (
     "kinematics", "trajectory", "fpvc", "limiter", "leg", "safety", "kalman", "device",
-    "session", "plan_command",
+    "session", "plan_command", "robot.reading", "session_run",
 )  # fmt: skip
+
+
+def _short(name: str) -> str:
+    return name.rpartition(".")[2]  # "robot.reading" is the world's ``reading``
 
 
 def _load_pure_world() -> SimpleNamespace:
@@ -40,7 +44,9 @@ def _load_pure_world() -> SimpleNamespace:
     finder = core.PureSourceFinder()
     sys.meta_path.insert(0, finder)
     try:
-        modules = {short: importlib.import_module(f"controller.{short}") for short in WORLD_MODULES}
+        modules = {
+            _short(name): importlib.import_module(f"controller.{name}") for name in WORLD_MODULES
+        }
     finally:
         sys.meta_path.remove(finder)
         for name in [name for name in sys.modules if name.startswith("controller.")]:
@@ -56,7 +62,7 @@ def _load_pure_world() -> SimpleNamespace:
 
 def _compiled_world() -> SimpleNamespace:
     return SimpleNamespace(
-        **{short: importlib.import_module(f"controller.{short}") for short in WORLD_MODULES}
+        **{_short(name): importlib.import_module(f"controller.{name}") for name in WORLD_MODULES}
     )
 
 
@@ -362,11 +368,43 @@ def test_kalman_identical(zs: list[float]) -> None:
 def test_the_worlds_really_differ() -> None:
     # The comparison means something only if one side is the build and the other the sources.
     assert PURE is not None
-    for short in ("kinematics", "fpvc", "safety", "limiter", "leg"):
+    for short in ("kinematics", "fpvc", "safety", "limiter", "leg", "reading", "session_run"):
         native: ModuleType = getattr(NATIVE, short)
         pure: ModuleType = getattr(PURE, short)
         assert str(native.__file__).endswith(".so"), native.__file__
         assert str(pure.__file__).endswith(".py"), pure.__file__
+
+
+@pytest.mark.parametrize("world", ["pure", "compiled"])
+def test_robot_state_keeps_the_frozen_dataclass_contract(world: str) -> None:
+    # RobotState is a plain class (a native constructor once compiled) that behaves as the
+    # frozen dataclass it replaced: fields in order, read-only, equal and hashed by value.
+    if world == "pure" and PURE is None:
+        pytest.skip("no compiled core here: the sources are the only world")
+    w = PURE if world == "pure" else NATIVE
+    assert w is not None
+    reading_module = w.reading
+    flags = reading_module.RobotFlags.ENABLED | reading_module.RobotFlags.SIMULATED
+    state = reading_module.RobotState((400.0, 410.0, 420.0), (1.0, -2.0, 0.5), 5.0, 1.5, 1.4, flags)
+    same = reading_module.RobotState(
+        lengths_mm=(400.0, 410.0, 420.0), velocities_mm_s=(1.0, -2.0, 0.5), mcf_n=5.0,
+        timestamp_s=1.5, force_timestamp_s=1.4, flags=flags,
+    )  # fmt: skip
+    assert state.lengths_mm == (400.0, 410.0, 420.0)
+    assert state.velocities_mm_s == (1.0, -2.0, 0.5)
+    assert (state.mcf_n, state.timestamp_s, state.force_timestamp_s) == (5.0, 1.5, 1.4)
+    assert state.flags is flags
+    assert state == same
+    assert hash(state) == hash(same)
+    other = reading_module.RobotState(state.lengths_mm, state.velocities_mm_s, 5.5, 1.5, 1.4, flags)
+    assert state != other
+    assert repr(state) == (
+        "RobotState(lengths_mm=(400.0, 410.0, 420.0), velocities_mm_s=(1.0, -2.0, 0.5), "
+        f"mcf_n=5.0, timestamp_s=1.5, force_timestamp_s=1.4, flags={flags!r})"
+    )
+    for name in ("lengths_mm", "velocities_mm_s", "mcf_n", "timestamp_s", "flags"):
+        with pytest.raises(AttributeError):
+            setattr(state, name, getattr(state, name))
 
 
 def _describe(env: dict[str, str]) -> str:
