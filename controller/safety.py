@@ -65,7 +65,7 @@ from typing import Final
 from controller.device import HardLimits
 from controller.kinematics import Geometry, Vec3
 from controller.leg import LegModel, RomLimits, estimate_angles, rom_violation
-from controller.robot.base import RobotFlags
+from controller.robot.reading import RobotFlags
 from controller.session import LegSpec, SafetyConfig
 
 
@@ -318,6 +318,11 @@ class SafetySupervisor:
             self.period_s = period_s
         period = self.period_s
         self.config = config
+        # Read every tick: plain attributes of the supervisor, not a pydantic model's (a
+        # compiled attribute read of those is a dictionary look-up).
+        self._motion_tolerance_mm_s = config.motion_tolerance_mm_s
+        self._max_missed_deadlines = config.max_missed_deadlines
+        self._spasm_threshold_n = config.spasm_threshold_n
         self.mcf_limit_n = config.effective_mcf_limit_n(self.limits)
         self.position_error_mm = config.effective_position_error_mm(self.limits)
         self.stale_s = config.stale_periods * period
@@ -354,7 +359,6 @@ class SafetySupervisor:
     def check(self, s: SafetyInputs) -> Verdict:
         """Judge one tick. Returns ``OK`` or a verdict with the events that fired."""
         self._n += 1
-        cfg = self.config
         now_mask = 0
 
         # Non-finite values first: every later comparison with a NaN would be silently False.
@@ -426,7 +430,7 @@ class SafetySupervisor:
             now_mask |= _BIT[Kind.FROZEN_FORCE]
             frozen_s = (self._same_mcf + 1) * self.period_s
             self._fire(
-                s, Kind.FROZEN_FORCE, frozen_s, cfg.frozen_force_s,
+                s, Kind.FROZEN_FORCE, frozen_s, self.config.frozen_force_s,
                 f"force reading stuck at {mcf!r} N for {frozen_s:.3f} s",
             )  # fmt: skip
 
@@ -455,13 +459,14 @@ class SafetySupervisor:
                 now_mask |= _BIT[Kind.LINK_LOST]
                 self._fire(s, Kind.LINK_LOST, 1.0, 0.0, "backend link lost during a session")
 
-        if s.missed_deadlines >= cfg.max_missed_deadlines:
+        max_missed = self._max_missed_deadlines
+        if s.missed_deadlines >= max_missed:
             kind = self.deadline_kind
             now_mask |= _BIT[kind]
             self._fire(
-                s, kind, float(s.missed_deadlines), float(cfg.max_missed_deadlines),
+                s, kind, float(s.missed_deadlines), float(max_missed),
                 f"{s.missed_deadlines} consecutive control deadlines missed (limit "
-                f"{cfg.max_missed_deadlines}); this tick started {s.late_s * 1e3:.1f} ms late "
+                f"{max_missed}); this tick started {s.late_s * 1e3:.1f} ms late "
                 f"at a {self.period_s * 1e3:g} ms period",
             )  # fmt: skip
 
@@ -516,7 +521,7 @@ class SafetySupervisor:
         model = self._model
         runaway = self._runaway
         stall = self._stall
-        tol = self.config.motion_tolerance_mm_s
+        tol = self._motion_tolerance_mm_s
         flags = s.flags
         enabled = bool(flags & _ENABLED) and not (flags & _HALTED)
         gain, step = self._model_gain, self._model_step_mm_s
@@ -594,7 +599,6 @@ class SafetySupervisor:
         return now_mask
 
     def _check_spasm(self, s: SafetyInputs) -> None:
-        cfg = self.config
         window = self._spasm_ticks_at
         while window and self._n - window[0] >= self.spasm_window_ticks:
             window.popleft()
@@ -603,12 +607,13 @@ class SafetySupervisor:
             return
         filtered = s.mcf_filtered_n
         force = filtered if filtered >= 0.0 else -filtered
-        if force > cfg.spasm_threshold_n:
+        if force > self._spasm_threshold_n:
             self._above_spasm += 1
         else:
             self._above_spasm = 0
         if self._above_spasm != self.spasm_ticks:
             return
+        cfg = self.config
         window.append(self._n)
         if len(window) > cfg.max_spasms:
             self._emit(
