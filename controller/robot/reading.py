@@ -119,6 +119,13 @@ class RobotState:
         return (self._lengths_mm, self._velocities_mm_s, self._mcf_n, self._timestamp_s,
                 self._force_timestamp_s, self._flags)  # fmt: skip
 
+    def __reduce__(
+        self,
+    ) -> tuple[type[RobotState], tuple[Vec3, Vec3, float, float, float, RobotFlags]]:
+        # Pickled and copied by value, as the dataclass was: a compiled class has no
+        # __setstate__ that could restore it attribute by attribute.
+        return RobotState, self._fields()
+
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, RobotState):
             return NotImplemented

@@ -508,6 +508,7 @@ def test_records_crossing_processes_pickle_compiled_or_not() -> None:
     import pickle
 
     from controller.features import MCFFeatures
+    from controller.robot.reading import RobotFlags, RobotState
     from controller.states import State, Transition, Trigger
     from controller.telemetry import COLUMN_NAMES, TelemetryChunk
 
@@ -515,6 +516,7 @@ def test_records_crossing_processes_pickle_compiled_or_not() -> None:
         MCFFeatures(1.5, 2.5, 3.5, 4.5, 6, 70),
         Transition(State.IDLE, State.READY, next(iter(Trigger)), 12, "why"),
         TelemetryChunk.from_arrays("pickled", 3, 40, {name: [1, 0] for name in COLUMN_NAMES}),
+        RobotState((400.0, 410.0, 420.0), (1.0, -2.0, 0.5), 5.0, 1.5, 1.4, RobotFlags.ENABLED),
     ]
     for record in records:
         assert pickle.loads(pickle.dumps(record)) == record
