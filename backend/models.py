@@ -14,6 +14,8 @@ Deletion rules, chosen for clinical records:
   be deleted (``RESTRICT``), only deactivated; answers lose the link to a deleted user
   (``SET NULL``); audit events keep the user's id and name as plain values (the audit table is
   append-only); care-team memberships cascade with the subject and with the user.
+- A subject's program templates cascade with it; a template keeps going when its author is
+  deleted (``created_by_id`` becomes NULL).
 - Participation model versions cascade with their subject, their predictions with the model
   version and with the session.
 """
@@ -39,6 +41,7 @@ Feeling = Literal["boredom", "relaxation", "excitement", "stress", "frustration"
 AuditOutcome = Literal["ok", "denied", "error"]
 ParticipationScope = Literal["subject", "pooled"]
 ParticipationStatus = Literal["training", "ready", "failed"]
+SpasmResponse = Literal["hold", "release", "reverse"]
 
 ROLES: Final[tuple[Role, ...]] = get_args(Role)
 SEXES: Final[tuple[Sex, ...]] = get_args(Sex)
@@ -51,6 +54,7 @@ FEELINGS: Final[tuple[Feeling, ...]] = get_args(Feeling)
 AUDIT_OUTCOMES: Final[tuple[AuditOutcome, ...]] = get_args(AuditOutcome)
 PARTICIPATION_SCOPES: Final[tuple[ParticipationScope, ...]] = get_args(ParticipationScope)
 PARTICIPATION_STATUSES: Final[tuple[ParticipationStatus, ...]] = get_args(ParticipationStatus)
+SPASM_RESPONSES: Final[tuple[SpasmResponse, ...]] = get_args(SpasmResponse)
 
 NAMING_CONVENTION: Final[dict[str, str]] = {
     "ix": "ix_%(table_name)s_%(column_0_N_name)s",
@@ -176,6 +180,11 @@ class Subject(Base):
     rom_knee_extension_deg: Mapped[float | None]
     affected_side: Mapped[AffectedSide] = mapped_column(
         _choice(AFFECTED_SIDES, "subject_affected_side"), default="none"
+    )
+    # What the robot does on a spasm in this subject's sessions (controller.safety), unless a
+    # plan's safety says otherwise.
+    spasm_response: Mapped[SpasmResponse] = mapped_column(
+        _choice(SPASM_RESPONSES, "subject_spasm_response"), default="hold", server_default="hold"
     )
     diagnosis: Mapped[str | None] = mapped_column(sa.Text)
     notes: Mapped[str | None] = mapped_column(sa.Text)
@@ -405,6 +414,39 @@ class AuditChainHead(Base):
     last_event_id: Mapped[int | None]
     last_hash: Mapped[str] = mapped_column(sa.String(64))
     n_events: Mapped[int] = mapped_column(sa.BigInteger, default=0)
+
+
+class ProgramTemplate(Base):
+    """A named sequence of training segments (``controller.session.SegmentSpec`` dumps) a
+    therapist plans sessions from: for one subject, or for the clinic (``subject_id`` NULL).
+    Names are unique per scope: per subject, and among the clinic's (a partial index, since
+    NULLs never collide in a plain unique constraint). Cascades with its subject."""
+
+    __tablename__ = "program_templates"
+    __table_args__ = (
+        sa.UniqueConstraint("subject_id", "name"),
+        sa.Index(
+            "uq_program_templates_clinic_name",
+            "name",
+            unique=True,
+            sqlite_where=sa.text("subject_id IS NULL"),
+            postgresql_where=sa.text("subject_id IS NULL"),
+        ),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(sa.String(80))
+    subject_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("subjects.id", ondelete="CASCADE"), index=True
+    )
+    mode: Mapped[SessionMode] = mapped_column(_choice(SESSION_MODES, "program_template_mode"))
+    segments: Mapped[list[dict[str, Any]]] = mapped_column(sa.JSON)
+    notes: Mapped[str | None] = mapped_column(sa.Text)
+    created_by_id: Mapped[int | None] = mapped_column(
+        sa.ForeignKey("users.id", ondelete="SET NULL")
+    )
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 
 class ParticipationModel(Base):

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, StringConstraints, field_validator
 
-from backend.models import AffectedSide, Sex
+from backend.models import AffectedSide, Sex, SpasmResponse
 from backend.schemas.common import MULTILINE, ChangeModel, RequestModel, ResponseModel
 
 SubjectCode = Annotated[
@@ -36,6 +36,11 @@ KneeExtensionDeg = Annotated[
     float,
     Field(ge=0, le=120, description="least knee flexion, ° (0: full extension; null: 0°)"),
 ]
+SPASM_RESPONSE_TEXT = (
+    "what the robot does on a spasm: hold (stop and hold, then resume), release (back off "
+    "along the path a short distance at low speed, then hold) or reverse (go on the other way); "
+    "a plan's safety.spasm_response overrides it"
+)
 ROM_FIELDS = (
     "rom_hip_flexion_deg", "rom_hip_extension_deg", "rom_knee_flexion_deg",
     "rom_knee_extension_deg",
@@ -85,6 +90,7 @@ class SubjectCreate(RequestModel):
     rom_knee_flexion_deg: KneeFlexionDeg | None = None
     rom_knee_extension_deg: KneeExtensionDeg | None = None
     affected_side: AffectedSide = "none"
+    spasm_response: SpasmResponse = Field(default="hold", description=SPASM_RESPONSE_TEXT)
     diagnosis: ShortText | None = None
     notes: LongText | None = None
     identity: SubjectIdentityIn | None = Field(
@@ -114,6 +120,7 @@ class SubjectUpdate(ChangeModel):
     rom_knee_flexion_deg: KneeFlexionDeg | None = None
     rom_knee_extension_deg: KneeExtensionDeg | None = None
     affected_side: AffectedSide | None = None
+    spasm_response: SpasmResponse | None = Field(default=None, description=SPASM_RESPONSE_TEXT)
     diagnosis: ShortText | None = None
     notes: LongText | None = None
 
@@ -138,6 +145,7 @@ class SubjectPublic(ResponseModel):
     rom_knee_flexion_deg: float | None
     rom_knee_extension_deg: float | None
     affected_side: AffectedSide
+    spasm_response: SpasmResponse
     diagnosis: str | None
     notes: str | None
     created_at: dt.datetime

@@ -63,7 +63,7 @@ ERASED_CODE_PREFIX = "erased-"
 # Cleared on erasure: free text may name the person; the birth year narrows them down.
 _ERASED_FIELDS = ("notes", "diagnosis", "birth_year")
 # Never null in the table: a PATCH sending null for these is refused, not applied.
-_REQUIRED_FIELDS = ("code", "affected_side")
+_REQUIRED_FIELDS = ("code", "affected_side", "spasm_response")
 _PUBLIC_FIELDS = tuple(name for name in SubjectPublic.model_fields if name != "access")
 
 
