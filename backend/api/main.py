@@ -19,6 +19,7 @@ from backend.api.routes import (
     mechanics,
     participation,
     patient_view,
+    programs,
     questionnaires,
     robots,
     session_control,
@@ -62,5 +63,6 @@ api_router.include_router(fhir.router, responses=COMMON_ERRORS)
 api_router.include_router(session_control.router, responses=COMMON_ERRORS)
 api_router.include_router(participation.router, responses=COMMON_ERRORS)
 api_router.include_router(patient_view.router, responses=COMMON_ERRORS)
+api_router.include_router(programs.router, responses=COMMON_ERRORS)
 api_router.include_router(live.router)
 api_router.include_router(robot_link.router)

@@ -260,6 +260,14 @@ def planned_spec(body: SessionCreate, leg: LegSpec | None) -> SessionSpec:
     return spec
 
 
+def with_subject_spasm_response(body: SessionCreate, subject: Subject) -> SessionCreate:
+    """The plan with the subject's spasm response, unless its ``safety`` names one itself."""
+    if "spasm_response" in body.safety.model_fields_set:
+        return body
+    safety = body.safety.model_copy(update={"spasm_response": subject.spasm_response})
+    return body.model_copy(update={"safety": safety})
+
+
 def _assignable_robot(db: Session, robot_id: int | None) -> Robot | None:
     if robot_id is None:
         return None
@@ -283,6 +291,7 @@ def create_session(
                       doing="plan a session for")  # fmt: skip
     if subject.erased_at is not None:
         raise Conflict(f"subject_id: subject {subject.code} has been erased")
+    body = with_subject_spasm_response(body, subject)
     robot = _assignable_robot(db, body.robot_id)
     device = None if robot is None else robot_device(robot)
     leg = plan_leg(subject, body.leg, device)
