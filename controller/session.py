@@ -13,6 +13,12 @@ stopped. The active phase lasts ``duration_s`` of running time or
 until ``cycle_target`` cycles are completed in it, whichever comes first; time spent paused
 counts toward no phase.
 
+Segments: a session with ``segments`` (``SegmentSpec``, at most ``MAX_SEGMENTS``) runs approach →
+the segments in order → stopped instead: each segment is passive (the planner moves the pedal
+at its speed), active-assisted (FPVC with a minimum assisting speed) or active (FPVC), for its
+running time, in its direction (MOTomed). Such a session has no ``duration_s``, no
+``cycle_target`` and no warm-up or cool-down: the segments are the whole program.
+
 Leg: a session with a ``leg`` (``LegSpec``: the patient's segment lengths, hip position and
 range-of-motion limits; docs/leg-model.md) refuses a path or an approach whose hip or knee
 angles leave the limits, and the supervisor's ``rom_limit`` guards them while it runs.
@@ -54,6 +60,15 @@ from controller.leg import (
 from controller.trajectory import Circle, Line, Trajectory
 
 Mode = Literal["motomed", "cpm"]
+Training = Literal["passive", "active_assisted", "active"]
+SpasmResponse = Literal["hold", "release", "reverse"]
+
+MAX_SEGMENTS: Final = 50
+"""Most segments a session's program may have."""
+
+DEFAULT_ASSIST_MIN_SPEED_MM_S: Final = 20.0
+"""Minimum assisting speed of an active-assisted segment that gives none, mm/s (≈ 1.9
+cycles/min on the 100 mm circle: slow enough that the patient's own push shows above it)."""
 
 ALLOWED_PERIODS_S: Final = (0.002, 0.005, 0.01)
 """Control periods a session may ask for (s): 500, 200 and 100 Hz."""
@@ -264,6 +279,25 @@ class SafetyConfig(BaseModel):
         description="How long an actuator may lag a non-zero command (not moving), s.",
     )
 
+    spasm_response: SpasmResponse = Field(
+        default="hold",
+        description="What the robot does on a spasm: hold (stop and hold at rest), release "
+        "(back off spasm_release_mm along the path, then hold) or reverse (back off, then go "
+        "on in the opposite direction after the hold).",
+    )
+    spasm_release_mm: float = Field(
+        default=20.0,
+        gt=0.0,
+        le=100.0,
+        description="Release/reverse: how far the pedal backs off along the path, mm.",
+    )
+    spasm_release_speed_mm_s: float = Field(
+        default=10.0,
+        gt=0.0,
+        le=50.0,
+        description="Release/reverse: the pedal's speed while it backs off, mm/s.",
+    )
+
     @model_validator(mode="after")
     def _spasm_below_limit(self) -> Self:
         if self.mcf_limit_n is not None and self.spasm_threshold_n >= self.mcf_limit_n:
@@ -403,6 +437,70 @@ def check_rom(leg: LegSpec, points: tuple[Vec3, ...], place_of: Callable[[int], 
         )
 
 
+class SegmentSpec(BaseModel):
+    """One segment of a session's program: a training mode for a running time.
+
+    ``training``: "passive" (the robot moves the leg along the path at ``speed_mm_s``),
+    "active_assisted" (FPVC, but never slower than ``min_speed_mm_s`` along the path in the
+    direction of travel) or "active" (FPVC as the paper's). ``direction`` (MOTomed only):
+    the segment's direction, None to keep the session's current one. ``speed_mm_s`` is for
+    passive segments only (None: ``program.passive_speed_mm_s``), ``min_speed_mm_s`` for
+    active-assisted only (None: ``DEFAULT_ASSIST_MIN_SPEED_MM_S``), ``params`` for the FPVC
+    segments only (None: the session's parameters).
+    """
+
+    model_config = _FROZEN
+
+    training: Training
+    duration_s: float = Field(gt=0.0, le=4 * 3600.0, description="Running time, s.")
+    direction: Direction | None = Field(
+        default=None,
+        description="MOTomed: the direction of this segment (None: the session's current one).",
+    )
+    speed_mm_s: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=300.0,
+        description="Passive: pedal speed along the path, mm/s (None: program.passive_speed_mm_s).",
+    )
+    min_speed_mm_s: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=300.0,
+        description="Active-assisted: the minimum assisting speed along the path, mm/s (None: "
+        f"{DEFAULT_ASSIST_MIN_SPEED_MM_S:g} mm/s).",
+    )
+    params: FPVCParams | None = Field(
+        default=None,
+        description="Active/active-assisted: this segment's FPVC parameters (None: the session's).",
+    )
+    label: str = Field(default="", max_length=60, description="The therapist's name for it.")
+
+    @model_validator(mode="after")
+    def _fields_match_training(self) -> Self:
+        if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in self.label):
+            raise ValueError("label must not hold control characters")
+        if self.speed_mm_s is not None and self.training != "passive":
+            raise ValueError(f"speed_mm_s applies to passive segments only, not {self.training}")
+        if self.min_speed_mm_s is not None and self.training != "active_assisted":
+            raise ValueError(
+                f"min_speed_mm_s applies to active_assisted segments only, not {self.training}"
+            )
+        if self.params is not None and self.training == "passive":
+            raise ValueError("params apply to active and active_assisted segments only")
+        return self
+
+    def passive_speed_mm_s(self, program: ProgramSpec) -> float:
+        """The pedal speed of a passive segment, mm/s."""
+        return program.passive_speed_mm_s if self.speed_mm_s is None else self.speed_mm_s
+
+    def assist_min_speed_mm_s(self) -> float:
+        """The minimum assisting speed of an active-assisted segment, mm/s."""
+        if self.min_speed_mm_s is None:
+            return DEFAULT_ASSIST_MIN_SPEED_MM_S
+        return self.min_speed_mm_s
+
+
 def _default_trajectory(mode: object) -> dict[str, str]:
     return {"kind": "line" if mode == "cpm" else "circle"}
 
@@ -434,6 +532,12 @@ class SessionSpec(BaseModel):
         description="The patient's leg and range-of-motion limits (None: no leg model, no ROM "
         "checks — the simulated experiments have no subject).",
     )
+    segments: tuple[SegmentSpec, ...] = Field(
+        default=(),
+        max_length=MAX_SEGMENTS,
+        description="The program's segments in order (empty: the classic warm-up → active → "
+        "cool-down).",
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -450,12 +554,42 @@ class SessionSpec(BaseModel):
                 f"trajectory.kind must be {wanted!r} for mode {self.mode!r}, "
                 f"got {self.trajectory.kind!r}"
             )
-        if self.duration_s is None and self.cycle_target is None:
+        if self.segments:
+            self._segments_consistent()
+        elif self.duration_s is None and self.cycle_target is None:
             raise ValueError("give duration_s or cycle_target (or both) to end the session")
         if not any(math.isclose(self.period_s, p, rel_tol=1e-9) for p in ALLOWED_PERIODS_S):
             allowed = ", ".join(f"{p:g}" for p in ALLOWED_PERIODS_S)
             raise ValueError(f"period_s must be one of {allowed} s, got {self.period_s}")
         return self
+
+    def _segments_consistent(self) -> None:
+        for name in ("duration_s", "cycle_target"):
+            if getattr(self, name) is not None:
+                raise ValueError(f"{name} must be null in a session with segments")
+        for name in ("warmup_s", "cooldown_s"):
+            if getattr(self.program, name) != 0.0:
+                raise ValueError(f"program.{name} must be 0 in a session with segments")
+        for i, segment in enumerate(self.segments):
+            if self.mode == "cpm" and segment.direction is not None:
+                raise ValueError(
+                    f"segments.{i}.direction must be null for mode 'cpm' (the patient's push "
+                    "sets the shuttle's heading)"
+                )
+            if segment.training == "active_assisted":
+                v_max = (segment.params or self.params).v_max_mm_s
+                if segment.assist_min_speed_mm_s() > v_max:
+                    raise ValueError(
+                        f"segments.{i}.min_speed_mm_s ({segment.assist_min_speed_mm_s():g} mm/s) "
+                        f"must not exceed the segment's params.v_max_mm_s ({v_max:g} mm/s)"
+                    )
+
+    def total_duration_s(self) -> float | None:
+        """The program's planned running time, s: the segments' sum, or ``duration_s`` (the
+        active phase's; None with a cycle target alone)."""
+        if self.segments:
+            return math.fsum(segment.duration_s for segment in self.segments)
+        return self.duration_s
 
     def ticks(self, seconds: float) -> int:
         """A duration in s as a whole number of control periods (rounded)."""
@@ -476,7 +610,17 @@ class SessionSpec(BaseModel):
             ("safety.mcf_limit_n", self.safety.mcf_limit_n, "max_mcf_n", limits.max_mcf_n),
             ("safety.max_position_error_mm", self.safety.max_position_error_mm,
              "max_position_error_mm", limits.max_position_error_mm),
+            ("safety.spasm_release_speed_mm_s", self.safety.spasm_release_speed_mm_s,
+             "max_pedal_speed_mm_s", limits.max_pedal_speed_mm_s),
         ]  # fmt: skip
+        speed_cap = ("max_pedal_speed_mm_s", limits.max_pedal_speed_mm_s)
+        for i, segment in enumerate(self.segments):
+            caps += [
+                (f"segments.{i}.speed_mm_s", segment.speed_mm_s, *speed_cap),
+                (f"segments.{i}.min_speed_mm_s", segment.min_speed_mm_s, *speed_cap),
+                (f"segments.{i}.params.v_max_mm_s",
+                 None if segment.params is None else segment.params.v_max_mm_s, *speed_cap),
+            ]  # fmt: skip
         for field, value, cap_name, cap in caps:
             if value is not None and value > cap:
                 raise SessionLimitError(

@@ -220,6 +220,10 @@ class Phase(IntEnum):
     APPROACH = 3
     """Position control from where the pedal stood to the path's start (``controller.approach``);
     its code is 3 so that the older phases keep theirs in stored telemetry."""
+    PASSIVE = 4
+    """A passive segment of a segmented program (the planner moves the leg)."""
+    ASSISTED = 5
+    """An active-assisted segment of a segmented program (FPVC with a minimum speed)."""
 
 
 PHASE_CODES: Final[Mapping[str, int]] = MappingProxyType(
@@ -228,11 +232,17 @@ PHASE_CODES: Final[Mapping[str, int]] = MappingProxyType(
         "warmup": Phase.WARMUP.value,
         "active": Phase.ACTIVE.value,
         "cooldown": Phase.COOLDOWN.value,
+        "passive": Phase.PASSIVE.value,
+        "assisted": Phase.ASSISTED.value,
     }
 )
 """Phase name → u8 code of the telemetry ``phase`` column."""
 
-PASSIVE_PHASES: Final = frozenset({Phase.WARMUP, Phase.COOLDOWN})
+PASSIVE_PHASES: Final = frozenset({Phase.WARMUP, Phase.COOLDOWN, Phase.PASSIVE})
+"""Phases in which the planner moves the leg along the path (no FPVC)."""
+
+WORKING_PHASES: Final = frozenset({Phase.ACTIVE, Phase.ASSISTED})
+"""Phases in which the patient works (FPVC): active minutes and features count these."""
 
 
 class ProgramPhases:

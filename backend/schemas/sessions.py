@@ -42,6 +42,7 @@ from controller.session import (
     ProgramSpec,
     RomSpec,
     SafetyConfig,
+    SegmentSpec,
     SessionSpec,
     TrajectorySpec,
 )
@@ -134,10 +135,12 @@ def program_json(
     period_s: float,
     approach: dict[str, Any] | None = None,
     leg: LegSpec | None = None,
+    *,
+    segments: tuple[SegmentSpec, ...] = (),
 ) -> dict[str, Any]:
     """What the ``program`` column holds: the phases, ``safety``, ``period_s``, the planned
-    ``approach`` (:func:`approach_json`) when there is one and the patient's ``leg`` (the
-    controller's ``LegSpec``) when there is one."""
+    ``approach`` (:func:`approach_json`) when there is one, the patient's ``leg`` (the
+    controller's ``LegSpec``) when there is one and the ``segments`` of a segmented program."""
     data = {
         **program.model_dump(mode="json"),
         "safety": safety.model_dump(mode="json"),
@@ -147,6 +150,8 @@ def program_json(
         data["approach"] = approach
     if leg is not None:
         data["leg"] = leg.model_dump(mode="json")
+    if segments:
+        data["segments"] = [segment.model_dump(mode="json") for segment in segments]
     return data
 
 
@@ -190,16 +195,19 @@ def session_spec(row: TrainingSession, *, params: dict[str, Any] | None = None) 
     leg = program.pop("leg", None)
     safety = program.pop("safety", {})
     period_s = program.pop("period_s", 0.002)
+    segments = program.pop("segments", [])
     data: dict[str, Any] = {
         "session_id": str(row.id),
         "mode": row.mode,
         "trajectory": row.trajectory,
         "params": row.params_current if params is None else params,
         "program": program,
-        "duration_s": row.duration_target_s,
+        # A segmented program's duration_target_s is the segments' total, not an active phase.
+        "duration_s": None if segments else row.duration_target_s,
         "cycle_target": row.cycle_target,
         "safety": safety,
         "period_s": period_s,
+        "segments": segments,
     }
     if row.direction is not None:
         data["direction"] = row.direction
@@ -296,9 +304,17 @@ class SessionPublic(ResponseModel):
         description="The approach planned from the pedal's position at planning time (None: "
         "the robot had not reported where the pedal stands).",
     )
+    segments: list[SegmentSpec] = Field(
+        default_factory=list,
+        description="The program's segments in order (empty: the classic warm-up → active → "
+        "cool-down program).",
+    )
     params_at_start: dict[str, Any]
     params_current: dict[str, Any]
-    duration_target_s: float | None
+    duration_target_s: float | None = Field(
+        description="The planned running time, s: the active phase's duration_s, or the "
+        "segments' total (None: the session ends on its cycle target)."
+    )
     cycle_target: int | None
     status: SessionStatus
     synthetic: bool
@@ -336,6 +352,7 @@ class SessionPublic(ResponseModel):
             program=row.program,
             leg=row.program.get("leg"),
             approach=row.program.get("approach"),
+            segments=row.program.get("segments", []),
             params_at_start=row.params_at_start,
             params_current=row.params_current,
             duration_target_s=row.duration_target_s,

@@ -24,7 +24,9 @@ def test_codes_are_unique_u8_and_cover_every_state() -> None:
     assert set(STATE_CODES) == {s.value for s in State}
     assert len(set(STATE_CODES.values())) == len(STATE_CODES)
     assert all(0 <= code <= 255 for code in STATE_CODES.values())
-    assert dict(PHASE_CODES) == {"warmup": 0, "active": 1, "cooldown": 2, "approach": 3}
+    assert dict(PHASE_CODES) == {
+        "warmup": 0, "active": 1, "cooldown": 2, "approach": 3, "passive": 4, "assisted": 5,
+    }  # fmt: skip
     assert "state" in COLUMN_NAMES and "phase" in COLUMN_NAMES
 
 

@@ -297,10 +297,12 @@ def create_session(
         mode=body.mode,
         trajectory=trajectory_json(body.trajectory),
         direction=body.direction if body.mode == "motomed" else None,
-        program=program_json(body.program, body.safety, body.period_s, approach, leg),
+        program=program_json(
+            body.program, body.safety, body.period_s, approach, leg, segments=body.segments
+        ),
         params_at_start=params,
         params_current=dict(params),
-        duration_target_s=body.duration_s,
+        duration_target_s=body.total_duration_s(),
         cycle_target=body.cycle_target,
         status="planned",
         synthetic=body.synthetic,

@@ -648,6 +648,36 @@ export const FIELDS = {
         "description": "Hold at rest after a spasm before resuming, s.",
         "title": "Spasm Pause S"
       },
+      "spasm_release_mm": {
+        "nullable": false,
+        "type": "number",
+        "maximum": 100,
+        "exclusiveMinimum": 0,
+        "default": 20,
+        "description": "Release/reverse: how far the pedal backs off along the path, mm.",
+        "title": "Spasm Release Mm"
+      },
+      "spasm_release_speed_mm_s": {
+        "nullable": false,
+        "type": "number",
+        "maximum": 50,
+        "exclusiveMinimum": 0,
+        "default": 10,
+        "description": "Release/reverse: the pedal's speed while it backs off, mm/s.",
+        "title": "Spasm Release Speed Mm S"
+      },
+      "spasm_response": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "hold",
+          "release",
+          "reverse"
+        ],
+        "default": "hold",
+        "description": "What the robot does on a spasm: hold (stop and hold at rest), release (back off spasm_release_mm along the path, then hold) or reverse (back off, then go on in the opposite direction after the hold).",
+        "title": "Spasm Response"
+      },
       "spasm_threshold_n": {
         "nullable": false,
         "type": "number",
@@ -741,6 +771,71 @@ export const FIELDS = {
         "nullable": true,
         "type": "number",
         "title": "Value"
+      }
+    }
+  },
+  "SegmentSpec": {
+    "required": [
+      "duration_s",
+      "training"
+    ],
+    "properties": {
+      "direction": {
+        "nullable": true,
+        "type": "string",
+        "enum": [
+          "ccw",
+          "cw"
+        ],
+        "description": "MOTomed: the direction of this segment (None: the session's current one).",
+        "title": "Direction"
+      },
+      "duration_s": {
+        "nullable": false,
+        "type": "number",
+        "maximum": 14400,
+        "exclusiveMinimum": 0,
+        "description": "Running time, s.",
+        "title": "Duration S"
+      },
+      "label": {
+        "nullable": false,
+        "type": "string",
+        "maxLength": 60,
+        "default": "",
+        "description": "The therapist's name for it.",
+        "title": "Label"
+      },
+      "min_speed_mm_s": {
+        "nullable": true,
+        "type": "number",
+        "maximum": 300,
+        "exclusiveMinimum": 0,
+        "description": "Active-assisted: the minimum assisting speed along the path, mm/s (None: 20 mm/s).",
+        "title": "Min Speed Mm S"
+      },
+      "params": {
+        "nullable": true,
+        "ref": "FPVCParams",
+        "description": "Active/active-assisted: this segment's FPVC parameters (None: the session's)."
+      },
+      "speed_mm_s": {
+        "nullable": true,
+        "type": "number",
+        "maximum": 300,
+        "exclusiveMinimum": 0,
+        "description": "Passive: pedal speed along the path, mm/s (None: program.passive_speed_mm_s).",
+        "title": "Speed Mm S"
+      },
+      "training": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "passive",
+          "active_assisted",
+          "active"
+        ],
+        "title": "Training"
       }
     }
   },
@@ -842,11 +937,21 @@ export const FIELDS = {
           "runaway_s": 0.1,
           "spasm_min_s": 0.1,
           "spasm_pause_s": 3,
+          "spasm_release_mm": 20,
+          "spasm_release_speed_mm_s": 10,
+          "spasm_response": "hold",
           "spasm_threshold_n": 120,
           "spasm_window_s": 60,
           "stale_periods": 2,
           "stall_s": 0.3
         }
+      },
+      "segments": {
+        "nullable": false,
+        "type": "array",
+        "default": [],
+        "description": "The program's segments in order (empty: the classic warm-up → active → cool-down).",
+        "title": "Segments"
       },
       "subject_id": {
         "nullable": false,

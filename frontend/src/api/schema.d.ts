@@ -2572,6 +2572,25 @@ export interface components {
              */
             spasm_pause_s?: number;
             /**
+             * Spasm Release Mm
+             * @description Release/reverse: how far the pedal backs off along the path, mm.
+             * @default 20
+             */
+            spasm_release_mm?: number;
+            /**
+             * Spasm Release Speed Mm S
+             * @description Release/reverse: the pedal's speed while it backs off, mm/s.
+             * @default 10
+             */
+            spasm_release_speed_mm_s?: number;
+            /**
+             * Spasm Response
+             * @description What the robot does on a spasm: hold (stop and hold at rest), release (back off spasm_release_mm along the path, then hold) or reverse (back off, then go on in the opposite direction after the hold).
+             * @default hold
+             * @enum {string}
+             */
+            spasm_response?: "hold" | "release" | "reverse";
+            /**
              * Spasm Threshold N
              * @description |filtered MCF| above which, held for spasm_min_s, a spasm is declared, N (the paper's subjects peaked at 74 N).
              * @default 120
@@ -2690,6 +2709,53 @@ export interface components {
             todo: string;
         };
         /**
+         * SegmentSpec
+         * @description One segment of a session's program: a training mode for a running time.
+         *
+         *     ``training``: "passive" (the robot moves the leg along the path at ``speed_mm_s``),
+         *     "active_assisted" (FPVC, but never slower than ``min_speed_mm_s`` along the path in the
+         *     direction of travel) or "active" (FPVC as the paper's). ``direction`` (MOTomed only):
+         *     the segment's direction, None to keep the session's current one. ``speed_mm_s`` is for
+         *     passive segments only (None: ``program.passive_speed_mm_s``), ``min_speed_mm_s`` for
+         *     active-assisted only (None: ``DEFAULT_ASSIST_MIN_SPEED_MM_S``), ``params`` for the FPVC
+         *     segments only (None: the session's parameters).
+         */
+        SegmentSpec: {
+            /**
+             * Direction
+             * @description MOTomed: the direction of this segment (None: the session's current one).
+             */
+            direction?: ("ccw" | "cw") | null;
+            /**
+             * Duration S
+             * @description Running time, s.
+             */
+            duration_s: number;
+            /**
+             * Label
+             * @description The therapist's name for it.
+             * @default
+             */
+            label?: string;
+            /**
+             * Min Speed Mm S
+             * @description Active-assisted: the minimum assisting speed along the path, mm/s (None: 20 mm/s).
+             */
+            min_speed_mm_s?: number | null;
+            /** @description Active/active-assisted: this segment's FPVC parameters (None: the session's). */
+            params?: components["schemas"]["FPVCParams"] | null;
+            /**
+             * Speed Mm S
+             * @description Passive: pedal speed along the path, mm/s (None: program.passive_speed_mm_s).
+             */
+            speed_mm_s?: number | null;
+            /**
+             * Training
+             * @enum {string}
+             */
+            training: "passive" | "active_assisted" | "active";
+        };
+        /**
          * SessionCommandPublic
          * @description A confirmed command: what the controller reported, and the session as stored now.
          */
@@ -2778,6 +2844,9 @@ export interface components {
              *       "runaway_s": 0.1,
              *       "spasm_min_s": 0.1,
              *       "spasm_pause_s": 3,
+             *       "spasm_release_mm": 20,
+             *       "spasm_release_speed_mm_s": 10,
+             *       "spasm_response": "hold",
              *       "spasm_threshold_n": 120,
              *       "spasm_window_s": 60,
              *       "stale_periods": 2,
@@ -2785,6 +2854,12 @@ export interface components {
              *     }
              */
             safety?: components["schemas"]["SafetyConfig"];
+            /**
+             * Segments
+             * @description The program's segments in order (empty: the classic warm-up → active → cool-down).
+             * @default []
+             */
+            segments?: components["schemas"]["SegmentSpec"][];
             /** Subject Id */
             subject_id: number;
             /**
@@ -2838,7 +2913,10 @@ export interface components {
             cycle_target: number | null;
             /** Direction */
             direction: ("ccw" | "cw") | null;
-            /** Duration Target S */
+            /**
+             * Duration Target S
+             * @description The planned running time, s: the active phase's duration_s, or the segments' total (None: the session ends on its cycle target).
+             */
             duration_target_s: number | null;
             /** Ended At */
             ended_at: string | null;
@@ -2877,6 +2955,11 @@ export interface components {
             robot_id: number | null;
             /** Robot Name */
             robot_name: string | null;
+            /**
+             * Segments
+             * @description The program's segments in order (empty: the classic warm-up → active → cool-down program).
+             */
+            segments?: components["schemas"]["SegmentSpec"][];
             /** Started At */
             started_at: string | null;
             /**
