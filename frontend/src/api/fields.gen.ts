@@ -394,6 +394,90 @@ export const FIELDS = {
       }
     }
   },
+  "ProgramTemplateCreate": {
+    "required": [
+      "mode",
+      "name",
+      "segments"
+    ],
+    "properties": {
+      "mode": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "motomed",
+          "cpm"
+        ],
+        "title": "Mode"
+      },
+      "name": {
+        "nullable": false,
+        "type": "string",
+        "minLength": 1,
+        "maxLength": 80,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "description": "the template's name, unique among the clinic's or the subject's",
+        "title": "Name"
+      },
+      "notes": {
+        "nullable": true,
+        "type": "string",
+        "maxLength": 2000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "title": "Notes"
+      },
+      "segments": {
+        "nullable": false,
+        "type": "array",
+        "description": "the segments in order (controller.session.SegmentSpec)",
+        "title": "Segments"
+      },
+      "subject_id": {
+        "nullable": true,
+        "type": "integer",
+        "minimum": 1,
+        "maximum": 2147483647,
+        "description": "the subject it is for (null: for the clinic)",
+        "title": "Subject Id"
+      }
+    }
+  },
+  "ProgramTemplateUpdate": {
+    "required": [],
+    "properties": {
+      "mode": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "motomed",
+          "cpm"
+        ],
+        "title": "Mode"
+      },
+      "name": {
+        "nullable": false,
+        "type": "string",
+        "minLength": 1,
+        "maxLength": 80,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "description": "the template's name, unique among the clinic's or the subject's",
+        "title": "Name"
+      },
+      "notes": {
+        "nullable": true,
+        "type": "string",
+        "maxLength": 2000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "title": "Notes"
+      },
+      "segments": {
+        "nullable": false,
+        "type": "array",
+        "description": "the segments in order (controller.session.SegmentSpec)",
+        "title": "Segments"
+      }
+    }
+  },
   "QuestionnaireIn": {
     "required": [],
     "properties": {
@@ -1287,6 +1371,18 @@ export const FIELDS = {
         ],
         "title": "Sex"
       },
+      "spasm_response": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "hold",
+          "release",
+          "reverse"
+        ],
+        "default": "hold",
+        "description": "what the robot does on a spasm: hold (stop and hold, then resume), release (back off along the path a short distance at low speed, then hold) or reverse (go on the other way); a plan's safety.spasm_response overrides it",
+        "title": "Spasm Response"
+      },
       "thigh_length_mm": {
         "nullable": true,
         "type": "number",
@@ -1433,6 +1529,17 @@ export const FIELDS = {
           "unknown"
         ],
         "title": "Sex"
+      },
+      "spasm_response": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "hold",
+          "release",
+          "reverse"
+        ],
+        "description": "what the robot does on a spasm: hold (stop and hold, then resume), release (back off along the path a short distance at low speed, then hold) or reverse (go on the other way); a plan's safety.spasm_response overrides it",
+        "title": "Spasm Response"
       },
       "thigh_length_mm": {
         "nullable": true,

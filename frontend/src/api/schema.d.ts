@@ -355,6 +355,52 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/programs": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * List Templates
+         * @description Templates by scope (the clinic's first) and name.
+         */
+        get: operations["list_templates_api_v1_programs_get"];
+        put?: never;
+        /**
+         * Create Template
+         * @description Save a program template for a subject (its care team) or for the clinic.
+         */
+        post: operations["create_template_api_v1_programs_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/programs/{template_id}": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /** Read Template */
+        get: operations["read_template_api_v1_programs__template_id__get"];
+        put?: never;
+        post?: never;
+        /** Delete Template */
+        delete: operations["delete_template_api_v1_programs__template_id__delete"];
+        options?: never;
+        head?: never;
+        /**
+         * Update Template
+         * @description Change the fields given (``notes: null`` clears them); the scope stays.
+         */
+        patch: operations["update_template_api_v1_programs__template_id__patch"];
+        trace?: never;
+    };
     "/api/v1/robot/me": {
         parameters: {
             query?: never;
@@ -1200,6 +1246,29 @@ export interface paths {
          * @description Store (replace) the subject's identifying details (admins and the care team only).
          */
         put: operations["put_identity_api_v1_subjects__subject_id__identity_put"];
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/subjects/{subject_id}/last-plan": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Last Plan
+         * @description The plan of the subject's latest session, as a ``POST /sessions`` body with its current
+         *     parameters (those changed during it included), to plan the same again. The leg keeps a
+         *     hip measured at set-up and the ankle's offset; its limits are the subject's as they are
+         *     now. 404 when the subject has no session.
+         */
+        get: operations["last_plan_api_v1_subjects__subject_id__last_plan_get"];
+        put?: never;
         post?: never;
         delete?: never;
         options?: never;
@@ -2129,6 +2198,111 @@ export interface components {
              * @default 0
              */
             warmup_s?: number;
+        };
+        /**
+         * ProgramTemplateCreate
+         * @description A template to save: for the subject ``subject_id``, or for the clinic (null).
+         */
+        ProgramTemplateCreate: {
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode: "motomed" | "cpm";
+            /**
+             * Name
+             * @description the template's name, unique among the clinic's or the subject's
+             */
+            name: string;
+            /** Notes */
+            notes?: string | null;
+            /**
+             * Segments
+             * @description the segments in order (controller.session.SegmentSpec)
+             */
+            segments: components["schemas"]["SegmentSpec"][];
+            /**
+             * Subject Id
+             * @description the subject it is for (null: for the clinic)
+             */
+            subject_id?: number | null;
+        };
+        /**
+         * ProgramTemplatePublic
+         * @description A stored template. ``notes`` (free text) is null unless the caller has full access to
+         *     the template's subject (clinic templates: every clinician).
+         */
+        ProgramTemplatePublic: {
+            /**
+             * Created At
+             * Format: date-time
+             */
+            created_at: string;
+            /** Created By Id */
+            created_by_id: number | null;
+            /** Id */
+            id: number;
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode: "motomed" | "cpm";
+            /** Name */
+            name: string;
+            /** Notes */
+            notes: string | null;
+            /**
+             * Scope
+             * @enum {string}
+             */
+            scope: "clinic" | "subject";
+            /** Segments */
+            segments: components["schemas"]["SegmentSpec"][];
+            /** Subject Id */
+            subject_id: number | null;
+            /**
+             * Total Duration S
+             * @description the segments' running time, s
+             */
+            total_duration_s: number;
+            /**
+             * Updated At
+             * Format: date-time
+             */
+            updated_at: string;
+        };
+        /** ProgramTemplatesPublic */
+        ProgramTemplatesPublic: {
+            /**
+             * Count
+             * @description matching templates in all pages
+             */
+            count: number;
+            /** Items */
+            items: components["schemas"]["ProgramTemplatePublic"][];
+        };
+        /**
+         * ProgramTemplateUpdate
+         * @description Fields to change (name, mode, segments, notes); a template keeps its scope.
+         */
+        ProgramTemplateUpdate: {
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode?: "motomed" | "cpm";
+            /**
+             * Name
+             * @description the template's name, unique among the clinic's or the subject's
+             */
+            name?: string;
+            /** Notes */
+            notes?: string | null;
+            /**
+             * Segments
+             * @description the segments in order (controller.session.SegmentSpec)
+             */
+            segments?: components["schemas"]["SegmentSpec"][];
         };
         /**
          * QuestionnaireIn
@@ -3194,6 +3368,13 @@ export interface components {
             rom_knee_flexion_deg?: number | null;
             /** Sex */
             sex?: ("female" | "male" | "other" | "unknown") | null;
+            /**
+             * Spasm Response
+             * @description what the robot does on a spasm: hold (stop and hold, then resume), release (back off along the path a short distance at low speed, then hold) or reverse (go on the other way); a plan's safety.spasm_response overrides it
+             * @default hold
+             * @enum {string}
+             */
+            spasm_response?: "hold" | "release" | "reverse";
             /** Thigh Length Mm */
             thigh_length_mm?: number | null;
             /** Weight Kg */
@@ -3271,6 +3452,11 @@ export interface components {
             rom_knee_flexion_deg: number | null;
             /** Sex */
             sex: ("female" | "male" | "other" | "unknown") | null;
+            /**
+             * Spasm Response
+             * @enum {string}
+             */
+            spasm_response: "hold" | "release" | "reverse";
             /** Thigh Length Mm */
             thigh_length_mm: number | null;
             /**
@@ -3323,6 +3509,12 @@ export interface components {
             rom_knee_flexion_deg?: number | null;
             /** Sex */
             sex?: ("female" | "male" | "other" | "unknown") | null;
+            /**
+             * Spasm Response
+             * @description what the robot does on a spasm: hold (stop and hold, then resume), release (back off along the path a short distance at low speed, then hold) or reverse (go on the other way); a plan's safety.spasm_response overrides it
+             * @enum {string}
+             */
+            spasm_response?: "hold" | "release" | "reverse";
             /** Thigh Length Mm */
             thigh_length_mm?: number | null;
             /** Weight Kg */
@@ -5438,6 +5630,487 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    list_templates_api_v1_programs_get: {
+        parameters: {
+            query?: {
+                /** @description rows per page: at most 200, 50 when omitted */
+                limit?: number | null;
+                /** @description rows to skip */
+                offset?: number;
+                /** @description clinic: the clinic's only; subject: subjects' only (of subject_id) */
+                scope?: ("clinic" | "subject") | null;
+                /** @description the clinic's templates and this subject's */
+                subject_id?: number | null;
+            };
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramTemplatesPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    create_template_api_v1_programs_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["ProgramTemplateCreate"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            201: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramTemplatePublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    read_template_api_v1_programs__template_id__get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                template_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramTemplatePublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    delete_template_api_v1_programs__template_id__delete: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                template_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            204: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    update_template_api_v1_programs__template_id__patch: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                template_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["ProgramTemplateUpdate"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramTemplatePublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
                 };
             };
             /** @description internal error (logged under error_id) */
@@ -10174,6 +10847,100 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SubjectIdentityPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    last_plan_api_v1_subjects__subject_id__last_plan_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                subject_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["SessionCreate"];
                 };
             };
             /** @description malformed request (e.g. a body that is not JSON) */

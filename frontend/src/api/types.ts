@@ -21,3 +21,6 @@ export type Feeling = Schemas["QuestionnairePublic"]["feeling"];
 export type TelemetryWindow = Schemas["TelemetryWindowPublic"];
 export type CareTeam = Schemas["CareTeamPublic"];
 export type AuditEvent = Schemas["AuditEventPublic"];
+export type SegmentSpec = Schemas["SegmentSpec"];
+export type ProgramTemplate = Schemas["ProgramTemplatePublic"];
+export type ProgramTemplateCreate = Schemas["ProgramTemplateCreate"];

@@ -6,11 +6,17 @@
  * Every number is checked against the backend's own constraint (OpenAPI schema) and the
  * robot's reported hard caps before the plan can be sent; the backend checks again (reach,
  * caps) and its refusal names the field. The form is kept as a draft across reloads.
+ *
+ * The program is either the classic warm-up → active → cool-down or a list of segments
+ * (components/ProgramSegments, with the program templates); "Repeat the last session" fills
+ * the form with the subject's latest plan (GET /subjects/{id}/last-plan).
  */
 import { useEffect, useMemo, useState } from "preact/hooks";
 import type uPlot from "uplot";
 import { api } from "../api/client";
 import type { FPVCParams, Robot, SessionCreate, Subject, TrajectorySpec } from "../api/types";
+import { ProgramSegments } from "../components/ProgramSegments";
+import { newSegmentForm, segmentBody, segmentForm, segmentProblems, totalSeconds, type SegmentForm } from "../lib/segments";
 import { Chart } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
 import { NumberField, parseNumber } from "../components/NumberField";
@@ -22,7 +28,7 @@ import { defaultOf, field, numberProblem, type ModelName } from "../lib/fields";
 import { clock, num } from "../lib/format";
 import { linearThresholdN, sampleMap, type MapParams } from "../lib/fpvc";
 import { ADVANCED_PARAMS, PARAM_FIELDS, PRESET_OVERRIDES, type ParamName } from "../lib/params";
-import { approachOf, DEFAULT_CADENCE_PER_MIN, speedForCadenceMmS } from "../lib/path";
+import { approachOf, cycleLengthMm, DEFAULT_CADENCE_PER_MIN, speedForCadenceMmS } from "../lib/path";
 import { LatchNotice, RobotBadge } from "../components/RobotState";
 import { isLatched, useLiveState } from "../lib/robots";
 import type { RobotPresence } from "../lib/live";
@@ -45,6 +51,9 @@ interface Form {
   params: Record<ParamName, string>;
   feedforward: boolean;
   feedforward_normal: boolean;
+  /** classic: warm-up → active → cool-down; segments: the list below. */
+  program_kind: "classic" | "segments";
+  segments: SegmentForm[];
   warmup_s: string;
   cooldown_s: string;
   passive_speed_mm_s: string;
@@ -82,6 +91,8 @@ function defaultForm(subjectId: string): Form {
     params,
     feedforward: defaultOf<boolean>("FPVCParams", "feedforward"),
     feedforward_normal: defaultOf<boolean>("FPVCParams", "feedforward_normal"),
+    program_kind: "classic",
+    segments: [],
     warmup_s: text(defaultOf("ProgramSpec", "warmup_s")),
     cooldown_s: text(defaultOf("ProgramSpec", "cooldown_s")),
     passive_speed_mm_s: text(defaultOf("ProgramSpec", "passive_speed_mm_s")),
@@ -165,14 +176,19 @@ function checks(form: Form, robot: Robot | undefined): Check[] {
     }
   }
   for (const f of [...PARAM_FIELDS, ...ADVANCED_PARAMS]) need(`params.${f.name}`, f.label, "FPVCParams", f.name, form.params[f.name]);
-  need("warmup_s", "Warm-up", "ProgramSpec", "warmup_s", form.warmup_s);
-  need("cooldown_s", "Cool-down", "ProgramSpec", "cooldown_s", form.cooldown_s);
   need("passive_speed_mm_s", "Passive speed", "ProgramSpec", "passive_speed_mm_s", form.passive_speed_mm_s);
   need("approach_speed_mm_s", "Approach speed", "ProgramSpec", "approach_speed_mm_s", form.approach_speed_mm_s);
-  need("duration_s", "Duration", "SessionCreate", "duration_s", form.duration_s, false);
-  need("cycle_target", "Cycle target", "SessionCreate", "cycle_target", form.cycle_target, false);
-  if (form.duration_s.trim() === "" && form.cycle_target.trim() === "") {
-    out.push({ key: "duration_s", label: "Duration or cycle target", problem: "give at least one to end the session" });
+  if (form.program_kind === "segments") {
+    const cycle = trajectoryCycleMm(form);
+    out.push(...segmentProblems(form.segments, cycle, robotLimits(robot).max_pedal_speed_mm_s));
+  } else {
+    need("warmup_s", "Warm-up", "ProgramSpec", "warmup_s", form.warmup_s);
+    need("cooldown_s", "Cool-down", "ProgramSpec", "cooldown_s", form.cooldown_s);
+    need("duration_s", "Duration", "SessionCreate", "duration_s", form.duration_s, false);
+    need("cycle_target", "Cycle target", "SessionCreate", "cycle_target", form.cycle_target, false);
+    if (form.duration_s.trim() === "" && form.cycle_target.trim() === "") {
+      out.push({ key: "duration_s", label: "Duration or cycle target", problem: "give at least one to end the session" });
+    }
   }
   need("spasm_threshold_n", "Spasm threshold", "SafetyConfig", "spasm_threshold_n", form.spasm_threshold_n);
   need("max_missed_deadlines", "Missed deadlines", "SafetyConfig", "max_missed_deadlines", form.max_missed_deadlines);
@@ -192,7 +208,54 @@ function checks(form: Form, robot: Robot | undefined): Check[] {
   return out;
 }
 
+/** One cycle of the form's path, mm (0 while its values are not numbers). */
+function trajectoryCycleMm(form: Form): number {
+  const length = cycleLengthMm(trajectoryOf(form));
+  return Number.isFinite(length) && length > 0 ? length : 0;
+}
+
+/** The form filled from a stored plan (the subject's last session), over ``base``. */
+function formFromPlan(plan: SessionCreate, base: Form): Form {
+  const form: Form = { ...base, params: { ...base.params }, leg: { ...base.leg } };
+  form.mode = plan.mode;
+  if (plan.direction) form.direction = plan.direction;
+  const t = plan.trajectory as TrajectorySpec | undefined;
+  if (t?.kind === "circle" && t.center_mm && t.radius_mm !== undefined) {
+    form.center_y = text(t.center_mm[1]);
+    form.center_z = text(t.center_mm[2]);
+    form.radius_mm = text(t.radius_mm);
+  } else if (t?.kind === "line" && t.start_mm) {
+    form.start_y = text(t.start_mm[1]);
+    form.start_z = text(t.start_mm[2]);
+    form.inclination_deg = text(t.inclination_deg);
+    form.length_mm = text(t.length_mm);
+  }
+  const params = (plan.params ?? {}) as Record<string, unknown>;
+  for (const name of Object.keys(form.params) as ParamName[]) if (params[name] !== undefined) form.params[name] = text(params[name]);
+  if (typeof params.feedforward === "boolean") form.feedforward = params.feedforward;
+  if (typeof params.feedforward_normal === "boolean") form.feedforward_normal = params.feedforward_normal;
+  const program = plan.program ?? {};
+  form.warmup_s = text(program.warmup_s ?? base.warmup_s);
+  form.cooldown_s = text(program.cooldown_s ?? base.cooldown_s);
+  form.passive_speed_mm_s = text(program.passive_speed_mm_s ?? base.passive_speed_mm_s);
+  form.approach_speed_mm_s = text(program.approach_speed_mm_s ?? base.approach_speed_mm_s);
+  form.duration_s = text(plan.duration_s);
+  form.cycle_target = text(plan.cycle_target);
+  if (plan.period_s) form.period_ms = text(Math.round(plan.period_s * 1000));
+  const safety = plan.safety as { spasm_threshold_n?: number; max_missed_deadlines?: number } | undefined;
+  if (safety?.spasm_threshold_n !== undefined) form.spasm_threshold_n = text(safety.spasm_threshold_n);
+  if (safety?.max_missed_deadlines !== undefined) form.max_missed_deadlines = text(safety.max_missed_deadlines);
+  if (plan.robot_id) form.robot_id = String(plan.robot_id);
+  if (plan.synthetic !== undefined) form.synthetic = plan.synthetic;
+  const segments = plan.segments ?? [];
+  form.program_kind = segments.length > 0 ? "segments" : "classic";
+  form.segments = segments.map((s) => segmentForm(s, trajectoryCycleMm(form)));
+  return form;
+}
+
 function body(form: Form, subject: Subject | undefined): SessionCreate {
+  const segmented = form.program_kind === "segments";
+  const cycle = trajectoryCycleMm(form);
   const params: Record<string, number | boolean> = {};
   for (const f of [...PARAM_FIELDS, ...ADVANCED_PARAMS]) params[f.name] = Number(form.params[f.name]);
   params.feedforward = form.feedforward;
@@ -205,13 +268,14 @@ function body(form: Form, subject: Subject | undefined): SessionCreate {
     trajectory: trajectoryOf(form),
     params: params as unknown as FPVCParams,
     program: {
-      warmup_s: Number(form.warmup_s),
-      cooldown_s: Number(form.cooldown_s),
+      warmup_s: segmented ? 0 : Number(form.warmup_s),
+      cooldown_s: segmented ? 0 : Number(form.cooldown_s),
       passive_speed_mm_s: Number(form.passive_speed_mm_s),
       approach_speed_mm_s: Number(form.approach_speed_mm_s),
     },
-    duration_s: parseNumber(form.duration_s),
-    cycle_target: parseNumber(form.cycle_target),
+    duration_s: segmented ? null : parseNumber(form.duration_s),
+    cycle_target: segmented ? null : parseNumber(form.cycle_target),
+    segments: segmented ? form.segments.map((s) => segmentBody(s, form.mode, cycle)) : [],
     period_s: Number(form.period_ms) / 1000,
     safety: {
       spasm_threshold_n: Number(form.spasm_threshold_n),
@@ -315,6 +379,20 @@ export function SessionSetupPage() {
       return { ...f, params };
     });
   };
+
+  const repeat = useAction();
+  const [repeated, setRepeated] = useState<string | null>(null);
+  const repeatLast = () =>
+    void repeat.run(async () => {
+      const plan = await api.get("/api/v1/subjects/{subject_id}/last-plan", { path: { subject_id: Number(form.subject_id) } });
+      setForm((f) => formFromPlan(plan, { ...f, subject_id: f.subject_id }));
+      setRepeated("The form holds the last session's plan, with the parameters it ended with.");
+    });
+  const cycleMm = trajectoryValid ? cycleLengthMm(trajectory) : 0;
+  const segmentProblemsShown = problems.filter((p) => p.key.startsWith("segments"));
+  const plannedTotalS = form.program_kind === "segments"
+    ? totalSeconds(form.segments.map((s) => ({ duration_s: Number(s.minutes) * 60 })))
+    : (form.duration_s ? Number(form.warmup_s) + Number(form.duration_s) + Number(form.cooldown_s) : null);
 
   const submit = (event: Event) => {
     event.preventDefault();
@@ -496,10 +574,40 @@ export function SessionSetupPage() {
         <fieldset>
           <legend>Program and end</legend>
           <div class="row wrap">
+            <div class="segmented" role="radiogroup" aria-label="Program">
+              {(["classic", "segments"] as const).map((k) => (
+                <label class={`seg${form.program_kind === k ? " on" : ""}`}>
+                  <input type="radio" name="program_kind" value={k} checked={form.program_kind === k}
+                    onChange={() => setForm((f) => ({ ...f, program_kind: k, segments: k === "segments" && f.segments.length === 0 ? [newSegmentForm("active", "10")] : f.segments }))} />
+                  {k === "classic" ? "Warm-up → active → cool-down" : "Segments (a program)"}
+                </label>
+              ))}
+            </div>
+            <button type="button" onClick={repeatLast} disabled={!form.subject_id || repeat.busy} data-testid="repeat-last">
+              {repeat.busy ? "Loading…" : "Repeat the last session"}
+            </button>
+          </div>
+          {repeated && !repeat.error ? <p role="status" class="muted" data-testid="repeat-done">{repeated}</p> : null}
+          <ErrorNotice error={repeat.error} action="load the last session's plan" />
+          {form.program_kind === "segments" ? (
+            <ProgramSegments mode={form.mode} subjectId={form.subject_id} segments={form.segments}
+              onChange={(segments) => set("segments", segments)} cycleMm={cycleMm}
+              passiveSpeedMmS={Number(form.passive_speed_mm_s)} problems={segmentProblemsShown} serverErrors={server} />
+          ) : null}
+          <div class="row wrap">
+            {form.program_kind === "classic" ? (
+              <>
             <NumberField label="Warm-up (passive)" unit="s" name="warmup_s" schema={field("ProgramSpec", "warmup_s")}
               value={form.warmup_s} onInput={(v) => set("warmup_s", v)} required hint={clock(Number(form.warmup_s))} />
             <NumberField label="Cool-down (passive)" unit="s" name="cooldown_s" schema={field("ProgramSpec", "cooldown_s")}
               value={form.cooldown_s} onInput={(v) => set("cooldown_s", v)} required hint={clock(Number(form.cooldown_s))} />
+            <NumberField label="Active duration" unit="s" name="duration_s" schema={field("SessionCreate", "duration_s")}
+              value={form.duration_s} onInput={(v) => set("duration_s", v)} hint={form.duration_s ? clock(Number(form.duration_s)) : "empty: cycles only"}
+              serverError={problemOf("duration_s") ?? server.duration_s} />
+            <NumberField label="Cycle target" unit="cycles" name="cycle_target" schema={field("SessionCreate", "cycle_target")} step="1"
+              value={form.cycle_target} onInput={(v) => set("cycle_target", v)} hint="empty: duration only" serverError={server.cycle_target} />
+              </>
+            ) : null}
             <NumberField label="Passive speed" unit="mm/s" name="passive_speed_mm_s" schema={field("ProgramSpec", "passive_speed_mm_s")}
               value={form.passive_speed_mm_s} onInput={(v) => set("passive_speed_mm_s", v)} required
               serverError={problemOf("passive_speed_mm_s") ?? server["program.passive_speed_mm_s"]} />
@@ -507,13 +615,11 @@ export function SessionSetupPage() {
               value={form.approach_speed_mm_s} onInput={(v) => set("approach_speed_mm_s", v)} required
               hint="to the path's start, first"
               serverError={problemOf("approach_speed_mm_s") ?? server["program.approach_speed_mm_s"]} />
-            <NumberField label="Active duration" unit="s" name="duration_s" schema={field("SessionCreate", "duration_s")}
-              value={form.duration_s} onInput={(v) => set("duration_s", v)} hint={form.duration_s ? clock(Number(form.duration_s)) : "empty: cycles only"}
-              serverError={problemOf("duration_s") ?? server.duration_s} />
-            <NumberField label="Cycle target" unit="cycles" name="cycle_target" schema={field("SessionCreate", "cycle_target")} step="1"
-              value={form.cycle_target} onInput={(v) => set("cycle_target", v)} hint="empty: duration only" serverError={server.cycle_target} />
           </div>
-          <p class="muted">Target cadence {num(targetCadence, 1)} cycles/min{cadenceSpeed ? ` ≈ ${num(cadenceSpeed, 0)} mm/s mean pedal speed` : ""}.</p>
+          <p class="muted" data-testid="program-plan-total">Planned time {plannedTotalS !== null ? `${clock(plannedTotalS)} (${num(plannedTotalS / 60, 1)} min)` : "— (until the cycle target)"}, after the approach.</p>
+          {form.program_kind === "classic" ? (
+            <p class="muted">Target cadence {num(targetCadence, 1)} cycles/min{cadenceSpeed ? ` ≈ ${num(cadenceSpeed, 0)} mm/s mean pedal speed` : ""}.</p>
+          ) : null}
           <details>
             <summary>Safety and timing</summary>
             <div class="row wrap">
