@@ -57,7 +57,7 @@ export interface LiveEvent {
   seq: number;
   tick: number;
   time_s: number;
-  kind: "state" | "parameter_change" | "safety";
+  kind: "state" | "parameter_change" | "safety" | "segment" | "direction";
   state?: string | null;
   previous_state?: string | null;
   parameter_change?: {
@@ -68,6 +68,10 @@ export interface LiveEvent {
     request_id?: string | null;
   } | null;
   safety?: { kind: string; value?: number | null; threshold?: number | null; message: string } | null;
+  /** A segment of a segmented program began (controller.session.SegmentSpec). */
+  segment?: { index: number; training: "passive" | "active_assisted" | "active"; direction?: "ccw" | "cw" | null; label?: string } | null;
+  /** A MOTomed session's direction reversed. */
+  direction?: { direction: "ccw" | "cw"; cause: "therapist" | "spasm" } | null;
 }
 
 export type LinkState = "connecting" | "open" | "lost" | "closed";

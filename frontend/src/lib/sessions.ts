@@ -74,6 +74,8 @@ const PHASE_NAMES: Record<string, string> = {
   active: "active (FPVC)",
   cooldown: "cool-down (passive)",
   approach: "approach to the path's start",
+  passive: "passive segment",
+  assisted: "active-assisted segment",
 };
 
 /**

@@ -30,13 +30,14 @@ import { isLatched, isReady, laterStatus, noteSession, useLiveState } from "../l
 import { navigate } from "../lib/router";
 import { isLive, phaseText, startBlocker, targetCadencePerMin, targetDurationS } from "../lib/sessions";
 import { useAction, useApi } from "../lib/useApi";
+import { currentSegment, currentSegmentText, segmentName, type SegmentMark } from "../lib/segments";
 import { PARAM_FIELDS, changeLabel, changeText, type ParamName } from "../lib/params";
 
 const WINDOW_S = 30;
 /** Whether the 3-D view is shown (a per-browser choice, remembered). */
 const VIEW_PREF = "helrr.pref.view3d";
 /** Telemetry phase codes (controller/states.py Phase) by name. */
-const PHASES = ["warmup", "active", "cooldown", "approach"];
+const PHASES = ["warmup", "active", "cooldown", "approach", "passive", "assisted"];
 
 interface SafetyItem extends SafetyEventView {
   key: string;
@@ -72,6 +73,8 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const [safety, setSafety] = useState<SafetyItem[]>([]);
   const [changes, setChanges] = useState<ChangeItem[]>([]);
   const [dropped, setDropped] = useState(0);
+  /** The program's segment starts seen on the stream (segment events). */
+  const [segmentMarks, setSegmentMarks] = useState<SegmentMark[]>([]);
   const [endReason, setEndReason] = useState<string | null>(null);
   const [figures, setFigures] = useState({ t: null as number | null, cycles: null as number | null, cadence: null as number | null,
     phase: null as number | null, mcf: null as number | null, speed: null as number | null, error: null as number | null,
@@ -176,6 +179,15 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         setSafety((items) => mergeSafety(items, [item]));
         markers.current.push({ x: event.time_s, label: `⚠ ${event.safety.kind}`, color: "#dc2626" });
         dirty.current = true;
+      } else if (event.kind === "segment" && event.segment) {
+        const mark: SegmentMark = { index: event.segment.index, training: event.segment.training, label: event.segment.label ?? "",
+          direction: event.segment.direction ?? null, time_s: event.time_s };
+        setSegmentMarks((marks) => (marks.some((m) => m.index === mark.index) ? marks : [...marks, mark]));
+        if (!markedTicks.current.has(event.tick)) {
+          markedTicks.current.add(event.tick);
+          markers.current.push({ x: event.time_s, label: `▸ ${mark.index + 1}. ${segmentName(mark)}`, color: "#16a34a" });
+          dirty.current = true;
+        }
       } else if (event.kind === "parameter_change" && event.parameter_change) {
         const change = event.parameter_change;
         const text = changeText(change.before, change.after);
@@ -313,6 +325,8 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const phase = phaseText(session.status, robotState, phaseIndex !== null ? PHASES[phaseIndex] ?? null : (ours ? status.phase ?? null : null));
   const cadenceOk = figures.cadence !== null && Math.abs(figures.cadence - target) <= 0.15 * target;
   const fresh = safety.filter((s) => s.fresh);
+  const planSegments = session.segments ?? [];
+  const segmentNow = planSegments.length > 0 && elapsed !== null ? currentSegment(segmentMarks, planSegments, elapsed) : null;
 
   return (
     <main class="page live-page">
@@ -412,6 +426,13 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           <span class="value">{num(figures.cadence, 1)} <small>target {num(target, 1)}</small></span>
         </div>
         <div class="readout"><span class="label">Phase</span><span class="value small" data-testid="phase">{phase}</span></div>
+        {planSegments.length > 0 ? (
+          <div class="readout"><span class="label">Segment</span>
+            <span class="value small segment-now" data-testid="current-segment">
+              {segmentNow ? currentSegmentText(segmentNow) : `${planSegments.length} segments planned`}
+            </span>
+          </div>
+        ) : null}
         <div class="readout"><span class="label">MCF</span><span class="value">{num(figures.mcf ?? (ours ? status.mcf_n : null), 0, "N")}</span></div>
         <div class="readout secondary"><span class="label">Pedal speed</span><span class="value">{num(figures.speed ?? (ours ? status.speed_mm_s : null), 0, "mm/s")}</span></div>
         <div class="readout"><span class="label">Error</span><span class="value">{num(figures.error ?? (ours ? status.error_mm : null), 1, "mm")}</span></div>
