@@ -1,7 +1,7 @@
 import { describe, expect, it } from "vitest";
 import {
   currentSegment, currentSegmentText, newSegmentForm, plannedStarts, rpmToSpeedMmS, segmentBody, segmentForm,
-  segmentProblems, speedToRpm, totalSeconds,
+  segmentProblems, segmentStartsFromTelemetry, speedToRpm, totalSeconds,
 } from "./segments";
 
 const CIRCLE_MM = 2 * Math.PI * 100; // r = 100 mm
@@ -52,5 +52,14 @@ describe("segments", () => {
     expect(currentSegmentText(now!)).toBe("2 of 3 · Active-assisted “Push” · 3:12 left");
     expect(totalSeconds(segments)).toBe(480);
     expect(plannedStarts(segments)).toEqual([0, 120, 420]);
+  });
+
+  it("places a stored session's segment starts after its approach", () => {
+    const t = [0, 1, 2, 3, 4, 5, 100, 200];
+    const phase = [3, 3, 3, 4, 4, 4, 5, 1];
+    const segments = [{ duration_s: 60 }, { duration_s: 120 }, { duration_s: 60 }];
+    expect(segmentStartsFromTelemetry(t, phase, segments)).toEqual([3, 63, 183]);
+    expect(segmentStartsFromTelemetry(t.slice(0, 6), phase.slice(0, 6), segments)).toEqual([3, null, null]);
+    expect(segmentStartsFromTelemetry([0, 1], [3, 3], segments)).toEqual([null, null, null]);
   });
 });

@@ -179,3 +179,30 @@ export function plannedStarts(segments: Pick<SegmentSpec, "duration_s">[]): numb
   }
   return starts;
 }
+
+/** The telemetry phase code of the approach (controller/states.py Phase). */
+const APPROACH_PHASE = 3;
+
+/**
+ * Where each segment began in a stored session, s of session time, from its telemetry: the
+ * first segment when the approach ended (the first sample of another phase), the others its
+ * planned running times later (a pause lengthens a segment in wall time, so a start after one
+ * is shown early). A segment whose start lies past the last sample did not run (null).
+ */
+export function segmentStartsFromTelemetry(
+  t: (number | null)[], phase: (number | null)[], segments: Pick<SegmentSpec, "duration_s">[],
+): (number | null)[] {
+  let first: number | null = null;
+  let last: number | null = null;
+  for (let i = 0; i < t.length; i++) {
+    const ti = t[i];
+    if (ti === null || ti === undefined) continue;
+    last = ti;
+    const p = phase[i];
+    if (first === null && p !== null && p !== undefined && p !== APPROACH_PHASE) first = ti;
+  }
+  if (first === null || last === null) return segments.map(() => null);
+  const start = first;
+  const end = last;
+  return plannedStarts(segments).map((offset) => (start + offset <= end ? start + offset : null));
+}

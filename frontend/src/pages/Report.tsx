@@ -2,7 +2,8 @@
  * The session report, printable: the plan, the reference and actual path (paper Figs. 5A/6A),
  * the error over time (Figs. 5B/6B), force and velocity over time (Figs. 7–8), the MCF
  * features, the parameter-change timeline, the safety events, the questionnaire, and the CSV
- * and JSON exports.
+ * and JSON exports. A segmented program lists its segments with their times and marks their
+ * starts on the plots.
  */
 import { useMemo, useRef } from "preact/hooks";
 import type uPlot from "uplot";
@@ -18,8 +19,9 @@ import { DIRECTION_LABEL, MODE_LABEL, clock, dateTime, num } from "../lib/format
 import { PARAM_FIELDS, PARAM_SHORT, changeLabel, changeText } from "../lib/params";
 import { summaryFigures, targetCadencePerMin } from "../lib/sessions";
 import { useApi } from "../lib/useApi";
+import { TRAINING_LABEL, plannedStarts, segmentName, segmentStartsFromTelemetry } from "../lib/segments";
 
-const COLUMNS = ["t_s", "pedal_y_mm", "pedal_z_mm", "pedal_x_mm", "mcf_raw_n", "mcf_filtered_n", "v_t_mm_s", "error_mm", "cycles"];
+const COLUMNS = ["t_s", "pedal_y_mm", "pedal_z_mm", "pedal_x_mm", "mcf_raw_n", "mcf_filtered_n", "v_t_mm_s", "error_mm", "cycles", "phase"];
 
 interface ReportData {
   session: Session;
@@ -104,6 +106,13 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
     ...d.changes.map((c) => ({ x: c.time_s, label: changeLabel(c.before, c.after), color: "#2563eb" })),
     ...d.safety.map((e) => ({ x: e.time_s, label: `⚠ ${e.kind}`, color: "#dc2626" })),
   ];
+  const segments = s.segments ?? [];
+  const segmentStarts = d.columns ? segmentStartsFromTelemetry(d.columns.t_s ?? [], d.columns.phase ?? [], segments) : segments.map(() => null);
+  segments.forEach((segment, i) => {
+    const at = segmentStarts[i];
+    if (at !== null && at !== undefined) markers.current.push({ x: at, label: `▸ ${i + 1}. ${segmentName(segment)}`, color: "#16a34a" });
+  });
+  const offsets = plannedStarts(segments);
   const f = summaryFigures(d.summary);
   const params = s.params_at_start as Record<string, unknown>;
   const device = d.legMm;
@@ -138,6 +147,29 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
         </dl>
         {f.reason ? <p>Ended: {f.reason}</p> : null}
       </section>
+
+      {segments.length > 0 ? (
+        <section>
+          <h2>Program segments</h2>
+          <table class="list" data-testid="report-segments">
+            <thead><tr><th scope="col">#</th><th scope="col">Training</th><th scope="col">Label</th><th scope="col">Direction</th>
+              <th scope="col">Planned time</th><th scope="col">Planned from – to</th><th scope="col">Began at (session time)</th></tr></thead>
+            <tbody>{segments.map((segment, i) => {
+              const from = offsets[i] ?? 0;
+              const at = segmentStarts[i];
+              return (
+                <tr>
+                  <td>{i + 1}</td><td>{TRAINING_LABEL[segment.training]}</td><td>{segment.label || "—"}</td>
+                  <td>{segment.direction ? DIRECTION_LABEL[segment.direction] : "as before"}</td>
+                  <td>{clock(segment.duration_s)}</td><td>{clock(from)} – {clock(from + segment.duration_s)}</td>
+                  <td>{at !== null && at !== undefined ? num(at, 1, "s") : "did not run"}</td>
+                </tr>
+              );
+            })}</tbody>
+          </table>
+          <p class="muted">Planned times count from the end of the approach; "began at" is the first segment's start in the telemetry plus the planned running times before it (a pause moves the later starts on).</p>
+        </section>
+      ) : null}
 
       <SessionMechanics sessionId={s.id} />
       <h2>Features (filtered MCF, active phase)</h2>
