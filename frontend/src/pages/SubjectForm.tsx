@@ -28,6 +28,7 @@ interface Form {
   rom_knee_flexion_deg: string;
   rom_knee_extension_deg: string;
   affected_side: string;
+  spasm_response: string;
   diagnosis: string;
   notes: string;
 }
@@ -45,6 +46,9 @@ const ROM = [
 const NUMBERS = ["birth_year", "height_mm", "weight_kg", "thigh_length_mm", "calf_length_mm", ...ROM.map(([name]) => name)] as const;
 const TEXTS = ["diagnosis", "notes"] as const;
 
+/** What the spasm choice does (controller.safety; the plan's safety may override it). */
+const SPASM_EXPLAIN = "What the robot does when it detects a spasm in this subject's sessions; a plan may choose otherwise.";
+
 function formOf(subject: Subject | null): Form {
   return {
     code: subject?.code ?? "",
@@ -59,6 +63,7 @@ function formOf(subject: Subject | null): Form {
     rom_knee_flexion_deg: numberText(subject?.rom_knee_flexion_deg),
     rom_knee_extension_deg: numberText(subject?.rom_knee_extension_deg),
     affected_side: subject?.affected_side ?? "none",
+    spasm_response: subject?.spasm_response ?? "hold",
     diagnosis: subject?.diagnosis ?? "",
     notes: subject?.notes ?? "",
   };
@@ -94,6 +99,7 @@ function payload(form: Form): Omit<SubjectCreate, "identity"> {
     rom_knee_flexion_deg: parseNumber(form.rom_knee_flexion_deg),
     rom_knee_extension_deg: parseNumber(form.rom_knee_extension_deg),
     affected_side: form.affected_side as SubjectCreate["affected_side"],
+    spasm_response: form.spasm_response as NonNullable<SubjectCreate["spasm_response"]>,
     diagnosis: form.diagnosis.trim() || null,
     notes: form.notes.trim() || null,
   };
@@ -206,6 +212,16 @@ export function SubjectFormPage({ subjectId }: { subjectId: number | null }) {
               <select id="subject-side" value={form.affected_side}
                 onChange={(e) => set("affected_side")((e.currentTarget as HTMLSelectElement).value)}>
                 {(field("SubjectCreate", "affected_side").enum ?? []).map((v) => <option value={String(v)}>{String(v)}</option>)}
+              </select>
+            </div>
+            <div class="field explained">
+              <label for="subject-spasm">On a spasm<span class="field-symbol"> — spasm_response</span></label>
+              <span id="subject-spasm-explain" class="field-explain" role="tooltip">{SPASM_EXPLAIN}</span>
+              <select id="subject-spasm" value={form.spasm_response} aria-describedby="subject-spasm-explain" title={SPASM_EXPLAIN}
+                onChange={(e) => set("spasm_response")((e.currentTarget as HTMLSelectElement).value)}>
+                <option value="hold">Hold: stop and hold, then resume</option>
+                <option value="release">Release: back off a little, slowly, then hold</option>
+                <option value="reverse">Reverse: back off, then go on the other way</option>
               </select>
             </div>
           </div>
