@@ -115,7 +115,8 @@ def lateness_figures(counts: list[int], period_s: float) -> dict[str, float]:
 
 
 CommandKind = Literal[
-    "start", "start_when_ready", "pause", "resume", "stop", "reset", "set_params", "report",
+    "start", "start_when_ready", "pause", "resume", "stop", "reverse", "reset", "set_params",
+    "report",
     "link_lost", "link_restored", "exit", "patient_strength", "manual_force",
 ]  # fmt: skip
 

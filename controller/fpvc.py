@@ -106,12 +106,14 @@ __all__ = [
     "FPVCParams",
     "PlannedVelocity",
     "PlannerError",
+    "assisted_tangential_speed",
     "desired_velocity",
     "feedforward_velocity",
     "linear_threshold_n",
     "next_cpm_heading",
     "normal_velocity",
     "passive_velocity",
+    "plan_assisted_velocity",
     "plan_passive_velocity",
     "plan_velocity",
     "tangential_speed",
@@ -459,6 +461,57 @@ def plan_velocity(
     same numbers; no dataclass per tick). Inputs, units and errors as ``desired_velocity``."""
     v_t, located = _active_v_t(point, mcf_n, trajectory, params, direction, located)
     return _planned(point, trajectory, located, v_t, params)
+
+
+def assisted_tangential_speed(v_t_mm_s: float, min_speed_mm_s: float, heading: float) -> float:
+    """Active-assisted training: FPVC's tangential velocity raised to at least the minimum
+    assisting speed, so the pedal never stalls below it (mm/s, signed along +tangent).
+
+    A patient fast enough keeps FPVC's own speed (|v_t| ≥ ``min_speed_mm_s``: unchanged); a
+    slower push moving the pedal is raised to the minimum in its own direction; no push at all
+    (v_t = 0) moves the pedal at the minimum along ``heading`` (±1 along +tangent: the
+    MOTomed direction's sign, or the CPM shuttle's heading).
+    """
+    if v_t_mm_s >= min_speed_mm_s or v_t_mm_s <= -min_speed_mm_s:
+        return v_t_mm_s
+    if v_t_mm_s > 0.0:
+        return min_speed_mm_s
+    if v_t_mm_s < 0.0:
+        return -min_speed_mm_s
+    return heading * min_speed_mm_s
+
+
+def plan_assisted_velocity(  # noqa: PLR0917 - the loop's hot path: positional is the cheaper call
+    point: Vec3,
+    mcf_n: float,
+    trajectory: Trajectory,
+    params: FPVCParams,
+    direction: Direction,
+    min_speed_mm_s: float,
+    *,
+    cpm_heading: int = 1,
+    located: PathPoint | None = None,
+) -> PlannedVelocity:
+    """Active-assisted: ``plan_velocity`` with its tangential speed raised to at least
+    ``min_speed_mm_s`` (capped at ``params.v_max_mm_s``) by :func:`assisted_tangential_speed`.
+
+    The direction of travel without a push: a circle's ``direction``; a line's
+    ``cpm_heading`` (±1, kept by the caller's :class:`CPMShuttle`), where the raised speed
+    still brakes at the segment's ends as FPVC's does. The normal velocity is FPVC's.
+    Raises what ``plan_velocity`` raises.
+    """
+    v_t, located = _active_v_t(point, mcf_n, trajectory, params, direction, located)
+    floor = min_speed_mm_s if min_speed_mm_s <= params.v_max_mm_s else params.v_max_mm_s
+    if trajectory.kind == "line":
+        assisted = assisted_tangential_speed(v_t, floor, 1.0 if cpm_heading > 0 else -1.0)
+        if assisted != v_t:
+            sign = 1.0 if assisted > 0.0 else -1.0
+            assisted = sign * _limit_at_ends(
+                located.along_mm, trajectory.length_mm, sign, sign * assisted, params
+            )
+    else:
+        assisted = assisted_tangential_speed(v_t, floor, _circle_sign(direction))
+    return _planned(point, trajectory, located, assisted, params)
 
 
 def _passive_v_t(

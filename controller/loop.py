@@ -57,6 +57,7 @@ from controller.arming import DEFAULT_ARM_AFTER_TICKS, ArmingGate
 from controller.clock import Clock
 from controller.device import DeviceConfig
 from controller.fpvc import (
+    Direction,
     FPVCParams,
     PlannerError,
 )
@@ -68,12 +69,14 @@ from controller.kinematics import (
 )
 from controller.limiter import CommandLimits, limit_command
 from controller.loop_events import (
+    DirectionChanged,
     LoopEvent,
     LoopStatus,
     ParamsChanged,
     PauseCause,
     PhaseChanged,
     RequestRejected,
+    SegmentStarted,
     SessionSummary,
     Source,
     StateChanged,
@@ -84,7 +87,12 @@ from controller.loop_transitions import (
     LoopTransitions,
     QueuedRequest,
 )
-from controller.plan_command import active_command, approach_command, passive_command
+from controller.plan_command import (
+    active_command,
+    approach_command,
+    assisted_command,
+    passive_command,
+)
 from controller.robot.base import CommandRejected, Robot, RobotError, RobotFlags, RobotState
 from controller.safety import (
     OK,
@@ -132,6 +140,7 @@ _READY: Final = State.READY
 _RUNNING: Final = State.RUNNING
 _PAUSED: Final = State.PAUSED
 _ACTIVE: Final = Phase.ACTIVE
+_ASSISTED: Final = Phase.ASSISTED
 _APPROACH: Final = Phase.APPROACH
 _NOWHERE: Final = PathPoint(_ZERO, _ZERO, 0.0, 0.0, 0.0, 0.0)
 """``where`` of a tick whose pedal was not located on the path (the approach plans without)."""
@@ -322,6 +331,16 @@ class ControlLoop(LoopTransitions):
         self._require(Trigger.STOP, "stop")
         self._requests.append(QueuedRequest("stop", request_id, by=by))
 
+    def reverse(self, *, request_id: str | None = None, by: str | None = None) -> None:
+        """Reverse a running MOTomed session's direction: a controlled stop to rest, the flip
+        (a :class:`DirectionChanged` naming ``by``), then on in the same segment.
+
+        Raises ``TransitionError`` for a CPM session, outside ``running``, during the
+        approach, or while a reversal is already under way.
+        """
+        self._check_reverse(self._session, self.state)
+        self._requests.append(QueuedRequest("reverse", request_id, by=by))
+
     def estop(self, *, request_id: str | None = None, by: str | None = None) -> None:
         """Emergency stop: judged as a safety trigger in the very next tick (any state)."""
         self._estop_requested = True
@@ -506,7 +525,7 @@ class ControlLoop(LoopTransitions):
         v_n = v_t = 0.0
         planned = _ZERO
         if (
-            state is _RUNNING
+            (state is _RUNNING or (state is _PAUSED and session is not None and session.backoff))
             and session is not None
             and (
                 where is not _NOWHERE
@@ -773,7 +792,7 @@ class ControlLoop(LoopTransitions):
         counting = where is not _NOWHERE and phase is not _APPROACH
         cycles = session.add_tick(
             pedal, where.along_mm if counting else None, kinematics_error is None,
-            state is _RUNNING and phase is _ACTIVE, filtered, error_mm,
+            state is _RUNNING and (phase is _ACTIVE or phase is _ASSISTED), filtered, error_mm,
         )  # fmt: skip
         stick = k - session.k0
         px, py, pz = pedal
@@ -833,23 +852,65 @@ class ControlLoop(LoopTransitions):
             v_n = GAIN_PER_S * error  # the speed of the pull back to the reference point
             cap = self._max_pedal_speed
             return approach_command(pedal, angles, vx, vy, vz, self.geometry, cap), v_n, v_t
+        if session.override:
+            return self._plan_override(session, pedal, angles, where)
         # The planner, the cut after a spasm, the speed cap and the inverse Jacobian run in one
         # compiled call (controller.plan_command).
         resume = spec.safety.resume_speed_factor if session.reduced_ticks_left else None
-        if session.program.phase is _ACTIVE:
+        phase = session.program.phase
+        if phase is _ACTIVE:
             planned = active_command(
-                pedal, angles, filtered_n, trajectory, params, spec.direction, where,
+                pedal, angles, filtered_n, trajectory, params, session.direction, where,
                 self.geometry, self._max_pedal_speed, resume,
             )  # fmt: skip
+        elif phase is _ASSISTED:
+            shuttle = session.shuttle
+            heading = shuttle.update(where.along_mm) if shuttle is not None else 1
+            planned = assisted_command(
+                pedal, angles, filtered_n, trajectory, params, session.direction,
+                session.assist_min_speed_mm_s, heading, where, self.geometry,
+                self._max_pedal_speed, resume,
+            )  # fmt: skip
+            if shuttle is not None and planned[2] != 0.0:
+                # The patient's push sets the heading the minimum speed keeps when it fades.
+                shuttle.heading = 1 if planned[2] > 0.0 else -1
         else:
             heading = session.shuttle.update(where.along_mm) if session.shuttle is not None else 1
             planned = passive_command(
-                pedal, angles, trajectory, spec.program.passive_speed_mm_s, spec.direction,
+                pedal, angles, trajectory, session.passive_speed_mm_s, session.direction,
                 params, heading, where, self.geometry, self._max_pedal_speed, resume,
             )  # fmt: skip
+        if session.is_line:
+            v_t = planned[2]
+            if v_t != 0.0:
+                session.travel = 1 if v_t > 0.0 else -1
         if session.reduced_ticks_left:
             session.reduced_ticks_left -= 1
         return planned
+
+    def _plan_override(
+        self, session: SessionRun, pedal: Vec3, angles: JointAngles | None, where: PathPoint
+    ) -> tuple[Vec3, float, float]:
+        """A spasm's back-off along the path (``safety.spasm_release_*``), else rest: the
+        controlled stop of a reversal (the limiter's deceleration ramps the command down)."""
+        if not session.backoff:
+            return _ZERO, 0.0, 0.0
+        safety = session.spec.safety
+        if session.backoff_from_mm is None:
+            session.backoff_from_mm = where.along_mm
+        travelled = session.path_distance_mm(where.along_mm, session.backoff_from_mm)
+        session.backoff_ticks_left -= 1
+        if travelled >= safety.spasm_release_mm or session.backoff_ticks_left <= 0:
+            session.end_backoff()
+            # The hold of the spasm pause begins where the back-off ended.
+            session.resume_at_k = self._k + session.spec.ticks(safety.spasm_pause_s)
+            return _ZERO, 0.0, 0.0
+        heading = session.backoff_heading
+        direction: Direction = "ccw" if heading > 0 else "cw"
+        return passive_command(
+            pedal, angles, session.trajectory, safety.spasm_release_speed_mm_s, direction,
+            session.params, heading, where, self.geometry, self._max_pedal_speed, None,
+        )  # fmt: skip
 
     # --- helpers -------------------------------------------------------------------------------
 
@@ -900,12 +961,14 @@ __all__ = [
     "REST_SPEED_MM_S",
     "CommandLimits",
     "ControlLoop",
+    "DirectionChanged",
     "LoopEvent",
     "LoopStatus",
     "ParamsChanged",
     "PauseCause",
     "PhaseChanged",
     "RequestRejected",
+    "SegmentStarted",
     "SessionSummary",
     "Source",
     "StateChanged",

@@ -13,9 +13,10 @@ from enum import StrEnum
 from typing import Literal
 
 from controller.features import MCFFeatures
-from controller.fpvc import FPVCParams
+from controller.fpvc import Direction, FPVCParams
 from controller.kinematics import Vec3
 from controller.safety import SafetyEvent
+from controller.session import Training
 from controller.states import Phase, State, Trigger
 
 Source = Literal["web", "viser", "api", "controller"]
@@ -50,6 +51,40 @@ class PhaseChanged:
     time_s: float
     session_id: str
     phase: Phase
+
+
+@dataclass(frozen=True, slots=True)
+class SegmentStarted:
+    """A segment of a segmented program began at this tick (``index`` from 0).
+
+    ``direction`` is the MOTomed direction it runs in (None for CPM, whose heading the
+    patient's push and the shuttle set); ``training`` and ``label`` are the segment's."""
+
+    tick: int
+    time_s: float
+    session_id: str
+    index: int
+    training: Training
+    direction: Direction | None
+    label: str
+
+
+DirectionCause = Literal["therapist", "spasm"]
+
+
+@dataclass(frozen=True, slots=True)
+class DirectionChanged:
+    """A MOTomed session's direction reversed at this tick: after the controlled stop of a
+    therapist's request (``by``: who asked) or after a spasm pause (spasm response
+    "reverse")."""
+
+    tick: int
+    time_s: float
+    session_id: str
+    direction: Direction
+    cause: DirectionCause
+    by: str | None = None
+    request_id: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,7 +169,14 @@ class SessionSummary:
 
 
 LoopEvent = (
-    StateChanged | PhaseChanged | ParamsChanged | RequestRejected | SafetyEvent | SessionSummary
+    StateChanged
+    | PhaseChanged
+    | ParamsChanged
+    | RequestRejected
+    | SafetyEvent
+    | SessionSummary
+    | SegmentStarted
+    | DirectionChanged
 )
 
 
@@ -162,12 +204,15 @@ class LoopStatus:
 
 
 __all__ = [
+    "DirectionCause",
+    "DirectionChanged",
     "LoopEvent",
     "LoopStatus",
     "ParamsChanged",
     "PauseCause",
     "PhaseChanged",
     "RequestRejected",
+    "SegmentStarted",
     "SessionSummary",
     "Source",
     "StateChanged",

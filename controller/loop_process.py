@@ -310,6 +310,8 @@ class LoopBridge:
             loop.resume(request_id=request_id, by=command.by)
         elif kind == "stop":
             loop.stop(request_id=request_id, by=command.by)
+        elif kind == "reverse":
+            loop.reverse(request_id=request_id, by=command.by)
         elif kind == "reset":
             loop.reset(by=command.by or "controller", request_id=request_id)
         elif kind == "set_params":

@@ -23,11 +23,13 @@ from controller.kalman import DEFAULT_MEASUREMENT_VAR_N2, DEFAULT_PROCESS_VAR_N2
 from controller.kinematics import Geometry, Vec3
 from controller.limiter import CommandLimits
 from controller.loop_events import (
+    DirectionChanged,
     LoopEvent,
     ParamsChanged,
     PauseCause,
     PhaseChanged,
     RequestRejected,
+    SegmentStarted,
     Source,
     StateChanged,
 )
@@ -56,6 +58,10 @@ _RUNNING: Final = State.RUNNING
 _PAUSED: Final = State.PAUSED
 _ACTIVE: Final = Phase.ACTIVE
 _APPROACH: Final = Phase.APPROACH
+
+BACKOFF_SLACK_S: Final = 1.0
+"""A spasm's back-off ends at the latest this long after its planned time (distance / speed,
+doubled for the ramps): a path's end or a pedal held by the spasm must not keep it going."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,6 +107,8 @@ class LoopTransitions:
     _estop_by: str | None
     _mcf_filtered_n: float
     _stalls_seen: int
+    _command: Vec3
+    _reading: RobotState | None
 
     @property
     def session_id(self) -> str | None:
@@ -172,6 +180,83 @@ class LoopTransitions:
                 self._fire(Trigger.PAUSE, k, reason)
                 session.pause_cause = PauseCause.SPASM
                 session.resume_at_k = k + session.spec.ticks(session.spec.safety.spasm_pause_s)
+                self._spasm_response(session)
+
+    @staticmethod
+    def _spasm_response(session: SessionRun) -> None:
+        """Release or reverse (``safety.spasm_response``): back off along the path before the
+        hold; reverse also flips the motion when the hold ends. The approach holds only."""
+        safety = session.spec.safety
+        if safety.spasm_response == "hold" or session.program.phase is _APPROACH:
+            return
+        planned_s = 2.0 * safety.spasm_release_mm / safety.spasm_release_speed_mm_s
+        session.start_backoff(session.spec.ticks(planned_s + BACKOFF_SLACK_S))
+        session.flip_on_resume = safety.spasm_response == "reverse"
+
+    def _check_reverse(self, session: SessionRun | None, state: State) -> None:
+        if session is None or state is not State.RUNNING:
+            raise TransitionError(f"cannot reverse in state {state.value}: only a running "
+                                  "session changes direction")  # fmt: skip
+        if session.is_line:
+            raise TransitionError("cannot reverse a CPM session: the patient's push sets its "
+                                  "heading")  # fmt: skip
+        if session.program.phase is _APPROACH:
+            raise TransitionError("cannot reverse during the approach to the path's start")
+        if session.reverse_pending:
+            raise TransitionError("a reversal is already under way")
+
+    def _resumed(self, k: int, session: SessionRun) -> None:
+        """After any resume: the spasm response "reverse" flips the motion now."""
+        session.end_backoff()
+        if session.flip_on_resume:
+            session.flip_on_resume = False
+            direction = session.flip_direction()
+            if direction is not None:
+                tick, time_s = self._labels(k)
+                self._publish(
+                    DirectionChanged(tick, time_s, session.session_id, direction, "spasm")
+                )
+                logger.info("session %s: direction %s after a spasm", session.session_id,
+                            direction)  # fmt: skip
+
+    def _at_standstill(self) -> bool:
+        """The command written is zero and every actuator measures at rest."""
+        reading = self._reading
+        if reading is None or self._command != _ZERO:
+            return False
+        v1, v2, v3 = reading.velocities_mm_s
+        return abs(v1) <= REST_SPEED_MM_S and abs(v2) <= REST_SPEED_MM_S \
+            and abs(v3) <= REST_SPEED_MM_S  # fmt: skip
+
+    def _finish_reversal(self, k: int, session: SessionRun) -> None:
+        session.reverse_pending = False
+        session.override = session.backoff
+        direction = session.flip_direction()
+        assert direction is not None  # a CPM session is refused before
+        tick, time_s = self._labels(k)
+        self._publish(
+            DirectionChanged(tick, time_s, session.session_id, direction, "therapist",
+                             session.reverse_by, session.reverse_request_id)
+        )  # fmt: skip
+        logger.info("session %s: direction %s (asked by %s)", session.session_id, direction,
+                    session.reverse_by)  # fmt: skip
+
+    def _start_segment(self, k: int, session: SessionRun) -> None:
+        """Segment ``program.segment`` begins at this tick: its settings, its events."""
+        index = session.program.segment
+        segment, before = session.enter_segment(index)
+        tick, time_s = self._labels(k)
+        if session.params != before:
+            self._publish(ParamsChanged(tick, time_s, session.session_id, before,
+                                        session.params, "controller"))  # fmt: skip
+        self._publish(PhaseChanged(tick, time_s, session.session_id, session.program.phase))
+        self._publish(
+            SegmentStarted(
+                tick, time_s, session.session_id, index, segment.training,
+                None if session.is_line else session.direction, segment.label,
+            )
+        )  # fmt: skip
+        logger.info("session %s: segment %d (%s)", session.session_id, index, segment.training)
 
     def _end_session(self, k: int, reason: str) -> None:
         session = self._session
@@ -210,6 +295,7 @@ class LoopTransitions:
         elif kind == "pause":
             if machine.state is State.PAUSED and session is not None:
                 session.pause_cause = PauseCause.USER
+                session.end_backoff()  # a therapist's pause holds the pedal where it is
                 return
             machine.target(Trigger.PAUSE)
             self._fire(Trigger.PAUSE, k, "paused by request", request.request_id, request.by)
@@ -228,10 +314,18 @@ class LoopTransitions:
             self._fire(Trigger.RESUME, k, "resumed by request", request.request_id, request.by)
             if session is not None:
                 session.pause_cause = None
+                self._resumed(k, session)
         elif kind == "stop":
             machine.target(Trigger.STOP)
             self._fire(Trigger.STOP, k, "stopped by request", request.request_id, request.by)
             self._end_session(k, "stopped by request")
+        elif kind == "reverse":
+            self._check_reverse(session, machine.state)
+            assert session is not None
+            session.reverse_pending = True
+            session.override = True
+            session.reverse_by = request.by
+            session.reverse_request_id = request.request_id
         elif kind == "reset":
             machine.target(Trigger.RESET)
             if session is not None:
@@ -283,9 +377,12 @@ class LoopTransitions:
         self._session = session
         self.telemetry.begin(spec.session_id)
         self._fire(Trigger.START, k, f"session {spec.session_id} ({spec.mode})", request_id)
-        if session.program.phase is Phase.ACTIVE:
-            session.cycles_at_active_start = 0
-        self._publish(PhaseChanged(0, 0.0, spec.session_id, session.program.phase))
+        if session.program.segmented and session.program.phase is not _APPROACH:
+            self._start_segment(k, session)
+        else:
+            if session.program.phase is Phase.ACTIVE:
+                session.cycles_at_active_start = 0
+            self._publish(PhaseChanged(0, 0.0, spec.session_id, session.program.phase))
         logger.info("session %s started: %s", spec.session_id, spec.mode)
 
     async def _enable(self, k: int) -> None:
@@ -333,9 +430,13 @@ class LoopTransitions:
                 self._approach_progress(k, session)
                 if self._state_now is not _RUNNING or program.phase is _APPROACH:
                     return
+            if session.reverse_pending and self._at_standstill():
+                self._finish_reversal(k, session)
             start = session.cycles_at_active_start
             new_phase = program.step(0 if start is None else session.counter.count - start)
-            if new_phase is not None:
+            if new_phase is not None and program.segmented:
+                self._start_segment(k, session)
+            elif new_phase is not None:
                 if new_phase is _ACTIVE:
                     session.cycles_at_active_start = session.counter.count
                 tick, time_s = self._labels(k)
@@ -349,11 +450,13 @@ class LoopTransitions:
             and session is not None
             and session.pause_cause is PauseCause.SPASM
             and k >= session.resume_at_k
+            and not session.backoff
             and abs(self._kalman.value) <= session.spec.safety.spasm_threshold_n
         ):
             self._fire(Trigger.RESUME, k, "spasm pause over: resuming at reduced speed")
             session.pause_cause = None
             session.reduced_ticks_left = session.spec.ticks(session.spec.safety.reduced_speed_s)
+            self._resumed(k, session)
 
     def _approach_progress(self, k: int, session: SessionRun) -> None:
         """End the approach once the pedal is at the path's start; fault when it is overdue."""
@@ -361,6 +464,9 @@ class LoopTransitions:
         pedal = self._pedal
         if tracker is None or tracker.reached(pedal):
             phase = session.program.end_approach()
+            if session.program.segmented:
+                self._start_segment(k, session)
+                return
             if phase is _ACTIVE:
                 session.cycles_at_active_start = session.counter.count
             tick, time_s = self._labels(k)

@@ -1,9 +1,10 @@
 """The plan stage of a tick in one compiled call: planner → resume cut → speed cap → Jacobian.
 
 The control loop's steps 6–7 (DESIGN.md §2) turn the pedal's state into actuator velocities:
-the FPVC planner (active phase) or the passive planner (warm-up, cool-down) gives the desired
-pedal velocity; after a spasm only its part along the path is slowed (``resume_factor``); the
-device's pedal-speed cap scales the whole; the inverse Jacobian maps it onto the actuators,
+the FPVC planner (active phase), FPVC with a minimum speed (active-assisted segments) or the
+passive planner (warm-up, cool-down, passive segments) gives the desired pedal velocity;
+after a spasm only its part along the path is slowed (``resume_factor``); the device's
+pedal-speed cap scales the whole; the inverse Jacobian maps it onto the actuators,
 from the forward kinematics' joint angles when it is evaluated at the pedal itself. Written
 out in the loop, the glue between those calls ran interpreted and boxed every float it
 touched; here it is part of the compiled core (``controller.core``), and the planner's tuple
@@ -23,13 +24,14 @@ from controller.fpvc import (
     Direction,
     FPVCParams,
     PlannedVelocity,
+    plan_assisted_velocity,
     plan_passive_velocity,
     plan_velocity,
 )
 from controller.kinematics import Geometry, JointAngles, Vec3, actuator_velocities
 from controller.trajectory import PathPoint, Trajectory
 
-__all__ = ["active_command", "approach_command", "passive_command"]
+__all__ = ["active_command", "approach_command", "assisted_command", "passive_command"]
 
 PlanOutput = tuple[Vec3, float, float]
 
@@ -54,6 +56,30 @@ def active_command(  # noqa: PLR0917 - the loop's hot path: positional is the ch
     (None: not slowed).
     """
     desired = plan_velocity(pedal, filtered_n, trajectory, params, direction, located=where)
+    return _to_actuators(desired, pedal, angles, geometry, cap_mm_s, resume_factor)
+
+
+def assisted_command(  # noqa: PLR0917 - the loop's hot path: positional is the cheaper call
+    pedal: Vec3,
+    angles: JointAngles | None,
+    filtered_n: float,
+    trajectory: Trajectory,
+    params: FPVCParams,
+    direction: Direction,
+    min_speed_mm_s: float,
+    heading: int,
+    where: PathPoint,
+    geometry: Geometry,
+    cap_mm_s: float,
+    resume_factor: float | None,
+) -> PlanOutput:
+    """An active-assisted segment: ``plan_assisted_velocity`` (FPVC never slower than
+    ``min_speed_mm_s`` along the path; ``heading``: the CPM shuttle's ±1); the other arguments
+    as ``active_command``'s."""
+    desired = plan_assisted_velocity(
+        pedal, filtered_n, trajectory, params, direction, min_speed_mm_s, cpm_heading=heading,
+        located=where,
+    )  # fmt: skip
     return _to_actuators(desired, pedal, angles, geometry, cap_mm_s, resume_factor)
 
 

@@ -263,6 +263,11 @@ class RemoteLoop:
     def stop(self, *, request_id: str | None = None, by: str | None = None) -> None:
         self._send(LoopCommand("stop", request_id, by=by))
 
+    def reverse(self, *, request_id: str | None = None, by: str | None = None) -> None:
+        """Queue a reversal; the loop refuses one it cannot make (CPM, not running, the
+        approach) with an ``error`` for ``request_id``, as in one process."""
+        self._send(LoopCommand("reverse", request_id, by=by))
+
     def reset(self, *, by: str = "controller", request_id: str | None = None) -> None:
         self._send(LoopCommand("reset", request_id, by=by))
 

@@ -1,23 +1,49 @@
 """``SessionRun``: what one session accumulates in the control loop, tick by tick, and the
 summary it ends with (the telemetry stage's session figures: cycles, distance, the active
-phase's time, error and MCF features)."""
+phase's time, error and MCF features; in a segmented program the "active" figures are those of
+its active and active-assisted segments, where the patient works)."""
 
 from __future__ import annotations
 
 import math
+from typing import Final
 
 from controller.approach import ApproachTracker
 from controller.features import FeatureAccumulator
-from controller.fpvc import CPMShuttle
+from controller.fpvc import CPMShuttle, Direction, FPVCParams
 from controller.kinematics import Vec3
 from controller.loop_events import PauseCause, SessionSummary
-from controller.session import SessionSpec
-from controller.states import ProgramPhases, State
+from controller.session import DEFAULT_ASSIST_MIN_SPEED_MM_S, SegmentSpec, SessionSpec
+from controller.states import Phase, ProgramPhases, State
 from controller.trajectory import CycleCounter, Trajectory
+
+SEGMENT_PHASES: Final[dict[str, Phase]] = {
+    "passive": Phase.PASSIVE,
+    "active_assisted": Phase.ASSISTED,
+    "active": Phase.ACTIVE,
+}
+"""A segment's training → the program phase (and telemetry phase code) it runs in."""
+
+_OTHER: Final[dict[str, Direction]] = {"ccw": "cw", "cw": "ccw"}
+
+
+def opposite(direction: Direction) -> Direction:
+    """The other MOTomed direction."""
+    return _OTHER[direction]
 
 
 class SessionRun:
-    """Everything one session accumulates, from its start until its summary."""
+    """Everything one session accumulates, from its start until its summary.
+
+    What the session runs with now, which segments, reversals and spasm responses change:
+    ``params`` (FPVC), ``direction`` (MOTomed), ``passive_speed_mm_s`` and
+    ``assist_min_speed_mm_s``; ``travel`` is the sign (±1 along the path's +tangent) of the
+    pedal's last motion along the path. ``reverse_pending``: a therapist's reversal is
+    bringing the pedal to rest before the direction flips; ``backoff``: a spasm's release is
+    backing the pedal off along the path (``backoff_heading``, from ``backoff_from_mm`` of the
+    path); ``flip_on_resume``: the spasm response "reverse" flips the direction when the hold
+    ends. ``override`` is True while either plans instead of the program.
+    """
 
     def __init__(
         self,
@@ -32,13 +58,32 @@ class SessionRun:
         self.is_line = self.trajectory.kind == "line"
         self.params = spec.params
         self.k0 = k0
+        segments = [
+            (SEGMENT_PHASES[segment.training], max(1, spec.ticks(segment.duration_s)))
+            for segment in spec.segments
+        ]
         self.program = ProgramPhases(
             warmup_ticks=spec.ticks(spec.program.warmup_s),
             active_ticks=None if spec.duration_s is None else max(1, spec.ticks(spec.duration_s)),
             cycle_target=spec.cycle_target,
             cooldown_ticks=spec.ticks(spec.program.cooldown_s),
             approach=approach is not None,
+            segments=segments or None,
         )
+        self.direction: Direction = spec.direction
+        self.passive_speed_mm_s = spec.program.passive_speed_mm_s
+        self.assist_min_speed_mm_s = DEFAULT_ASSIST_MIN_SPEED_MM_S
+        self.travel = -1 if spec.direction == "cw" and not self.is_line else 1
+        self.override = False
+        self.reverse_pending = False
+        self.reverse_by: str | None = None
+        self.reverse_request_id: str | None = None
+        self.backoff = False
+        self.backoff_heading = 1
+        self.backoff_from_mm: float | None = None
+        self.backoff_ticks_left = 0
+        self.flip_on_resume = False
+        self.working_cycles = 0
         self.approach = approach
         self.counter = CycleCounter.for_trajectory(self.trajectory)
         self.shuttle = CPMShuttle(self.trajectory.length_mm) if self.is_line else None
@@ -64,6 +109,54 @@ class SessionRun:
         self.end_reason = ""
         self.prev_pedal: Vec3 | None = None
 
+    def enter_segment(self, index: int) -> tuple[SegmentSpec, FPVCParams]:
+        """Take on segment ``index``'s parameters, direction and speeds; returns the segment
+        and the FPVC parameters in force before it."""
+        segment = self.spec.segments[index]
+        before = self.params
+        if segment.params is not None:
+            self.params = segment.params
+        if segment.direction is not None and not self.is_line:
+            self.direction = segment.direction
+            self.travel = -1 if segment.direction == "cw" else 1
+        if segment.training == "passive":
+            self.passive_speed_mm_s = segment.passive_speed_mm_s(self.spec.program)
+        elif segment.training == "active_assisted":
+            self.assist_min_speed_mm_s = segment.assist_min_speed_mm_s()
+        return segment, before
+
+    def flip_direction(self) -> Direction | None:
+        """Reverse the motion: a MOTomed session's direction (returned), a CPM shuttle's
+        heading (None returned: a line has no direction to report)."""
+        self.travel = -self.travel
+        if self.shuttle is not None:
+            self.shuttle.heading = -self.shuttle.heading
+            return None
+        self.direction = opposite(self.direction)
+        return self.direction
+
+    def start_backoff(self, ticks: int) -> None:
+        """Begin backing the pedal off against its last motion along the path, for at most
+        ``ticks`` (the back-off ends sooner when its distance is covered)."""
+        self.backoff = True
+        self.backoff_heading = -self.travel
+        self.backoff_from_mm = None
+        self.backoff_ticks_left = ticks
+        self.override = True
+
+    def end_backoff(self) -> None:
+        self.backoff = False
+        self.override = self.reverse_pending
+
+    def path_distance_mm(self, along_mm: float, from_mm: float) -> float:
+        """Distance along the path between two arc lengths, mm (the short way on a circle)."""
+        d = abs(along_mm - from_mm)
+        if not self.is_line:
+            length = self.trajectory.length_mm
+            if d > length / 2:
+                d = length - d
+        return d
+
     def add_tick(  # noqa: PLR0917 - every tick: positional floats are the cheapest hand-over
         self, pedal: Vec3, along_mm: float | None, moved: bool, active: bool,
         filtered_n: float, error_mm: float,
@@ -75,7 +168,8 @@ class SessionRun:
         pedal's position is unknown this tick (a kinematics error), ``active`` that the session
         runs in its active phase (the figures of the summary's ``active_*`` fields)."""
         counter = self.counter
-        cycles = counter.update(along_mm) if along_mm is not None else counter.count
+        counter_before = counter.count
+        cycles = counter.update(along_mm) if along_mm is not None else counter_before
         if moved:
             previous = self.prev_pedal
             if previous is not None:
@@ -88,6 +182,8 @@ class SessionRun:
                 step_mm = 0.0
             self.prev_pedal = pedal
             if active:
+                if cycles != counter_before:
+                    self.working_cycles += cycles - counter_before
                 self.active_ticks += 1
                 self.active_distance_mm += step_mm
                 self.features.add(filtered_n)
@@ -102,11 +198,12 @@ class SessionRun:
         features = self.features.features() if self.features.n_samples >= 2 else None
         approach = self.approach
         active_s = self.active_ticks * period_s
-        active_cycles = (
-            self.counter.count - self.cycles_at_active_start
-            if self.cycles_at_active_start is not None
-            else 0
-        )
+        if self.program.segmented:
+            active_cycles = self.working_cycles  # cycles in active and assisted segments
+        elif self.cycles_at_active_start is not None:
+            active_cycles = self.counter.count - self.cycles_at_active_start
+        else:
+            active_cycles = 0
         return SessionSummary(
             session_id=self.session_id,
             mode=self.spec.mode,

@@ -246,7 +246,8 @@ WORKING_PHASES: Final = frozenset({Phase.ACTIVE, Phase.ASSISTED})
 
 
 class ProgramPhases:
-    """Sequences approach → warm-up (passive) → active (FPVC) → cool-down (passive) → done.
+    """Sequences approach → warm-up (passive) → active (FPVC) → cool-down (passive) → done, or
+    with ``segments`` approach → the segments in order → done.
 
     With ``approach=True`` the program starts in the approach, which ends only when the loop
     calls ``end_approach`` (the pedal reached the path's start: a place, not a time).
@@ -255,6 +256,11 @@ class ProgramPhases:
     The active phase ends when ``active_ticks`` have run or ``cycle_target`` cycles were
     completed during it, whichever comes first (at least one must be given, each ≥ 1).
     A passive phase of zero ticks is skipped.
+
+    ``segments`` (phase, ticks ≥ 1) replaces warm-up, active and cool-down (which must then be
+    0, None, None and 0): each segment runs its ticks in its phase (``Phase.PASSIVE``,
+    ``Phase.ASSISTED`` or ``Phase.ACTIVE``); ``segment`` is the index of the current one and
+    ``step`` reports the start of every segment, also one in the same phase as the last.
     """
 
     def __init__(
@@ -265,8 +271,19 @@ class ProgramPhases:
         cycle_target: int | None,
         cooldown_ticks: int,
         approach: bool = False,
+        segments: list[tuple[Phase, int]] | None = None,
     ) -> None:
-        if active_ticks is None and cycle_target is None:
+        self.segment_phases: list[Phase] = []
+        self.segment_ticks: list[int] = []
+        if segments:
+            if warmup_ticks or cooldown_ticks or active_ticks is not None or cycle_target:
+                raise ValueError("a program of segments has no warm-up, active phase or cool-down")
+            for phase, ticks in segments:
+                if ticks < 1:
+                    raise ValueError(f"every segment needs ticks >= 1, got {ticks}")
+                self.segment_phases.append(phase)
+                self.segment_ticks.append(ticks)
+        elif active_ticks is None and cycle_target is None:
             raise ValueError("the active phase needs a duration or a cycle target")
         if warmup_ticks < 0 or cooldown_ticks < 0:
             raise ValueError(
@@ -279,11 +296,16 @@ class ProgramPhases:
             raise ValueError(
                 f"active_ticks and cycle_target must be >= 1, got {active_ticks}, {cycle_target}"
             )
+        self.segmented = bool(self.segment_phases)
+        self.segment = 0
         self.warmup_ticks = warmup_ticks
         self.active_ticks = active_ticks
         self.cycle_target = cycle_target
         self.cooldown_ticks = cooldown_ticks
-        self.phase = Phase.WARMUP if warmup_ticks > 0 else Phase.ACTIVE
+        if self.segmented:
+            self.phase = self.segment_phases[0]
+        else:
+            self.phase = Phase.WARMUP if warmup_ticks > 0 else Phase.ACTIVE
         if approach:
             self.phase = Phase.APPROACH
         self.phase_code = int(self.phase)
@@ -294,9 +316,10 @@ class ProgramPhases:
         """Decide the phase of the running tick about to be executed, and count it.
 
         ``active_cycles`` is the number of cycles completed so far in the active phase. Returns
-        the new phase when this tick starts one, else None. When the program is over, ``done``
-        becomes True instead (the phase attribute keeps its last value) and the tick is not
-        counted. ``phase_code`` is ``int(phase)``, kept for the telemetry hot path.
+        the new phase when this tick starts one (a segmented program: when it starts a
+        segment), else None. When the program is over, ``done`` becomes True instead (the phase
+        attribute keeps its last value) and the tick is not counted. ``phase_code`` is
+        ``int(phase)``, kept for the telemetry hot path.
         """
         if self.done:
             return None
@@ -304,6 +327,15 @@ class ProgramPhases:
             self.ticks_in_phase += 1
             return None
         changed: Phase | None = None
+        if self.segmented:
+            if self.ticks_in_phase >= self.segment_ticks[self.segment]:
+                if self.segment + 1 >= len(self.segment_ticks):
+                    self.done = True
+                    return None
+                self.segment += 1
+                changed = self._enter(self.segment_phases[self.segment])
+            self.ticks_in_phase += 1
+            return changed
         if self.phase is Phase.WARMUP and self.ticks_in_phase >= self.warmup_ticks:
             changed = self._enter(Phase.ACTIVE)
         if self.phase is Phase.ACTIVE and (
@@ -322,12 +354,15 @@ class ProgramPhases:
         return changed
 
     def end_approach(self) -> Phase:
-        """Leave the approach for the warm-up (or the active phase without one); returns it.
+        """Leave the approach for the warm-up (or the active phase without one; a segmented
+        program: its first segment); returns it.
 
         Raises ``ValueError`` outside the approach.
         """
         if self.phase is not Phase.APPROACH:
             raise ValueError(f"end_approach in phase {self.phase.name.lower()}")
+        if self.segmented:
+            return self._enter(self.segment_phases[0])
         return self._enter(Phase.WARMUP if self.warmup_ticks > 0 else Phase.ACTIVE)
 
     def _enter(self, phase: Phase) -> Phase:

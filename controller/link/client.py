@@ -60,6 +60,7 @@ from controller.link.messages import (
     Ack,
     BackendMessage,
     DeviceReport,
+    DirectionReport,
     EStop,
     Event,
     Hello,
@@ -68,7 +69,9 @@ from controller.link.messages import (
     Pause,
     Reset,
     Resume,
+    Reverse,
     SafetyEventReport,
+    SegmentReport,
     SetParams,
     Start,
     Status,
@@ -82,11 +85,13 @@ from controller.link.messages import (
 from controller.link.messages import Error as ErrorMessage
 from controller.link.storage import check_room, reserve_bytes
 from controller.loop import (
+    DirectionChanged,
     LoopEvent,
     LoopStatus,
     ParamsChanged,
     PhaseChanged,
     RequestRejected,
+    SegmentStarted,
     SessionSummary,
     Source,
     StateChanged,
@@ -141,6 +146,7 @@ class LoopHandle(Protocol):
     def pause(self, *, request_id: str | None = None, by: str | None = None) -> None: ...
     def resume(self, *, request_id: str | None = None, by: str | None = None) -> None: ...
     def stop(self, *, request_id: str | None = None, by: str | None = None) -> None: ...
+    def reverse(self, *, request_id: str | None = None, by: str | None = None) -> None: ...
     def estop(self, *, request_id: str | None = None, by: str | None = None) -> None: ...
     def reset(self, *, by: str = "controller", request_id: str | None = None) -> None: ...
     def set_params(self, params: FPVCParams, *, by: str | None = None,
@@ -438,13 +444,28 @@ class LinkClient:
 
     @staticmethod
     def _event_message(
-        event: StateChanged | ParamsChanged | SafetyEvent, session_id: str | None, seq: int
+        event: StateChanged | ParamsChanged | SafetyEvent | SegmentStarted | DirectionChanged,
+        session_id: str | None,
+        seq: int,
     ) -> Event:
         if isinstance(event, StateChanged):
             return Event(
                 session_id=session_id, seq=seq, tick=event.tick, time_s=event.time_s,
                 kind="state", state=event.to_state.value, previous_state=event.from_state.value,
                 by=event.by,
+            )  # fmt: skip
+        if isinstance(event, SegmentStarted):
+            return Event(
+                session_id=session_id, seq=seq, tick=event.tick, time_s=event.time_s,
+                kind="segment",
+                segment=SegmentReport(index=event.index, training=event.training,
+                                      direction=event.direction, label=event.label),
+            )  # fmt: skip
+        if isinstance(event, DirectionChanged):
+            return Event(
+                session_id=session_id, seq=seq, tick=event.tick, time_s=event.time_s,
+                kind="direction", by=event.by,
+                direction=DirectionReport(direction=event.direction, cause=event.cause),
             )  # fmt: skip
         if isinstance(event, ParamsChanged):
             return Event(
@@ -770,6 +791,9 @@ class LinkClient:
         elif isinstance(message, Stop):
             self._require_session(message.session_id)
             loop.stop(request_id=message.request_id, by=message.by)
+        elif isinstance(message, Reverse):
+            self._require_session(message.session_id)
+            loop.reverse(request_id=message.request_id, by=message.by)
         elif isinstance(message, Reset):
             loop.reset(by=message.by, request_id=message.request_id)
         else:  # Ack and Error are handled before; the union has nothing else

@@ -15,8 +15,8 @@ ingests them idempotently on (session id, stream, seq) and answers with ``ack``;
 reconnect the controller resends everything not yet acknowledged.
 
 controller → backend: ``hello``, ``status``, ``telemetry``, ``event``, ``summary``, ``error``.
-backend → controller: ``start``, ``set_params``, ``pause``, ``resume``, ``stop``, ``estop``,
-``reset``, ``ack``, ``error``.
+backend → controller: ``start``, ``set_params``, ``pause``, ``resume``, ``stop``, ``reverse``,
+``estop``, ``reset``, ``ack``, ``error``.
 """
 
 from __future__ import annotations
@@ -180,23 +180,42 @@ class SafetyEventReport(_Message):
     message: str = Field(max_length=500)
 
 
+class SegmentReport(_Message):
+    """A segment of a segmented program began (``controller.session.SegmentSpec``)."""
+
+    index: int = Field(ge=0, le=1000)
+    training: Literal["passive", "active_assisted", "active"]
+    direction: Literal["ccw", "cw"] | None = None
+    label: str = Field(default="", max_length=60)
+
+
+class DirectionReport(_Message):
+    """A MOTomed session's direction reversed (after a therapist's request or a spasm)."""
+
+    direction: Literal["ccw", "cw"]
+    cause: Literal["therapist", "spasm"]
+
+
 class Event(_Message):
-    """A state change, an applied parameter change or a safety event, in tick order."""
+    """A state change, an applied parameter change, a safety event, the start of a program
+    segment or a change of direction, in tick order."""
 
     type: Literal["event"] = "event"
     session_id: SessionId | None = None
     seq: Seq
     tick: Tick
     time_s: float
-    kind: Literal["state", "parameter_change", "safety"]
+    kind: Literal["state", "parameter_change", "safety", "segment", "direction"]
     state: str | None = Field(default=None, max_length=32)
     previous_state: str | None = Field(default=None, max_length=32)
     parameter_change: ParameterChange | None = None
     safety: SafetyEventReport | None = None
+    segment: SegmentReport | None = None
+    direction: DirectionReport | None = None
     by: str | None = Field(
         default=None, max_length=100,
-        description="state: the authenticated user whose pause, resume, stop, e-stop or reset "
-        "caused it (None: the controller's own decision)",
+        description="state, direction: the authenticated user whose pause, resume, stop, "
+        "e-stop, reset or reversal caused it (None: the controller's own decision)",
     )  # fmt: skip
 
 
@@ -229,8 +248,10 @@ class SummaryReport(_Message):
     events: int = Field(ge=0, description="Event messages sent: seq 0..n-1.")
     dropped_samples: int = Field(ge=0)
     approach_s: float | None = Field(
-        default=None, ge=0.0, description="Running time of the approach to the path's start, s "
-        "(None: the session had none)."
+        default=None,
+        ge=0.0,
+        description="Running time of the approach to the path's start, s "
+        "(None: the session had none).",
     )
     approach_from_mm: Vec3Model | None = Field(
         default=None, description="Where the approach began: the pedal, {O-XYZ} mm."
@@ -292,6 +313,12 @@ class Stop(_SessionCommand):
     type: Literal["stop"] = "stop"
 
 
+class Reverse(_SessionCommand):
+    """Reverse a running MOTomed session through a controlled stop."""
+
+    type: Literal["reverse"] = "reverse"
+
+
 class EStop(_SessionCommand):
     type: Literal["estop"] = "estop"
 
@@ -316,7 +343,7 @@ ControllerMessage = Annotated[
     Hello | Status | Telemetry | Event | Summary | Error, Field(discriminator="type")
 ]
 BackendMessage = Annotated[
-    Start | SetParams | Pause | Resume | Stop | EStop | Reset | Ack | Error,
+    Start | SetParams | Pause | Resume | Stop | Reverse | EStop | Reset | Ack | Error,
     Field(discriminator="type"),
 ]
 
