@@ -1,6 +1,6 @@
 import { describe, expect, it } from "vitest";
 import {
-  currentSegment, currentSegmentText, newSegmentForm, plannedStarts, rpmToSpeedMmS, segmentBody, segmentForm,
+  currentSegment, currentSegmentText, newSegmentForm, plannedMarks, plannedStarts, rpmToSpeedMmS, segmentBody, segmentForm,
   segmentProblems, segmentStartsFromTelemetry, speedToRpm, totalSeconds,
 } from "./segments";
 
@@ -52,6 +52,8 @@ describe("segments", () => {
     expect(currentSegmentText(now!)).toBe("2 of 3 · Active-assisted “Push” · 3:12 left");
     expect(totalSeconds(segments)).toBe(480);
     expect(plannedStarts(segments)).toEqual([0, 120, 420]);
+    // Without events: the planned starts from when the first began.
+    expect(currentSegment(plannedMarks(segments, 4), segments, 4 + 430)).toMatchObject({ index: 2, leftS: 50 });
   });
 
   it("places a stored session's segment starts after its approach", () => {

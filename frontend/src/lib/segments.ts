@@ -206,3 +206,12 @@ export function segmentStartsFromTelemetry(
   const end = last;
   return plannedStarts(segments).map((offset) => (start + offset <= end ? start + offset : null));
 }
+
+/** Segment starts as planned, the first at ``firstS`` (session time): the current segment's
+ * stand-in while no segment event has been seen. */
+export function plannedMarks(segments: SegmentSpec[], firstS: number): SegmentMark[] {
+  return plannedStarts(segments).map((offset, index) => {
+    const segment = segments[index] as SegmentSpec;
+    return { index, training: segment.training, label: segment.label ?? "", direction: segment.direction ?? null, time_s: firstS + offset };
+  });
+}

@@ -30,7 +30,7 @@ import { isLatched, isReady, laterStatus, noteSession, useLiveState } from "../l
 import { navigate } from "../lib/router";
 import { isLive, phaseText, startBlocker, targetCadencePerMin, targetDurationS } from "../lib/sessions";
 import { useAction, useApi } from "../lib/useApi";
-import { currentSegment, currentSegmentText, segmentName, type SegmentMark } from "../lib/segments";
+import { currentSegment, currentSegmentText, plannedMarks, segmentName, type SegmentMark } from "../lib/segments";
 import { PARAM_FIELDS, changeLabel, changeText, type ParamName } from "../lib/params";
 
 const WINDOW_S = 30;
@@ -75,6 +75,16 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const [dropped, setDropped] = useState(0);
   /** The program's segment starts seen on the stream (segment events). */
   const [segmentMarks, setSegmentMarks] = useState<SegmentMark[]>([]);
+  /** When the first segment began by the telemetry (the first sample past the approach): the
+   * current segment until the segment events arrive (a page opened mid-session). */
+  const [segmentsBeganS, setSegmentsBeganS] = useState<number | null>(null);
+  const noteSegmentsBegan = (columns: Record<string, (number | null)[]>) => {
+    const t = columns.t_s ?? [];
+    const phase = columns.phase ?? [];
+    const i = phase.findIndex((p, j) => p !== null && p !== undefined && p !== 3 && t[j] !== null && t[j] !== undefined);
+    const at = i >= 0 ? t[i] : null;
+    if (at !== null && at !== undefined) setSegmentsBeganS((known) => (known === null || at < known ? at : known));
+  };
   const [endReason, setEndReason] = useState<string | null>(null);
   const [figures, setFigures] = useState({ t: null as number | null, cycles: null as number | null, cadence: null as number | null,
     phase: null as number | null, mcf: null as number | null, speed: null as number | null, error: null as number | null,
@@ -167,6 +177,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
     let history: Promise<void> | null = null;
     const queued: Record<string, (number | null)[]>[] = [];
     const addTelemetry = (columns: Record<string, (number | null)[]>) => {
+      noteSegmentsBegan(columns);
       if (history) queued.push(columns);
       else if (buffer.current.add(columns) > 0) dirty.current = true;
     };
@@ -216,7 +227,10 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           if (lastTick !== null && buffer.current.length === 0) {
             history = loadRecent(sessionId, lastTick, period, message.every)
               .then((columns) => {
-                if (columns) buffer.current.add(columns);
+                if (columns) {
+                  buffer.current.add(columns);
+                  noteSegmentsBegan(columns);
+                }
               })
               .catch(() => undefined)
               .finally(() => {
@@ -326,7 +340,8 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const cadenceOk = figures.cadence !== null && Math.abs(figures.cadence - target) <= 0.15 * target;
   const fresh = safety.filter((s) => s.fresh);
   const planSegments = session.segments ?? [];
-  const segmentNow = planSegments.length > 0 && elapsed !== null ? currentSegment(segmentMarks, planSegments, elapsed) : null;
+  const marksNow = segmentMarks.length > 0 || segmentsBeganS === null ? segmentMarks : plannedMarks(planSegments, segmentsBeganS);
+  const segmentNow = planSegments.length > 0 && elapsed !== null && isLiveSession ? currentSegment(marksNow, planSegments, elapsed) : null;
 
   return (
     <main class="page live-page">
