@@ -179,6 +179,7 @@ SUBJECT_ROUTES: dict[tuple[str, str], str] = {
     ("POST", "/api/v1/subjects/{subject_id}/participation"): OPEN,
     ("GET", "/api/v1/subjects/{subject_id}/participation"): OPEN,
     ("GET", "/api/v1/subjects/{subject_id}/recommendation"): OPEN,
+    ("GET", "/api/v1/subjects/{subject_id}/last-plan"): OPEN,
     ("POST", "/api/v1/sessions"): TEAM,
     ("GET", "/api/v1/sessions/{session_id}"): OPEN,
     ("GET", "/api/v1/sessions/{session_id}/summary"): OPEN,

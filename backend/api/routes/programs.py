@@ -48,7 +48,7 @@ def _template_view(template: ProgramTemplate, *, full: bool) -> ProgramTemplateP
         scope="clinic" if template.subject_id is None else "subject",
         subject_id=template.subject_id,
         mode=template.mode,
-        segments=template.segments,  # type: ignore[arg-type]  # validated from the dumps
+        segments=[SegmentSpec.model_validate(segment) for segment in template.segments],
         total_duration_s=math.fsum(float(s["duration_s"]) for s in template.segments),
         notes=template.notes if full else None,
         created_by_id=template.created_by_id,

@@ -49,7 +49,9 @@ def upgrade() -> None:
             name=op.f("fk_program_templates_subject_id_subjects"), ondelete="CASCADE",
         ),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_program_templates")),
-        sa.UniqueConstraint("subject_id", "name", name=op.f("uq_program_templates_subject_id_name")),
+        sa.UniqueConstraint(
+            "subject_id", "name", name=op.f("uq_program_templates_subject_id_name")
+        ),
     )  # fmt: skip
     op.create_index(
         op.f("ix_program_templates_subject_id"), "program_templates", ["subject_id"], unique=False
