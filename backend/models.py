@@ -282,6 +282,33 @@ class SafetyEvent(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
+PROGRAM_EVENT_KINDS: Final = ("segment", "direction")
+ProgramEventKind = Literal["segment", "direction"]
+
+
+class ProgramEvent(Base):
+    """A program event the controller reported: the start of a segment of a segmented program
+    (``detail``: index, training, direction, label) or a change of a MOTomed session's
+    direction (``detail``: direction, cause; ``by``: who asked, for a therapist's reversal).
+    One per (session, tick, kind): a resent event is stored once."""
+
+    __tablename__ = "program_events"
+    __table_args__ = (sa.UniqueConstraint("session_id", "tick", "kind"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("training_sessions.id", ondelete="CASCADE"), index=True
+    )
+    tick: Mapped[int] = mapped_column(sa.BigInteger)
+    time_s: Mapped[float]
+    kind: Mapped[ProgramEventKind] = mapped_column(
+        _choice(PROGRAM_EVENT_KINDS, "program_event_kind")
+    )
+    detail: Mapped[dict[str, Any]]
+    by: Mapped[str | None] = mapped_column(sa.String(100))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 class TelemetryChunk(Base):
     __tablename__ = "telemetry_chunks"
     __table_args__ = (

@@ -49,17 +49,19 @@ class CommandTimeout(LinkError):  # noqa: N818 - reads as the condition
 class Expectation:
     """What confirms a command: a reported controller state in ``states`` (for the session
     ``session_id`` when given), or, with ``parameter_change``, the applied parameter change that
-    carries the request id."""
+    carries the request id, or with ``direction``, the change of direction that carries it."""
 
     states: frozenset[str] = frozenset()
     session_id: str | None = None
     parameter_change: bool = False
+    direction: bool = False
 
     def to_json(self) -> dict[str, Any]:
         return {
             "states": sorted(self.states),
             "session_id": self.session_id,
             "parameter_change": self.parameter_change,
+            "direction": self.direction,
         }
 
     @classmethod
@@ -68,6 +70,7 @@ class Expectation:
             states=frozenset(str(state) for state in data.get("states", ())),
             session_id=data.get("session_id"),
             parameter_change=bool(data.get("parameter_change", False)),
+            direction=bool(data.get("direction", False)),
         )
 
 

@@ -66,6 +66,7 @@ from backend.models import (
     TrainingSession,
     User,
 )
+from backend.program_events import ProgramEventError, public_event, store_program_event
 from backend.schemas.events import SafetyTextPublic
 from backend.schemas.sessions import ENDED_STATUSES, SESSION_TRANSITIONS, TargetStatus
 from backend.security import Clock, hash_token, token_kind
@@ -434,6 +435,8 @@ class LinkConnection:
         if outcome.parameter_change is not None:
             request_id, change_id = outcome.parameter_change
             link.observe_parameter_change(request_id, change_id)
+        if event.direction is not None and event.direction.request_id is not None:
+            link.observe_direction(event.direction.request_id)
 
     # --- hello --------------------------------------------------------------------------------
 
@@ -778,15 +781,30 @@ class LinkConnection:
                         outcome.status = (row.id, moved, reason)
             elif event.kind == "parameter_change":
                 outcome.parameter_change = self._store_parameter_change(db, row, event)
+            elif event.kind in ("segment", "direction"):
+                try:
+                    store_program_event(db, row.id, event)
+                except ProgramEventError as exc:
+                    raise LinkMessageError(str(exc)) from exc
             else:
                 self._store_safety(db, row, event)
             db.commit()
             session_id = row.id
         outcome.ack = Ack(session_id=event.session_id, stream="event", seq=event.seq)
-        live: dict[str, Any] = {"type": "event", "session_id": session_id,
-                                "event": event.model_dump(mode="json", exclude={"type"})}
+        live: dict[str, Any] = {
+            "type": "event",
+            "session_id": session_id,
+            "event": event.model_dump(mode="json", exclude={"type"}),
+        }
         if event.safety is not None:  # the plain words the UI shows (controller.safety_texts)
             live["text"] = SafetyTextPublic.of(event.safety.kind).model_dump()
+        if event.kind in ("segment", "direction"):  # the flat form GET .../events gives
+            detail = event.segment or event.direction
+            assert detail is not None
+            live["program"] = public_event(
+                event.kind, event.tick, event.time_s,
+                detail.model_dump(mode="json", exclude={"request_id"}), event.by,
+            )  # fmt: skip
         outcome.live.append(live)
         return outcome
 

@@ -158,6 +158,14 @@ class RobotLink:
             pending.resolve(CommandResult(request_id, "done", parameter_change_id=change_id))
         return bool(taken)
 
+    def observe_direction(self, request_id: str) -> bool:
+        """The controller reversed the session's direction for ``request_id``; returns whether
+        a command was waiting for it."""
+        taken = self._take(lambda p: p.request_id == request_id and p.expect.direction)
+        for pending in taken:
+            pending.resolve(CommandResult(request_id, "done", state=self.state))
+        return bool(taken)
+
     def observe_error(self, request_id: str, reason: str) -> bool:
         """The controller refused ``request_id``; returns whether a command was waiting."""
         taken = self._take(lambda p: p.request_id == request_id)

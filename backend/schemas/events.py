@@ -1,5 +1,6 @@
 """Session events: what the controller reports (state changes, applied parameter changes, safety
-triggers) and the stored safety events.
+triggers), the stored safety events and the program events (segment starts, changes of
+direction).
 
 A robot posts events in batches (``POST /robot/sessions/{id}/events``). Each event carries the
 control tick and session time at which it happened. Resending a batch is harmless: a state
@@ -148,4 +149,41 @@ class SafetyEventPublic(ResponseModel):
 
 class SafetyEventsPublic(ResponseModel):
     items: list[SafetyEventPublic]
+    count: int
+
+
+class SegmentEventPublic(ResponseModel):
+    """A segment of the session's program began."""
+
+    type: Literal["segment"]
+    tick: int
+    time_s: float
+    index: int = Field(description="The segment's place in the program, from 0.")
+    training: Literal["passive", "active_assisted", "active"]
+    direction: Literal["ccw", "cw"] | None = Field(
+        description="The MOTomed direction it ran in (null: CPM)."
+    )
+    label: str = Field(description="The therapist's name for the segment.")
+
+
+class DirectionEventPublic(ResponseModel):
+    """The session's direction reversed (MOTomed)."""
+
+    type: Literal["direction"]
+    tick: int
+    time_s: float
+    direction: Literal["ccw", "cw"] = Field(description="The direction from then on.")
+    by: str | None = Field(description="Who asked for the reversal (null: the controller).")
+    cause: Literal["therapist", "spasm"] = Field(
+        description="therapist: a Reverse request; spasm: the spasm response 'reverse'."
+    )
+
+
+ProgramEventPublic = Annotated[
+    SegmentEventPublic | DirectionEventPublic, Field(discriminator="type")
+]
+
+
+class ProgramEventsPublic(ResponseModel):
+    items: list[ProgramEventPublic]
     count: int

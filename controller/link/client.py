@@ -465,7 +465,8 @@ class LinkClient:
             return Event(
                 session_id=session_id, seq=seq, tick=event.tick, time_s=event.time_s,
                 kind="direction", by=event.by,
-                direction=DirectionReport(direction=event.direction, cause=event.cause),
+                direction=DirectionReport(direction=event.direction, cause=event.cause,
+                                          request_id=event.request_id),
             )  # fmt: skip
         if isinstance(event, ParamsChanged):
             return Event(

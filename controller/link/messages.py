@@ -194,6 +194,9 @@ class DirectionReport(_Message):
 
     direction: Literal["ccw", "cw"]
     cause: Literal["therapist", "spasm"]
+    request_id: RequestId | None = Field(
+        default=None, description="The reversal request it carried out (cause therapist)."
+    )
 
 
 class Event(_Message):

@@ -18,11 +18,14 @@ from controller.link.messages import (
     PROTOCOL_VERSION,
     BackendMessage,
     DeviceReport,
+    DirectionReport,
     Error,
     Event,
     Hello,
     ParameterChange,
+    Reverse,
     SafetyEventReport,
+    SegmentReport,
     SetParams,
     Start,
     Status,
@@ -75,6 +78,33 @@ def telemetry(
             name: base64.b64encode(data).decode("ascii") for name, data in chunk.columns.items()
         },
     )
+
+
+def direction_event(
+    session_id: int | str | None,
+    seq: int,
+    tick: int,
+    direction: Literal["ccw", "cw"],
+    *,
+    cause: Literal["therapist", "spasm"] = "therapist",
+    by: str | None = None,
+    request_id: str | None = None,
+) -> Event:
+    return Event(
+        session_id=None if session_id is None else str(session_id), seq=seq, tick=tick,
+        time_s=tick * 0.002, kind="direction", by=by,
+        direction=DirectionReport(direction=direction, cause=cause, request_id=request_id),
+    )  # fmt: skip
+
+
+def segment_event(
+    session_id: int | str, seq: int, tick: int, index: int, training: str, *, label: str = ""
+) -> Event:
+    return Event(
+        session_id=str(session_id), seq=seq, tick=tick, time_s=tick * 0.002, kind="segment",
+        segment=SegmentReport(index=index, training=training, direction="ccw",  # type: ignore[arg-type]
+                              label=label),
+    )  # fmt: skip
 
 
 def state_event(
@@ -184,6 +214,7 @@ class FakeController:
         self.event_seq = 0
         self.tick = 0
         self.params = DEFAULT_PARAMS
+        self.direction: Literal["ccw", "cw"] = "ccw"
         self._thread: threading.Thread | None = None
         self.on_command: Callable[[BackendMessage], None] | None = None
 
@@ -233,6 +264,12 @@ class FakeController:
 
     def _obey(self, message: BackendMessage) -> None:
         self.tick += 100
+        if isinstance(message, Reverse):
+            self.direction = "cw" if self.direction == "ccw" else "ccw"
+            self._event(direction_event(message.session_id, self.event_seq, self.tick,
+                                        self.direction, by=message.by,
+                                        request_id=message.request_id))  # fmt: skip
+            return
         if isinstance(message, SetParams):
             before, self.params = self.params, message.params
             self._event(parameter_event(

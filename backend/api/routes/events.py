@@ -46,9 +46,11 @@ from backend.care_team import require_session_care_team
 from backend.errors import Conflict
 from backend.link.hub import LinkHubDep
 from backend.models import ParameterChange, ParameterSource, Robot, SafetyEvent, TrainingSession
+from backend.program_events import session_program_events
 from backend.schemas.common import model_json_type_problems
 from backend.schemas.events import (
     ParametersAppliedIn,
+    ProgramEventsPublic,
     RobotEventsIn,
     RobotEventsResult,
     SafetyEventIn,
@@ -207,6 +209,20 @@ def list_safety_events(
     return SafetyEventsPublic(
         items=[SafetyEventPublic.model_validate(event) for event in events], count=count or 0
     )
+
+
+@router.get("/sessions/{session_id}/events", response_model=ProgramEventsPublic)
+def list_program_events(
+    session_id: IdPath, user: CurrentUser, db: SessionDep
+) -> ProgramEventsPublic:
+    """A session's program events in tick order: the start of each segment (type "segment")
+    and each change of direction (type "direction", with who asked and why)."""
+    row = get_session_or_404(db, session_id)
+    items = session_program_events(db, row.id)
+    record_audit(db, actor=user, action="session.events.read", object_type="session",
+                 object_id=row.id)  # fmt: skip
+    db.commit()
+    return ProgramEventsPublic.model_validate({"items": items, "count": len(items)})
 
 
 def _store_parameters(db: Session, row: TrainingSession, event: ParametersAppliedIn) -> bool:

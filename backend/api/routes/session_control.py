@@ -1,13 +1,14 @@
 """Session commands relayed to the robot's controller, and the robots' link status.
 
-``POST /sessions/{id}/start|pause|resume|stop|estop|reset`` send the command over the robot's
-link (``backend.link.hub``) and answer once the controller confirms it — it reports the state
-asked for (``start`` → running for this session, ``pause`` → paused, ``resume`` → running,
-``stop`` → stopped, ``estop`` → estop, ``reset`` → idle or ready) — with the session as stored
-then. The session's status follows the controller's own events (``backend.link.endpoint``); a
-confirmed command also settles it here in case the event is still on its way: start → running,
-pause → paused, resume → running, stop → completed, estop → aborted (a session that never
-started keeps its status).
+``POST /sessions/{id}/start|pause|resume|stop|reverse|estop|reset`` send the command over the
+robot's link (``backend.link.hub``) and answer once the controller confirms it — it reports the
+state asked for (``start`` → running for this session, ``pause`` → paused, ``resume`` →
+running, ``stop`` → stopped, ``estop`` → estop, ``reset`` → idle or ready; ``reverse``: the
+change of direction carrying its request id) — with the session as stored then. The session's
+status follows the controller's own events (``backend.link.endpoint``); a confirmed command
+also settles it here in case the event is still on its way: start → running, pause → paused,
+resume → running, stop → completed, estop → aborted (a session that never started keeps its
+status; a reversal changes none).
 
 Refusals, each with a ``detail`` naming the reason:
 - **409** the session's status forbids the command, it has no robot, the robot is offline, busy
@@ -74,13 +75,13 @@ from backend.schemas.sessions import (
     session_spec,
 )
 from controller.fpvc import FPVCParams
-from controller.link.messages import EStop, Pause, Reset, Resume, Start, Stop
+from controller.link.messages import EStop, Pause, Reset, Resume, Reverse, Start, Stop
 
 logger = logging.getLogger(__name__)
 
 router = APIRouter(tags=["session control"])
 
-SessionCommand = Literal["start", "pause", "resume", "stop", "estop", "reset"]
+SessionCommand = Literal["start", "pause", "resume", "stop", "reverse", "estop", "reset"]
 RobotCommand = Literal["estop", "reset"]
 
 LATCHED_STATES: Final = frozenset({"fault", "estop"})
@@ -94,6 +95,7 @@ _REQUIRED: Final[dict[SessionCommand, frozenset[str] | None]] = {
     "pause": frozenset({"running"}),
     "resume": frozenset({"paused"}),
     "stop": _LIVE,
+    "reverse": frozenset({"running"}),
     "estop": None,
     "reset": None,
 }
@@ -103,6 +105,7 @@ _CONFIRMS: Final[dict[SessionCommand, frozenset[str]]] = {
     "pause": frozenset({"paused"}),
     "resume": frozenset({"running"}),
     "stop": frozenset({"stopped"}),
+    "reverse": frozenset(),  # confirmed by the direction event carrying its request id
     "estop": frozenset({"estop"}),
     "reset": frozenset({"idle", "ready"}),
 }
@@ -112,6 +115,7 @@ _SETTLES: Final[dict[SessionCommand, tuple[frozenset[str], TargetStatus] | None]
     "pause": (frozenset({"running"}), "paused"),
     "resume": (frozenset({"paused"}), "running"),
     "stop": (_LIVE, "completed"),
+    "reverse": None,
     "estop": (_LIVE, "aborted"),
     "reset": None,
 }
@@ -227,6 +231,14 @@ def _plan_session_command(
         check_against_robot(spec, robot, pedal_now(hub, robot))  # the approach from there
         message = Start(request_id=request_id, spec=spec)
         return _Plan(robot.id, label, message, Expectation(_CONFIRMS[command], session_id=sid))
+    if command == "reverse":
+        if row.mode != "motomed":
+            raise Conflict(
+                f"session {row.id} is {row.mode}: only a MOTomed session changes direction "
+                "(the patient's push sets a CPM session's heading)"
+            )
+        message = Reverse(request_id=request_id, session_id=sid, by=user.username)
+        return _Plan(robot.id, label, message, Expectation(direction=True))
     if command == "reset":
         if presence.state not in RESETTABLE_STATES:
             raise Conflict(f"{label} is {presence.state}: there is nothing to reset")
@@ -352,6 +364,19 @@ async def stop_session(
     """End a running or paused session with a controlled stop (status completed)."""
     return await _session_command(
         "stop", session_id=session_id, user=user, db=db, hub=hub, clock=clock
+    )
+
+
+@router.post("/sessions/{session_id}/reverse", response_model=SessionCommandPublic)
+async def reverse_session(
+    session_id: IdPath, user: ClinicalUser, db: SessionDep, hub: LinkHubDep, clock: ClockDep
+) -> SessionCommandPublic:
+    """Reverse a running MOTomed session's direction: the robot brings the pedal to rest, turns
+    the direction and goes on in the same segment; answered once the controller reports the
+    new direction. 409 for a CPM session, a session that is not running, or during the
+    approach to the path's start (the controller's reason)."""
+    return await _session_command(
+        "reverse", session_id=session_id, user=user, db=db, hub=hub, clock=clock
     )
 
 

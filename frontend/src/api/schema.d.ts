@@ -664,6 +664,27 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/sessions/{session_id}/events": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * List Program Events
+         * @description A session's program events in tick order: the start of each segment (type "segment")
+         *     and each change of direction (type "direction", with who asked and why).
+         */
+        get: operations["list_program_events_api_v1_sessions__session_id__events_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/sessions/{session_id}/export.csv": {
         parameters: {
             query?: never;
@@ -918,6 +939,29 @@ export interface paths {
          * @description Resume a paused session.
          */
         post: operations["resume_session_api_v1_sessions__session_id__resume_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/sessions/{session_id}/reverse": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Reverse Session
+         * @description Reverse a running MOTomed session's direction: the robot brings the pedal to rest, turns
+         *     the direction and goes on in the same segment; answered once the controller reports the
+         *     new direction. 409 for a CPM session, a session that is not running, or during the
+         *     approach to the path's start (the controller's reason).
+         */
+        post: operations["reverse_session_api_v1_sessions__session_id__reverse_post"];
         delete?: never;
         options?: never;
         head?: never;
@@ -1536,6 +1580,38 @@ export interface components {
             username: string;
         };
         /**
+         * DirectionEventPublic
+         * @description The session's direction reversed (MOTomed).
+         */
+        DirectionEventPublic: {
+            /**
+             * By
+             * @description Who asked for the reversal (null: the controller).
+             */
+            by: string | null;
+            /**
+             * Cause
+             * @description therapist: a Reverse request; spasm: the spasm response 'reverse'.
+             * @enum {string}
+             */
+            cause: "therapist" | "spasm";
+            /**
+             * Direction
+             * @description The direction from then on.
+             * @enum {string}
+             */
+            direction: "ccw" | "cw";
+            /** Tick */
+            tick: number;
+            /** Time S */
+            time_s: number;
+            /**
+             * @description discriminator enum property added by openapi-typescript
+             * @enum {string}
+             */
+            type: "direction";
+        };
+        /**
          * DiskSpace
          * @description The file system of the backend's data directory.
          */
@@ -2091,6 +2167,13 @@ export interface components {
             revoked: number;
             /** Session Id */
             session_id: number;
+        };
+        /** ProgramEventsPublic */
+        ProgramEventsPublic: {
+            /** Count */
+            count: number;
+            /** Items */
+            items: (components["schemas"]["SegmentEventPublic"] | components["schemas"]["DirectionEventPublic"])[];
         };
         /**
          * ProgramSpec
@@ -2709,6 +2792,41 @@ export interface components {
             todo: string;
         };
         /**
+         * SegmentEventPublic
+         * @description A segment of the session's program began.
+         */
+        SegmentEventPublic: {
+            /**
+             * Direction
+             * @description The MOTomed direction it ran in (null: CPM).
+             */
+            direction: ("ccw" | "cw") | null;
+            /**
+             * Index
+             * @description The segment's place in the program, from 0.
+             */
+            index: number;
+            /**
+             * Label
+             * @description The therapist's name for the segment.
+             */
+            label: string;
+            /** Tick */
+            tick: number;
+            /** Time S */
+            time_s: number;
+            /**
+             * Training
+             * @enum {string}
+             */
+            training: "passive" | "active_assisted" | "active";
+            /**
+             * @description discriminator enum property added by openapi-typescript
+             * @enum {string}
+             */
+            type: "segment";
+        };
+        /**
          * SegmentSpec
          * @description One segment of a session's program: a training mode for a running time.
          *
@@ -2764,7 +2882,7 @@ export interface components {
              * Command
              * @enum {string}
              */
-            command: "start" | "pause" | "resume" | "stop" | "estop" | "reset";
+            command: "start" | "pause" | "resume" | "stop" | "reverse" | "estop" | "reset";
             /** Request Id */
             request_id: string;
             /** Robot Id */
@@ -7176,6 +7294,100 @@ export interface operations {
             };
         };
     };
+    list_program_events_api_v1_sessions__session_id__events_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramEventsPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
     export_csv_api_v1_sessions__session_id__export_csv_get: {
         parameters: {
             query?: never;
@@ -8428,6 +8640,100 @@ export interface operations {
         };
     };
     resume_session_api_v1_sessions__session_id__resume_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["SessionCommandPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    reverse_session_api_v1_sessions__session_id__reverse_post: {
         parameters: {
             query?: never;
             header?: never;
