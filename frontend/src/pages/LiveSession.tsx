@@ -277,13 +277,14 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   if (loaded.error) return <main class="page"><ErrorNotice error={loaded.error} action="load the session" /></main>;
   if (!session) return <main class="page"><p aria-busy="true">Loading…</p></main>;
 
-  const run = (name: "start" | "pause" | "resume" | "stop" | "reset") =>
+  const run = (name: "start" | "pause" | "resume" | "stop" | "reverse" | "reset") =>
     void command.run(async () => {
       const paths = {
         start: "/api/v1/sessions/{session_id}/start",
         pause: "/api/v1/sessions/{session_id}/pause",
         resume: "/api/v1/sessions/{session_id}/resume",
         stop: "/api/v1/sessions/{session_id}/stop",
+        reverse: "/api/v1/sessions/{session_id}/reverse",
         reset: "/api/v1/sessions/{session_id}/reset",
       } as const;
       const answer = await api.post(paths[name], { path: { session_id: session.id } });
@@ -328,6 +329,11 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             ) : null}
             {clinical && session.status === "running" ? (
               <button type="button" class="big" onClick={() => run("pause")} disabled={command.busy || connectionLost}>❚❚ Pause</button>
+            ) : null}
+            {clinical && session.status === "running" && session.mode === "motomed" ? (
+              // The robot slows the pedal to rest, turns the direction and goes on in the segment.
+              <button type="button" class="big" onClick={() => run("reverse")} disabled={command.busy || connectionLost}
+                title="Slow the pedal to a stop, then pedal the other way" data-testid="reverse-direction">⇄ Reverse direction</button>
             ) : null}
             {clinical && session.status === "paused" ? (
               <button type="button" class="primary big" onClick={() => run("resume")} disabled={command.busy || connectionLost}>▶ Resume</button>
