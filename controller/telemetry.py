@@ -40,7 +40,11 @@ TELEMETRY_COLUMNS: Final[tuple[Column, ...]] = (
     Column("t_s", "<f8", "s", "time since session start"),
     Column("state", "u1", "code", "controller state code (controller.states.STATE_CODES)"),
     Column(
-        "phase", "u1", "code", "program phase code: 0 warm-up, 1 active, 2 cool-down, 3 approach"
+        "phase",
+        "u1",
+        "code",
+        "program phase code: 0 warm-up, 1 active, 2 cool-down, 3 approach, 4 passive segment, "
+        "5 active-assisted segment",
     ),
     Column("flags", "<u4", "bits", "robot and supervisor flags (controller.robot.base.RobotFlags)"),
     Column("pedal_x_mm", "<f8", "mm", "pedal position F, X in {O-XYZ}"),
