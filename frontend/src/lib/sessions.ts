@@ -74,6 +74,8 @@ const PHASE_NAMES: Record<string, string> = {
   active: "active (FPVC)",
   cooldown: "cool-down (passive)",
   approach: "approach to the path's start",
+  passive: "passive (the robot moves the leg)",
+  assisted: "active-assisted (FPVC with a minimum speed)",
 };
 
 /**
