@@ -86,9 +86,20 @@ def test_a_program_is_saved_as_a_template_planned_from_it_run_and_repeated(
     expect(current).to_contain_text(
         re.compile(r"^2 of 2 · Active-assisted “Push” · 0:\d\d left$"), timeout=60_000
     )
+    # The controller's segment events reached the page (not only the planned times).
+    expect(current).to_have_attribute("data-source", "events")
     shot(page, "programs-02-live")
     assert page.evaluate("window.__notReloaded") is True
     expect(page.get_by_test_id("session-status")).to_have_text("completed", timeout=60_000)
+    session_id = int(re.search(r"/sessions/(\d+)/live", page.url).group(1))  # type: ignore[union-attr]
+
+    # The report lists the segments with the times their events gave.
+    page.goto(f"/sessions/{session_id}/report")
+    segments = page.get_by_test_id("report-segments")
+    expect(segments).to_contain_text("Loosen")
+    expect(segments).to_contain_text("Active-assisted")
+    expect(segments.locator("tbody tr")).to_have_count(2)
+    expect(page.get_by_text("when the controller reported the segment's start")).to_be_visible()
 
     # Repeat the last session: the form holds that plan again.
     page.goto(f"/sessions/new?subject={subject_id}")

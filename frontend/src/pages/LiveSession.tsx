@@ -151,8 +151,24 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
     return undefined;
   }, [session?.status]);
 
-  // What happened before this page opened: stored parameter changes and safety events.
+  // What happened before this page opened: stored parameter changes, safety events and
+  // segment starts.
   useEffect(() => {
+    void api.get("/api/v1/sessions/{session_id}/events", { path: { session_id: sessionId } })
+      .then((answer) => {
+        const stored: SegmentMark[] = [];
+        for (const e of answer.items) {
+          if (e.type !== "segment") continue;
+          stored.push({ index: e.index, training: e.training, label: e.label, direction: e.direction ?? null, time_s: e.time_s });
+          if (!markedTicks.current.has(e.tick)) {
+            markedTicks.current.add(e.tick);
+            markers.current.push({ x: e.time_s, label: `▸ ${e.index + 1}. ${segmentName(e)}`, color: "#16a34a" });
+            dirty.current = true;
+          }
+        }
+        setSegmentMarks((marks) => [...marks, ...stored.filter((m) => !marks.some((k) => k.index === m.index))]);
+      })
+      .catch(() => undefined);
     void api.get("/api/v1/sessions/{session_id}/safety-events", { path: { session_id: sessionId }, query: { limit: 200 } })
       .then((answer) => setSafety((items) => mergeSafety(items, answer.items.map(safetyFromStored))))
       .catch(() => undefined);
@@ -449,7 +465,8 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         <div class="readout"><span class="label">Phase</span><span class="value small" data-testid="phase">{phase}</span></div>
         {planSegments.length > 0 ? (
           <div class="readout"><span class="label">Segment</span>
-            <span class="value small segment-now" data-testid="current-segment">
+            <span class="value small segment-now" data-testid="current-segment"
+              data-source={segmentMarks.length > 0 ? "events" : "planned"}>
               {segmentNow ? currentSegmentText(segmentNow) : `${planSegments.length} segments planned`}
             </span>
           </div>

@@ -9,6 +9,9 @@ import { useMemo, useRef } from "preact/hooks";
 import type uPlot from "uplot";
 import { api, apiUrl } from "../api/client";
 import type { ParameterChange, SafetyEvent, Session, TrajectorySpec } from "../api/types";
+import type { Schemas } from "../api/client";
+
+type ProgramEvent = Schemas["ProgramEventsPublic"]["items"][number];
 import { SessionMechanics } from "../components/SessionMechanics";
 import { Chart, type Marker } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
@@ -32,6 +35,8 @@ interface ReportData {
   every: number;
   changes: ParameterChange[];
   safety: SafetyEvent[];
+  /** Segment starts and direction changes (GET /sessions/{id}/events). */
+  programEvents: ProgramEvent[];
   questionnaire: { feeling: string; score: number; comment?: string | null; answered_at: string } | null;
   legMm: { l1: number; l2: number };
 }
@@ -39,7 +44,7 @@ interface ReportData {
 async function loadReport(sessionId: number, signal: AbortSignal): Promise<ReportData> {
   const path = { session_id: sessionId };
   const session = await api.get("/api/v1/sessions/{session_id}", { path, signal });
-  const [summary, telemetry, changes, safety, questionnaire, robot] = await Promise.all([
+  const [summary, telemetry, changes, safety, questionnaire, robot, programEvents] = await Promise.all([
     api.get("/api/v1/sessions/{session_id}/summary", { path, signal }),
     session.n_samples > 0
       ? api.get("/api/v1/sessions/{session_id}/telemetry", { path, query: { columns: COLUMNS }, signal })
@@ -48,6 +53,7 @@ async function loadReport(sessionId: number, signal: AbortSignal): Promise<Repor
     api.get("/api/v1/sessions/{session_id}/safety-events", { path, query: { limit: 200 }, signal }),
     session.has_questionnaire ? api.get("/api/v1/sessions/{session_id}/questionnaire", { path, signal }) : Promise.resolve(null),
     session.robot_id !== null ? api.get("/api/v1/robots/{robot_id}", { path: { robot_id: session.robot_id }, signal }) : Promise.resolve(null),
+    api.get("/api/v1/sessions/{session_id}/events", { path, signal }),
   ]);
   const geometry = (robot?.device as { geometry?: Record<string, number> } | null | undefined)?.geometry;
   return {
@@ -59,6 +65,7 @@ async function loadReport(sessionId: number, signal: AbortSignal): Promise<Repor
     every: telemetry?.every ?? 1,
     changes: changes.items,
     safety: safety.items,
+    programEvents: programEvents.items,
     questionnaire,
     // Without the robot's report, the default geometry of DESIGN.md §5.
     legMm: { l1: geometry?.l1_mm ?? 650, l2: geometry?.l2_mm ?? 450 },
@@ -107,7 +114,16 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
     ...d.safety.map((e) => ({ x: e.time_s, label: `⚠ ${e.kind}`, color: "#dc2626" })),
   ];
   const segments = s.segments ?? [];
-  const segmentStarts = d.columns ? segmentStartsFromTelemetry(d.columns.t_s ?? [], d.columns.phase ?? [], segments) : segments.map(() => null);
+  // The controller's segment events when stored; else the telemetry's end of the approach and
+  // the planned times (sessions run before the events were stored).
+  const segmentEvents = d.programEvents.filter((e) => e.type === "segment");
+  const fromEvents = segmentEvents.length > 0;
+  const segmentStarts = fromEvents
+    ? segments.map((_, i) => segmentEvents.find((e) => e.type === "segment" && e.index === i)?.time_s ?? null)
+    : d.columns ? segmentStartsFromTelemetry(d.columns.t_s ?? [], d.columns.phase ?? [], segments) : segments.map(() => null);
+  for (const e of d.programEvents) {
+    if (e.type === "direction") markers.current.push({ x: e.time_s, label: `⇄ ${DIRECTION_LABEL[e.direction] ?? e.direction}`, color: "#0891b2" });
+  }
   segments.forEach((segment, i) => {
     const at = segmentStarts[i];
     if (at !== null && at !== undefined) markers.current.push({ x: at, label: `▸ ${i + 1}. ${segmentName(segment)}`, color: "#16a34a" });
@@ -167,7 +183,9 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
               );
             })}</tbody>
           </table>
-          <p class="muted">Planned times count from the end of the approach; "began at" is the first segment's start in the telemetry plus the planned running times before it (a pause moves the later starts on).</p>
+          <p class="muted">Planned times count from the end of the approach; {fromEvents
+            ? "“began at” is when the controller reported the segment's start."
+            : "“began at” is the first segment's start in the telemetry plus the planned running times before it (a pause moves the later starts on)."}</p>
         </section>
       ) : null}
 
