@@ -201,6 +201,8 @@ SUBJECT_ROUTES: dict[tuple[str, str], str] = {
     ("POST", "/api/v1/sessions/{session_id}/stop"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/estop"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/reset"): OPEN,
+    ("POST", "/api/v1/sessions/{session_id}/reverse"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/events"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/patient-view"): TEAM,
     ("GET", "/api/v1/sessions/{session_id}/mechanics"): OPEN,
     ("DELETE", "/api/v1/sessions/{session_id}/patient-view"): OPEN,
