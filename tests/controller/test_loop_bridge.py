@@ -18,6 +18,7 @@ from controller.device import DEFAULT_DEVICE_PATH, load_device
 from controller.fpvc import DEFAULT_PARAMS
 from controller.loop import (
     ControlLoop,
+    DirectionChanged,
     ParamsChanged,
     RequestRejected,
     SessionSummary,
@@ -228,3 +229,25 @@ async def test_the_companions_heartbeat_is_watched_from_its_first_beat() -> None
         assert not rig.loop.link_ok  # as on link loss; idle, so the loop is asked to exit
     finally:
         rig.close()
+
+
+async def test_a_reversal_crosses_the_rings_at_the_next_tick_and_its_flip_comes_back(
+    pair: Pair,
+) -> None:
+    await pair.ready()
+    pair.remote.reverse(request_id="r-early")  # nothing runs yet: refused by the loop
+    await pair.ticks(2)
+    rejected = [e for e in pair.seen if isinstance(e, RequestRejected)]
+    assert [(e.request_id, e.request) for e in rejected] == [("r-early", "reverse")]
+    pair.remote.start(spec(duration_s=2.0), request_id="r-start")
+    await pair.ticks(50)
+    pair.remote.reverse(request_id="r-rev", by="therapist1")
+    pair.bridge.step()
+    k = pair.loop.tick
+    await pair.ticks(1)
+    assert CommandAck("r-rev", "reverse", k) in pair.remote.acks
+    await pair.ticks(300)  # the pedal (still at its start) is at rest at once
+    flips = [e for e in pair.seen if isinstance(e, DirectionChanged)]
+    assert [(e.direction, e.cause, e.by, e.request_id) for e in flips] == [
+        ("cw", "therapist", "therapist1", "r-rev"),
+    ]  # fmt: skip
