@@ -106,6 +106,10 @@ def store_summary(
 ACTIVE_PHASE: Final = 1
 """The telemetry ``phase`` code of the active (FPVC) phase (``controller.states.Phase``)."""
 
+WORKING_PHASES: Final = (1, 5)
+"""Phase codes in which the patient works: the active phase (and active segments) and the
+active-assisted segments (``controller.states.WORKING_PHASES``)."""
+
 
 class MechanicsTally:
     """The patient's mechanical work and mean power over the active phase, from the stored
@@ -129,7 +133,7 @@ class MechanicsTally:
         """Add one block: arrays ``tick``, ``t_s``, ``pedal_x_mm``/``_y_mm``/``_z_mm``,
         ``mcf_filtered_n`` and ``phase`` of equal length, after the previous block's."""
         block = {name: np.asarray(columns[name], dtype=np.float64) for name in self._COLUMNS}
-        block["active"] = (np.asarray(columns["phase"]) == ACTIVE_PHASE).astype(np.float64)
+        block["active"] = np.isin(np.asarray(columns["phase"]), WORKING_PHASES).astype(np.float64)
         if len(block["tick"]) == 0:
             return
         if self._last is not None:

@@ -24,6 +24,7 @@ __all__ = ["SessionTally"]
 
 _RUNNING: Final = STATE_CODES["running"]
 _ACTIVE: Final = PHASE_CODES["active"]
+_ASSISTED: Final = PHASE_CODES["assisted"]  # the patient works in active-assisted segments too
 
 
 def _accumulator_state(accumulator: FeatureAccumulator) -> dict[str, Any]:
@@ -87,7 +88,8 @@ class SessionTally:
                 step = math.sqrt(dx * dx + dy * dy + dz * dz)
                 self.distance_mm += step
             last = (x, y, z)
-            if states[i] == _RUNNING and phases[i] == _ACTIVE and math.isfinite(forces[i]):
+            working = phases[i] == _ACTIVE or phases[i] == _ASSISTED
+            if states[i] == _RUNNING and working and math.isfinite(forces[i]):
                 self.active_samples += 1
                 self.active_distance_mm += step
                 self.features.add(forces[i])
