@@ -6,12 +6,15 @@ from __future__ import annotations
 
 from typing import Any
 
+from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
-from backend.models import TrainingSession
+from backend.models import Robot, TrainingSession
 from backend.schemas.sessions import session_spec
 from controller.device import load_default_device
+from controller.link.messages import Start
 from tests.backend.conftest import UserClient
+from tests.backend.link_support import linked_robot
 from tests.factories import make_robot, make_subject
 
 SESSIONS = "/api/v1/sessions"
@@ -99,3 +102,21 @@ def test_segment_speeds_beyond_the_robots_cap_are_422(
     )
     assert response.status_code == 422, response.text
     assert response.json()["detail"].startswith("segments.1.speed_mm_s:")
+
+
+def test_a_segmented_session_starts_with_its_segments_on_the_robot(
+    client: TestClient, therapist_client: UserClient, db: Session, robot: Robot, robot_token: str
+) -> None:
+    subject = make_subject(db)
+    robot.device = load_default_device().to_dict()
+    db.commit()
+    planned = therapist_client.post(SESSIONS, json=_plan(subject.id, robot_id=robot.id))
+    assert planned.status_code == 201, planned.text
+    session_id = planned.json()["id"]
+    with linked_robot(client, robot_token, serve=True) as controller:
+        started = therapist_client.post(f"{SESSIONS}/{session_id}/start")
+        assert started.status_code == 200, started.text
+    (start,) = [m for m in controller.received if isinstance(m, Start)]
+    assert start.spec.duration_s is None and start.spec.total_duration_s() == 480.0
+    assert [s.training for s in start.spec.segments] == ["passive", "active_assisted", "active"]
+    assert start.spec.segments[0].speed_mm_s == 40.0
