@@ -20,6 +20,7 @@ from backend.api.routes import (
     participation,
     patient_view,
     progress,
+    programs,
     questionnaires,
     robots,
     session_control,
@@ -64,5 +65,6 @@ api_router.include_router(session_control.router, responses=COMMON_ERRORS)
 api_router.include_router(participation.router, responses=COMMON_ERRORS)
 api_router.include_router(progress.router, responses=COMMON_ERRORS)
 api_router.include_router(patient_view.router, responses=COMMON_ERRORS)
+api_router.include_router(programs.router, responses=COMMON_ERRORS)
 api_router.include_router(live.router)
 api_router.include_router(robot_link.router)

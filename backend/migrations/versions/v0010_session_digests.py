@@ -2,7 +2,7 @@
 (mechanical work and mean power, the hip and knee angles reached), computed once.
 
 Revision ID: 0010
-Revises: 0007 (the lead re-chains it after 0008/0009 at merge)
+Revises: 0009
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0010"
-down_revision: str | None = "0007"
+down_revision: str | None = "0009"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

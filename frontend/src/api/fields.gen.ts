@@ -394,6 +394,90 @@ export const FIELDS = {
       }
     }
   },
+  "ProgramTemplateCreate": {
+    "required": [
+      "mode",
+      "name",
+      "segments"
+    ],
+    "properties": {
+      "mode": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "motomed",
+          "cpm"
+        ],
+        "title": "Mode"
+      },
+      "name": {
+        "nullable": false,
+        "type": "string",
+        "minLength": 1,
+        "maxLength": 80,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "description": "the template's name, unique among the clinic's or the subject's",
+        "title": "Name"
+      },
+      "notes": {
+        "nullable": true,
+        "type": "string",
+        "maxLength": 2000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "title": "Notes"
+      },
+      "segments": {
+        "nullable": false,
+        "type": "array",
+        "description": "the segments in order (controller.session.SegmentSpec)",
+        "title": "Segments"
+      },
+      "subject_id": {
+        "nullable": true,
+        "type": "integer",
+        "minimum": 1,
+        "maximum": 2147483647,
+        "description": "the subject it is for (null: for the clinic)",
+        "title": "Subject Id"
+      }
+    }
+  },
+  "ProgramTemplateUpdate": {
+    "required": [],
+    "properties": {
+      "mode": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "motomed",
+          "cpm"
+        ],
+        "title": "Mode"
+      },
+      "name": {
+        "nullable": false,
+        "type": "string",
+        "minLength": 1,
+        "maxLength": 80,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[^\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000\\u0000-\\u001f\\u007f-\\u009f][^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "description": "the template's name, unique among the clinic's or the subject's",
+        "title": "Name"
+      },
+      "notes": {
+        "nullable": true,
+        "type": "string",
+        "maxLength": 2000,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u0008\\u000b\\u000c\\u000e-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "title": "Notes"
+      },
+      "segments": {
+        "nullable": false,
+        "type": "array",
+        "description": "the segments in order (controller.session.SegmentSpec)",
+        "title": "Segments"
+      }
+    }
+  },
   "QuestionnaireIn": {
     "required": [],
     "properties": {
@@ -648,6 +732,36 @@ export const FIELDS = {
         "description": "Hold at rest after a spasm before resuming, s.",
         "title": "Spasm Pause S"
       },
+      "spasm_release_mm": {
+        "nullable": false,
+        "type": "number",
+        "maximum": 100,
+        "exclusiveMinimum": 0,
+        "default": 20,
+        "description": "Release/reverse: how far the pedal backs off along the path, mm.",
+        "title": "Spasm Release Mm"
+      },
+      "spasm_release_speed_mm_s": {
+        "nullable": false,
+        "type": "number",
+        "maximum": 50,
+        "exclusiveMinimum": 0,
+        "default": 10,
+        "description": "Release/reverse: the pedal's speed while it backs off, mm/s.",
+        "title": "Spasm Release Speed Mm S"
+      },
+      "spasm_response": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "hold",
+          "release",
+          "reverse"
+        ],
+        "default": "hold",
+        "description": "What the robot does on a spasm: hold (stop and hold at rest), release (back off spasm_release_mm along the path, then hold) or reverse (back off, then go on in the opposite direction after the hold).",
+        "title": "Spasm Response"
+      },
       "spasm_threshold_n": {
         "nullable": false,
         "type": "number",
@@ -741,6 +855,71 @@ export const FIELDS = {
         "nullable": true,
         "type": "number",
         "title": "Value"
+      }
+    }
+  },
+  "SegmentSpec": {
+    "required": [
+      "duration_s",
+      "training"
+    ],
+    "properties": {
+      "direction": {
+        "nullable": true,
+        "type": "string",
+        "enum": [
+          "ccw",
+          "cw"
+        ],
+        "description": "MOTomed: the direction of this segment (None: the session's current one).",
+        "title": "Direction"
+      },
+      "duration_s": {
+        "nullable": false,
+        "type": "number",
+        "maximum": 14400,
+        "exclusiveMinimum": 0,
+        "description": "Running time, s.",
+        "title": "Duration S"
+      },
+      "label": {
+        "nullable": false,
+        "type": "string",
+        "maxLength": 60,
+        "default": "",
+        "description": "The therapist's name for it.",
+        "title": "Label"
+      },
+      "min_speed_mm_s": {
+        "nullable": true,
+        "type": "number",
+        "maximum": 300,
+        "exclusiveMinimum": 0,
+        "description": "Active-assisted: the minimum assisting speed along the path, mm/s (None: 20 mm/s).",
+        "title": "Min Speed Mm S"
+      },
+      "params": {
+        "nullable": true,
+        "ref": "FPVCParams",
+        "description": "Active/active-assisted: this segment's FPVC parameters (None: the session's)."
+      },
+      "speed_mm_s": {
+        "nullable": true,
+        "type": "number",
+        "maximum": 300,
+        "exclusiveMinimum": 0,
+        "description": "Passive: pedal speed along the path, mm/s (None: program.passive_speed_mm_s).",
+        "title": "Speed Mm S"
+      },
+      "training": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "passive",
+          "active_assisted",
+          "active"
+        ],
+        "title": "Training"
       }
     }
   },
@@ -842,11 +1021,21 @@ export const FIELDS = {
           "runaway_s": 0.1,
           "spasm_min_s": 0.1,
           "spasm_pause_s": 3,
+          "spasm_release_mm": 20,
+          "spasm_release_speed_mm_s": 10,
+          "spasm_response": "hold",
           "spasm_threshold_n": 120,
           "spasm_window_s": 60,
           "stale_periods": 2,
           "stall_s": 0.3
         }
+      },
+      "segments": {
+        "nullable": false,
+        "type": "array",
+        "default": [],
+        "description": "The program's segments in order (empty: the classic warm-up → active → cool-down).",
+        "title": "Segments"
       },
       "subject_id": {
         "nullable": false,
@@ -1182,6 +1371,18 @@ export const FIELDS = {
         ],
         "title": "Sex"
       },
+      "spasm_response": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "hold",
+          "release",
+          "reverse"
+        ],
+        "default": "hold",
+        "description": "what the robot does on a spasm: hold (stop and hold, then resume), release (back off along the path a short distance at low speed, then hold) or reverse (go on the other way); a plan's safety.spasm_response overrides it",
+        "title": "Spasm Response"
+      },
       "thigh_length_mm": {
         "nullable": true,
         "type": "number",
@@ -1328,6 +1529,17 @@ export const FIELDS = {
           "unknown"
         ],
         "title": "Sex"
+      },
+      "spasm_response": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "hold",
+          "release",
+          "reverse"
+        ],
+        "description": "what the robot does on a spasm: hold (stop and hold, then resume), release (back off along the path a short distance at low speed, then hold) or reverse (go on the other way); a plan's safety.spasm_response overrides it",
+        "title": "Spasm Response"
       },
       "thigh_length_mm": {
         "nullable": true,

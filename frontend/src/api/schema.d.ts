@@ -355,6 +355,52 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/programs": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * List Templates
+         * @description Templates by scope (the clinic's first) and name.
+         */
+        get: operations["list_templates_api_v1_programs_get"];
+        put?: never;
+        /**
+         * Create Template
+         * @description Save a program template for a subject (its care team) or for the clinic.
+         */
+        post: operations["create_template_api_v1_programs_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/programs/{template_id}": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /** Read Template */
+        get: operations["read_template_api_v1_programs__template_id__get"];
+        put?: never;
+        post?: never;
+        /** Delete Template */
+        delete: operations["delete_template_api_v1_programs__template_id__delete"];
+        options?: never;
+        head?: never;
+        /**
+         * Update Template
+         * @description Change the fields given (``notes: null`` clears them); the scope stays.
+         */
+        patch: operations["update_template_api_v1_programs__template_id__patch"];
+        trace?: never;
+    };
     "/api/v1/robot/me": {
         parameters: {
             query?: never;
@@ -664,6 +710,27 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/sessions/{session_id}/events": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * List Program Events
+         * @description A session's program events in tick order: the start of each segment (type "segment")
+         *     and each change of direction (type "direction", with who asked and why).
+         */
+        get: operations["list_program_events_api_v1_sessions__session_id__events_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/sessions/{session_id}/export.csv": {
         parameters: {
             query?: never;
@@ -918,6 +985,29 @@ export interface paths {
          * @description Resume a paused session.
          */
         post: operations["resume_session_api_v1_sessions__session_id__resume_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/sessions/{session_id}/reverse": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Reverse Session
+         * @description Reverse a running MOTomed session's direction: the robot brings the pedal to rest, turns
+         *     the direction and goes on in the same segment; answered once the controller reports the
+         *     new direction. 409 for a CPM session, a session that is not running, or during the
+         *     approach to the path's start (the controller's reason).
+         */
+        post: operations["reverse_session_api_v1_sessions__session_id__reverse_post"];
         delete?: never;
         options?: never;
         head?: never;
@@ -1200,6 +1290,29 @@ export interface paths {
          * @description Store (replace) the subject's identifying details (admins and the care team only).
          */
         put: operations["put_identity_api_v1_subjects__subject_id__identity_put"];
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/subjects/{subject_id}/last-plan": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Last Plan
+         * @description The plan of the subject's latest session, as a ``POST /sessions`` body with its current
+         *     parameters (those changed during it included), to plan the same again. The leg keeps a
+         *     hip measured at set-up and the ankle's offset; its limits are the subject's as they are
+         *     now. 404 when the subject has no session.
+         */
+        get: operations["last_plan_api_v1_subjects__subject_id__last_plan_get"];
+        put?: never;
         post?: never;
         delete?: never;
         options?: never;
@@ -1555,6 +1668,38 @@ export interface components {
             user_id: number;
             /** Username */
             username: string;
+        };
+        /**
+         * DirectionEventPublic
+         * @description The session's direction reversed (MOTomed).
+         */
+        DirectionEventPublic: {
+            /**
+             * By
+             * @description Who asked for the reversal (null: the controller).
+             */
+            by: string | null;
+            /**
+             * Cause
+             * @description therapist: a Reverse request; spasm: the spasm response 'reverse'.
+             * @enum {string}
+             */
+            cause: "therapist" | "spasm";
+            /**
+             * Direction
+             * @description The direction from then on.
+             * @enum {string}
+             */
+            direction: "ccw" | "cw";
+            /** Tick */
+            tick: number;
+            /** Time S */
+            time_s: number;
+            /**
+             * @description discriminator enum property added by openapi-typescript
+             * @enum {string}
+             */
+            type: "direction";
         };
         /**
          * DiskSpace
@@ -2113,6 +2258,13 @@ export interface components {
             /** Session Id */
             session_id: number;
         };
+        /** ProgramEventsPublic */
+        ProgramEventsPublic: {
+            /** Count */
+            count: number;
+            /** Items */
+            items: (components["schemas"]["SegmentEventPublic"] | components["schemas"]["DirectionEventPublic"])[];
+        };
         /**
          * ProgramSpec
          * @description The passive phases around the active training.
@@ -2150,6 +2302,111 @@ export interface components {
              * @default 0
              */
             warmup_s?: number;
+        };
+        /**
+         * ProgramTemplateCreate
+         * @description A template to save: for the subject ``subject_id``, or for the clinic (null).
+         */
+        ProgramTemplateCreate: {
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode: "motomed" | "cpm";
+            /**
+             * Name
+             * @description the template's name, unique among the clinic's or the subject's
+             */
+            name: string;
+            /** Notes */
+            notes?: string | null;
+            /**
+             * Segments
+             * @description the segments in order (controller.session.SegmentSpec)
+             */
+            segments: components["schemas"]["SegmentSpec"][];
+            /**
+             * Subject Id
+             * @description the subject it is for (null: for the clinic)
+             */
+            subject_id?: number | null;
+        };
+        /**
+         * ProgramTemplatePublic
+         * @description A stored template. ``notes`` (free text) is null unless the caller has full access to
+         *     the template's subject (clinic templates: every clinician).
+         */
+        ProgramTemplatePublic: {
+            /**
+             * Created At
+             * Format: date-time
+             */
+            created_at: string;
+            /** Created By Id */
+            created_by_id: number | null;
+            /** Id */
+            id: number;
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode: "motomed" | "cpm";
+            /** Name */
+            name: string;
+            /** Notes */
+            notes: string | null;
+            /**
+             * Scope
+             * @enum {string}
+             */
+            scope: "clinic" | "subject";
+            /** Segments */
+            segments: components["schemas"]["SegmentSpec"][];
+            /** Subject Id */
+            subject_id: number | null;
+            /**
+             * Total Duration S
+             * @description the segments' running time, s
+             */
+            total_duration_s: number;
+            /**
+             * Updated At
+             * Format: date-time
+             */
+            updated_at: string;
+        };
+        /** ProgramTemplatesPublic */
+        ProgramTemplatesPublic: {
+            /**
+             * Count
+             * @description matching templates in all pages
+             */
+            count: number;
+            /** Items */
+            items: components["schemas"]["ProgramTemplatePublic"][];
+        };
+        /**
+         * ProgramTemplateUpdate
+         * @description Fields to change (name, mode, segments, notes); a template keeps its scope.
+         */
+        ProgramTemplateUpdate: {
+            /**
+             * Mode
+             * @enum {string}
+             */
+            mode?: "motomed" | "cpm";
+            /**
+             * Name
+             * @description the template's name, unique among the clinic's or the subject's
+             */
+            name?: string;
+            /** Notes */
+            notes?: string | null;
+            /**
+             * Segments
+             * @description the segments in order (controller.session.SegmentSpec)
+             */
+            segments?: components["schemas"]["SegmentSpec"][];
         };
         /**
          * ProgressFigures
@@ -2718,6 +2975,25 @@ export interface components {
              */
             spasm_pause_s?: number;
             /**
+             * Spasm Release Mm
+             * @description Release/reverse: how far the pedal backs off along the path, mm.
+             * @default 20
+             */
+            spasm_release_mm?: number;
+            /**
+             * Spasm Release Speed Mm S
+             * @description Release/reverse: the pedal's speed while it backs off, mm/s.
+             * @default 10
+             */
+            spasm_release_speed_mm_s?: number;
+            /**
+             * Spasm Response
+             * @description What the robot does on a spasm: hold (stop and hold at rest), release (back off spasm_release_mm along the path, then hold) or reverse (back off, then go on in the opposite direction after the hold).
+             * @default hold
+             * @enum {string}
+             */
+            spasm_response?: "hold" | "release" | "reverse";
+            /**
              * Spasm Threshold N
              * @description |filtered MCF| above which, held for spasm_min_s, a spasm is declared, N (the paper's subjects peaked at 74 N).
              * @default 120
@@ -2836,6 +3112,88 @@ export interface components {
             todo: string;
         };
         /**
+         * SegmentEventPublic
+         * @description A segment of the session's program began.
+         */
+        SegmentEventPublic: {
+            /**
+             * Direction
+             * @description The MOTomed direction it ran in (null: CPM).
+             */
+            direction: ("ccw" | "cw") | null;
+            /**
+             * Index
+             * @description The segment's place in the program, from 0.
+             */
+            index: number;
+            /**
+             * Label
+             * @description The therapist's name for the segment.
+             */
+            label: string;
+            /** Tick */
+            tick: number;
+            /** Time S */
+            time_s: number;
+            /**
+             * Training
+             * @enum {string}
+             */
+            training: "passive" | "active_assisted" | "active";
+            /**
+             * @description discriminator enum property added by openapi-typescript
+             * @enum {string}
+             */
+            type: "segment";
+        };
+        /**
+         * SegmentSpec
+         * @description One segment of a session's program: a training mode for a running time.
+         *
+         *     ``training``: "passive" (the robot moves the leg along the path at ``speed_mm_s``),
+         *     "active_assisted" (FPVC, but never slower than ``min_speed_mm_s`` along the path in the
+         *     direction of travel) or "active" (FPVC as the paper's). ``direction`` (MOTomed only):
+         *     the segment's direction, None to keep the session's current one. ``speed_mm_s`` is for
+         *     passive segments only (None: ``program.passive_speed_mm_s``), ``min_speed_mm_s`` for
+         *     active-assisted only (None: ``DEFAULT_ASSIST_MIN_SPEED_MM_S``), ``params`` for the FPVC
+         *     segments only (None: the session's parameters).
+         */
+        SegmentSpec: {
+            /**
+             * Direction
+             * @description MOTomed: the direction of this segment (None: the session's current one).
+             */
+            direction?: ("ccw" | "cw") | null;
+            /**
+             * Duration S
+             * @description Running time, s.
+             */
+            duration_s: number;
+            /**
+             * Label
+             * @description The therapist's name for it.
+             * @default
+             */
+            label?: string;
+            /**
+             * Min Speed Mm S
+             * @description Active-assisted: the minimum assisting speed along the path, mm/s (None: 20 mm/s).
+             */
+            min_speed_mm_s?: number | null;
+            /** @description Active/active-assisted: this segment's FPVC parameters (None: the session's). */
+            params?: components["schemas"]["FPVCParams"] | null;
+            /**
+             * Speed Mm S
+             * @description Passive: pedal speed along the path, mm/s (None: program.passive_speed_mm_s).
+             */
+            speed_mm_s?: number | null;
+            /**
+             * Training
+             * @enum {string}
+             */
+            training: "passive" | "active_assisted" | "active";
+        };
+        /**
          * SessionCommandPublic
          * @description A confirmed command: what the controller reported, and the session as stored now.
          */
@@ -2844,7 +3202,7 @@ export interface components {
              * Command
              * @enum {string}
              */
-            command: "start" | "pause" | "resume" | "stop" | "estop" | "reset";
+            command: "start" | "pause" | "resume" | "stop" | "reverse" | "estop" | "reset";
             /** Request Id */
             request_id: string;
             /** Robot Id */
@@ -2924,6 +3282,9 @@ export interface components {
              *       "runaway_s": 0.1,
              *       "spasm_min_s": 0.1,
              *       "spasm_pause_s": 3,
+             *       "spasm_release_mm": 20,
+             *       "spasm_release_speed_mm_s": 10,
+             *       "spasm_response": "hold",
              *       "spasm_threshold_n": 120,
              *       "spasm_window_s": 60,
              *       "stale_periods": 2,
@@ -2931,6 +3292,12 @@ export interface components {
              *     }
              */
             safety?: components["schemas"]["SafetyConfig"];
+            /**
+             * Segments
+             * @description The program's segments in order (empty: the classic warm-up → active → cool-down).
+             * @default []
+             */
+            segments?: components["schemas"]["SegmentSpec"][];
             /** Subject Id */
             subject_id: number;
             /**
@@ -3036,7 +3403,10 @@ export interface components {
             cycle_target: number | null;
             /** Direction */
             direction: ("ccw" | "cw") | null;
-            /** Duration Target S */
+            /**
+             * Duration Target S
+             * @description The planned running time, s: the active phase's duration_s, or the segments' total (None: the session ends on its cycle target).
+             */
             duration_target_s: number | null;
             /** Ended At */
             ended_at: string | null;
@@ -3075,6 +3445,11 @@ export interface components {
             robot_id: number | null;
             /** Robot Name */
             robot_name: string | null;
+            /**
+             * Segments
+             * @description The program's segments in order (empty: the classic warm-up → active → cool-down program).
+             */
+            segments?: components["schemas"]["SegmentSpec"][];
             /** Started At */
             started_at: string | null;
             /**
@@ -3309,6 +3684,13 @@ export interface components {
             rom_knee_flexion_deg?: number | null;
             /** Sex */
             sex?: ("female" | "male" | "other" | "unknown") | null;
+            /**
+             * Spasm Response
+             * @description what the robot does on a spasm: hold (stop and hold, then resume), release (back off along the path a short distance at low speed, then hold) or reverse (go on the other way); a plan's safety.spasm_response overrides it
+             * @default hold
+             * @enum {string}
+             */
+            spasm_response?: "hold" | "release" | "reverse";
             /** Thigh Length Mm */
             thigh_length_mm?: number | null;
             /** Weight Kg */
@@ -3386,6 +3768,11 @@ export interface components {
             rom_knee_flexion_deg: number | null;
             /** Sex */
             sex: ("female" | "male" | "other" | "unknown") | null;
+            /**
+             * Spasm Response
+             * @enum {string}
+             */
+            spasm_response: "hold" | "release" | "reverse";
             /** Thigh Length Mm */
             thigh_length_mm: number | null;
             /**
@@ -3438,6 +3825,12 @@ export interface components {
             rom_knee_flexion_deg?: number | null;
             /** Sex */
             sex?: ("female" | "male" | "other" | "unknown") | null;
+            /**
+             * Spasm Response
+             * @description what the robot does on a spasm: hold (stop and hold, then resume), release (back off along the path a short distance at low speed, then hold) or reverse (go on the other way); a plan's safety.spasm_response overrides it
+             * @enum {string}
+             */
+            spasm_response?: "hold" | "release" | "reverse";
             /** Thigh Length Mm */
             thigh_length_mm?: number | null;
             /** Weight Kg */
@@ -5605,6 +5998,487 @@ export interface operations {
             };
         };
     };
+    list_templates_api_v1_programs_get: {
+        parameters: {
+            query?: {
+                /** @description rows per page: at most 200, 50 when omitted */
+                limit?: number | null;
+                /** @description rows to skip */
+                offset?: number;
+                /** @description clinic: the clinic's only; subject: subjects' only (of subject_id) */
+                scope?: ("clinic" | "subject") | null;
+                /** @description the clinic's templates and this subject's */
+                subject_id?: number | null;
+            };
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramTemplatesPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    create_template_api_v1_programs_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["ProgramTemplateCreate"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            201: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramTemplatePublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    read_template_api_v1_programs__template_id__get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                template_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramTemplatePublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    delete_template_api_v1_programs__template_id__delete: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                template_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            204: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    update_template_api_v1_programs__template_id__patch: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                template_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["ProgramTemplateUpdate"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramTemplatePublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
     robot_me_api_v1_robot_me_get: {
         parameters: {
             query?: never;
@@ -7330,6 +8204,100 @@ export interface operations {
             };
         };
     };
+    list_program_events_api_v1_sessions__session_id__events_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProgramEventsPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
     export_csv_api_v1_sessions__session_id__export_csv_get: {
         parameters: {
             query?: never;
@@ -8582,6 +9550,100 @@ export interface operations {
         };
     };
     resume_session_api_v1_sessions__session_id__resume_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["SessionCommandPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    reverse_session_api_v1_sessions__session_id__reverse_post: {
         parameters: {
             query?: never;
             header?: never;
@@ -10328,6 +11390,100 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SubjectIdentityPublic"];
+                };
+            };
+            /** @description malformed request (e.g. a body that is not JSON) */
+            400: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no valid credentials */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description not allowed (role, CSRF, token kind) */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description no such object */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description clashes with the stored state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description request body too large */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ErrorBody"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description internal error (logged under error_id) */
+            500: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["InternalErrorBody"];
+                };
+            };
+        };
+    };
+    last_plan_api_v1_subjects__subject_id__last_plan_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                subject_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["SessionCreate"];
                 };
             };
             /** @description malformed request (e.g. a body that is not JSON) */

@@ -30,13 +30,14 @@ import { isLatched, isReady, laterStatus, noteSession, useLiveState } from "../l
 import { navigate } from "../lib/router";
 import { isLive, phaseText, startBlocker, targetCadencePerMin, targetDurationS } from "../lib/sessions";
 import { useAction, useApi } from "../lib/useApi";
+import { currentSegment, currentSegmentText, plannedMarks, segmentName, type SegmentMark } from "../lib/segments";
 import { PARAM_FIELDS, changeLabel, changeText, type ParamName } from "../lib/params";
 
 const WINDOW_S = 30;
 /** Whether the 3-D view is shown (a per-browser choice, remembered). */
 const VIEW_PREF = "helrr.pref.view3d";
 /** Telemetry phase codes (controller/states.py Phase) by name. */
-const PHASES = ["warmup", "active", "cooldown", "approach"];
+const PHASES = ["warmup", "active", "cooldown", "approach", "passive", "assisted"];
 
 interface SafetyItem extends SafetyEventView {
   key: string;
@@ -72,6 +73,18 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const [safety, setSafety] = useState<SafetyItem[]>([]);
   const [changes, setChanges] = useState<ChangeItem[]>([]);
   const [dropped, setDropped] = useState(0);
+  /** The program's segment starts seen on the stream (segment events). */
+  const [segmentMarks, setSegmentMarks] = useState<SegmentMark[]>([]);
+  /** When the first segment began by the telemetry (the first sample past the approach): the
+   * current segment until the segment events arrive (a page opened mid-session). */
+  const [segmentsBeganS, setSegmentsBeganS] = useState<number | null>(null);
+  const noteSegmentsBegan = (columns: Record<string, (number | null)[]>) => {
+    const t = columns.t_s ?? [];
+    const phase = columns.phase ?? [];
+    const i = phase.findIndex((p, j) => p !== null && p !== undefined && p !== 3 && t[j] !== null && t[j] !== undefined);
+    const at = i >= 0 ? t[i] : null;
+    if (at !== null && at !== undefined) setSegmentsBeganS((known) => (known === null || at < known ? at : known));
+  };
   const [endReason, setEndReason] = useState<string | null>(null);
   const [figures, setFigures] = useState({ t: null as number | null, cycles: null as number | null, cadence: null as number | null,
     phase: null as number | null, mcf: null as number | null, speed: null as number | null, error: null as number | null,
@@ -138,8 +151,24 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
     return undefined;
   }, [session?.status]);
 
-  // What happened before this page opened: stored parameter changes and safety events.
+  // What happened before this page opened: stored parameter changes, safety events and
+  // segment starts.
   useEffect(() => {
+    void api.get("/api/v1/sessions/{session_id}/events", { path: { session_id: sessionId } })
+      .then((answer) => {
+        const stored: SegmentMark[] = [];
+        for (const e of answer.items) {
+          if (e.type !== "segment") continue;
+          stored.push({ index: e.index, training: e.training, label: e.label, direction: e.direction ?? null, time_s: e.time_s });
+          if (!markedTicks.current.has(e.tick)) {
+            markedTicks.current.add(e.tick);
+            markers.current.push({ x: e.time_s, label: `▸ ${e.index + 1}. ${segmentName(e)}`, color: "#16a34a" });
+            dirty.current = true;
+          }
+        }
+        setSegmentMarks((marks) => [...marks, ...stored.filter((m) => !marks.some((k) => k.index === m.index))]);
+      })
+      .catch(() => undefined);
     void api.get("/api/v1/sessions/{session_id}/safety-events", { path: { session_id: sessionId }, query: { limit: 200 } })
       .then((answer) => setSafety((items) => mergeSafety(items, answer.items.map(safetyFromStored))))
       .catch(() => undefined);
@@ -164,6 +193,7 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
     let history: Promise<void> | null = null;
     const queued: Record<string, (number | null)[]>[] = [];
     const addTelemetry = (columns: Record<string, (number | null)[]>) => {
+      noteSegmentsBegan(columns);
       if (history) queued.push(columns);
       else if (buffer.current.add(columns) > 0) dirty.current = true;
     };
@@ -176,6 +206,15 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         setSafety((items) => mergeSafety(items, [item]));
         markers.current.push({ x: event.time_s, label: `⚠ ${event.safety.kind}`, color: "#dc2626" });
         dirty.current = true;
+      } else if (event.kind === "segment" && event.segment) {
+        const mark: SegmentMark = { index: event.segment.index, training: event.segment.training, label: event.segment.label ?? "",
+          direction: event.segment.direction ?? null, time_s: event.time_s };
+        setSegmentMarks((marks) => (marks.some((m) => m.index === mark.index) ? marks : [...marks, mark]));
+        if (!markedTicks.current.has(event.tick)) {
+          markedTicks.current.add(event.tick);
+          markers.current.push({ x: event.time_s, label: `▸ ${mark.index + 1}. ${segmentName(mark)}`, color: "#16a34a" });
+          dirty.current = true;
+        }
       } else if (event.kind === "parameter_change" && event.parameter_change) {
         const change = event.parameter_change;
         const text = changeText(change.before, change.after);
@@ -204,7 +243,10 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           if (lastTick !== null && buffer.current.length === 0) {
             history = loadRecent(sessionId, lastTick, period, message.every)
               .then((columns) => {
-                if (columns) buffer.current.add(columns);
+                if (columns) {
+                  buffer.current.add(columns);
+                  noteSegmentsBegan(columns);
+                }
               })
               .catch(() => undefined)
               .finally(() => {
@@ -277,13 +319,14 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   if (loaded.error) return <main class="page"><ErrorNotice error={loaded.error} action="load the session" /></main>;
   if (!session) return <main class="page"><p aria-busy="true">Loading…</p></main>;
 
-  const run = (name: "start" | "pause" | "resume" | "stop" | "reset") =>
+  const run = (name: "start" | "pause" | "resume" | "stop" | "reverse" | "reset") =>
     void command.run(async () => {
       const paths = {
         start: "/api/v1/sessions/{session_id}/start",
         pause: "/api/v1/sessions/{session_id}/pause",
         resume: "/api/v1/sessions/{session_id}/resume",
         stop: "/api/v1/sessions/{session_id}/stop",
+        reverse: "/api/v1/sessions/{session_id}/reverse",
         reset: "/api/v1/sessions/{session_id}/reset",
       } as const;
       const answer = await api.post(paths[name], { path: { session_id: session.id } });
@@ -313,6 +356,9 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const phase = phaseText(session.status, robotState, phaseIndex !== null ? PHASES[phaseIndex] ?? null : (ours ? status.phase ?? null : null));
   const cadenceOk = figures.cadence !== null && Math.abs(figures.cadence - target) <= 0.15 * target;
   const fresh = safety.filter((s) => s.fresh);
+  const planSegments = session.segments ?? [];
+  const marksNow = segmentMarks.length > 0 || segmentsBeganS === null ? segmentMarks : plannedMarks(planSegments, segmentsBeganS);
+  const segmentNow = planSegments.length > 0 && elapsed !== null && isLiveSession ? currentSegment(marksNow, planSegments, elapsed) : null;
 
   return (
     <main class="page live-page">
@@ -328,6 +374,11 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
             ) : null}
             {clinical && session.status === "running" ? (
               <button type="button" class="big" onClick={() => run("pause")} disabled={command.busy || connectionLost}>❚❚ Pause</button>
+            ) : null}
+            {clinical && session.status === "running" && session.mode === "motomed" ? (
+              // The robot slows the pedal to rest, turns the direction and goes on in the segment.
+              <button type="button" class="big" onClick={() => run("reverse")} disabled={command.busy || connectionLost}
+                title="Slow the pedal to a stop, then pedal the other way" data-testid="reverse-direction">⇄ Reverse direction</button>
             ) : null}
             {clinical && session.status === "paused" ? (
               <button type="button" class="primary big" onClick={() => run("resume")} disabled={command.busy || connectionLost}>▶ Resume</button>
@@ -412,6 +463,14 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
           <span class="value">{num(figures.cadence, 1)} <small>target {num(target, 1)}</small></span>
         </div>
         <div class="readout"><span class="label">Phase</span><span class="value small" data-testid="phase">{phase}</span></div>
+        {planSegments.length > 0 ? (
+          <div class="readout"><span class="label">Segment</span>
+            <span class="value small segment-now" data-testid="current-segment"
+              data-source={segmentMarks.length > 0 ? "events" : "planned"}>
+              {segmentNow ? currentSegmentText(segmentNow) : `${planSegments.length} segments planned`}
+            </span>
+          </div>
+        ) : null}
         <div class="readout"><span class="label">MCF</span><span class="value">{num(figures.mcf ?? (ours ? status.mcf_n : null), 0, "N")}</span></div>
         <div class="readout secondary"><span class="label">Pedal speed</span><span class="value">{num(figures.speed ?? (ours ? status.speed_mm_s : null), 0, "mm/s")}</span></div>
         <div class="readout"><span class="label">Error</span><span class="value">{num(figures.error ?? (ours ? status.error_mm : null), 1, "mm")}</span></div>

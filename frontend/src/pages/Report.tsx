@@ -2,12 +2,16 @@
  * The session report, printable: the plan, the reference and actual path (paper Figs. 5A/6A),
  * the error over time (Figs. 5B/6B), force and velocity over time (Figs. 7–8), the MCF
  * features, the parameter-change timeline, the safety events, the questionnaire, and the CSV
- * and JSON exports.
+ * and JSON exports. A segmented program lists its segments with their times and marks their
+ * starts on the plots.
  */
 import { useMemo, useRef } from "preact/hooks";
 import type uPlot from "uplot";
 import { api, apiUrl } from "../api/client";
 import type { ParameterChange, SafetyEvent, Session, TrajectorySpec } from "../api/types";
+import type { Schemas } from "../api/client";
+
+type ProgramEvent = Schemas["ProgramEventsPublic"]["items"][number];
 import { SessionMechanics } from "../components/SessionMechanics";
 import { Chart, type Marker } from "../components/Chart";
 import { ErrorNotice } from "../components/ErrorNotice";
@@ -18,8 +22,9 @@ import { DIRECTION_LABEL, MODE_LABEL, clock, dateTime, num } from "../lib/format
 import { PARAM_FIELDS, PARAM_SHORT, changeLabel, changeText } from "../lib/params";
 import { summaryFigures, targetCadencePerMin } from "../lib/sessions";
 import { useApi } from "../lib/useApi";
+import { TRAINING_LABEL, plannedStarts, segmentName, segmentStartsFromTelemetry } from "../lib/segments";
 
-const COLUMNS = ["t_s", "pedal_y_mm", "pedal_z_mm", "pedal_x_mm", "mcf_raw_n", "mcf_filtered_n", "v_t_mm_s", "error_mm", "cycles"];
+const COLUMNS = ["t_s", "pedal_y_mm", "pedal_z_mm", "pedal_x_mm", "mcf_raw_n", "mcf_filtered_n", "v_t_mm_s", "error_mm", "cycles", "phase"];
 
 interface ReportData {
   session: Session;
@@ -30,6 +35,8 @@ interface ReportData {
   every: number;
   changes: ParameterChange[];
   safety: SafetyEvent[];
+  /** Segment starts and direction changes (GET /sessions/{id}/events). */
+  programEvents: ProgramEvent[];
   questionnaire: { feeling: string; score: number; comment?: string | null; answered_at: string } | null;
   legMm: { l1: number; l2: number };
 }
@@ -37,7 +44,7 @@ interface ReportData {
 async function loadReport(sessionId: number, signal: AbortSignal): Promise<ReportData> {
   const path = { session_id: sessionId };
   const session = await api.get("/api/v1/sessions/{session_id}", { path, signal });
-  const [summary, telemetry, changes, safety, questionnaire, robot] = await Promise.all([
+  const [summary, telemetry, changes, safety, questionnaire, robot, programEvents] = await Promise.all([
     api.get("/api/v1/sessions/{session_id}/summary", { path, signal }),
     session.n_samples > 0
       ? api.get("/api/v1/sessions/{session_id}/telemetry", { path, query: { columns: COLUMNS }, signal })
@@ -46,6 +53,7 @@ async function loadReport(sessionId: number, signal: AbortSignal): Promise<Repor
     api.get("/api/v1/sessions/{session_id}/safety-events", { path, query: { limit: 200 }, signal }),
     session.has_questionnaire ? api.get("/api/v1/sessions/{session_id}/questionnaire", { path, signal }) : Promise.resolve(null),
     session.robot_id !== null ? api.get("/api/v1/robots/{robot_id}", { path: { robot_id: session.robot_id }, signal }) : Promise.resolve(null),
+    api.get("/api/v1/sessions/{session_id}/events", { path, signal }),
   ]);
   const geometry = (robot?.device as { geometry?: Record<string, number> } | null | undefined)?.geometry;
   return {
@@ -57,6 +65,7 @@ async function loadReport(sessionId: number, signal: AbortSignal): Promise<Repor
     every: telemetry?.every ?? 1,
     changes: changes.items,
     safety: safety.items,
+    programEvents: programEvents.items,
     questionnaire,
     // Without the robot's report, the default geometry of DESIGN.md §5.
     legMm: { l1: geometry?.l1_mm ?? 650, l2: geometry?.l2_mm ?? 450 },
@@ -104,6 +113,22 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
     ...d.changes.map((c) => ({ x: c.time_s, label: changeLabel(c.before, c.after), color: "#2563eb" })),
     ...d.safety.map((e) => ({ x: e.time_s, label: `⚠ ${e.kind}`, color: "#dc2626" })),
   ];
+  const segments = s.segments ?? [];
+  // The controller's segment events when stored; else the telemetry's end of the approach and
+  // the planned times (sessions run before the events were stored).
+  const segmentEvents = d.programEvents.filter((e) => e.type === "segment");
+  const fromEvents = segmentEvents.length > 0;
+  const segmentStarts = fromEvents
+    ? segments.map((_, i) => segmentEvents.find((e) => e.type === "segment" && e.index === i)?.time_s ?? null)
+    : d.columns ? segmentStartsFromTelemetry(d.columns.t_s ?? [], d.columns.phase ?? [], segments) : segments.map(() => null);
+  for (const e of d.programEvents) {
+    if (e.type === "direction") markers.current.push({ x: e.time_s, label: `⇄ ${DIRECTION_LABEL[e.direction] ?? e.direction}`, color: "#0891b2" });
+  }
+  segments.forEach((segment, i) => {
+    const at = segmentStarts[i];
+    if (at !== null && at !== undefined) markers.current.push({ x: at, label: `▸ ${i + 1}. ${segmentName(segment)}`, color: "#16a34a" });
+  });
+  const offsets = plannedStarts(segments);
   const f = summaryFigures(d.summary);
   const params = s.params_at_start as Record<string, unknown>;
   const device = d.legMm;
@@ -138,6 +163,31 @@ export function ReportPage({ sessionId }: { sessionId: number }) {
         </dl>
         {f.reason ? <p>Ended: {f.reason}</p> : null}
       </section>
+
+      {segments.length > 0 ? (
+        <section>
+          <h2>Program segments</h2>
+          <table class="list" data-testid="report-segments">
+            <thead><tr><th scope="col">#</th><th scope="col">Training</th><th scope="col">Label</th><th scope="col">Direction</th>
+              <th scope="col">Planned time</th><th scope="col">Planned from – to</th><th scope="col">Began at (session time)</th></tr></thead>
+            <tbody>{segments.map((segment, i) => {
+              const from = offsets[i] ?? 0;
+              const at = segmentStarts[i];
+              return (
+                <tr>
+                  <td>{i + 1}</td><td>{TRAINING_LABEL[segment.training]}</td><td>{segment.label || "—"}</td>
+                  <td>{segment.direction ? DIRECTION_LABEL[segment.direction] : "as before"}</td>
+                  <td>{clock(segment.duration_s)}</td><td>{clock(from)} – {clock(from + segment.duration_s)}</td>
+                  <td>{at !== null && at !== undefined ? num(at, 1, "s") : "did not run"}</td>
+                </tr>
+              );
+            })}</tbody>
+          </table>
+          <p class="muted">Planned times count from the end of the approach; {fromEvents
+            ? "“began at” is when the controller reported the segment's start."
+            : "“began at” is the first segment's start in the telemetry plus the planned running times before it (a pause moves the later starts on)."}</p>
+        </section>
+      ) : null}
 
       <SessionMechanics sessionId={s.id} />
       <h2>Features (filtered MCF, active phase)</h2>
