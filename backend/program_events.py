@@ -43,21 +43,36 @@ def event_detail(event: Event) -> tuple[ProgramEventKind, dict[str, Any], str | 
 
 
 def store_program_event(db: Session, session_id: int, event: Event) -> bool:
-    """Store a segment or direction event of session ``session_id`` (not committed); returns
-    False for a duplicate. Raises ProgramEventError for one without its fields."""
+    """Store a segment or direction event of session ``session_id`` from the link (not
+    committed); returns False for a duplicate. Raises ProgramEventError for one without its
+    fields."""
     kind, detail, by = event_detail(event)
+    return store_program_row(db, session_id, kind, event.tick, event.time_s, detail, by)
+
+
+def store_program_row(  # noqa: PLR0917 - the row's fields
+    db: Session,
+    session_id: int,
+    kind: ProgramEventKind,
+    tick: int,
+    time_s: float,
+    detail: dict[str, Any],
+    by: str | None,
+) -> bool:
+    """Store one program event (not committed); False when one of that kind is already stored
+    at that tick (a resent event)."""
     existing = db.scalar(
         sa.select(ProgramEvent.id).where(
             ProgramEvent.session_id == session_id,
-            ProgramEvent.tick == event.tick,
+            ProgramEvent.tick == tick,
             ProgramEvent.kind == kind,
         )
     )
     if existing is not None:
         return False
-    db.add(ProgramEvent(session_id=session_id, tick=event.tick, time_s=event.time_s, kind=kind,
+    db.add(ProgramEvent(session_id=session_id, tick=tick, time_s=time_s, kind=kind,
                         detail=detail, by=by))  # fmt: skip
-    logger.info("session %s: %s event at tick %s: %s", session_id, kind, event.tick, detail)
+    logger.info("session %s: %s event at tick %s: %s", session_id, kind, tick, detail)
     return True
 
 

@@ -99,8 +99,32 @@ class SafetyEventIn(RequestModel):
         return self
 
 
+class SegmentEventIn(RequestModel):
+    """A segment of the session's program began (``controller.session.SegmentSpec``)."""
+
+    type: Literal["segment"]
+    tick: TickNumber
+    time_s: SessionTime
+    index: int = Field(ge=0, le=1000)
+    training: Literal["passive", "active_assisted", "active"]
+    direction: Literal["ccw", "cw"] | None = None
+    label: str = Field(default="", max_length=60)
+
+
+class DirectionEventIn(RequestModel):
+    """The session's direction reversed: after a therapist's request (``by``) or a spasm."""
+
+    type: Literal["direction"]
+    tick: TickNumber
+    time_s: SessionTime
+    direction: Literal["ccw", "cw"]
+    cause: Literal["therapist", "spasm"]
+    by: str | None = Field(default=None, max_length=100)
+
+
 RobotEvent = Annotated[
-    StateEventIn | ParametersAppliedIn | SafetyEventIn, Field(discriminator="type")
+    StateEventIn | ParametersAppliedIn | SafetyEventIn | SegmentEventIn | DirectionEventIn,
+    Field(discriminator="type"),
 ]
 
 

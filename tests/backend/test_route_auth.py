@@ -188,6 +188,7 @@ SUBJECT_ROUTES: dict[tuple[str, str], str] = {
     ("POST", "/api/v1/sessions/{session_id}/parameters"): TEAM,
     ("GET", "/api/v1/sessions/{session_id}/parameter-changes"): OPEN,
     ("GET", "/api/v1/sessions/{session_id}/safety-events"): OPEN,
+    ("GET", "/api/v1/sessions/{session_id}/events"): OPEN,
     ("GET", "/api/v1/sessions/{session_id}/telemetry"): OPEN,
     ("GET", "/api/v1/sessions/{session_id}/telemetry/verify"): OPEN,
     ("GET", "/api/v1/sessions/{session_id}/export.csv"): OPEN,
@@ -198,6 +199,7 @@ SUBJECT_ROUTES: dict[tuple[str, str], str] = {
     ("POST", "/api/v1/sessions/{session_id}/pause"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/resume"): TEAM,
     ("POST", "/api/v1/sessions/{session_id}/stop"): OPEN,
+    ("POST", "/api/v1/sessions/{session_id}/reverse"): OPEN,  # as pause: no care-team check
     ("POST", "/api/v1/sessions/{session_id}/estop"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/reset"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/patient-view"): TEAM,

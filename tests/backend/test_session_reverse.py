@@ -105,3 +105,27 @@ def test_segment_and_direction_events_are_stored_once_in_tick_order(
     assert listed["items"][2]["cause"] == "spasm" and listed["items"][2]["by"] is None
     db.expire_all()
     assert db.scalar(sa.select(sa.func.count()).select_from(ProgramEvent)) == 3
+
+
+def test_the_robots_http_events_take_segment_and_direction_events(
+    client: TestClient, therapist_client: UserClient, db: Session, robot: Robot, robot_token: str
+) -> None:
+    session = make_session(db, robot=robot, status="running")
+    url = f"/api/v1/robot/sessions/{session.id}/events"
+    headers = {"Authorization": f"Bearer {robot_token}"}
+    segment = {"type": "segment", "tick": 500, "time_s": 1.0, "index": 0, "training": "active",
+               "direction": "cw", "label": "push"}  # fmt: skip
+    direction = {"type": "direction", "tick": 900, "time_s": 1.8, "direction": "ccw",
+                 "cause": "therapist", "by": "therapist1"}  # fmt: skip
+    response = client.post(url, json={"events": [segment, direction, segment]}, headers=headers)
+    assert response.status_code == 200, response.text
+    assert (response.json()["stored"], response.json()["duplicates"]) == (2, 1)
+    listed = therapist_client.get(f"/api/v1/sessions/{session.id}/events").json()["items"]
+    assert listed == [
+        {**segment},
+        {"type": "direction", "tick": 900, "time_s": 1.8, "direction": "ccw", "by": "therapist1",
+         "cause": "therapist"},
+    ]  # fmt: skip
+    bad = client.post(url, json={"events": [{**segment, "training": "sprint"}]}, headers=headers)
+    assert bad.status_code == 422
+    assert bad.json()["detail"].startswith("events.0.segment.training")

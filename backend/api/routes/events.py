@@ -46,9 +46,10 @@ from backend.care_team import require_session_care_team
 from backend.errors import Conflict
 from backend.link.hub import LinkHubDep
 from backend.models import ParameterChange, ParameterSource, Robot, SafetyEvent, TrainingSession
-from backend.program_events import session_program_events
+from backend.program_events import session_program_events, store_program_row
 from backend.schemas.common import model_json_type_problems
 from backend.schemas.events import (
+    DirectionEventIn,
     ParametersAppliedIn,
     ProgramEventsPublic,
     RobotEventsIn,
@@ -56,6 +57,7 @@ from backend.schemas.events import (
     SafetyEventIn,
     SafetyEventPublic,
     SafetyEventsPublic,
+    SegmentEventIn,
     StateEventIn,
 )
 from backend.schemas.sessions import (
@@ -286,8 +288,8 @@ def robot_events(
     Events apply in order; the batch is one transaction (a refused state change, 409, stores
     none of it). A state change to the session's current state, a controller parameter change
     already stored at that tick and a safety event already stored at that tick with that kind
-    count as duplicates. A state change of a session that has already ended is ignored (and
-    counted): the first end stands.
+    count as duplicates, as do a segment or direction event already stored at that tick. A state
+    change of a session that has already ended is ignored (and counted): the first end stands.
     """
     row = get_robot_session(db, robot, session_id)
     stored = duplicates = ignored = 0
@@ -307,6 +309,14 @@ def robot_events(
             )  # fmt: skip
         elif isinstance(event, ParametersAppliedIn):
             new = _store_parameters(db, row, event)
+        elif isinstance(event, SegmentEventIn):
+            detail = event.model_dump(mode="json", include={"index", "training", "direction",
+                                                            "label"})  # fmt: skip
+            new = store_program_row(db, row.id, "segment", event.tick, event.time_s, detail, None)
+        elif isinstance(event, DirectionEventIn):
+            detail = event.model_dump(mode="json", include={"direction", "cause"})
+            new = store_program_row(db, row.id, "direction", event.tick, event.time_s, detail,
+                                    event.by)  # fmt: skip
         else:
             new = _store_safety(db, row, event)
         db.flush()

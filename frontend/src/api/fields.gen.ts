@@ -4,6 +4,65 @@ import type { FieldSchema } from "./fieldTypes";
 
 /** Request models' fields as the backend validates them (from its OpenAPI schema). */
 export const FIELDS = {
+  "DirectionEventIn": {
+    "required": [
+      "cause",
+      "direction",
+      "tick",
+      "time_s",
+      "type"
+    ],
+    "properties": {
+      "by": {
+        "nullable": true,
+        "type": "string",
+        "maxLength": 100,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "title": "By"
+      },
+      "cause": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "therapist",
+          "spasm"
+        ],
+        "title": "Cause"
+      },
+      "direction": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "ccw",
+          "cw"
+        ],
+        "title": "Direction"
+      },
+      "tick": {
+        "nullable": false,
+        "type": "integer",
+        "minimum": 0,
+        "maximum": 4611686018427388000,
+        "description": "control tick",
+        "title": "Tick"
+      },
+      "time_s": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 0,
+        "description": "time since session start, s",
+        "title": "Time S"
+      },
+      "type": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "direction"
+        ],
+        "description": "discriminator enum property added by openapi-typescript"
+      }
+    }
+  },
   "FPVCParams": {
     "required": [],
     "properties": {
@@ -771,6 +830,74 @@ export const FIELDS = {
         "nullable": true,
         "type": "number",
         "title": "Value"
+      }
+    }
+  },
+  "SegmentEventIn": {
+    "required": [
+      "index",
+      "tick",
+      "time_s",
+      "training",
+      "type"
+    ],
+    "properties": {
+      "direction": {
+        "nullable": true,
+        "type": "string",
+        "enum": [
+          "ccw",
+          "cw"
+        ],
+        "title": "Direction"
+      },
+      "index": {
+        "nullable": false,
+        "type": "integer",
+        "minimum": 0,
+        "maximum": 1000,
+        "title": "Index"
+      },
+      "label": {
+        "nullable": false,
+        "type": "string",
+        "maxLength": 60,
+        "pattern": "^[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*[^\\u0000-\\u001f\\u007f-\\u009f]*[\\t\\n\\u000b\\u000c\\r \\u0085\\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]*$",
+        "default": "",
+        "title": "Label"
+      },
+      "tick": {
+        "nullable": false,
+        "type": "integer",
+        "minimum": 0,
+        "maximum": 4611686018427388000,
+        "description": "control tick",
+        "title": "Tick"
+      },
+      "time_s": {
+        "nullable": false,
+        "type": "number",
+        "minimum": 0,
+        "description": "time since session start, s",
+        "title": "Time S"
+      },
+      "training": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "passive",
+          "active_assisted",
+          "active"
+        ],
+        "title": "Training"
+      },
+      "type": {
+        "nullable": false,
+        "type": "string",
+        "enum": [
+          "segment"
+        ],
+        "description": "discriminator enum property added by openapi-typescript"
       }
     }
   },

@@ -411,8 +411,8 @@ export interface paths {
          *     Events apply in order; the batch is one transaction (a refused state change, 409, stores
          *     none of it). A state change to the session's current state, a controller parameter change
          *     already stored at that tick and a safety event already stored at that tick with that kind
-         *     count as duplicates. A state change of a session that has already ended is ignored (and
-         *     counted): the first end stands.
+         *     count as duplicates, as do a segment or direction event already stored at that tick. A state
+         *     change of a session that has already ended is ignored (and counted): the first end stands.
          */
         post: operations["robot_events_api_v1_robot_sessions__session_id__events_post"];
         delete?: never;
@@ -1580,6 +1580,39 @@ export interface components {
             username: string;
         };
         /**
+         * DirectionEventIn
+         * @description The session's direction reversed: after a therapist's request (``by``) or a spasm.
+         */
+        DirectionEventIn: {
+            /** By */
+            by?: string | null;
+            /**
+             * Cause
+             * @enum {string}
+             */
+            cause: "therapist" | "spasm";
+            /**
+             * Direction
+             * @enum {string}
+             */
+            direction: "ccw" | "cw";
+            /**
+             * Tick
+             * @description control tick
+             */
+            tick: number;
+            /**
+             * Time S
+             * @description time since session start, s
+             */
+            time_s: number;
+            /**
+             * @description discriminator enum property added by openapi-typescript
+             * @enum {string}
+             */
+            type: "direction";
+        };
+        /**
          * DirectionEventPublic
          * @description The session's direction reversed (MOTomed).
          */
@@ -2430,7 +2463,7 @@ export interface components {
         /** RobotEventsIn */
         RobotEventsIn: {
             /** Events */
-            events: (components["schemas"]["StateEventIn"] | components["schemas"]["ParametersAppliedIn"] | components["schemas"]["SafetyEventIn"])[];
+            events: (components["schemas"]["StateEventIn"] | components["schemas"]["ParametersAppliedIn"] | components["schemas"]["SafetyEventIn"] | components["schemas"]["SegmentEventIn"] | components["schemas"]["DirectionEventIn"])[];
         };
         /** RobotEventsResult */
         RobotEventsResult: {
@@ -2790,6 +2823,41 @@ export interface components {
              * @description What to do now.
              */
             todo: string;
+        };
+        /**
+         * SegmentEventIn
+         * @description A segment of the session's program began (``controller.session.SegmentSpec``).
+         */
+        SegmentEventIn: {
+            /** Direction */
+            direction?: ("ccw" | "cw") | null;
+            /** Index */
+            index: number;
+            /**
+             * Label
+             * @default
+             */
+            label?: string;
+            /**
+             * Tick
+             * @description control tick
+             */
+            tick: number;
+            /**
+             * Time S
+             * @description time since session start, s
+             */
+            time_s: number;
+            /**
+             * Training
+             * @enum {string}
+             */
+            training: "passive" | "active_assisted" | "active";
+            /**
+             * @description discriminator enum property added by openapi-typescript
+             * @enum {string}
+             */
+            type: "segment";
         };
         /**
          * SegmentEventPublic
