@@ -176,9 +176,10 @@ async def test_reversal_is_refused_for_cpm_outside_running_and_in_the_approach()
         far.loop.reverse()
 
 
-def spasm_session(response: str) -> SessionSpec:
+def spasm_session(response: str, mode: str = "motomed") -> SessionSpec:
     return segmented(
         {"training": "passive", "duration_s": 20.0},
+        mode=mode,
         safety={"spasm_response": response, "spasm_release_mm": 20.0,
                 "spasm_release_speed_mm_s": 10.0, "spasm_pause_s": 2.0},
     )  # fmt: skip
@@ -237,3 +238,20 @@ async def test_spasm_responses_move_the_pedal_as_they_say(response: str) -> None
         assert np.all(after < 0.0)
     else:
         assert np.all(after > 0.0)
+
+
+@pytest.mark.parametrize(("response", "sign"), [("release", 1.0), ("reverse", -1.0)])
+async def test_a_cpm_spasm_reverse_turns_the_shuttle_back(response: str, sign: float) -> None:
+    profile = PatientProfile(strength_n=40.0, spasms=(Spasm(at_s=2.0, amplitude_n=180.0,
+                                                             duration_s=0.5),))  # fmt: skip
+    rig = Rig(start=LINE_START, profile=profile, seed=5)
+    await rig.ready()
+    rig.begin(spasm_session(response, "cpm"))
+    await rig.run_s(9.0)
+    spasm = next(e for e in rig.of(SafetyEvent) if e.kind == "spasm")
+    resumed = next(e for e in rig.of(StateChanged) if e.to_state is State.RUNNING
+                   and e.tick > spasm.tick)  # fmt: skip
+    v_t = rig_telemetry(rig)["v_t_mm_s"]
+    assert np.all(v_t[spasm.tick - 200 : spasm.tick] > 0.0)  # forward along the line before
+    assert np.all(np.sign(v_t[resumed.tick + 500 : resumed.tick + 1000]) == sign)
+    assert not rig.of(DirectionChanged)  # a line has no direction to report
