@@ -41,7 +41,8 @@ async def until_first_segment(rig: Rig) -> None:
 
 def steady(values: np.ndarray, mask: np.ndarray, skip: int = 400) -> np.ndarray:
     """The values where ``mask`` holds, past the first ``skip`` ticks of it (ramps)."""
-    return values[mask][skip:]
+    selected: np.ndarray = values[mask][skip:]
+    return selected
 
 
 async def test_segments_run_in_order_for_their_running_time_from_rest() -> None:
