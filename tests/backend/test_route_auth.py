@@ -201,11 +201,9 @@ SUBJECT_ROUTES: dict[tuple[str, str], str] = {
     ("POST", "/api/v1/sessions/{session_id}/pause"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/resume"): TEAM,
     ("POST", "/api/v1/sessions/{session_id}/stop"): OPEN,
-    ("POST", "/api/v1/sessions/{session_id}/reverse"): OPEN,  # as pause: no care-team check
+    ("POST", "/api/v1/sessions/{session_id}/reverse"): TEAM,  # it moves the leg, as resume
     ("POST", "/api/v1/sessions/{session_id}/estop"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/reset"): OPEN,
-    ("POST", "/api/v1/sessions/{session_id}/reverse"): OPEN,
-    ("GET", "/api/v1/sessions/{session_id}/events"): OPEN,
     ("POST", "/api/v1/sessions/{session_id}/patient-view"): TEAM,
     ("GET", "/api/v1/sessions/{session_id}/mechanics"): OPEN,
     ("DELETE", "/api/v1/sessions/{session_id}/patient-view"): OPEN,

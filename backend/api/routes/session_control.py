@@ -193,7 +193,9 @@ def _plan_session_command(
     db: Session, hub: LinkHub, command: SessionCommand, session_id: int, user: User
 ) -> _Plan:
     row = get_session_or_404(db, session_id)
-    if command in ("start", "resume"):
+    if command in ("start", "resume", "reverse"):
+        # Each sets the patient's leg moving in a way the therapy plan chose; pausing,
+        # stopping and the e-stop are open to any clinician (they only ever bring it to rest).
         # A refusal is audited by the caller, like every other refusal here.
         subject = db.get(Subject, row.subject_id)
         assert subject is not None
@@ -374,7 +376,8 @@ async def reverse_session(
     """Reverse a running MOTomed session's direction: the robot brings the pedal to rest, turns
     the direction and goes on in the same segment; answered once the controller reports the
     new direction. 409 for a CPM session, a session that is not running, or during the
-    approach to the path's start (the controller's reason)."""
+    approach to the path's start (the controller's reason). Only the subject's care team
+    may reverse, as only it may start or resume."""
     return await _session_command(
         "reverse", session_id=session_id, user=user, db=db, hub=hub, clock=clock
     )
