@@ -152,9 +152,13 @@ class ControllerOptions:
             raise ValueError(f"--watchdog must be at least two periods, got {self.watchdog_s}")
         if not (math.isfinite(self.spin_s) and 0.0 <= self.spin_s < self.period_s):
             raise ValueError(f"--spin must be within [0, --period) s, got {self.spin_s}")
-        if self.cpu is not None and self.cpu not in os.sched_getaffinity(0):
-            allowed = sorted(os.sched_getaffinity(0))
-            raise ValueError(f"--cpu must be one of this machine's CPUs {allowed}, got {self.cpu}")
+        # The machine's CPUs, not this process's mask: a companion already kept off the loop's
+        # CPU (``keep_off_cpu``) still starts a loop that pins itself there.
+        count = os.cpu_count() or 1
+        if self.cpu is not None and not 0 <= self.cpu < count:
+            raise ValueError(
+                f"--cpu must be one of this machine's CPUs 0–{count - 1}, got {self.cpu}"
+            )
 
         if self.arm_after_ticks < 1:
             raise ValueError(f"--arm-after-ticks must be ≥ 1, got {self.arm_after_ticks}")

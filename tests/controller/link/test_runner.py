@@ -109,6 +109,10 @@ def test_options_are_checked() -> None:
     with pytest.raises(ValueError, match="--cpu"):
         ControllerOptions(**base, cpu=-1)
     ControllerOptions(**base, spin_s=0.0, cpu=min(os.sched_getaffinity(0)))
+    with pytest.raises(ValueError, match="--cpu"):
+        ControllerOptions(**base, cpu=os.cpu_count() or 1)
+    # Any CPU of the machine, also one this process keeps off (the loop pins itself there).
+    ControllerOptions(**base, cpu=(os.cpu_count() or 1) - 1)
 
 
 async def test_a_session_runs_with_the_virtual_patient_pedalling(
