@@ -341,3 +341,28 @@ def test_reloading_a_route_serves_the_ui(page: Page, stack: Stack) -> None:
         page.goto(path)
         expect(page.get_by_text('{"detail":"Not Found"}')).to_have_count(0)
         expect(page.locator(".app-header")).to_be_visible()
+
+
+def test_reverse_turns_a_motomed_session_without_a_reload(live_page: Page, stack: Stack) -> None:
+    page = live_page
+    session_id = plan_session(stack)
+    open_live(page, session_id)
+    expect_ready(page, stack)
+    start_button(page).click()
+    expect(page.get_by_test_id("session-status")).to_have_text("running")
+    direction = page.get_by_test_id("session-direction")
+    expect(direction).to_have_text(", counter-clockwise")
+    # The controller refuses a reversal during the approach to the path's start.
+    expect(page.get_by_test_id("phase")).to_have_text("active (FPVC)", timeout=60_000)
+    page.get_by_test_id("reverse-direction").click()
+    expect(direction).to_have_text(", clockwise", timeout=PUSH_MS + 10_000)  # through a stop
+    expect(page.get_by_test_id("session-status")).to_have_text("running")
+    with stack.client() as client:
+        events = client.get(f"/api/v1/sessions/{session_id}/events").json()["items"]
+    turned = [e for e in events if e["type"] == "direction"]
+    assert [(e["direction"], e["cause"]) for e in turned] == [("cw", "therapist")], turned
+    assert turned[0]["by"], turned  # who asked, from the signed-in user
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.get_by_role("button", name="■ Stop").click()
+    expect(page.get_by_test_id("session-status")).to_have_text("completed", timeout=15_000)
+    assert_not_reloaded(page)

@@ -75,6 +75,13 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
   const [dropped, setDropped] = useState(0);
   /** The program's segment starts seen on the stream (segment events). */
   const [segmentMarks, setSegmentMarks] = useState<SegmentMark[]>([]);
+  // The direction the pedal turns now: the plan's until a reversal or a segment sets another
+  // (the newest by tick wins, whether it came with the stored events or on the stream).
+  const [turned, setTurned] = useState<{ direction: "ccw" | "cw"; tick: number } | null>(null);
+  const noteDirection = (direction: "ccw" | "cw" | null | undefined, tick: number) => {
+    if (!direction) return;
+    setTurned((current) => (current && current.tick >= tick ? current : { direction, tick }));
+  };
   /** When the first segment began by the telemetry (the first sample past the approach): the
    * current segment until the segment events arrive (a page opened mid-session). */
   const [segmentsBeganS, setSegmentsBeganS] = useState<number | null>(null);
@@ -158,7 +165,17 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
       .then((answer) => {
         const stored: SegmentMark[] = [];
         for (const e of answer.items) {
+          if (e.type === "direction") {
+            noteDirection(e.direction, e.tick);
+            if (!markedTicks.current.has(e.tick)) {
+              markedTicks.current.add(e.tick);
+              markers.current.push({ x: e.time_s, label: `⇄ ${DIRECTION_LABEL[e.direction] ?? e.direction}`, color: "#0891b2" });
+              dirty.current = true;
+            }
+            continue;
+          }
           if (e.type !== "segment") continue;
+          noteDirection(e.direction, e.tick);
           stored.push({ index: e.index, training: e.training, label: e.label, direction: e.direction ?? null, time_s: e.time_s });
           if (!markedTicks.current.has(e.tick)) {
             markedTicks.current.add(e.tick);
@@ -210,9 +227,18 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
         const mark: SegmentMark = { index: event.segment.index, training: event.segment.training, label: event.segment.label ?? "",
           direction: event.segment.direction ?? null, time_s: event.time_s };
         setSegmentMarks((marks) => (marks.some((m) => m.index === mark.index) ? marks : [...marks, mark]));
+        noteDirection(mark.direction, event.tick);
         if (!markedTicks.current.has(event.tick)) {
           markedTicks.current.add(event.tick);
           markers.current.push({ x: event.time_s, label: `▸ ${mark.index + 1}. ${segmentName(mark)}`, color: "#16a34a" });
+          dirty.current = true;
+        }
+      } else if (event.kind === "direction" && event.direction) {
+        const { direction } = event.direction;
+        noteDirection(direction, event.tick);
+        if (!markedTicks.current.has(event.tick)) {
+          markedTicks.current.add(event.tick);
+          markers.current.push({ x: event.time_s, label: `⇄ ${DIRECTION_LABEL[direction] ?? direction}`, color: "#0891b2" });
           dirty.current = true;
         }
       } else if (event.kind === "parameter_change" && event.parameter_change) {
@@ -440,7 +466,9 @@ export function LiveSessionPage({ sessionId }: { sessionId: number }) {
       </div>
       <p class="muted">
         {MODE_LABEL[session.mode]}
-        {session.direction ? `, ${DIRECTION_LABEL[session.direction]}` : ""} · robot {session.robot_name ?? "none"}
+        {session.direction ? (
+          <span data-testid="session-direction">, {DIRECTION_LABEL[turned?.direction ?? session.direction]}</span>
+        ) : ""} · robot {session.robot_name ?? "none"}
         {robotState ? ` (${robotState})` : ""} · stream {linkState}
         {dropped ? ` · ${dropped} live messages skipped (slow connection)` : ""}
       </p>
