@@ -474,12 +474,16 @@ class SegmentSpec(BaseModel):
         default=None,
         description="Active/active-assisted: this segment's FPVC parameters (None: the session's).",
     )
-    label: str = Field(default="", max_length=60, description="The therapist's name for it.")
+    label: str = Field(
+        default="",
+        max_length=60,
+        # Printable characters only, the rule of every text the backend takes (backend.text).
+        pattern=r"^[^\u0000-\u001f\u007f-\u009f]*$",
+        description="The therapist's name for it.",
+    )
 
     @model_validator(mode="after")
     def _fields_match_training(self) -> Self:
-        if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in self.label):
-            raise ValueError("label must not hold control characters")
         if self.speed_mm_s is not None and self.training != "passive":
             raise ValueError(f"speed_mm_s applies to passive segments only, not {self.training}")
         if self.min_speed_mm_s is not None and self.training != "active_assisted":

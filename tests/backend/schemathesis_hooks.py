@@ -14,7 +14,12 @@ what today allows — only values of the schema's own type and range, so a negat
 negative for the reason it was made:
 
 - a ``birth_year`` after this year, a ``date_of_birth`` before 1900 or after today;
-- a ``to`` not after ``from`` in the session, audit and progress filters (a cross-field rule).
+- a ``to`` not after ``from`` in the session, audit and progress filters (a cross-field rule);
+- a program template's segment with a value of the right type in a field its training does
+  not take (a passive segment's ``min_speed_mm_s``, an active one's ``speed_mm_s``, a passive
+  one's ``params``) or a CPM template's segment with a direction (cross-field rules of
+  ``controller.session.SegmentSpec`` and the route, 422 naming the field): the value is
+  cleared (a PATCH that names no mode, whose template's mode is stored, gets no direction).
 """
 
 from __future__ import annotations
@@ -38,6 +43,14 @@ _RANGE_PATHS: Final = frozenset({
     "/api/v1/subjects/{subject_id}/progress",
 })  # fmt: skip
 _SCHEMA_MAX_BIRTH_YEAR: Final = 2100
+_PROGRAM_PATHS: Final = frozenset({"/api/v1/programs", "/api/v1/programs/{template_id}"})
+_TRAININGS: Final = frozenset({"passive", "active_assisted", "active"})
+#: Which training takes which optional field of a segment (controller.session.SegmentSpec).
+_SEGMENT_FIELDS: Final = {
+    "speed_mm_s": frozenset({"passive"}),
+    "min_speed_mm_s": frozenset({"active_assisted"}),
+    "params": frozenset({"active_assisted", "active"}),
+}
 
 
 def _today() -> dt.date:
@@ -81,6 +94,27 @@ def _forward_range(query: dict[str, Any]) -> None:
         del query["to"]
 
 
+def _segments_as_their_training_takes(body: dict[str, Any], *, directions: bool) -> None:
+    segments = body.get("segments")
+    if not isinstance(segments, list):
+        return
+    for segment in segments:
+        if not isinstance(segment, dict) or not isinstance(segment.get("training"), str):
+            continue
+        for name, trainings in _SEGMENT_FIELDS.items():
+            value = segment.get(name)
+            well_typed = (
+                isinstance(value, dict)
+                if name == "params"
+                else (isinstance(value, int | float) and not isinstance(value, bool))
+            )
+            training = segment["training"]
+            if well_typed and training in _TRAININGS and training not in trainings:
+                segment[name] = None
+        if not directions and segment.get("direction") in ("ccw", "cw"):
+            segment["direction"] = None
+
+
 def _today_only_rules(case: Any) -> None:
     body = case.body if isinstance(case.body, dict) else None
     if body is not None and case.path in _BIRTH_PATHS:
@@ -91,6 +125,8 @@ def _today_only_rules(case: Any) -> None:
         _within_today(body)
     if case.path in _RANGE_PATHS and isinstance(case.query, dict):
         _forward_range(case.query)
+    if body is not None and case.path in _PROGRAM_PATHS:
+        _segments_as_their_training_takes(body, directions=body.get("mode") == "motomed")
 
 
 @schemathesis.hook

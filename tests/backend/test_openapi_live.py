@@ -13,7 +13,7 @@ document states the input rules the server enforces (text patterns, change model
 query flags and times, enums, bounds), so what the schema admits is accepted and what it
 refuses is refused. The rules that depend on the date are kept inside today by the hooks
 (``schemathesis_hooks``). ``schemathesis-baseline.json`` beside this file lists failures
-already known and owned by other work (none today): a known failure does not fail the run, any
+already known, each with its owner and why (two today): a known failure does not fail the run, any
 other does. Regenerate it with ``HELRR_FUZZ_BASELINE_UPDATE=1`` (and say why in the entry's
 ``why``).
 """

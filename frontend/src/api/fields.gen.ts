@@ -1013,6 +1013,7 @@ export const FIELDS = {
         "nullable": false,
         "type": "string",
         "maxLength": 60,
+        "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$",
         "default": "",
         "description": "The therapist's name for it.",
         "title": "Label"

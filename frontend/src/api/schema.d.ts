@@ -1005,7 +1005,8 @@ export interface paths {
          * @description Reverse a running MOTomed session's direction: the robot brings the pedal to rest, turns
          *     the direction and goes on in the same segment; answered once the controller reports the
          *     new direction. 409 for a CPM session, a session that is not running, or during the
-         *     approach to the path's start (the controller's reason).
+         *     approach to the path's start (the controller's reason). Only the subject's care team
+         *     may reverse, as only it may start or resume.
          */
         post: operations["reverse_session_api_v1_sessions__session_id__reverse_post"];
         delete?: never;
