@@ -121,6 +121,16 @@ QueryFlag = Annotated[bool, BeforeValidator(_query_flag)]
 #: A date or a date and time in a query, ISO 8601 only.
 QueryTime = Annotated[dt.date | dt.datetime, BeforeValidator(_query_time)]
 
+
+def query_time_bound(value: dt.date | dt.datetime, *, end: bool) -> dt.datetime:
+    """A ``QueryTime`` bound as an aware datetime: a naive time is UTC; a date is its whole
+    day (as ``to``, the end of that day, so that it includes it)."""
+    if isinstance(value, dt.datetime):
+        return value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
+    day = dt.datetime.combine(value, dt.time(), tzinfo=dt.UTC)
+    return day + dt.timedelta(days=1) if end else day
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_db)]
 ClockDep = Annotated[Clock, Depends(get_clock)]

@@ -29,6 +29,7 @@ from backend.api.deps import (
     Pagination,
     QueryTime,
     SessionDep,
+    query_time_bound,
 )
 from backend.audit import record_audit, verify_audit_chain
 from backend.errors import InvalidInput, NotFound
@@ -44,13 +45,6 @@ CSV_COLUMNS: Final = (
 _CSV_BATCH: Final = 500
 # A cell starting with one of these is a formula to a spreadsheet: quote it as text.
 _FORMULA_START: Final = ("=", "+", "-", "@", "\t", "\r")
-
-
-def _bound(value: dt.date | dt.datetime, *, end: bool) -> dt.datetime:
-    if isinstance(value, dt.datetime):
-        return value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
-    day = dt.datetime.combine(value, dt.time(), tzinfo=dt.UTC)
-    return day + dt.timedelta(days=1) if end else day
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,8 +106,8 @@ def get_audit_filter(  # noqa: PLR0917 - FastAPI passes query parameters by keyw
             conditions.append(AuditEvent.action == action)
     if outcome is not None:
         conditions.append(AuditEvent.outcome == outcome)
-    start = None if date_from is None else _bound(date_from, end=False)
-    stop = None if date_to is None else _bound(date_to, end=True)
+    start = None if date_from is None else query_time_bound(date_from, end=False)
+    stop = None if date_to is None else query_time_bound(date_to, end=True)
     if start is not None and stop is not None and stop <= start:
         raise InvalidInput("to", "must be after from")
     if start is not None:

@@ -8,12 +8,11 @@ the questionnaire's numbers, never a comment). Audited ``subject.progress.read``
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Annotated
 
 from fastapi import APIRouter, Query
 
-from backend.api.deps import CurrentUser, IdPath, QueryTime, SessionDep
+from backend.api.deps import CurrentUser, IdPath, QueryTime, SessionDep, query_time_bound
 from backend.api.routes.subjects import get_subject
 from backend.audit import record_audit
 from backend.errors import InvalidInput
@@ -21,15 +20,6 @@ from backend.progress import subject_progress
 from backend.schemas.progress import ProgressPublic
 
 router = APIRouter(prefix="/subjects", tags=["subjects"])
-
-
-def _bound(value: dt.date | dt.datetime, *, end: bool) -> dt.datetime:
-    """A query bound as an aware datetime, as ``GET /sessions`` takes it: a naive time is UTC;
-    a date is its whole day (``to`` includes it)."""
-    if isinstance(value, dt.datetime):
-        return value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
-    day = dt.datetime.combine(value, dt.time(), tzinfo=dt.UTC)
-    return day + dt.timedelta(days=1) if end else day
 
 
 @router.get("/{subject_id}/progress", response_model=ProgressPublic)
@@ -54,8 +44,8 @@ def read_progress(
     """Weekly active minutes, cycles, mean power and work, range of motion reached, ratings,
     MCF features, cadence and tracking error of the sessions that trained."""
     subject = get_subject(db=db, subject_id=subject_id)
-    start = None if date_from is None else _bound(date_from, end=False)
-    stop = None if date_to is None else _bound(date_to, end=True)
+    start = None if date_from is None else query_time_bound(date_from, end=False)
+    stop = None if date_to is None else query_time_bound(date_to, end=True)
     if start is not None and stop is not None and stop <= start:
         raise InvalidInput("to", "must be after from")
     record_audit(

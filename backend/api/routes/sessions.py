@@ -39,6 +39,7 @@ from backend.api.deps import (
     QueryFlag,
     QueryTime,
     SessionDep,
+    query_time_bound,
 )
 from backend.audit import Actor, record_audit
 from backend.care_team import require_care_team, require_session_care_team
@@ -330,14 +331,6 @@ def create_session(
     return session_public(db, row)
 
 
-def _start_of(value: dt.date | dt.datetime, *, end: bool) -> dt.datetime:
-    """A query bound as an aware datetime: a naive time is UTC; a date is its whole day."""
-    if isinstance(value, dt.datetime):
-        return value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
-    day = dt.datetime.combine(value, dt.time(), tzinfo=dt.UTC)
-    return day + dt.timedelta(days=1) if end else day
-
-
 @router.get("", response_model=SessionsPublic)
 def list_sessions(
     *,
@@ -379,8 +372,8 @@ def list_sessions(
         conditions.append(TrainingSession.status == status_)
     if synthetic is not None:
         conditions.append(TrainingSession.synthetic == synthetic)
-    start = None if date_from is None else _start_of(date_from, end=False)
-    stop = None if date_to is None else _start_of(date_to, end=True)
+    start = None if date_from is None else query_time_bound(date_from, end=False)
+    stop = None if date_to is None else query_time_bound(date_to, end=True)
     if start is not None and stop is not None and stop <= start:
         raise InvalidInput("to", "must be after from")
     if start is not None:
