@@ -18,6 +18,7 @@ import canopen
 from controller.commission.run import Confirm, Findings, axes_step, tare_step
 from controller.commission.steps import TICK_S, Walkthrough
 from controller.device import DeviceConfig
+from controller.robot.can_bus import open_bus
 from controller.robot.canopen import CanopenRobot
 from controller.robot.canopen_config import CanopenConfig, DriveConfig
 from controller.robot.canopen_od import sdo_entry
@@ -32,10 +33,8 @@ _POLL_S: Final = 0.02
 
 def _open_network(config: CanopenConfig) -> canopen.Network:
     options: dict[str, Any] = dict(config.bus_options)
-    if config.interface != "udp_multicast":
-        options["bitrate"] = config.bitrate
     try:
-        bus = can.Bus(interface=config.interface, channel=config.channel, **options)
+        bus = open_bus(config.interface, config.channel, config.bitrate, **options)
     except (can.CanError, OSError, ValueError) as exc:
         raise ValueError(f"cannot open CAN bus {config.interface}:{config.channel}: {exc}") from exc
     network = canopen.Network(bus)

@@ -14,9 +14,9 @@ sees depends on when the frames arrived, not on which thread won the lock.
 Between the loop's drains (configuration by SDO, ``enable()``'s waits, a stopped loop) the
 thread delivers: it wakes every ``idle_s`` and takes the frames when no drain has happened for
 that long. One lock makes the two take turns; neither blocks in the socket while holding it
-(reads are non-blocking). Only for buses with a file descriptor (SocketCAN, udp_multicast):
-for others (python-can's ``virtual`` bus, the unit tests' one) the driver keeps the
-``Notifier``.
+(reads are non-blocking). Only for buses whose non-blocking read is the kernel's or memory's
+(SocketCAN, udp_multicast, this project's shared-memory ``helrr_shm``): for others
+(python-can's ``virtual`` bus, the unit tests' one) the driver keeps the ``Notifier``.
 """
 
 from __future__ import annotations
@@ -29,13 +29,21 @@ from typing import Final
 
 import can
 
-__all__ = ["BusReader", "has_file_descriptor"]
+from controller.robot.can_shm import SharedMemoryBus
+
+__all__ = ["BusReader", "has_file_descriptor", "reads_without_waiting"]
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_IDLE_S: Final = 0.005
 """The thread takes the frames when no drain happened for this long, s: the delay of an SDO
 answer or a heartbeat while the loop is not reading (2.5 periods at 500 Hz)."""
+
+
+def reads_without_waiting(bus: can.BusABC) -> bool:
+    """Whether a non-blocking ``recv`` of ``bus`` only looks (a socket or shared memory), so
+    the loop's thread may take its frames itself."""
+    return isinstance(bus, SharedMemoryBus) or has_file_descriptor(bus)
 
 
 def has_file_descriptor(bus: can.BusABC) -> bool:
@@ -51,7 +59,8 @@ class BusReader:
     """Delivers the frames of ``bus`` to ``deliver`` (module docstring).
 
     Args:
-        bus: a python-can bus with a ``fileno()`` (``ValueError`` otherwise).
+        bus: a python-can bus with a ``fileno()`` or a ``SharedMemoryBus`` (``ValueError``
+            otherwise).
         deliver: called with each frame, error frames included, on whichever thread took it.
         on_error: called with a receive failure.
         idle_s: how long without a drain before the thread takes the frames, s.
@@ -65,7 +74,7 @@ class BusReader:
         *,
         idle_s: float = DEFAULT_IDLE_S,
     ) -> None:
-        if not has_file_descriptor(bus):
+        if not reads_without_waiting(bus):
             raise ValueError(f"bus {bus.channel_info} has no file descriptor to wait on")
         self.bus = bus
         self.idle_s = idle_s

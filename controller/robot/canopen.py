@@ -75,8 +75,8 @@ from controller.defaults import PERIOD_S
 from controller.device import DeviceConfig, DeviceError
 from controller.kinematics import Vec3
 from controller.robot.base import CommandRejected, CommTimeout, DriveFault, RobotFlags, RobotState
-from controller.robot.can_reader import BusReader, has_file_descriptor
-from controller.robot.can_udp import open_udp_multicast
+from controller.robot.can_bus import open_bus
+from controller.robot.can_reader import BusReader, reads_without_waiting
 from controller.robot.canopen_config import CanopenConfig
 from controller.robot.canopen_od import pdo_maps, read_pdos, save_pdos, sdo_entry
 from controller.robot.cia402 import (
@@ -108,6 +108,11 @@ BUS_OFF_SEND_FAILURES: Final = 3
 BUS_OFF_PROBE_S: Final = 0.1
 """While sends fail, one SYNC is tried this often, s, to notice the bus back."""
 RECONNECT_INTERVAL_S: Final = 1.0
+RESUME_GAP_PERIODS: Final = 2.0
+"""A read this many periods after the last SYNC resumes the exchange (``_resume_exchange``):
+the supervisor's default staleness bound."""
+RESUME_WAIT_PERIODS: Final = 2.0
+"""The longest wait for the answers to a resuming SYNC, periods."""
 FIRST_DATA_TIMEOUT_S: Final = 1.0
 """How long ``connect()`` drives SYNCs waiting for every node's first TPDOs, s."""
 
@@ -237,6 +242,8 @@ class CanopenRobot:
         self.lost_frames = 0
         self.late_pdos = 0
         self.syncs_sent = 0
+        self.resumes = 0
+        """Reads that resumed the cyclic exchange after a gap (``_resume_exchange``)."""
         self._lock = threading.Lock()
 
     @classmethod
@@ -319,17 +326,13 @@ class CanopenRobot:
         options: dict[str, Any] = dict(config.bus_options)
         bus: can.BusABC
         try:
-            if config.interface == "udp_multicast":
-                bus = open_udp_multicast(config.channel, **options)
-            else:
-                bus = can.Bus(interface=config.interface, channel=config.channel,
-                              bitrate=config.bitrate, **options)  # fmt: skip
+            bus = open_bus(config.interface, config.channel, config.bitrate, **options)
         except (can.CanError, OSError, ValueError) as exc:
             raise CommTimeout(
                 f"cannot open CAN bus {config.interface}:{config.channel}: {exc}"
             ) from exc
         network = canopen.Network(bus)
-        if has_file_descriptor(bus):
+        if reads_without_waiting(bus):
             self._reader = BusReader(bus, self._deliver(network), self._on_bus_failure)
         else:
             network.connect()  # python-can's Notifier thread (a bus with nothing to wait on)
@@ -548,6 +551,8 @@ class CanopenRobot:
         if not self.ready:
             self._drain()  # the SDO answers of the start-up go on at the loop's rate
         self._ensure_started()
+        if not self.bus_off and self._now() - self._sync_s > RESUME_GAP_PERIODS * self.period_s:
+            self._resume_exchange()
         previous_sync = self._sync_index
         if not self.bus_off:
             self._exchange()
@@ -564,6 +569,26 @@ class CanopenRobot:
                 self._emit(Kind.DRIVE_FAULT, "CAN bus-off: the drives cannot be reached", 1.0)
             raise CommTimeout("CAN bus-off")
         return self._state(previous_sync)
+
+    def _resume_exchange(self) -> None:
+        """After a gap in the cyclic exchange (the loop was not reading: its start, a stopped
+        loop), one SYNC and a wait of at most ``RESUME_WAIT_PERIODS`` for its answers: else the
+        first state after the gap would be as old as the gap and latch a stale-sample fault
+        the robot does not have. The only wait ``read()`` makes, and never in steady state."""
+        self._exchange()
+        slots = [*self._position, *self._velocity]
+        if self.config.force.source == "node":
+            slots.append(self._force)
+        deadline_s = time.monotonic() + RESUME_WAIT_PERIODS * self.period_s
+        while True:
+            self._drain()
+            if all(slot.sync_index >= self._sync_index for slot in slots):
+                self.resumes += 1
+                return
+            if time.monotonic() >= deadline_s:
+                logger.warning("CANopen exchange resumed without every answer to its SYNC")
+                return
+            time.sleep(0.0001)
 
     def _state(self, previous_sync: int) -> RobotState:
         config = self.config

@@ -9,7 +9,7 @@ session runs the same on the simulator, on this simulated bus and on hardware.
 Run it as its own process (the end-to-end test and development)::
 
     helrr robot drive-sim --device controller/devices/helrr-canopen.toml \\
-        --interface udp_multicast --channel 239.74.163.2 --task motomed
+        --interface helrr_shm --channel bench --task motomed
 
 or in-process (unit tests): ``DriveSimulator(device, network)`` on a ``canopen.Network``
 connected to python-can's ``virtual`` bus, then ``start()`` / ``stop()``.
@@ -66,7 +66,6 @@ import time
 from collections.abc import Callable, Coroutine, Sequence
 from typing import Any, Final, TypeVar
 
-import can
 import canopen
 from canopen.objectdictionary import ODVariable
 
@@ -74,7 +73,7 @@ from controller.device import DeviceConfig, DeviceError, load_device
 from controller.fpvc import Direction
 from controller.realtime import SIMULATOR_PRIORITY, prepare_realtime
 from controller.robot.base import RobotFlags, RobotState
-from controller.robot.can_udp import open_udp_multicast
+from controller.robot.can_bus import open_bus
 from controller.robot.canopen_config import DriveConfig
 from controller.robot.canopen_od import pdo_maps, read_pdos, sdo_entry
 from controller.robot.cia402 import (
@@ -719,14 +718,6 @@ class DriveSimulator:
                 on_path = False
             if on_path or self._task_anywhere:
                 patient.start_task(self.task, self._task_mode, self._direction)  # type: ignore[arg-type]
-
-
-def open_bus(interface: str, channel: str, bitrate: int, **options: Any) -> can.BusABC:
-    """A python-can bus; ``udp_multicast`` takes no bit rate (it has none) and is the one
-    that drops its own frames (``controller.robot.can_udp``)."""
-    if interface == "udp_multicast":
-        return open_udp_multicast(channel, **options)
-    return can.Bus(interface=interface, channel=channel, bitrate=bitrate, **options)
 
 
 def build_parser(prog: str = "helrr robot drive-sim") -> argparse.ArgumentParser:

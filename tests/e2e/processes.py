@@ -292,7 +292,7 @@ class Api:
         return result
 
 
-def recompute_summary(columns: dict[str, np.ndarray]) -> dict[str, Any]:
+def recompute_summary(columns: dict[str, np.ndarray], period_s: float = PERIOD_S) -> dict[str, Any]:
     """The summary figures recomputed from stored telemetry, independently of the controller:
     features (Eq. 21) and RMS error over the samples in state running and the active phase,
     the path length over every sample, cycles as last recorded."""
@@ -301,7 +301,7 @@ def recompute_summary(columns: dict[str, np.ndarray]) -> dict[str, Any]:
     pedal = np.stack([columns["pedal_x_mm"], columns["pedal_y_mm"], columns["pedal_z_mm"]])
     steps = np.linalg.norm(np.diff(pedal, axis=1), axis=0)
     active_steps = steps[active[1:]]
-    period = PERIOD_S
+    period = period_s
     features = compute_features(columns["mcf_filtered_n"][active].tolist())
     active_s = int(active.sum()) * period
     return {
@@ -350,8 +350,10 @@ def check_stored_whole(api: Api, session_id: int) -> tuple[dict[str, Any], dict[
     return report, columns
 
 
-def check_features(report: dict[str, Any], columns: dict[str, np.ndarray]) -> None:
-    recomputed = recompute_summary(columns)
+def check_features(
+    report: dict[str, Any], columns: dict[str, np.ndarray], period_s: float = PERIOD_S
+) -> None:
+    recomputed = recompute_summary(columns, period_s)
     for name in ("n_samples", "first_tick", "last_tick", "cycles", "zc"):
         assert report[name] == recomputed[name], name
     for name in (*FEATURES, "distance_mm", "mean_speed_mm_s", "rms_error_mm"):

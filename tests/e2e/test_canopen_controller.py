@@ -2,28 +2,25 @@
 simulated by ``helrr robot drive-sim`` in a process of its own, run from the backend like a
 therapist's session.
 
-The bus between the processes is python-can's ``udp_multicast`` interface (this kernel has no
-``vcan``): each CAN frame is one UDP datagram to a multicast group on this host, so SYNC, PDO,
-SDO, NMT, heartbeat and EMCY traffic really crosses processes. Each run takes a group and port
-of its own so that parallel runs do not share a bus. Driving hardware is a change of the
-device file's ``[canopen]`` bus keys (socketcan, can0), not of code.
+The bus between the processes is this project's shared-memory CAN bus
+(``interface = "helrr_shm"``, ``controller.robot.can_shm``; this kernel has no ``vcan``): SYNC,
+PDO, SDO, NMT, heartbeat and EMCY frames really cross processes, through a file in /dev/shm that
+both map. Each run takes a bus of its own so that parallel runs do not share one. Driving
+hardware is a change of the device file's ``[canopen]`` bus keys (socketcan, can0), not of code.
 
-Timing: by default the session runs at the period of the other end-to-end tests (10 ms,
-``tests/e2e/processes.PERIOD_S``) with the timing thresholds widened (``stale_periods`` 50,
-``max_missed_deadlines`` 1000, ``frozen_force_s``, ``runaway_s`` and ``stall_s`` 0.5; on the bus
-a heartbeat budget of 25 × 20 ms and an RPDO timeout of 250 periods), for a shared machine that
-holds processes back for tens of milliseconds. ``HELRR_CANOPEN_E2E_WIDEN=0`` runs the same
-10 ms session with every default threshold and the device file's own bus budgets: with the
-drive simulator as the loop's real-time peer and the loop taking its own frames
-(docs/hardware.md, "Timing") it passed 4 of 5 runs on the shared 2-core machine (load average
-3–10; the fifth, at 11.8, latched a stale fault of 27 ms before arming), so it is not yet the
-default. ``HELRR_CANOPEN_E2E_STRICT=1`` runs it at 500 Hz with the default thresholds (the loop
-pinned to CPU 0, the simulator to CPU 1), as on a quiet machine: on the loaded machine it
-faults on stale samples (2–4 missed SYNCs) before arming — python-can's udp_multicast costs
-~60 µs of Python per frame, a third of the period in each process, and its socket calls stall
-~6 ms every 100 ms here.
-``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to ``helrr robot drive-sim``. The test asserts
-the exchange's semantics; ``bench/bench_canopen.py`` measures the latencies.
+By default the session is the form's (MOTomed, 500 Hz, every default safety threshold and the
+device file's own heartbeat and RPDO-timeout budgets) but for a shorter active time, with the
+loop and the drive simulator on CPUs of their own where there are two, as on a robot PC
+(docs/hardware.md, "Timing"). ``HELRR_CANOPEN_E2E_WIDEN=1`` runs it instead at the other
+end-to-end tests' 10 ms with the timing thresholds widened (``stale_periods`` 50,
+``max_missed_deadlines`` 1000, ``frozen_force_s``, ``runaway_s`` and ``stall_s`` 0.5; a heartbeat
+budget of 25 × 20 ms and an RPDO timeout of 250 periods), for a machine so loaded that the
+hypervisor takes its CPUs away for milliseconds (a sample of 3 periods is a stale fault at
+500 Hz). ``HELRR_CANOPEN_E2E_TRANSPORT=udp_multicast`` runs it on python-can's UDP bridge, the
+transport before this one (~60 µs of Python per frame and ~6 ms socket stalls every 100 ms here:
+it does not hold 500 Hz). ``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to
+``helrr robot drive-sim``. The test asserts the exchange's semantics; ``bench/bench_canopen.py``
+measures the latencies.
 """
 
 from __future__ import annotations
@@ -52,8 +49,9 @@ from tests.e2e.processes import PERIOD_S as E2E_PERIOD_S
 pytestmark = pytest.mark.slow
 
 ACTIVE_S = 10.0
-STRICT = os.environ.get("HELRR_CANOPEN_E2E_STRICT") == "1"
-PERIOD_S = 0.002 if STRICT else E2E_PERIOD_S
+TRANSPORT = os.environ.get("HELRR_CANOPEN_E2E_TRANSPORT", "helrr_shm")
+WIDEN = os.environ.get("HELRR_CANOPEN_E2E_WIDEN") == "1"
+PERIOD_S = E2E_PERIOD_S if WIDEN else 0.002
 RELAXED: dict[str, float] = {
     "stale_periods": 50.0,
     "max_missed_deadlines": 1000,
@@ -61,33 +59,35 @@ RELAXED: dict[str, float] = {
     "runaway_s": 0.5,
     "stall_s": 0.5,
 }
-WIDEN = not STRICT and os.environ.get("HELRR_CANOPEN_E2E_WIDEN") != "0"
 TIMING: dict[str, float] = RELAXED if WIDEN else {}
 TIMING_ARGS: tuple[str, ...] = (
     "--stale-periods", "50", "--max-missed-deadlines", "1000") if WIDEN else ()  # fmt: skip
 # The two real-time processes on CPUs of their own where there are two (a robot PC's layout:
 # docs/hardware.md, "Timing"); the backend and everything else keep every CPU.
 TWO_CPUS = len(os.sched_getaffinity(0)) >= 2
-LOOP_CPU: tuple[str, ...] = ("--cpu", "0") if STRICT and TWO_CPUS else ()
-SIM_CPU: tuple[str, ...] = ("--cpu", "1") if STRICT and TWO_CPUS else ()
+LOOP_CPU: tuple[str, ...] = ("--cpu", "0") if not WIDEN and TWO_CPUS else ()
+SIM_CPU: tuple[str, ...] = ("--cpu", "1") if not WIDEN and TWO_CPUS else ()
 SIM_ARGS: tuple[str, ...] = (*SIM_CPU, *os.environ.get("HELRR_CANOPEN_E2E_SIM_ARGS", "").split())
 
 
 def canopen_device_file(directory: Path) -> Path:
-    """The shipped CANopen device file on a udp_multicast bus of this run's own."""
-    group = f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}"
-    port = random.randint(20000, 60000)
+    """The shipped CANopen device file on a bus of this run's own (``TRANSPORT``)."""
     text = (DEVICES_DIR / "helrr-canopen.toml").read_text(encoding="utf-8")
-    text = text.replace('interface = "socketcan"', 'interface = "udp_multicast"', 1)
-    text = text.replace('channel = "can0"', f'channel = "{group}"', 1)
+    text = text.replace('interface = "socketcan"', f'interface = "{TRANSPORT}"', 1)
+    if TRANSPORT == "udp_multicast":
+        group = f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}"
+        text = text.replace('channel = "can0"', f'channel = "{group}"', 1)
+        text += f"\n[canopen.bus]\nport = {random.randint(20000, 60000)}\nfd = false\n"
+    else:
+        channel = f"e2e-{os.getpid()}-{random.getrandbits(32):08x}"
+        text = text.replace('channel = "can0"', f'channel = "{channel}"', 1)
     if WIDEN:
         text = text.replace("heartbeat_misses = 3 ", "heartbeat_misses = 25 ", 1)
         text = text.replace("sync_loss_periods = 25 ", "sync_loss_periods = 250 ", 1)
-    text += f"\n[canopen.bus]\nport = {port}\nfd = false\n"
-    path = directory / "helrr-canopen-udp.toml"
+    path = directory / f"helrr-canopen-{TRANSPORT}.toml"
     path.write_text(text, encoding="utf-8")
     device = load_device(path)
-    assert device.canopen is not None and device.canopen.interface == "udp_multicast"
+    assert device.canopen is not None and device.canopen.interface == TRANSPORT
     assert not WIDEN or (device.canopen.heartbeat_misses, device.canopen.sync_loss_periods) == (
         25,
         250,
@@ -155,7 +155,7 @@ def test_a_default_session_runs_on_the_simulated_canopen_bus(tmp_path: Path) -> 
         events = api.call("GET", f"/sessions/{session_id}/safety-events")
         assert events["count"] == 0, events
         report, columns = check_stored_whole(api, session_id)
-        check_features(report, columns)
+        check_features(report, columns, PERIOD_S)
         assert report["final_state"] == "stopped"
         assert report["n_samples"] * PERIOD_S >= ACTIVE_S + report["approach_s"] - 0.1
         assert report["mav_n"] > 5.0  # the simulator's patient pedalled, the loop followed
