@@ -3,23 +3,23 @@ CiA 402 drive simulator at 500 Hz, against the pure simulator; loop lateness and
 frames per second and the load they would put on a 1 Mbit/s bus.
 
     .venv/bin/python bench/bench_canopen.py [--duration 10] [--cases circle-outside,...]
-        [--sim-args "--sync-spin-s 0"] [--no-pin]
+        [--sim-args "--sync-spin-s 0"] [--no-pin] [--transport helrr_shm|udp_multicast]
 
 Two processes, as the end-to-end test and a robot PC run them: each case runs the real
 ``ControlLoop`` (supervisor, Kalman filter, limiter) in this process on a ``RealClock`` at 2 ms
 (sleep-then-spin, SCHED_FIFO, memory locked, garbage collector frozen, as ``helrr controller``'s
-loop process does: ``controller.realtime``), driving a ``CanopenRobot`` over python-can's
-``udp_multicast`` bus (``controller.robot.can_udp``) to ``helrr robot drive-sim`` in a process
-of its own (SCHED_FIFO one below the loop, its SYNC-window receiver), pinned to CPUs 0 and 1
-where there are two (``--no-pin``: not pinned). The simulator process gets the case's start
-(``--start-mm``) and the seeds ``controller.experiments.run_case`` derives, and its patient
-begins as soon as the drives are enabled (``--task-anywhere``), as the reference's does at the
-session's start; the reference convergence times come from ``run_case`` on a virtual clock.
-A third process counts the frames on the bus (it unpacks every one, which the loop's process
-should not pay for). The supervisor's two timing thresholds are widened (``stale_periods`` 50,
-``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5), and so are the bus's heartbeat
-(25 × 20 ms) and RPDO-timeout (250 periods) budgets, so that a loaded machine's stall does not
-end a case early; the reads older than the default staleness bound are counted.
+loop process does: ``controller.realtime``), driving a ``CanopenRobot`` over the shared-memory bus
+(``controller.robot.can_shm``; ``--transport udp_multicast``: python-can's UDP bridge) to ``helrr
+robot drive-sim`` in a process of its own (SCHED_FIFO one below the loop, its SYNC-window
+receiver), pinned to CPUs 0 and 1 where there are two (``--no-pin``: not pinned). The simulator
+process gets the case's start (``--start-mm``) and the seeds ``controller.experiments.run_case``
+derives, and its patient begins as soon as the drives are enabled (``--task-anywhere``), as the
+reference's does at the session's start; the reference convergence times come from ``run_case`` on
+a virtual clock. A third process counts the frames on the bus (it unpacks every one, which the
+loop's process should not pay for). The supervisor's two timing thresholds are widened
+(``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s`` 0.5), and so are the bus's
+heartbeat (25 × 20 ms) and RPDO-timeout (250 periods) budgets, so that a loaded machine's stall
+does not end a case early; the reads older than the default staleness bound are counted.
 
 Bus load: each frame is counted as a CAN 2.0A data frame of 47 + 8·n bits (n data bytes) plus
 the worst-case stuff bits (one per 4 bits of the 34 + 8·n stuffed bits), at 1 Mbit/s.
@@ -62,6 +62,7 @@ from controller.kinematics import Vec3
 from controller.loop import ControlLoop, run_session
 from controller.realtime import TickGc, prepare_realtime
 from controller.robot.base import RobotState
+from controller.robot.can_bus import open_bus
 from controller.robot.canopen import CanopenRobot
 from controller.safety import SafetyEvent
 from controller.session import SafetyConfig, SessionSpec, TrajectorySpec
@@ -78,11 +79,14 @@ def frame_bits(data_bytes: int) -> tuple[int, int]:
     return nominal, nominal + (stuffed - 1) // 4
 
 
-def sniff(channel: str, port: int, out: Path) -> None:
+def sniff(transport: str, channel: str, port: int, out: Path) -> None:
     """The frame counter's process: every frame on the bus by payload length from SIGUSR1 to
     SIGTERM, written to ``out`` as JSON with the seconds counted; ``out`` + ".ready" once it
     listens."""
-    bus = can.Bus(interface="udp_multicast", channel=channel, port=port, fd=False)
+    if transport == "udp_multicast":
+        bus: can.BusABC = can.Bus(interface="udp_multicast", channel=channel, port=port, fd=False)
+    else:
+        bus = open_bus(transport, channel, BITRATE)
     by_length: Counter[int] = Counter()
     stop = False
     started = math.nan
@@ -136,20 +140,25 @@ class Process:
                 self.process.wait()
 
 
-def bus_device_file(directory: Path) -> tuple[Path, str, int]:
-    """The shipped CANopen device file on a udp_multicast group and port of this run's own, with
-    the widened heartbeat and RPDO-timeout budgets (module docstring)."""
-    group = f"239.75.{random.randint(1, 254)}.{random.randint(1, 254)}"
-    port = random.randint(20000, 60000)
+def bus_device_file(directory: Path, transport: str) -> tuple[Path, str, int]:
+    """The shipped CANopen device file on a bus of this run's own (``helrr_shm``: a name;
+    ``udp_multicast``: a group and port), with the widened heartbeat and RPDO-timeout budgets
+    (module docstring); the path, the channel and the port (0 where there is none)."""
     text = (DEVICES_DIR / "helrr-canopen.toml").read_text(encoding="utf-8")
-    text = text.replace('interface = "socketcan"', 'interface = "udp_multicast"', 1)
-    text = text.replace('channel = "can0"', f'channel = "{group}"', 1)
+    text = text.replace('interface = "socketcan"', f'interface = "{transport}"', 1)
+    port = 0
+    if transport == "udp_multicast":
+        channel = f"239.75.{random.randint(1, 254)}.{random.randint(1, 254)}"
+        port = random.randint(20000, 60000)
+        text += f"\n[canopen.bus]\nport = {port}\nfd = false\n"
+    else:
+        channel = f"bench-{os.getpid()}-{random.getrandbits(32):08x}"
+    text = text.replace('channel = "can0"', f'channel = "{channel}"', 1)
     text = text.replace("heartbeat_misses = 3 ", "heartbeat_misses = 25 ", 1)
     text = text.replace("sync_loss_periods = 25 ", "sync_loss_periods = 250 ", 1)
-    text += f"\n[canopen.bus]\nport = {port}\nfd = false\n"
     path = directory / "helrr-canopen-bench.toml"
     path.write_text(text, encoding="utf-8")
-    return path, group, port
+    return path, channel, port
 
 
 class TimedRobot:
@@ -191,7 +200,7 @@ class TimedRobot:
 async def run_canopen_case(
     case: ExperimentCase, config: RunConfig, options: argparse.Namespace, directory: Path
 ) -> tuple[CaseRun, dict[str, Any]]:
-    device_path, group, port = bus_device_file(directory)
+    device_path, channel, port = bus_device_file(directory, options.transport)
     device = load_device(device_path)
     assert device.canopen is not None
     assert (device.canopen.heartbeat_misses, device.canopen.sync_loss_periods) == (25, 250)
@@ -210,7 +219,8 @@ async def run_canopen_case(
     )  # fmt: skip
     counts = directory / f"{case.name}.frames.json"
     # Started before the loop: a fork of the loop's locked, real-time process stalls it.
-    sniffer = Process([sys.executable, __file__, "--sniff", group, str(port), str(counts)],
+    sniffer = Process([sys.executable, __file__, "--sniff", options.transport, channel,
+                       str(port), str(counts)],
                       directory / f"{case.name}.sniffer.log")  # fmt: skip
     deadline_s = time.monotonic() + 30.0
     sniffer_ready = counts.with_name(counts.name + ".ready")
@@ -299,11 +309,20 @@ def main() -> None:
     parser.add_argument("--no-pin", action="store_true",
                         help="do not pin the loop and the simulator to CPUs 0 and 1")  # fmt: skip
     parser.add_argument(
-        "--sniff", nargs=3, metavar=("GROUP", "PORT", "OUT"), help=argparse.SUPPRESS
+        "--transport",
+        choices=("helrr_shm", "udp_multicast"),
+        default="helrr_shm",
+        help="the simulated bus between the processes (default helrr_shm)",
+    )
+    parser.add_argument(
+        "--sniff",
+        nargs=4,
+        metavar=("TRANSPORT", "CHANNEL", "PORT", "OUT"),
+        help=argparse.SUPPRESS,
     )  # the frame counter's own process
     args = parser.parse_args()
     if args.sniff:
-        sniff(args.sniff[0], int(args.sniff[1]), Path(args.sniff[2]))
+        sniff(args.sniff[0], args.sniff[1], int(args.sniff[2]), Path(args.sniff[3]))
         return
     cases = TRAJECTORY_CASES
     if args.cases:
@@ -314,6 +333,7 @@ def main() -> None:
     pin = not args.no_pin and len(CPUS) >= 2
     report = prepare_realtime(cpu=0 if pin else None)  # after the start-up's threads, as the
     print(f"load average before: {os.getloadavg()}; loop real-time {report}")  # loop process
+    print(f"bus between the processes: {args.transport}")
     directory = Path(tempfile.mkdtemp(prefix="bench-canopen-"))
     late_all, sync_all, ages_all = [], [], []
     frames: Counter[int] = Counter()

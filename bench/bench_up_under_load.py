@@ -8,7 +8,13 @@ per core by default) until the session ends. Prints the count of faults, of dead
 status and reason, whether the telemetry is complete, and the load average before, during and
 after. Exit status 1 when the session faulted or did not complete.
 
-    .venv/bin/python bench/bench_up_under_load.py [--minutes 10] [--busy 2]
+``--idle-minutes M`` first leaves the controller idle (robot ready, no session) for M minutes,
+the busy processes already running, and reports what the loop logged meanwhile (safety
+events and deadline warnings, from ``helrr up``'s log) and every robot state the link showed
+(polled each second): an idle controller must stay ``ready`` with zero deadline faults.
+``--minutes 0`` skips the session.
+
+    .venv/bin/python bench/bench_up_under_load.py [--minutes 10] [--busy 2] [--idle-minutes 0]
 
 The processes it starts are in their own process groups with PR_SET_PDEATHSIG: they end with
 the bench, even when it is killed.
@@ -52,10 +58,40 @@ def load() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
+def watch_idle(call: Any, robot_id: int, minutes: float, log_path: Path) -> dict[str, Any]:
+    """The idle controller for ``minutes``: the robot states its link showed (polled each
+    second) and the safety events the loop logged meanwhile, by kind."""
+    logged_before = log_path.stat().st_size
+    states: Counter[str] = Counter()
+    started = time.monotonic()
+    mid_load = ""
+    while time.monotonic() - started < minutes * 60.0:
+        states[call("GET", f"/robots/{robot_id}/link")["state"]] += 1
+        if not mid_load and time.monotonic() - started > minutes * 30.0:
+            mid_load = load()
+        time.sleep(1.0)
+    with log_path.open("rb") as log:
+        log.seek(logged_before)
+        logged = log.read().decode(errors="replace")
+    kinds = Counter(re.findall(r"safety (\w+):", logged))
+    return {
+        "idle_minutes": minutes,
+        "states_seen": sorted(states),
+        "state_polls": dict(states),
+        "faults": sum(n for kind, n in kinds.items() if kind not in FAULT_KINDS_OK),
+        "deadline_warnings": kinds.get("deadline_warning", 0),
+        "safety_events_logged": dict(kinds),
+        "load_average_mid": mid_load,
+        "load_average_end": load(),
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0, help="active duration (10)")
     parser.add_argument("--busy", type=int, default=2, help="busy processes (2)")
+    parser.add_argument("--idle-minutes", type=float, default=0.0,
+                        help="idle controller before the session, minutes (0)")  # fmt: skip
     args = parser.parse_args()
     data = Path(tempfile.mkdtemp(prefix="helrr-bench-up-"))
     port, view = free_port(), free_port()
@@ -105,6 +141,19 @@ def main() -> int:
             time.sleep(0.2)
         else:
             raise SystemExit(f"the robot never came up ready: {link}")
+        print(f"load average before: {load()}", flush=True)
+        busy = [
+            subprocess.Popen([sys.executable, "-c", "while True: pass"],
+                             preexec_fn=_die_with_parent)  # noqa: PLW1509 (no threads here)
+            for _ in range(args.busy)
+        ]  # fmt: skip
+        if args.idle_minutes > 0:
+            idle = watch_idle(call, robot["id"], args.idle_minutes, data / "up.log")
+            idle["command"] = " ".join(sys.argv)
+            idle["busy_processes"] = args.busy
+            print(json.dumps(idle, indent=2), flush=True)
+            if args.minutes <= 0:
+                return 0 if idle["faults"] == 0 and idle["states_seen"] == ["ready"] else 1
         subject = call("POST", "/subjects", json={"code": f"BENCH-{int(time.time())}"})
         session = call("POST", "/sessions", json={
             "subject_id": subject["id"], "robot_id": robot["id"], "mode": "motomed",
@@ -112,12 +161,6 @@ def main() -> int:
             "duration_s": args.minutes * 60.0, "period_s": 0.002, "synthetic": True,
         })  # fmt: skip
         sid = session["id"]
-        print(f"load average before: {load()}", flush=True)
-        busy = [
-            subprocess.Popen([sys.executable, "-c", "while True: pass"],
-                             preexec_fn=_die_with_parent)  # noqa: PLW1509 (no threads here)
-            for _ in range(args.busy)
-        ]  # fmt: skip
         started = time.monotonic()
         call("POST", f"/sessions/{sid}/start")
         mid_load = ""

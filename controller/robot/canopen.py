@@ -111,8 +111,9 @@ RECONNECT_INTERVAL_S: Final = 1.0
 RESUME_GAP_PERIODS: Final = 2.0
 """A read this many periods after the last SYNC resumes the exchange (``_resume_exchange``):
 the supervisor's default staleness bound."""
-RESUME_WAIT_PERIODS: Final = 2.0
-"""The longest wait for the answers to a resuming SYNC, periods."""
+RESUME_WAIT_PERIODS: Final = 10.0
+"""The longest wait for the answers to a resuming SYNC, periods (a simulator woken from an idle
+CPU answers up to ~5 ms late here; a drive within one period)."""
 FIRST_DATA_TIMEOUT_S: Final = 1.0
 """How long ``connect()`` drives SYNCs waiting for every node's first TPDOs, s."""
 
