@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import math
 import os
 import tempfile
 import time
@@ -78,7 +79,24 @@ def figures(robot: StampedRobot, period_s: float) -> dict[str, float]:
         "late_15_per_10k": float(np.count_nonzero(late_ms > 1.5 * period_s * 1e3))
         * 10_000
         / len(late_ms),
+        "stalls": float(stall_count(late_ms > 1.5 * period_s * 1e3)),
     }
+
+
+def stall_count(late: np.ndarray) -> int:
+    """Runs of consecutive late ticks: one stall of the machine makes a burst of them."""
+    return int(np.count_nonzero(np.diff(late.astype(np.int8), prepend=0) == 1))
+
+
+def steal_ms() -> float:
+    """Time the hypervisor ran something else on this VM's CPUs, summed over them, ms
+    (``/proc/stat``'s steal column, in USER_HZ ticks of 10 ms; 0 where there is none)."""
+    try:
+        with open("/proc/stat", encoding="ascii") as stat:
+            fields = stat.readline().split()
+    except OSError:
+        return 0.0
+    return float(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
 
 
 async def bare_loop(
@@ -236,11 +254,12 @@ def main() -> None:
           + ("" if args.cpu is None else f", on CPU {args.cpu} alone")
           + " (CPU: this process)")  # fmt: skip
     print(f"{'case':9s} {'ticks':>6s} | {'late p50':>8s} {'p99':>6s} {'max':>6s} | "
-          f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'>1.5T/10k':>9s} {'overruns':>8s} "
-          f"{'CPU':>5s}")  # fmt: skip
+          f"{'|dT-T| p50':>10s} {'p99':>6s} {'max':>6s} | {'>1.5T/10k':>9s} {'stalls':>6s} "
+          f"{'overruns':>8s} {'CPU':>5s} {'steal':>6s}")  # fmt: skip
     for case in args.cases:
         if args.cpu is not None:
             keep_off_cpu(args.cpu)  # again: the bare loop pinned this thread to the loop's CPU
+        stolen_before = steal_ms()
         if case == "loop":
             result = asyncio.run(bare_loop(args.seconds, period_s, args.realtime, args.cpu))
         elif args.processes == 2:
@@ -252,9 +271,13 @@ def main() -> None:
         print(f"{case:9s} {result['ticks']:6.0f} | {result['late_p50']:8.3f} "
               f"{result['late_p99']:6.3f} {result['late_max']:6.2f} | {result['err_p50']:10.3f} "
               f"{result['err_p99']:6.3f} {result['err_max']:6.2f} | "
-              f"{result['late_15_per_10k']:9.1f} {result['overruns']:8.0f} "
-              f"{result['cpu'] * 100:4.0f}%")  # fmt: skip
-    print("(times in ms; late = tick start after its deadline t0 + k·T; load average now "
+              f"{result['late_15_per_10k']:9.1f} {result.get('stalls', math.nan):6.0f} "
+              f"{result['overruns']:8.0f} {result['cpu'] * 100:4.0f}% "
+              f"{steal_ms() - stolen_before:6.0f}")  # fmt: skip
+    print("(times in ms; late = tick start after its deadline t0 + k·T; stalls: runs of "
+          "consecutive ticks later than 1.5 T (- where only the loop process's histogram is "
+          "read); steal: CPU time the hypervisor took from this "
+          "VM during the case (its start-up included), summed over its CPUs; load average now "
           + ", ".join(f"{x:.2f}" for x in os.getloadavg()) + ")")  # fmt: skip
 
 
