@@ -9,18 +9,18 @@ both map. Each run takes a bus of its own so that parallel runs do not share one
 hardware is a change of the device file's ``[canopen]`` bus keys (socketcan, can0), not of code.
 
 By default the session is the form's (MOTomed, 500 Hz, every default safety threshold and the
-device file's own heartbeat and RPDO-timeout budgets) but for a shorter active time, with the
-loop and the drive simulator on CPUs of their own where there are two, as on a robot PC
-(docs/hardware.md, "Timing"). ``HELRR_CANOPEN_E2E_WIDEN=1`` runs it instead at the other
-end-to-end tests' 10 ms with the timing thresholds widened (``stale_periods`` 50,
-``max_missed_deadlines`` 1000, ``frozen_force_s``, ``runaway_s`` and ``stall_s`` 0.5; a heartbeat
-budget of 25 × 20 ms and an RPDO timeout of 250 periods), for a machine so loaded that the
-hypervisor takes its CPUs away for milliseconds (a sample of 3 periods is a stale fault at
-500 Hz). ``HELRR_CANOPEN_E2E_TRANSPORT=udp_multicast`` runs it on python-can's UDP bridge, the
-transport before this one (~60 µs of Python per frame and ~6 ms socket stalls every 100 ms here:
-it does not hold 500 Hz). ``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to
-``helrr robot drive-sim``. The test asserts the exchange's semantics; ``bench/bench_canopen.py``
-measures the latencies.
+device file's own heartbeat and RPDO-timeout budgets) but for a shorter active time, with the loop
+and the drive simulator on CPUs of their own where there are two, as on a robot PC
+(docs/hardware.md, "Timing"). ``HELRR_CANOPEN_E2E_WIDEN=1`` runs it instead at the other end-to-end
+tests' 10 ms with the timing thresholds widened (``stale_periods`` 50, ``max_missed_deadlines``
+1000, ``frozen_force_s``, ``runaway_s`` and ``stall_s`` 0.5; a heartbeat budget of 25 × 20 ms and
+an RPDO timeout of 250 periods), for a machine so loaded that the hypervisor takes its CPUs away
+for milliseconds (a sample of 3 periods is a stale fault at 500 Hz).
+``HELRR_CANOPEN_E2E_TRANSPORT=udp_multicast`` runs it on python-can's UDP bridge, the transport
+before this one (~60 µs of Python per frame and ~6 ms socket stalls every 100 ms here: it does not
+hold 500 Hz). ``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to ``helrr robot drive-sim``;
+``HELRR_CANOPEN_E2E_ACTIVE_S=600`` runs the form's whole 10 minutes. The test asserts the
+exchange's semantics; ``bench/bench_canopen.py`` measures the latencies.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from tests.e2e.processes import PERIOD_S as E2E_PERIOD_S
 
 pytestmark = pytest.mark.slow
 
-ACTIVE_S = 10.0
+ACTIVE_S = float(os.environ.get("HELRR_CANOPEN_E2E_ACTIVE_S", "10"))
 TRANSPORT = os.environ.get("HELRR_CANOPEN_E2E_TRANSPORT", "helrr_shm")
 WIDEN = os.environ.get("HELRR_CANOPEN_E2E_WIDEN") == "1"
 PERIOD_S = E2E_PERIOD_S if WIDEN else 0.002
@@ -148,7 +148,7 @@ def test_a_default_session_runs_on_the_simulated_canopen_bus(tmp_path: Path) -> 
         session_id = api.plan_session("E2E-CO1", period_s=PERIOD_S, duration_s=ACTIVE_S,
                                       safety=dict(TIMING))  # fmt: skip
         assert api.command(session_id, "start")["robot_state"] == "running"
-        wait_for(lambda: api.session(session_id)["status"] != "running", 90.0,  # type: ignore[union-attr]
+        wait_for(lambda: api.session(session_id)["status"] != "running", ACTIVE_S + 80.0,  # type: ignore[union-attr]
                  "the session ends by itself")  # fmt: skip
         summary = api.summary(session_id)
         assert summary["status"] == "completed", summary
