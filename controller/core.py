@@ -1,9 +1,9 @@
 """The per-tick pure core and its compiled build (docs/realtime.md).
 
 The modules in ``CORE_MODULES`` (kinematics, trajectory, FPVC, command limiter, leg model,
-the robot's reading, supervisor, Kalman filter, the plan stage, the state machine, and for
+the robot's reading, supervisor, Kalman filter, the plan stage, the state machine, for
 simulations the session features, the session's figures, telemetry packing and the simulated
-robot) are plain, strictly typed Python.
+robot, and the loop's own tick with its transitions) are plain, strictly typed Python.
 ``scripts/build_core.py`` (run by ``./scripts/setup`` and the Dockerfile) compiles them ahead of
 time with mypyc into extension modules beside their sources
 (``controller/kinematics.cpython-311-….so`` next to ``kinematics.py``); Python's import system
@@ -45,13 +45,18 @@ CORE_MODULES: Final = (
     "controller.session_run",
     "controller.telemetry",
     "controller.robot.sim",
+    "controller.loop_transitions",
+    "controller.loop",
 )
 """The modules compiled by ``scripts/build_core.py``, in import order: the per-tick pure core
 (with the robot's reading, built every tick), the plan stage's glue between them
 (``plan_command``) and the state machine, then the per-tick work of the telemetry stage and of a
 simulated session that lies outside the loop itself (the session features, the session's
 figures in ``SessionRun``, telemetry packing and the simulated robot's physics; the virtual
-patient stays interpreted: compiled, its profile's checks would see a bool field as a float)."""
+patient stays interpreted: compiled, its profile's checks would see a bool field as a float),
+and last the loop itself (``loop_transitions``, ``loop``): compiled, the tick's stages call the
+core natively instead of through the interpreter, half of a simulated tick before. A compiled
+module's calls are bound at build time, so a test that patches one runs on the sources."""
 
 PURE_ENV: Final = "HELRR_PURE_CORE"
 """Set to ``1`` to import the core's Python sources even where a compiled build exists."""

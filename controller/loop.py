@@ -121,7 +121,7 @@ from controller.watchdog import EmergencyHalt, Watchdog
 
 logger = logging.getLogger(__name__)
 
-_ZERO: Final[Vec3] = (0.0, 0.0, 0.0)
+_ZERO: Vec3 = (0.0, 0.0, 0.0)  # not Final: a compiled Final float tuple reads as unset (mypyc)
 
 DEFAULT_EVENTS_MAXLEN: Final = 10_000
 
@@ -460,6 +460,7 @@ class ControlLoop(LoopTransitions):
         ran = 0
         if self.watchdog is not None:
             self.watchdog.start()
+        interrupted: BaseException | None = None
         try:
             if not self._started_once:
                 self._started_once = True
@@ -475,15 +476,22 @@ class ControlLoop(LoopTransitions):
                 if until is not None and until():
                     break
                 await clock.sleep_until(self._base_s + (self._k - self._base_k) * self.period_s)
-        finally:
-            self._running = False
-            if self.watchdog is not None:
-                self.watchdog.stop()
-            self._command = _ZERO
-            try:
-                await self.robot.command(_ZERO)
-            except RobotError as exc:
-                logger.error("could not command zero velocity on exit: %s", exc)
+        except BaseException as exc:
+            # Held and raised again after the zero command, not awaited in a ``finally``: in
+            # the compiled loop (mypyc) an await inside an except or finally block leaves the
+            # exception set in the thread's state across the suspension (it resurfaced in
+            # another task).
+            interrupted = exc
+        self._running = False
+        if self.watchdog is not None:
+            self.watchdog.stop()
+        self._command = _ZERO
+        try:
+            await self.robot.command(_ZERO)
+        except RobotError as exc:
+            logger.error("could not command zero velocity on exit: %s", exc)
+        if interrupted is not None:
+            raise interrupted
 
     # --- the tick ------------------------------------------------------------------------------
 

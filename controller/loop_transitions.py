@@ -49,7 +49,7 @@ REST_SPEED_MM_S: Final = 0.5
 FINISH_TIMEOUT_S: Final = 2.0
 """A session that ended is closed after this long even if the actuators never came to rest."""
 
-_ZERO: Final[Vec3] = (0.0, 0.0, 0.0)
+_ZERO: Vec3 = (0.0, 0.0, 0.0)  # not Final: a compiled Final float tuple reads as unset (mypyc)
 _ENABLED: Final = int(RobotFlags.ENABLED)
 _NOT_READY: Final = int(RobotFlags.ESTOP_INPUT | RobotFlags.DRIVE_FAULT)
 _IDLE: Final = State.IDLE

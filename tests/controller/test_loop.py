@@ -1,7 +1,11 @@
 from __future__ import annotations
 
 import asyncio
+import importlib.machinery
 import math
+import os
+import subprocess
+import sys
 from collections.abc import Callable, Iterable
 
 import numpy as np
@@ -9,6 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from controller import core
 from controller.clock import SimClock
 from controller.device import DeviceConfig, load_default_device
 from controller.fpvc import FPVCParams
@@ -482,6 +487,17 @@ def test_bad_construction_is_refused() -> None:
 async def test_a_non_finite_plan_is_never_sent(monkeypatch: pytest.MonkeyPatch) -> None:
     import controller.loop
 
+    if isinstance(controller.loop.__loader__, importlib.machinery.ExtensionFileLoader):
+        # Every planner and the inverse Jacobian refuse a non-finite plan first: only a patched
+        # plan stage reaches the loop's own guard, and a compiled loop's calls are bound at
+        # build time. Its source runs the same guard: run this test there.
+        result = subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+             f"{__file__}::test_a_non_finite_plan_is_never_sent"],
+            env={**os.environ, core.PURE_ENV: "1"}, capture_output=True, text=True, check=False,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stdout[-2000:]
+        return
     rig = Rig()
     await rig.ready()
     rig.begin(spec())
