@@ -100,6 +100,14 @@ class SimClock:
     async def sleep_until(self, deadline_s: float) -> None:
         """Jump the virtual time to ``deadline_s`` (s) if it lies ahead, then yield to the event
         loop if anything else is ready to run (and on every ``idle_yield_every``-th call)."""
+        if self.jump_to(deadline_s):
+            await asyncio.sleep(0)
+
+    def jump_to(self, deadline_s: float) -> bool:
+        """``sleep_until`` without the await: jump the virtual time to ``deadline_s`` (s) if it
+        lies ahead; True when the caller must now yield to the event loop (``await
+        asyncio.sleep(0)``) as ``sleep_until`` would. The control loop calls this directly: a
+        coroutine per sleep costs a part of a simulated tick. Needs a running event loop."""
         self._now_s = max(self._now_s, deadline_s)
         self._idle_sleeps += 1
         if self._idle_sleeps < self._idle_yield_every:
@@ -112,9 +120,9 @@ class SimClock:
                 self._ready = ready if isinstance(ready, Sized) else None
             ready_queue = self._ready
             if ready_queue is not None and not len(ready_queue):
-                return
+                return False
         self._idle_sleeps = 0
-        await asyncio.sleep(0)
+        return True
 
 
 class _Timespec(ctypes.Structure):

@@ -46,6 +46,7 @@ published.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 from collections import deque
@@ -54,7 +55,7 @@ from typing import Final
 
 from controller.approach import GAIN_PER_S
 from controller.arming import DEFAULT_ARM_AFTER_TICKS, ArmingGate
-from controller.clock import Clock
+from controller.clock import Clock, SimClock
 from controller.device import DeviceConfig
 from controller.fpvc import (
     Direction,
@@ -94,6 +95,7 @@ from controller.plan_command import (
     passive_command,
 )
 from controller.robot.base import CommandRejected, Robot, RobotError, RobotFlags, RobotState
+from controller.robot.sim import SimRobot
 from controller.safety import (
     OK,
     Kind,
@@ -458,6 +460,9 @@ class ControlLoop(LoopTransitions):
             self._base_s = clock.now()
             self._base_k = self._k
         ran = 0
+        # Virtual time jumps to the deadline without a coroutine per tick (``SimClock.jump_to``);
+        # a subclass may wait otherwise (tests make late clocks), so only SimClock itself.
+        sim_clock = clock if type(clock) is SimClock else None
         if self.watchdog is not None:
             self.watchdog.start()
         interrupted: BaseException | None = None
@@ -475,7 +480,11 @@ class ControlLoop(LoopTransitions):
                     break
                 if until is not None and until():
                     break
-                await clock.sleep_until(self._base_s + (self._k - self._base_k) * self.period_s)
+                deadline_s = self._base_s + (self._k - self._base_k) * self.period_s
+                if sim_clock is None:
+                    await clock.sleep_until(deadline_s)
+                elif sim_clock.jump_to(deadline_s):
+                    await asyncio.sleep(0)
         except BaseException as exc:
             # Held and raised again after the zero command, not awaited in a ``finally``: in
             # the compiled loop (mypyc) an await inside an except or finally block leaves the
@@ -500,7 +509,10 @@ class ControlLoop(LoopTransitions):
         # the next stays in locals and arguments (attribute traffic would cost the hot path).
         k = self._k
         now_s, late_s, flags = self._keep_time(k)
-        reading = await self._read()  # 1. read the robot state
+        # A simulated robot answers at once: no coroutine per exchange (_read_sim, _write_sim).
+        robot = self.robot
+        sim = robot if isinstance(robot, SimRobot) else None
+        reading = await self._read() if sim is None else self._read_sim(sim)  # 1. read the robot
         if reading is None:
             await self._tick_without_state(k)
             return
@@ -546,7 +558,10 @@ class ControlLoop(LoopTransitions):
             flags |= plan_flags
             state = self._state_now
         command, limited = self._limit(state, planned, lengths)  # 8. command limiting
-        command = await self._write(k, command)  # 9. write the command
+        if sim is None or self._estop_robot:
+            command = await self._write(k, command)  # 9. write the command
+        else:
+            command = self._write_sim(k, sim, command)
         self._record(  # 10. telemetry and session figures
             k, session, state, reading, robot_flags, pedal, command, v_n, v_t, filtered, where,
             kinematics_error, flags | limited,
@@ -587,11 +602,25 @@ class ControlLoop(LoopTransitions):
         try:
             reading = await self.robot.read()
         except RobotError as exc:
-            self.comm_errors += 1
-            if not self._comm_failing:
-                logger.error("robot read failed: %s", exc)
-                self._comm_failing = True
-            return self._reading
+            return self._read_failed(exc)
+        return self._read_answered(reading)
+
+    def _read_sim(self, robot: SimRobot) -> RobotState | None:
+        """1. ``_read`` from a simulated robot, without the await."""
+        try:
+            reading = robot.read_now()
+        except RobotError as exc:
+            return self._read_failed(exc)
+        return self._read_answered(reading)
+
+    def _read_failed(self, exc: RobotError) -> RobotState | None:
+        self.comm_errors += 1
+        if not self._comm_failing:
+            logger.error("robot read failed: %s", exc)
+            self._comm_failing = True
+        return self._reading
+
+    def _read_answered(self, reading: RobotState) -> RobotState:
         if self._comm_failing:
             logger.info("robot answers again after %d failed exchanges", self.comm_errors)
             self._comm_failing = False
@@ -748,8 +777,23 @@ class ControlLoop(LoopTransitions):
                 logger.error("robot e-stop not confirmed: %s", exc)
         try:
             await robot.command(command)
-        except CommandRejected as exc:
-            command = _ZERO
+        except RobotError as exc:
+            command = self._write_failed(k, command, exc)
+        self._command = command
+        return command
+
+    def _write_sim(self, k: int, robot: SimRobot, command: Vec3) -> Vec3:
+        """9. ``_write`` to a simulated robot, without the await (no e-stop due)."""
+        try:
+            robot.command_now(command)
+        except RobotError as exc:
+            command = self._write_failed(k, command, exc)
+        self._command = command
+        return command
+
+    def _write_failed(self, k: int, command: Vec3, exc: RobotError) -> Vec3:
+        """What was sent when the command failed: zero when the robot rejected it."""
+        if isinstance(exc, CommandRejected):
             tick, time_s = self._labels(k)
             self._on_verdict(
                 self.supervisor.trigger(
@@ -758,12 +802,11 @@ class ControlLoop(LoopTransitions):
                 ),
                 k,
             )  # fmt: skip
-        except RobotError as exc:
-            self.comm_errors += 1
-            if not self._comm_failing:
-                logger.error("robot command failed: %s", exc)
-                self._comm_failing = True
-        self._command = command
+            return _ZERO
+        self.comm_errors += 1
+        if not self._comm_failing:
+            logger.error("robot command failed: %s", exc)
+            self._comm_failing = True
         return command
 
     def _record(  # noqa: PLR0917 - the tick's own locals, handed on positionally

@@ -909,6 +909,11 @@ class SimRobot:
         Raises:
             CommTimeout: while a ``CommLoss`` fault is active.
         """
+        return self.read_now()
+
+    def read_now(self) -> RobotState:
+        """``read`` without the await (a simulation answers at once): the control loop calls
+        this directly, a coroutine per exchange being a part of a simulated tick."""
         self._advance(self._now())
         if self._faults:
             self._check_comm()
@@ -922,6 +927,10 @@ class SimRobot:
             CommandRejected: a non-finite velocity (the set-points become zero).
             CommTimeout: while a ``CommLoss`` fault is active (the old set-points stay).
         """
+        self.command_now(velocities_mm_s)
+
+    def command_now(self, velocities_mm_s: Vec3) -> None:
+        """``command`` without the await (as ``read_now``)."""
         self._advance(self._now())
         if self._faults:
             self._check_comm()
