@@ -308,7 +308,16 @@ async def simulate_task_async(
 
 def simulate_task(patient: VirtualPatient, task: CohortTask, **options: Any) -> SimulatedTask:
     """Synchronous :func:`simulate_task_async` (not callable inside a running event loop)."""
-    return asyncio.run(simulate_task_async(patient, task, **options))
+    done: list[SimulatedTask] = []
+
+    async def simulate() -> None:
+        # The result leaves through ``done``, not as the main task's result: Python 3.11's
+        # asyncio.run formats its finished main task (result included) when it puts SIGINT's
+        # handler back, and the repr of every telemetry chunk cost ~0.2 s a task.
+        done.append(await simulate_task_async(patient, task, **options))
+
+    asyncio.run(simulate())
+    return done[0]
 
 
 def simulate_subject(
