@@ -189,6 +189,19 @@ def _flags(bits: int) -> RobotFlags:
 # -- faults ------------------------------------------------------------------------------------
 
 
+def _quantize(value: float, step: float) -> float:
+    """``round(value / step) * step``, to the same bits (half to even, ``ValueError`` on a NaN,
+    ``OverflowError`` on an infinity, as ``round``). Compiled, the builtin is a call through
+    ``float.__round__``, about 5 % of a simulated tick for the six of every read;
+    ``math.floor`` is native."""
+    ratio = value / step
+    whole = math.floor(ratio)
+    rest = ratio - whole  # exact: ratio and its floor are less than 1 apart
+    if rest > 0.5 or (rest == 0.5 and whole % 2 == 1):
+        whole += 1
+    return whole * step
+
+
 def _check_actuator(actuator: int) -> None:
     if isinstance(actuator, bool) or actuator not in (1, 2, 3):
         raise ValueError(f"fault actuator must be 1, 2 or 3, got {actuator!r}")
@@ -828,12 +841,8 @@ class SimRobot:
         vres = self._vres_mm_s
         x = self._x
         v = self._v
-        lengths: Vec3 = (round(x[0] / res) * res, round(x[1] / res) * res, round(x[2] / res) * res)
-        velocities: Vec3 = (
-            round(v[0] / vres) * vres,
-            round(v[1] / vres) * vres,
-            round(v[2] / vres) * vres,
-        )
+        lengths: Vec3 = (_quantize(x[0], res), _quantize(x[1], res), _quantize(x[2], res))
+        velocities: Vec3 = (_quantize(v[0], vres), _quantize(v[1], vres), _quantize(v[2], vres))
         flags = _SIMULATED
         force_t_s = t_s
         noise = 0.0
