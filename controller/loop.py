@@ -246,6 +246,7 @@ class ControlLoop(LoopTransitions):
         self._estop_requested = False
         self._estop_robot = False
         self._link_ok = True
+        self._link_ever_up = False
         self._reports: deque[tuple[Kind, str, float, float]] = deque()
         self._storage_error: str | None = None
         self._no_state_ticks = 0
@@ -392,14 +393,18 @@ class ControlLoop(LoopTransitions):
     def link_lost(self) -> None:
         """The backend link is down: a running session stops under control and holds."""
         if self._link_ok:
-            logger.warning("backend link lost")
+            if self._link_ever_up:
+                logger.warning("backend link lost")
+            else:  # the link client's start: nothing was lost yet
+                logger.info("backend link not connected yet")
         self._link_ok = False
 
     def link_restored(self) -> None:
         """The backend link is back; motion resumes only on an explicit ``resume()``."""
         if not self._link_ok:
-            logger.info("backend link restored")
+            logger.info("backend link %s", "restored" if self._link_ever_up else "connected")
         self._link_ok = True
+        self._link_ever_up = True
 
     def request_exit(self) -> None:
         """Make ``run`` return after the current tick (the robot is commanded to zero)."""

@@ -61,6 +61,7 @@ import logging
 import random
 import signal
 import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Coroutine, Sequence
@@ -740,6 +741,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     options: dict[str, Any] = dict(config.bus_options)
     if args.port is not None:
         options["port"] = args.port
+    # As helrr controller's loop process: a thread waiting for the interpreter lock gets it
+    # within 1 ms (Python's default is 5 ms, two and a half SYNC periods at 500 Hz).
+    sys.setswitchinterval(0.001)
     # The real-time set-up comes first: every thread started after it (the receiver, the
     # physics, the heartbeat producers) inherits SCHED_FIFO, one step below the control loop.
     report = prepare_realtime(fifo=not args.no_realtime, lock=not args.no_realtime,

@@ -118,6 +118,11 @@ class SyncReceiver:
                 return
             if timeout_s == 0.0:
                 self.spun_s += time.time() - now_s
+                if msg is None:
+                    # A poll of shared memory never leaves the interpreter: let this process's
+                    # other threads (the physics, the heartbeats) have the lock between polls
+                    # rather than wait for the switch interval and take it when the SYNC comes.
+                    time.sleep(0)
             if msg is None or msg.is_error_frame:
                 continue
             self.frames += 1
