@@ -8,17 +8,19 @@ PDO, SDO, NMT, heartbeat and EMCY frames really cross processes, through a file 
 both map. Each run takes a bus of its own so that parallel runs do not share one. Driving
 hardware is a change of the device file's ``[canopen]`` bus keys (socketcan, can0), not of code.
 
-By default the session is the form's (MOTomed, 500 Hz, every default safety threshold and the
-device file's own heartbeat and RPDO-timeout budgets) but for a shorter active time, with the loop
-and the drive simulator on CPUs of their own where there are two, as on a robot PC
-(docs/hardware.md, "Timing"). ``HELRR_CANOPEN_E2E_WIDEN=1`` runs it instead at the other end-to-end
-tests' 10 ms with the timing thresholds widened (``stale_periods`` 50, ``max_missed_deadlines``
-1000, ``frozen_force_s``, ``runaway_s`` and ``stall_s`` 0.5; a heartbeat budget of 25 × 20 ms and
-an RPDO timeout of 250 periods), for a machine so loaded that the hypervisor takes its CPUs away
-for milliseconds (a sample of 3 periods is a stale fault at 500 Hz).
+The session is the form's (MOTomed from the rest position, through the approach) but for a
+shorter active time. ``HELRR_CANOPEN_E2E_STRICT=1`` runs it as the form does, at 500 Hz with every
+default safety threshold and the device file's own heartbeat and RPDO-timeout budgets, the loop
+pinned to CPU 0 and the drive simulator to CPU 1 as on a robot PC (docs/hardware.md, "Timing"):
+it passed when the machine's hypervisor left its CPUs alone and fails on a sample of 3 periods
+when it takes them for milliseconds (its steal time rises; see docs/hardware.md, "Figures").
+The default, for a shared test machine, is the other end-to-end tests' 10 ms with the timing
+thresholds widened (``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s``,
+``runaway_s`` and ``stall_s`` 0.5; a heartbeat budget of 25 × 20 ms and an RPDO timeout of 250
+periods); ``HELRR_CANOPEN_E2E_WIDEN=0`` runs those 10 ms with every default threshold.
 ``HELRR_CANOPEN_E2E_TRANSPORT=udp_multicast`` runs it on python-can's UDP bridge, the transport
-before this one (~60 µs of Python per frame and ~6 ms socket stalls every 100 ms here: it does not
-hold 500 Hz). ``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to ``helrr robot drive-sim``;
+before this one (~60 µs of Python per frame and ~6 ms socket stalls every 100 ms here).
+``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to ``helrr robot drive-sim``;
 ``HELRR_CANOPEN_E2E_ACTIVE_S=600`` runs the form's whole 10 minutes. The test asserts the
 exchange's semantics; ``bench/bench_canopen.py`` measures the latencies.
 """
@@ -50,8 +52,9 @@ pytestmark = pytest.mark.slow
 
 ACTIVE_S = float(os.environ.get("HELRR_CANOPEN_E2E_ACTIVE_S", "10"))
 TRANSPORT = os.environ.get("HELRR_CANOPEN_E2E_TRANSPORT", "helrr_shm")
-WIDEN = os.environ.get("HELRR_CANOPEN_E2E_WIDEN") == "1"
-PERIOD_S = E2E_PERIOD_S if WIDEN else 0.002
+STRICT = os.environ.get("HELRR_CANOPEN_E2E_STRICT") == "1"
+WIDEN = not STRICT and os.environ.get("HELRR_CANOPEN_E2E_WIDEN") != "0"
+PERIOD_S = 0.002 if STRICT else E2E_PERIOD_S
 RELAXED: dict[str, float] = {
     "stale_periods": 50.0,
     "max_missed_deadlines": 1000,
@@ -65,8 +68,8 @@ TIMING_ARGS: tuple[str, ...] = (
 # The two real-time processes on CPUs of their own where there are two (a robot PC's layout:
 # docs/hardware.md, "Timing"); the backend and everything else keep every CPU.
 TWO_CPUS = len(os.sched_getaffinity(0)) >= 2
-LOOP_CPU: tuple[str, ...] = ("--cpu", "0") if not WIDEN and TWO_CPUS else ()
-SIM_CPU: tuple[str, ...] = ("--cpu", "1") if not WIDEN and TWO_CPUS else ()
+LOOP_CPU: tuple[str, ...] = ("--cpu", "0") if STRICT and TWO_CPUS else ()
+SIM_CPU: tuple[str, ...] = ("--cpu", "1") if STRICT and TWO_CPUS else ()
 SIM_ARGS: tuple[str, ...] = (*SIM_CPU, *os.environ.get("HELRR_CANOPEN_E2E_SIM_ARGS", "").split())
 
 

@@ -4,17 +4,14 @@ process serving the register map from SimRobot and its virtual patient), run fro
 Driving a physical robot is a change of the device file, not of code: the device file here is
 the shipped ``helrr-modbus.toml`` with only the address pointed at the simulator.
 
-Timing: by default the session runs at 200 Hz (5 ms) with every default safety threshold and
-the device file's own request timeout, the loop pinned to CPU 0 and the device simulator
-(SCHED_FIFO one below the loop) to CPU 1, and asserts no safety event at all.
-``HELRR_MODBUS_E2E_PERIOD_S=0.002`` runs the same at 500 Hz: the bench holds it
-(``bench/bench_modbus.py --session 20 --pin``, the same set-up without the backend), this test
-not reliably on the shared 2-core machine: a state read over the loopback TCP connection goes
-unanswered for its 3 ms now and then (socket calls stall for milliseconds here, as on UDP:
-docs/hardware.md, "Timing"), a sample of 5 periods, a stale fault at 500 Hz and within the
-bound at 200 Hz. ``HELRR_MODBUS_E2E_WIDEN=1`` runs it at the e2e suite's 10 ms with widened
-timing thresholds (``--max-missed-deadlines 200 --stale-periods 10``, a 50 ms request timeout),
-for a machine more loaded than that.
+Timing: by default the session runs at the e2e suite's 10 ms with widened timing thresholds
+(``--max-missed-deadlines 200 --stale-periods 10``, a 50 ms request timeout), for a shared test
+machine. ``HELRR_MODBUS_E2E_STRICT=1`` runs it with every default safety threshold and the
+device file's own request timeout, the loop pinned to CPU 0 and the device simulator (SCHED_FIFO
+one below the loop) to CPU 1, asserting no safety event at all, at 500 Hz or at
+``HELRR_MODBUS_E2E_PERIOD_S`` (0.005: 200 Hz, which held in every run while the machine's
+hypervisor left its CPUs alone; docs/register-map.md). ``bench/bench_modbus.py --session 20
+--pin`` is the same set-up without the backend.
 """
 
 from __future__ import annotations
@@ -40,9 +37,8 @@ from tests.e2e.processes import PERIOD_S as E2E_PERIOD_S
 
 pytestmark = pytest.mark.slow
 
-STRICT = os.environ.get("HELRR_MODBUS_E2E_WIDEN") != "1"
-"""Every default threshold (the default; ``HELRR_MODBUS_E2E_WIDEN=1``: widened, module text)."""
-PERIOD_S = float(os.environ.get("HELRR_MODBUS_E2E_PERIOD_S", "0.005")) if STRICT else E2E_PERIOD_S
+STRICT = os.environ.get("HELRR_MODBUS_E2E_STRICT") == "1"
+PERIOD_S = float(os.environ.get("HELRR_MODBUS_E2E_PERIOD_S", "0.002")) if STRICT else E2E_PERIOD_S
 PIN = STRICT and len(os.sched_getaffinity(0)) >= 2
 TIMING: dict[str, float] = {} if STRICT else {"max_missed_deadlines": 200, "stale_periods": 10.0}
 TIMING_ARGS: tuple[str, ...] = (
