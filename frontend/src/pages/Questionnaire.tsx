@@ -5,7 +5,7 @@
  * comment. The answer is kept as a draft in localStorage on every change,
  * so a reload or a lost connection loses nothing; the draft is cleared once it is stored.
  */
-import { useEffect, useState } from "preact/hooks";
+import { useEffect, useLayoutEffect, useState } from "preact/hooks";
 import { api } from "../api/client";
 import type { Feeling } from "../api/types";
 import { ErrorNotice } from "../components/ErrorNotice";
@@ -47,7 +47,9 @@ export function QuestionnairePage({ sessionId }: { sessionId: number }) {
   const action = useAction();
   const maxComment = field("QuestionnaireIn", "comment").maxLength ?? 2000;
 
-  useEffect(() => {
+  // Saved as the render commits, not after the next paint (useEffect): text typed just before
+  // a reload or a closed tab is in the draft too.
+  useLayoutEffect(() => {
     if (draft.feeling !== null || draft.comment !== "") saveDraft(draftName, draft);
   }, [draft]);
 

@@ -11,7 +11,7 @@
  * (components/ProgramSegments, with the program templates); "Repeat the last session" fills
  * the form with the subject's latest plan (GET /subjects/{id}/last-plan).
  */
-import { useEffect, useMemo, useState } from "preact/hooks";
+import { useEffect, useLayoutEffect, useMemo, useState } from "preact/hooks";
 import type uPlot from "uplot";
 import { api } from "../api/client";
 import type { FPVCParams, Robot, SessionCreate, Subject, TrajectorySpec } from "../api/types";
@@ -310,7 +310,9 @@ export function SessionSetupPage() {
   });
   const action = useAction();
 
-  useEffect(() => saveDraft(draftName, form), [form]);
+  // Saved as the render commits, not after the next paint (useEffect): text typed just before
+  // a reload or a closed tab is in the draft too.
+  useLayoutEffect(() => saveDraft(draftName, form), [form]);
 
   // Choose the first online robot when none is chosen yet.
   useEffect(() => {

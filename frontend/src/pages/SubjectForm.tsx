@@ -5,7 +5,7 @@
  *
  * What is typed is kept as a draft in localStorage until it is saved, so a reload loses nothing.
  */
-import { useEffect, useMemo, useState } from "preact/hooks";
+import { useEffect, useLayoutEffect, useMemo, useState } from "preact/hooks";
 import { api, type ApiError } from "../api/client";
 import type { Subject, SubjectCreate, SubjectUpdate } from "../api/types";
 import { ErrorNotice } from "../components/ErrorNotice";
@@ -139,7 +139,9 @@ export function SubjectFormPage({ subjectId }: { subjectId: number | null }) {
     }
   }, [existing.loading, existing.data]);
 
-  useEffect(() => {
+  // Saved as the render commits, not after the next paint (useEffect): text typed just before
+  // a reload or a closed tab is in the draft too.
+  useLayoutEffect(() => {
     if (form !== null) saveDraft(draftName, form);
   }, [form]);
 
