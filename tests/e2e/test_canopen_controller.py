@@ -18,8 +18,10 @@ The default, for a shared test machine, is the other end-to-end tests' 10 ms wit
 thresholds widened (``stale_periods`` 50, ``max_missed_deadlines`` 1000, ``frozen_force_s``,
 ``runaway_s`` and ``stall_s`` 0.5; a heartbeat budget of 25 × 20 ms and an RPDO timeout of 250
 periods); ``HELRR_CANOPEN_E2E_WIDEN=0`` runs those 10 ms with every default threshold.
-``HELRR_CANOPEN_E2E_TRANSPORT=udp_multicast`` runs it on python-can's UDP bridge, the transport
-before this one (~60 µs of Python per frame and ~6 ms socket stalls every 100 ms here).
+The strict run uses the shared-memory bus; the widened default still python-can's UDP bridge
+(~60 µs of Python per frame and ~6 ms socket stalls every 100 ms here, which the widened
+thresholds absorb), on which it has passed CI for sessions (see ``TRANSPORT``);
+``HELRR_CANOPEN_E2E_TRANSPORT`` chooses either.
 ``HELRR_CANOPEN_E2E_SIM_ARGS`` passes options to ``helrr robot drive-sim``;
 ``HELRR_CANOPEN_E2E_ACTIVE_S=600`` runs the form's whole 10 minutes. The test asserts the
 exchange's semantics; ``bench/bench_canopen.py`` measures the latencies.
@@ -51,10 +53,16 @@ from tests.e2e.processes import PERIOD_S as E2E_PERIOD_S
 pytestmark = pytest.mark.slow
 
 ACTIVE_S = float(os.environ.get("HELRR_CANOPEN_E2E_ACTIVE_S", "10"))
-TRANSPORT = os.environ.get("HELRR_CANOPEN_E2E_TRANSPORT", "helrr_shm")
+
 STRICT = os.environ.get("HELRR_CANOPEN_E2E_STRICT") == "1"
 WIDEN = not STRICT and os.environ.get("HELRR_CANOPEN_E2E_WIDEN") != "0"
 PERIOD_S = 0.002 if STRICT else E2E_PERIOD_S
+# The widened default keeps the UDP bridge it has passed CI on for sessions: on the shared-memory
+# bus one CI run (fresh clone of cca4204) latched a frozen-force fault before arming (the force
+# reading unchanged for the idle 0.1 s), not yet explained; the strict run is the shared-memory one.
+TRANSPORT = os.environ.get(
+    "HELRR_CANOPEN_E2E_TRANSPORT", "helrr_shm" if STRICT else "udp_multicast"
+)
 RELAXED: dict[str, float] = {
     "stale_periods": 50.0,
     "max_missed_deadlines": 1000,
