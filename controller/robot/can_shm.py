@@ -65,7 +65,14 @@ POLL_SLEEP_S: Final = 0.0002
 """Sleep between polls where there is no futex, s."""
 
 _HEADER_WORDS: Final = 8  # magic, version, members, slots, doorbell, spare…
-_MEMBER_WORDS: Final = 5  # pid, generation, head, sleeping, head when it joined
+_MEMBER_WORDS: Final = 5
+# A member entry's words: its process, the generation that changes with every new owner, the
+# frames it ever sent, whether it waits on the doorbell, and ``_HEAD`` when it joined.
+_PID: Final = 0
+_GENERATION: Final = 1
+_HEAD: Final = 2
+_SLEEPING: Final = 3
+_JOINED_AT: Final = 4
 _DOORBELL_WORD: Final = 4
 _SLOT: Final = struct.Struct("<dIBBxx8s8x")
 _FLAG_EXTENDED: Final = 1
@@ -92,6 +99,16 @@ def _futex_call() -> Any:
         return None
     syscall.restype = ctypes.c_long
     return syscall
+
+
+def _entry(member: int) -> int:
+    """The index of member ``member``'s first word."""
+    return _HEADER_WORDS + member * _MEMBER_WORDS
+
+
+def _file_size(slots: int) -> int:
+    """The bus file's size, bytes, for logs of ``slots`` frames."""
+    return (_HEADER_WORDS + MAX_MEMBERS * _MEMBER_WORDS) * 8 + MAX_MEMBERS * slots * _SLOT.size
 
 
 def bus_path(channel: str, directory: str | os.PathLike[str] | None = None) -> Path:
@@ -148,8 +165,9 @@ class SharedMemoryBus(can.BusABC):
         self.overruns = 0
         """Frames lost because this member read them more than a log's length late."""
         self._mm, self._slots, self._member = self._join(slots)
+        self._own = _entry(self._member)
         self._words = memoryview(self._mm).cast("Q")
-        self._base_slots = (_HEADER_WORDS + MAX_MEMBERS * _MEMBER_WORDS) * 8
+        self._base_slots = _file_size(0)
         self._log_bytes = self._slots * _SLOT.size
         self._cursor = [0] * MAX_MEMBERS
         self._known_generation = [0] * MAX_MEMBERS
@@ -168,31 +186,30 @@ class SharedMemoryBus(can.BusABC):
             fcntl.flock(fd, fcntl.LOCK_EX)
             try:
                 size = os.fstat(fd).st_size
-                if size == 0:
-                    size = (_HEADER_WORDS + MAX_MEMBERS * _MEMBER_WORDS) * 8
-                    size += MAX_MEMBERS * slots * _SLOT.size
+                new = size == 0
+                if new:
+                    size = _file_size(slots)
                     os.ftruncate(fd, size)
-                    mm = mmap.mmap(fd, size)
-                    words = memoryview(mm).cast("Q")
-                    words[1], words[2], words[3] = LAYOUT_VERSION, MAX_MEMBERS, slots
-                    words[0] = MAGIC
-                else:
-                    if size % 8 or size < _HEADER_WORDS * 8:
-                        raise can.CanInitializationError(f"{path} is not a helrr_shm CAN bus")
-                    mm = mmap.mmap(fd, size)
-                    words = memoryview(mm).cast("Q")
-                if (words[0], words[1], words[2]) != (MAGIC, LAYOUT_VERSION, MAX_MEMBERS):
-                    words.release()
-                    mm.close()
+                elif size % 8 or size < _HEADER_WORDS * 8:
                     raise can.CanInitializationError(f"{path} is not a helrr_shm CAN bus")
-                slots = int(words[3])
-                expected = (_HEADER_WORDS + MAX_MEMBERS * _MEMBER_WORDS) * 8
-                expected += MAX_MEMBERS * slots * _SLOT.size
-                if size != expected:
+                mm = mmap.mmap(fd, size)
+                words = memoryview(mm).cast("Q")
+                try:
+                    if new:
+                        words[1], words[2], words[3] = LAYOUT_VERSION, MAX_MEMBERS, slots
+                        words[0] = MAGIC
+                    if (words[0], words[1], words[2]) != (MAGIC, LAYOUT_VERSION, MAX_MEMBERS):
+                        raise can.CanInitializationError(f"{path} is not a helrr_shm CAN bus")
+                    slots = int(words[3])
+                    if size != _file_size(slots):
+                        raise can.CanInitializationError(
+                            f"{path} has the wrong size for its layout"
+                        )
+                    member = self._claim(words)
+                except BaseException:
                     words.release()
                     mm.close()
-                    raise can.CanInitializationError(f"{path} has the wrong size for its layout")
-                member = self._claim(words)
+                    raise
                 words.release()
                 return mm, slots, member
             finally:
@@ -204,15 +221,15 @@ class SharedMemoryBus(can.BusABC):
     def _claim(words: memoryview) -> int:
         pid = os.getpid()
         for member in range(MAX_MEMBERS):
-            entry = _HEADER_WORDS + member * _MEMBER_WORDS
-            owner = int(words[entry])
+            entry = _entry(member)
+            owner = int(words[entry + _PID])
             if owner == 0 or not _alive(owner):
                 # First where its frames begin, then the generation that tells readers to
                 # start there (a reader that sees the new generation sees this store too).
-                words[entry + 3] = 0
-                words[entry + 4] = words[entry + 2]
-                words[entry + 1] += 1
-                words[entry] = pid
+                words[entry + _SLEEPING] = 0
+                words[entry + _JOINED_AT] = words[entry + _HEAD]
+                words[entry + _GENERATION] += 1
+                words[entry + _PID] = pid
                 return member
         raise can.CanInitializationError(f"the bus has {MAX_MEMBERS} members already")
 
@@ -220,9 +237,9 @@ class SharedMemoryBus(can.BusABC):
         """Start every cursor at its log's head: frames sent before joining are not seen."""
         words = self._words
         for member in range(MAX_MEMBERS):
-            entry = _HEADER_WORDS + member * _MEMBER_WORDS
-            self._known_generation[member] = int(words[entry + 1])
-            self._cursor[member] = int(words[entry + 2])
+            entry = _entry(member)
+            self._known_generation[member] = int(words[entry + _GENERATION])
+            self._cursor[member] = int(words[entry + _HEAD])
 
     def shutdown(self) -> None:
         if self._is_shutdown:
@@ -231,12 +248,9 @@ class SharedMemoryBus(can.BusABC):
         fd = os.open(self.path, os.O_RDWR)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
-            entry = _HEADER_WORDS + self._member * _MEMBER_WORDS
-            if self._words[entry] == os.getpid():
-                self._words[entry] = 0
-            last = all(
-                self._words[_HEADER_WORDS + m * _MEMBER_WORDS] == 0 for m in range(MAX_MEMBERS)
-            )
+            if self._words[self._own + _PID] == os.getpid():
+                self._words[self._own + _PID] = 0
+            last = all(self._words[_entry(m) + _PID] == 0 for m in range(MAX_MEMBERS))
             if last:
                 with contextlib.suppress(FileNotFoundError):
                     self.path.unlink()
@@ -259,14 +273,12 @@ class SharedMemoryBus(can.BusABC):
             | (_FLAG_ERROR if msg.is_error_frame else 0)
         )
         words = self._words
-        entry = _HEADER_WORDS + self._member * _MEMBER_WORDS
+        head_word = self._own + _HEAD
         with self._send_lock:  # the loop, SDO worker threads and heartbeat tasks all send
-            head = int(words[entry + 2])
-            offset = self._base_slots + self._member * self._log_bytes
-            offset += (head % self._slots) * _SLOT.size
-            _SLOT.pack_into(self._mm, offset, time.time(), msg.arbitration_id, msg.dlc, flags,
-                            bytes(msg.data))  # fmt: skip
-            words[entry + 2] = head + 1
+            head = int(words[head_word])
+            _SLOT.pack_into(self._mm, self._slot_offset(self._member, head), time.time(),
+                            msg.arbitration_id, msg.dlc, flags, bytes(msg.data))  # fmt: skip
+            words[head_word] = head + 1
             doorbell = self._doorbell
             doorbell.value = (doorbell.value + 1) & 0xFFFF_FFFF
         # The lock's release above is the fence between the doorbell store and this load.
@@ -275,10 +287,7 @@ class SharedMemoryBus(can.BusABC):
 
     def _anyone_sleeping(self) -> bool:
         words = self._words
-        for member in range(MAX_MEMBERS):
-            if words[_HEADER_WORDS + member * _MEMBER_WORDS + 3]:
-                return True
-        return False
+        return any(words[_entry(member) + _SLEEPING] for member in range(MAX_MEMBERS))
 
     # --- receiving ----------------------------------------------------------------------------
 
@@ -289,30 +298,30 @@ class SharedMemoryBus(can.BusABC):
         if msg is not None or timeout == 0.0:
             return msg, True
         deadline_s = None if timeout is None else time.monotonic() + timeout
-        entry = _HEADER_WORDS + self._member * _MEMBER_WORDS
-        words = self._words
         while True:
             wait_s = MAX_WAIT_S if deadline_s is None else deadline_s - time.monotonic()
             if wait_s <= 0.0:
                 return None, True
-            wait_s = min(wait_s, MAX_WAIT_S)
-            if self._futex is None:
-                time.sleep(min(wait_s, POLL_SLEEP_S))
-            else:
-                words[entry + 3] = 1
-                with self._fence_lock:  # a full fence: the sleeping store before the load
-                    ring = self._doorbell.value
-                msg = self._take_matching()
-                if msg is None:
-                    spec = _Timespec(int(wait_s), int((wait_s % 1.0) * 1e9))
-                    self._futex(_SYS_FUTEX, self._doorbell_addr, _FUTEX_WAIT, ring,
-                                ctypes.byref(spec), None, 0)  # fmt: skip
-                words[entry + 3] = 0
-                if msg is not None:
-                    return msg, True
+            self._wait(min(wait_s, MAX_WAIT_S))
             msg = self._take_matching()
             if msg is not None:
                 return msg, True
+
+    def _wait(self, wait_s: float) -> None:
+        """Until a frame may have come, at most ``wait_s``: on the doorbell's futex, or a short
+        sleep where there is none."""
+        if self._futex is None:
+            time.sleep(min(wait_s, POLL_SLEEP_S))
+            return
+        sleeping = self._own + _SLEEPING
+        self._words[sleeping] = 1
+        with self._fence_lock:  # a full fence: the sleeping store before the doorbell's load
+            ring = self._doorbell.value
+        if self._oldest_pending() < 0:  # nothing came between the last look and the store
+            spec = _Timespec(int(wait_s), int((wait_s % 1.0) * 1e9))
+            self._futex(_SYS_FUTEX, self._doorbell_addr, _FUTEX_WAIT, ring, ctypes.byref(spec),
+                        None, 0)  # fmt: skip
+        self._words[sleeping] = 0
 
     def _take_matching(self) -> can.Message | None:
         while (msg := self._take()) is not None:
@@ -331,7 +340,7 @@ class SharedMemoryBus(can.BusABC):
                 self._mm, self._slot_offset(member, cursor)
             )
             self._cursor[member] = cursor + 1
-            head = int(self._words[_HEADER_WORDS + member * _MEMBER_WORDS + 2])
+            head = int(self._words[_entry(member) + _HEAD])
             if head - cursor >= self._slots:  # rewritten while it was copied: lost
                 self.overruns += 1
                 continue
@@ -356,13 +365,13 @@ class SharedMemoryBus(can.BusABC):
         for member in range(MAX_MEMBERS):
             if member == self._member:
                 continue
-            entry = _HEADER_WORDS + member * _MEMBER_WORDS
-            generation = int(words[entry + 1])
+            entry = _entry(member)
+            generation = int(words[entry + _GENERATION])
             if generation != self._known_generation[member]:
                 # A new member in this entry: its log is read from where it joined.
                 self._known_generation[member] = generation
-                self._cursor[member] = int(words[entry + 4])
-            head = int(words[entry + 2])
+                self._cursor[member] = int(words[entry + _JOINED_AT])
+            head = int(words[entry + _HEAD])
             cursor = self._cursor[member]
             if cursor >= head:
                 continue

@@ -312,9 +312,7 @@ class CanopenRobot:
             self._heartbeat_s.setdefault(node_id, now_s)
         self.ready = True
         # SYNC until every TPDO has arrived once, so the first read has a whole state.
-        slots = [*self._position, *self._velocity]
-        if config.force.source == "node":
-            slots.append(self._force)
+        slots = self._tpdo_slots()
         deadline_s = time.monotonic() + FIRST_DATA_TIMEOUT_S
         while any(slot.data is None for slot in slots) and time.monotonic() < deadline_s:
             self._exchange()
@@ -571,15 +569,20 @@ class CanopenRobot:
             raise CommTimeout("CAN bus-off")
         return self._state(previous_sync)
 
+    def _tpdo_slots(self) -> list[_Slot]:
+        """Where each TPDO a whole state needs lands (the force node's only if it has one)."""
+        slots = [*self._position, *self._velocity]
+        if self.config.force.source == "node":
+            slots.append(self._force)
+        return slots
+
     def _resume_exchange(self) -> None:
         """After a gap in the cyclic exchange (the loop was not reading: its start, a stopped
         loop), one SYNC and a wait of at most ``RESUME_WAIT_PERIODS`` for its answers: else the
         first state after the gap would be as old as the gap and latch a stale-sample fault
         the robot does not have. The only wait ``read()`` makes, and never in steady state."""
         self._exchange()
-        slots = [*self._position, *self._velocity]
-        if self.config.force.source == "node":
-            slots.append(self._force)
+        slots = self._tpdo_slots()
         deadline_s = time.monotonic() + RESUME_WAIT_PERIODS * self.period_s
         while True:
             self._drain()
